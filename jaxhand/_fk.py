@@ -1,0 +1,240 @@
+"""Forward kinematics of Tables I and II (standard DH, ``T = Rz(th) Tz(d) Tx(a) Rx(al)``).
+
+``fingertip_poses`` is the hot path. It uses the structure of the chains instead of
+multiplying 4x4 matrices:
+
+* index..little: ``Rx(pi/2) Rz(th2) Rx(-pi/2) = Ry(-th2)``, and MCP flexion, PIP and DIP
+  turn about parallel axes, so the tip pose is
+  ``B Rz(th1) Tx(L4) Ry(-th2) P(th3; th3+th4; th3+th4+th5)``, ``P`` a planar 3-link chain;
+* thumb: ``B Rz(th1) Rx(pi/2) P(th2; th2+th3; th2+th3+th4)``.
+
+so each hand needs 24 sin/cos pairs and ~300 multiply-adds. A left hand is the chain
+conjugated by the mirror ``S = diag(1, 1, -1)``: ``B S chain(q) S``.
+
+``forward_kinematics`` returns every joint frame using the plain DH product (the
+general, slower path, used by plots, exports and IK).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._geometry import HandGeometry
+from ._names import N_JOINTS
+from ._trig import sincos
+from ._validate import check_angles, check_geometry
+
+HALF_PI = np.pi / 2
+
+
+def _effective_angles(q):
+    """(..., 24) joint angles -> (..., 24) angles whose sin/cos the closed form needs."""
+    cols = [q[..., 0], q[..., 1], q[..., 1] + q[..., 2], q[..., 1] + q[..., 2] + q[..., 3]]
+    for k in range(4):
+        o = 4 + 5 * k
+        a3 = q[..., o + 2]
+        a4 = a3 + q[..., o + 3]
+        cols += [q[..., o], q[..., o + 1], a3, a4, a4 + q[..., o + 4]]
+    return jnp.stack(cols, axis=-1)
+
+
+def _chain_closed_form(L_thumb, L_fingers, s, c):
+    """Per finger, the chain pose as (R: 3x3 nested list, p: 3 list) of (...,) arrays."""
+    out = []
+    zero = jnp.zeros_like(c[..., 0])
+    # thumb: Rz(t1) Rx(pi/2) [Rz(phi), (px, py, 0)]
+    c1, s1, cp, sp = c[..., 0], s[..., 0], c[..., 3], s[..., 3]
+    px = L_thumb[0] * c[..., 1] + L_thumb[1] * c[..., 2] + L_thumb[2] * cp
+    py = L_thumb[0] * s[..., 1] + L_thumb[1] * s[..., 2] + L_thumb[2] * sp
+    R = [[c1 * cp, -c1 * sp, s1], [s1 * cp, -s1 * sp, -c1], [sp, cp, zero]]
+    out.append((R, [c1 * px, s1 * px, py]))
+    for k in range(4):
+        o = 4 + 5 * k
+        L = L_fingers[k]
+        c1, s1, c2, s2, c5, s5 = c[..., o], s[..., o], c[..., o + 1], s[..., o + 1], c[..., o + 4], s[..., o + 4]
+        px = L[1] * c[..., o + 2] + L[2] * c[..., o + 3] + L[3] * c5
+        py = L[1] * s[..., o + 2] + L[2] * s[..., o + 3] + L[3] * s5
+        # Ry(-t2) Rz(phi)
+        M = [[c2 * c5, -c2 * s5, -s2], [s5, c5, zero], [s2 * c5, -s2 * s5, c2]]
+        pm = [L[0] + c2 * px, py, s2 * px]
+        R = [[c1 * M[0][j] - s1 * M[1][j] for j in range(3)], [s1 * M[0][j] + c1 * M[1][j] for j in range(3)], M[2]]
+        p = [c1 * pm[0] - s1 * pm[1], s1 * pm[0] + c1 * pm[1], pm[2]]
+        out.append((R, p))
+    return out
+
+
+def _mirror_chain(R, p):
+    """S R S and S p for S = diag(1, 1, -1)."""
+    R = [[(-R[i][j] if (i == 2) != (j == 2) else R[i][j]) for j in range(3)] for i in range(3)]
+    return R, [p[0], p[1], -p[2]]
+
+
+@functools.partial(jax.jit, static_argnames=("side",))
+def _fingertip_poses_core(thumb_lengths, finger_lengths, bases, q, side):
+    dtype = q.dtype
+    s, c = sincos(_effective_angles(q))
+    # Materialise sin/cos once; otherwise XLA recomputes them inside each output fusion.
+    s, c = jax.lax.optimization_barrier((s, c))
+    chains = _chain_closed_form(thumb_lengths.astype(dtype), finger_lengths.astype(dtype), s, c)
+    bases = bases.astype(dtype)
+    zero = jnp.zeros_like(q[..., 0])
+    one = jnp.ones_like(zero)
+    mats = []
+    for f, (R, p) in enumerate(chains):
+        if side == "left":
+            R, p = _mirror_chain(R, p)
+        B = bases[f]
+        rows = []
+        for r in range(3):
+            row = [B[r, 0] * R[0][j] + B[r, 1] * R[1][j] + B[r, 2] * R[2][j] for j in range(3)]
+            row.append(B[r, 3] + B[r, 0] * p[0] + B[r, 1] * p[1] + B[r, 2] * p[2])
+            rows.append(jnp.stack(row, -1))
+        rows.append(jnp.stack([zero, zero, zero, one], -1))
+        mats.append(jnp.stack(rows, -2))
+    return jnp.stack(mats, -3)
+
+
+def fingertip_poses(geometry: HandGeometry, q):
+    """Pose of each fingertip in the wrist frame.
+
+    Args:
+        geometry: a ``HandGeometry`` (unbatched; use ``jax.vmap`` for many geometries).
+        q: ``(*, 24)`` joint angles, radians, ``JOINT_NAMES`` order; float32 or float64.
+
+    Returns:
+        ``(*, 5, 4, 4)`` homogeneous transforms, fingers in ``FINGERS`` order, metres,
+        in the dtype of ``q``.
+    """
+    check_geometry(geometry)
+    q = check_angles(q)
+    return _fingertip_poses_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, q, geometry.side)
+
+
+def fingertip_positions(geometry: HandGeometry, q):
+    """``(*, 5, 3)`` fingertip positions in the wrist frame, metres."""
+    return fingertip_poses(geometry, q)[..., :3, 3]
+
+
+# --- the general DH path -------------------------------------------------------------
+
+def dh_transform(theta, d, a, alpha):
+    """Standard DH ``Rz(theta) Tz(d) Tx(a) Rx(alpha)``: ``(*, 4, 4)`` from ``(*,)`` inputs."""
+    theta, d, a, alpha = jnp.broadcast_arrays(theta, d, a, alpha)
+    st, ct = sincos(theta)
+    sa, ca = jnp.sin(alpha), jnp.cos(alpha)
+    z, o = jnp.zeros_like(theta), jnp.ones_like(theta)
+    return jnp.stack(
+        [
+            jnp.stack([ct, -st * ca, st * sa, a * ct], -1),
+            jnp.stack([st, ct * ca, -ct * sa, a * st], -1),
+            jnp.stack([z, sa, ca, d], -1),
+            jnp.stack([z, z, z, o], -1),
+        ],
+        -2,
+    )
+
+
+def dh_table(geometry: HandGeometry, finger_index: int):
+    """``(a, alpha)`` DH columns of Table I (index..little) or II (thumb); ``d = 0``.
+
+    The row order is the joint order; ``a`` is an array (from the geometry), ``alpha`` a
+    NumPy constant.
+    """
+    if finger_index == 0:
+        L = geometry.thumb_lengths
+        zero = jnp.zeros_like(L[..., :1])
+        return jnp.concatenate([zero, L], -1), np.array([HALF_PI, 0.0, 0.0, 0.0])
+    L = geometry.finger_lengths[..., finger_index - 1, :]
+    zero = jnp.zeros_like(L[..., :1])
+    a = jnp.concatenate([L[..., :1], zero, L[..., 1:]], -1)
+    return a, np.array([HALF_PI, -HALF_PI, 0.0, 0.0, 0.0])
+
+
+@functools.partial(jax.jit, static_argnames=("side",))
+def _joint_frames_core(thumb_lengths, finger_lengths, bases, q, side):
+    geometry = HandGeometry.tree_unflatten(side, (thumb_lengths, finger_lengths, bases))
+    dtype = q.dtype
+    S = jnp.asarray(np.diag([1.0, 1.0, -1.0, 1.0]), dtype)
+    frames = []
+    o = 0
+    for f in range(5):
+        a, alpha = dh_table(geometry, f)
+        n = alpha.shape[0]
+        T = dh_transform(q[..., o:o + n], jnp.zeros((), dtype), a.astype(dtype), jnp.asarray(alpha, dtype))
+        acc = bases[f].astype(dtype) @ S if side == "left" else bases[f].astype(dtype)
+        acc = jnp.broadcast_to(acc, q.shape[:-1] + (4, 4))
+        for j in range(n):
+            acc = acc @ T[..., j, :, :]
+            frames.append(acc @ S if side == "left" else acc)
+        o += n
+    return jnp.stack(frames, -3)
+
+
+def forward_kinematics(geometry: HandGeometry, q):
+    """Every joint frame of every finger, in the wrist frame.
+
+    Args:
+        geometry: a ``HandGeometry``.
+        q: ``(*, 24)`` joint angles, radians.
+
+    Returns:
+        ``(*, 24, 4, 4)``: frame ``j`` is DH frame ``j`` of its finger (the frame carried
+        by the link after joint ``j``), in ``JOINT_NAMES`` order. The last frame of each
+        finger is its fingertip pose; the origin of the frame before joint ``j`` (the
+        finger's base for its first joint) lies on joint ``j``'s axis.
+    """
+    check_geometry(geometry)
+    q = check_angles(q)
+    return _joint_frames_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, q, geometry.side)
+
+
+TIP_FRAME_INDEX = (3, 8, 13, 18, 23)
+
+
+def skeleton_points(geometry: HandGeometry, q):
+    """``(*, 5, 6, 3)`` joint centres of each finger for drawing: base, then each link end.
+
+    Thumb rows hold base, TMC (=base), MCP, IP, tip, tip; other fingers base, MCP, MCP,
+    PIP, DIP, tip (repeated points draw as zero-length segments).
+    """
+    frames = forward_kinematics(geometry, q)[..., :3, 3]
+    bases = jnp.broadcast_to(geometry.bases[:, :3, 3].astype(frames.dtype), q.shape[:-1] + (5, 3))
+    rows = []
+    thumb = jnp.concatenate([bases[..., 0:1, :], frames[..., 0:4, :], frames[..., 3:4, :]], -2)
+    rows.append(thumb)
+    for k in range(4):
+        o = 4 + 5 * k
+        rows.append(jnp.concatenate([bases[..., k + 1:k + 2, :], frames[..., o:o + 5, :]], -2))
+    return jnp.stack(rows, -3)
+
+
+@jax.jit
+def _positions_jacobian_core(thumb_lengths, finger_lengths, bases, q, side_is_left):
+    def tips(qq):
+        return jax.lax.cond(
+            side_is_left,
+            lambda x: _fingertip_poses_core(thumb_lengths, finger_lengths, bases, x, "left"),
+            lambda x: _fingertip_poses_core(thumb_lengths, finger_lengths, bases, x, "right"),
+            qq,
+        )[..., :3, 3]
+
+    flat = q.reshape(-1, N_JOINTS)
+    J = jax.vmap(jax.jacfwd(tips))(flat)
+    return J.reshape(q.shape[:-1] + (5, 3, N_JOINTS))
+
+
+def fingertip_jacobian(geometry: HandGeometry, q):
+    """Jacobian of the fingertip positions with respect to ``q``.
+
+    Returns ``(*, 5, 3, 24)`` in metres per radian; each finger's block is non-zero
+    only in its own joints' columns.
+    """
+    check_geometry(geometry)
+    q = check_angles(q)
+    return _positions_jacobian_core(
+        geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, q, geometry.side == "left"
+    )

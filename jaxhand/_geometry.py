@@ -1,0 +1,277 @@
+"""``HandGeometry``: link lengths and wrist-to-finger transforms as a JAX pytree.
+
+Frames (right hand; a left hand is the mirror image through the wrist's x-y plane):
+
+* wrist frame: origin at the wrist crease centre, ``x`` distal (towards the middle
+  fingertip), ``y`` palmar (out of the palm), ``z = x cross y`` radial (towards the thumb).
+* each finger's base frame (the paper's ``T(u_i)``) sits at its CMC joint (the TMC joint
+  for the thumb). Index..little: ``x`` along the metacarpal, ``y`` palmar, so flexion
+  about ``z`` curls the finger towards the palm. Thumb: ``x`` along the resting thumb
+  metacarpal, ``z`` palmar, so TMC flexion (about the rotated axis ``-y``) moves the
+  thumb into the palm.
+
+All numbers are array leaves (metres); ``side`` is static (aux data), so a fit can
+differentiate through lengths and bases, and ``jax.vmap`` maps over batched geometries.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._names import FINGERS, N_LINKS, finger_index
+
+SIDES = ("right", "left")
+# Reflection through the wrist x-y plane: turns a right hand into a left one.
+MIRROR = np.diag([1.0, 1.0, -1.0, 1.0])
+
+# Average adult hand (ANSUR II, men and women pooled by count), metres.
+DEFAULT_HAND_LENGTH = 0.1893
+DEFAULT_HAND_BREADTH = 0.0850
+
+# Segment fractions of hand length (Buchholz et al. 1992, ../shared/docs/hand-facts.md).
+_PHALANX_FRACTIONS = {
+    "thumb": (0.251, 0.196, 0.158),
+    "index": (0.245, 0.143, 0.097),
+    "middle": (0.266, 0.170, 0.108),
+    "ring": (0.244, 0.165, 0.107),
+    "little": (0.204, 0.117, 0.093),
+}
+# Metacarpal vectors (along hand length in HL, across breadth in HB; + radial).
+_METACARPAL = {
+    "index": (0.374, 0.126),
+    "middle": (0.373, 0.0),
+    "ring": (0.336, -0.077),
+    "little": (0.295, -0.179),
+}
+_CMC_ROW = 0.073  # HL distal of the wrist
+# Lateral position of each CMC joint on the CMC row, in HB (+ radial). Not in the
+# sources: chosen so that the MCP heads span ~0.65 HB, as across the knuckles of a
+# real hand (drawn and checked; see docs/paper-notes.md).
+_CMC_ACROSS = {"index": 0.12, "middle": 0.0, "ring": -0.11, "little": -0.20}
+_THUMB_CMC = (0.073, 0.196)  # (HL distal, HB radial)
+# Resting thumb metacarpal direction: 40 deg radial of the hand axis, tilted 15 deg
+# palmar (the thumb rests in front of the palm plane, not in it).
+_THUMB_SPLAY_DEG = 40.0
+_THUMB_PALMAR_DEG = 15.0
+
+
+def _finger_base(origin, direction):
+    d = np.asarray(direction, float)
+    d /= np.linalg.norm(d)
+    y = np.array([0.0, 1.0, 0.0])
+    y = y - d * (d @ y)
+    y /= np.linalg.norm(y)
+    z = np.cross(d, y)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = d, y, z, origin
+    return T
+
+
+def _thumb_base(origin):
+    a, b = np.radians(_THUMB_SPLAY_DEG), np.radians(_THUMB_PALMAR_DEG)
+    x = np.array([np.cos(a) * np.cos(b), np.sin(b), np.sin(a) * np.cos(b)])
+    # z is palmar-ish (perpendicular to x, in the plane of x and the palm normal), so
+    # that positive TMC flexion moves the thumb towards the palm.
+    palm = np.array([0.0, 1.0, 0.0])
+    z = palm - x * (x @ palm)
+    z /= np.linalg.norm(z)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, origin
+    return T
+
+
+def _is_tracer(x) -> bool:
+    return isinstance(x, jax.core.Tracer)
+
+
+def _check_rigid(T, what: str) -> None:
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4):
+        raise ValueError(f"{what} must be a 4x4 transform, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise ValueError(f"{what} contains NaN or inf")
+    R = T[:3, :3]
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0:
+        raise ValueError(f"{what} is not a proper rigid transform (rotation part is not orthonormal with det +1)")
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
+        raise ValueError(f"{what} must have bottom row [0, 0, 0, 1], got {T[3]}")
+
+
+@jax.tree_util.register_pytree_node_class
+class HandGeometry:
+    """Link lengths and base transforms of a 24-DoF hand.
+
+    Attributes:
+        thumb_lengths: ``(3,)`` thumb L1-L3 (Table II), metres.
+        finger_lengths: ``(4, 4)`` index..little, each L4-L7 (Table I), metres.
+        bases: ``(5, 4, 4)`` wrist-to-base transforms, fingers in ``FINGERS`` order.
+        side: ``"right"`` or ``"left"`` (static).
+
+    Build with ``default``, ``from_hand_size`` or ``from_lengths``. Leaves may carry
+    leading batch axes when the geometry is used under ``jax.vmap``.
+    """
+
+    __slots__ = ("thumb_lengths", "finger_lengths", "bases", "side")
+
+    def __init__(self, thumb_lengths, finger_lengths, bases, side: str = "right"):
+        if side not in SIDES:
+            raise ValueError(f"side must be 'right' or 'left', got {side!r}")
+        leaves = (thumb_lengths, finger_lengths, bases)
+        if not any(_is_tracer(x) for x in leaves):
+            tl = np.asarray(thumb_lengths, dtype=float)
+            fl = np.asarray(finger_lengths, dtype=float)
+            bs = np.asarray(bases, dtype=float)
+            if tl.shape != (3,) or fl.shape != (4, 4) or bs.shape != (5, 4, 4):
+                raise ValueError(
+                    "HandGeometry needs thumb_lengths (3,), finger_lengths (4, 4), bases (5, 4, 4); "
+                    f"got {tl.shape}, {fl.shape}, {bs.shape}"
+                )
+            for finger, L in zip(FINGERS, [tl, *fl]):
+                if not np.all(np.isfinite(L)) or np.any(L <= 0):
+                    raise ValueError(f"link lengths of the {finger} must be positive and finite (metres), got {L}")
+                if np.any(L > 0.5):
+                    raise ValueError(f"link lengths of the {finger} look like millimetres, not metres: {L}")
+            for finger, T in zip(FINGERS, bs):
+                _check_rigid(T, f"base transform of the {finger}")
+        self.thumb_lengths = jnp.asarray(thumb_lengths)
+        self.finger_lengths = jnp.asarray(finger_lengths)
+        self.bases = jnp.asarray(bases)
+        self.side = side
+
+    # -- pytree --------------------------------------------------------------------
+    def tree_flatten(self):
+        return (self.thumb_lengths, self.finger_lengths, self.bases), self.side
+
+    @classmethod
+    def tree_unflatten(cls, side, leaves):
+        obj = object.__new__(cls)  # no validation: leaves may be tracers or sentinels
+        obj.thumb_lengths, obj.finger_lengths, obj.bases = leaves
+        obj.side = side
+        return obj
+
+    # -- constructors --------------------------------------------------------------
+    @classmethod
+    def from_hand_size(cls, length: float, breadth: float, side: str = "right") -> "HandGeometry":
+        """Geometry from hand length (wrist crease to middle tip) and breadth, metres."""
+        length, breadth = float(length), float(breadth)
+        if not (np.isfinite(length) and np.isfinite(breadth)) or length <= 0 or breadth <= 0:
+            raise ValueError(f"hand length and breadth must be positive, got {length}, {breadth}")
+        if length > 0.5 or breadth > 0.3:
+            raise ValueError(f"hand size looks like millimetres, not metres: {length}, {breadth}")
+        HL, HB = length, breadth
+        thumb = np.array(_PHALANX_FRACTIONS["thumb"]) * HL
+        fingers, bases = [], [_thumb_base([_THUMB_CMC[0] * HL, 0.0, _THUMB_CMC[1] * HB])]
+        for f in FINGERS[1:]:
+            along, across = _METACARPAL[f]
+            vec = np.array([along * HL, 0.0, across * HB])
+            fingers.append([np.linalg.norm(vec), *(np.array(_PHALANX_FRACTIONS[f]) * HL)])
+            bases.append(_finger_base([_CMC_ROW * HL, 0.0, _CMC_ACROSS[f] * HB], vec))
+        bases = np.stack(bases)
+        if side == "left":
+            bases = MIRROR @ bases @ MIRROR
+        return cls(thumb, np.array(fingers), bases, side)
+
+    @classmethod
+    def default(cls, side: str = "right") -> "HandGeometry":
+        """An average adult hand (length 189.3 mm, breadth 85.0 mm)."""
+        return cls.from_hand_size(DEFAULT_HAND_LENGTH, DEFAULT_HAND_BREADTH, side)
+
+    @classmethod
+    def from_lengths(cls, lengths: Mapping, bases: Mapping | None = None, side: str = "right") -> "HandGeometry":
+        """Geometry from ``{finger: lengths}`` (3 for the thumb, 4 otherwise), metres.
+
+        ``bases`` maps finger names to 4x4 wrist-to-base transforms; fingers not named
+        keep the average hand's base (mirrored for a left hand).
+        """
+        if side not in SIDES:
+            raise ValueError(f"side must be 'right' or 'left', got {side!r}")
+        for name in lengths:
+            finger_index(name)
+        missing = [f for f in FINGERS if f not in lengths]
+        if missing:
+            raise ValueError(f"lengths are missing for: {', '.join(missing)}")
+        for f in FINGERS:
+            n = len(np.atleast_1d(lengths[f]))
+            if n != N_LINKS[f]:
+                raise ValueError(f"the {f} needs {N_LINKS[f]} link lengths, got {n}")
+        default = np.asarray(cls.default(side).bases)
+        base_arr = default.copy()
+        for name, T in (bases or {}).items():
+            T = np.asarray(T, dtype=float)
+            _check_rigid(T, f"base transform of the {name}")
+            base_arr[finger_index(name)] = T
+        return cls(
+            np.asarray(lengths["thumb"], dtype=float),
+            np.stack([np.asarray(lengths[f], dtype=float) for f in FINGERS[1:]]),
+            base_arr,
+            side,
+        )
+
+    # -- accessors -----------------------------------------------------------------
+    def lengths(self, finger: str):
+        """Link lengths of ``finger``: ``(3,)`` for the thumb, ``(4,)`` otherwise, metres."""
+        i = finger_index(finger)
+        return self.thumb_lengths if i == 0 else self.finger_lengths[..., i - 1, :]
+
+    def base(self, finger: str):
+        """Wrist-to-base transform of ``finger``, ``(4, 4)``."""
+        return self.bases[..., finger_index(finger), :, :]
+
+    def finger_length(self, finger: str):
+        """Sum of the finger's link lengths (the unit of Table VI's percentage), metres."""
+        return jnp.sum(self.lengths(finger), axis=-1)
+
+    def finger_lengths_total(self):
+        """``(5,)`` sum of link lengths per finger, ``FINGERS`` order, metres."""
+        return jnp.concatenate(
+            [jnp.sum(self.thumb_lengths, -1, keepdims=True), jnp.sum(self.finger_lengths, -1)], -1
+        )
+
+    def astype(self, dtype) -> "HandGeometry":
+        """The same geometry with leaves cast to ``dtype`` (e.g. ``jnp.float32``)."""
+        return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), self)
+
+    def mirrored(self) -> "HandGeometry":
+        """The mirror-image hand (right <-> left)."""
+        M = jnp.asarray(MIRROR, self.bases.dtype)
+        return HandGeometry.tree_unflatten(
+            "left" if self.side == "right" else "right",
+            (self.thumb_lengths, self.finger_lengths, M @ self.bases @ M),
+        )
+
+    # -- files (millimetres at the edge) -----------------------------------------
+    def to_dict(self) -> dict:
+        """JSON-ready dict; lengths and base translations in millimetres (labelled)."""
+        bases = np.asarray(self.bases, dtype=float).copy()
+        bases[:, :3, 3] *= 1000.0
+        return {
+            "side": self.side,
+            "lengths_mm": {f: (np.asarray(self.lengths(f), float) * 1000.0).tolist() for f in FINGERS},
+            "bases_translation_mm": {f: bases[i].tolist() for i, f in enumerate(FINGERS)},
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> "HandGeometry":
+        """Inverse of ``to_dict``; validates everything."""
+        try:
+            lengths = {f: np.asarray(v, float) / 1000.0 for f, v in d["lengths_mm"].items()}
+            bases = {}
+            for f, T in d.get("bases_translation_mm", {}).items():
+                T = np.asarray(T, float).copy()
+                T[:3, 3] /= 1000.0
+                bases[f] = T
+            return cls.from_lengths(lengths, bases, d.get("side", "right"))
+        except KeyError as e:
+            raise ValueError(f"hand geometry file lacks the field {e}") from None
+
+    def __repr__(self) -> str:
+        try:
+            mm = {f: np.round(np.asarray(self.lengths(f)) * 1000, 1).tolist() for f in FINGERS}
+        except Exception:  # traced leaves
+            mm = "traced"
+        return f"HandGeometry(side={self.side!r}, lengths_mm={mm})"

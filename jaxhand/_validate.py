@@ -1,0 +1,82 @@
+"""Checks at the API edge: clear errors instead of NaNs from deep inside XLA.
+
+Checks run on concrete inputs only; inside a user's ``jit`` the values are traced and
+the checks are skipped (shape checks still run, since shapes are static).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._names import N_JOINTS
+
+
+def is_traced(x) -> bool:
+    return isinstance(x, jax.core.Tracer)
+
+
+def as_float_array(x, name: str):
+    """``x`` as a floating JAX array (integers become the default float dtype)."""
+    if not isinstance(x, jax.Array):
+        x = np.asarray(x)
+        if x.dtype == object or not (np.issubdtype(x.dtype, np.number) or x.dtype == bool):
+            raise TypeError(f"{name} must be numeric, got dtype {x.dtype}")
+    x = jnp.asarray(x)
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.result_type(float))
+    return x
+
+
+def check_angles(q, name: str = "q", n: int = N_JOINTS, limit: float = np.pi):
+    """Validate joint angles ``(..., n)`` in radians and return them as a float array.
+
+    Raises ``ValueError`` for a wrong last axis, NaN or inf, or values beyond
+    ``limit`` (default pi), which for a hand means degrees were passed.
+    """
+    q = as_float_array(q, name)
+    if q.ndim == 0 or q.shape[-1] != n:
+        raise ValueError(
+            f"{name} must have shape (..., {n}) (one angle per joint, radians), got shape {tuple(q.shape)}"
+        )
+    if not is_traced(q) and q.size:
+        a = np.asarray(q)
+        lo, hi = a.min(), a.max()  # one pass each, no temporaries; NaN propagates
+        if not (-limit <= lo and hi <= limit):
+            if not np.isfinite(a).all():
+                bad = np.argwhere(~np.isfinite(a))[0]
+                raise ValueError(f"{name} contains NaN or inf (first at index {tuple(int(i) for i in bad)})")
+            m = float(max(-lo, hi))
+            raise ValueError(
+                f"{name} has |angle| up to {m:.3g} > pi: angles look like degrees; "
+                "the API takes radians (use numpy.radians)"
+            )
+    return q
+
+
+def check_finite(x, name: str):
+    if not is_traced(x) and np.size(x) and not np.isfinite(np.asarray(x)).all():
+        raise ValueError(f"{name} contains NaN or inf")
+    return x
+
+
+def check_last_axes(x, shape: tuple, name: str, what: str):
+    x = as_float_array(x, name)
+    k = len(shape)
+    if x.ndim < k or tuple(x.shape[-k:]) != tuple(shape):
+        raise ValueError(f"{name} must have shape (..., {', '.join(map(str, shape))}) ({what}), got {tuple(x.shape)}")
+    return x
+
+
+def check_geometry(geometry):
+    from ._geometry import HandGeometry
+
+    if not isinstance(geometry, HandGeometry):
+        raise TypeError(f"geometry must be a jaxhand.HandGeometry, got {type(geometry).__name__}")
+    return geometry
+
+
+def common_dtype(geometry, q):
+    """Compute in q's dtype; the geometry is cast to it (float32 stays float32)."""
+    return q.dtype

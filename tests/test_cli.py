@@ -1,0 +1,95 @@
+import csv
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from jaxhand import JOINT_NAMES
+from jaxhand.cli import main
+
+
+def test_fk_prints_mm_for_named_angles(capsys):
+    assert main(["fk", "index_mcp_flex=30", "index_pip_flex=45"]) == 0
+    out = capsys.readouterr().out
+    assert "x (mm)" in out and "index" in out
+
+
+def test_fk_json_matches_library(capsys, geometry):
+    import jaxhand
+
+    assert main(["fk", "--json", *["10"] * 24]) == 0
+    data = json.loads(capsys.readouterr().out)
+    want = np.asarray(jaxhand.fingertip_positions(geometry, np.radians(np.full(24, 10.0)))) * 1000
+    np.testing.assert_allclose(data["fingertips"][0]["ring"], want[3], atol=1e-3)
+
+
+def test_fk_csv_in_and_out(tmp_path, geometry):
+    import jaxhand
+
+    q = np.degrees(np.stack([jaxhand.named_posture("fist"), jaxhand.named_posture("pinch")]))
+    src = tmp_path / "angles.csv"
+    with open(src, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["time_s", *JOINT_NAMES])
+        for i, row in enumerate(q):
+            w.writerow([i * 0.01, *row])
+    dst = tmp_path / "tips.csv"
+    assert main(["fk", "--csv", str(src), "-o", str(dst)]) == 0
+    rows = list(csv.reader(open(dst)))
+    assert rows[0][0] == "thumb_x_mm" and len(rows) == 3
+    want = np.asarray(jaxhand.fingertip_positions(geometry, np.radians(q))).reshape(2, -1) * 1000
+    np.testing.assert_allclose(np.array(rows[1:], float), want, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "argv, msg",
+    [
+        (["fk", "1", "2", "3"], "expected 24 angles"),
+        (["fk", "pinky_mcp_flex=3"], "unknown joint"),
+        (["fk", "index_mcp_flex=abc"], "not a number"),
+        (["fk", "--csv", "/nonexistent.csv"], "cannot read"),
+        (["plot", "--posture", "wave"], "unknown posture"),
+    ],
+)
+def test_cli_errors_are_one_line(argv, msg, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert msg in err and len(err.splitlines()) == 1
+
+
+def test_fk_csv_bad_row_names_line(tmp_path, capsys):
+    src = tmp_path / "bad.csv"
+    src.write_text(",".join(JOINT_NAMES) + "\n" + ",".join(["0"] * 24) + "\n" + ",".join(["x"] * 24) + "\n")
+    assert main(["fk", "--csv", str(src)]) == 2
+    assert "bad.csv:3" in capsys.readouterr().err
+
+
+def test_plot_writes_a_real_png(tmp_path):
+    import matplotlib.image as mpimg
+
+    out = tmp_path / "hands.png"
+    assert main(["plot", "--posture", "flat", "--posture", "fist", "-o", str(out)]) == 0
+    img = mpimg.imread(out)
+    assert img.shape[0] > 200 and img.shape[1] > 600
+    # something other than background was drawn in colour: the finger lines
+    rgb = img[..., :3]
+    coloured = (rgb.max(-1) - rgb.min(-1)) > 0.3
+    assert coloured.mean() > 0.002
+
+
+def test_demo_runs_and_writes_report(tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path / "demo")]) == 0
+    out = capsys.readouterr().out
+    assert "fingertip positions" in out
+    assert (tmp_path / "demo" / "hand_postures.png").stat().st_size > 10_000
+    rep = json.loads((tmp_path / "demo" / "report.json").read_text())
+    assert set(rep["fingertips_mm"]["flat"]) == {"thumb", "index", "middle", "ring", "little"}
+
+
+def test_console_script_help():
+    r = subprocess.run([sys.executable, "-m", "jaxhand.cli", "--help"], capture_output=True, text=True)
+    assert r.returncode == 0
+    for cmd in ("demo", "fk", "plot"):
+        assert cmd in r.stdout

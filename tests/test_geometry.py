@@ -1,0 +1,96 @@
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from jaxhand import FINGERS, HandGeometry
+
+
+def test_default_is_an_average_adult_hand(geometry):
+    mm = {f: np.asarray(geometry.lengths(f)) * 1000 for f in FINGERS}
+    assert mm["thumb"].shape == (3,) and mm["index"].shape == (4,)
+    # middle finger + CMC row = hand length (within the fractions' rounding)
+    tip = np.asarray(geometry.base("middle"))[0, 3] * 1000 + mm["middle"].sum()
+    assert abs(tip - 189.3) < 3.0
+    # published parameter set (hand-facts.md): same order of magnitude, within 35 %
+    ref = {"index": [45, 37, 30, 15], "middle": [48, 40, 35, 17]}
+    for f, v in ref.items():
+        assert np.all(np.abs(mm[f][1:] - v[1:]) / np.array(v[1:]) < 0.35)
+
+
+def test_from_hand_size_scales_lengths():
+    a = HandGeometry.from_hand_size(0.18, 0.08)
+    b = HandGeometry.from_hand_size(0.20, 0.08)
+    np.testing.assert_allclose(np.asarray(b.lengths("index"))[1:] / np.asarray(a.lengths("index"))[1:], 0.20 / 0.18)
+
+
+def test_from_lengths_roundtrip_and_bases():
+    lengths = {"thumb": [0.045, 0.015, 0.01], "index": [0.045, 0.037, 0.03, 0.015], "middle": [0.048, 0.04, 0.035, 0.017],
+               "ring": [0.045, 0.037, 0.03, 0.015], "little": [0.04, 0.027, 0.025, 0.01]}
+    T = np.eye(4)
+    T[:3, 3] = [0.01, 0.02, 0.03]
+    g = HandGeometry.from_lengths(lengths, bases={"ring": T})
+    for f in FINGERS:
+        np.testing.assert_allclose(np.asarray(g.lengths(f)), lengths[f])
+    np.testing.assert_allclose(np.asarray(g.base("ring")), T)
+    np.testing.assert_allclose(np.asarray(g.base("index")), np.asarray(HandGeometry.default().base("index")))
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_dict_roundtrip_is_json(side):
+    g = HandGeometry.from_hand_size(0.2, 0.09, side)
+    g2 = HandGeometry.from_dict(json.loads(json.dumps(g.to_dict())))
+    assert g2.side == side
+    for a, b in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(g2)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-12)
+
+
+def test_pytree_roundtrip_keeps_side(left_geometry):
+    leaves, tree = jax.tree_util.tree_flatten(left_geometry)
+    assert len(leaves) == 3
+    g = jax.tree_util.tree_unflatten(tree, leaves)
+    assert g.side == "left"
+
+
+def test_mirrored_twice_is_identity(geometry):
+    g = geometry.mirrored().mirrored()
+    np.testing.assert_allclose(np.asarray(g.bases), np.asarray(geometry.bases), atol=1e-15)
+
+
+def _lengths(**over):
+    d = {f: [0.03] * (3 if f == "thumb" else 4) for f in FINGERS}
+    d.update(over)
+    return d
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(lengths=_lengths(index=[0.03, -0.01, 0.02, 0.01])), "positive"),
+        (dict(lengths=_lengths(index=[0.03, np.nan, 0.02, 0.01])), "positive and finite"),
+        (dict(lengths=_lengths(index=[45.0, 37.0, 30.0, 15.0])), "millimetres"),
+        (dict(lengths=_lengths(index=[0.03, 0.02])), "needs 4"),
+        (dict(lengths={**_lengths(), "pinky": [0.03] * 4}), "unknown finger 'pinky'"),
+        (dict(lengths={f: v for f, v in _lengths().items() if f != "ring"}), "missing"),
+        (dict(lengths=_lengths(), bases={"index": np.diag([1.0, 1.0, -1.0, 1.0])}), "proper rigid"),
+        (dict(lengths=_lengths(), bases={"index": 2 * np.eye(4)}), "proper rigid"),
+        (dict(lengths=_lengths(), bases={"index": np.eye(3)}), "4x4"),
+        (dict(lengths=_lengths(), side="both"), "side"),
+    ],
+)
+def test_invalid_geometry_rejected(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        HandGeometry.from_lengths(**kwargs)
+
+
+def test_unknown_finger_accessor(geometry):
+    with pytest.raises(ValueError, match="unknown finger"):
+        geometry.lengths("pinky")
+
+
+def test_hand_size_validation():
+    with pytest.raises(ValueError, match="millimetres"):
+        HandGeometry.from_hand_size(190, 85)
+    with pytest.raises(ValueError, match="positive"):
+        HandGeometry.from_hand_size(-0.1, 0.08)
