@@ -36,3 +36,35 @@ __all__ = [
     "named_posture",
     "skeleton_points",
 ]
+
+from ._couplings import CouplingTable, Relation, coupling_table  # noqa: E402
+from ._error import FingertipError, fingertip_error  # noqa: E402
+from ._reduced import (  # noqa: E402
+    Reconstruction,
+    ReducedDescription,
+    greedy_joint_order,
+    reconstruct,
+    reduced_description,
+)
+
+__all__ += [
+    "CouplingTable",
+    "FingertipError",
+    "Reconstruction",
+    "ReducedDescription",
+    "Relation",
+    "coupling_table",
+    "fingertip_error",
+    "greedy_joint_order",
+    "reconstruct",
+    "reduced_description",
+]
+
+from ._recording import Recording, RecordingError, load_recording, read_postures, write_recording  # noqa: E402
+
+__all__ += ["Recording", "RecordingError", "load_recording", "read_postures", "write_recording"]
+
+from ._ik_analytic import analytic_ik  # noqa: E402
+from ._ik_solve import RESULT_NAMES, IKResult, solve_ik  # noqa: E402
+
+__all__ += ["IKResult", "RESULT_NAMES", "analytic_ik", "solve_ik"]

@@ -114,11 +114,6 @@ def fingertip_poses(geometry: HandGeometry, q):
     return _fingertip_poses_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, q, geometry.side)
 
 
-def fingertip_positions(geometry: HandGeometry, q):
-    """``(*, 5, 3)`` fingertip positions in the wrist frame, metres."""
-    return fingertip_poses(geometry, q)[..., :3, 3]
-
-
 # --- the general DH path -------------------------------------------------------------
 
 def dh_transform(theta, d, a, alpha):
@@ -238,3 +233,41 @@ def fingertip_jacobian(geometry: HandGeometry, q):
     return _positions_jacobian_core(
         geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, q, geometry.side == "left"
     )
+
+
+def _positions_closed_form(thumb_lengths, finger_lengths, bases, q, side):
+    """(..., 24) -> (..., 5, 3) fingertip positions; the cheap half of the closed form."""
+    dtype = q.dtype
+    s, c = sincos(_effective_angles(q))
+    s, c = jax.lax.optimization_barrier((s, c))
+    L_t, L_f, bases = thumb_lengths.astype(dtype), finger_lengths.astype(dtype), bases.astype(dtype)
+    ps = []
+    c1, s1 = c[..., 0], s[..., 0]
+    px = L_t[0] * c[..., 1] + L_t[1] * c[..., 2] + L_t[2] * c[..., 3]
+    py = L_t[0] * s[..., 1] + L_t[1] * s[..., 2] + L_t[2] * s[..., 3]
+    ps.append([c1 * px, s1 * px, py])
+    for k in range(4):
+        o = 4 + 5 * k
+        L = L_f[k]
+        c1, s1, c2, s2 = c[..., o], s[..., o], c[..., o + 1], s[..., o + 1]
+        px = L[1] * c[..., o + 2] + L[2] * c[..., o + 3] + L[3] * c[..., o + 4]
+        py = L[1] * s[..., o + 2] + L[2] * s[..., o + 3] + L[3] * s[..., o + 4]
+        x = L[0] + c2 * px
+        ps.append([c1 * x - s1 * py, s1 * x + c1 * py, s2 * px])
+    out = []
+    for f, p in enumerate(ps):
+        if side == "left":
+            p = [p[0], p[1], -p[2]]
+        B = bases[f]
+        out.append(jnp.stack([B[r, 3] + B[r, 0] * p[0] + B[r, 1] * p[1] + B[r, 2] * p[2] for r in range(3)], -1))
+    return jnp.stack(out, -2)
+
+
+_positions_core = jax.jit(_positions_closed_form, static_argnames=("side",))
+
+
+def fingertip_positions(geometry: HandGeometry, q):
+    """``(*, 5, 3)`` fingertip positions in the wrist frame, metres (cheaper than poses)."""
+    check_geometry(geometry)
+    q = check_angles(q)
+    return _positions_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, q, geometry.side)

@@ -1,0 +1,154 @@
+"""Smooth, plausible grasp trajectories with known coupling ratios.
+
+A recording is a sequence of grasp cycles: open hand -> close on an object -> hold ->
+release. The independent joints of a coupling table follow minimum-jerk profiles between
+an open posture and a grasp posture drawn per cycle (object size varies, so does the
+flexion); the dependent joints follow the table's relations exactly, plus optional
+smooth per-frame deviations of a chosen size. Everything stays within the active joint
+ranges (the feasible range of each independent joint is shrunk so that no dependent
+leaves its range).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from jaxhand import JOINT_NAMES, CouplingTable, ReducedDescription, coupling_table, joint_limits
+
+GRASP_KINDS = ("circular", "prismatic", "pinch", "free")
+
+
+@dataclass
+class GraspRecording:
+    """Ground-truth joint trajectories. ``q (N, 24)`` radians, ``time (N,)`` seconds."""
+
+    q: np.ndarray
+    time: np.ndarray
+    grasp: str
+    rate_hz: float
+    seed: int
+    table: CouplingTable | None
+    deviation_deg: float
+    phase: np.ndarray  # (N,) 0 open, 1 closing, 2 hold, 3 releasing
+    wrist: np.ndarray  # (N, 2) wrist pitch and yaw, radians (not part of the 24-DoF model)
+    pinch_finger: np.ndarray | None = None  # (N,) finger index touched by the thumb, -1 none
+    info: dict = field(default_factory=dict)
+
+
+def _min_jerk(s):
+    s = np.clip(s, 0.0, 1.0)
+    return s**3 * (10 - 15 * s + 6 * s**2)
+
+
+def _cycle_profile(n, rng):
+    """(n,) activation 0..1..0 and phase labels for one grasp cycle of n frames."""
+    w = rng.dirichlet([2.0, 3.0, 4.0, 3.0])  # open, close, hold, release fractions
+    b = np.concatenate([[0], np.cumsum(np.round(w * n).astype(int))])
+    b[-1] = n
+    t = np.arange(n)
+    act = np.zeros(n)
+    phase = np.zeros(n, int)
+    for k in range(4):
+        m = (t >= b[k]) & (t < b[k + 1])
+        phase[m] = k
+        span = max(b[k + 1] - b[k], 1)
+        s = (t[m] - b[k]) / span
+        act[m] = [np.zeros_like(s), _min_jerk(s), np.ones_like(s), 1 - _min_jerk(s)][k]
+    return act, phase
+
+
+def _smooth_noise(rng, n, dims, sd, corr_frames):
+    """Gaussian noise low-passed over ~corr_frames frames, scaled to SD ``sd``."""
+    if sd == 0:
+        return np.zeros((n, dims))
+    x = rng.standard_normal((n + 4 * corr_frames, dims))
+    k = np.exp(-0.5 * (np.arange(-2 * corr_frames, 2 * corr_frames + 1) / max(corr_frames, 1)) ** 2)
+    k /= np.sqrt(np.sum(k**2))
+    y = np.stack([np.convolve(x[:, d], k, mode="valid")[:n] for d in range(dims)], 1)
+    return y * sd
+
+
+def feasible_box(desc: ReducedDescription, lower, upper, margin=0.0):
+    """Per-independent-joint interval keeping every joint it drives within [lower, upper]."""
+    A = np.asarray(desc.matrix)
+    b = np.asarray(desc.offset)
+    lo = np.full(desc.k, -np.inf)
+    hi = np.full(desc.k, np.inf)
+    for j in range(A.shape[0]):
+        cols = np.flatnonzero(np.abs(A[j]) > 0)
+        if len(cols) != 1:
+            continue
+        c, a = cols[0], A[j, cols[0]]
+        l, u = (lower[j] + margin - b[j]) / a, (upper[j] - margin - b[j]) / a
+        if a < 0:
+            l, u = u, l
+        lo[c], hi[c] = max(lo[c], l), min(hi[c], u)
+    if np.any(lo > hi):
+        bad = [desc.names[i] for i in np.flatnonzero(lo > hi)]
+        raise ValueError(f"no posture satisfies the coupling table within the joint limits for: {', '.join(bad)}")
+    return lo, hi
+
+
+def grasp_recording(geometry, grasp: str = "circular", frames: int = 2000, rate_hz: float = 100.0, seed: int = 0,
+                    couplings: CouplingTable | None = None, deviation_deg: float = 0.0,
+                    cycle_seconds: tuple[float, float] = (2.0, 4.0)) -> GraspRecording:
+    """Ground-truth grasp trajectories for one hand.
+
+    Args:
+        geometry: the user's ``HandGeometry`` (used by pinch grasps).
+        grasp: ``"circular"``, ``"prismatic"`` (Tables IV/V), ``"pinch"`` (thumb tip on a
+            fingertip, exact), or ``"free"`` (all 24 joints move independently).
+        couplings: the coupling table to generate from (default: the grasp's paper table;
+            ratios can be set with ``CouplingTable.with_ratios``).
+        deviation_deg: SD of smooth per-frame deviations from the couplings, degrees.
+    """
+    if grasp not in GRASP_KINDS:
+        raise ValueError(f"unknown grasp {grasp!r}; expected one of {', '.join(GRASP_KINDS)}")
+    if frames < 1 or rate_hz <= 0:
+        raise ValueError("frames must be >= 1 and rate_hz > 0")
+    if grasp == "pinch":
+        from ._pinch import pinch_recording
+
+        return pinch_recording(geometry, frames, rate_hz, seed, deviation_deg, cycle_seconds)
+    rng = np.random.default_rng(seed)
+    lim = joint_limits("active")
+    lower, upper = lim.lower, lim.upper
+    dev = np.radians(deviation_deg)
+    if grasp == "free":
+        table = None
+        desc = ReducedDescription(JOINT_NAMES, np.eye(24), None, "free")
+    else:
+        table = couplings if couplings is not None else coupling_table(grasp)
+        desc = ReducedDescription.from_table(table)
+    lo, hi = feasible_box(desc, lower, upper, margin=min(3 * dev, 0.05))
+    # open posture: near the open end of each range; grasp posture: drawn per cycle
+    z_open_c = lo + 0.15 * (hi - lo) * np.where(lo < 0, 1.0, 0.3)
+    z_open_c = np.clip(np.where((lo < 0) & (hi > 0), 0.0, z_open_c), lo, hi)
+    z = np.zeros((frames, desc.k))
+    phase = np.zeros(frames, int)
+    t = 0
+    n_cycles = 0
+    while t < frames:
+        n = int(rng.uniform(*cycle_seconds) * rate_hz)
+        n = max(min(n, frames - t), 1)
+        act, ph = _cycle_profile(n, rng)
+        size = rng.uniform(0.25, 0.95)  # 1 = smallest object (most flexion)
+        z_grasp = lo + (hi - lo) * np.clip(size + 0.1 * rng.standard_normal(desc.k), 0.05, 0.95)
+        z_open = np.clip(z_open_c + 0.03 * (hi - lo) * rng.standard_normal(desc.k), lo, hi)
+        z[t:t + n] = z_open + act[:, None] * (z_grasp - z_open)
+        phase[t:t + n] = ph
+        t += n
+        n_cycles += 1
+    q = z @ np.asarray(desc.matrix).T + np.asarray(desc.offset)[None]
+    if dev > 0:
+        dep = np.array([j not in set(desc.indices.tolist()) for j in range(24)])
+        noise = _smooth_noise(rng, frames, 24, dev, max(int(0.05 * rate_hz), 1))
+        q = q + noise * dep[None]
+    q = np.clip(q, lower, upper)
+    time = np.arange(frames) / rate_hz
+    wrist = np.radians(10.0) * np.stack([np.sin(2 * np.pi * 0.13 * time + rng.uniform(0, 6)),
+                                         0.5 * np.sin(2 * np.pi * 0.07 * time + rng.uniform(0, 6))], 1)
+    return GraspRecording(q, time, grasp, rate_hz, seed, table, deviation_deg, phase, wrist,
+                          info={"cycles": n_cycles})

@@ -1,0 +1,700 @@
+"""Batched, bounded, damped least-squares IK: ``solve_ik``.
+
+Per hand, minimise
+``sum_f w_f^2 |p_f(q) - t_f|^2 (+ rotation terms for pose targets)
+ + lambda^2 |q - q_prior|^2 + mu^2 |C q - o|^2``
+over the active joint ranges. Structure used for speed: the five fingers are separate
+problems (4 or 5 unknowns each) tied only by the inter-finger coupling terms, which are
+handled block-Jacobi (other fingers held at the current iterate). Each iteration is a
+Levenberg-Marquardt step per finger with an unrolled Cholesky solve, an active set for
+joints at a limit (projected Newton: limits hold by construction, never by clamping
+afterwards), and accept/reject per finger; a fixed number of iterations, all elementwise
+over the batch, so one slow element never holds up the others. A closed-form seed
+(the planar chain under the coupling ratio) starts it close.
+
+Derivatives of the solution with respect to targets, geometry, prior and weights come
+from the implicit function theorem at the optimum (``jax.custom_jvp``), free joints only.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._couplings import CouplingTable, coupling_table
+from ._geometry import MIRROR, HandGeometry
+from ._limits import JointLimits, joint_limits
+from ._names import FINGER_SLICES, FINGERS, JOINT_NAMES, joint_index
+from ._trig import sincos
+from ._validate import as_float_array, check_angles, check_finite, check_geometry
+
+# result codes (as optimistix: an integer per element)
+SUCCESS, MAX_STEPS, UNREACHABLE = 0, 1, 2
+RESULT_NAMES = {SUCCESS: "converged", MAX_STEPS: "max_steps_reached", UNREACHABLE: "unreachable"}
+_SL = [FINGER_SLICES[f] for f in FINGERS]
+_N = [s.stop - s.start for s in _SL]
+
+
+class IKResult(NamedTuple):
+    """Per-element outcome of ``solve_ik``.
+
+    Attributes:
+        q: ``(*, 24)`` radians, inside the limits.
+        converged: ``(*,)`` every targeted finger within ``tol_mm``.
+        result: ``(*,)`` int code: 0 converged, 1 max steps reached, 2 unreachable
+            (stationary but off target: ``q`` is the nearest reachable posture).
+        iterations: ``(*,)`` iterations that changed the solution.
+        residual_mm: ``(*, 5)`` fingertip distance to the target, millimetres.
+    """
+
+    q: jax.Array
+    converged: jax.Array
+    result: jax.Array
+    iterations: jax.Array
+    residual_mm: jax.Array
+
+
+# --- per-finger kinematics (single hand; vmapped) -------------------------------------
+
+def _finger_local(f, L, qf):
+    """Tip pose of finger f in its (right-hand) base frame: (R (3,3), p (3,))."""
+    if f == 0:
+        t1 = qf[0]
+        ang = jnp.stack([t1, qf[1], qf[1] + qf[2], qf[1] + qf[2] + qf[3]])
+        s, c = sincos(ang)
+        px = L[0] * c[1] + L[1] * c[2] + L[2] * c[3]
+        py = L[0] * s[1] + L[1] * s[2] + L[2] * s[3]
+        R = jnp.array([[c[0] * c[3], -c[0] * s[3], s[0]], [s[0] * c[3], -s[0] * s[3], -c[0]], [s[3], c[3], 0.0]], dtype=qf.dtype)
+        return R, jnp.stack([c[0] * px, s[0] * px, py])
+    a3 = qf[2]
+    a4 = a3 + qf[3]
+    ang = jnp.stack([qf[0], qf[1], a3, a4, a4 + qf[4]])
+    s, c = sincos(ang)
+    px = L[1] * c[2] + L[2] * c[3] + L[3] * c[4]
+    py = L[1] * s[2] + L[2] * s[3] + L[3] * s[4]
+    M = jnp.array([[c[1] * c[4], -c[1] * s[4], -s[1]], [s[4], c[4], 0.0], [s[1] * c[4], -s[1] * s[4], c[1]]], dtype=qf.dtype)
+    Rz = jnp.array([[c[0], -s[0], 0.0], [s[0], c[0], 0.0], [0.0, 0.0, 1.0]], dtype=qf.dtype)
+    pm = jnp.stack([L[0] + c[1] * px, py, s[1] * px])
+    return Rz @ M, Rz @ pm
+
+
+def _finger_world(f, L, B, qf, side):
+    R, p = _finger_local(f, L, qf)
+    if side == "left":
+        S = jnp.asarray(MIRROR[:3, :3], qf.dtype)
+        R, p = S @ R @ S, S @ p
+    return B[:3, :3] @ R, B[:3, :3] @ p + B[:3, 3]
+
+
+def _lengths(geo, f):
+    thumb_l, finger_l, _ = geo
+    return thumb_l if f == 0 else finger_l[f - 1]
+
+
+def _rot_residual(R, Rt):
+    """Rotation error as a 3-vector (radians for small errors): vee(Rt^T R - R^T Rt) / 2."""
+    E = Rt.T @ R
+    return 0.5 * jnp.stack([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
+
+
+def _finger_residual(f, geo, qf, target, rot_target, side, w, w_rot, pose_mode):
+    B = geo[2][f]
+    R, p = _finger_world(f, _lengths(geo, f), B, qf, side)
+    r = w * (p - target)
+    if pose_mode:
+        r = jnp.concatenate([r, w_rot * _rot_residual(R, rot_target)])
+    return r
+
+
+# --- small dense algebra, unrolled (elementwise over the batch) -----------------------
+
+def _chol_solve(A, b):
+    """Solve SPD ``A (..., n, n) x = b (..., n)`` by an unrolled Cholesky (n <= 6)."""
+    n = A.shape[-1]
+    L = [[None] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(i + 1):
+            s = A[..., i, j]
+            for k in range(j):
+                s = s - L[i][k] * L[j][k]
+            if i == j:
+                L[i][i] = jnp.sqrt(jnp.maximum(s, 1e-30))
+            else:
+                L[i][j] = s / L[j][j]
+    y = [None] * n
+    for i in range(n):
+        s = b[..., i]
+        for k in range(i):
+            s = s - L[i][k] * y[k]
+        y[i] = s / L[i][i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        s = y[i]
+        for k in range(i + 1, n):
+            s = s - L[k][i] * x[k]
+        x[i] = s / L[i][i]
+    return jnp.stack(x, -1)
+
+
+# --- the solver ---------------------------------------------------------------------
+
+class _Problem(NamedTuple):
+    targets: jax.Array      # (N, 5, 3)
+    rot_targets: jax.Array  # (N, 5, 3, 3)
+    weights: jax.Array      # (N, 5)  metres^-1 scale (0 for masked fingers)
+    prior: jax.Array        # (N, 24)
+    prior_weight: jax.Array  # ()
+    rot_weight: jax.Array   # ()
+    C: jax.Array            # (m, 24) coupling rows
+    c_off: jax.Array        # (m,)
+    c_weight: jax.Array     # ()
+
+
+def _coupling_rows(table: CouplingTable | None, dtype):
+    if table is None or len(table) == 0:
+        return jnp.zeros((1, 24), dtype), jnp.zeros((1,), dtype)
+    C = np.zeros((len(table), 24))
+    off = np.zeros(len(table))
+    for i, r in enumerate(table):
+        C[i, joint_index(r.dependent)] += 1.0
+        C[i, joint_index(r.independent)] -= r.ratio
+        off[i] = r.offset
+    return jnp.asarray(C, dtype), jnp.asarray(off, dtype)
+
+
+def _hand_cost(q, geo, targets, rot_targets, weights, prior, prior_weight, rot_weight, C, c_off, c_weight, side, pose_mode):
+    """Total cost of one hand (used for the implicit derivative)."""
+    total = prior_weight**2 * jnp.sum((q - prior) ** 2)
+    res_c = C @ q - c_off
+    total = total + c_weight**2 * jnp.sum(res_c**2)
+    for f in range(5):
+        r = _finger_residual(f, geo, q[_SL[f]], targets[f], rot_targets[f], side, weights[f], rot_weight * weights[f], pose_mode)
+        total = total + jnp.sum(r**2)
+    return 0.5 * total
+
+
+def _lm_solve(geo, prob: _Problem, q_init, lower, upper, side, pose_mode, iterations):
+    """Batched projected LM. q_init (N, 24) inside the box. Returns q, iterations, stationary."""
+    dtype = q_init.dtype
+    N = q_init.shape[0]
+    C, c_off = prob.C, prob.c_off
+    cw2, pw2 = prob.c_weight**2, prob.prior_weight**2
+
+    def finger_res(f, qf, n_targets, n_rot, n_w):
+        return _finger_residual(f, geo, qf, n_targets, n_rot, side, n_w, prob.rot_weight * n_w, pose_mode)
+
+    def finger_terms(f, q):
+        """Per-element finger residual r (N, m), Jacobian J (N, m, n_f)."""
+        qf = q[:, _SL[f]]
+        fn = lambda x, t, rt, w: finger_res(f, x, t, rt, w)  # noqa: E731
+        r = jax.vmap(fn)(qf, prob.targets[:, f], prob.rot_targets[:, f], prob.weights[:, f])
+        J = jax.vmap(jax.jacfwd(fn))(qf, prob.targets[:, f], prob.rot_targets[:, f], prob.weights[:, f])
+        return r, J
+
+    def finger_cost(f, q_full, r):
+        sl = _SL[f]
+        cpl = (q_full @ C.T - c_off[None]) * (jnp.abs(C[:, sl]).sum(-1) > 0)[None].astype(dtype)
+        return (jnp.sum(r**2, -1) + pw2 * jnp.sum((q_full[:, sl] - prob.prior[:, sl]) ** 2, -1)
+                + cw2 * jnp.sum(cpl**2, -1))
+
+    def step(carry, _):
+        q, mu, n_iter = carry
+        new_q = q
+        new_mu = []
+        moved = []
+        for f in range(5):
+            sl, nf = _SL[f], _N[f]
+            r, J = finger_terms(f, q)
+            Cf = C[:, sl]  # (m, nf)
+            cres = q @ C.T - c_off[None]  # (N, m) full coupling residuals
+            g = (jnp.einsum("nmi,nm->ni", J, r) + pw2 * (q[:, sl] - prob.prior[:, sl])
+                 + cw2 * cres @ Cf)
+            H = jnp.einsum("nmi,nmj->nij", J, J) + pw2 * jnp.eye(nf, dtype=dtype)[None] + cw2 * (Cf.T @ Cf)[None]
+            lo, hi = lower[sl][None], upper[sl][None]
+            qf = q[:, sl]
+            active = ((qf <= lo + 1e-12) & (g > 0)) | ((qf >= hi - 1e-12) & (g < 0))
+            free = (~active).astype(dtype)
+            Hd = jnp.diagonal(H, axis1=-2, axis2=-1)
+            A = H * free[:, :, None] * free[:, None, :] + jnp.eye(nf, dtype=dtype)[None] * (
+                (mu[:, f][:, None] * (Hd + 1e-12))[:, :, None] * free[:, :, None] + (1 - free)[:, :, None])
+            dq = -_chol_solve(A, g * free) * free
+            q_try_f = jnp.clip(qf + dq, lo, hi)
+            q_try = q.at[:, sl].set(q_try_f)
+            r_try, _ = jax.vmap(lambda x, t, rt, w: finger_res(f, x, t, rt, w))(
+                q_try_f, prob.targets[:, f], prob.rot_targets[:, f], prob.weights[:, f]), None
+            c_old = finger_cost(f, q, r)
+            c_new = finger_cost(f, q_try, r_try)
+            accept = c_new < c_old
+            new_q = new_q.at[:, sl].set(jnp.where(accept[:, None], q_try_f, qf))
+            new_mu.append(jnp.where(accept, jnp.maximum(mu[:, f] / 3.0, 1e-9), jnp.minimum(mu[:, f] * 8.0, 1e8)))
+            moved.append(accept & (jnp.max(jnp.abs(q_try_f - qf), -1) > 1e-12))
+        moved = jnp.stack(moved, -1)
+        return (new_q, jnp.stack(new_mu, -1), n_iter + jnp.any(moved, -1)), None
+
+    mu0 = jnp.full((N, 5), 1e-3, dtype)
+    (q, mu, n_iter), _ = jax.lax.scan(step, (q_init, mu0, jnp.zeros(N, jnp.int32)), None, length=iterations)
+    stationary = jnp.all(mu > 1e3, -1)  # every finger's damping saturated: no descent left
+    return q, n_iter, stationary
+
+
+# --- position mode, batch-last ("structure of arrays") --------------------------------
+# Two groups of identical chains: the thumb (1 chain, 4 joints) and index..little (4 chains,
+# 5 joints). Every quantity is an (F, N) array, F the chains of the group, N the batch.
+
+_GROUPS = ((0, (0,), 4), (1, (1, 2, 3, 4), 5))  # (kind, fingers, joints per chain)
+
+
+def _group_rows(qT, fingers, nj):
+    """(24, N) -> list of nj arrays (F, N)."""
+    starts = np.array([_SL[f].start for f in fingers])
+    return [qT[starts + i] for i in range(nj)]
+
+
+def _col(x):
+    return x[:, None]
+
+
+def _tip_and_jacobian_group(kind, L, B, rows, side):
+    """Fingertip positions (3 x (F, N)) and Jacobian (3 x nj x (F, N)) in the wrist frame.
+
+    L: (F, n_links); B: (F, 4, 4); rows: joint angles, nj arrays (F, N).
+    """
+    if kind == 0:
+        t1, t2, t3, t4 = rows
+        s, c = sincos(jnp.stack([t1, t2, t2 + t3, t2 + t3 + t4]))
+        l1, l2, l3 = _col(L[:, 0]), _col(L[:, 1]), _col(L[:, 2])
+        px = l1 * c[1] + l2 * c[2] + l3 * c[3]
+        py = l1 * s[1] + l2 * s[2] + l3 * s[3]
+        p = [c[0] * px, s[0] * px, py]
+        dplanar = [(-py, px), (-(l2 * s[2] + l3 * s[3]), l2 * c[2] + l3 * c[3]), (-l3 * s[3], l3 * c[3])]
+        cols = [[-s[0] * px, c[0] * px, jnp.zeros_like(px)]]
+        for dx, dy in dplanar:
+            cols.append([c[0] * dx, s[0] * dx, dy])
+    else:
+        t1, t2, t3, t4, t5 = rows
+        a4 = t3 + t4
+        s, c = sincos(jnp.stack([t1, t2, t3, a4, a4 + t5]))
+        l4, l5, l6, l7 = _col(L[:, 0]), _col(L[:, 1]), _col(L[:, 2]), _col(L[:, 3])
+        px = l5 * c[2] + l6 * c[3] + l7 * c[4]
+        py = l5 * s[2] + l6 * s[3] + l7 * s[4]
+        vx, vy, vz = l4 + c[1] * px, py, s[1] * px
+        p = [c[0] * vx - s[0] * vy, s[0] * vx + c[0] * vy, vz]
+        cols = [[-s[0] * vx - c[0] * vy, c[0] * vx - s[0] * vy, jnp.zeros_like(px)],
+                [c[0] * (-s[1] * px), s[0] * (-s[1] * px), c[1] * px]]
+        dplanar = [(-py, px), (-(l6 * s[3] + l7 * s[4]), l6 * c[3] + l7 * c[4]), (-l7 * s[4], l7 * c[4])]
+        for dx, dy in dplanar:
+            dvx, dvy, dvz = c[1] * dx, dy, s[1] * dx
+            cols.append([c[0] * dvx - s[0] * dvy, s[0] * dvx + c[0] * dvy, dvz])
+    if side == "left":
+        p = [p[0], p[1], -p[2]]
+        cols = [[col[0], col[1], -col[2]] for col in cols]
+    R = [[_col(B[:, r, k]) for k in range(3)] for r in range(3)]
+    pw = [_col(B[:, r, 3]) + R[r][0] * p[0] + R[r][1] * p[1] + R[r][2] * p[2] for r in range(3)]
+    J = [[R[r][0] * col[0] + R[r][1] * col[1] + R[r][2] * col[2] for col in cols] for r in range(3)]
+    return pw, J
+
+
+def _chol_solve_rows(A, b):
+    """Unrolled Cholesky solve on nested lists of equal-shape arrays: A[i][j], b[i]."""
+    n = len(b)
+    L = [[None] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(i + 1):
+            acc = A[i][j]
+            for k in range(j):
+                acc = acc - L[i][k] * L[j][k]
+            L[i][j] = jnp.sqrt(jnp.maximum(acc, 1e-30)) if i == j else acc / L[j][j]
+    y = []
+    for i in range(n):
+        acc = b[i]
+        for k in range(i):
+            acc = acc - L[i][k] * y[k]
+        y.append(acc / L[i][i])
+    x = [None] * n
+    for i in reversed(range(n)):
+        acc = y[i]
+        for k in range(i + 1, n):
+            acc = acc - L[k][i] * x[k]
+        x[i] = acc / L[i][i]
+    return x
+
+
+def _group_geometry(geo, kind, fingers):
+    thumb_l, finger_l, bases = geo
+    L = thumb_l[None] if kind == 0 else finger_l
+    return L, bases[np.asarray(fingers)]
+
+
+def _lm_positions(geo, pos, w, prior, pw, C, c_off, cw, lower, upper, side, iterations, q_init):
+    """Projected LM for position targets.
+
+    Returns q (N, 24), iterations (N,), and per finger whether the final point is
+    stationary (first-order optimal within the box), (N, 5).
+    """
+    dtype = pos.dtype
+    pw2, cw2 = pw * pw, cw * cw
+    CtC = C.T @ C
+    posT = jnp.transpose(pos, (1, 2, 0))  # (5, 3, N)
+    wT = w.T  # (5, N)
+    priorT = prior.T  # (24, N)
+    off = c_off[:, None]
+    N = pos.shape[0]
+
+    groups = []
+    for kind, fingers, nj in _GROUPS:
+        fi = np.asarray(fingers)
+        idx = np.array([[_SL[f].start + i for i in range(nj)] for f in fingers])  # (F, nj)
+        L, B = _group_geometry(geo, kind, fingers)
+        touch = (jnp.abs(C[:, idx.ravel()]).reshape(C.shape[0], len(fingers), nj).sum(-1) > 0).astype(dtype).T  # (F, m)
+        Cg = C[:, idx]  # (m, F, nj)
+        groups.append((kind, fi, nj, idx, L, B, touch, Cg))
+
+    def evaluate(g, rows):
+        kind, fi, nj, idx, L, B, touch, Cg = g
+        p, J = _tip_and_jacobian_group(kind, L, B, rows, side)
+        wf = wT[fi]
+        r = [wf * (p[m] - posT[fi, m]) for m in range(3)]
+        J = [[wf * J[m][i] for i in range(nj)] for m in range(3)]
+        return r, J
+
+    def gradient(g, rows, r, J, cres):
+        kind, fi, nj, idx, L, B, touch, Cg = g
+        ctg = C.T @ cres  # (24, N)
+        return [sum(J[m][i] * r[m] for m in range(3)) + pw2 * (rows[i] - priorT[idx[:, i]]) + cw2 * ctg[idx[:, i]]
+                for i in range(nj)]
+
+    def free_mask(g, rows, grad):
+        kind, fi, nj, idx, L, B, touch, Cg = g
+        out = []
+        for i in range(nj):
+            lo, hi = _col(lower[idx[:, i]]), _col(upper[idx[:, i]])
+            act = ((rows[i] <= lo + 1e-12) & (grad[i] > 0)) | ((rows[i] >= hi - 1e-12) & (grad[i] < 0))
+            out.append(1.0 - act.astype(dtype))
+        return out
+
+    def step(carry, _):
+        qT, mu, n_iter = carry
+        cres = C @ qT - off  # (m, N)
+        newT = qT
+        new_mu, moved = [], []
+        for g in groups:
+            kind, fi, nj, idx, L, B, touch, Cg = g
+            rows = _group_rows(qT, fi, nj)
+            r, J = evaluate(g, rows)
+            grad = gradient(g, rows, r, J, cres)
+            H = [[sum(J[m][i] * J[m][j] for m in range(3)) + cw2 * _col(CtC[idx[:, i], idx[:, j]])
+                  + (pw2 if i == j else 0.0) for j in range(nj)] for i in range(nj)]
+            free = free_mask(g, rows, grad)
+            mu_g = mu[fi]
+            A = [[H[i][j] * free[i] * free[j] if i != j else
+                  H[i][i] * free[i] + mu_g * (H[i][i] + 1e-12) * free[i] + (1.0 - free[i]) for j in range(nj)]
+                 for i in range(nj)]
+            dq = _chol_solve_rows(A, [grad[i] * free[i] for i in range(nj)])
+            trial = [jnp.clip(rows[i] - dq[i] * free[i], _col(lower[idx[:, i]]), _col(upper[idx[:, i]]))
+                     for i in range(nj)]
+            r_try, _ = evaluate(g, trial)
+            delta = jnp.stack([trial[i] - rows[i] for i in range(nj)], 1)  # (F, nj, N)
+            cres_try = cres[None] + jnp.einsum("mfi,fin->fmn", Cg, delta)  # (F, m, N)
+
+            def cost(rr, rws, cr):
+                prior_term = sum((rws[i] - priorT[idx[:, i]]) ** 2 for i in range(nj))
+                return sum(x * x for x in rr) + pw2 * prior_term + cw2 * jnp.einsum("fm,fmn->fn", touch, cr * cr)
+
+            accept = cost(r_try, trial, cres_try) < cost(r, rows, jnp.broadcast_to(cres[None], cres_try.shape))
+            chosen = jnp.where(accept[:, None, :], delta, 0.0) + jnp.stack(rows, 1)
+            newT = newT.at[idx.ravel()].set(chosen.reshape(-1, N))
+            new_mu.append(jnp.where(accept, jnp.maximum(mu_g / 3.0, 1e-9), jnp.minimum(mu_g * 8.0, 1e8)))
+            moved.append(accept & (jnp.max(jnp.abs(delta), 1) > 1e-12))
+        mu_new = jnp.concatenate(new_mu, 0)
+        moved = jnp.concatenate(moved, 0)
+        return (newT, mu_new, n_iter + jnp.any(moved, 0)), None
+
+    carry0 = (q_init.T, jnp.full((5, N), 1e-3, dtype), jnp.zeros(N, jnp.int32))
+    (qT, mu, n_iter), _ = jax.lax.scan(step, carry0, None, length=iterations)
+    # first-order stationarity per finger (position terms): is the residual orthogonal to
+    # the free columns of the Jacobian? Then q is the nearest reachable posture.
+    stat = []
+    for g in groups:
+        kind, fi, nj, idx, L, B, touch, Cg = g
+        rows = _group_rows(qT, fi, nj)
+        r, J = evaluate(g, rows)
+        gpos = [sum(J[m][i] * r[m] for m in range(3)) for i in range(nj)]
+        free = free_mask(g, rows, gpos)
+        gnorm = jnp.sqrt(sum((gpos[i] * free[i]) ** 2 for i in range(nj)))
+        jnorm = jnp.sqrt(sum(J[m][i] ** 2 for m in range(3) for i in range(nj)))
+        rnorm = jnp.sqrt(sum(x * x for x in r))
+        stat.append(gnorm <= 1e-3 * jnorm * rnorm + 1e-15)
+    return qT.T, n_iter, jnp.concatenate(stat, 0).T
+
+
+# --- the closed-form seed ------------------------------------------------------------
+
+def _planar_coupled(px, py, La, Lb, Lc, k, amax, steps=14):
+    """Planar 3-link chain, third angle = k * second: reach (px, py). Any broadcastable shapes.
+
+    Bisection on the (monotone) reach; 14 steps give ~1e-4 rad, which the LM refines.
+    Returns (first, second, reach_gap): reach_gap > 0 where this coupled chain cannot
+    reach the target (the closest reach is used).
+    """
+    r2 = px * px + py * py
+
+    def chain(b):
+        s1, c1 = sincos(b)
+        s2, c2 = sincos((1 + k) * b)
+        return La + Lb * c1 + Lc * c2, Lb * s1 + Lc * s2
+
+    def bisect(_, lohi):
+        lo, hi = lohi
+        mid = 0.5 * (lo + hi)
+        x, y = chain(mid)
+        too_far = x * x + y * y > r2
+        return jnp.where(too_far, mid, lo), jnp.where(too_far, hi, mid)
+
+    shape = jnp.broadcast_shapes(r2.shape, jnp.shape(k))
+    lo, hi = jax.lax.fori_loop(0, steps, bisect, (jnp.zeros(shape, r2.dtype), jnp.full(shape, amax, r2.dtype)))
+    b = 0.5 * (lo + hi)
+    x, y = chain(b)
+    return jnp.arctan2(py, px) - jnp.arctan2(y, x), b, jnp.abs(jnp.sqrt(x * x + y * y) - jnp.sqrt(r2))
+
+
+_SEED_RATIOS = (0.2, 1.2)  # tried beside the table's ratio; the best-scoring seed wins
+_SEED_CMC = (0.0, 0.5, 1.0)  # CMC candidates, as fractions of its range
+
+
+def _seed_from_positions(geo, targets, prior, lower, upper, side, ratios):
+    """(N, 5, 3) targets -> (N, 24) seed posture in the box.
+
+    Each finger is solved in closed form as a planar chain whose last joint follows the
+    previous one by a ratio k, for several k (and CMC values); per finger, the candidate
+    with the smallest limit violation plus reach mismatch is kept.
+    """
+    thumb_l, finger_l, bases = geo
+    dtype = targets.dtype
+    S = jnp.asarray(MIRROR[:3, :3], dtype)
+    q = prior
+    for f in range(5):
+        B = bases[f]
+        p = (targets[:, f] - B[None, :3, 3]) @ B[:3, :3]  # base frame (R^T (t - o))
+        if side == "left":
+            p = p @ S
+        sl = _SL[f]
+        ks = (ratios[f],) + _SEED_RATIOS
+        if f == 0:
+            L = thumb_l
+            k = jnp.asarray(ks, dtype)[None, :]  # (1, C)
+            # principal branch: a thumb curled back has a negative planar reach
+            sg = jnp.where(p[:, 0] < 0, -1.0, 1.0).astype(dtype)
+            t1 = jnp.arctan2(sg * p[:, 1], sg * p[:, 0])[:, None]
+            px = (sg * jnp.sqrt(p[:, 0] ** 2 + p[:, 1] ** 2))[:, None]
+            py = p[:, 2][:, None]
+            a, b, gap = _planar_coupled(px, py, L[0], L[1], L[2], k, upper[2])
+            t1 = jnp.broadcast_to(t1, a.shape)
+            cand = jnp.stack([t1, _wrap(a), b, k * b], -1)  # (N, C, 4)
+        else:
+            L = finger_l[f - 1]
+            kk, uu = np.meshgrid(np.asarray(ks), np.asarray(_SEED_CMC), indexing="ij")
+            k = jnp.asarray(kk.ravel(), dtype)[None, :]
+            t1 = (lower[sl.start] + jnp.asarray(uu.ravel(), dtype) * (upper[sl.start] - lower[sl.start]))[None, :]
+            c1, s1 = jnp.cos(t1), jnp.sin(t1)
+            x0 = c1 * p[:, 0:1] + s1 * p[:, 1:2] - L[0]
+            y0 = -s1 * p[:, 0:1] + c1 * p[:, 1:2]
+            z0 = jnp.broadcast_to(p[:, 2:3], x0.shape)
+            # principal branch (|abduction| < 90 deg); a finger curled past its MCP has px < 0
+            sg = jnp.where(x0 < 0, -1.0, 1.0).astype(dtype)
+            t2 = jnp.arctan2(sg * z0, sg * x0)
+            px = sg * jnp.sqrt(x0 * x0 + z0 * z0)
+            a, b, gap = _planar_coupled(px, y0, L[1], L[2], L[3], k, upper[sl.start + 3])
+            cand = jnp.stack([jnp.broadcast_to(t1, a.shape), t2, _wrap(a), b, k * b], -1)  # (N, C, 5)
+        lo, hi = lower[sl][None, None], upper[sl][None, None]
+        # score: radians outside the limits plus reach mismatch (as radians of a 5 cm link)
+        score = jnp.sum(jnp.maximum(lo - cand, 0) + jnp.maximum(cand - hi, 0), -1) + gap / 0.05
+        best = jnp.argmin(score, axis=1)  # ties -> first candidate (the table's ratio)
+        q = q.at[:, sl].set(jnp.take_along_axis(cand, best[:, None, None], axis=1)[:, 0])
+    return jnp.clip(q, lower[None], upper[None])
+
+
+def _wrap(a):
+    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
+
+
+# --- implicit differentiation ---------------------------------------------------------
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
+def _optimum(side, pose_mode, solver, theta, q_start):
+    """(q, iterations, stationary) at the optimum; q differentiable by the implicit function theorem."""
+    return solver(theta, q_start)
+
+
+@_optimum.defjvp
+def _optimum_jvp(side, pose_mode, solver, primals, tangents):
+    theta, q_start = primals
+    dtheta, _ = tangents
+    q, iters, stationary = _optimum(side, pose_mode, solver, theta, q_start)
+    geo, targets, rot_targets, weights, prior, pw, rw, C, c_off, cw, lower, upper = theta
+
+    def grad_q(qh, th):
+        g_, t_, rt_, w_, pr_, pw_, rw_, C_, co_, cw_, _, _ = th
+        return jax.grad(_hand_cost)(qh, g_, t_, rt_, w_, pr_, pw_, rw_, C_, co_, cw_, side, pose_mode)
+
+    def one(qh, th, dth):
+        H = jax.hessian(lambda x: _hand_cost(x, *th[:10], side, pose_mode))(qh)
+        _, dg = jax.jvp(lambda t: grad_q(qh, t), (th,), (dth,))
+        lo, hi = th[10], th[11]
+        free = ((qh > lo + 1e-9) & (qh < hi - 1e-9)).astype(qh.dtype)
+        Hf = H * free[:, None] * free[None, :] + jnp.diag(1 - free)
+        return -jnp.linalg.solve(Hf, dg * free) * free
+
+    # geometry, prior weight etc. are shared by the batch; per-element entries are mapped
+    in_axes = ((None, None, None), 0, 0, 0, 0, None, None, None, None, None, None, None)
+    dq = jax.vmap(one, in_axes=(0, in_axes, in_axes))(q, theta, dtheta)
+    zero_i = np.zeros(iters.shape, dtype=jax.dtypes.float0)
+    zero_b = np.zeros(stationary.shape, dtype=jax.dtypes.float0)
+    return (q, iters, stationary), (dq, zero_i, zero_b)
+
+
+# --- public API -----------------------------------------------------------------------
+
+def _default_ratios(table):
+    """DIP/PIP (fingers) and IP/MCP (thumb) ratios for the seed, from a table or 2/3."""
+    ks = [0.75, 2 / 3, 2 / 3, 2 / 3, 2 / 3]
+    if table is not None:
+        r = table.relation_for("thumb_mcp_flex")
+        if r is not None and r.independent == "thumb_ip_flex" and r.ratio != 0:
+            ks[0] = 1.0 / r.ratio
+        for i, f in enumerate(FINGERS[1:], start=1):
+            r = table.relation_for(f"{f}_pip_flex")
+            if r is not None and r.independent == f"{f}_dip_flex" and r.ratio != 0:
+                ks[i] = 1.0 / r.ratio
+    return ks
+
+
+def solve_ik(geometry: HandGeometry, targets, *, mask=None, weights=None, q0=None, prior=None,
+             prior_weight: float = 1e-4, couplings: CouplingTable | str | None = None, coupling_weight: float = 1e-3,
+             rotation_weight: float = 0.02, limits: JointLimits | None = None, iterations: int = 8,
+             tol_mm: float = 0.1) -> IKResult:
+    """Inverse kinematics for whole batches of hands, within the joint limits.
+
+    Args:
+        geometry: the hand.
+        targets: fingertip positions ``(*, 5, 3)`` (metres, wrist frame) or poses
+            ``(*, 5, 4, 4)``.
+        mask: ``(5,)`` or ``(*, 5)`` bool, which fingers have targets (others follow the prior).
+        weights: ``(5,)`` or ``(*, 5)`` per-finger weights (default 1).
+        q0: ``(*, 24)`` warm start (e.g. the previous frame's solution); default: a
+            closed-form seed (analytic IK for poses, the coupled planar chain for positions).
+        prior: ``(*, 24)`` posture the redundancy is resolved towards (default: the
+            midpoint of each joint's range, clipped so a straight finger is preferred).
+        prior_weight: metres per radian of the prior term (small: it only decides the
+            redundant directions).
+        couplings: a coupling table (or ``"circular"``/``"prismatic"``) added as soft terms.
+        rotation_weight: metres per radian of orientation error in pose mode.
+        iterations: fixed number of LM iterations (warm starts need few).
+        tol_mm: a finger counts as converged within this distance.
+
+    Returns:
+        ``IKResult`` with ``q (*, 24)`` and per-element status; never raises for an
+        element that failed.
+    """
+    check_geometry(geometry)
+    targets = as_float_array(targets, "targets")
+    if targets.ndim >= 3 and targets.shape[-3:] == (5, 4, 4):
+        pose_mode = True
+        batch = targets.shape[:-3]
+    elif targets.ndim >= 2 and targets.shape[-2:] == (5, 3):
+        pose_mode = False
+        batch = targets.shape[:-2]
+    else:
+        raise ValueError(f"targets must be fingertip positions (..., 5, 3) or poses (..., 5, 4, 4), got {tuple(targets.shape)}")
+    check_finite(targets, "targets")
+    if np.size(targets) and not isinstance(targets, jax.core.Tracer) and np.nanmax(np.abs(np.asarray(targets))) > 1.0:
+        raise ValueError("targets more than 1 m from the wrist: positions look like millimetres, not metres")
+    if iterations < 1:
+        raise ValueError("iterations must be >= 1")
+    dtype = targets.dtype
+    n = int(np.prod(batch)) if batch else 1
+    flat_t = targets.reshape((n,) + targets.shape[len(batch):])
+    if pose_mode:
+        pos, rot = flat_t[:, :, :3, 3], flat_t[:, :, :3, :3]
+    else:
+        pos, rot = flat_t, jnp.broadcast_to(jnp.eye(3, dtype=dtype), (n, 5, 3, 3))
+    limits = limits or joint_limits("active")
+    lower, upper = jnp.asarray(limits.lower, dtype), jnp.asarray(limits.upper, dtype)
+
+    def per_elem(x, shape, name, default):
+        if x is None:
+            return jnp.broadcast_to(jnp.asarray(default, dtype), (n,) + shape)
+        x = jnp.asarray(x, dtype)
+        try:
+            return jnp.broadcast_to(x, batch + shape).reshape((n,) + shape)
+        except ValueError:
+            raise ValueError(f"{name} must have shape {shape} or (*batch, {', '.join(map(str, shape))})") from None
+
+    w = per_elem(weights, (5,), "weights", 1.0)
+    if mask is not None:
+        w = w * per_elem(jnp.asarray(mask, dtype), (5,), "mask", 1.0)
+    if weights is not None and not isinstance(weights, jax.core.Tracer) and np.any(np.asarray(weights) < 0):
+        raise ValueError("weights must be >= 0")
+    default_prior = np.clip(0.5 * (np.asarray(limits.lower) + np.asarray(limits.upper)) * 0.3, limits.lower, limits.upper)
+    if prior is not None:
+        prior = check_angles(prior, "prior")
+    pr = per_elem(prior, (24,), "prior", default_prior)
+    if isinstance(couplings, str):
+        couplings = coupling_table(couplings)
+    C, c_off = _coupling_rows(couplings, dtype)
+    cw = jnp.asarray(coupling_weight if couplings is not None else 0.0, dtype)
+    geo = (geometry.thumb_lengths.astype(dtype), geometry.finger_lengths.astype(dtype), geometry.bases.astype(dtype))
+    theta = (geo, pos, rot, w, pr, jnp.asarray(prior_weight, dtype), jnp.asarray(rotation_weight, dtype), C, c_off, cw,
+             lower, upper)
+    if q0 is not None:
+        q_start = jnp.clip(per_elem(check_angles(q0, "q0"), (24,), "q0", 0.0), lower[None], upper[None])
+        seed_kind = "given"
+    else:
+        q_start = jnp.zeros((n, 24), dtype)
+        seed_kind = "pose" if pose_mode else "position"
+    ratios = tuple(_default_ratios(couplings))
+    res = _solve_jit(theta, q_start, geometry.side, pose_mode, seed_kind, ratios, int(iterations), float(tol_mm))
+    q, converged, code, iters, resid = res
+    return IKResult(q.reshape(batch + (24,)), converged.reshape(batch), code.reshape(batch), iters.reshape(batch),
+                    resid.reshape(batch + (5,)))
+
+
+@functools.partial(jax.jit, static_argnames=("side", "pose_mode", "seed_kind", "ratios", "iterations", "tol_mm"))
+def _solve_jit(theta, q_start, side, pose_mode, seed_kind, ratios, iterations, tol_mm):
+    geo, pos, rot, w, pr, pw, rw, C, c_off, cw, lower, upper = theta
+    if seed_kind == "position":
+        q_start = _seed_from_positions(geo, pos, pr, lower, upper, side, ratios)
+    elif seed_kind == "pose":
+        from ._ik_analytic import _analytic_core
+
+        poses = jnp.concatenate([jnp.concatenate([rot, pos[..., None]], -1),
+                                 jnp.broadcast_to(jnp.asarray([0, 0, 0, 1], pos.dtype), pos.shape[:-1] + (1, 4))], -2)
+        qa, _ = _analytic_core(geo[0], geo[1], geo[2], poses, pr[:, [4, 9, 14, 19]], side)
+        q_start = jnp.clip(jnp.where(jnp.isfinite(qa), qa, pr), lower[None], upper[None])
+
+    def solver(th, q0):
+        g_, p_, r_, w_, pr_, pw_, rw_, C_, co_, cw_, lo_, hi_ = th
+        if pose_mode:
+            prob = _Problem(p_, r_, w_, pr_, pw_, rw_, C_, co_, cw_)
+            return _lm_solve(g_, prob, q0, lo_, hi_, side, pose_mode, iterations)
+        return _lm_positions(g_, p_, w_, pr_, pw_, C_, co_, cw_, lo_, hi_, side, iterations, q0)
+
+    q, iters, stationary = _optimum(side, pose_mode, solver, theta, q_start)
+    # residuals
+    resid = []
+    for f in range(5):
+        fn = lambda x, L=_lengths(geo, f), B=geo[2][f], f=f: _finger_world(f, L, B, x, side)[1]  # noqa: E731
+        p = jax.vmap(fn)(jax.lax.stop_gradient(q)[:, _SL[f]])
+        resid.append(jnp.linalg.norm(p - pos[:, f], axis=-1) * 1000.0)
+    resid = jnp.stack(resid, -1)
+    targeted = w > 0
+    finger_ok = (resid <= tol_mm) | ~targeted
+    ok = jnp.all(finger_ok, -1)
+    stationary = jnp.broadcast_to(stationary.reshape(stationary.shape[0], -1), finger_ok.shape)
+    # unreachable: every finger off target is at a stationary point (nearest reachable posture)
+    unreachable = jnp.all(finger_ok | stationary, -1)
+    code = jnp.where(ok, SUCCESS, jnp.where(unreachable, UNREACHABLE, MAX_STEPS))
+    return q, ok, code.astype(jnp.int32), iters, resid

@@ -1,0 +1,234 @@
+"""Reduced hand descriptions: k independent joints and a linear map to all 24.
+
+``q = A z + b``: ``A`` is ``(24, k)``, ``b`` ``(24,)``; rows of independent joints are
+unit rows. Built from a coupling table (relations resolved transitively, e.g.
+``thumb_tmc_flex = 11/10 * 4/3 * thumb_ip_flex``) or fitted to recordings by least squares.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._couplings import NINE_DOF_NAMES, SIX_DOF_NAMES, SIX_DOF_RELATIONS, CouplingTable, coupling_table
+from ._error import FingertipError, _error_core
+from ._geometry import HandGeometry
+from ._limits import JointLimits, joint_limits
+from ._names import JOINT_NAMES, N_JOINTS, joint_index
+from ._validate import as_float_array, check_angles, check_geometry
+
+PRESETS = ("circular-9", "prismatic-9", "circular-6", "prismatic-6")
+
+
+def _lead(x, ndim):
+    """Give a (24,) vector explicit leading axes (rank promotion stays explicit)."""
+    return jnp.reshape(x, (1,) * (ndim - 1) + x.shape)
+
+
+@jax.tree_util.register_pytree_node_class
+class ReducedDescription:
+    """A k-DoF description of the 24-DoF hand.
+
+    Attributes:
+        names: the k independent joint names, in ``JOINT_NAMES`` order.
+        matrix: ``(24, k)`` map from ``z`` to ``q``.
+        offset: ``(24,)`` radians.
+        name: a label (``"circular-9"``, ``"fitted-5"``...).
+    """
+
+    def __init__(self, names: Sequence[str], matrix, offset=None, name: str = "custom"):
+        names = tuple(names)
+        idx = [joint_index(n) for n in names]
+        if len(set(idx)) != len(idx):
+            raise ValueError("independent joint names repeat")
+        if idx != sorted(idx):
+            raise ValueError("independent joint names must be in JOINT_NAMES order")
+        A = np.asarray(matrix, dtype=float)
+        if A.shape != (N_JOINTS, len(names)):
+            raise ValueError(f"matrix must be (24, {len(names)}), got {A.shape}")
+        b = np.zeros(N_JOINTS) if offset is None else np.asarray(offset, dtype=float)
+        if b.shape != (N_JOINTS,) or not np.all(np.isfinite(A)) or not np.all(np.isfinite(b)):
+            raise ValueError("offset must be (24,) and everything finite")
+        if not np.allclose(A[idx], np.eye(len(idx))) or not np.allclose(b[idx], 0.0):
+            raise ValueError("rows of the independent joints must be unit rows with zero offset")
+        self.names, self.name = names, name
+        self.matrix, self.offset = jnp.asarray(A), jnp.asarray(b)
+        self.pinv = jnp.asarray(np.linalg.pinv(A))
+        self.indices = np.asarray(idx)
+
+    def tree_flatten(self):
+        return (self.matrix, self.offset, self.pinv), (self.names, self.name)
+
+    @classmethod
+    def tree_unflatten(cls, aux, leaves):
+        obj = object.__new__(cls)
+        obj.matrix, obj.offset, obj.pinv = leaves
+        obj.names, obj.name = aux
+        obj.indices = np.asarray([joint_index(n) for n in obj.names])
+        return obj
+
+    @property
+    def k(self) -> int:
+        return len(self.names)
+
+    def __repr__(self) -> str:
+        return f"ReducedDescription({self.name!r}, k={self.k}, names={list(self.names)})"
+
+    # -- construction ---------------------------------------------------------------
+    @classmethod
+    def from_table(cls, table: CouplingTable, name: str | None = None) -> "ReducedDescription":
+        """Independent joints: those no relation drives. Chains are resolved transitively."""
+        names = table.independents
+        col = {n: i for i, n in enumerate(names)}
+        A = np.zeros((N_JOINTS, len(names)))
+        b = np.zeros(N_JOINTS)
+        for j, joint in enumerate(JOINT_NAMES):
+            ratio, off, cur = 1.0, 0.0, joint
+            while (r := table.relation_for(cur)) is not None:
+                off += ratio * r.offset
+                ratio *= r.ratio
+                cur = r.independent
+            A[j, col[cur]] = ratio
+            b[j] = off
+        return cls(names, A, b, name or table.name)
+
+    @classmethod
+    def fit(cls, q, names: Sequence[str], offset: bool = True, name: str | None = None) -> "ReducedDescription":
+        """Least-squares map from the chosen independent joints to the rest.
+
+        ``q`` is ``(N, 24)`` radians. Raises on too few frames, NaN, or a chosen joint
+        that never moves (the map would be undetermined).
+        """
+        q = np.asarray(q, dtype=float).reshape(-1, N_JOINTS)
+        names = tuple(n for n in JOINT_NAMES if n in set(names))
+        idx = [joint_index(n) for n in names]
+        if not np.all(np.isfinite(q)):
+            raise ValueError("recordings contain NaN or inf")
+        k = len(idx)
+        if q.shape[0] < k + 2:
+            raise ValueError(f"need more than {k + 1} frames to fit a {k}-DoF map, got {q.shape[0]}")
+        Z = q[:, idx]
+        still = [names[i] for i in range(k) if np.std(Z[:, i]) < 1e-9]
+        if still:
+            raise ValueError(f"independent joint(s) never move in the data: {', '.join(still)}")
+        X = np.hstack([Z, np.ones((len(q), 1))]) if offset else Z
+        if np.linalg.matrix_rank(X) < X.shape[1]:
+            raise ValueError("independent joints are linearly dependent in the data; choose others")
+        W, *_ = np.linalg.lstsq(X, q, rcond=None)
+        A = W[:k].T.copy()
+        b = W[k].copy() if offset else np.zeros(N_JOINTS)
+        A[idx], b[idx] = np.eye(k), 0.0
+        return cls(names, A, b, name or f"fitted-{k}")
+
+    # -- maps -----------------------------------------------------------------------
+    def expand(self, z):
+        """``z (*, k)`` radians -> ``q (*, 24)`` radians."""
+        z = as_float_array(z, "z")
+        if z.ndim == 0 or z.shape[-1] != self.k:
+            raise ValueError(f"z must have shape (..., {self.k}) for {self.name}, got {tuple(z.shape)}")
+        return _expand(self, z)
+
+    def project(self, q, method: str = "lstsq"):
+        """``q (*, 24)`` -> ``z (*, k)``: least-squares inverse, or ``"select"`` (read the joints)."""
+        q = check_angles(q)
+        if method not in ("lstsq", "select"):
+            raise ValueError(f"method must be 'lstsq' or 'select', got {method!r}")
+        return _project(self, q, method)
+
+
+@jax.jit
+def _expand(desc, z):
+    A = desc.matrix.astype(z.dtype)
+    return z @ A.T + _lead(desc.offset.astype(z.dtype), z.ndim)
+
+
+@jax.jit
+def _project_lstsq(desc, q):
+    return (q - _lead(desc.offset.astype(q.dtype), q.ndim)) @ desc.pinv.astype(q.dtype).T
+
+
+def _project(desc, q, method):
+    if method == "select":
+        return q[..., desc.indices]
+    return _project_lstsq(desc, q)
+
+
+def reduced_description(name: str) -> ReducedDescription:
+    """A preset: ``"circular-9"``, ``"prismatic-9"``, ``"circular-6"``, ``"prismatic-6"``."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown description {name!r}; expected one of {', '.join(PRESETS)}")
+    grasp, k = name.split("-")
+    table = coupling_table(grasp)
+    if k == "6":
+        table = table + SIX_DOF_RELATIONS
+    desc = ReducedDescription.from_table(table, name)
+    expected = NINE_DOF_NAMES if k == "9" else SIX_DOF_NAMES
+    assert desc.names == expected, (desc.names, expected)
+    return desc
+
+
+def greedy_joint_order(q, k_max: int = N_JOINTS) -> list[str]:
+    """Independent joints chosen one at a time, each minimising the joint-space residual
+    (sum of squares, radians) of the fitted map: the order behind an error-versus-k curve."""
+    q = np.asarray(q, dtype=float).reshape(-1, N_JOINTS)
+    qc = q - q.mean(0)
+    chosen: list[int] = []
+    moving = [j for j in range(N_JOINTS) if np.std(q[:, j]) > 1e-9]
+    for _ in range(min(k_max, len(moving))):
+        best, best_rss = None, np.inf
+        for j in moving:
+            if j in chosen:
+                continue
+            Z = qc[:, chosen + [j]]
+            W, *_ = np.linalg.lstsq(Z, qc, rcond=None)
+            rss = float(np.sum((qc - Z @ W) ** 2))
+            if rss < best_rss:
+                best, best_rss = j, rss
+        chosen.append(best)
+    return [JOINT_NAMES[j] for j in chosen]
+
+
+class Reconstruction(NamedTuple):
+    """Result of ``reconstruct``: ``q (*, 24)``, ``error`` (FingertipError), ``within_limits (*,)``."""
+
+    q: jax.Array
+    error: FingertipError
+    within_limits: jax.Array
+
+
+def _reconstruct_core(thumb_lengths, finger_lengths, bases, desc, lower, upper, q, side, method):
+    z = q[..., desc.indices] if method == "select" else _project_lstsq.__wrapped__(desc, q)
+    q_rec = _expand.__wrapped__(desc, z)
+    err = _error_core(thumb_lengths, finger_lengths, bases, q, q_rec, side)
+    lo, hi = _lead(lower.astype(q.dtype), q.ndim), _lead(upper.astype(q.dtype), q.ndim)
+    tol = 1e-6
+    within = jnp.all((q_rec >= lo - tol) & (q_rec <= hi + tol), axis=-1)
+    return Reconstruction(q_rec, err, within)
+
+
+_reconstruct_jit = jax.jit(_reconstruct_core, static_argnames=("side", "method"))
+
+
+def reconstruct(geometry: HandGeometry, description: ReducedDescription | str, q, method: str = "select",
+                limits: JointLimits | None = None) -> Reconstruction:
+    """Reduce postures ``q (*, 24)`` to a description and expand them back.
+
+    ``method="select"`` reads the independent joints (what a reduced sensor set gives);
+    ``"lstsq"`` uses the least-squares projection. Returns the reconstruction, its
+    fingertip error against ``q`` and whether each reconstructed posture is within
+    ``limits`` (active Table III ranges by default): out-of-range results are reported,
+    not clipped.
+    """
+    check_geometry(geometry)
+    if isinstance(description, str):
+        description = reduced_description(description)
+    if method not in ("lstsq", "select"):
+        raise ValueError(f"method must be 'lstsq' or 'select', got {method!r}")
+    q = check_angles(q)
+    limits = limits or joint_limits("active")
+    return _reconstruct_jit(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, description,
+                            jnp.asarray(limits.lower), jnp.asarray(limits.upper), q, geometry.side, method)

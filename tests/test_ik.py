@@ -1,0 +1,232 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+import jaxhand
+from jaxhand import HandGeometry, analytic_ik, fingertip_poses, fingertip_positions, joint_limits, solve_ik
+
+from oracle import random_geometry_arrays
+
+BATCH = 64
+LO, HI = joint_limits()
+ABD = [5, 10, 15, 20]
+
+
+def _postures(rng, n, margin=0.0, zero_abd=False):
+    m = margin * (HI - LO)
+    q = rng.uniform(LO + m, HI - m, (n, 24))
+    if zero_abd:
+        q[:, ABD] = 0.0
+    else:  # keep MCP abduction away from zero (the redundant case is tested apart)
+        q[:, ABD] = np.where(q[:, ABD] >= 0, 1, -1) * np.maximum(np.abs(q[:, ABD]), 0.02)
+    return q
+
+
+@pytest.fixture(scope="module")
+def random_geometries(rng):
+    out = []
+    for side in ("right", "left"):
+        for _ in range(3):
+            tl, fl, bs = random_geometry_arrays(rng)
+            out.append(HandGeometry(tl, fl, bs, side))
+    return out
+
+
+# --- analytic IK ----------------------------------------------------------------------
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_analytic_round_trip_default_hand(rng, side):
+    g = HandGeometry.default(side)
+    q = _postures(rng, 2000)
+    T = fingertip_poses(g, q)
+    q2, valid = analytic_ik(g, T)
+    assert np.all(np.asarray(valid))
+    np.testing.assert_allclose(np.asarray(fingertip_poses(g, q2)), np.asarray(T), atol=1e-8)
+    np.testing.assert_allclose(np.asarray(q2), q, atol=1e-8)
+
+
+@given(seed=st.integers(0, 2**31 - 1))
+def test_analytic_round_trip_property_over_geometries(seed):
+    rng = np.random.default_rng(seed)
+    side = "left" if seed % 2 else "right"
+    g = HandGeometry(*random_geometry_arrays(rng), side)
+    q = _postures(rng, BATCH)
+    T = fingertip_poses(g, q)
+    q2, valid = analytic_ik(g, T)
+    assert np.all(np.asarray(valid))
+    np.testing.assert_allclose(np.asarray(fingertip_poses(g, q2)), np.asarray(T), atol=1e-8)
+    np.testing.assert_allclose(np.asarray(q2), q, atol=1e-7)
+
+
+def test_analytic_zero_abduction_follows_the_documented_rule(random_geometries, rng):
+    for g in random_geometries:
+        q = _postures(rng, BATCH, zero_abd=True)
+        T = fingertip_poses(g, q)
+        q2, valid = analytic_ik(g, T)
+        q2 = np.asarray(q2)
+        assert not np.isnan(q2).any() and np.all(np.asarray(valid))
+        np.testing.assert_allclose(np.asarray(fingertip_poses(g, q2)), np.asarray(T), atol=1e-8)
+        # rule: the CMC nearest the prior (0) for which the chain is reachable
+        prior = np.full(4, 0.05)
+        q3, _ = analytic_ik(g, T, cmc_prior=prior)
+        np.testing.assert_allclose(np.asarray(fingertip_poses(g, q3)), np.asarray(T), atol=1e-8)
+        cmc2, cmc3 = q2[:, [4, 9, 14, 19]], np.asarray(q3)[:, [4, 9, 14, 19]]
+        assert np.all(np.abs(cmc3 - 0.05) <= np.abs(cmc2 - 0.05) + 1e-9)
+
+
+def test_analytic_continuous_across_redundancy(geometry):
+    q = jaxhand.named_posture("fist").copy()
+
+    def sweep(n):
+        abd = np.linspace(-3e-6, 3e-6, n)
+        qq = np.tile(q, (n, 1))
+        qq[:, ABD] = abd[:, None]
+        T = fingertip_poses(geometry, qq)
+        q2, valid = analytic_ik(geometry, T)
+        q2 = np.asarray(q2)
+        assert np.all(np.asarray(valid)) and not np.isnan(q2).any()
+        np.testing.assert_allclose(np.asarray(fingertip_poses(geometry, q2)), np.asarray(T), atol=1e-7)
+        np.testing.assert_allclose(q2[0], qq[0], atol=1e-6)  # outside the blend band: the true angles
+        return np.abs(np.diff(q2, axis=0)).max()
+
+    # continuous: halving the sampling step halves the largest jump (no discontinuity)
+    coarse, fine = sweep(121), sweep(241)
+    assert fine < 0.7 * coarse
+
+
+def test_analytic_flags_unreachable(geometry):
+    T = np.array(fingertip_poses(geometry, np.zeros(24)))
+    T[1, :3, 3] += [0.05, 0, 0]  # index tip 5 cm beyond full reach
+    T[3, :3, :3] = T[3, :3, :3] @ np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0.0]])  # ring: impossible roll
+    _, valid = analytic_ik(geometry, T)
+    assert np.asarray(valid).tolist() == [True, False, True, False, True]
+
+
+def test_analytic_bad_input(geometry):
+    with pytest.raises(ValueError, match=r"\(\.\.\., 5, 4, 4\)"):
+        analytic_ik(geometry, np.zeros((5, 3)))
+    with pytest.raises(ValueError, match="NaN"):
+        analytic_ik(geometry, np.full((5, 4, 4), np.nan))
+
+
+# --- solve_ik -------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def position_problem(rng):
+    g = HandGeometry.default()
+    q = _postures(rng, 10_000)
+    return g, q, np.asarray(fingertip_positions(g, q))
+
+
+@pytest.mark.slow
+def test_solve_positions_10000_converge_within_limits(position_problem):
+    g, q, t = position_problem
+    r = solve_ik(g, t)
+    assert r.q.shape == (10_000, 24) and r.residual_mm.shape == (10_000, 5)
+    assert np.mean(np.asarray(r.converged)) >= 0.995
+    assert np.asarray(r.residual_mm)[np.asarray(r.converged)].max() < 0.1
+    lim = joint_limits()
+    assert np.count_nonzero(lim.violations(np.asarray(r.q), atol=0.0)) == 0
+    np.testing.assert_array_equal(np.asarray(r.result) == 0, np.asarray(r.converged))
+
+
+def test_solve_float32_and_left_hand(rng):
+    g = HandGeometry.default("left").astype(jnp.float32)
+    q = _postures(rng, BATCH).astype(np.float32)
+    r = solve_ik(g, fingertip_positions(g, q))
+    assert r.q.dtype == jnp.float32
+    assert np.mean(np.asarray(r.converged)) > 0.98
+
+
+def test_unreachable_targets_reported_with_nearest_posture(geometry):
+    t = np.array(fingertip_positions(geometry, np.zeros((3, 24))))
+    t[:, 1] += [0.05, 0.0, 0.0]
+    r = solve_ik(geometry, t)
+    assert np.all(np.asarray(r.result) == jaxhand._ik_solve.UNREACHABLE)
+    assert not np.any(np.asarray(r.converged))
+    np.testing.assert_allclose(np.asarray(r.residual_mm)[:, 1], 50.0, atol=1.0)  # nearest: the straight finger
+    assert np.all(np.asarray(r.residual_mm)[:, [0, 2, 3, 4]] < 0.1)
+
+
+def test_mask_weights_and_prior(geometry, rng):
+    q = _postures(rng, 8, margin=0.2)
+    t = np.asarray(fingertip_positions(geometry, q))
+    prior = np.tile(jaxhand.named_posture("fist"), (8, 1))
+    mask = np.array([True, True, False, True, True])
+    r = solve_ik(geometry, t, mask=mask, prior=prior, iterations=30)
+    qs = np.asarray(r.q)
+    # the middle finger has no target: it goes to the prior
+    np.testing.assert_allclose(qs[:, 9:14], prior[:, 9:14], atol=1e-6)
+    assert np.asarray(r.converged).all()
+
+
+def test_warm_start_tracks_a_recording(geometry, rng):
+    base = _postures(rng, 1, margin=0.3)[0]
+    traj = base + 0.002 * np.cumsum(rng.standard_normal((50, 24)), 0)
+    traj = np.clip(traj, LO, HI)
+    t = np.asarray(fingertip_positions(geometry, traj))
+    q_prev = solve_ik(geometry, t[:1]).q
+    worst = 0.0
+    for k in range(1, 50, 7):
+        r = solve_ik(geometry, t[k:k + 1], q0=q_prev, iterations=3)
+        worst = max(worst, float(np.asarray(r.residual_mm).max()))
+        q_prev = r.q
+    assert worst < 0.1
+
+
+def test_couplings_as_soft_terms_give_a_natural_posture(geometry):
+    q = jaxhand.reduced_description("circular-9").expand(np.radians([5, 20, 10, 30, 30, 30, 8, -10, 30]))
+    t = np.asarray(fingertip_positions(geometry, np.asarray(q)))[None]
+    r = solve_ik(geometry, t, couplings="circular", coupling_weight=1e-2, iterations=40)
+    res = jaxhand.coupling_table("circular").residuals(np.asarray(r.q))
+    assert np.abs(res).max() < np.radians(2.0)  # follows DIP = 2/3 PIP etc.
+    assert np.asarray(r.converged).all()
+
+
+def test_pose_targets(geometry, rng):
+    q = _postures(rng, BATCH, margin=0.1)
+    r = solve_ik(geometry, fingertip_poses(geometry, q))
+    assert np.asarray(r.converged).mean() > 0.98
+
+
+def test_implicit_derivative_matches_finite_differences(geometry, rng):
+    q = _postures(rng, 2, margin=0.25)
+    t = jnp.asarray(np.asarray(fingertip_positions(geometry, q)))
+    solve = lambda tt: solve_ik(geometry, tt, iterations=200, prior_weight=1e-2).q  # noqa: E731
+    J = np.asarray(jax.jacfwd(solve)(t))
+    eps = 1e-6
+    for (i, f, a) in [(0, 1, 2), (1, 4, 0), (0, 0, 1)]:
+        e = np.zeros(t.shape)
+        e[i, f, a] = eps
+        fd = (np.asarray(solve(t + e)) - np.asarray(solve(t - e))) / (2 * eps)
+        np.testing.assert_allclose(J[:, :, i, f, a], fd, rtol=2e-3, atol=1e-3)
+
+    def by_lengths(L):
+        g = HandGeometry.tree_unflatten("right", (geometry.thumb_lengths, L, geometry.bases))
+        return solve_ik(g, t, iterations=200, prior_weight=1e-2).q
+
+    L0 = np.asarray(geometry.finger_lengths)
+    Jg = np.asarray(jax.jacfwd(by_lengths)(jnp.asarray(L0)))
+    e = np.zeros_like(L0)
+    e[0, 2] = eps
+    fd = (np.asarray(by_lengths(jnp.asarray(L0 + e))) - np.asarray(by_lengths(jnp.asarray(L0 - e)))) / (2 * eps)
+    np.testing.assert_allclose(Jg[:, :, 0, 2], fd, rtol=2e-3, atol=1e-2)
+
+
+@pytest.mark.parametrize(
+    "targets, kwargs, match",
+    [
+        (np.zeros((5, 2)), {}, "positions"),
+        (np.full((5, 3), np.nan), {}, "NaN"),
+        (np.full((5, 3), 120.0), {}, "millimetres"),
+        (np.zeros((5, 3)), {"iterations": 0}, "iterations"),
+        (np.zeros((5, 3)), {"q0": np.zeros(23)}, "24"),
+        (np.zeros((5, 3)), {"weights": -np.ones(5)}, "weights"),
+    ],
+)
+def test_solve_bad_input(geometry, targets, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        solve_ik(geometry, targets, **kwargs)
