@@ -44,7 +44,7 @@ def _min_jerk(s):
 
 def _cycle_profile(n, rng):
     """(n,) activation 0..1..0 and phase labels for one grasp cycle of n frames."""
-    w = rng.dirichlet([2.0, 3.0, 4.0, 3.0])  # open, close, hold, release fractions
+    w = 0.12 + 0.52 * rng.dirichlet([2.0, 3.0, 4.0, 3.0])  # open, close, hold, release; each >= 12 %
     b = np.concatenate([[0], np.cumsum(np.round(w * n).astype(int))])
     b[-1] = n
     t = np.arange(n)
@@ -81,7 +81,8 @@ def feasible_box(desc: ReducedDescription, lower, upper, margin=0.0):
         if len(cols) != 1:
             continue
         c, a = cols[0], A[j, cols[0]]
-        l, u = (lower[j] + margin - b[j]) / a, (upper[j] - margin - b[j]) / a
+        m = min(margin, 0.25 * (upper[j] - lower[j]))  # narrow ranges (CMC) keep most of their span
+        l, u = (lower[j] + m - b[j]) / a, (upper[j] - m - b[j]) / a
         if a < 0:
             l, u = u, l
         lo[c], hi[c] = max(lo[c], l), min(hi[c], u)
@@ -131,13 +132,23 @@ def grasp_recording(geometry, grasp: str = "circular", frames: int = 2000, rate_
     t = 0
     n_cycles = 0
     while t < frames:
-        n = int(rng.uniform(*cycle_seconds) * rate_hz)
-        n = max(min(n, frames - t), 1)
-        act, ph = _cycle_profile(n, rng)
+        n_full = max(int(rng.uniform(*cycle_seconds) * rate_hz), 4)
+        n = min(n_full, frames - t)
+        act, ph = _cycle_profile(n_full, rng)  # the last cycle is cut, not compressed
+        act, ph = act[:n], ph[:n]
         size = rng.uniform(0.25, 0.95)  # 1 = smallest object (most flexion)
         z_grasp = lo + (hi - lo) * np.clip(size + 0.1 * rng.standard_normal(desc.k), 0.05, 0.95)
         z_open = np.clip(z_open_c + 0.03 * (hi - lo) * rng.standard_normal(desc.k), lo, hi)
-        z[t:t + n] = z_open + act[:, None] * (z_grasp - z_open)
+        seg = z_open + act[:, None] * (z_grasp - z_open)
+        # the open phase eases from where the previous cycle ended (no jump between cycles)
+        z_prev = z[t - 1] if t > 0 else z_open
+        opening = np.flatnonzero(ph == 0)
+        if len(opening):
+            s_open = _min_jerk((np.arange(len(opening)) + 1) / len(opening))
+            seg[opening] = z_prev + s_open[:, None] * (z_open - z_prev)
+        else:
+            seg[0] = 0.5 * (seg[0] + z_prev)
+        z[t:t + n] = seg
         phase[t:t + n] = ph
         t += n
         n_cycles += 1

@@ -53,10 +53,12 @@ _CMC_ROW = 0.073  # HL distal of the wrist
 # real hand (drawn and checked; see docs/paper-notes.md).
 _CMC_ACROSS = {"index": 0.12, "middle": 0.0, "ring": -0.11, "little": -0.20}
 _THUMB_CMC = (0.073, 0.196)  # (HL distal, HB radial)
-# Resting thumb metacarpal direction: 40 deg radial of the hand axis, tilted 15 deg
-# palmar (the thumb rests in front of the palm plane, not in it).
-_THUMB_SPLAY_DEG = 40.0
-_THUMB_PALMAR_DEG = 15.0
+# Thumb metacarpal direction at q = 0 (thumb spread, fully abducted): 45 deg radial of the
+# hand axis, tilted 35 deg palmar (the TMC joint lets the thumb rest in front of the palm
+# plane). Chosen so that pinches with index and middle are reachable within Table III
+# (docs/paper-notes.md); TMC abduction then sweeps 0..45 deg towards the index.
+_THUMB_SPLAY_DEG = 45.0
+_THUMB_PALMAR_DEG = 35.0
 
 
 def _finger_base(origin, direction):

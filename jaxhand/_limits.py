@@ -4,9 +4,10 @@ Reading of the printed table (argued in docs/paper-notes.md):
 
 * A cell "a - b" gives the active value a and the passive value b; a single value is
   both. Flexion is the upper limit, extension the (negative) lower limit.
-* The abduction/adduction column is the whole sweep, split evenly about the straight
-  finger: index 60 deg -> [-30, +30] deg. Positive abduction turns a finger towards the
-  thumb (radially); for the thumb it turns the metacarpal across the palm.
+* The abduction/adduction column is the whole sweep. For the fingers it is split evenly
+  about the straight finger: index 60 deg -> [-30, +30] deg; positive abduction turns a
+  finger towards the thumb (radially). For the thumb it is measured from the spread
+  thumb (q = 0) across the palm towards the index: [0, 45] active, [0, 60] passive.
 * MCP and PIP flexion are kept as printed (PIP 110-135 deg > MCP 90 deg, as Kapandji
   measured), not swapped.
 """
@@ -21,7 +22,7 @@ from ._names import JOINT_NAMES, N_JOINTS, joint_index
 
 # name: (active lower, active upper, passive lower, passive upper), degrees
 _TABLE_III_DEG: dict[str, tuple[float, float, float, float]] = {
-    "thumb_tmc_abd": (-22.5, 22.5, -30.0, 30.0),
+    "thumb_tmc_abd": (0.0, 45.0, 0.0, 60.0),
     "thumb_tmc_flex": (-15.0, 50.0, -15.0, 90.0),
     "thumb_mcp_flex": (0.0, 75.0, 0.0, 80.0),
     "thumb_ip_flex": (-5.0, 75.0, -10.0, 80.0),
@@ -110,7 +111,7 @@ def _fist() -> np.ndarray:
 
 
 def _spread() -> np.ndarray:
-    return _posture(thumb_tmc_abd=-20.0, index_mcp_abd=20.0, middle_mcp_abd=5.0,
+    return _posture(thumb_tmc_abd=0.0, index_mcp_abd=20.0, middle_mcp_abd=5.0,
                     ring_mcp_abd=-10.0, little_mcp_abd=-20.0)
 
 

@@ -203,6 +203,166 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def _progress_enabled(args) -> bool:
+    return not getattr(args, "no_progress", False) and not getattr(args, "json", False)
+
+
+def cmd_synth(args) -> int:
+    try:
+        import data_synth
+    except ImportError:  # pragma: no cover
+        raise CliError("data_synth is not installed (pip install -e .)") from None
+    user = data_synth.sample_users(1, args.user_seed)[0]
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()) and not args.force:
+        raise CliError(f"{out} exists and is not empty (use --force to overwrite)")
+    data_synth.synthesize_recording(out, user, args.grasp, args.frames, args.rate, seed=args.seed,
+                                    n_sensors=args.sensors, deviation_deg=args.deviation,
+                                    markers=not args.no_markers, marker_noise_mm=args.marker_noise)
+    info = {"out": str(out), "grasp": args.grasp, "frames": args.frames, "user": user.to_dict()}
+    if args.json:
+        print(json.dumps(info))
+    else:
+        print(f"wrote {args.frames} frames of a {args.grasp} grasp by synthetic user {args.user_seed} "
+              f"({user.sex}, {user.side} hand, {user.hand_length * 1000:.1f} mm) to {out}")
+    return 0
+
+
+def _read_tip_csv(path):
+    from ._names import FINGERS
+
+    cols = [f"{f}_{a}_mm" for f in FINGERS for a in "xyz"]
+    from ._recording import RecordingError, iter_posture_chunks
+
+    try:
+        blocks, bad = [], []
+        for rows, b in iter_posture_chunks(path, columns=cols, on_error="stop"):
+            blocks.append(rows)
+            bad += b
+    except RecordingError as e:
+        raise CliError(str(e)) from None
+    tips = np.concatenate(blocks) if blocks else np.zeros((0, 15))
+    return tips.reshape(-1, 5, 3) / 1000.0
+
+
+def cmd_ik(args) -> int:
+    from ._ik_solve import RESULT_NAMES, solve_ik
+    from ._names import JOINT_NAMES
+    from ._recording import atomic_output
+
+    geometry = _geometry(args)
+    tips = _read_tip_csv(args.input)
+    n = len(tips)
+    chunk = max(1, args.chunk)
+    bar = None
+    if _progress_enabled(args) and n > chunk:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n, unit="frame", desc="ik", leave=False)
+    q_prev = None
+    counts = {v: 0 for v in RESULT_NAMES.values()}
+    with atomic_output(args.output) as fh:
+        fh.write(",".join([*JOINT_NAMES, "status", "max_residual_mm"]) + "\n")
+        for start in range(0, n, chunk):
+            block = tips[start:start + chunk]
+            pad = chunk - len(block)
+            if pad:  # one compiled shape for every chunk
+                block = np.concatenate([block, np.repeat(block[-1:], pad, 0)])
+            r = solve_ik(geometry, block, q0=q_prev, iterations=args.iterations)
+            q = np.asarray(r.q)[: chunk - pad]
+            codes = np.asarray(r.result)[: chunk - pad]
+            res = np.asarray(r.residual_mm)[: chunk - pad].max(1)
+            if args.warm_start:
+                q_prev = np.asarray(r.q)
+            for c in codes:
+                counts[RESULT_NAMES[int(c)]] += 1
+            data = np.column_stack([np.degrees(q), codes, res])
+            np.savetxt(fh, data, delimiter=",", fmt=["%.6f"] * 24 + ["%d", "%.4f"])
+            if bar:
+                bar.update(len(q))
+    if bar:
+        bar.close()
+    summary = {"frames": n, "output": str(args.output), "status_counts": counts,
+               "status_codes": {str(k): v for k, v in RESULT_NAMES.items()}}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"solved {n} frames -> {args.output} (degrees); " + ", ".join(f"{k}: {v}" for k, v in counts.items()))
+    return 0 if counts["converged"] == n else 1
+
+
+def cmd_reconstruct(args) -> int:
+    from ._batch import reconstruct_file
+    from ._recording import RecordingError
+
+    geometry = _geometry(args)
+    try:
+        summary = reconstruct_file(geometry, args.description, args.input, args.output, chunk_rows=args.chunk,
+                                   method=args.method, on_error=args.on_error, progress=_progress_enabled(args))
+    except RecordingError as e:
+        raise CliError(str(e)) from None
+    if args.json:
+        print(json.dumps(summary.to_dict()))
+    else:
+        print(summary.table())
+        for b in summary.bad_lines[:10]:
+            print(f"  skipped {args.input}:{b.line}: {b.reason}")
+        if len(summary.bad_lines) > 10:
+            print(f"  ... {len(summary.bad_lines) - 10} more bad lines")
+        if args.output:
+            print(f"wrote {args.output}")
+    return 0
+
+
+def cmd_report(args) -> int:
+    from ._report import error_versus_k, format_table_vi, table_vi
+
+    if args.what != "table-vi":
+        raise CliError(f"unknown report {args.what!r}")
+    import data_synth
+
+    user = data_synth.sample_users(1, args.user_seed)[0]
+    geometry = user.geometry
+    postures = {}
+    for k, grasp in enumerate(("circular", "prismatic")):
+        rec = data_synth.grasp_recording(geometry, grasp, args.frames, seed=args.user_seed * 10 + k,
+                                         deviation_deg=args.deviation)
+        postures[grasp] = rec.q
+    res = table_vi(geometry, postures)
+    q_all = np.concatenate([postures["circular"], postures["prismatic"]])
+    half = len(q_all) // 2
+    idx = np.random.default_rng(args.user_seed).permutation(len(q_all))
+    curve = error_versus_k(geometry, q_all[idx[:half]], q_all[idx[half:]], args.k_max)
+    if args.json:
+        print(json.dumps({"table_vi": {f"{k}-dof-{g}": v for (k, g), v in res.items()}, "error_versus_k": curve,
+                          "data": f"synthetic user {args.user_seed}, deviation {args.deviation} deg"}))
+        return 0
+    print(f"data: synthetic user {args.user_seed} ({user.sex}, {user.hand_length * 1000:.1f} mm hand), "
+          f"{args.frames} frames per grasp, deviations from the couplings {args.deviation} deg")
+    print(format_table_vi(res))
+    print("\nerror versus number of independent joints (fitted maps, greedy joint order, held-out frames):")
+    print(f"{'k':>3s} {'added joint':18s} {'error %':>8s} {'error mm':>9s}")
+    for row in curve:
+        print(f"{row['k']:3d} {row['added']:18s} {row['error_percent']:8.2f} {row['error_mm']:9.2f}")
+    if args.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6, 4))
+        ax.plot([r["k"] for r in curve], [r["error_percent"] for r in curve], "o-")
+        ax.set_xlabel("independent joints k")
+        ax.set_ylabel("fingertip error (% of finger length)")
+        ax.set_title("error versus DoF (fitted maps)")
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(args.plot, dpi=110)
+        plt.close(fig)
+        print(f"figure: {args.plot}")
+    return 0
+
+
 def _add_hand_options(p):
     p.add_argument("--side", choices=("right", "left"), default="right", help="hand side (default right)")
     p.add_argument("--hand", metavar="JSON", help="hand geometry file (from `jaxhand calibrate` or HandGeometry.to_dict)")
@@ -238,6 +398,56 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", default="hand.png", help="PNG path (default hand.png)")
     _add_hand_options(p)
     p.set_defaults(func=cmd_plot)
+
+    p = sub.add_parser("synth", help="write a synthetic recording (ground truth in meta.json)")
+    p.add_argument("out", help="output recording directory")
+    p.add_argument("--user-seed", type=int, default=0, help="which synthetic user (default 0)")
+    p.add_argument("--grasp", choices=("circular", "prismatic", "pinch", "free"), default="circular")
+    p.add_argument("--frames", type=int, default=2000, help="number of frames (default 2000)")
+    p.add_argument("--rate", type=float, default=100.0, help="frame rate in Hz (default 100)")
+    p.add_argument("--seed", type=int, default=0, help="trajectory seed (default 0)")
+    p.add_argument("--sensors", type=int, choices=(18, 22), default=22, help="glove sensors (default 22)")
+    p.add_argument("--deviation", type=float, default=2.0, help="SD of deviations from the couplings, degrees")
+    p.add_argument("--marker-noise", type=float, default=1.0, help="marker noise SD, mm (default 1)")
+    p.add_argument("--no-markers", action="store_true", help="leave out the marker columns")
+    p.add_argument("--force", action="store_true", help="overwrite a non-empty output directory")
+    p.add_argument("--json", action="store_true", help="print a JSON summary")
+    p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("ik", help="joint angles (degrees) from fingertip positions (CSV, mm)")
+    p.add_argument("input", help="CSV with columns <finger>_x_mm, <finger>_y_mm, <finger>_z_mm (wrist frame)")
+    p.add_argument("output", help="CSV of JOINT_NAMES columns (degrees), status code and max residual (mm)")
+    p.add_argument("--iterations", type=int, default=8, help="LM iterations per frame (default 8)")
+    p.add_argument("--chunk", type=int, default=4096, help="frames solved together (default 4096)")
+    p.add_argument("--warm-start", action="store_true", help="start each chunk from the previous solution (tracking)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print a JSON summary")
+    _add_hand_options(p)
+    p.set_defaults(func=cmd_ik)
+
+    p = sub.add_parser("reconstruct", help="reduce postures to a 9- or 6-DoF description and back, with errors")
+    p.add_argument("input", help="postures: CSV with JOINT_NAMES columns (degrees), .npy (N, 24) or .npz with q_deg")
+    p.add_argument("output", nargs="?", help="output CSV (reconstructed degrees, errors in mm); omit for a summary only")
+    p.add_argument("--description", default="circular-9",
+                   choices=("circular-9", "prismatic-9", "circular-6", "prismatic-6"), help="reduced description")
+    p.add_argument("--method", choices=("select", "lstsq"), default="select",
+                   help="read the independent joints (select) or least-squares projection")
+    p.add_argument("--chunk", type=int, default=65536, help="rows per chunk (default 65536)")
+    p.add_argument("--on-error", choices=("skip", "stop"), default="skip", help="malformed rows: report and skip, or stop")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    _add_hand_options(p)
+    p.set_defaults(func=cmd_reconstruct)
+
+    p = sub.add_parser("report", help="reports: table-vi (the paper's Table VI on synthetic data)")
+    p.add_argument("what", choices=("table-vi",), help="which report")
+    p.add_argument("--user-seed", type=int, default=0, help="synthetic user (default 0)")
+    p.add_argument("--frames", type=int, default=3000, help="frames per grasp (default 3000)")
+    p.add_argument("--deviation", type=float, default=4.0, help="deviation from the couplings, degrees (default 4)")
+    p.add_argument("--k-max", type=int, default=24, help="largest k in the error-versus-k curve")
+    p.add_argument("--plot", help="write the error-versus-k curve to this PNG")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=cmd_report)
     return parser
 
 

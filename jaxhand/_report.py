@@ -1,0 +1,52 @@
+"""Table VI reproduced in kind, and the error-versus-k curve."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._geometry import HandGeometry
+from ._names import N_JOINTS
+from ._reduced import ReducedDescription, greedy_joint_order, reconstruct, reduced_description
+
+PAPER_TABLE_VI = {("9", "circular"): 7.67, ("9", "prismatic"): 5.90, ("6", "circular"): 13.14, ("6", "prismatic"): 9.18}
+
+
+def table_vi(geometry: HandGeometry, postures: dict[str, np.ndarray]) -> dict:
+    """Error index (% of finger length, mean over fingers and frames) of each preset on
+    ``postures[grasp] (N, 24)`` radians, beside the paper's Table VI numbers."""
+    out = {}
+    for grasp, q in postures.items():
+        for k in ("9", "6"):
+            name = f"{grasp}-{k}"
+            r = reconstruct(geometry, reduced_description(name), q)
+            out[(k, grasp)] = {
+                "description": name, "error_percent": float(np.mean(np.asarray(r.error.percent))),
+                "error_mm": float(np.mean(np.asarray(r.error.mm))),
+                "out_of_limits": int(np.count_nonzero(~np.asarray(r.within_limits))),
+                "paper_percent": PAPER_TABLE_VI[(k, grasp)], "frames": int(len(q)),
+            }
+    return out
+
+
+def format_table_vi(result: dict) -> str:
+    rows = ["Table VI (error index: mean fingertip error, % of finger length; paper's value in brackets)",
+            f"{'':24s} {'circular':>20s} {'prismatic':>20s}"]
+    for k in ("9", "6"):
+        cells = []
+        for grasp in ("circular", "prismatic"):
+            v = result.get((k, grasp))
+            cells.append(f"{v['error_percent']:7.2f} % [{v['paper_percent']:5.2f} %]" if v else f"{'-':>20s}")
+        rows.append(f"{k + ' DoF hand description':24s} {cells[0]:>20s} {cells[1]:>20s}")
+    return "\n".join(rows)
+
+
+def error_versus_k(geometry: HandGeometry, q_fit: np.ndarray, q_eval: np.ndarray, k_max: int = N_JOINTS) -> list[dict]:
+    """Fitted maps with k = 1..k_max independent joints (greedy order on ``q_fit``), error on ``q_eval``."""
+    order = greedy_joint_order(q_fit, k_max)
+    curve = []
+    for k in range(1, len(order) + 1):
+        d = ReducedDescription.fit(q_fit, order[:k])
+        r = reconstruct(geometry, d, q_eval)
+        curve.append({"k": k, "added": order[k - 1], "error_percent": float(np.mean(np.asarray(r.error.percent))),
+                      "error_mm": float(np.mean(np.asarray(r.error.mm)))})
+    return curve

@@ -1,0 +1,102 @@
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+import jaxhand
+from jaxhand import JOINT_NAMES, reduced_description
+from jaxhand._batch import reconstruct_file
+from jaxhand._recording import write_postures_csv
+
+
+@pytest.fixture(scope="module")
+def postures():
+    d = reduced_description("circular-9")
+    rng = np.random.default_rng(0)
+    z = rng.uniform(0.0, 0.4, (3000, 9))
+    q = np.asarray(d.expand(z)) + rng.normal(0, 0.02, (3000, 24))
+    return np.clip(q, *jaxhand.joint_limits())
+
+
+def test_stream_matches_in_memory(tmp_path, postures, geometry):
+    src = tmp_path / "q.csv"
+    write_postures_csv(src, postures)
+    out = tmp_path / "out.csv"
+    s = reconstruct_file(geometry, "circular-9", src, out, chunk_rows=512)
+    r = jaxhand.reconstruct(geometry.astype(np.float32), "circular-9", postures.astype(np.float32))
+    assert s.frames == len(postures)
+    np.testing.assert_allclose(s.mean_mm, np.asarray(r.error.mm).mean(0), rtol=1e-3)
+    data = np.loadtxt(out, delimiter=",", skiprows=1)
+    assert data.shape == (3000, 24 + 5 + 2)
+    np.testing.assert_allclose(np.radians(data[:, :24]), np.asarray(r.q), atol=1e-5)
+
+
+def test_malformed_rows_reported_with_line_numbers(tmp_path, postures, geometry):
+    src = tmp_path / "q.csv"
+    write_postures_csv(src, postures[:100])
+    lines = src.read_text().splitlines()
+    lines[5] = ",".join(["1"] * 23)  # wrong column count -> file line 6
+    lines[7] = lines[7].replace(lines[7].split(",")[3], "abc", 1)  # text -> line 8
+    lines[9] = ",".join(["nan"] * 24)  # NaN -> line 10
+    src.write_text("\n".join(lines) + "\n")
+    s = reconstruct_file(geometry, "prismatic-9", src, tmp_path / "o.csv", chunk_rows=64)
+    assert [(b.line, b.reason.split()[0]) for b in s.bad_lines] == [(6, "expected"), (8, "not"), (10, "NaN")]
+    assert s.frames == 97
+    with pytest.raises(jaxhand.RecordingError, match=r"q\.csv:6"):
+        reconstruct_file(geometry, "prismatic-9", src, tmp_path / "o2.csv", on_error="stop")
+    assert not (tmp_path / "o2.csv").exists()  # nothing half-written
+    assert not list(tmp_path.glob("*.part"))
+
+
+def test_npy_input(tmp_path, postures, geometry):
+    np.save(tmp_path / "q.npy", np.degrees(postures))
+    s = reconstruct_file(geometry, "circular-6", tmp_path / "q.npy", None, chunk_rows=1000)
+    assert s.frames == 3000 and s.index_percent > 0
+
+
+def _peak_rss_mb(script, *args):
+    r = subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True, check=True)
+    return float(r.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.slow
+def test_memory_stays_flat_as_the_file_grows(tmp_path, postures):
+    small, large = tmp_path / "small.csv", tmp_path / "large.csv"
+    write_postures_csv(small, np.tile(postures, (2, 1)))  # 6,000 rows
+    write_postures_csv(large, np.tile(postures, (40, 1)))  # 120,000 rows
+    script = textwrap.dedent("""
+        import resource, sys
+        from jaxhand.cli import main
+        main(["reconstruct", sys.argv[1], sys.argv[2], "--chunk", "2048", "--no-progress"])
+        print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+    """)
+    a = _peak_rss_mb(script, str(small), str(tmp_path / "o1.csv"))
+    b = _peak_rss_mb(script, str(large), str(tmp_path / "o2.csv"))
+    assert b - a < 40, (a, b)  # 20x the rows, flat memory (the large file alone is ~30 MB of text)
+
+
+def test_sharded_over_two_cpu_devices_matches_one(tmp_path, postures):
+    src = tmp_path / "q.csv"
+    write_postures_csv(src, postures[:1000])
+    script = textwrap.dedent("""
+        import sys, json, jax
+        import jaxhand
+        from jaxhand._batch import reconstruct_file
+        s = reconstruct_file(jaxhand.HandGeometry.default(), "circular-9", sys.argv[1], sys.argv[2], chunk_rows=256)
+        print(json.dumps({"devices": jax.device_count(), "mm": s.mean_mm.tolist()}))
+    """)
+    outs = []
+    for n in (1, 2):
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
+        r = subprocess.run([sys.executable, "-c", script, str(src), str(tmp_path / f"o{n}.csv")],
+                           capture_output=True, text=True, check=True, env=env)
+        outs.append(__import__("json").loads(r.stdout.strip().splitlines()[-1]))
+    assert [o["devices"] for o in outs] == [1, 2]
+    np.testing.assert_allclose(outs[0]["mm"], outs[1]["mm"], rtol=1e-6)
+    a = np.loadtxt(tmp_path / "o1.csv", delimiter=",", skiprows=1)
+    b = np.loadtxt(tmp_path / "o2.csv", delimiter=",", skiprows=1)
+    np.testing.assert_allclose(a, b, atol=1e-6)
+    assert a.shape[0] == 1000 and JOINT_NAMES
