@@ -3,6 +3,7 @@
 Every fit in this project is shown to recover a known truth on this data first.
 """
 
+from ._emulator import FAULTS, GloveEmulator
 from ._glove_model import SENSORS_18, SENSORS_22, CyberGloveModel, joint_to_sensor_matrix, sensor_names
 from ._markers import marker_positions
 from ._session import synthesize_recording, synthesize_session
@@ -10,7 +11,7 @@ from ._trajectories import GRASP_KINDS, GraspRecording, grasp_recording
 from ._users import ANSUR, SyntheticUser, sample_users
 
 __all__ = [
-    "ANSUR", "GRASP_KINDS", "SENSORS_18", "SENSORS_22", "CyberGloveModel", "GraspRecording", "SyntheticUser",
+    "ANSUR", "FAULTS", "GloveEmulator", "GRASP_KINDS", "SENSORS_18", "SENSORS_22", "CyberGloveModel", "GraspRecording", "SyntheticUser",
     "grasp_recording", "joint_to_sensor_matrix", "marker_positions", "sample_users", "sensor_names",
     "synthesize_recording", "synthesize_session",
 ]

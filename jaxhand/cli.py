@@ -363,6 +363,46 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_record(args) -> int:
+    from .glove import GloveError, record
+
+    try:
+        summary = record(args.port, args.out, rate=args.rate, minutes=args.minutes, max_frames=args.max_frames,
+                         timestamp=not args.no_timestamp, status=not args.no_status, reconnect=not args.no_reconnect,
+                         baudrate=args.baud, timeout=args.timeout, status_line=not args.json)
+    except GloveError as e:
+        raise CliError(f"{args.port}: {e}") from None
+    print(json.dumps(summary.to_dict()) if args.json else summary.line())
+    return 0
+
+
+def cmd_emulate_glove(args) -> int:
+    import signal
+    import threading
+
+    import data_synth
+
+    user = data_synth.sample_users(1, args.user_seed)[0]
+    rec = data_synth.grasp_recording(user.geometry, args.grasp, args.frames, seed=args.user_seed)
+    model = data_synth.CyberGloveModel(args.sensors, side=user.side, seed=user.seed % 100_000)
+    raw = model.to_raw(rec.q, rec.wrist)
+    emu = data_synth.GloveEmulator(raw, args.sensors, right_handed=user.side == "right", speed=args.speed,
+                                   link=args.link)
+    done = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: done.set())
+    with emu:
+        print(f"emulated {args.sensors}-sensor CyberGlove ({user.side} hand, {args.grasp} grasp, "
+              f"{args.frames} frames looped) on {emu.port}; Ctrl-C to stop", flush=True)
+        if args.seconds:
+            done.wait(args.seconds)
+        else:
+            while not done.is_set():
+                done.wait(0.5)
+    print(f"sent {len(emu.sent)} records")
+    return 0
+
+
 def _add_hand_options(p):
     p.add_argument("--side", choices=("right", "left"), default="right", help="hand side (default right)")
     p.add_argument("--hand", metavar="JSON", help="hand geometry file (from `jaxhand calibrate` or HandGeometry.to_dict)")
@@ -448,6 +488,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", help="write the error-versus-k curve to this PNG")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("record", help="record a CyberGlove session to disk (crash-safe)")
+    p.add_argument("--port", required=True, help="serial port or pyserial URL (e.g. /dev/ttyUSB0)")
+    p.add_argument("--out", required=True, help="session directory (a new name is chosen if it exists)")
+    p.add_argument("--rate", type=float, default=100.0, help="sample rate in Hz (default 100)")
+    p.add_argument("--minutes", type=float, help="stop after this many minutes")
+    p.add_argument("--max-frames", type=int, help="stop after this many frames")
+    p.add_argument("--baud", type=int, default=115200, help="baud rate (default 115200)")
+    p.add_argument("--timeout", type=float, default=1.0, help="seconds of silence before the glove counts as gone")
+    p.add_argument("--no-timestamp", action="store_true", help="do not ask the glove for time stamps")
+    p.add_argument("--no-status", action="store_true", help="do not ask the glove for status bytes")
+    p.add_argument("--no-reconnect", action="store_true", help="stop at a disconnect instead of reconnecting")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON (no live status line)")
+    p.set_defaults(func=cmd_record)
+
+    p = sub.add_parser("emulate-glove", help="run an emulated CyberGlove on a pseudo-terminal")
+    p.add_argument("--sensors", type=int, choices=(18, 22), default=22, help="sensor count (default 22)")
+    p.add_argument("--user-seed", type=int, default=0, help="synthetic user whose data it plays")
+    p.add_argument("--grasp", choices=("circular", "prismatic", "pinch", "free"), default="circular")
+    p.add_argument("--frames", type=int, default=2000, help="frames of synthetic data, looped")
+    p.add_argument("--speed", type=float, default=1.0, help="emulated time per wall second (default 1)")
+    p.add_argument("--link", help="also expose the port as this symlink (stable across reconnects)")
+    p.add_argument("--seconds", type=float, help="stop after this many seconds")
+    p.set_defaults(func=cmd_emulate_glove)
     return parser
 
 

@@ -1,0 +1,21 @@
+"""CyberGlove I/O: the protocol parser, a pyserial driver, a crash-safe recorder, raw -> angles."""
+
+from ._driver import (
+    BadNumber,
+    CyberGlove,
+    GloveDisconnected,
+    GloveError,
+    GloveTimeout,
+    GloveUnplugged,
+    SampleRateTooFast,
+    UnknownCommand,
+)
+from ._recorder import GloveSession, RecordingSummary, load_glove_session, new_session_dir, record
+from ._sensors import SensorCalibration
+from ._protocol import Dropped, GloveErrorEvent, ProtocolError, Record, RecordParser, encode_record, encode_timestamp
+
+__all__ = [
+    "BadNumber", "SensorCalibration", "GloveSession", "RecordingSummary", "load_glove_session", "new_session_dir", "record", "CyberGlove", "Dropped", "GloveDisconnected", "GloveError", "GloveErrorEvent", "GloveTimeout",
+    "GloveUnplugged", "ProtocolError", "Record", "RecordParser", "SampleRateTooFast", "UnknownCommand",
+    "encode_record", "encode_timestamp",
+]

@@ -1,0 +1,271 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from data_synth import CyberGloveModel, GloveEmulator
+from jaxhand.glove import (
+    CyberGlove,
+    Dropped,
+    GloveDisconnected,
+    GloveTimeout,
+    Record,
+    RecordParser,
+    SensorCalibration,
+    encode_record,
+    encode_timestamp,
+    load_glove_session,
+    record,
+)
+from jaxhand.glove._protocol import GloveErrorEvent
+
+
+def _parse_all(parser, data, splits=()):
+    out, last = [], 0
+    for s in sorted(splits) + [len(data)]:
+        out += parser.feed(data[last:s])
+        last = s
+    return out
+
+
+# --- the pure parser ------------------------------------------------------------------
+
+def test_record_lengths_match_the_protocol():
+    assert len(encode_record([100] * 18)) == 20
+    assert len(encode_record([100] * 22)) == 24
+    assert len(encode_record([100] * 22, timestamp=5, status=1)) == 24 + 6
+
+
+@given(st.integers(0, 2**32 - 1))
+def test_timestamp_zero_escaping_round_trip(ticks):
+    ts = encode_timestamp(ticks)
+    assert 0 not in ts
+    p = RecordParser(18, timestamp=True)
+    (rec,) = p.feed(encode_record([7] * 18, timestamp=ticks))
+    assert rec.timestamp == ticks
+
+
+def test_error_pairs_and_replies():
+    p = RecordParser(22, status=True)
+    evs = p.feed(encode_record([9] * 22, "S", status=0, errors=("glove_unplugged",)) + b"e?\x00")
+    assert isinstance(evs[0], Record) and evs[0].errors == ("glove_unplugged",) and evs[0].plugged is False
+    assert isinstance(evs[1], GloveErrorEvent) and evs[1].code == "unknown_command"
+
+
+def test_zero_inside_record_dropped_and_resynchronised():
+    good = encode_record(list(range(1, 19)))
+    bad = bytearray(encode_record([5] * 18))
+    bad[4] = 0
+    evs = RecordParser(18).feed(good + bytes(bad) + good)
+    kinds = [type(e).__name__ for e in evs]
+    assert kinds.count("Record") == 2 and any(isinstance(e, Dropped) and e.reason == "zero inside record" for e in evs)
+
+
+_valid_records = st.lists(st.lists(st.integers(1, 254), min_size=18, max_size=18), min_size=1, max_size=6)
+
+
+@given(records=_valid_records, garbage=st.lists(st.binary(max_size=30), min_size=7, max_size=7),
+       splits=st.lists(st.integers(0, 400), max_size=8))
+def test_fuzz_parser_recovers_valid_records_around_garbage(records, garbage, splits):
+    """Arbitrary bytes never make the parser raise, yield out-of-range bytes, or lose the
+    valid records that follow a terminator."""
+    stream = bytearray()
+    expected = []
+    for i, r in enumerate(records):
+        # garbage is terminated by 0x00 so the next record head starts clean
+        stream += garbage[i] + b"\x00"
+        stream += encode_record(r)
+        expected.append(tuple(r))
+    stream += garbage[-1]
+    p = RecordParser(18)
+    evs = _parse_all(p, bytes(stream), [s for s in splits if s <= len(stream)])
+    recs = [e for e in evs if isinstance(e, Record)]
+    for r in recs:
+        assert all(1 <= v <= 254 for v in r.raw)
+    got = [r.raw for r in recs]
+    # every valid record appears, in order (garbage may add records of its own only if it
+    # happens to encode one, which is itself a valid record)
+    it = iter(got)
+    assert all(any(g == e for g in it) for e in expected)
+
+
+@given(st.binary(max_size=600), st.lists(st.integers(0, 600), max_size=10))
+def test_fuzz_parser_on_arbitrary_bytes(data, splits):
+    p = RecordParser(22, timestamp=True, status=True)
+    a = _parse_all(p, data, [s for s in splits if s <= len(data)])
+    b = RecordParser(22, timestamp=True, status=True).feed(data)
+    assert [type(e) for e in a] == [type(e) for e in b]  # split points never matter
+    for e in a:
+        assert isinstance(e, (Record, Dropped, GloveErrorEvent))
+        if isinstance(e, Record):
+            assert all(1 <= v <= 254 for v in e.raw)
+
+
+# --- driver against the emulator on a real pseudo-terminal ----------------------------
+
+@pytest.mark.parametrize("n", [18, 22])
+@pytest.mark.parametrize("ts, status", [(False, False), (True, True)])
+def test_driver_single_records_and_identity(n, ts, status):
+    with GloveEmulator(n_sensors=n, seed=n) as emu, CyberGlove(emu.port, timeout=1.0) as g:
+        assert g.sensor_count() == n and g.is_right_handed() and "emulator" in g.version()
+        g.set_timestamp(ts)
+        g.set_status_byte(status)
+        got = []
+        for _ in range(3):
+            r = g.read_record()
+            assert len(r.raw) == n and (r.timestamp is not None) == ts and (r.status is not None) == status
+            got.append(r)
+        assert [r.data for r in got] == [s.data for s in emu.sent[-3:]]  # byte for byte
+        assert [r.raw for r in got] == [tuple(emu.raw[i]) for i in range(3)]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("n, ts", [(18, False), (22, True)])
+def test_stream_a_minute_at_100hz_byte_for_byte(n, ts):
+    with GloveEmulator(n_sensors=n, speed=12.0, seed=3) as emu, CyberGlove(emu.port, timeout=1.0) as g:
+        g.set_rate(100)
+        g.set_timestamp(ts)
+        g.set_status_byte(ts)
+        recs = list(g.stream(6000))
+    sent = [s.data for s in emu.sent if s.data[:1] == b"S"][: len(recs)]
+    assert len(recs) == 6000
+    assert [r.data for r in recs] == sent  # byte for byte
+    if ts:
+        stamps = np.array([r.timestamp for r in recs])
+        assert np.all(np.diff(stamps) == 10)  # 100 Hz in emulated ms
+        assert stamps[-1] - stamps[0] == 59990
+
+
+def test_every_fault_is_detected_and_handled():
+    with GloveEmulator(n_sensors=22, speed=5.0, seed=5) as emu, CyberGlove(emu.port, timeout=0.4) as g:
+        g.set_status_byte(True)
+        got = []
+        it = g.stream()
+        for k, rec in enumerate(it):
+            got.append(rec)
+            if k == 20:
+                emu.inject("zero")
+                emu.inject("bad_byte")
+                emu.inject("garbage")
+            if k == 40:
+                emu.inject("unplug")
+            if k == 60:
+                emu.inject("replug")
+            if k == 80:
+                emu.inject("stall", 1.0)
+                break
+        with pytest.raises(GloveTimeout):
+            for _ in g.stream():
+                pass
+        assert g.dropped >= 2 and g.garbage_bytes > 0
+        assert any("glove_unplugged" in r.errors and r.plugged is False for r in got)
+        valid = [s.data for s in emu.valid_sent if s.data[:1] == b"S"]
+        assert all(r.data in valid for r in got)  # nothing corrupt delivered
+    with GloveEmulator(n_sensors=18, speed=5.0) as emu, CyberGlove(emu.port, timeout=0.5) as g:
+        emu.inject("disconnect", 5.0)
+        with pytest.raises((GloveDisconnected, GloveTimeout)):
+            for _ in g.stream():
+                pass
+
+
+def test_bad_command_reply_and_unopenable_port(tmp_path):
+    with GloveEmulator(n_sensors=18) as emu, CyberGlove(emu.port) as g:
+        g._write(b"Z")
+        with pytest.raises(Exception, match="unknown_command"):
+            g._reply(b"Z")
+    with pytest.raises(GloveDisconnected, match="cannot open"):
+        CyberGlove(str(tmp_path / "nope"))
+
+
+# --- the recorder -------------------------------------------------------------------------
+
+def test_recorder_survives_disconnect_and_never_overwrites(tmp_path):
+    emu = GloveEmulator(n_sensors=22, speed=1.0, link=str(tmp_path / "glove"), seed=2).start()
+    stop = threading.Event()
+
+    def faults():
+        time.sleep(0.5)
+        emu.inject("disconnect", 0.4)
+        time.sleep(1.2)
+        stop.set()
+
+    threading.Thread(target=faults, daemon=True).start()
+    try:
+        s = record(emu.port, tmp_path / "sess", stop_event=stop, status_line=False, timeout=0.3)
+    finally:
+        emu.stop()
+    sess = load_glove_session(s.path)
+    assert s.frames == len(sess.raw) > 50 and set(sess.segment) == {0, 1}
+    events = (s.path / "events.csv").read_text()
+    assert "disconnect" in events and "reconnect" in events
+    # every recorded frame is one the emulator sent intact, in order
+    sent = [tuple(x.data[1:23]) for x in emu.valid_sent if x.data[:1] == b"S"]
+    got = [tuple(r) for r in sess.raw]
+    pos = 0
+    for g in got:
+        pos = sent.index(g, pos) + 1
+    # a second session goes to a new directory
+    emu2 = GloveEmulator(n_sensors=22, speed=5.0).start()
+    try:
+        s2 = record(emu2.port, tmp_path / "sess", max_frames=20, status_line=False)
+    finally:
+        emu2.stop()
+    assert s2.path != s.path and s2.path.name == "sess-2" and len(load_glove_session(s.path).raw) == s.frames
+
+
+def _recorder_process(port, out):
+    code = ("import sys; from jaxhand.cli import main; "
+            f"sys.exit(main(['record', '--port', {port!r}, '--out', {str(out)!r}, '--json']))")
+    return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT, signal.SIGTERM])
+def test_killed_recorder_leaves_a_loadable_file(tmp_path, sig):
+    rng = np.random.default_rng(int(sig))
+    with GloveEmulator(n_sensors=18, speed=1.0, seed=int(sig)) as emu:
+        proc = _recorder_process(emu.port, tmp_path / "s")
+        deadline = time.time() + 60
+        while not (tmp_path / "s" / "frames.csv").exists() and time.time() < deadline:
+            time.sleep(0.05)
+        time.sleep(1.5 + rng.uniform(0, 1.0))
+        n_sent_at_signal = sum(1 for x in emu.sent if x.data[:1] == b"S")
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=30)
+    sess = load_glove_session(tmp_path / "s")
+    sent = [tuple(x.data[1:19]) for x in emu.sent if x.data[:1] == b"S"]
+    got = [tuple(r) for r in sess.raw]
+    assert got == sent[: len(got)]  # a prefix of what was sent, byte for byte
+    if sig == signal.SIGKILL:
+        # flushed at least every 0.25 s: at most ~0.35 s of frames (100 Hz) lost
+        assert len(got) >= n_sent_at_signal - 40
+    else:
+        assert proc.returncode == 0, err
+        assert len(got) >= n_sent_at_signal - 5  # only what was still in flight
+        summary = json.loads(out.strip().splitlines()[-1])
+        assert summary["frames"] == len(got) and summary["stopped_by"] in ("SIGINT", "SIGTERM")
+
+
+# --- raw -> angles ------------------------------------------------------------------------
+
+def test_sensor_calibration_applies_the_true_inverse(tmp_path):
+    model = CyberGloveModel(22, seed=4, noise_counts=0)
+    K, b = model.affine_inverse()
+    cal = SensorCalibration(K[:24], b[:24], model.sensor_names)
+    rng = np.random.default_rng(0)
+    q = rng.uniform(0, 0.5, (50, 24))
+    raw = model.to_raw(q)
+    np.testing.assert_allclose(cal.apply(raw), model.to_angles(raw)[0])
+    cal.save(tmp_path / "cal.json")
+    cal2 = SensorCalibration.load(tmp_path / "cal.json")
+    np.testing.assert_allclose(cal2.apply(raw), cal.apply(raw), atol=1e-12)
+    with pytest.raises(ValueError, match="sensor values"):
+        cal.apply(raw[:, :18])
