@@ -17,56 +17,15 @@ import numpy as np
 
 from jaxhand import JOINT_NAMES, joint_index
 
-SENSORS_22 = (
-    "thumb_rotation", "thumb_mcp", "thumb_ip", "thumb_abduction",
-    "index_mcp", "index_pip", "index_dip",
-    "middle_mcp", "middle_pip", "middle_dip", "middle_index_abduction",
-    "ring_mcp", "ring_pip", "ring_dip", "ring_middle_abduction",
-    "little_mcp", "little_pip", "little_dip", "little_ring_abduction",
-    "palm_arch", "wrist_pitch", "wrist_yaw",
+from jaxhand.glove._sensors import (  # noqa: E402  (the glove's sensor layout is glove knowledge)
+    ARCH_WEIGHTS,
+    SENSORS_18,
+    SENSORS_22,
+    WRIST,
+    calibration_from_gains,
+    joint_to_sensor_matrix,
+    sensor_names,
 )
-SENSORS_18 = tuple(s for s in SENSORS_22 if not s.endswith("_dip"))
-# Which joints a sensor measures exactly (given the others), for the round-trip check.
-WRIST = ("wrist_pitch", "wrist_yaw")
-ARCH_WEIGHTS = {"index_cmc_flex": 0.2, "middle_cmc_flex": 0.3, "ring_cmc_flex": 0.8, "little_cmc_flex": 1.0}
-
-
-def sensor_names(n_sensors: int) -> tuple[str, ...]:
-    if n_sensors not in (18, 22):
-        raise ValueError(f"a CyberGlove has 18 or 22 sensors, got {n_sensors}")
-    return SENSORS_22 if n_sensors == 22 else SENSORS_18
-
-
-def joint_to_sensor_matrix(n_sensors: int, thumb_cross: float = 0.3, side: str = "right") -> np.ndarray:
-    """``(n_sensors, 26)``: sensor angles from the 24 joints then wrist pitch and yaw."""
-    names = sensor_names(n_sensors)
-    M = np.zeros((len(names), 26))
-    j = joint_index
-    abd_sign = -1.0 if side == "left" else 1.0
-    for i, s in enumerate(names):
-        if s == "thumb_rotation":
-            M[i, j("thumb_tmc_flex")], M[i, j("thumb_tmc_abd")] = 1.0, thumb_cross
-        elif s == "thumb_abduction":
-            M[i, j("thumb_tmc_abd")] = -1.0 * abd_sign  # angle between thumb and index opens
-        elif s == "thumb_mcp":
-            M[i, j("thumb_mcp_flex")] = 1.0
-        elif s == "thumb_ip":
-            M[i, j("thumb_ip_flex")] = 1.0
-        elif s.endswith("_abduction"):
-            a, b = s.split("_")[:2]  # e.g. middle_index: angle between index and middle
-            # radial finger minus ulnar finger (positive abduction is radial)
-            radial, ulnar = {"middle_index": ("index", "middle"), "ring_middle": ("middle", "ring"),
-                             "little_ring": ("ring", "little")}[f"{a}_{b}"]
-            M[i, j(f"{radial}_mcp_abd")], M[i, j(f"{ulnar}_mcp_abd")] = abd_sign, -abd_sign
-        elif s == "palm_arch":
-            for name, w in ARCH_WEIGHTS.items():
-                M[i, j(name)] = w
-        elif s in WRIST:
-            M[i, 24 + WRIST.index(s)] = abd_sign if s == "wrist_yaw" else 1.0
-        else:
-            finger, joint = s.split("_")
-            M[i, j(f"{finger}_{joint}_flex")] = 1.0
-    return M
 
 
 @dataclass
@@ -136,50 +95,13 @@ class CyberGloveModel:
     def affine_inverse(self, dip_ratio: float = 2 / 3, middle_abd_fraction: float = 0.0):
         """``(K (26, n), b (26,))`` radians: joints (then wrist) ``= K raw + b``.
 
-        Exact for every joint the glove measures; the rest follow stated rules: the
-        CMC joints share the palm arch in proportion to the arch weights (the
-        least-norm split); middle MCP abduction is ``middle_abd_fraction`` times the
-        middle-index sensor (the middle is the reference finger); on 18-sensor gloves
-        DIP = ``dip_ratio`` * PIP.
+        Exact for every joint the glove measures; the rest follow the rules of
+        ``jaxhand.glove.calibration_from_gains`` (CMC joints share the palm arch in
+        proportion to the arch weights, middle abduction is the reference, on 18-sensor
+        gloves DIP = ``dip_ratio`` * PIP).
         """
-        M = self._M.copy()
-        names = self.sensor_names
-        # Add rows that fix what the sensors leave free, then solve the square system.
-        extra_rows, extra_rhs = [], []
-        j = joint_index
-        row = np.zeros(26)
-        row[j("middle_mcp_abd")] = 1.0
-        extra_rows.append(row)
-        extra_rhs.append(("sensor", names.index("middle_index_abduction"), middle_abd_fraction))
-        arch_names = list(ARCH_WEIGHTS)
-        w = np.array([ARCH_WEIGHTS[n] for n in arch_names])
-        # least-norm split: cmc = w * arch / |w|^2  -> constraints cmc_i / w_i equal
-        for a, b_ in zip(arch_names[:-1], arch_names[1:]):
-            row = np.zeros(26)
-            row[j(a)], row[j(b_)] = 1.0 / ARCH_WEIGHTS[a], -1.0 / ARCH_WEIGHTS[b_]
-            extra_rows.append(row)
-            extra_rhs.append(None)
-        if self.n_sensors == 18:
-            for f in ("index", "middle", "ring", "little"):
-                row = np.zeros(26)
-                row[j(f"{f}_dip_flex")], row[j(f"{f}_pip_flex")] = 1.0, -dip_ratio
-                extra_rows.append(row)
-                extra_rhs.append(None)
-        S = np.vstack([M, np.array(extra_rows)])  # (26, 26)
-        if S.shape != (26, 26) or abs(np.linalg.det(S)) < 1e-9:
-            raise AssertionError("sensor model is not invertible")
-        Sinv = np.linalg.inv(S)
-        n = len(names)
-        # sensor angles (rad) = radians(gain * (raw - offset)); rhs of extra rows:
-        G = np.zeros((26, n))
-        G[:n] = np.diag(np.radians(self.gains))
-        for r, spec in enumerate(extra_rhs):
-            if spec is not None:
-                _, idx, frac = spec
-                G[n + r, idx] = frac * np.radians(self.gains[idx])
-        K = Sinv @ G
-        b = -K @ self.offsets
-        return K, b
+        return calibration_from_gains(self.n_sensors, self.gains, self.offsets, self.thumb_cross, self.side,
+                                      dip_ratio, middle_abd_fraction, full=True)
 
     def to_angles(self, raw, **rules):
         """``(q (N, 24), wrist (N, 2))`` radians from raw values, by ``affine_inverse``."""

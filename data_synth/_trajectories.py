@@ -81,7 +81,7 @@ def feasible_box(desc: ReducedDescription, lower, upper, margin=0.0):
         if len(cols) != 1:
             continue
         c, a = cols[0], A[j, cols[0]]
-        m = min(margin, 0.25 * (upper[j] - lower[j]))  # narrow ranges (CMC) keep most of their span
+        m = np.broadcast_to(margin, (A.shape[0],))[j]
         l, u = (lower[j] + m - b[j]) / a, (upper[j] - m - b[j]) / a
         if a < 0:
             l, u = u, l
@@ -123,7 +123,13 @@ def grasp_recording(geometry, grasp: str = "circular", frames: int = 2000, rate_
     else:
         table = couplings if couplings is not None else coupling_table(grasp)
         desc = ReducedDescription.from_table(table)
-    lo, hi = feasible_box(desc, lower, upper, margin=min(3 * dev, 0.05))
+    # deviation per joint: the chosen size, but at most 8 % of the joint's range (a 2-degree
+    # wobble is nothing for a PIP and half the range of an index CMC); postures keep 3 SD
+    # from the limits so that clipping does not bias the couplings
+    dev_j = np.minimum(dev, 0.08 * (upper - lower))
+    cmc = [j for j, n in enumerate(JOINT_NAMES) if n.endswith("cmc_flex")]
+    dev_j[cmc] = dev_j[cmc].min()  # one deviation size along the palm-arch chain
+    lo, hi = feasible_box(desc, lower, upper, margin=3 * dev_j)
     # open posture: near the open end of each range; grasp posture: drawn per cycle
     z_open_c = lo + 0.15 * (hi - lo) * np.where(lo < 0, 1.0, 0.3)
     z_open_c = np.clip(np.where((lo < 0) & (hi > 0), 0.0, z_open_c), lo, hi)
@@ -155,8 +161,8 @@ def grasp_recording(geometry, grasp: str = "circular", frames: int = 2000, rate_
     q = z @ np.asarray(desc.matrix).T + np.asarray(desc.offset)[None]
     if dev > 0:
         dep = np.array([j not in set(desc.indices.tolist()) for j in range(24)])
-        noise = _smooth_noise(rng, frames, 24, dev, max(int(0.05 * rate_hz), 1))
-        q = q + noise * dep[None]
+        noise = _smooth_noise(rng, frames, 24, 1.0, max(int(0.05 * rate_hz), 1))
+        q = q + noise * (dev_j * dep)[None]
     q = np.clip(q, lower, upper)
     time = np.arange(frames) / rate_hz
     wrist = np.radians(10.0) * np.stack([np.sin(2 * np.pi * 0.13 * time + rng.uniform(0, 6)),

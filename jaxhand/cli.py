@@ -403,6 +403,107 @@ def cmd_emulate_glove(args) -> int:
     return 0
 
 
+def _load_session_recordings(path):
+    """A recording directory, or a session directory holding one per grasp."""
+    from ._recording import RecordingError, load_recording
+
+    path = Path(path)
+    if (path / "meta.json").exists():
+        return {path.name: load_recording(path)}
+    subs = sorted(p for p in path.iterdir() if (p / "meta.json").exists()) if path.is_dir() else []
+    if not subs:
+        raise CliError(f"{path}: neither a recording nor a session of recordings")
+    try:
+        return {p.name: load_recording(p) for p in subs}
+    except RecordingError as e:
+        raise CliError(str(e)) from None
+
+
+def cmd_calibrate(args) -> int:
+    import warnings
+
+    import fitting
+
+    from ._geometry import HandGeometry
+    from ._recording import atomic_output
+
+    recs = _load_session_recordings(args.session)
+    q = [r.q for r in recs.values() if r.q is not None and r.markers is not None]
+    m = [r.markers for r in recs.values() if r.q is not None and r.markers is not None]
+    if not q:
+        raise CliError(f"{args.session}: no recording with joint angles and fingertip markers")
+    q, m = np.concatenate(q), np.concatenate(m)
+    n_hold = max(int(len(q) * args.holdout), 1)
+    init = (HandGeometry.from_hand_size(args.hand_length / 1000, args.hand_breadth / 1000, args.side)
+            if args.hand_length else HandGeometry.default(args.side))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        fit = fitting.calibrate_geometry(q[:-n_hold], markers=m[:-n_hold], initial=init, marker_sd_mm=args.marker_sd,
+                                         fit_marker_frame=args.fit_marker_frame)
+    ev = fit.evaluate(q[-n_hold:], m[-n_hold:], init)
+    out = {"geometry": fit.geometry.to_dict(), "fit": {"values_mm": fit.values_mm, "stderr_mm": fit.stderr_mm,
+                                                       "undetermined": fit.undetermined, "residual_rms_mm": fit.residual_rms_mm,
+                                                       "converged": fit.converged, "held_out": ev},
+           "source": str(args.session)}
+    with atomic_output(args.output) as fh:
+        json.dump(out, fh, indent=2, default=float)
+    if args.json:
+        print(json.dumps(out["fit"], default=float))
+        return 0
+    print(fit.report())
+    for w in caught:
+        print(f"warning: {w.message}")
+    print(f"held-out frames: fingertip error {ev['fitted']:.2f} mm with the fitted hand, {ev['baseline']:.2f} mm with "
+          f"the anthropometric default ({ev['improvement_percent']:.0f} % better)")
+    print(f"wrote {args.output}")
+    return 0
+
+
+def cmd_fit_couplings(args) -> int:
+    import fitting
+
+    from ._recording import atomic_output
+
+    qs, labels = [], []
+    for k, s in enumerate(args.sessions):
+        for name, r in _load_session_recordings(s).items():
+            grasp = r.meta.get("grasp", name)
+            if r.q is None or (args.grasp and grasp != args.grasp):
+                continue
+            qs.append(r.q)
+            labels += [k] * len(r.q)
+    if not qs:
+        raise CliError(f"no recording of the {args.grasp} grasp with joint angles in {', '.join(args.sessions)}")
+    q = np.concatenate(qs)
+    table = args.grasp or "circular"
+    ls = fitting.fit_couplings(q, table, offset=args.offset)
+    post = fitting.sample_couplings(q, table, walkers=args.walkers, steps=args.steps, max_steps=args.max_steps,
+                                    seed=args.seed, offset=args.offset, progress=not args.json,
+                                    chain_path=Path(str(args.output)).with_suffix(".chain.npz"))
+    out = {"least_squares": {f"{d}/{i}": {"ratio": f.ratio, "interval95": list(f.interval), "paper": f.paper}
+                             for (d, i), f in ls.fits.items()},
+           "posterior": post.to_dict(), "table": post.table().to_dict(), "frames": int(len(q)),
+           "sessions": list(args.sessions)}
+    with atomic_output(args.output) as fh:
+        json.dump(out, fh, indent=2, default=float)
+    figs = []
+    if not args.no_plots:
+        from fitting._plots import corner_plot, relation_scatter
+
+        base = Path(str(args.output)).with_suffix("")
+        figs.append(corner_plot(post, f"{base}.corner.png"))
+        figs.append(relation_scatter(q, ls, f"{base}.relations.png"))
+    if args.json:
+        print(json.dumps(out["posterior"], default=float))
+        return 0
+    print(f"{len(q)} frames of the {table} grasp from {len(args.sessions)} session(s)")
+    print(post.summary())
+    print(f"wrote {args.output} (chain: {Path(str(args.output)).with_suffix('.chain.npz')})")
+    for f in figs:
+        print(f"figure: {f}")
+    return 0
+
+
 def _add_hand_options(p):
     p.add_argument("--side", choices=("right", "left"), default="right", help="hand side (default right)")
     p.add_argument("--hand", metavar="JSON", help="hand geometry file (from `jaxhand calibrate` or HandGeometry.to_dict)")
@@ -512,6 +613,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--link", help="also expose the port as this symlink (stable across reconnects)")
     p.add_argument("--seconds", type=float, help="stop after this many seconds")
     p.set_defaults(func=cmd_emulate_glove)
+
+    p = sub.add_parser("calibrate", help="fit a user's link lengths from a session with markers")
+    p.add_argument("session", help="a recording directory or a session of recordings")
+    p.add_argument("-o", "--output", required=True, help="hand file to write (JSON, lengths in mm)")
+    p.add_argument("--marker-sd", type=float, default=1.0, help="marker noise SD in mm (default 1)")
+    p.add_argument("--fit-marker-frame", action="store_true", help="also fit the marker-to-wrist transform")
+    p.add_argument("--holdout", type=float, default=0.2, help="fraction of frames held out to check the fit")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    _add_hand_options(p)
+    p.set_defaults(func=cmd_calibrate)
+
+    p = sub.add_parser("fit-couplings", help="coupling ratios with emcee uncertainty from recordings")
+    p.add_argument("sessions", nargs="+", help="recording or session directories")
+    p.add_argument("--grasp", choices=("circular", "prismatic"), default="circular", help="table to fit")
+    p.add_argument("-o", "--output", required=True, help="JSON output (figures and chain are written beside it)")
+    p.add_argument("--walkers", type=int, default=32, help="emcee walkers (default 32)")
+    p.add_argument("--steps", type=int, default=3000, help="emcee steps (default 3000)")
+    p.add_argument("--max-steps", type=int, help="keep going up to this many steps until 50 autocorrelation times")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--offset", action="store_true", help="fit an offset per relation too")
+    p.add_argument("--no-plots", action="store_true", help="skip the corner and scatter plots")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=cmd_fit_couplings)
     return parser
 
 

@@ -15,9 +15,62 @@ from pathlib import Path
 
 import numpy as np
 
-from .._names import JOINT_NAMES, N_JOINTS
+from .._names import JOINT_NAMES, N_JOINTS, joint_index
 
 CALIBRATION_FORMAT = "jaxhand-glove-calibration"
+
+SENSORS_22 = (
+    "thumb_rotation", "thumb_mcp", "thumb_ip", "thumb_abduction",
+    "index_mcp", "index_pip", "index_dip",
+    "middle_mcp", "middle_pip", "middle_dip", "middle_index_abduction",
+    "ring_mcp", "ring_pip", "ring_dip", "ring_middle_abduction",
+    "little_mcp", "little_pip", "little_dip", "little_ring_abduction",
+    "palm_arch", "wrist_pitch", "wrist_yaw",
+)
+SENSORS_18 = tuple(s for s in SENSORS_22 if not s.endswith("_dip"))
+# Which joints a sensor measures exactly (given the others), for the round-trip check.
+WRIST = ("wrist_pitch", "wrist_yaw")
+ARCH_WEIGHTS = {"index_cmc_flex": 0.2, "middle_cmc_flex": 0.3, "ring_cmc_flex": 0.8, "little_cmc_flex": 1.0}
+
+
+def sensor_names(n_sensors: int) -> tuple[str, ...]:
+    if n_sensors not in (18, 22):
+        raise ValueError(f"a CyberGlove has 18 or 22 sensors, got {n_sensors}")
+    return SENSORS_22 if n_sensors == 22 else SENSORS_18
+
+
+def joint_to_sensor_matrix(n_sensors: int, thumb_cross: float = 0.3, side: str = "right") -> np.ndarray:
+    """``(n_sensors, 26)``: sensor angles from the 24 joints then wrist pitch and yaw."""
+    names = sensor_names(n_sensors)
+    M = np.zeros((len(names), 26))
+    j = joint_index
+    abd_sign = -1.0 if side == "left" else 1.0
+    for i, s in enumerate(names):
+        if s == "thumb_rotation":
+            M[i, j("thumb_tmc_flex")], M[i, j("thumb_tmc_abd")] = 1.0, thumb_cross
+        elif s == "thumb_abduction":
+            M[i, j("thumb_tmc_abd")] = -1.0 * abd_sign  # angle between thumb and index opens
+        elif s == "thumb_mcp":
+            M[i, j("thumb_mcp_flex")] = 1.0
+        elif s == "thumb_ip":
+            M[i, j("thumb_ip_flex")] = 1.0
+        elif s.endswith("_abduction"):
+            a, b = s.split("_")[:2]  # e.g. middle_index: angle between index and middle
+            # radial finger minus ulnar finger (positive abduction is radial)
+            radial, ulnar = {"middle_index": ("index", "middle"), "ring_middle": ("middle", "ring"),
+                             "little_ring": ("ring", "little")}[f"{a}_{b}"]
+            M[i, j(f"{radial}_mcp_abd")], M[i, j(f"{ulnar}_mcp_abd")] = abd_sign, -abd_sign
+        elif s == "palm_arch":
+            for name, w in ARCH_WEIGHTS.items():
+                M[i, j(name)] = w
+        elif s in WRIST:
+            M[i, 24 + WRIST.index(s)] = abd_sign if s == "wrist_yaw" else 1.0
+        else:
+            finger, joint = s.split("_")
+            M[i, j(f"{finger}_{joint}_flex")] = 1.0
+    return M
+
+
 
 
 @dataclass
@@ -103,3 +156,54 @@ class SensorCalibration:
             return cls.from_dict(json.loads(Path(path).read_text()))
         except (OSError, json.JSONDecodeError) as e:
             raise ValueError(f"cannot read calibration {path}: {e}") from None
+
+
+def calibration_from_gains(n_sensors, gains_deg, offsets, thumb_cross=0.3, side="right", dip_ratio=2 / 3,
+                           middle_abd_fraction=0.0, full=False):
+    """Joint angles from per-sensor gains and offsets, as an affine map of the raw values.
+
+    Sensor angles are ``gain * (raw - offset)``; joints follow by inverting the
+    joint-to-sensor map, completed by rules for what the glove does not measure: the CMC
+    joints share the palm arch in proportion to ``ARCH_WEIGHTS`` (the least-norm split),
+    middle MCP abduction is ``middle_abd_fraction`` times the middle-index sensor (the
+    middle finger is the reference), and on 18-sensor gloves DIP = ``dip_ratio`` * PIP.
+
+    Returns a ``SensorCalibration`` (or, with ``full``, ``(K (26, n), b (26,))`` including
+    the two wrist angles).
+    """
+    names = sensor_names(n_sensors)
+    gains_deg = np.asarray(gains_deg, float)
+    offsets = np.asarray(offsets, float)
+    M = joint_to_sensor_matrix(n_sensors, thumb_cross, side)
+    j = joint_index
+    rows, rhs = [], []
+    row = np.zeros(26)
+    row[j("middle_mcp_abd")] = 1.0
+    rows.append(row)
+    rhs.append((names.index("middle_index_abduction"), middle_abd_fraction))
+    arch = list(ARCH_WEIGHTS)
+    for a, b_ in zip(arch[:-1], arch[1:]):
+        row = np.zeros(26)
+        row[j(a)], row[j(b_)] = 1.0 / ARCH_WEIGHTS[a], -1.0 / ARCH_WEIGHTS[b_]
+        rows.append(row)
+        rhs.append(None)
+    if n_sensors == 18:
+        for f in ("index", "middle", "ring", "little"):
+            row = np.zeros(26)
+            row[j(f"{f}_dip_flex")], row[j(f"{f}_pip_flex")] = 1.0, -dip_ratio
+            rows.append(row)
+            rhs.append(None)
+    S = np.vstack([M, np.array(rows)])
+    Sinv = np.linalg.inv(S)
+    n = len(names)
+    G = np.zeros((26, n))
+    G[:n] = np.diag(np.radians(gains_deg))
+    for r, spec in enumerate(rhs):
+        if spec is not None:
+            idx, frac = spec
+            G[n + r, idx] = frac * np.radians(gains_deg[idx])
+    K = Sinv @ G
+    b = -K @ offsets
+    if full:
+        return K, b
+    return SensorCalibration(K[:24], b[:24], names, gains_deg, offsets)

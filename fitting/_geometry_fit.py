@@ -1,0 +1,327 @@
+"""Per-user link-length calibration by nonlinear least squares.
+
+Parameters (millimetres internally, for conditioning): the 19 link lengths, optionally
+the 15 base-position offsets and the 6 parameters of the rigid transform between the
+marker (mocap) frame and the wrist frame. Data, in any mix:
+
+* fingertip markers ``(N, 5, 3)`` metres (NaN where occluded), noise ``marker_sd_mm``;
+* pinch frames, where the thumb tip touches another fingertip (``contact_mm`` apart);
+  pinches fix shape but not scale, so they need a scale anchor:
+* a measured hand length (wrist crease to middle fingertip) with its uncertainty;
+* anthropometric priors from hand length and breadth (Buchholz fractions, ``prior_sd``).
+
+Solved with optimistix's Levenberg-Marquardt (or, ``method="lbfgsb"``, jaxopt's bounded
+L-BFGS-B, which keeps every length within ``bounds`` times its start). Standard errors
+and correlations come from the Jacobian at the optimum; parameters the data cannot
+determine are named, not given a number.
+"""
+
+from __future__ import annotations
+
+import functools
+import warnings
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxhand import FINGERS, HandGeometry
+from jaxhand._fk import _positions_closed_form
+
+LENGTH_NAMES = ([f"thumb_L{i}" for i in (1, 2, 3)] +
+                [f"{f}_L{i}" for f in FINGERS[1:] for i in (4, 5, 6, 7)])
+BASE_NAMES = [f"{f}_base_{a}" for f in FINGERS for a in "xyz"]
+FRAME_NAMES = ["marker_rot_x", "marker_rot_y", "marker_rot_z", "marker_t_x", "marker_t_y", "marker_t_z"]
+
+
+class IdentifiabilityWarning(UserWarning):
+    """Some parameters are not determined by the data."""
+
+
+def _rodrigues(w):
+    th = jnp.sqrt(jnp.sum(w * w) + 1e-30)
+    k = w / th
+    K = jnp.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]], dtype=w.dtype)
+    return jnp.eye(3, dtype=w.dtype) + jnp.sin(th) * K + (1 - jnp.cos(th)) * (K @ K)
+
+
+@dataclass
+class GeometryFit:
+    """Result of ``calibrate_geometry``."""
+
+    geometry: HandGeometry
+    names: list[str]
+    values_mm: dict[str, float]  # NaN for undetermined parameters
+    stderr_mm: dict[str, float]
+    correlation: np.ndarray
+    undetermined: list[str]
+    residual_rms_mm: dict[str, float]
+    converged: bool
+    steps: int
+    marker_frame: tuple[np.ndarray, np.ndarray] | None
+    notes: list[str] = field(default_factory=list)
+
+    def interval_mm(self, name: str, k: float = 2.0) -> tuple[float, float]:
+        v, s = self.values_mm[name], self.stderr_mm[name]
+        return (v - k * s, v + k * s)
+
+    def report(self, truth: HandGeometry | None = None) -> str:
+        rows = [f"{'parameter':16s} {'fitted (mm)':>12s} {'SE (mm)':>8s}" + (f" {'truth (mm)':>11s} {'error':>7s}" if truth else "")]
+        tv = _geometry_lengths_mm(truth) if truth is not None else {}
+        for n in self.names:
+            v, s = self.values_mm[n], self.stderr_mm[n]
+            if n in self.undetermined:
+                line = f"{n:16s} {'undetermined':>12s} {'-':>8s}"
+            else:
+                line = f"{n:16s} {v:12.2f} {s:8.2f}"
+            if truth is not None and n in tv:
+                line += f" {tv[n]:11.2f} {v - tv[n]:7.2f}" if n not in self.undetermined else f" {tv[n]:11.2f}"
+            rows.append(line)
+        rows.append("residual RMS (mm): " + ", ".join(f"{k} {v:.2f}" for k, v in self.residual_rms_mm.items()))
+        if self.undetermined:
+            rows.append("not determined by the data: " + ", ".join(self.undetermined))
+        rows += self.notes
+        return "\n".join(rows)
+
+    def evaluate(self, q, markers, baseline: HandGeometry) -> dict:
+        """Fingertip error (mm) on held-out frames: fitted geometry against ``baseline``."""
+        out = {}
+        for label, g in (("fitted", self.geometry), ("baseline", baseline)):
+            p = np.asarray(_positions_closed_form(g.thumb_lengths, g.finger_lengths, g.bases, jnp.asarray(q), g.side))
+            if self.marker_frame is not None:
+                R, t = self.marker_frame
+                p = p @ R.T + t
+            d = np.linalg.norm(p - markers, axis=-1) * 1000
+            out[label] = float(np.nanmean(d))
+        out["improvement_mm"] = out["baseline"] - out["fitted"]
+        out["improvement_percent"] = 100 * out["improvement_mm"] / out["baseline"] if out["baseline"] else 0.0
+        return out
+
+
+def _geometry_lengths_mm(g: HandGeometry) -> dict:
+    v = np.concatenate([np.asarray(g.thumb_lengths), np.asarray(g.finger_lengths).ravel()]) * 1000
+    return dict(zip(LENGTH_NAMES, v))
+
+
+def _unpack(theta, bases0, fit_bases, fit_marker_frame):
+    thumb = theta[0:3] / 1000.0
+    fingers = theta[3:19].reshape(4, 4) / 1000.0
+    bases = bases0
+    k = 19
+    if fit_bases:
+        bases = bases.at[:, :3, 3].add(theta[k:k + 15].reshape(5, 3) / 1000.0)
+        k += 15
+    R, t = jnp.eye(3, dtype=theta.dtype), jnp.zeros(3, dtype=theta.dtype)
+    if fit_marker_frame:
+        R = _rodrigues(theta[k:k + 3])
+        t = theta[k + 3:k + 6] / 1000.0
+    return thumb, fingers, bases, R, t
+
+
+@functools.lru_cache(maxsize=32)
+def _residual_function(cfg):
+    """One residual function per static configuration, so repeated fits reuse compilations."""
+    has_markers, has_pinches, has_hl, has_prior, fit_bases, fit_frame, point_contact, side = cfg
+
+    def residuals(theta, a):
+        thumb, fingers, bases, R, t = _unpack(theta, a["bases0"], fit_bases, fit_frame)
+        parts = []
+        if has_markers:
+            p = _positions_closed_form(thumb, fingers, bases, a["q"], side)
+            p = p @ R.T + t[None, None, :]
+            parts.append((((p - a["m"]) * 1000.0 / a["marker_sd"]) * a["valid"][..., None]).reshape(-1))
+        if has_pinches:
+            p = _positions_closed_form(thumb, fingers, bases, a["pin_q"], side)
+            d = p[:, 0] - p[jnp.arange(p.shape[0]), a["pin_f"]]
+            if point_contact:
+                parts.append((d * 1000.0 / a["contact_sd"]).reshape(-1))
+            else:
+                parts.append((jnp.sqrt(jnp.sum(d * d, -1)) * 1000.0 - a["contact"]) / a["contact_sd"])
+        if has_hl:
+            tip = _positions_closed_form(thumb, fingers, bases, jnp.zeros((1, 24), theta.dtype), side)[0, 2]
+            parts.append(jnp.atleast_1d((jnp.sqrt(jnp.sum(tip * tip)) - a["hand_length"]) / a["hand_length_sd"]))
+        if has_prior:
+            parts.append((theta[:19] - a["prior_L"]) / (a["prior_sd"] * a["prior_L"]))
+        return jnp.concatenate(parts)
+
+    return residuals
+
+
+@functools.lru_cache(maxsize=32)
+def _jacobian(residuals):
+    return jax.jit(jax.jacfwd(residuals))
+
+
+def calibrate_geometry(postures, markers=None, initial: HandGeometry | None = None, *, pinches=None,
+                       hand_length=None, hand_length_sd: float = 0.003, hand_breadth=None,
+                       anthropometric_prior: bool = False, prior_sd: float = 0.04, marker_sd_mm: float = 1.0,
+                       contact_mm: float = 0.0, contact_sd_mm: float = 0.5, fit_bases: bool = False,
+                       fit_marker_frame: bool = False, method: str = "lm", bounds: tuple[float, float] = (0.6, 1.6),
+                       max_steps: int = 200) -> GeometryFit:
+    """Estimate a user's link lengths (and optionally bases and marker frame).
+
+    Args:
+        postures: ``(N, 24)`` joint angles, radians.
+        markers: ``(N, 5, 3)`` fingertip markers, metres (NaN where occluded).
+        initial: starting geometry (default: the average hand, or ``from_hand_size``).
+        pinches: ``(N,)`` finger index (1..4) each frame's thumb tip touches, -1 for none.
+        hand_length: measured hand length in metres, with ``hand_length_sd``.
+        anthropometric_prior: add priors from hand length and breadth.
+
+    Returns a ``GeometryFit``; raises ``ValueError`` for degenerate input.
+    """
+    q = np.asarray(postures, float)
+    if q.ndim != 2 or q.shape[1] != 24:
+        raise ValueError(f"postures must be (N, 24) radians, got {q.shape}")
+    if not np.all(np.isfinite(q)):
+        raise ValueError("postures contain NaN or inf")
+    if np.max(np.abs(q)) > np.pi:
+        raise ValueError("postures beyond pi: angles look like degrees; pass radians")
+    if markers is None and pinches is None:
+        raise ValueError("give markers, pinches, or both")
+    if len(q) < 10:
+        raise ValueError(f"{len(q)} frames are too few to calibrate link lengths (need at least 10)")
+    side = initial.side if initial is not None else "right"
+    if initial is None:
+        initial = (HandGeometry.from_hand_size(hand_length, hand_breadth or 0.085, side) if hand_length
+                   else HandGeometry.default(side))
+    N = len(q)
+    terms = []
+    if markers is not None:
+        m = np.asarray(markers, float)
+        if m.shape != (N, 5, 3):
+            raise ValueError(f"markers must be (N, 5, 3) metres matching postures, got {m.shape}")
+        if np.nanmax(np.abs(m)) > 1.0:
+            raise ValueError("markers more than 1 m away: they look like millimetres, not metres")
+        valid = np.all(np.isfinite(m), -1)
+        if valid.sum() < 10:
+            raise ValueError(f"only {int(valid.sum())} fingertip marker observations: too few to calibrate")
+        terms.append("markers")
+    else:
+        m = np.zeros((N, 5, 3))
+        valid = np.zeros((N, 5), bool)
+    pin = np.full(N, -1) if pinches is None else np.asarray(pinches, int)
+    pin_idx = np.flatnonzero(pin > 0)
+    if pinches is not None:
+        if len(pin_idx) < 5:
+            raise ValueError(f"only {len(pin_idx)} pinch frames: too few")
+        terms.append("pinches")
+        if hand_length is None and markers is None:
+            raise ValueError("pinches fix the hand's shape but not its scale: give hand_length (a measured hand "
+                             "length with its uncertainty) or markers")
+    if anthropometric_prior and hand_length is None:
+        raise ValueError("anthropometric priors need hand_length (and optionally hand_breadth)")
+
+    L0 = np.array(list(_geometry_lengths_mm(initial).values()))
+    names = list(LENGTH_NAMES)
+    p0 = [L0]
+    if fit_bases:
+        names += BASE_NAMES
+        p0.append(np.zeros(15))
+    if fit_marker_frame:
+        names += FRAME_NAMES
+        p0.append(np.zeros(6))
+    theta0 = jnp.asarray(np.concatenate(p0))
+    bases0 = jnp.asarray(initial.bases)
+    prior_L = None
+    if anthropometric_prior:
+        prior_L = jnp.asarray(list(_geometry_lengths_mm(
+            HandGeometry.from_hand_size(hand_length, hand_breadth or 0.085, side)).values()))
+    qj = jnp.asarray(q)
+    mj = jnp.asarray(np.where(np.isfinite(m), m, 0.0))
+    vj = jnp.asarray(valid.astype(float))
+    pin_q = jnp.asarray(q[pin_idx]) if len(pin_idx) else None
+    pin_f = np.asarray(pin[pin_idx])
+
+    cfg = (markers is not None, pin_q is not None, hand_length is not None, prior_L is not None, fit_bases,
+           fit_marker_frame, contact_mm == 0, side)
+    residuals = _residual_function(cfg)
+    args = {"bases0": bases0, "q": qj, "m": mj, "valid": vj, "marker_sd": marker_sd_mm,
+            "pin_q": pin_q if pin_q is not None else jnp.zeros((1, 24)), "pin_f": jnp.asarray(pin_f if len(pin_f) else [1]),
+            "contact": contact_mm, "contact_sd": contact_sd_mm, "hand_length": hand_length or 0.0,
+            "hand_length_sd": hand_length_sd, "prior_L": prior_L if prior_L is not None else jnp.zeros(19),
+            "prior_sd": prior_sd}
+    args = jax.tree_util.tree_map(jnp.asarray, args)
+    unpack = functools.partial(_unpack, bases0=bases0, fit_bases=fit_bases, fit_marker_frame=fit_marker_frame)
+
+    steps = 0
+    notes = []
+    if method == "lm":
+        import optimistix as optx
+
+        tol = 1e-10 if theta0.dtype == jnp.float64 else 1e-6  # mm; float32 cannot do better
+        solver = optx.LevenbergMarquardt(rtol=tol, atol=tol)
+        sol = optx.least_squares(residuals, solver, theta0, args=args, max_steps=max_steps, throw=False)
+        theta = sol.value
+        converged = bool(sol.result == optx.RESULTS.successful)
+        steps = int(sol.stats["num_steps"])
+    elif method == "lbfgsb":
+        from ._bounded import minimize_bounded
+
+        lo = np.concatenate([L0 * bounds[0], np.full(len(names) - 19, -np.inf)])
+        hi = np.concatenate([L0 * bounds[1], np.full(len(names) - 19, np.inf)])
+        res = minimize_bounded(lambda th: 0.5 * jnp.sum(residuals(th, args) ** 2), theta0, lo, hi, maxiter=2000)
+        theta = jnp.asarray(res.x)
+        converged, steps = res.converged, res.iterations
+        if res.at_bound.any():
+            notes.append("at a bound (value limited, not determined by the data): "
+                         + ", ".join(n for n, a in zip(names, res.at_bound) if a))
+    else:
+        raise ValueError(f"method must be 'lm' or 'lbfgsb', got {method!r}")
+
+    # uncertainty from the Jacobian at the optimum
+    J = np.asarray(_jacobian(residuals)(theta, args))
+    r = np.asarray(jax.jit(residuals)(theta, args))
+    dof = max(len(r) - len(names), 1)
+    # residuals are standardised by stated uncertainties: inflate only if they scatter more
+    # than stated (reduced chi-square > 1), never shrink below the stated uncertainty
+    chi2_red = float(r @ r) / dof
+    s2 = max(chi2_red, 1.0)
+    col = np.linalg.norm(J, axis=0)
+    col = np.where(col > 0, col, 1.0)
+    U, S, Vt = np.linalg.svd(J / col, full_matrices=False)
+    tol = S.max() * 1e-6 if S.size else 0.0
+    null = Vt[S <= tol]
+    cov_scaled = (Vt[S > tol].T / S[S > tol] ** 2) @ Vt[S > tol]
+    cov = s2 * cov_scaled / np.outer(col, col)
+    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    und = set()
+    if len(null):
+        und |= {names[i] for i in np.flatnonzero(np.max(np.abs(null), 0) > 0.05)}
+    und |= {names[i] for i in range(len(names)) if names[i] in LENGTH_NAMES and se[i] > 10.0}
+    und |= {names[i] for i in range(len(names)) if np.asarray(J)[:, i].any() == False}  # noqa: E712
+    prior_only = []
+    if prior_L is not None:
+        # a length the data barely inform: its uncertainty is (nearly) the prior's
+        psd = np.asarray(prior_sd * prior_L)
+        prior_only = [names[i] for i in range(19) if names[i] not in und and se[i] > 0.7 * psd[i]]
+        und |= set(prior_only)
+        if prior_only:
+            notes.append("set by the anthropometric prior alone (the data do not inform them): " + ", ".join(prior_only))
+    undetermined = [n for n in names if n in und]
+    d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+    corr = cov / np.outer(d, d)
+    th = np.asarray(theta)
+    vals = {n: (float("nan") if n in und else float(v)) for n, v in zip(names, th)}
+    ses = {n: (float("inf") if n in und else float(s)) for n, s in zip(names, se)}
+    # geometry: fitted values, initial values where undetermined
+    th_safe = np.where([n in und for n in names], np.asarray(theta0), th)
+    thumb, fingers, bases, R, t = unpack(jnp.asarray(th_safe))
+    geometry = HandGeometry(np.asarray(thumb), np.asarray(fingers), np.asarray(bases), side)
+    rms = {}
+    if markers is not None:
+        p = np.asarray(_positions_closed_form(thumb, fingers, bases, qj, side)) @ np.asarray(R).T + np.asarray(t)
+        dd = np.linalg.norm(p - m, axis=-1) * 1000
+        rms["markers"] = float(np.sqrt(np.nanmean(dd**2)))
+    if len(pin_idx):
+        p = np.asarray(_positions_closed_form(thumb, fingers, bases, pin_q, side))
+        dd = np.linalg.norm(p[:, 0] - p[np.arange(len(pin_f)), pin_f], axis=-1) * 1000
+        rms["pinch_contact"] = float(np.sqrt(np.mean((dd - contact_mm) ** 2)))
+        if rms["pinch_contact"] > 5 * max(contact_sd_mm, 1.0):
+            notes.append(f"pinches contradict the model (contact RMS {rms['pinch_contact']:.1f} mm): check the pinch labels")
+            warnings.warn(notes[-1], IdentifiabilityWarning, stacklevel=2)
+    if undetermined:
+        warnings.warn("not determined by the data: " + ", ".join(undetermined), IdentifiabilityWarning, stacklevel=2)
+    frame = (np.asarray(R), np.asarray(t)) if fit_marker_frame else None
+    return GeometryFit(geometry, names, vals, ses, corr, undetermined, rms, converged, steps, frame, notes)
