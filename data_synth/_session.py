@@ -57,5 +57,7 @@ def synthesize_session(out, user_seed=0, grasps=("circular", "prismatic", "pinch
                              glove=glove)
     with atomic_output(out / "session.json") as fh:
         json.dump({"format": SESSION_FORMAT, "version": 1, "recordings": list(grasps), "user_seed": user_seed,
+                   "measured_hand_size_mm": {"length": round(user.hand_length * 1000, 1),
+                                             "breadth": round(user.hand_breadth * 1000, 1)},
                    "ground_truth": {"user": user.to_dict(), "glove_model": glove.to_dict()}}, fh, indent=2)
     return out

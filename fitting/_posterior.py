@@ -174,11 +174,23 @@ def sample_couplings(postures, table: CouplingTable | str = "circular", *, walke
     dim = K * (2 if offset else 1)
     if walkers < dim + 1:
         raise ValueError(f"{walkers} walkers cannot span {dim} parameters; use at least {dim + 2}")
+    for k, rel in enumerate(table):
+        f = ls.fits[rel.pair]
+        if f.residual_sd_deg < 1e-9:
+            raise ValueError(f"{rel.dependent} = r * {rel.independent}: the data follow it exactly (zero residual), "
+                             "so it is fixed by construction (e.g. a glove rule), not measured; leave it out")
     log_prob = make_log_posterior(stats, taus, offset, ratio_bounds, eiv=eiv)
     rng = np.random.default_rng(seed)
     centre = np.array([ls.fits[r.pair].ratio for r in table] + ([ls.fits[r.pair].offset for r in table] if offset else []))
     scale = np.array([max(ls.fits[r.pair].stderr, 1e-6) for r in table] * (2 if offset else 1))
     p0 = centre + scale * rng.standard_normal((walkers, dim))
+    for _ in range(100):  # every walker starts inside the support
+        bad = ~np.isfinite(log_prob(p0))
+        if not bad.any():
+            break
+        p0[bad] = centre + 0.1 * scale * rng.standard_normal((int(bad.sum()), dim))
+    else:
+        raise ValueError("could not start the walkers inside the prior support; check ratio_bounds")
     sampler = emcee.EnsembleSampler(walkers, dim, log_prob, vectorize=True)
     sampler.random_state = np.random.RandomState(seed).get_state()  # reproducible moves
     max_steps = max_steps or steps

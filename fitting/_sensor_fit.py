@@ -28,6 +28,7 @@ class SensorFit:
     thumb_cross: float | None
     residual_counts: np.ndarray  # RMS per sensor
     model: str
+    uncalibrated: tuple[str, ...] = ()  # sensors left out (e.g. wrist, without wrist references)
 
 
 def fit_sensor_calibration(raw, q_ref, wrist=None, model: str = "per-sensor", side: str = "right",
@@ -47,7 +48,14 @@ def fit_sensor_calibration(raw, q_ref, wrist=None, model: str = "per-sensor", si
         raise ValueError(f"{len(raw)} reference frames are too few to calibrate a glove")
     if not (np.all(np.isfinite(raw)) and np.all(np.isfinite(q))):
         raise ValueError("reference data contain NaN or inf")
-    wrist = np.zeros((len(q), 2)) if wrist is None else np.asarray(wrist, float)
+    skip = set()
+    if wrist is None:
+        # the wrist is not part of the 24-DoF model: without wrist references its two
+        # sensors stay uncalibrated (they do not enter any finger joint)
+        skip = {s for s in names if s.startswith("wrist")}
+        wrist = np.zeros((len(q), 2))
+    else:
+        wrist = np.asarray(wrist, float)
     x = np.hstack([q, wrist])
     if model == "affine":
         X = np.hstack([raw, np.ones((len(raw), 1))])
@@ -64,6 +72,9 @@ def fit_sensor_calibration(raw, q_ref, wrist=None, model: str = "per-sensor", si
     resid = np.zeros(n)
     cross = None
     for i, s in enumerate(names):
+        if s in skip:
+            gains[i], offsets[i] = 1.0, 128.0
+            continue
         a_deg = np.degrees(x @ M[i])
         if s == "thumb_rotation":
             abd = np.degrees(q[:, joint_index("thumb_tmc_abd")])
@@ -82,4 +93,7 @@ def fit_sensor_calibration(raw, q_ref, wrist=None, model: str = "per-sensor", si
             cross = float(beta[2] / beta[1])
         resid[i] = np.sqrt(np.mean((X @ beta - raw[:, i]) ** 2))
     cal = calibration_from_gains(n, gains, offsets, cross or 0.0, side, dip_ratio)
-    return SensorFit(cal, gains, offsets, cross, resid, "per-sensor")
+    keep = np.array([s not in skip for s in names])
+    gains = np.where(keep, gains, np.nan)
+    offsets = np.where(keep, offsets, np.nan)
+    return SensorFit(cal, gains, offsets, cross, resid, "per-sensor", tuple(sorted(skip)))

@@ -44,9 +44,14 @@ def error_versus_k(geometry: HandGeometry, q_fit: np.ndarray, q_eval: np.ndarray
     """Fitted maps with k = 1..k_max independent joints (greedy order on ``q_fit``), error on ``q_eval``."""
     order = greedy_joint_order(q_fit, k_max)
     curve = []
+    from ._error import fingertip_error
+
     for k in range(1, len(order) + 1):
         d = ReducedDescription.fit(q_fit, order[:k])
-        r = reconstruct(geometry, d, q_eval)
-        curve.append({"k": k, "added": order[k - 1], "error_percent": float(np.mean(np.asarray(r.error.percent))),
-                      "error_mm": float(np.mean(np.asarray(r.error.mm)))})
+        # expand in NumPy: one compiled error function serves every k
+        z = q_eval[:, d.indices]
+        q_rec = np.clip(z @ np.asarray(d.matrix).T + np.asarray(d.offset), -np.pi, np.pi)
+        e = fingertip_error(geometry, q_eval, q_rec)
+        curve.append({"k": k, "added": order[k - 1], "error_percent": float(np.mean(np.asarray(e.percent))),
+                      "error_mm": float(np.mean(np.asarray(e.mm)))})
     return curve

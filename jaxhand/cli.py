@@ -167,41 +167,24 @@ def cmd_plot(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from ._fk import fingertip_positions
-    from ._geometry import HandGeometry
-    from ._limits import named_posture
-    from ._names import FINGERS
-    from .plot import plot_postures
+    from ._demo import run_demo
 
     t0 = time.perf_counter()
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    geometry = HandGeometry.default(args.side)
-    names = ["flat", "spread", "pinch", "fist"]
-    qs = np.stack([named_posture(n) for n in names])
-    tips = np.asarray(fingertip_positions(geometry, qs)) * 1000.0
-    fig_path = out / "hand_postures.png"
-    plot_postures(geometry, qs, names, path=fig_path)
-    report = {"geometry": geometry.to_dict(), "fingertips_mm": {
-        n: {f: tips[i, k].round(3).tolist() for k, f in enumerate(FINGERS)} for i, n in enumerate(names)}}
-    (out / "report.json").write_text(json.dumps(report, indent=2))
+    if not args.json:
+        print(f"jaxhand demo: the whole pipeline on {'built-in synthetic data' if args.session is None else args.session}"
+              f" -> {args.out}/")
+    try:
+        rep = run_demo(args.out, session=args.session, user_seed=args.user_seed, frames=args.frames,
+                       walkers=args.walkers, steps=args.steps, quiet=args.json, seed=args.seed)
+    except (ValueError, OSError) as e:
+        raise CliError(str(e)) from None
     if args.json:
-        print(json.dumps(report))
+        print(json.dumps(rep["json"], default=float))
         return 0
-    print(f"jaxhand demo: default {args.side} hand (length 189.3 mm, breadth 85.0 mm)")
-    print("link lengths (mm):")
-    for f in FINGERS:
-        print(f"  {f:7s} " + "  ".join(f"{v:6.1f}" for v in np.asarray(geometry.lengths(f)) * 1000))
-    for i, n in enumerate(names):
-        print(f"fingertip positions, {n} posture (wrist frame, mm):")
-        for k, f in enumerate(FINGERS):
-            x, y, z = tips[i, k]
-            print(f"  {f:7s} x {x:8.2f}  y {y:8.2f}  z {z:8.2f}")
-    print(f"figure: {fig_path}")
-    print(f"report: {out / 'report.json'}")
-    print(f"done in {time.perf_counter() - t0:.1f} s")
+    print()
+    print(rep["text"])
+    print(f"done in {time.perf_counter() - t0:.1f} s; report: {Path(args.out) / 'report.txt'}")
     return 0
-
 
 def _progress_enabled(args) -> bool:
     return not getattr(args, "no_progress", False) and not getattr(args, "json", False)
@@ -518,9 +501,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    p = sub.add_parser("demo", help="run the main job on built-in default data and print a report")
+    p = sub.add_parser("demo", help="run the main job (calibrate, fit couplings, reconstruct) on built-in data")
     p.add_argument("--out", default="jaxhand-demo", help="output folder for figures and the report (default ./jaxhand-demo)")
-    p.add_argument("--side", choices=("right", "left"), default="right", help="hand side (default right)")
+    p.add_argument("--session", help="run on this session directory (recordings with raw glove values, "
+                                     "reference angles and markers) instead of the built-in synthetic one")
+    p.add_argument("--user-seed", type=int, default=0, help="which synthetic user (default 0)")
+    p.add_argument("--frames", type=int, default=3000, help="frames per synthetic recording (default 3000)")
+    p.add_argument("--walkers", type=int, default=32, help="emcee walkers (default 32)")
+    p.add_argument("--steps", type=int, default=3000, help="emcee steps per grasp (default 3000)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the fits")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=cmd_demo)
 

@@ -207,3 +207,15 @@ def calibration_from_gains(n_sensors, gains_deg, offsets, thumb_cross=0.3, side=
     if full:
         return K, b
     return SensorCalibration(K[:24], b[:24], names, gains_deg, offsets)
+
+
+def measured_joints(n_sensors: int) -> tuple[str, ...]:
+    """Joints a glove determines from its own sensors, without a rule: the thumb and the
+    finger flexions (DIPs only on the 22-sensor glove). CMC joints come from the palm
+    arch by a fixed split and absolute MCP abductions from relative sensors with the
+    middle finger as reference, so couplings among them cannot be measured by the glove."""
+    sensor_names(n_sensors)
+    out = [n for n in JOINT_NAMES if n.startswith("thumb_")]
+    for f in ("index", "middle", "ring", "little"):
+        out += [f"{f}_mcp_flex", f"{f}_pip_flex"] + ([f"{f}_dip_flex"] if n_sensors == 22 else [])
+    return tuple(n for n in JOINT_NAMES if n in out)
