@@ -487,6 +487,21 @@ def cmd_fit_couplings(args) -> int:
     return 0
 
 
+def cmd_export(args) -> int:
+    from ._recording import atomic_output
+    from ._reduced import reduced_description
+    from .export import to_mjcf, to_urdf
+
+    geometry = _geometry(argparse.Namespace(hand=args.hand, hand_length=None, side="right"))
+    desc = reduced_description(args.description) if args.description else None
+    text = (to_mjcf if args.format == "mjcf" else to_urdf)(geometry, description=desc)
+    with atomic_output(args.output) as fh:
+        fh.write(text)
+    print(f"wrote {args.output} ({args.format.upper()}, {geometry.side} hand"
+          + (f", couplings of {args.description}" if desc else "") + ")")
+    return 0
+
+
 def _add_hand_options(p):
     p.add_argument("--side", choices=("right", "left"), default="right", help="hand side (default right)")
     p.add_argument("--hand", metavar="JSON", help="hand geometry file (from `jaxhand calibrate` or HandGeometry.to_dict)")
@@ -625,6 +640,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-plots", action="store_true", help="skip the corner and scatter plots")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=cmd_fit_couplings)
+
+    p = sub.add_parser("export", help="write the hand as MJCF (MuJoCo) or URDF")
+    p.add_argument("hand", help="hand file (from jaxhand calibrate, or HandGeometry.to_dict JSON)")
+    p.add_argument("--format", choices=("mjcf", "urdf"), required=True, help="output format")
+    p.add_argument("-o", "--output", required=True, help="output file")
+    p.add_argument("--description", choices=("circular-9", "prismatic-9", "circular-6", "prismatic-6"),
+                   help="add this description's couplings (MuJoCo equality constraints / URDF mimic joints)")
+    p.set_defaults(func=cmd_export)
     return parser
 
 
