@@ -1,0 +1,28 @@
+"""Every notebook executes and writes its figures (so they never rot)."""
+
+import os
+from pathlib import Path
+
+import pytest
+
+nbformat = pytest.importorskip("nbformat")
+nbclient = pytest.importorskip("nbclient")
+
+NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+def test_notebook_executes_and_writes_figures(path, tmp_path, monkeypatch):
+    monkeypatch.setenv("JAXHAND_FIGURES", str(tmp_path))
+    nb = nbformat.read(path, as_version=4)
+    client = nbclient.NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}})
+    client.execute()
+    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.output_type == "error"]
+    assert not errors
+    figs = list(tmp_path.glob("*.png"))
+    assert figs and all(f.stat().st_size > 5_000 for f in figs)
+
+
+def test_there_are_five_notebooks():
+    assert len(NOTEBOOKS) == 5
