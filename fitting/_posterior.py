@@ -191,7 +191,15 @@ def sample_couplings(postures, table: CouplingTable | str = "circular", *, walke
         p0[bad] = centre + 0.1 * scale * rng.standard_normal((int(bad.sum()), dim))
     else:
         raise ValueError("could not start the walkers inside the prior support; check ratio_bounds")
-    sampler = emcee.EnsembleSampler(walkers, dim, log_prob, vectorize=True)
+    moves = None
+    move_note = ""
+    if walkers < 2 * dim:
+        # emcee's ensemble moves need 2 x dim walkers; with fewer, a Gaussian Metropolis move
+        # scaled from the least-squares errors (the relations are independent given the data,
+        # so the posterior is close to Gaussian with a diagonal covariance)
+        moves = emcee.moves.GaussianMove(np.diag((2.38**2 / dim) * scale**2))
+        move_note = f"; {walkers} walkers < 2 x {dim} parameters: Gaussian Metropolis moves"
+    sampler = emcee.EnsembleSampler(walkers, dim, log_prob, vectorize=True, moves=moves)
     sampler.random_state = np.random.RandomState(seed).get_state()  # reproducible moves
     max_steps = max_steps or steps
     state = p0
@@ -217,6 +225,7 @@ def sample_couplings(postures, table: CouplingTable | str = "circular", *, walke
     msg = (f"converged: chain is {done / np.max(tau):.0f} autocorrelation times long" if converged else
            f"NOT converged: chain is only {done / np.max(tau):.0f} autocorrelation times long "
            f"(want {min_tau_multiple:.0f}); run longer")
+    msg += move_note
     paper = {r.pair: (float(r.fraction) if r.fraction is not None else None) for r in table}
     return CouplingPosterior([r.pair for r in table], flat[:, :K], sampler.get_chain(), tau,
                              float(np.mean(sampler.acceptance_fraction)), converged, ess, paper, table.name, done,

@@ -1,0 +1,91 @@
+"""Fitting speed: link-length calibration on 10,000 frames of markers, and an emcee run of
+32 walkers x 5,000 steps on a 20-relation table with 10,000 frames.
+
+Run: python benchmarks/fit.py
+Baselines in the same run: scipy.optimize.least_squares on the same calibration problem
+(NumPy residuals), and emcee with a plain NumPy log-probability over all frames.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+import data_synth  # noqa: E402
+import fitting  # noqa: E402
+import jaxhand  # noqa: E402
+from jaxhand import CouplingTable, Relation, coupling_table  # noqa: E402
+
+
+def table20():
+    extra = [Relation("middle_dip_flex", "index_dip_flex", 1.0), Relation("ring_dip_flex", "little_dip_flex", 1.0),
+             Relation("little_mcp_abd", "index_mcp_abd", -1.0), Relation("thumb_ip_flex", "index_dip_flex", 0.5),
+             Relation("little_cmc_flex", "little_dip_flex", 0.1)]
+    return CouplingTable([*coupling_table("circular"), *extra], "circular+5")
+
+
+def main():
+    user = data_synth.sample_users(1, 3)[0]
+    rec = data_synth.grasp_recording(user.geometry, "free", 10_000, seed=1)
+    m, _ = data_synth.marker_positions(user.geometry, rec.q, seed=2)
+    init = jaxhand.HandGeometry.from_hand_size(user.hand_length, user.hand_breadth, user.side)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        t = time.perf_counter()
+        fitting.calibrate_geometry(rec.q, markers=m, initial=init)
+        first = time.perf_counter() - t
+        t = time.perf_counter()
+        f = fitting.calibrate_geometry(rec.q, markers=m, initial=init)
+        again = time.perf_counter() - t
+    from scipy.optimize import least_squares
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from oracle import tip_poses
+
+    bases = np.asarray(init.bases)
+    ok = np.isfinite(m).all(-1)
+
+    def res(theta):
+        p = tip_poses(theta[:3] / 1000, theta[3:].reshape(4, 4) / 1000, bases, rec.q)[..., :3, 3]
+        return np.where(ok[..., None], (p - np.nan_to_num(m)) * 1000, 0).ravel()
+
+    x0 = np.concatenate([np.asarray(init.thumb_lengths), np.asarray(init.finger_lengths).ravel()]) * 1000
+    t = time.perf_counter()
+    least_squares(res, x0, xtol=1e-10)
+    t_sp = time.perf_counter() - t
+    print(f"calibrate_geometry, 10,000 frames of markers: {first:.1f} s first call (compile included), "
+          f"{again:.2f} s again; scipy least_squares (NumPy FK): {t_sp:.1f} s; residual {f.residual_rms_mm['markers']:.2f} mm")
+
+    t20 = table20()
+    table = coupling_table("circular").with_ratios({("index_pip_flex", "index_dip_flex"): 1 / 0.35})
+    q = data_synth.grasp_recording(user.geometry, "circular", 10_000, seed=4, couplings=table, deviation_deg=2.0).q
+    q = q + np.random.default_rng(0).normal(0, 0.01, q.shape)  # every relation has a residual
+    t = time.perf_counter()
+    p = fitting.sample_couplings(q, t20, walkers=32, steps=5000, chunk=5000)
+    t_mc = time.perf_counter() - t
+    import emcee
+
+    idx = [(jaxhand.joint_index(r.dependent), jaxhand.joint_index(r.independent)) for r in t20]
+
+    def lp_numpy(th):
+        return -sum(0.5 * len(q) * np.log(np.sum((q[:, d] - r * q[:, i]) ** 2)) for (d, i), r in zip(idx, th))
+
+    s = emcee.EnsembleSampler(32, len(t20), lp_numpy, moves=emcee.moves.GaussianMove(1e-6))
+    t = time.perf_counter()
+    s.run_mcmc(p.chain[-1] if p.chain.ndim == 3 else None, 100)
+    t_np = (time.perf_counter() - t) * 50
+    print(f"emcee 32 walkers x 5,000 steps, 20 relations, 10,000 frames: {t_mc:.1f} s "
+          f"({p.message}); NumPy per-frame log-prob baseline: {t_np:.0f} s (extrapolated from 100 steps), "
+          f"{t_np / t_mc:.0f}x slower")
+
+
+if __name__ == "__main__":
+    main()
