@@ -38,7 +38,7 @@ class CyberGloveModel:
         offsets: ``(n_sensors,)`` counts at zero sensor angle.
         thumb_cross: how much thumb abduction the thumb-rotation sensor reads.
         noise_counts: SD of sensor noise before quantisation, counts.
-        drop_prob, corrupt_prob: per-record probabilities used by ``records``.
+        drop_prob, corrupt_prob: per-record probabilities used by ``to_records``.
     """
 
     n_sensors: int = 22
@@ -88,6 +88,28 @@ class CyberGloveModel:
             rng = np.random.default_rng(self.seed + 1 if seed is None else seed)
             raw = raw + self.noise_counts * rng.standard_normal(raw.shape)
         return np.clip(np.round(raw), 1, 254).astype(np.uint8)
+
+    def to_records(self, raw, head: str = "S", timestamps=None, status: bool = False, seed: int = 0):
+        """The byte stream a glove would send for ``raw (N, n)``, with this model's
+        ``drop_prob`` (record missing) and ``corrupt_prob`` (a 0 inside the record, which
+        a correct reader drops). Returns ``(bytes, kept)``: ``kept (N,)`` marks the records
+        a reader must deliver."""
+        from jaxhand.glove import encode_record
+
+        rng = np.random.default_rng(seed)
+        out = bytearray()
+        kept = np.zeros(len(raw), bool)
+        for i, r in enumerate(np.asarray(raw)):
+            if rng.random() < self.drop_prob:
+                continue
+            rec = bytearray(encode_record(r, head, None if timestamps is None else int(timestamps[i]),
+                                          0x01 if status else None))
+            if rng.random() < self.corrupt_prob:
+                rec[1 + int(rng.integers(self.n_sensors))] = 0
+            else:
+                kept[i] = True
+            out += rec
+        return bytes(out), kept
 
     def raw_to_sensor_angles_deg(self, raw) -> np.ndarray:
         return self.gains * (np.asarray(raw, float) - self.offsets)

@@ -206,11 +206,11 @@ def write_recording(path, rec: Recording) -> Path:
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     cols, data = ["time_s"], [np.asarray(rec.time, float)[:, None]]
-    fmts = ["%.6f"]
+    fmts = ["%.17g"]
     if rec.q is not None:
         cols += [f"{n}_deg" for n in JOINT_NAMES]
         data.append(np.degrees(rec.q))
-        fmts += ["%.9f"] * 24
+        fmts += ["%.17g"] * 24  # exact round trip: loading returns the same floats
     if rec.raw is not None:
         cols += raw_columns(rec.raw.shape[1])
         data.append(np.asarray(rec.raw, float))
@@ -218,7 +218,7 @@ def write_recording(path, rec: Recording) -> Path:
     if rec.markers is not None:
         cols += marker_columns()
         data.append(np.asarray(rec.markers, float).reshape(len(rec.time), 15) * 1000.0)
-        fmts += ["%.6f"] * 15
+        fmts += ["%.17g"] * 15
     for name, v in (rec.labels or {}).items():
         cols.append(name)
         data.append(np.asarray(v, float)[:, None])

@@ -162,7 +162,10 @@ def cmd_plot(args) -> int:
         plot_postures(geometry, postures, titles, path=args.output)
     except ValueError as e:
         raise CliError(str(e)) from None
-    print(f"wrote {args.output} ({len(postures)} postures)")
+    if getattr(args, "json", False):
+        print(json.dumps({"output": str(args.output), "postures": titles}))
+    else:
+        print(f"wrote {args.output} ({len(postures)} postures)")
     return 0
 
 
@@ -497,8 +500,12 @@ def cmd_export(args) -> int:
     text = (to_mjcf if args.format == "mjcf" else to_urdf)(geometry, description=desc)
     with atomic_output(args.output) as fh:
         fh.write(text)
-    print(f"wrote {args.output} ({args.format.upper()}, {geometry.side} hand"
-          + (f", couplings of {args.description}" if desc else "") + ")")
+    if args.json:
+        print(json.dumps({"output": str(args.output), "format": args.format, "side": geometry.side,
+                          "description": args.description}))
+    else:
+        print(f"wrote {args.output} ({args.format.upper()}, {geometry.side} hand"
+              + (f", couplings of {args.description}" if desc else "") + ")")
     return 0
 
 
@@ -541,6 +548,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--posture", action="append", help="a named posture (flat, fist, spread, pinch); repeatable")
     p.add_argument("--csv", help="CSV file with JOINT_NAMES columns in degrees, one posture a row")
     p.add_argument("-o", "--output", default="hand.png", help="PNG path (default hand.png)")
+    p.add_argument("--json", action="store_true", help="print a JSON summary")
     _add_hand_options(p)
     p.set_defaults(func=cmd_plot)
 
@@ -647,6 +655,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, help="output file")
     p.add_argument("--description", choices=("circular-9", "prismatic-9", "circular-6", "prismatic-6"),
                    help="add this description's couplings (MuJoCo equality constraints / URDF mimic joints)")
+    p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(func=cmd_export)
     return parser
 

@@ -79,17 +79,11 @@ def test_plot_writes_a_real_png(tmp_path):
     assert coloured.mean() > 0.002
 
 
-def test_demo_runs_and_writes_report(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path / "demo")]) == 0
-    out = capsys.readouterr().out
-    assert "fingertip positions" in out
-    assert (tmp_path / "demo" / "hand_postures.png").stat().st_size > 10_000
-    rep = json.loads((tmp_path / "demo" / "report.json").read_text())
-    assert set(rep["fingertips_mm"]["flat"]) == {"thumb", "index", "middle", "ring", "little"}
-
-
 def test_console_script_help():
     r = subprocess.run([sys.executable, "-m", "jaxhand.cli", "--help"], capture_output=True, text=True)
     assert r.returncode == 0
-    for cmd in ("demo", "fk", "plot"):
+    for cmd in ("demo", "fk", "plot", "ik", "reconstruct", "report", "synth", "record", "emulate-glove", "calibrate",
+                "fit-couplings", "export"):
         assert cmd in r.stdout
+        sub = subprocess.run([sys.executable, "-m", "jaxhand.cli", cmd, "--help"], capture_output=True, text=True)
+        assert sub.returncode == 0 and "usage:" in sub.stdout

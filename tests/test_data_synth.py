@@ -113,7 +113,7 @@ def test_write_then_load_is_identical(tmp_path, user):
     path = ds.synthesize_recording(tmp_path / "rec", user, "circular", 300, seed=1, occlusion_rate=0.02)
     rec = jaxhand.load_recording(path)
     gt = ds.grasp_recording(user.geometry, "circular", 300, seed=1, deviation_deg=2.0)
-    np.testing.assert_allclose(rec.q, gt.q, atol=1e-10)
+    np.testing.assert_allclose(rec.q, gt.q, rtol=1e-15, atol=1e-15)  # degrees <-> radians, written exactly
     assert rec.raw.shape == (300, 22) and rec.markers.shape == (300, 5, 3)
     meta = json.loads((path / "meta.json").read_text())
     assert meta["version"] == 1 and meta["ground_truth"]["user"]["user_id"] == user.user_id
@@ -152,3 +152,30 @@ def test_loader_rejects_bad_files_naming_file_and_line(tmp_path, user):
     (path / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(jaxhand.RecordingError, match="missing columns extra_col"):
         jaxhand.load_recording(path)
+
+
+def test_glove_byte_stream_drops_and_corrupts_records_a_reader_detects():
+    from jaxhand.glove import Record, RecordParser
+
+    model = ds.CyberGloveModel(18, seed=2, drop_prob=0.05, corrupt_prob=0.05)
+    raw = model.to_raw(np.zeros((400, 24)))
+    data, kept = model.to_records(raw, seed=3)
+    assert 0.8 < kept.mean() < 0.97
+    recs = [e for e in RecordParser(18).feed(data) if isinstance(e, Record)]
+    assert [r.raw for r in recs] == [tuple(raw[i]) for i in np.flatnonzero(kept)]
+
+
+def test_write_then_load_bit_identical(tmp_path):
+    from jaxhand import Recording, load_recording, write_recording
+
+    rng = np.random.default_rng(1)
+    q = rng.uniform(-1, 1, (20, 24))
+    m = rng.uniform(-0.1, 0.1, (20, 5, 3))
+    t = np.arange(20) / 100.0
+    write_recording(tmp_path / "r", Recording(t, q, None, m, {}))
+    back = load_recording(tmp_path / "r")
+    # files hold degrees and mm (written with 17 significant digits): what comes back is the
+    # same array up to the two roundings of the unit conversion
+    np.testing.assert_array_max_ulp(back.q, q, maxulp=2)
+    np.testing.assert_array_max_ulp(back.markers, m, maxulp=2)
+    np.testing.assert_array_equal(back.time, t)

@@ -102,7 +102,12 @@ def test_fuzz_parser_on_arbitrary_bytes(data, splits):
     p = RecordParser(22, timestamp=True, status=True)
     a = _parse_all(p, data, [s for s in splits if s <= len(data)])
     b = RecordParser(22, timestamp=True, status=True).feed(data)
-    assert [type(e) for e in a] == [type(e) for e in b]  # split points never matter
+    # split points never change the records or errors, nor how many bytes are discarded
+    # (only how a run of garbage is grouped into Dropped events)
+    keep = lambda evs: [(type(e), getattr(e, "data", None)) for e in evs if not isinstance(e, Dropped)]  # noqa: E731
+    assert keep(a) == keep(b)
+    dropped = lambda evs: sum(len(e.data) for e in evs if isinstance(e, Dropped))  # noqa: E731
+    assert dropped(a) == dropped(b)
     for e in a:
         assert isinstance(e, (Record, Dropped, GloveErrorEvent))
         if isinstance(e, Record):

@@ -12,6 +12,14 @@ from collections.abc import Iterator
 
 from ._protocol import ERROR_CODES, Dropped, GloveErrorEvent, Record, RecordParser
 
+try:  # a vanished pty or USB adapter raises termios.error (not an OSError) from tcflush/ioctl
+    from termios import error as _TermiosError
+except ImportError:  # pragma: no cover - Windows
+    class _TermiosError(Exception):
+        pass
+
+_PORT_ERRORS = (OSError, TypeError, _TermiosError)
+
 STOP_STREAM = b"\x03"
 BASE_CLOCK_HZ = 115200
 
@@ -88,13 +96,13 @@ class CyberGlove:
         try:
             self.ser.write(data)
             self.ser.flush()
-        except (self._serial_mod.SerialException, OSError) as e:
+        except (self._serial_mod.SerialException, *_PORT_ERRORS) as e:
             raise GloveDisconnected(f"{self.port}: {e}") from None
 
     def _read(self, n: int = 4096) -> bytes:
         try:
             return self.ser.read(max(1, min(n, self.ser.in_waiting or 1)))
-        except (self._serial_mod.SerialException, OSError, TypeError) as e:
+        except (self._serial_mod.SerialException, *_PORT_ERRORS) as e:
             raise GloveDisconnected(f"{self.port}: {e}") from None
 
     def _reply(self, prefix: bytes) -> bytes:
@@ -232,7 +240,7 @@ class CyberGlove:
                 if not self._read():
                     break
             self.ser.reset_input_buffer()
-        except (GloveDisconnected, self._serial_mod.SerialException, OSError):
+        except (GloveDisconnected, self._serial_mod.SerialException, *_PORT_ERRORS):
             pass
         self._parser.reset()
 

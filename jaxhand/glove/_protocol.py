@@ -74,8 +74,10 @@ class Dropped:
 class RecordParser:
     """Incremental parser: ``feed(chunk)`` returns the events completed by that chunk.
 
-    The split points of the input never matter: feeding bytes one at a time gives the
-    same events as feeding them all at once (tested by a property test).
+    The split points of the input never matter for the records and errors it yields, nor
+    for the number of bytes it discards: feeding bytes one at a time gives the same
+    records as feeding them all at once (tested by a property test); only the grouping
+    of a run of garbage into ``Dropped`` events may differ.
     """
 
     n_sensors: int
