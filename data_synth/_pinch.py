@@ -7,7 +7,7 @@ import numpy as np
 import jaxhand
 from jaxhand import joint_limits
 
-from ._trajectories import GraspRecording, _cycle_profile, _smooth_noise
+from ._trajectories import GraspRecording, _next_cycle, _smooth_noise
 
 _PARTNERS = (1, 2)  # index and middle pinches
 CONTACT_TOL_M = 1e-7
@@ -35,10 +35,7 @@ def pinch_recording(geometry, frames, rate_hz, seed, deviation_deg=0.0, cycle_se
     t = 0
     cycles = 0
     while t < frames:
-        n_full = max(int(rng.uniform(*cycle_seconds) * rate_hz), 4)
-        n = min(n_full, frames - t)
-        act, ph = _cycle_profile(n_full, rng)  # the last cycle is cut, not compressed
-        act, ph = act[:n], ph[:n]
+        n, act, ph = _next_cycle(rng, cycle_seconds, rate_hz, frames - t)
         f = int(rng.choice(_PARTNERS))
         for _attempt in range(20):
             q_f = _finger_pinch_posture(rng, f)

@@ -59,6 +59,14 @@ def _cycle_profile(n, rng):
     return act, phase
 
 
+def _next_cycle(rng, cycle_seconds, rate_hz, remaining):
+    """Activation and phase of the next grasp cycle; the last cycle is cut, not compressed."""
+    n_full = max(int(rng.uniform(*cycle_seconds) * rate_hz), 4)
+    n = min(n_full, remaining)
+    act, ph = _cycle_profile(n_full, rng)
+    return n, act[:n], ph[:n]
+
+
 def _smooth_noise(rng, n, dims, sd, corr_frames):
     """Gaussian noise low-passed over ~corr_frames frames, scaled to SD ``sd``."""
     if sd == 0:
@@ -138,10 +146,7 @@ def grasp_recording(geometry, grasp: str = "circular", frames: int = 2000, rate_
     t = 0
     n_cycles = 0
     while t < frames:
-        n_full = max(int(rng.uniform(*cycle_seconds) * rate_hz), 4)
-        n = min(n_full, frames - t)
-        act, ph = _cycle_profile(n_full, rng)  # the last cycle is cut, not compressed
-        act, ph = act[:n], ph[:n]
+        n, act, ph = _next_cycle(rng, cycle_seconds, rate_hz, frames - t)
         size = rng.uniform(0.25, 0.95)  # 1 = smallest object (most flexion)
         z_grasp = lo + (hi - lo) * np.clip(size + 0.1 * rng.standard_normal(desc.k), 0.05, 0.95)
         z_open = np.clip(z_open_c + 0.03 * (hi - lo) * rng.standard_normal(desc.k), lo, hi)

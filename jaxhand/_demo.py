@@ -18,6 +18,21 @@ from ._reduced import ReducedDescription, reconstruct, reduced_description
 REFERENCE_FRACTION = 0.25  # frames per recording treated as calibration (reference) frames
 
 
+def _reference_frames(recs, field: str, missing: str):
+    """(values of ``field``, reference angles) over the first REFERENCE_FRACTION of each recording."""
+    vals, qs = [], []
+    for r in recs.values():
+        v = getattr(r, field)
+        if v is None or r.q is None:
+            continue
+        k = max(int(len(r.q) * REFERENCE_FRACTION), 50)
+        vals.append(v[:k])
+        qs.append(r.q[:k])
+    if not qs:
+        raise ValueError(missing)
+    return np.concatenate(vals), np.concatenate(qs)
+
+
 class _Steps:
     def __init__(self, quiet: bool):
         self.quiet = quiet
@@ -71,16 +86,8 @@ def run_demo(out, session=None, user_seed: int = 0, frames: int = 3000, walkers:
 
     # 2. glove calibration from reference frames (known angles)
     with S.step("2/8 glove calibration from reference frames"):
-        ref_raw, ref_q, ref_w = [], [], []
-        for r in recs.values():
-            if r.raw is None or r.q is None:
-                continue
-            k = max(int(len(r.q) * REFERENCE_FRACTION), 50)
-            ref_raw.append(r.raw[:k])
-            ref_q.append(r.q[:k])
-        if not ref_raw:
-            raise ValueError("no recording holds both raw glove values and reference angles")
-        sfit = fitting.fit_sensor_calibration(np.concatenate(ref_raw), np.concatenate(ref_q), side=side)
+        ref_raw, ref_q = _reference_frames(recs, "raw", "no recording holds both raw glove values and reference angles")
+        sfit = fitting.fit_sensor_calibration(ref_raw, ref_q, side=side)
         cal = sfit.calibration
         cal.save(out / "glove_calibration.json")
         glove_q = {name: np.clip(cal.apply(r.raw), -np.pi, np.pi) for name, r in recs.items()}
@@ -89,16 +96,7 @@ def run_demo(out, session=None, user_seed: int = 0, frames: int = 3000, walkers:
     # glove would not do: its rule-filled joints (CMC from the palm arch, abduction relative
     # to the middle finger) carry errors that a marker fit turns into wrong lengths.
     with S.step("3/8 link-length calibration from fingertip markers (reference frames)"):
-        qs, ms = [], []
-        for r in recs.values():
-            if r.markers is None or r.q is None:
-                continue
-            k = max(int(len(r.q) * REFERENCE_FRACTION), 50)
-            qs.append(r.q[:k])
-            ms.append(r.markers[:k])
-        if not qs:
-            raise ValueError("no recording holds reference angles with fingertip markers")
-        qs, ms = np.concatenate(qs), np.concatenate(ms)
+        ms, qs = _reference_frames(recs, "markers", "no recording holds reference angles with fingertip markers")
         hold = len(qs) // 5
         idx = np.random.default_rng(seed).permutation(len(qs))
         tr, te = idx[hold:], idx[:hold]
@@ -173,6 +171,8 @@ def _figures(out, geometry, recs, posts, curve, plot_postures):
     import matplotlib.pyplot as plt
     from fitting._plots import corner_plot
 
+    from ._report import plot_error_versus_k
+
     figs = []
     frames = []
     titles = []
@@ -188,16 +188,7 @@ def _figures(out, geometry, recs, posts, curve, plot_postures):
         figs.append(p)
     for grasp, post in posts.items():
         figs.append(corner_plot(post, out / f"corner_{grasp}.png"))
-    fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot([c["k"] for c in curve], [c["error_percent"] for c in curve], "o-")
-    ax.set_xlabel("independent joints k")
-    ax.set_ylabel("fingertip error (% of finger length)")
-    ax.set_title("reconstruction error versus DoF (fitted maps, held-out frames)")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    p = out / "error_vs_k.png"
-    fig.savefig(p, dpi=100)
-    plt.close(fig)
+    p = plot_error_versus_k(curve, out / "error_vs_k.png")
     figs.append(p)
     return figs
 

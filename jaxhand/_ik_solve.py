@@ -115,28 +115,7 @@ def _finger_residual(f, geo, qf, target, rot_target, side, w, w_rot, pose_mode):
 def _chol_solve(A, b):
     """Solve SPD ``A (..., n, n) x = b (..., n)`` by an unrolled Cholesky (n <= 6)."""
     n = A.shape[-1]
-    L = [[None] * n for _ in range(n)]
-    for i in range(n):
-        for j in range(i + 1):
-            s = A[..., i, j]
-            for k in range(j):
-                s = s - L[i][k] * L[j][k]
-            if i == j:
-                L[i][i] = jnp.sqrt(jnp.maximum(s, 1e-30))
-            else:
-                L[i][j] = s / L[j][j]
-    y = [None] * n
-    for i in range(n):
-        s = b[..., i]
-        for k in range(i):
-            s = s - L[i][k] * y[k]
-        y[i] = s / L[i][i]
-    x = [None] * n
-    for i in reversed(range(n)):
-        s = y[i]
-        for k in range(i + 1, n):
-            s = s - L[k][i] * x[k]
-        x[i] = s / L[i][i]
+    x = _chol_solve_rows([[A[..., i, j] for j in range(n)] for i in range(n)], [b[..., i] for i in range(n)])
     return jnp.stack(x, -1)
 
 

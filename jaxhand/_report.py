@@ -55,3 +55,22 @@ def error_versus_k(geometry: HandGeometry, q_fit: np.ndarray, q_eval: np.ndarray
         curve.append({"k": k, "added": order[k - 1], "error_percent": float(np.mean(np.asarray(e.percent))),
                       "error_mm": float(np.mean(np.asarray(e.mm)))})
     return curve
+
+
+def plot_error_versus_k(curve: list[dict], path):
+    """PNG of the error-versus-k curve (``error_versus_k`` output); returns the path."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot([c["k"] for c in curve], [c["error_percent"] for c in curve], "o-")
+    ax.set_xlabel("independent joints k")
+    ax.set_ylabel("fingertip error (% of finger length)")
+    ax.set_title("reconstruction error versus DoF (fitted maps, held-out frames)")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

@@ -331,20 +331,9 @@ def cmd_report(args) -> int:
     for row in curve:
         print(f"{row['k']:3d} {row['added']:18s} {row['error_percent']:8.2f} {row['error_mm']:9.2f}")
     if args.plot:
-        import matplotlib
+        from ._report import plot_error_versus_k
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(figsize=(6, 4))
-        ax.plot([r["k"] for r in curve], [r["error_percent"] for r in curve], "o-")
-        ax.set_xlabel("independent joints k")
-        ax.set_ylabel("fingertip error (% of finger length)")
-        ax.set_title("error versus DoF (fitted maps)")
-        ax.grid(alpha=0.3)
-        fig.tight_layout()
-        fig.savefig(args.plot, dpi=110)
-        plt.close(fig)
+        plot_error_versus_k(curve, args.plot)
         print(f"figure: {args.plot}")
     return 0
 

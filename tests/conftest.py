@@ -39,6 +39,9 @@ def limits():
     return jaxhand.joint_limits("active")
 
 
-@pytest.fixture(scope="session")
-def rng():
-    return np.random.default_rng(20081001)
+@pytest.fixture
+def rng(request):
+    """A seeded generator per test (not shared): values never depend on test order or workers."""
+    import zlib
+
+    return np.random.default_rng(zlib.crc32(request.node.nodeid.encode()))

@@ -26,7 +26,8 @@ def _postures(rng, n, margin=0.0, zero_abd=False):
 
 
 @pytest.fixture(scope="module")
-def random_geometries(rng):
+def random_geometries():
+    rng = np.random.default_rng(11)
     out = []
     for side in ("right", "left"):
         for _ in range(3):
@@ -115,7 +116,8 @@ def test_analytic_bad_input(geometry):
 # --- solve_ik -------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
-def position_problem(rng):
+def position_problem():
+    rng = np.random.default_rng(12)
     g = HandGeometry.default()
     q = _postures(rng, 10_000)
     return g, q, np.asarray(fingertip_positions(g, q))
@@ -197,12 +199,15 @@ def test_implicit_derivative_matches_finite_differences(geometry, rng):
     t = jnp.asarray(np.asarray(fingertip_positions(geometry, q)))
     solve = lambda tt: solve_ik(geometry, tt, iterations=200, prior_weight=1e-2).q  # noqa: E731
     J = np.asarray(jax.jacfwd(solve)(t))
+    q_star = np.asarray(solve(t))
+    # at a joint limit the derivative is one-sided (the joint stays put): compare free joints
+    free = (q_star > LO + 1e-3) & (q_star < HI - 1e-3)
     eps = 1e-6
     for (i, f, a) in [(0, 1, 2), (1, 4, 0), (0, 0, 1)]:
         e = np.zeros(t.shape)
         e[i, f, a] = eps
         fd = (np.asarray(solve(t + e)) - np.asarray(solve(t - e))) / (2 * eps)
-        np.testing.assert_allclose(J[:, :, i, f, a], fd, rtol=2e-3, atol=1e-3)
+        np.testing.assert_allclose(J[:, :, i, f, a][free], fd[free], rtol=2e-3, atol=1e-3)
 
     def by_lengths(L):
         g = HandGeometry.tree_unflatten("right", (geometry.thumb_lengths, L, geometry.bases))
@@ -213,7 +218,7 @@ def test_implicit_derivative_matches_finite_differences(geometry, rng):
     e = np.zeros_like(L0)
     e[0, 2] = eps
     fd = (np.asarray(by_lengths(jnp.asarray(L0 + e))) - np.asarray(by_lengths(jnp.asarray(L0 - e)))) / (2 * eps)
-    np.testing.assert_allclose(Jg[:, :, 0, 2], fd, rtol=2e-3, atol=1e-2)
+    np.testing.assert_allclose(Jg[:, :, 0, 2][free], fd[free], rtol=2e-3, atol=1e-2)
 
 
 @pytest.mark.parametrize(
