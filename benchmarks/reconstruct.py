@@ -54,7 +54,7 @@ def main(argv=None):
         t0 = time.perf_counter()
         z = q[:m, d.indices]
         q_rec = z @ np.asarray(d.matrix, np.float32).T
-        e = np.linalg.norm(tip_poses(*arrs, q[:m])[..., :3, 3] - tip_poses(*arrs, q_rec)[..., :3, 3], axis=-1)
+        _err = np.linalg.norm(tip_poses(*arrs, q[:m])[..., :3, 3] - tip_poses(*arrs, q_rec)[..., :3, 3], axis=-1)
         t_np = (time.perf_counter() - t0) / m
         print(f"{n:9d} {first:8.2f} {n / best:17.3e} {1 / t_np:15.3e} {(1 / t_np and (n / best) * t_np):6.1f}")
     if args.file_frames:

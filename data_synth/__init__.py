@@ -4,7 +4,9 @@ Every fit in this project is shown to recover a known truth on this data first.
 """
 
 from ._emulator import FAULTS, GloveEmulator
-from ._glove_model import SENSORS_18, SENSORS_22, CyberGloveModel, joint_to_sensor_matrix, sensor_names
+from jaxhand.glove import SENSORS_18, SENSORS_22, joint_to_sensor_matrix, sensor_names
+
+from ._glove_model import CyberGloveModel
 from ._markers import marker_positions
 from ._session import synthesize_recording, synthesize_session
 from ._trajectories import GRASP_KINDS, GraspRecording, grasp_recording

@@ -18,7 +18,7 @@ import select
 import threading
 import time
 import tty
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -194,7 +194,6 @@ class GloveEmulator:
         self._write(data + b"\x00")
 
     def _handle_commands(self, buf: bytearray) -> None:
-        s = self.settings
         while buf:
             c = buf[0]
             if c == 0x03:

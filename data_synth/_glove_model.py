@@ -15,13 +15,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from jaxhand import JOINT_NAMES, joint_index
+from jaxhand import JOINT_NAMES
 
 from jaxhand.glove._sensors import (  # noqa: E402  (the glove's sensor layout is glove knowledge)
     ARCH_WEIGHTS,
-    SENSORS_18,
-    SENSORS_22,
-    WRIST,
     calibration_from_gains,
     joint_to_sensor_matrix,
     sensor_names,

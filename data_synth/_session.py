@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 
 from jaxhand import CouplingTable
 from jaxhand._recording import Recording, atomic_output, write_recording

@@ -8,7 +8,6 @@ autocorrelated, so standard errors use the effective number of frames
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np

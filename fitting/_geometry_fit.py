@@ -192,7 +192,8 @@ def calibrate_geometry(postures, markers=None, initial: HandGeometry | None = No
         m = np.asarray(markers, float)
         if m.shape != (N, 5, 3):
             raise ValueError(f"markers must be (N, 5, 3) metres matching postures, got {m.shape}")
-        if np.nanmax(np.abs(m)) > 1.0:
+        finite = np.abs(m[np.isfinite(m)])
+        if finite.size and finite.max() > 1.0:
             raise ValueError("markers more than 1 m away: they look like millimetres, not metres")
         valid = np.all(np.isfinite(m), -1)
         if valid.sum() < 10:

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ._couplings import SIX_DOF_RELATIONS, coupling_table
-from ._names import FINGERS, JOINT_NAMES
+from ._names import JOINT_NAMES
 from ._reduced import ReducedDescription, reconstruct, reduced_description
 
 REFERENCE_FRACTION = 0.25  # frames per recording treated as calibration (reference) frames
@@ -168,7 +168,6 @@ def _figures(out, geometry, recs, posts, curve, plot_postures):
     import matplotlib
 
     matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
     from fitting._plots import corner_plot
 
     from ._report import plot_error_versus_k

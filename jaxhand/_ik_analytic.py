@@ -30,7 +30,6 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ._fk import _fingertip_poses_core
 from ._geometry import MIRROR, HandGeometry

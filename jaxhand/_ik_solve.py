@@ -28,7 +28,7 @@ import numpy as np
 from ._couplings import CouplingTable, coupling_table
 from ._geometry import MIRROR, HandGeometry
 from ._limits import JointLimits, joint_limits
-from ._names import FINGER_SLICES, FINGERS, JOINT_NAMES, joint_index
+from ._names import FINGER_SLICES, FINGERS, joint_index
 from ._trig import sincos
 from ._validate import as_float_array, check_angles, check_finite, check_geometry
 

@@ -152,7 +152,7 @@ def to_urdf(geometry: HandGeometry, limits: JointLimits | None = None, descripti
     axis = "0 0 1"
     cpl = _couplings(description)
     bases = np.asarray(geometry.bases, float)
-    out = [f'<?xml version="1.0"?>', f'<robot name={quoteattr(name)}>', '  <link name="wrist"/>']
+    out = ['<?xml version="1.0"?>', f'<robot name={quoteattr(name)}>', '  <link name="wrist"/>']
 
     def origin(T_R, T_p):
         return f'<origin xyz="{_fmt(T_p)}" rpy="{_fmt(_rpy(T_R))}"/>'

@@ -1,6 +1,5 @@
 """Every notebook executes and writes its figures (so they never rot)."""
 
-import os
 from pathlib import Path
 
 import pytest

@@ -127,6 +127,7 @@ def record(port: str, out, rate: float = 100.0, minutes: float | None = None, ma
     summary = RecordingSummary(path)
     writer = None
     t0 = time.monotonic()
+    gone_since = t0  # when the glove last went away (reconnect_timeout counts from here)
     segment = 0
     frame = 0
     last_status = 0.0
