@@ -127,13 +127,14 @@ def iter_posture_chunks(path, chunk_rows: int = 65536, on_error: str = "skip", c
                         try:
                             vals = [float(parts[c]) for c in cols]
                         except ValueError:
+                            vals = None
                             bad.append(BadLine(first + k, "not a number"))
-                            continue
-                        if not np.all(np.isfinite(vals)):
-                            bad.append(BadLine(first + k, "NaN or inf"))
-                        else:
-                            rows_list.append(vals)
-                    if bad and on_error == "stop":
+                        if vals is not None:
+                            if not np.all(np.isfinite(vals)):
+                                bad.append(BadLine(first + k, "NaN or inf"))
+                            else:
+                                rows_list.append(vals)
+                    if bad and on_error == "stop":  # every kind of bad row stops the run
                         raise RecordingError(f"{path}:{bad[0].line}: {bad[0].reason}") from None
                 rows = np.array(rows_list, dtype=float).reshape(-1, len(columns))
             if progress:

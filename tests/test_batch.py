@@ -49,6 +49,10 @@ def test_malformed_rows_reported_with_line_numbers(tmp_path, postures, geometry)
         reconstruct_file(geometry, "prismatic-9", src, tmp_path / "o2.csv", on_error="stop")
     assert not (tmp_path / "o2.csv").exists()  # nothing half-written
     assert not list(tmp_path.glob("*.part"))
+    lines[5] = lines[6]  # now the first bad row is text (line 8): it stops the run too
+    src.write_text("\n".join(lines) + "\n")
+    with pytest.raises(jaxhand.RecordingError, match=r"q\.csv:8: not a number"):
+        reconstruct_file(geometry, "prismatic-9", src, tmp_path / "o3.csv", on_error="stop")
 
 
 def test_npy_input(tmp_path, postures, geometry):
