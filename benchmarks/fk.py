@@ -17,18 +17,10 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)  # so float64 can be measured too; float32 stays float32
 
 import jaxhand  # noqa: E402
+from _timing import best_of  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from oracle import tip_poses  # noqa: E402  (the vectorised NumPy DH chain)
-
-
-def _time(fn, repeats):
-    best = np.inf
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t)
-    return best
 
 
 def main(argv=None):
@@ -48,9 +40,9 @@ def main(argv=None):
             t0 = time.perf_counter()
             jax.block_until_ready(jaxhand.fingertip_poses(g, q))
             compile_s = time.perf_counter() - t0
-            t_jax = _time(lambda: jax.block_until_ready(jaxhand.fingertip_poses(g, q)), args.repeats)
+            t_jax = best_of(lambda: jax.block_until_ready(jaxhand.fingertip_poses(g, q)), args.repeats)
             reps = max(1, min(args.repeats, int(2e6 // max(n, 1))))
-            t_np = _time(lambda: tip_poses(*arrs, q_np), reps if n <= 100_000 else 1)
+            t_np = best_of(lambda: tip_poses(*arrs, q_np), reps if n <= 100_000 else 1)
             rows.append((np.dtype(dtype).name, n, compile_s, n / t_jax, n / t_np, t_np / t_jax))
     print(f"jaxhand {jaxhand.__version__}, jax {jax.__version__}, backend {jax.default_backend()}, "
           f"{jax.device_count()} device(s)")

@@ -16,15 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxhand
-
-
-def _best(fn, repeats):
-    best = np.inf
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t)
-    return best
+from _timing import best_of
 
 
 def _scipy_index_solves(hand, targets, q0, n):
@@ -102,7 +94,7 @@ def main(argv=None):
             t0 = time.perf_counter()
             res = jax.block_until_ready(fn())
             first = time.perf_counter() - t0
-            steady = _best(lambda: jax.block_until_ready(fn()), args.repeats)
+            steady = best_of(lambda: jax.block_until_ready(fn()), args.repeats)
             rows.append((label, n, first, n / steady, check(res), steady / n / 5 * 1e3))
     q = rng.uniform(lo, hi, (args.baseline_solves, 24))
     t64 = np.asarray(jaxhand.fingertip_positions(hand64, q))

@@ -24,7 +24,7 @@ import numpy as np
 
 from jaxhand import CouplingTable, coupling_table, joint_index
 
-from ._couplings_fit import fit_couplings, integrated_autocorr_time
+from ._couplings_fit import fit_couplings
 
 
 @dataclass
@@ -103,7 +103,7 @@ def _sufficient_stats(q, table, offset, method="auto"):
         ok = np.isfinite(x) & np.isfinite(y)
         x, y = x[ok], y[ok]
         f = ls.fits[rel.pair]
-        taus.append(integrated_autocorr_time(y - (f.ratio * x + f.offset)))
+        taus.append(f.tau)  # of the least-squares residuals, computed by fit_couplings
         stats.append([len(x), x.sum(), y.sum(), x @ x, y @ y, x @ y])
     return np.array(stats), np.array(taus), ls
 

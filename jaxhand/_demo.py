@@ -13,7 +13,7 @@ import numpy as np
 
 from ._couplings import SIX_DOF_RELATIONS, coupling_table
 from ._names import JOINT_NAMES
-from ._reduced import ReducedDescription, reconstruct, reduced_description
+from ._reduced import ReducedDescription, reduced_description
 
 REFERENCE_FRACTION = 0.25  # frames per recording treated as calibration (reference) frames
 
@@ -58,7 +58,7 @@ def run_demo(out, session=None, user_seed: int = 0, frames: int = 3000, walkers:
 
     from ._geometry import HandGeometry
     from ._recording import load_recording
-    from ._report import PAPER_TABLE_VI, error_versus_k
+    from ._report import PAPER_TABLE_VI, error_versus_k, evaluate_description
     from .plot import plot_postures
 
     out = Path(out)
@@ -144,10 +144,8 @@ def run_demo(out, session=None, user_seed: int = 0, frames: int = 3000, walkers:
                 "6 fitted": ReducedDescription.from_table(fitted_table + SIX_DOF_RELATIONS, f"{grasp}-6-fitted"),
             }
             for label, d in descs.items():
-                r = reconstruct(g, d, q)
-                table_vi[(label, grasp)] = {"percent": float(np.mean(np.asarray(r.error.percent))),
-                                            "mm": float(np.mean(np.asarray(r.error.mm))),
-                                            "out_of_limits": int(np.count_nonzero(~np.asarray(r.within_limits)))}
+                pct, mm, outside = evaluate_description(g, d, q)
+                table_vi[(label, grasp)] = {"percent": pct, "mm": mm, "out_of_limits": outside}
     with S.step("6/8 error versus number of independent joints (fitted maps)"):
         q_all = np.concatenate([recs[g_].q if recs[g_].q is not None else glove_q[g_] for g_ in posts])
         perm = np.random.default_rng(seed + 1).permutation(len(q_all))

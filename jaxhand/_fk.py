@@ -207,15 +207,10 @@ def skeleton_points(geometry: HandGeometry, q):
     return jnp.stack(rows, -3)
 
 
-@jax.jit
-def _positions_jacobian_core(thumb_lengths, finger_lengths, bases, q, side_is_left):
+@functools.partial(jax.jit, static_argnames=("side",))
+def _positions_jacobian_core(thumb_lengths, finger_lengths, bases, q, side):
     def tips(qq):
-        return jax.lax.cond(
-            side_is_left,
-            lambda x: _fingertip_poses_core(thumb_lengths, finger_lengths, bases, x, "left"),
-            lambda x: _fingertip_poses_core(thumb_lengths, finger_lengths, bases, x, "right"),
-            qq,
-        )[..., :3, 3]
+        return _fingertip_poses_core(thumb_lengths, finger_lengths, bases, qq, side)[..., :3, 3]
 
     flat = q.reshape(-1, N_JOINTS)
     J = jax.vmap(jax.jacfwd(tips))(flat)
@@ -231,7 +226,7 @@ def fingertip_jacobian(geometry: HandGeometry, q):
     check_geometry(geometry)
     q = check_angles(q)
     return _positions_jacobian_core(
-        geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, q, geometry.side == "left"
+        geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, q, geometry.side
     )
 
 

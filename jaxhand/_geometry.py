@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._names import FINGERS, N_LINKS, finger_index
+from ._validate import is_traced
 
 SIDES = ("right", "left")
 # Reflection through the wrist x-y plane: turns a right hand into a left one.
@@ -87,10 +88,6 @@ def _thumb_base(origin):
     return T
 
 
-def _is_tracer(x) -> bool:
-    return isinstance(x, jax.core.Tracer)
-
-
 def _check_rigid(T, what: str) -> None:
     T = np.asarray(T, dtype=float)
     if T.shape != (4, 4):
@@ -124,7 +121,7 @@ class HandGeometry:
         if side not in SIDES:
             raise ValueError(f"side must be 'right' or 'left', got {side!r}")
         leaves = (thumb_lengths, finger_lengths, bases)
-        if not any(_is_tracer(x) for x in leaves):
+        if not any(is_traced(x) for x in leaves):
             tl = np.asarray(thumb_lengths, dtype=float)
             fl = np.asarray(finger_lengths, dtype=float)
             bs = np.asarray(bases, dtype=float)

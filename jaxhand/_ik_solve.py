@@ -27,6 +27,7 @@ import numpy as np
 
 from ._couplings import CouplingTable, coupling_table
 from ._geometry import MIRROR, HandGeometry
+from ._ik_analytic import _wrap
 from ._limits import JointLimits, joint_limits
 from ._names import FINGER_SLICES, FINGERS, joint_index
 from ._trig import sincos
@@ -494,10 +495,6 @@ def _seed_from_positions(geo, targets, prior, lower, upper, side, ratios):
         best = jnp.argmin(score, axis=1)  # ties -> first candidate (the table's ratio)
         q = q.at[:, sl].set(jnp.take_along_axis(cand, best[:, None, None], axis=1)[:, 0])
     return jnp.clip(q, lower[None], upper[None])
-
-
-def _wrap(a):
-    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
 
 
 # --- implicit differentiation ---------------------------------------------------------

@@ -11,6 +11,13 @@ from ._reduced import ReducedDescription, greedy_joint_order, reconstruct, reduc
 PAPER_TABLE_VI = {("9", "circular"): 7.67, ("9", "prismatic"): 5.90, ("6", "circular"): 13.14, ("6", "prismatic"): 9.18}
 
 
+def evaluate_description(geometry: HandGeometry, description, q) -> tuple[float, float, int]:
+    """(mean error %, mean error mm, postures reconstructed outside the limits) of ``q (N, 24)``."""
+    r = reconstruct(geometry, description, q)
+    return (float(np.mean(np.asarray(r.error.percent))), float(np.mean(np.asarray(r.error.mm))),
+            int(np.count_nonzero(~np.asarray(r.within_limits))))
+
+
 def table_vi(geometry: HandGeometry, postures: dict[str, np.ndarray]) -> dict:
     """Error index (% of finger length, mean over fingers and frames) of each preset on
     ``postures[grasp] (N, 24)`` radians, beside the paper's Table VI numbers."""
@@ -18,13 +25,9 @@ def table_vi(geometry: HandGeometry, postures: dict[str, np.ndarray]) -> dict:
     for grasp, q in postures.items():
         for k in ("9", "6"):
             name = f"{grasp}-{k}"
-            r = reconstruct(geometry, reduced_description(name), q)
-            out[(k, grasp)] = {
-                "description": name, "error_percent": float(np.mean(np.asarray(r.error.percent))),
-                "error_mm": float(np.mean(np.asarray(r.error.mm))),
-                "out_of_limits": int(np.count_nonzero(~np.asarray(r.within_limits))),
-                "paper_percent": PAPER_TABLE_VI[(k, grasp)], "frames": int(len(q)),
-            }
+            pct, mm, outside = evaluate_description(geometry, reduced_description(name), q)
+            out[(k, grasp)] = {"description": name, "error_percent": pct, "error_mm": mm, "out_of_limits": outside,
+                               "paper_percent": PAPER_TABLE_VI[(k, grasp)], "frames": int(len(q))}
     return out
 
 

@@ -75,8 +75,3 @@ def check_geometry(geometry):
     if not isinstance(geometry, HandGeometry):
         raise TypeError(f"geometry must be a jaxhand.HandGeometry, got {type(geometry).__name__}")
     return geometry
-
-
-def common_dtype(geometry, q):
-    """Compute in q's dtype; the geometry is cast to it (float32 stays float32)."""
-    return q.dtype

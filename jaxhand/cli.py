@@ -61,36 +61,14 @@ def parse_angles_deg(tokens: list[str]) -> np.ndarray:
 
 
 def read_angles_csv(path) -> np.ndarray:
-    """A CSV with ``JOINT_NAMES`` columns in degrees -> ``(n, 24)`` degrees."""
-    from ._names import JOINT_NAMES
+    """A CSV with ``JOINT_NAMES`` columns in degrees -> ``(n, 24)`` degrees (stops at a bad row)."""
+    from ._recording import RecordingError, iter_posture_chunks
 
     try:
-        with open(path, newline="") as fh:
-            reader = csv.reader(fh)
-            header = next(reader, None)
-            if header is None:
-                raise CliError(f"{path}: empty file")
-            header = [h.strip() for h in header]
-            missing = [n for n in JOINT_NAMES if n not in header]
-            if missing:
-                raise CliError(f"{path}: missing columns {', '.join(missing[:4])}{'...' if len(missing) > 4 else ''}")
-            cols = [header.index(n) for n in JOINT_NAMES]
-            rows = []
-            for lineno, row in enumerate(reader, start=2):
-                if not row:
-                    continue
-                if len(row) != len(header):
-                    raise CliError(f"{path}:{lineno}: expected {len(header)} values, got {len(row)}")
-                try:
-                    vals = [float(row[c]) for c in cols]
-                except ValueError:
-                    raise CliError(f"{path}:{lineno}: not a number") from None
-                if not np.all(np.isfinite(vals)):
-                    raise CliError(f"{path}:{lineno}: NaN or inf")
-                rows.append(vals)
-    except OSError as e:
-        raise CliError(f"cannot read {path}: {e.strerror}") from None
-    return np.array(rows).reshape(-1, len(JOINT_NAMES))
+        blocks = [rows for rows, _ in iter_posture_chunks(path, on_error="stop")]
+    except RecordingError as e:
+        raise CliError(f"cannot read {e}") from None
+    return np.concatenate(blocks) if blocks else np.zeros((0, 24))
 
 
 def _tips_mm(geometry, q_deg: np.ndarray) -> np.ndarray:
