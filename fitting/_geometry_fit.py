@@ -1,8 +1,9 @@
 """Per-user link-length calibration by nonlinear least squares.
 
 Parameters (millimetres internally, for conditioning): the 19 link lengths, optionally
-the 15 base-position offsets and the 6 parameters of the rigid transform between the
-marker (mocap) frame and the wrist frame. Data, in any mix:
+the 15 base-position offsets, the 6 parameters of the rigid transform between the
+marker (mocap) frame and the wrist frame, and, from raw glove counts, each sensor's gain
+(per cent change) and offset (counts) jointly with the lengths. Data, in any mix:
 
 * fingertip markers ``(N, 5, 3)`` metres (NaN where occluded), noise ``marker_sd_mm``;
 * pinch frames, where the thumb tip touches another fingertip (``contact_mm`` apart);
@@ -28,6 +29,7 @@ import numpy as np
 
 from jaxhand import FINGERS, HandGeometry
 from jaxhand._fk import _positions_closed_form
+from jaxhand.glove import sensor_to_joint_matrix
 
 LENGTH_NAMES = ([f"thumb_L{i}" for i in (1, 2, 3)] +
                 [f"{f}_L{i}" for f in FINGERS[1:] for i in (4, 5, 6, 7)])
@@ -46,9 +48,21 @@ def _rodrigues(w):
     return jnp.eye(3, dtype=w.dtype) + jnp.sin(th) * K + (1 - jnp.cos(th)) * (K @ K)
 
 
+def _sensor_param_names(sensors) -> list[str]:
+    return [f"{s}_gain_pct" for s in sensors] + [f"{s}_offset_counts" for s in sensors]
+
+
 @dataclass
 class GeometryFit:
-    """Result of ``calibrate_geometry``."""
+    """Result of ``calibrate_geometry``.
+
+    ``values_mm``/``stderr_mm`` hold the geometric parameters (mm; the marker frame's
+    rotation in radians), NaN/inf where the data do not determine them. With
+    ``fit_sensors``, ``sensors`` is the fitted glove calibration and
+    ``sensor_gains_deg``/``sensor_offsets`` (with ``*_se``) give each fitted sensor's
+    gain (degrees per count) and offset (counts). ``names`` and ``correlation`` cover
+    every fitted parameter.
+    """
 
     geometry: HandGeometry
     names: list[str]
@@ -61,6 +75,13 @@ class GeometryFit:
     steps: int
     marker_frame: tuple[np.ndarray, np.ndarray] | None
     notes: list[str] = field(default_factory=list)
+    sensors: object = None  # fitted jaxhand.glove.SensorCalibration (fit_sensors) or the one applied
+    sensor_gains_deg: dict = field(default_factory=dict)
+    sensor_gains_se_deg: dict = field(default_factory=dict)
+    sensor_offsets: dict = field(default_factory=dict)
+    sensor_offsets_se: dict = field(default_factory=dict)
+    # what sample_geometry needs to evaluate the same model again
+    _problem: dict = field(default=None, repr=False)
 
     def interval_mm(self, name: str, k: float = 2.0) -> tuple[float, float]:
         v, s = self.values_mm[name], self.stderr_mm[name]
@@ -70,6 +91,8 @@ class GeometryFit:
         rows = [f"{'parameter':16s} {'fitted (mm)':>12s} {'SE (mm)':>8s}" + (f" {'truth (mm)':>11s} {'error':>7s}" if truth else "")]
         tv = _geometry_lengths_mm(truth) if truth is not None else {}
         for n in self.names:
+            if n not in self.values_mm:
+                continue  # sensor parameters: their own table below
             v, s = self.values_mm[n], self.stderr_mm[n]
             if n in self.undetermined:
                 line = f"{n:16s} {'undetermined':>12s} {'-':>8s}"
@@ -78,17 +101,37 @@ class GeometryFit:
             if truth is not None and n in tv:
                 line += f" {tv[n]:11.2f} {v - tv[n]:7.2f}" if n not in self.undetermined else f" {tv[n]:11.2f}"
             rows.append(line)
+        if self.sensor_gains_deg:
+            rows.append(f"{'sensor':24s} {'gain (deg/count)':>17s} {'SE':>7s} {'offset (counts)':>16s} {'SE':>6s}")
+            for n in self.sensor_gains_deg:
+                g, o = self.sensor_gains_deg[n], self.sensor_offsets[n]
+                if np.isnan(g) or np.isnan(o):
+                    rows.append(f"{n:24s} {'undetermined':>17s}")
+                else:
+                    rows.append(f"{n:24s} {g:17.4f} {self.sensor_gains_se_deg[n]:7.4f} {o:16.2f} "
+                                f"{self.sensor_offsets_se[n]:6.2f}")
         rows.append("residual RMS (mm): " + ", ".join(f"{k} {v:.2f}" for k, v in self.residual_rms_mm.items()))
         if self.undetermined:
             rows.append("not determined by the data: " + ", ".join(self.undetermined))
         rows += self.notes
         return "\n".join(rows)
 
-    def evaluate(self, q, markers, baseline: HandGeometry) -> dict:
-        """Fingertip error (mm) on held-out frames: fitted geometry against ``baseline``."""
+    def evaluate(self, q, markers, baseline: HandGeometry, raw=None, baseline_sensors=None) -> dict:
+        """Fingertip error (mm) on held-out frames: fitted geometry against ``baseline``.
+
+        With ``raw`` counts instead of ``q`` (``q=None``), the fitted hand reads them
+        through the fitted sensors and the baseline through ``baseline_sensors``
+        (default: the calibration the fit started from).
+        """
         out = {}
+        if raw is not None:
+            base_cal = baseline_sensors or (self._problem or {}).get("initial_sensors") or self.sensors
+            qs = {"fitted": self.sensors.apply(raw), "baseline": base_cal.apply(raw)}
+        else:
+            qs = {"fitted": q, "baseline": q}
         for label, g in (("fitted", self.geometry), ("baseline", baseline)):
-            p = np.asarray(_positions_closed_form(g.thumb_lengths, g.finger_lengths, g.bases, jnp.asarray(q), g.side))
+            p = np.asarray(_positions_closed_form(g.thumb_lengths, g.finger_lengths, g.bases, jnp.asarray(qs[label]),
+                                                  g.side))
             if self.marker_frame is not None:
                 R, t = self.marker_frame
                 p = p @ R.T + t
@@ -105,6 +148,8 @@ def _geometry_lengths_mm(g: HandGeometry) -> dict:
 
 
 def _unpack(theta, bases0, fit_bases, fit_marker_frame):
+    """theta -> (thumb, fingers, bases, R, t); sensor parameters, if any, follow and are
+    read by ``_sensor_angles``."""
     thumb = theta[0:3] / 1000.0
     fingers = theta[3:19].reshape(4, 4) / 1000.0
     bases = bases0
@@ -119,20 +164,38 @@ def _unpack(theta, bases0, fit_bases, fit_marker_frame):
     return thumb, fingers, bases, R, t
 
 
+def _n_geometric(fit_bases, fit_frame) -> int:
+    return 19 + 15 * fit_bases + 6 * fit_frame
+
+
+def _postures_from_raw(theta, a, k0, raw):
+    """Joint angles (N, 24) from raw counts through the (partly fitted) per-sensor map."""
+    idx = a["sensor_idx"]
+    m = idx.shape[0]
+    n = a["gain0"].shape[0]
+    rel = jnp.zeros(n, theta.dtype).at[idx].set(theta[k0:k0 + m] / 100.0, unique_indices=True)
+    gain = a["gain0"] * (1.0 + rel)
+    offset = a["offset0"] + jnp.zeros(n, theta.dtype).at[idx].set(theta[k0 + m:k0 + 2 * m], unique_indices=True)
+    return ((raw - offset[None, :]) * jnp.deg2rad(gain)[None, :]) @ a["W"].T
+
+
 @functools.lru_cache(maxsize=32)
 def _residual_function(cfg):
     """One residual function per static configuration, so repeated fits reuse compilations."""
-    has_markers, has_pinches, has_hl, has_prior, fit_bases, fit_frame, point_contact, side = cfg
+    has_markers, has_pinches, has_hl, has_prior, fit_bases, fit_frame, point_contact, side, fit_sensors = cfg
+    k0 = _n_geometric(fit_bases, fit_frame)
 
     def residuals(theta, a):
         thumb, fingers, bases, R, t = _unpack(theta, a["bases0"], fit_bases, fit_frame)
         parts = []
         if has_markers:
-            p = _positions_closed_form(thumb, fingers, bases, a["q"], side)
+            q = _postures_from_raw(theta, a, k0, a["raw"]) if fit_sensors else a["q"]
+            p = _positions_closed_form(thumb, fingers, bases, q, side)
             p = p @ R.T + t[None, None, :]
             parts.append((((p - a["m"]) * 1000.0 / a["marker_sd"]) * a["valid"][..., None]).reshape(-1))
         if has_pinches:
-            p = _positions_closed_form(thumb, fingers, bases, a["pin_q"], side)
+            pin_q = _postures_from_raw(theta, a, k0, a["pin_raw"]) if fit_sensors else a["pin_q"]
+            p = _positions_closed_form(thumb, fingers, bases, pin_q, side)
             d = p[:, 0] - p[jnp.arange(p.shape[0]), a["pin_f"]]
             if point_contact:
                 parts.append((d * 1000.0 / a["contact_sd"]).reshape(-1))
@@ -143,6 +206,11 @@ def _residual_function(cfg):
             parts.append(jnp.atleast_1d((jnp.sqrt(jnp.sum(tip * tip)) - a["hand_length"]) / a["hand_length_sd"]))
         if has_prior:
             parts.append((theta[:19] - a["prior_L"]) / (a["prior_sd"] * a["prior_L"]))
+        if fit_sensors:
+            # how well the starting calibration is known: a Gaussian prior on each change
+            m = a["sensor_idx"].shape[0]
+            parts.append(theta[k0:k0 + m] / a["sensor_prior_pct"])
+            parts.append(theta[k0 + m:k0 + 2 * m] / a["sensor_prior_counts"])
         return jnp.concatenate(parts)
 
     return residuals
@@ -153,31 +221,71 @@ def _jacobian(residuals):
     return jax.jit(jax.jacfwd(residuals))
 
 
-def calibrate_geometry(postures, markers=None, initial: HandGeometry | None = None, *, pinches=None,
+def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None = None, *, pinches=None,
                        hand_length=None, hand_length_sd: float = 0.003, hand_breadth=None,
                        anthropometric_prior: bool = False, prior_sd: float = 0.04, marker_sd_mm: float = 1.0,
                        contact_mm: float = 0.0, contact_sd_mm: float = 0.5, fit_bases: bool = False,
-                       fit_marker_frame: bool = False, method: str = "lm", bounds: tuple[float, float] = (0.6, 1.6),
+                       fit_marker_frame: bool = False, raw=None, sensors=None, fit_sensors: bool = False,
+                       sensor_prior_pct: float = 5.0, sensor_prior_counts: float = 3.0, method: str = "lm", bounds: tuple[float, float] = (0.6, 1.6),
                        max_steps: int = 200) -> GeometryFit:
-    """Estimate a user's link lengths (and optionally bases and marker frame).
+    """Estimate a user's link lengths (and optionally bases, marker frame and glove sensors).
 
     Args:
-        postures: ``(N, 24)`` joint angles, radians.
+        postures: ``(N, 24)`` joint angles, radians (or give ``raw`` and ``sensors``).
         markers: ``(N, 5, 3)`` fingertip markers, metres (NaN where occluded).
         initial: starting geometry (default: the average hand, or ``from_hand_size``).
         pinches: ``(N,)`` finger index (1..4) each frame's thumb tip touches, -1 for none.
         hand_length: measured hand length in metres, with ``hand_length_sd``.
         anthropometric_prior: add priors from hand length and breadth.
+        raw: ``(N, n_sensors)`` raw glove counts instead of ``postures``; the angles are
+            ``sensors.apply(raw)``.
+        sensors: a per-sensor ``jaxhand.glove.SensorCalibration`` (or its file).
+        fit_sensors: refine every finger sensor's gain and offset jointly with the
+            lengths (the wrist sensors do not move a fingertip in the wrist frame and
+            stay as given); ``sensors`` is the starting point, known to within
+            ``sensor_prior_pct`` per cent (gain) and ``sensor_prior_counts`` (offset), one
+            SD each, as from a reference-posture calibration. Sensors whose uncertainty
+            stays near that prior are reported as not determined by the data.
 
     Returns a ``GeometryFit``; raises ``ValueError`` for degenerate input.
     """
-    q = np.asarray(postures, float)
-    if q.ndim != 2 or q.shape[1] != 24:
-        raise ValueError(f"postures must be (N, 24) radians, got {q.shape}")
-    if not np.all(np.isfinite(q)):
-        raise ValueError("postures contain NaN or inf")
-    if np.max(np.abs(q)) > np.pi:
-        raise ValueError("postures beyond pi: angles look like degrees; pass radians")
+    raw_arr = None
+    if raw is not None:
+        from jaxhand.glove import SensorCalibration
+
+        if postures is not None:
+            raise ValueError("give postures (angles) or raw glove counts, not both")
+        if sensors is None:
+            raise ValueError("raw glove counts need sensors= (the glove's calibration, or a starting guess to "
+                             "refine with fit_sensors=True)")
+        if not isinstance(sensors, SensorCalibration):
+            sensors = SensorCalibration.load(sensors)
+        raw_arr = np.asarray(raw, float)
+        if raw_arr.ndim != 2 or raw_arr.shape[1] != sensors.n_sensors:
+            raise ValueError(f"raw must be (N, {sensors.n_sensors}) counts for this calibration, got {raw_arr.shape}")
+        if not np.all(np.isfinite(raw_arr)):
+            raise ValueError("raw glove counts contain NaN or inf")
+        if fit_sensors and not (sensor_prior_pct > 0 and sensor_prior_counts > 0):
+            raise ValueError("sensor_prior_pct and sensor_prior_counts must be positive (the starting "
+                             "calibration's uncertainty, one SD)")
+        if fit_sensors and sensors.rules is None:
+            raise ValueError("fit_sensors refines per-sensor gains and offsets; this calibration is a general "
+                             "affine map (use fit_sensor_calibration(model='per-sensor') or calibration_from_gains)")
+        q = sensors.apply(raw_arr)
+        if np.max(np.abs(q)) > np.pi:
+            raise ValueError("the calibration turns these counts into angles beyond pi: check the calibration")
+    elif fit_sensors:
+        raise ValueError("fit_sensors needs raw glove counts (raw=) and a starting calibration (sensors=)")
+    elif postures is None:
+        raise ValueError("give postures (N, 24) radians, or raw glove counts with sensors=")
+    else:
+        q = np.asarray(postures, float)
+        if q.ndim != 2 or q.shape[1] != 24:
+            raise ValueError(f"postures must be (N, 24) radians, got {q.shape}")
+        if not np.all(np.isfinite(q)):
+            raise ValueError("postures contain NaN or inf")
+        if np.max(np.abs(q)) > np.pi:
+            raise ValueError("postures beyond pi: angles look like degrees; pass radians")
     if markers is None and pinches is None:
         raise ValueError("give markers, pinches, or both")
     if len(q) < 10:
@@ -223,6 +331,14 @@ def calibrate_geometry(postures, markers=None, initial: HandGeometry | None = No
     if fit_marker_frame:
         names += FRAME_NAMES
         p0.append(np.zeros(6))
+    n_geo = len(names)
+    sensor_idx = np.zeros(0, int)
+    if fit_sensors:
+        W = sensor_to_joint_matrix(sensors.n_sensors, **sensors.rules)
+        sensor_idx = np.flatnonzero(np.any(W != 0, axis=0))  # sensors that move some joint
+        fitted_sensors = [sensors.sensor_names[i] for i in sensor_idx]
+        names += _sensor_param_names(fitted_sensors)
+        p0.append(np.zeros(2 * len(sensor_idx)))
     theta0 = jnp.asarray(np.concatenate(p0))
     bases0 = jnp.asarray(initial.bases)
     prior_L = None
@@ -236,13 +352,17 @@ def calibrate_geometry(postures, markers=None, initial: HandGeometry | None = No
     pin_f = np.asarray(pin[pin_idx])
 
     cfg = (markers is not None, pin_q is not None, hand_length is not None, prior_L is not None, fit_bases,
-           fit_marker_frame, contact_mm == 0, side)
+           fit_marker_frame, contact_mm == 0, side, bool(fit_sensors))
     residuals = _residual_function(cfg)
     args = {"bases0": bases0, "q": qj, "m": mj, "valid": vj, "marker_sd": marker_sd_mm,
             "pin_q": pin_q if pin_q is not None else jnp.zeros((1, 24)), "pin_f": jnp.asarray(pin_f if len(pin_f) else [1]),
             "contact": contact_mm, "contact_sd": contact_sd_mm, "hand_length": hand_length or 0.0,
             "hand_length_sd": hand_length_sd, "prior_L": prior_L if prior_L is not None else jnp.zeros(19),
             "prior_sd": prior_sd}
+    if fit_sensors:
+        args.update({"raw": raw_arr, "pin_raw": raw_arr[pin_idx] if len(pin_idx) else np.zeros((1, sensors.n_sensors)),
+                     "W": W, "gain0": sensors.gains_deg, "offset0": sensors.offsets, "sensor_idx": sensor_idx,
+                     "sensor_prior_pct": float(sensor_prior_pct), "sensor_prior_counts": float(sensor_prior_counts)})
     args = jax.tree_util.tree_map(jnp.asarray, args)
     unpack = functools.partial(_unpack, bases0=bases0, fit_bases=fit_bases, fit_marker_frame=fit_marker_frame)
 
@@ -291,6 +411,14 @@ def calibrate_geometry(postures, markers=None, initial: HandGeometry | None = No
     if len(null):
         und |= {names[i] for i in np.flatnonzero(np.max(np.abs(null), 0) > 0.05)}
     und |= {names[i] for i in range(len(names)) if names[i] in LENGTH_NAMES and se[i] > 10.0}
+    if fit_sensors:
+        # a sensor the data barely inform keeps (nearly) its prior uncertainty
+        m_s = len(sensor_idx)
+        psd = np.r_[np.full(m_s, sensor_prior_pct), np.full(m_s, sensor_prior_counts)]
+        weak = [names[n_geo + i] for i in range(2 * m_s) if names[n_geo + i] not in und and se[n_geo + i] > 0.7 * psd[i]]
+        und |= set(weak)
+        if weak:
+            notes.append("sensor parameters set by their prior alone (the data do not inform them): " + ", ".join(weak))
     und |= {names[i] for i in range(len(names)) if np.asarray(J)[:, i].any() == False}  # noqa: E712
     prior_only = []
     if prior_L is not None:
@@ -304,19 +432,54 @@ def calibrate_geometry(postures, markers=None, initial: HandGeometry | None = No
     d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
     corr = cov / np.outer(d, d)
     th = np.asarray(theta)
-    vals = {n: (float("nan") if n in und else float(v)) for n, v in zip(names, th)}
-    ses = {n: (float("inf") if n in und else float(s)) for n, s in zip(names, se)}
+    vals = {n: (float("nan") if n in und else float(v)) for n, v in zip(names[:n_geo], th)}
+    ses = {n: (float("inf") if n in und else float(s)) for n, s in zip(names[:n_geo], se)}
     # geometry: fitted values, initial values where undetermined
     th_safe = np.where([n in und for n in names], np.asarray(theta0), th)
+    ratio = th_safe[:19] / L0
+    if not np.all(np.isfinite(ratio)) or np.any(ratio < 0.25) or np.any(ratio > 4.0):
+        bad = [f"{n} {v:.1f} mm" for n, v, r in zip(LENGTH_NAMES, th_safe[:19], ratio) if not 0.25 <= r <= 4.0]
+        raise ValueError("the fit left the range of human link lengths (" + ", ".join(bad) + "): the data "
+                         "contradict the model (wrong glove calibration, markers in another frame, or "
+                         "mislabelled pinches); method='lbfgsb' keeps lengths within bounds")
     thumb, fingers, bases, R, t = unpack(jnp.asarray(th_safe))
     geometry = HandGeometry(np.asarray(thumb), np.asarray(fingers), np.asarray(bases), side)
+    fitted_cal = sensors
+    sg, sgs, so, sos = {}, {}, {}, {}
+    q_fit, pin_q_fit = qj, pin_q
+    if fit_sensors:
+        m_s = len(sensor_idx)
+        u, v = th_safe[n_geo:n_geo + m_s], th_safe[n_geo + m_s:]
+        gains = np.array(sensors.gains_deg, float)
+        offsets = np.array(sensors.offsets, float)
+        gains[sensor_idx] *= 1.0 + u / 100.0
+        offsets[sensor_idx] += v
+        fitted_cal = sensors.with_gains(gains, offsets)
+        for k, i in enumerate(sensor_idx):
+            nm = sensors.sensor_names[i]
+            gname, oname = names[n_geo + k], names[n_geo + m_s + k]
+            bad = gname in und or oname in und
+            sg[nm] = float("nan") if bad else float(gains[i])
+            sgs[nm] = float("inf") if bad else float(abs(sensors.gains_deg[i]) * se[n_geo + k] / 100.0)
+            so[nm] = float("nan") if bad else float(offsets[i])
+            sos[nm] = float("inf") if bad else float(se[n_geo + m_s + k])
+        q_fit = jnp.asarray(fitted_cal.apply(raw_arr))
+        # errors in the raw counts are not modelled: a sensor whose signal spans few counts
+        # has its gain pulled towards zero (regression dilution) by at least the rounding's share
+        for i in sensor_idx:
+            share = (1.0 / 12.0) / max(float(np.var(raw_arr[:, i])), 1e-12)
+            if share > 0.01 and sensors.sensor_names[i] in sg and np.isfinite(sg[sensors.sensor_names[i]]):
+                notes.append(f"{sensors.sensor_names[i]}: its signal spans only {np.ptp(raw_arr[:, i]):.0f} counts; "
+                             f"its gain may be biased low by {100 * share:.0f} % or more (quantisation; record "
+                             "postures that move it further)")
+        pin_q_fit = q_fit[pin_idx] if len(pin_idx) else None
     rms = {}
     if markers is not None:
-        p = np.asarray(_positions_closed_form(thumb, fingers, bases, qj, side)) @ np.asarray(R).T + np.asarray(t)
+        p = np.asarray(_positions_closed_form(thumb, fingers, bases, q_fit, side)) @ np.asarray(R).T + np.asarray(t)
         dd = np.linalg.norm(p - m, axis=-1) * 1000
         rms["markers"] = float(np.sqrt(np.nanmean(dd**2)))
     if len(pin_idx):
-        p = np.asarray(_positions_closed_form(thumb, fingers, bases, pin_q, side))
+        p = np.asarray(_positions_closed_form(thumb, fingers, bases, pin_q_fit, side))
         dd = np.linalg.norm(p[:, 0] - p[np.arange(len(pin_f)), pin_f], axis=-1) * 1000
         rms["pinch_contact"] = float(np.sqrt(np.mean((dd - contact_mm) ** 2)))
         if rms["pinch_contact"] > 5 * max(contact_sd_mm, 1.0):
@@ -325,4 +488,7 @@ def calibrate_geometry(postures, markers=None, initial: HandGeometry | None = No
     if undetermined:
         warnings.warn("not determined by the data: " + ", ".join(undetermined), IdentifiabilityWarning, stacklevel=2)
     frame = (np.asarray(R), np.asarray(t)) if fit_marker_frame else None
-    return GeometryFit(geometry, names, vals, ses, corr, undetermined, rms, converged, steps, frame, notes)
+    problem = {"residuals": residuals, "args": args, "theta": np.asarray(theta), "theta0": np.asarray(theta0),
+               "names": names, "cov": cov, "n_lengths": 19, "initial_sensors": sensors, "chi2_red": chi2_red}
+    return GeometryFit(geometry, names, vals, ses, corr, undetermined, rms, converged, steps, frame, notes,
+                       fitted_cal, sg, sgs, so, sos, problem)

@@ -8,11 +8,18 @@ fist, thumb positions) and movements through them, for which the joint angles ar
   linear model), the thumb-rotation sensor with its cross-coupling to thumb abduction;
   the result is the affine map ``jaxhand.glove.calibration_from_gains`` builds from it.
 * ``"affine"``: the most general ``q = K raw + b`` for all 24 joints, by ridge least squares.
+
+Pinches refine a per-sensor fit, as glove users do: instructed reference postures are
+held only to a few degrees (worst for the thumb), while a pinch is a precise geometric
+fact, the thumb tip on another fingertip. Given the user's hand geometry, the gains and
+offsets are refined by Levenberg-Marquardt (optimistix) on both: each reference frame's
+sensor angle, weighted by that sensor's scatter in the linear fit, and each pinch
+frame's tip-to-tip gap (``contact_mm``, ``contact_sd_mm``).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -29,11 +36,17 @@ class SensorFit:
     residual_counts: np.ndarray  # RMS per sensor
     model: str
     uncalibrated: tuple[str, ...] = ()  # sensors left out (e.g. wrist, without wrist references)
+    pinch_rms_mm: dict = field(default_factory=dict)  # tip-to-tip gap RMS before and after the pinch refinement
 
 
 def fit_sensor_calibration(raw, q_ref, wrist=None, model: str = "per-sensor", side: str = "right",
-                           ridge: float = 1e-6, dip_ratio: float = 2 / 3) -> SensorFit:
+                           ridge: float = 1e-6, dip_ratio: float = 2 / 3, *, pinch_raw=None, pinch_finger=None,
+                           geometry=None, contact_mm: float = 0.0, contact_sd_mm: float = 1.0) -> SensorFit:
     """Fit a calibration from ``raw (N, n)`` counts and known ``q_ref (N, 24)`` radians.
+
+    Pinches (per-sensor model): ``pinch_raw (M, n)`` counts of frames in which the thumb
+    tip touches finger ``pinch_finger (M,)`` (1..4), with the user's ``geometry``
+    (a ``HandGeometry``, e.g. from ``calibrate_geometry``), refine the linear fit.
 
     Raises ``ValueError`` when a sensor's joint never moves in the reference data (its
     gain is then undetermined) or inputs are malformed.
@@ -92,8 +105,87 @@ def fit_sensor_calibration(raw, q_ref, wrist=None, model: str = "per-sensor", si
         if s == "thumb_rotation":
             cross = float(beta[2] / beta[1])
         resid[i] = np.sqrt(np.mean((X @ beta - raw[:, i]) ** 2))
+    pinch_rms = {}
+    if pinch_raw is not None:
+        M_cross = joint_to_sensor_matrix(n, cross or 0.0, side)
+        gains, offsets, pinch_rms = _refine_with_pinches(
+            raw, x @ M_cross.T, resid, gains, offsets, cross or 0.0, side, dip_ratio, skip, names, pinch_raw, pinch_finger,
+            geometry, contact_mm, contact_sd_mm)
+        for i, s in enumerate(names):
+            if s not in skip:
+                pred = offsets[i] + np.degrees(x @ M_cross[i]) / gains[i]
+                resid[i] = np.sqrt(np.mean((pred - raw[:, i]) ** 2))
     cal = calibration_from_gains(n, gains, offsets, cross or 0.0, side, dip_ratio)
     keep = np.array([s not in skip for s in names])
     gains = np.where(keep, gains, np.nan)
     offsets = np.where(keep, offsets, np.nan)
-    return SensorFit(cal, gains, offsets, cross, resid, "per-sensor", tuple(sorted(skip)))
+    return SensorFit(cal, gains, offsets, cross, resid, "per-sensor", tuple(sorted(skip)), pinch_rms)
+
+
+def _refine_with_pinches(raw, a_ref, resid_counts, gains, offsets, cross, side, dip_ratio, skip, names, pinch_raw,
+                         pinch_finger, geometry, contact_mm, contact_sd_mm):
+    import jax
+    import jax.numpy as jnp
+    import optimistix as optx
+
+    from jaxhand import HandGeometry
+    from jaxhand._fk import _positions_closed_form
+    from jaxhand.glove import sensor_to_joint_matrix
+
+    if not isinstance(geometry, HandGeometry):
+        raise ValueError("pinches need the user's hand geometry (geometry=, a HandGeometry) to place the fingertips")
+    P = np.asarray(pinch_raw, float)
+    f = np.asarray(pinch_finger)
+    n = len(names)
+    if P.ndim != 2 or P.shape[1] != n or f.shape != (len(P),):
+        raise ValueError(f"pinch_raw must be (M, {n}) counts and pinch_finger (M,), got {P.shape} and {f.shape}")
+    if not np.all(np.isfinite(P)):
+        raise ValueError("pinch_raw contains NaN or inf")
+    if not np.all((f >= 1) & (f <= 4)):
+        raise ValueError("pinch_finger must be 1..4 (index..little) on every pinch frame")
+    if len(P) < 5:
+        raise ValueError(f"{len(P)} pinch frames are too few to refine a calibration")
+    W = jnp.asarray(sensor_to_joint_matrix(n, cross, side, dip_ratio))
+    free = np.array([s not in skip for s in names])
+    idx = jnp.asarray(np.flatnonzero(free))
+    m = int(free.sum())
+    g0, o0 = jnp.asarray(gains), jnp.asarray(offsets)
+    # reference scatter per sensor, in degrees: how well the instructed postures were held
+    ref_sd = jnp.asarray(np.maximum(np.abs(gains) * resid_counts, 0.25))[idx]
+    raw_ref, a_ref_deg = jnp.asarray(raw[:, np.flatnonzero(free)]), jnp.asarray(np.degrees(a_ref[:, np.flatnonzero(free)]))
+    Pj, fj = jnp.asarray(P), jnp.asarray(f)
+    L_t, L_f, B = (jnp.asarray(geometry.thumb_lengths, float), jnp.asarray(geometry.finger_lengths, float),
+                   jnp.asarray(geometry.bases, float))
+
+    def maps(theta):
+        g = g0.at[idx].multiply(1.0 + theta[:m] / 100.0, unique_indices=True)
+        o = o0.at[idx].add(theta[m:], unique_indices=True)
+        return g, o
+
+    def gaps(theta):
+        g, o = maps(theta)
+        q = ((Pj - o[None, :]) * jnp.deg2rad(g)[None, :]) @ W.T
+        p = _positions_closed_form(L_t, L_f, B, q, geometry.side)
+        return (p[:, 0] - p[jnp.arange(p.shape[0]), fj]) * 1000.0  # mm
+
+    def residuals(theta, _):
+        g, o = maps(theta)
+        ref = ((raw_ref - o[idx][None, :]) * g[idx][None, :] - a_ref_deg) / ref_sd[None, :]
+        d = gaps(theta)
+        if contact_mm == 0:
+            pin = (d / contact_sd_mm).reshape(-1)
+        else:
+            pin = (jnp.sqrt(jnp.sum(d * d, -1)) - contact_mm) / contact_sd_mm
+        return jnp.concatenate([ref.reshape(-1), pin])
+
+    theta0 = jnp.zeros(2 * m)
+    sol = optx.least_squares(residuals, optx.LevenbergMarquardt(rtol=1e-8, atol=1e-8), theta0, max_steps=200,
+                             throw=False)
+    gap = jax.jit(gaps)
+    rms = lambda th: float(np.sqrt(np.mean(np.sum(np.asarray(gap(th)) ** 2, -1))))  # noqa: E731
+    before, after = rms(theta0), rms(sol.value)
+    if not np.isfinite(after) or after > before:
+        raise ValueError(f"the pinch refinement did not fit (tip gap RMS {before:.1f} -> {after:.1f} mm): check the "
+                         "pinch labels and the geometry")
+    g, o = maps(sol.value)
+    return np.asarray(g), np.asarray(o), {"before": before, "after": after}

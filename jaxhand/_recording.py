@@ -188,6 +188,8 @@ class Recording:
     meta: dict
     path: Path | None = None
     labels: dict | None = None  # extra integer columns (phase, pinch finger...)
+    calibration: object = None  # the glove SensorCalibration found or given when loading, or None
+    q_source: str = ""  # "file" (angle columns), "calibration" (raw counts through it) or "" (no angles)
 
     @property
     def frames(self) -> int:
@@ -236,8 +238,14 @@ def write_recording(path, rec: Recording) -> Path:
     return path
 
 
-def load_recording(path) -> Recording:
-    """Read a recording directory; clear errors for unknown versions, missing columns, bad values."""
+def load_recording(path, calibration=None) -> Recording:
+    """Read a recording directory; clear errors for unknown versions, missing columns, bad values.
+
+    A glove calibration (``calibration``: a ``jaxhand.glove.SensorCalibration`` or its
+    JSON file; by default the directory's own ``calibration.json``) is applied to the raw
+    counts: a recording without angle columns gets ``q`` from it (``q_source`` says
+    which), and one with both keeps the file's angles, the calibration kept beside them.
+    """
     path = Path(path)
     meta_path, csv_path = path / "meta.json", path / "recording.csv"
     if not path.is_dir():
@@ -296,4 +304,19 @@ def load_recording(path) -> Recording:
     markers = table[:, [col[c] for c in mcols]].reshape(-1, 5, 3) / 1000.0 if all(c in col for c in mcols) else None
     known = {"time_s", *qcols, *rcols, *mcols}
     labels = {h: table[:, col[h]].astype(np.int64) for h in header if h not in known}
-    return Recording(time, q, raw, markers, meta, path, labels or None)
+    q_source = "file" if q is not None else ""
+    if calibration is None and (path / "calibration.json").exists():
+        calibration = path / "calibration.json"
+    if calibration is not None:
+        from .glove import SensorCalibration
+
+        if not isinstance(calibration, SensorCalibration):
+            calibration = SensorCalibration.load(calibration)
+        if raw is None:
+            raise RecordingError(f"{csv_path}: a glove calibration was given but the file has no raw_ columns")
+        if calibration.n_sensors != raw.shape[1]:
+            raise RecordingError(f"{csv_path}: the calibration is for {calibration.n_sensors} sensors, "
+                                 f"the file has {raw.shape[1]}")
+        if q is None:
+            q, q_source = calibration.apply(raw), "calibration"
+    return Recording(time, q, raw, markers, meta, path, labels or None, calibration, q_source)

@@ -322,9 +322,12 @@ def cmd_record(args) -> int:
     try:
         summary = record(args.port, args.out, rate=args.rate, minutes=args.minutes, max_frames=args.max_frames,
                          timestamp=not args.no_timestamp, status=not args.no_status, reconnect=not args.no_reconnect,
-                         baudrate=args.baud, timeout=args.timeout, status_line=not args.json)
+                         baudrate=args.baud, timeout=args.timeout, status_line=not args.json,
+                         calibration=args.calibration)
     except GloveError as e:
         raise CliError(f"{args.port}: {e}") from None
+    except ValueError as e:  # an unreadable calibration file
+        raise CliError(str(e)) from None
     print(json.dumps(summary.to_dict()) if args.json else summary.line())
     return 0
 
@@ -580,6 +583,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-timestamp", action="store_true", help="do not ask the glove for time stamps")
     p.add_argument("--no-status", action="store_true", help="do not ask the glove for status bytes")
     p.add_argument("--no-reconnect", action="store_true", help="stop at a disconnect instead of reconnecting")
+    p.add_argument("--calibration", metavar="JSON", help="glove calibration (raw -> angles) saved into the session "
+                   "and applied when it is loaded")
     p.add_argument("--json", action="store_true", help="print the summary as JSON (no live status line)")
     p.set_defaults(func=cmd_record)
 

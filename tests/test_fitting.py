@@ -282,3 +282,119 @@ def test_hierarchical_population_ratio():
     truths = [1 / (0.3 + 0.03 * k) for k in range(4)]
     assert lo < np.mean(truths) < hi
     assert all(abs(res["users"][k] - truths[k]) < 0.1 for k in range(4))
+
+
+# --- glove sensors fitted with the lengths, and pinches refining a sensor calibration ------
+
+def _glove_representable(model, q):
+    """Postures as the glove's own rules would report them (CMC split, middle reference)."""
+    from jaxhand.glove import joint_to_sensor_matrix, sensor_to_joint_matrix
+
+    P = (sensor_to_joint_matrix(model.n_sensors, model.thumb_cross, model.side)
+         @ joint_to_sensor_matrix(model.n_sensors, model.thumb_cross, model.side)[:, :24])
+    return q @ P.T
+
+
+@pytest.mark.slow
+def test_sensor_gains_fitted_jointly_with_link_lengths():
+    from jaxhand.glove import calibration_from_gains
+
+    u = ds.sample_users(1, 5)[0]
+    rec = ds.grasp_recording(u.geometry, "free", 3600, seed=5)
+    glove = ds.CyberGloveModel(22, side=u.side, seed=16)
+    q = _glove_representable(glove, rec.q)
+    raw = glove.to_raw(q, seed=8)
+    m, _ = ds.marker_positions(u.geometry, q, seed=11, noise_mm=1.0)
+    rng = np.random.default_rng(5)
+    # the starting calibration is known to ~5 % (gain) and ~3 counts (offset)
+    start = calibration_from_gains(22, glove.gains * (1 + 0.05 * rng.standard_normal(22)),
+                                   glove.offsets + 3 * rng.standard_normal(22), glove.thumb_cross, u.side)
+    init = HandGeometry.from_hand_size(u.hand_length, u.hand_breadth, u.side)
+    fit_n, hold = slice(0, 3000), slice(3000, None)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", fitting.IdentifiabilityWarning)
+        f = fitting.calibrate_geometry(raw=raw[fit_n], sensors=start, markers=m[fit_n], initial=init, fit_sensors=True)
+        fixed = fitting.calibrate_geometry(raw=raw[fit_n], sensors=start, markers=m[fit_n], initial=init, method="lbfgsb")
+    assert f.converged
+    truth = _geometry_lengths_mm(u.geometry)
+    assert max(abs(f.values_mm[n] - truth[n]) for n in LENGTH_NAMES) < 2.0
+    # the well-exercised sensors come back within 2 % and 2 counts, from 5 % and 3 counts
+    names = glove.sensor_names
+    flex = [s for s in names if s.endswith(("_mcp", "_pip", "_rotation"))]
+    start_err = [abs(start.gains_deg[names.index(s)] / glove.gains[names.index(s)] - 1) for s in flex]
+    err = [abs(f.sensor_gains_deg[s] / glove.gains[names.index(s)] - 1) for s in flex]
+    assert max(err) < 0.02 and np.mean(err) < 0.5 * np.mean(start_err)
+    assert max(abs(f.sensor_offsets[s] - glove.offsets[names.index(s)]) for s in flex) < 2.0
+    assert all(not n.startswith("wrist") for n in f.sensor_gains_deg)  # the wrist never moves a fingertip
+    # small-range sensors are flagged for their quantisation bias
+    assert any("quantisation" in note for note in f.notes)
+    # held-out frames: the fitted hand and glove beat the fitted hand with the starting glove
+    ev = f.evaluate(None, m[hold], fixed.geometry, raw=raw[hold])
+    assert ev["fitted"] < ev["baseline"]
+    assert "gain (deg/count)" in f.report()
+    back = fitting.calibrate_geometry(raw=raw[fit_n], sensors=f.sensors, markers=m[fit_n], initial=f.geometry)
+    assert back.residual_rms_mm["markers"] == pytest.approx(f.residual_rms_mm["markers"], rel=1e-3)
+
+
+def test_glove_input_errors():
+    from jaxhand.glove import SensorCalibration, calibration_from_gains
+
+    glove = ds.CyberGloveModel(22, seed=1)
+    cal = calibration_from_gains(22, glove.gains, glove.offsets)
+    raw = glove.to_raw(np.zeros((20, 24)))
+    m = np.zeros((20, 5, 3))
+    with pytest.raises(ValueError, match="sensors="):
+        fitting.calibrate_geometry(raw=raw, markers=m)
+    with pytest.raises(ValueError, match="not both"):
+        fitting.calibrate_geometry(np.zeros((20, 24)), markers=m, raw=raw, sensors=cal)
+    with pytest.raises(ValueError, match=r"\(N, 22\)"):
+        fitting.calibrate_geometry(raw=raw[:, :18], sensors=cal, markers=m)
+    with pytest.raises(ValueError, match="raw glove counts"):
+        fitting.calibrate_geometry(np.zeros((20, 24)), markers=m, fit_sensors=True)
+    with pytest.raises(ValueError, match="affine"):
+        fitting.calibrate_geometry(raw=raw, sensors=SensorCalibration(cal.K, cal.b, cal.sensor_names), markers=m,
+                                   fit_sensors=True)
+    with pytest.raises(ValueError, match="positive"):
+        fitting.calibrate_geometry(raw=raw, sensors=cal, markers=m, fit_sensors=True, sensor_prior_pct=0.0)
+
+
+def test_pinches_refine_a_sensor_calibration_from_imprecise_references():
+    from data_synth._trajectories import _smooth_noise
+
+    u = ds.sample_users(1, 3)[0]
+    model = ds.CyberGloveModel(22, seed=6, side=u.side)
+    pin = ds.grasp_recording(u.geometry, "pinch", 2000, seed=8)
+    qp = _glove_representable(model, pin.q)
+    idx = np.flatnonzero(pin.pinch_finger > 0)
+    # keep the contacts exact for the postures the glove can report (its thumb is measured exactly)
+    tips = np.asarray(jaxhand.fingertip_positions(u.geometry, qp[idx]))
+    targets = np.zeros((len(idx), 5, 3))
+    targets[:, 0] = tips[np.arange(len(idx)), pin.pinch_finger[idx]]
+    r = jaxhand.solve_ik(u.geometry, targets, mask=np.array([1, 0, 0, 0, 0], bool), q0=qp[idx], prior=qp[idx],
+                         prior_weight=1e-7, iterations=40, tol_mm=1e-4)
+    assert np.asarray(r.converged).all()
+    qp[idx, :4] = np.asarray(r.q)[:, :4]
+    q = np.concatenate([ds.grasp_recording(u.geometry, "free", 600, seed=0).q, qp[:1000]])
+    raw = model.to_raw(q)
+    told = q.copy()  # the thumb's instructed postures are held to ~3 degrees
+    told[:, :4] += _smooth_noise(np.random.default_rng(4), len(q), 4, np.radians(3.0), 100)
+    train, test = idx[idx < 1000 + 600], idx[idx >= 1600]
+    f0 = fitting.fit_sensor_calibration(raw, told, side=u.side)
+    f1 = fitting.fit_sensor_calibration(raw, told, side=u.side, pinch_raw=model.to_raw(qp[train], seed=9),
+                                        pinch_finger=pin.pinch_finger[train], geometry=u.geometry)
+    assert f1.pinch_rms_mm["after"] < 0.6 * f1.pinch_rms_mm["before"]
+
+    def gap_mm(cal):  # on held-out pinches
+        p = np.asarray(jaxhand.fingertip_positions(u.geometry, cal.apply(model.to_raw(qp[test], seed=10))))
+        return np.sqrt(np.mean(np.sum((p[:, 0] - p[np.arange(len(test)), pin.pinch_finger[test]]) ** 2, -1))) * 1000
+
+    floor = gap_mm(fitting.fit_sensor_calibration(raw, q, side=u.side).calibration)  # exact references
+    assert gap_mm(f1.calibration) < 0.6 * gap_mm(f0.calibration) and gap_mm(f1.calibration) < 1.5 * floor
+    # the finger flexion sensors, well referenced, stay where they were
+    fingers = [i for i, s in enumerate(model.sensor_names) if s.startswith(("index", "middle")) and "abd" not in s]
+    np.testing.assert_allclose(f1.gains_deg[fingers], f0.gains_deg[fingers], rtol=0.02)
+    with pytest.raises(ValueError, match="geometry"):
+        fitting.fit_sensor_calibration(raw, told, side=u.side, pinch_raw=raw[:10], pinch_finger=np.ones(10, int))
+    with pytest.raises(ValueError, match="1..4"):
+        fitting.fit_sensor_calibration(raw, told, side=u.side, pinch_raw=raw[:10], pinch_finger=np.zeros(10, int),
+                                       geometry=u.geometry)

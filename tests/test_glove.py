@@ -15,10 +15,12 @@ from jaxhand.glove import (
     CyberGlove,
     Dropped,
     GloveDisconnected,
+    GloveError,
     GloveTimeout,
     Record,
     RecordParser,
     SensorCalibration,
+    calibration_from_gains,
     encode_record,
     encode_timestamp,
     load_glove_session,
@@ -273,3 +275,47 @@ def test_sensor_calibration_applies_the_true_inverse(tmp_path):
     np.testing.assert_allclose(cal2.apply(raw), cal.apply(raw), atol=1e-12)
     with pytest.raises(ValueError, match="sensor values"):
         cal.apply(raw[:, :18])
+
+
+def test_recorder_saves_the_calibration_and_loaders_apply_it(tmp_path):
+    model = CyberGloveModel(22, seed=4, noise_counts=0)
+    cal = calibration_from_gains(22, model.gains, model.offsets, model.thumb_cross)
+    cal.save(tmp_path / "cal.json")
+    with GloveEmulator(n_sensors=22, speed=5.0, seed=3) as emu:
+        with pytest.raises(GloveError, match="18-sensor"):
+            record(emu.port, tmp_path / "wrong", max_frames=5, status_line=False,
+                   calibration=calibration_from_gains(18, model.gains[:18], model.offsets[:18]))
+        s = record(emu.port, tmp_path / "sess", max_frames=40, status_line=False, calibration=tmp_path / "cal.json")
+    sess = load_glove_session(s.path)
+    assert json.loads((s.path / "header.json").read_text())["calibration"] == "calibration.json"
+    np.testing.assert_allclose(sess.q, cal.apply(sess.raw), atol=1e-12)
+    assert sess.q.shape == (s.frames, 24) and sess.calibration.rules == cal.rules
+    # an explicit calibration overrides the session's own; a mismatched one is refused
+    other = calibration_from_gains(22, 2 * model.gains, model.offsets, model.thumb_cross)
+    np.testing.assert_allclose(load_glove_session(s.path, calibration=other).q, other.apply(sess.raw))
+    with pytest.raises(ValueError, match="18 sensors"):
+        load_glove_session(s.path, calibration=calibration_from_gains(18, model.gains[:18], model.offsets[:18]))
+    # recordings: raw-only files get their angles from calibration.json beside them
+    from jaxhand import Recording, load_recording, write_recording
+
+    raw = model.to_raw(np.random.default_rng(0).uniform(0, 0.5, (30, 24)))
+    write_recording(tmp_path / "rec", Recording(np.arange(30) / 100.0, None, raw, None, {}))
+    assert load_recording(tmp_path / "rec").q is None
+    cal.save(tmp_path / "rec" / "calibration.json")
+    rec = load_recording(tmp_path / "rec")
+    assert rec.q_source == "calibration"
+    np.testing.assert_allclose(rec.q, cal.apply(raw))
+    (tmp_path / "rec" / "calibration.json").write_text("{not json")
+    with pytest.raises(ValueError, match="cannot read calibration"):
+        load_recording(tmp_path / "rec")
+
+
+def test_calibration_file_keeps_gains_and_rules(tmp_path):
+    model = CyberGloveModel(18, seed=5)
+    cal = calibration_from_gains(18, model.gains, model.offsets, 0.25, "left", 0.6)
+    cal.save(tmp_path / "c.json")
+    back = SensorCalibration.load(tmp_path / "c.json")
+    assert back.rules == {"thumb_cross": 0.25, "side": "left", "dip_ratio": 0.6, "middle_abd_fraction": 0.0}
+    np.testing.assert_allclose(back.with_gains(model.gains, model.offsets).K, cal.K, atol=1e-12)
+    with pytest.raises(ValueError, match="affine"):
+        SensorCalibration(cal.K, cal.b, cal.sensor_names).with_gains(model.gains, model.offsets)

@@ -2,8 +2,10 @@
 
 A session is a directory holding ``header.json`` (glove identity and settings, written
 first), ``frames.csv`` (one line a record, appended and flushed at least every 0.25 s,
-fsynced every 2 s), ``events.csv`` (start, disconnects, reconnects, stop) and, after a
-clean stop, ``summary.json``. SIGKILL loses at most the last quarter second; SIGINT
+fsynced every 2 s), ``events.csv`` (start, disconnects, reconnects, stop), with a sensor
+calibration ``calibration.json`` (copied in at the start, so the session carries the map
+it was recorded with and ``load_glove_session`` applies it), and, after a clean stop,
+``summary.json``. SIGKILL loses at most the last quarter second; SIGINT
 and SIGTERM lose nothing that was received. A disconnect is survived by reopening the
 port (the same session goes on, the ``segment`` column counts reconnections). An
 existing session is never overwritten: a new name is chosen.
@@ -106,13 +108,21 @@ class _Writer:
 
 def record(port: str, out, rate: float = 100.0, minutes: float | None = None, max_frames: int | None = None,
            timestamp: bool = True, status: bool = True, reconnect: bool = True, reconnect_timeout: float = 30.0,
-           baudrate: int = 115200, timeout: float = 1.0, status_line: bool = True, stop_event=None) -> RecordingSummary:
+           baudrate: int = 115200, timeout: float = 1.0, status_line: bool = True, stop_event=None,
+           calibration=None) -> RecordingSummary:
     """Record from the glove on ``port`` into a new session directory under ``out``.
+
+    ``calibration`` (a ``SensorCalibration`` or the path of its JSON file) is checked
+    against the glove's sensor count and saved into the session as ``calibration.json``.
 
     Stops after ``minutes`` or ``max_frames``, on SIGINT/SIGTERM (when called from the
     main thread), when ``stop_event`` is set, or when the glove stays away longer than
     ``reconnect_timeout``. Returns what was kept.
     """
+    from ._sensors import SensorCalibration
+
+    if calibration is not None and not isinstance(calibration, SensorCalibration):
+        calibration = SensorCalibration.load(calibration)  # a bad file fails before anything is created
     path = new_session_dir(out)
     stop = stop_event or threading.Event()
     why = {"by": ""}
@@ -147,6 +157,9 @@ def record(port: str, out, rate: float = 100.0, minutes: float | None = None, ma
                 with glove:
                     n = glove._n_sensors
                     if writer is None:
+                        if calibration is not None and calibration.n_sensors != n:
+                            raise GloveError(f"the calibration is for a {calibration.n_sensors}-sensor glove; "
+                                             f"this glove has {n} sensors")
                         identity = glove.identity()
                         actual = glove.set_rate(rate)
                         glove.set_timestamp(timestamp)
@@ -155,6 +168,9 @@ def record(port: str, out, rate: float = 100.0, minutes: float | None = None, ma
                                   "settings": {"rate_hz": actual, "timestamp": timestamp, "status_byte": status,
                                                "baudrate": baudrate},
                                   "started_unix": time.time(), "units": {"host_time": "s", "raw": "counts"}}
+                        if calibration is not None:
+                            calibration.save(path / "calibration.json")
+                            header["calibration"] = "calibration.json"
                         tmp = path / "header.json.part"
                         tmp.write_text(json.dumps(header, indent=2))
                         os.replace(tmp, path / "header.json")
@@ -231,11 +247,19 @@ class GloveSession:
     raw: np.ndarray  # (N, n_sensors) int
     truncated_tail: bool
     summary: dict | None
+    calibration: object = None  # the SensorCalibration applied, or None
+    q: np.ndarray | None = None  # (N, 24) joint angles, radians, when a calibration was applied
 
 
-def load_glove_session(path) -> GloveSession:
-    """Load a recorder session; a final line cut by a crash is dropped (and reported)."""
+def load_glove_session(path, calibration=None) -> GloveSession:
+    """Load a recorder session; a final line cut by a crash is dropped (and reported).
+
+    Joint angles ``.q`` (radians) come from ``calibration`` (a ``SensorCalibration`` or
+    its file) or, by default, from the session's own ``calibration.json``; without
+    either, ``.q`` is None and only the raw counts are returned.
+    """
     from .._recording import RecordingError
+    from ._sensors import SensorCalibration
 
     path = Path(path)
     try:
@@ -272,4 +296,15 @@ def load_glove_session(path) -> GloveSession:
     summary = None
     if (path / "summary.json").exists():
         summary = json.loads((path / "summary.json").read_text())
-    return GloveSession(path, header, frame, host_time, segment, gts, st, errors, raw, truncated, summary)
+    if calibration is None and (path / "calibration.json").exists():
+        calibration = path / "calibration.json"
+    q = None
+    if calibration is not None:
+        if not isinstance(calibration, SensorCalibration):
+            calibration = SensorCalibration.load(calibration)
+        if calibration.n_sensors != n:
+            raise RecordingError(f"{path}: the calibration is for {calibration.n_sensors} sensors, "
+                                 f"the session has {n}")
+        q = calibration.apply(raw)
+    return GloveSession(path, header, frame, host_time, segment, gts, st, errors, raw, truncated, summary,
+                        calibration, q)

@@ -82,6 +82,7 @@ class SensorCalibration:
         b: ``(24,)`` radians.
         sensor_names: the glove's sensor order.
         gains_deg, offsets: per-sensor values when the calibration came from them (else None).
+        rules: the glove rules ``calibration_from_gains`` used with them (else None).
     """
 
     K: np.ndarray
@@ -89,6 +90,7 @@ class SensorCalibration:
     sensor_names: tuple[str, ...]
     gains_deg: np.ndarray | None = None
     offsets: np.ndarray | None = None
+    rules: dict | None = None  # thumb_cross, side, dip_ratio, middle_abd_fraction of a per-sensor map
 
     def __post_init__(self):
         self.K = np.asarray(self.K, float)
@@ -132,6 +134,8 @@ class SensorCalibration:
         if self.gains_deg is not None:
             d["gains_deg_per_count"] = self.gains_deg.tolist()
             d["offsets_counts"] = self.offsets.tolist()
+        if self.rules is not None:
+            d["rules"] = dict(self.rules)
         return d
 
     @classmethod
@@ -142,7 +146,14 @@ class SensorCalibration:
             raise ValueError("calibration joint order differs from JOINT_NAMES")
         gains = d.get("gains_deg_per_count")
         return cls(np.radians(d["K_deg_per_count"]), np.radians(d["b_deg"]), tuple(d["sensor_names"]),
-                   None if gains is None else np.asarray(gains), None if gains is None else np.asarray(d["offsets_counts"]))
+                   None if gains is None else np.asarray(gains), None if gains is None else np.asarray(d["offsets_counts"]),
+                   d.get("rules"))
+
+    def with_gains(self, gains_deg, offsets) -> "SensorCalibration":
+        """The same glove rules with new per-sensor gains and offsets."""
+        if self.rules is None:
+            raise ValueError("this calibration is a general affine map, not per-sensor gains and offsets")
+        return calibration_from_gains(self.n_sensors, gains_deg, offsets, **self.rules)
 
     def save(self, path) -> None:
         from .._recording import atomic_output
@@ -158,22 +169,17 @@ class SensorCalibration:
             raise ValueError(f"cannot read calibration {path}: {e}") from None
 
 
-def calibration_from_gains(n_sensors, gains_deg, offsets, thumb_cross=0.3, side="right", dip_ratio=2 / 3,
-                           middle_abd_fraction=0.0, full=False):
-    """Joint angles from per-sensor gains and offsets, as an affine map of the raw values.
+def sensor_to_joint_matrix(n_sensors, thumb_cross=0.3, side="right", dip_ratio=2 / 3, middle_abd_fraction=0.0,
+                           full=False) -> np.ndarray:
+    """``W (24, n)`` radians of joint per radian of sensor angle: ``q = W a``.
 
-    Sensor angles are ``gain * (raw - offset)``; joints follow by inverting the
-    joint-to-sensor map, completed by rules for what the glove does not measure: the CMC
-    joints share the palm arch in proportion to ``ARCH_WEIGHTS`` (the least-norm split),
-    middle MCP abduction is ``middle_abd_fraction`` times the middle-index sensor (the
-    middle finger is the reference), and on 18-sensor gloves DIP = ``dip_ratio`` * PIP.
-
-    Returns a ``SensorCalibration`` (or, with ``full``, ``(K (26, n), b (26,))`` including
-    the two wrist angles).
+    Inverts the joint-to-sensor map, completed by rules for what the glove does not
+    measure: the CMC joints share the palm arch in proportion to ``ARCH_WEIGHTS`` (the
+    least-norm split), middle MCP abduction is ``middle_abd_fraction`` times the
+    middle-index sensor (the middle finger is the reference), and on 18-sensor gloves
+    DIP = ``dip_ratio`` * PIP. With ``full``, ``(26, n)``: the two wrist angles too.
     """
     names = sensor_names(n_sensors)
-    gains_deg = np.asarray(gains_deg, float)
-    offsets = np.asarray(offsets, float)
     M = joint_to_sensor_matrix(n_sensors, thumb_cross, side)
     j = joint_index
     rows, rhs = [], []
@@ -194,19 +200,39 @@ def calibration_from_gains(n_sensors, gains_deg, offsets, thumb_cross=0.3, side=
             rows.append(row)
             rhs.append(None)
     S = np.vstack([M, np.array(rows)])
-    Sinv = np.linalg.inv(S)
     n = len(names)
-    G = np.zeros((26, n))
-    G[:n] = np.diag(np.radians(gains_deg))
+    E = np.zeros((26, n))  # sensor angles -> right-hand side of S x = E a
+    E[:n] = np.eye(n)
     for r, spec in enumerate(rhs):
         if spec is not None:
             idx, frac = spec
-            G[n + r, idx] = frac * np.radians(gains_deg[idx])
-    K = Sinv @ G
+            E[n + r, idx] = frac
+    W = np.linalg.solve(S, E)
+    return W if full else W[:24]
+
+
+def calibration_from_gains(n_sensors, gains_deg, offsets, thumb_cross=0.3, side="right", dip_ratio=2 / 3,
+                           middle_abd_fraction=0.0, full=False):
+    """Joint angles from per-sensor gains and offsets, as an affine map of the raw values.
+
+    Sensor angles are ``gain * (raw - offset)``; joints follow by
+    ``sensor_to_joint_matrix`` (its rules fill in what the glove does not measure).
+
+    Returns a ``SensorCalibration`` that remembers its gains, offsets and rules (so a
+    fit can refine them), or, with ``full``, ``(K (26, n), b (26,))`` including the two
+    wrist angles.
+    """
+    names = sensor_names(n_sensors)
+    gains_deg = np.asarray(gains_deg, float)
+    offsets = np.asarray(offsets, float)
+    W = sensor_to_joint_matrix(n_sensors, thumb_cross, side, dip_ratio, middle_abd_fraction, full=True)
+    K = W * np.radians(gains_deg)[None, :]
     b = -K @ offsets
     if full:
         return K, b
-    return SensorCalibration(K[:24], b[:24], names, gains_deg, offsets)
+    rules = {"thumb_cross": float(thumb_cross), "side": side, "dip_ratio": float(dip_ratio),
+             "middle_abd_fraction": float(middle_abd_fraction)}
+    return SensorCalibration(K[:24], b[:24], names, gains_deg, offsets, rules)
 
 
 def measured_joints(n_sensors: int) -> tuple[str, ...]:
