@@ -6,11 +6,12 @@ Every fit here is shown to recover a known truth on ``data_synth`` data (tests/)
 from ._bounded import BoundedResult, minimize_bounded
 from ._couplings_fit import CouplingFit, RelationFit, fit_couplings, integrated_autocorr_time
 from ._geometry_fit import GeometryFit, IdentifiabilityWarning, calibrate_geometry
+from ._geometry_posterior import GeometryPosterior, sample_geometry
 from ._posterior import CouplingPosterior, sample_couplings, sample_hierarchical
 from ._sensor_fit import SensorFit, fit_sensor_calibration
 
 __all__ = [
-    "BoundedResult", "CouplingFit", "CouplingPosterior", "GeometryFit", "IdentifiabilityWarning", "RelationFit",
+    "BoundedResult", "CouplingFit", "CouplingPosterior", "GeometryFit", "GeometryPosterior", "IdentifiabilityWarning", "RelationFit",
     "SensorFit", "calibrate_geometry", "fit_couplings", "fit_sensor_calibration", "integrated_autocorr_time",
-    "minimize_bounded", "sample_couplings", "sample_hierarchical",
+    "minimize_bounded", "sample_couplings", "sample_geometry", "sample_hierarchical",
 ]

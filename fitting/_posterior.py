@@ -145,6 +145,41 @@ def _save_chain(path, chain, meta):
     os.replace(tmp, path)
 
 
+def run_ensemble(log_prob, p0, moves, seed, steps, max_steps, chunk, chain_path, meta, progress, min_tau_multiple):
+    """Run emcee (``vectorize=True``) in chunks until the chain is ``min_tau_multiple``
+    autocorrelation times long or ``max_steps`` is reached, saving the chain after each
+    chunk. Returns ``(sampler, steps done, tau, converged, flat samples, ESS, message)``."""
+    import emcee
+
+    walkers, dim = p0.shape
+    sampler = emcee.EnsembleSampler(walkers, dim, log_prob, vectorize=True, moves=moves)
+    sampler.random_state = np.random.RandomState(seed).get_state()  # reproducible moves
+    max_steps = max(max_steps or steps, steps)
+    state = p0
+    done = 0
+    tau = np.full(dim, np.inf)
+    while True:
+        n = min(chunk, (steps if done < steps else max_steps) - done)
+        if n <= 0:
+            break
+        state = sampler.run_mcmc(state, n, progress=progress, skip_initial_state_check=done > 0)
+        done += n
+        if chain_path is not None:
+            _save_chain(chain_path, sampler.get_chain(), {**meta, "steps": done})
+        tau = sampler.get_autocorr_time(tol=0)
+        if done >= steps and (np.all(done >= min_tau_multiple * tau) or done >= max_steps):
+            break
+    converged = bool(np.all(done >= min_tau_multiple * tau))
+    burn = int(min(2 * np.max(tau), done // 2))
+    thin = max(1, int(np.min(tau) / 2))
+    flat = sampler.get_chain(discard=burn, thin=thin, flat=True)
+    ess = (done - burn) * walkers / tau
+    msg = (f"converged: chain is {done / np.max(tau):.0f} autocorrelation times long" if converged else
+           f"NOT converged: chain is only {done / np.max(tau):.0f} autocorrelation times long "
+           f"(want {min_tau_multiple:.0f}); run longer")
+    return sampler, done, tau, converged, flat, ess, msg
+
+
 def sample_couplings(postures, table: CouplingTable | str = "circular", *, walkers: int = 32, steps: int = 5000,
                      max_steps: int | None = None, seed: int = 0, offset: bool = False, chain_path=None,
                      progress: bool = False, min_tau_multiple: float = 50.0, chunk: int = 1000,
@@ -199,32 +234,10 @@ def sample_couplings(postures, table: CouplingTable | str = "circular", *, walke
         # so the posterior is close to Gaussian with a diagonal covariance)
         moves = emcee.moves.GaussianMove(np.diag((2.38**2 / dim) * scale**2))
         move_note = f"; {walkers} walkers < 2 x {dim} parameters: Gaussian Metropolis moves"
-    sampler = emcee.EnsembleSampler(walkers, dim, log_prob, vectorize=True, moves=moves)
-    sampler.random_state = np.random.RandomState(seed).get_state()  # reproducible moves
-    max_steps = max_steps or steps
-    state = p0
-    done = 0
-    tau = np.full(dim, np.inf)
     meta = {"pairs": [list(r.pair) for r in table], "table": table.name, "walkers": walkers, "seed": seed}
-    while True:
-        n = min(chunk, (steps if done < steps else max_steps) - done)
-        if n <= 0:
-            break
-        state = sampler.run_mcmc(state, n, progress=progress, skip_initial_state_check=done > 0)
-        done += n
-        if chain_path is not None:
-            _save_chain(chain_path, sampler.get_chain(), {**meta, "steps": done})
-        tau = sampler.get_autocorr_time(tol=0)
-        if done >= steps and (np.all(done >= min_tau_multiple * tau) or done >= max_steps):
-            break
-    converged = bool(np.all(done >= min_tau_multiple * tau))
-    burn = int(min(2 * np.max(tau), done // 2))
-    thin = max(1, int(np.min(tau) / 2))
-    flat = sampler.get_chain(discard=burn, thin=thin, flat=True)
-    ess = (done - burn) * walkers / tau
-    msg = (f"converged: chain is {done / np.max(tau):.0f} autocorrelation times long" if converged else
-           f"NOT converged: chain is only {done / np.max(tau):.0f} autocorrelation times long "
-           f"(want {min_tau_multiple:.0f}); run longer")
+    run = run_ensemble(log_prob, p0, moves, seed, steps, max_steps, chunk, chain_path, meta, progress,
+                       min_tau_multiple)
+    sampler, done, tau, converged, flat, ess, msg = run
     msg += move_note
     paper = {r.pair: (float(r.fraction) if r.fraction is not None else None) for r in table}
     return CouplingPosterior([r.pair for r in table], flat[:, :K], sampler.get_chain(), tau,

@@ -382,26 +382,67 @@ def cmd_calibrate(args) -> int:
 
     from ._geometry import HandGeometry
     from ._recording import atomic_output
+    from .glove import SensorCalibration
 
     recs = _load_session_recordings(args.session)
-    q = [r.q for r in recs.values() if r.q is not None and r.markers is not None]
-    m = [r.markers for r in recs.values() if r.q is not None and r.markers is not None]
-    if not q:
-        raise CliError(f"{args.session}: no recording with joint angles and fingertip markers")
-    q, m = np.concatenate(q), np.concatenate(m)
-    n_hold = max(int(len(q) * args.holdout), 1)
+    glove_cal = None
+    if args.glove_calibration:
+        try:
+            glove_cal = SensorCalibration.load(args.glove_calibration)
+        except ValueError as e:
+            raise CliError(str(e)) from None
+    elif args.fit_sensors:
+        raise CliError("--fit-sensors refines a glove calibration: give the starting one with --glove-calibration")
+    if glove_cal is not None:
+        # angles from the raw counts through the glove calibration, not from the angle columns
+        use = [r for r in recs.values() if r.raw is not None and r.markers is not None]
+        if not use:
+            raise CliError(f"{args.session}: no recording with raw glove counts and fingertip markers")
+        data, m = np.concatenate([r.raw for r in use]).astype(float), np.concatenate([r.markers for r in use])
+    else:
+        use = [r for r in recs.values() if r.q is not None and r.markers is not None]
+        if not use:
+            raise CliError(f"{args.session}: no recording with joint angles and fingertip markers")
+        data, m = np.concatenate([r.q for r in use]), np.concatenate([r.markers for r in use])
+    n_hold = max(int(len(data) * args.holdout), 1)
     init = (HandGeometry.from_hand_size(args.hand_length / 1000, args.hand_breadth / 1000, args.side)
             if args.hand_length else HandGeometry.default(args.side))
+    kw = dict(markers=m[:-n_hold], initial=init, marker_sd_mm=args.marker_sd, fit_marker_frame=args.fit_marker_frame)
+    if glove_cal is not None:
+        kw.update(raw=data[:-n_hold], sensors=glove_cal, fit_sensors=args.fit_sensors)
+    else:
+        kw.update(postures=data[:-n_hold])
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        fit = fitting.calibrate_geometry(q[:-n_hold], markers=m[:-n_hold], initial=init, marker_sd_mm=args.marker_sd,
-                                         fit_marker_frame=args.fit_marker_frame)
-    ev = fit.evaluate(q[-n_hold:], m[-n_hold:], init)
+        try:
+            fit = fitting.calibrate_geometry(**kw)
+        except ValueError as e:
+            raise CliError(f"{args.session}: {e}") from None
+    if glove_cal is not None:
+        ev = fit.evaluate(None, m[-n_hold:], init, raw=data[-n_hold:], baseline_sensors=glove_cal)
+    else:
+        ev = fit.evaluate(data[-n_hold:], m[-n_hold:], init)
     out = {"geometry": fit.geometry.to_dict(), "fit": {"values_mm": fit.values_mm, "stderr_mm": fit.stderr_mm,
                                                        "undetermined": fit.undetermined, "residual_rms_mm": fit.residual_rms_mm,
-                                                       "converged": fit.converged, "held_out": ev},
+                                                       "converged": fit.converged, "held_out": ev, "notes": fit.notes},
            "source": str(args.session)}
-    with atomic_output(args.output) as fh:
+    out_path = Path(args.output)
+    written = [out_path]
+    if args.fit_sensors:
+        glove_path = out_path.with_name(out_path.stem + ".glove.json")
+        fit.sensors.save(glove_path)
+        out["fit"]["sensors"] = {"gains_deg_per_count": fit.sensor_gains_deg, "gains_se": fit.sensor_gains_se_deg,
+                                 "offsets_counts": fit.sensor_offsets, "offsets_se": fit.sensor_offsets_se,
+                                 "calibration_file": glove_path.name}
+        written.append(glove_path)
+    post = None
+    if args.posterior_steps:
+        chain = out_path.with_name(out_path.stem + ".chain.npz")
+        post = fitting.sample_geometry(fit, steps=args.posterior_steps, seed=args.seed, chain_path=chain,
+                                       progress=not args.json)
+        out["posterior"] = post.to_dict()
+        written.append(chain)
+    with atomic_output(out_path) as fh:
         json.dump(out, fh, indent=2, default=float)
     if args.json:
         print(json.dumps(out["fit"], default=float))
@@ -409,9 +450,13 @@ def cmd_calibrate(args) -> int:
     print(fit.report())
     for w in caught:
         print(f"warning: {w.message}")
+    if post is not None:
+        print(post.summary())
+    base = "the anthropometric default" + (" read through the starting glove calibration" if glove_cal else "")
     print(f"held-out frames: fingertip error {ev['fitted']:.2f} mm with the fitted hand, {ev['baseline']:.2f} mm with "
-          f"the anthropometric default ({ev['improvement_percent']:.0f} % better)")
-    print(f"wrote {args.output}")
+          f"{base} ({ev['improvement_percent']:.0f} % better)")
+    for path in written:
+        print(f"wrote {path}")
     return 0
 
 
@@ -604,6 +649,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--marker-sd", type=float, default=1.0, help="marker noise SD in mm (default 1)")
     p.add_argument("--fit-marker-frame", action="store_true", help="also fit the marker-to-wrist transform")
     p.add_argument("--holdout", type=float, default=0.2, help="fraction of frames held out to check the fit")
+    p.add_argument("--glove-calibration", metavar="JSON", help="read the angles from the raw glove counts through this "
+                   "calibration (instead of the angle columns)")
+    p.add_argument("--fit-sensors", action="store_true", help="refine the glove's gains and offsets jointly with the "
+                   "lengths; writes OUTPUT.glove.json beside the hand file")
+    p.add_argument("--posterior-steps", type=int, default=0, metavar="N",
+                   help="also sample the posterior with emcee for N steps (chain in OUTPUT.chain.npz)")
+    p.add_argument("--seed", type=int, default=0, help="emcee seed (default 0)")
     p.add_argument("--json", action="store_true", help="print JSON")
     _add_hand_options(p)
     p.set_defaults(func=cmd_calibrate)

@@ -87,3 +87,31 @@ def test_console_script_help():
         assert cmd in r.stdout
         sub = subprocess.run([sys.executable, "-m", "jaxhand.cli", cmd, "--help"], capture_output=True, text=True)
         assert sub.returncode == 0 and "usage:" in sub.stdout
+
+
+def test_calibrate_with_glove_sensors_and_posterior(tmp_path, capsys):
+    import data_synth as ds
+    from jaxhand.glove import calibration_from_gains
+
+    sess = ds.synthesize_session(tmp_path / "s", user_seed=3, grasps=("free",), frames=700)
+    truth = json.loads((sess / "session.json").read_text())["ground_truth"]["glove_model"]
+    g, o = np.array(truth["gains_deg_per_count"]), np.array(truth["offsets_counts"])
+    start = calibration_from_gains(truth["n_sensors"], g * 1.03, o + 1.0, truth["thumb_cross"], truth["side"])
+    start.save(tmp_path / "start.json")
+    assert main(["calibrate", str(sess), "-o", str(tmp_path / "u.json"), "--glove-calibration",
+                 str(tmp_path / "start.json"), "--fit-sensors"]) == 0
+    text = capsys.readouterr().out
+    assert "gain (deg/count)" in text and "u.glove.json" in text
+    out = json.loads((tmp_path / "u.json").read_text())
+    assert out["fit"]["sensors"]["calibration_file"] == "u.glove.json"
+    from jaxhand.glove import SensorCalibration
+
+    fitted = SensorCalibration.load(tmp_path / "u.glove.json")
+    # the fitted gains moved back towards the truth from the 3 % error they started with
+    i = fitted.sensor_names.index("index_mcp")
+    assert abs(fitted.gains_deg[i] / g[i] - 1) < 0.03
+    assert main(["calibrate", str(sess), "-o", str(tmp_path / "p.json"), "--posterior-steps", "150", "--json"]) == 0
+    post = json.loads((tmp_path / "p.json").read_text())["posterior"]
+    assert post["steps"] == 150 and len(post["parameters"]) == 19 and (tmp_path / "p.chain.npz").exists()
+    assert main(["calibrate", str(sess), "-o", str(tmp_path / "x.json"), "--fit-sensors"]) == 2
+    assert "--glove-calibration" in capsys.readouterr().err

@@ -398,3 +398,40 @@ def test_pinches_refine_a_sensor_calibration_from_imprecise_references():
     with pytest.raises(ValueError, match="1..4"):
         fitting.fit_sensor_calibration(raw, told, side=u.side, pinch_raw=raw[:10], pinch_finger=np.zeros(10, int),
                                        geometry=u.geometry)
+
+
+@pytest.fixture(scope="module")
+def small_fit():
+    u = ds.sample_users(1, 7)[0]
+    rec = ds.grasp_recording(u.geometry, "free", 400, seed=7)
+    m, _ = ds.marker_positions(u.geometry, rec.q, seed=8, noise_mm=1.0)
+    init = HandGeometry.from_hand_size(u.hand_length, u.hand_breadth, u.side)
+    return u, fitting.calibrate_geometry(rec.q, markers=m, initial=init)
+
+
+def test_geometry_posterior_matches_the_jacobian_and_saves_its_chain(small_fit, tmp_path):
+    _, f = small_fit
+    post = fitting.sample_geometry(f, steps=2500, seed=1, chain_path=tmp_path / "chain.npz")
+    assert post.names == LENGTH_NAMES and post.walkers == 2 * 19 + 2
+    # near-linear model: the posterior is the Laplace approximation (mean at the optimum,
+    # spread = the Jacobian's standard errors); ~1,000+ effective samples per parameter
+    for n in LENGTH_NAMES:
+        assert abs(post.mean[n] - f.values_mm[n]) < 0.15 * f.stderr_mm[n]
+        assert 0.88 < post.sd[n] / f.stderr_mm[n] < 1.12, (n, post.sd[n], f.stderr_mm[n])
+        lo, hi = post.interval[n]
+        assert lo < f.values_mm[n] < hi
+    assert np.min(post.ess) > 500 and 0.1 < post.acceptance < 0.6
+    assert post.converged == bool(np.all(post.steps >= 50 * post.tau))
+    with np.load(tmp_path / "chain.npz", allow_pickle=False) as z:
+        assert z["chain"].shape == (post.steps, post.walkers, 19)
+    assert "Jacobian SE" in post.summary() and post.to_dict()["parameters"][0]["name"] == "thumb_L1"
+
+
+def test_geometry_posterior_is_seeded_and_finite(small_fit):
+    _, f = small_fit
+    a = fitting.sample_geometry(f, steps=60, seed=3, chunk=30)
+    b = fitting.sample_geometry(f, steps=60, seed=3, chunk=30)
+    np.testing.assert_array_equal(a.chain, b.chain)
+    assert np.all(np.isfinite(a.chain)) and not a.converged and "NOT converged" in a.message
+    with pytest.raises(ValueError, match="too few"):
+        fitting.sample_geometry(f, walkers=10, steps=10)
