@@ -42,22 +42,37 @@ def _effective_angles(q):
     return jnp.stack(cols, axis=-1)
 
 
+def _effective_columns(q):
+    """A sequence of 24 joint-angle arrays -> the 24 effective angles, as a list."""
+    out = [q[0], q[1], q[1] + q[2], q[1] + q[2] + q[3]]
+    for k in range(4):
+        o = 4 + 5 * k
+        a3 = q[o + 2]
+        a4 = a3 + q[o + 3]
+        out += [q[o], q[o + 1], a3, a4, a4 + q[o + 4]]
+    return out
+
+
 def _chain_closed_form(L_thumb, L_fingers, s, c):
-    """Per finger, the chain pose as (R: 3x3 nested list, p: 3 list) of (...,) arrays."""
+    """Per finger, the chain pose as (R: 3x3 nested list, p: 3 list) of (...,) arrays.
+
+    ``s``, ``c``: sequences of 24 ``(...,)`` arrays, the sines and cosines of the
+    effective angles (``_effective_angles``).
+    """
     out = []
-    zero = jnp.zeros_like(c[..., 0])
+    zero = jnp.zeros_like(c[0])
     # thumb: Rz(t1) Rx(pi/2) [Rz(phi), (px, py, 0)]
-    c1, s1, cp, sp = c[..., 0], s[..., 0], c[..., 3], s[..., 3]
-    px = L_thumb[0] * c[..., 1] + L_thumb[1] * c[..., 2] + L_thumb[2] * cp
-    py = L_thumb[0] * s[..., 1] + L_thumb[1] * s[..., 2] + L_thumb[2] * sp
+    c1, s1, cp, sp = c[0], s[0], c[3], s[3]
+    px = L_thumb[0] * c[1] + L_thumb[1] * c[2] + L_thumb[2] * cp
+    py = L_thumb[0] * s[1] + L_thumb[1] * s[2] + L_thumb[2] * sp
     R = [[c1 * cp, -c1 * sp, s1], [s1 * cp, -s1 * sp, -c1], [sp, cp, zero]]
     out.append((R, [c1 * px, s1 * px, py]))
     for k in range(4):
         o = 4 + 5 * k
         L = L_fingers[k]
-        c1, s1, c2, s2, c5, s5 = c[..., o], s[..., o], c[..., o + 1], s[..., o + 1], c[..., o + 4], s[..., o + 4]
-        px = L[1] * c[..., o + 2] + L[2] * c[..., o + 3] + L[3] * c5
-        py = L[1] * s[..., o + 2] + L[2] * s[..., o + 3] + L[3] * s5
+        c1, s1, c2, s2, c5, s5 = c[o], s[o], c[o + 1], s[o + 1], c[o + 4], s[o + 4]
+        px = L[1] * c[o + 2] + L[2] * c[o + 3] + L[3] * c5
+        py = L[1] * s[o + 2] + L[2] * s[o + 3] + L[3] * s5
         # Ry(-t2) Rz(phi)
         M = [[c2 * c5, -c2 * s5, -s2], [s5, c5, zero], [s2 * c5, -s2 * s5, c2]]
         pm = [L[0] + c2 * px, py, s2 * px]
@@ -79,7 +94,8 @@ def _fingertip_poses_core(thumb_lengths, finger_lengths, bases, q, side):
     s, c = sincos(_effective_angles(q))
     # Materialise sin/cos once; otherwise XLA recomputes them inside each output fusion.
     s, c = jax.lax.optimization_barrier((s, c))
-    chains = _chain_closed_form(thumb_lengths.astype(dtype), finger_lengths.astype(dtype), s, c)
+    chains = _chain_closed_form(thumb_lengths.astype(dtype), finger_lengths.astype(dtype),
+                                [s[..., i] for i in range(N_JOINTS)], [c[..., i] for i in range(N_JOINTS)])
     bases = bases.astype(dtype)
     zero = jnp.zeros_like(q[..., 0])
     one = jnp.ones_like(zero)

@@ -31,20 +31,12 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from ._fk import _fingertip_poses_core
-from ._geometry import MIRROR, HandGeometry
+from ._fk import _chain_closed_form, _effective_columns, _mirror_chain
+from ._geometry import HandGeometry
+from ._trig import arccos, atan2, sincos, wrap_angle
 from ._validate import check_finite, check_geometry, check_last_axes
 
 REDUNDANCY_EPS = 1e-6  # |sin(MCP abduction)| below this: CMC blends towards the redundancy rule
-
-
-def _inv_rigid(T):
-    R = T[..., :3, :3]
-    Rt = jnp.swapaxes(R, -1, -2)
-    p = -jnp.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
-    top = jnp.concatenate([Rt, p[..., None]], -1)
-    bottom = jnp.broadcast_to(jnp.asarray([0, 0, 0, 1], T.dtype), T.shape[:-2] + (1, 4))
-    return jnp.concatenate([top, bottom], -2)
 
 
 def _two_link(jx, jy, La, Lb):
@@ -52,101 +44,143 @@ def _two_link(jx, jy, La, Lb):
     r2 = jx * jx + jy * jy
     c = (r2 - La * La - Lb * Lb) / (2 * La * Lb)
     ok = jnp.abs(c) <= 1 + 1e-6  # the forward-kinematics check below is the real test
-    second = jnp.arccos(jnp.clip(c, -1.0, 1.0))
-    first = jnp.arctan2(jy, jx) - jnp.arctan2(Lb * jnp.sin(second), La + Lb * jnp.cos(second))
+    c = jnp.clip(c, -1.0, 1.0)
+    second = arccos(c)
+    s = jnp.sqrt(jnp.maximum((1 - c) * (1 + c), 0.0))  # sin(second) >= 0
+    first = atan2(jy, jx) - atan2(Lb * s, La + Lb * c)
     return first, second, ok
 
 
 def _wrap(a):
-    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
+    return wrap_angle(a)
 
 
-def _finger_ik(T, L, cmc_prior):
-    """T (..., 4, 4) in the finger's base frame; L (4,). Returns q (..., 5), reach_ok (...)."""
-    R, p = T[..., :3, :3], T[..., :3, 3]
-    ax, ay, az = R[..., 0, 2], R[..., 1, 2], R[..., 2, 2]
+def _finger_ik(R, p, L, cmc_prior):
+    """Tip pose in the finger's base frame as ``R`` (3x3 nested list) and ``p`` (3 list) of
+    ``(...,)`` arrays; L (4,). Returns the 5 joint angles (a list) and reach_ok (...)."""
+    ax, ay, az = R[0][2], R[1][2], R[2][2]
     sab = jnp.sqrt(ax * ax + ay * ay)  # = |sin(t2)|
     redundant = sab < REDUNDANCY_EPS
     # Eq. 3 with the quadrant kept in (-pi/2, pi/2]: sign of a_x folds into the sine of t2
-    sgn = jnp.where(ax < 0, -1.0, 1.0).astype(T.dtype)
+    sgn = jnp.where(ax < 0, -1.0, 1.0).astype(ax.dtype)
     exact_zero = sab == 0
-    t1_orient = jnp.arctan2(sgn * jnp.where(exact_zero, 0.0, ay), sgn * jnp.where(exact_zero, 1.0, ax))
+    t1_orient = atan2(sgn * jnp.where(exact_zero, 0.0, ay), sgn * jnp.where(exact_zero, 1.0, ax))
     # redundant case: nearest CMC to the prior for which the DIP joint is reachable
     L4, L5, L6, L7 = L[0], L[1], L[2], L[3]
-    phi_tot = jnp.arctan2(R[..., 1, 0], R[..., 0, 0])  # t1 + flexions when t2 = 0
-    jx, jy = p[..., 0] - L7 * jnp.cos(phi_tot), p[..., 1] - L7 * jnp.sin(phi_tot)
+    # t1 + flexions when t2 = 0: its cosine and sine are R[0, 0] and R[1, 0]
+    nrm = jnp.sqrt(R[0][0] ** 2 + R[1][0] ** 2)
+    nrm = jnp.where(nrm > 0, nrm, 1.0)
+    jx, jy = p[0] - L7 * R[0][0] / nrm, p[1] - L7 * R[1][0] / nrm
     rho = jnp.sqrt(jx * jx + jy * jy)
-    psi = jnp.arctan2(jy, jx)
+    psi = atan2(jy, jx)
     denom = jnp.maximum(2 * rho * L4, 1e-30)
     c_far = (rho * rho + L4 * L4 - (L5 + L6) ** 2) / denom  # cos(psi - t1) >= c_far
     c_near = (rho * rho + L4 * L4 - (L5 - L6) ** 2) / denom  # cos(psi - t1) <= c_near
-    d_min = jnp.arccos(jnp.clip(c_near, -1.0, 1.0))
-    d_max = jnp.arccos(jnp.clip(c_far, -1.0, 1.0))
+    d_min = arccos(jnp.clip(c_near, -1.0, 1.0))
+    d_max = arccos(jnp.clip(c_far, -1.0, 1.0))
     delta = _wrap(cmc_prior - psi)
     mag = jnp.clip(jnp.abs(delta), d_min, d_max)
     t1_red = psi + jnp.where(delta < 0, -mag, mag)
     # blend over |sin t2| < REDUNDANCY_EPS so the answer is continuous in the pose
     wgt = jnp.clip(sab / REDUNDANCY_EPS, 0.0, 1.0) ** 2
     t1 = jnp.where(redundant, t1_orient + (1 - wgt) * _wrap(t1_red - t1_orient), t1_orient)
-    c1, s1 = jnp.cos(t1), jnp.sin(t1)
-    t2 = jnp.arctan2(-(c1 * ax + s1 * ay), az)
-    c2, s2 = jnp.cos(t2), jnp.sin(t2)
+    # materialise the chain's intermediate angles: XLA would otherwise recompute each
+    # one inside every later fusion that uses it (5x slower here)
+    t1 = jax.lax.optimization_barrier(t1)
+    s1, c1 = sincos(t1)
+    t2 = jax.lax.optimization_barrier(atan2(-(c1 * ax + s1 * ay), az))
+    s2, c2 = sincos(t2)
     # strip CMC and abduction: p' = Ry(t2) (Rz(-t1) p - [L4, 0, 0])
-    x0, y0 = c1 * p[..., 0] + s1 * p[..., 1] - L4, -s1 * p[..., 0] + c1 * p[..., 1]
-    z0 = p[..., 2]
+    x0, y0 = c1 * p[0] + s1 * p[1] - L4, -s1 * p[0] + c1 * p[1]
+    z0 = p[2]
     px, py = c2 * x0 + s2 * z0, y0
     # planar orientation: first column of Ry(t2) Rz(-t1) R
-    n0x = c1 * R[..., 0, 0] + s1 * R[..., 1, 0]
-    n0y = -s1 * R[..., 0, 0] + c1 * R[..., 1, 0]
-    n0z = R[..., 2, 0]
-    phi = jnp.arctan2(n0y, c2 * n0x + s2 * n0z)
-    t3, t4, ok = _two_link(px - L7 * jnp.cos(phi), py - L7 * jnp.sin(phi), L5, L6)
+    n0x = c1 * R[0][0] + s1 * R[1][0]
+    n0y = -s1 * R[0][0] + c1 * R[1][0]
+    n0z = R[2][0]
+    phi = jax.lax.optimization_barrier(atan2(n0y, c2 * n0x + s2 * n0z))
+    sp, cp = sincos(phi)
+    t3, t4, ok = _two_link(px - L7 * cp, py - L7 * sp, L5, L6)
     t5 = _wrap(phi - t3 - t4)
-    return jnp.stack([t1, t2, _wrap(t3), t4, t5], -1), ok
+    return [t1, t2, _wrap(t3), t4, t5], ok
 
 
-def _thumb_ik(T, L):
-    R, p = T[..., :3, :3], T[..., :3, 3]
-    t1 = jnp.arctan2(R[..., 0, 2], -R[..., 1, 2])
-    c1, s1 = jnp.cos(t1), jnp.sin(t1)
+def _thumb_ik(R, p, L):
+    t1 = atan2(R[0][2], -R[1][2])
+    s1, c1 = sincos(t1)
     # Rx(-pi/2) Rz(-t1): (x, y, z) -> (c1 x + s1 y, z, -(-s1 x + c1 y))
-    px, py = c1 * p[..., 0] + s1 * p[..., 1], p[..., 2]
-    nx, ny = c1 * R[..., 0, 0] + s1 * R[..., 1, 0], R[..., 2, 0]
-    phi = jnp.arctan2(ny, nx)
+    px, py = c1 * p[0] + s1 * p[1], p[2]
+    nx, ny = c1 * R[0][0] + s1 * R[1][0], R[2][0]
+    phi = atan2(ny, nx)
+    sp, cp = sincos(phi)
     L1, L2, L3 = L[0], L[1], L[2]
-    t2, t3, ok = _two_link(px - L3 * jnp.cos(phi), py - L3 * jnp.sin(phi), L1, L2)
+    t2, t3, ok = _two_link(px - L3 * cp, py - L3 * sp, L1, L2)
     t4 = _wrap(phi - t2 - t3)
-    return jnp.stack([t1, _wrap(t2), t3, t4], -1), ok
+    return [t1, _wrap(t2), t3, t4], ok
+
+
+def _local_frames(bases, tips, f, side):
+    """Finger ``f``'s tip pose in its base frame, ``B^-1 T`` (mirrored for a left hand),
+    as (R 3x3 nested list, p 3 list) of ``(...,)`` arrays: no batched 4x4 products."""
+    B = bases[f]
+    Rt = [[tips[..., f, i, j] for j in range(3)] for i in range(3)]
+    d = [tips[..., f, i, 3] - B[i, 3] for i in range(3)]
+    R = [[sum(B[k, i] * Rt[k][j] for k in range(3)) for j in range(3)] for i in range(3)]
+    p = [sum(B[k, i] * d[k] for k in range(3)) for i in range(3)]
+    if side == "left":
+        R, p = _mirror_chain(R, p)
+    return R, p
 
 
 @functools.partial(jax.jit, static_argnames=("side",))
-def _analytic_core(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):
+def _analytic_columns(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):
+    """The 24 joint angles as separate ``(...,)`` arrays, and ``valid (..., 5)``.
+
+    Columns stay separate so XLA emits each as a vectorised loop; stacking them inside
+    the same computation fused the whole solution into one scalar concatenate loop,
+    8x slower (see ``analytic_ik``).
+    """
     dtype = tips.dtype
     bases = bases.astype(dtype)
-    S = jnp.asarray(MIRROR, dtype)
-    local = []
-    for f in range(5):
-        Binv = _inv_rigid(bases[f])
-        Tl = Binv @ tips[..., f, :, :]
-        if side == "left":
-            Tl = S @ Tl @ S
-        local.append(Tl)
-    qt, ok_t = _thumb_ik(local[0], thumb_lengths.astype(dtype))
-    qs, oks = [qt], [ok_t]
+    L_t, L_f = thumb_lengths.astype(dtype), finger_lengths.astype(dtype)
+    cols, oks = [], []
+    qt, ok = _thumb_ik(*_local_frames(bases, tips, 0, side), L_t)
+    cols += qt
+    oks.append(ok)
     for k in range(4):
-        qf, okf = _finger_ik(local[k + 1], finger_lengths[k].astype(dtype), cmc_prior[..., k].astype(dtype))
-        qs.append(qf)
-        oks.append(okf)
-    q = jnp.concatenate(qs, -1)
+        qf, ok = _finger_ik(*_local_frames(bases, tips, k + 1, side), L_f[k], cmc_prior[..., k].astype(dtype))
+        cols += qf
+        oks.append(ok)
     # verify by forward kinematics: a pose the chain cannot produce is flagged invalid
-    back = _fingertip_poses_core(thumb_lengths, finger_lengths, bases, q, side)
+    eff = _effective_columns(cols)
+    sc = [sincos(a) for a in eff]
+    chains = _chain_closed_form(L_t, L_f, [x[0] for x in sc], [x[1] for x in sc])
     tol = 1e-6 if dtype == jnp.float64 else 2e-3  # relative to finger length; radians
-    scale = jnp.concatenate([jnp.sum(thumb_lengths, keepdims=True), jnp.sum(finger_lengths, -1)]).astype(dtype)
-    scale = jnp.reshape(scale, (1,) * (q.ndim - 1) + (5,))
-    pos_err = jnp.linalg.norm(back[..., :3, 3] - tips[..., :3, 3], axis=-1)
-    rot_err = jnp.max(jnp.abs(back[..., :3, :3] - tips[..., :3, :3]), axis=(-1, -2))
-    valid = (pos_err <= tol * scale) & (rot_err <= tol) & jnp.stack(oks, -1)
-    return q, valid
+    valid = []
+    for f, (R, p) in enumerate(chains):
+        if side == "left":
+            R, p = _mirror_chain(R, p)
+        B = bases[f]
+        scale = jnp.sum(L_t) if f == 0 else jnp.sum(L_f[f - 1])
+        pos2, rot = 0.0, 0.0
+        for r in range(3):
+            pr = B[r, 3] + B[r, 0] * p[0] + B[r, 1] * p[1] + B[r, 2] * p[2]
+            pos2 = pos2 + (pr - tips[..., f, r, 3]) ** 2
+            for j in range(3):
+                Rr = B[r, 0] * R[0][j] + B[r, 1] * R[1][j] + B[r, 2] * R[2][j]
+                rot = jnp.maximum(rot, jnp.abs(Rr - tips[..., f, r, j]))
+        valid.append((jnp.sqrt(pos2) <= tol * scale) & (rot <= tol) & oks[f])
+    return tuple(cols), tuple(valid)
+
+
+@jax.jit
+def _stack_last(cols, valid):
+    return jnp.stack(cols, -1), jnp.stack(valid, -1)
+
+
+def _analytic_core(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):
+    """``(q (..., 24), valid (..., 5))``; two compiled steps (see ``_analytic_columns``)."""
+    return _stack_last(*_analytic_columns(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side))
 
 
 def analytic_ik(geometry: HandGeometry, tip_poses, cmc_prior=None):

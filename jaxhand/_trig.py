@@ -50,3 +50,51 @@ def _sincos_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
     s, c = sincos(x)
     return (s, c), (c * dx, -s * dx)
+
+
+# atan on [0, tan(pi/8)] (Cephes atanf minimax coefficients; error ~1e-7, float32 rounding)
+_A1, _A2, _A3, _A4 = (np.float32(8.05374449538e-2), np.float32(-1.38776856032e-1), np.float32(1.99777106478e-1),
+                      np.float32(-3.33329491539e-1))
+_TAN_PI_8 = np.float32(0.41421356237)
+_PI, _PI_2, _PI_4 = np.float32(np.pi), np.float32(np.pi / 2), np.float32(np.pi / 4)
+
+
+def _atan2_f32(y, x):
+    ax, ay = jnp.abs(x), jnp.abs(y)
+    mx, mn = jnp.maximum(ax, ay), jnp.minimum(ax, ay)
+    t = mn / jnp.where(mx > 0, mx, np.float32(1.0))  # in [0, 1]; atan2(0, 0) = 0
+    big = t > _TAN_PI_8
+    z = jnp.where(big, (t - np.float32(1.0)) / (t + np.float32(1.0)), t)
+    z2 = z * z
+    r = (((_A1 * z2 + _A2) * z2 + _A3) * z2 + _A4) * z2 * z + z
+    r = jnp.where(big, r + _PI_4, r)
+    r = jnp.where(ay > ax, _PI_2 - r, r)
+    r = jnp.where(x < 0, _PI - r, r)
+    return jnp.where(y < 0, -r, r)
+
+
+@jax.custom_jvp
+def atan2(y, x):
+    """``arctan2(y, x)`` elementwise; float32 uses a polynomial (XLA's runs at ~80 M/s here)."""
+    if y.dtype == jnp.float32 and x.dtype == jnp.float32:
+        return _atan2_f32(y, x)
+    return jnp.arctan2(y, x)
+
+
+@atan2.defjvp
+def _atan2_jvp(primals, tangents):
+    (y, x), (dy, dx) = primals, tangents
+    r2 = x * x + y * y
+    safe = jnp.where(r2 > 0, r2, 1.0)
+    return atan2(y, x), jnp.where(r2 > 0, (x * dy - y * dx) / safe, 0.0)
+
+
+def arccos(c):
+    """``arccos(c)`` for ``c`` in [-1, 1], through ``atan2`` (float32: the fast path)."""
+    return atan2(jnp.sqrt(jnp.maximum((1 - c) * (1 + c), 0.0)), c)
+
+
+def wrap_angle(a):
+    """``a`` wrapped to (-pi, pi], without trigonometry."""
+    two_pi = 2 * np.pi
+    return a - two_pi * jnp.ceil((a - np.pi) / two_pi)
