@@ -9,12 +9,13 @@ index of a set of frames is the mean of the percentages over fingers and frames.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from ._fk import _positions_closed_form
+from ._fk import _tip_positions_from_columns
 from ._geometry import HandGeometry
 from ._validate import check_angles, check_geometry
 
@@ -35,17 +36,37 @@ class FingertipError(NamedTuple):
     mean_percent: jax.Array
 
 
-def _error_core(thumb_lengths, finger_lengths, bases, q_ref, q_rec, side):
-    p_ref = _positions_closed_form(thumb_lengths, finger_lengths, bases, q_ref, side)
-    p_rec = _positions_closed_form(thumb_lengths, finger_lengths, bases, q_rec, side)
-    d = jnp.sqrt(jnp.sum((p_ref - p_rec) ** 2, -1)) * 1000.0
-    lengths = jnp.concatenate([jnp.sum(thumb_lengths, -1, keepdims=True), jnp.sum(finger_lengths, -1)]).astype(d.dtype)
-    lengths = jnp.reshape(lengths, (1,) * (d.ndim - 1) + (5,))
-    pct = 100.0 * d / (1000.0 * lengths)
-    return FingertipError(d, pct, jnp.mean(d, -1), jnp.mean(pct, -1))
+def _error_columns(thumb_lengths, finger_lengths, bases, ref_cols, rec_cols, side):
+    """Per finger, the error in mm and percent, as 5-tuples of ``(...,)`` arrays."""
+    dtype = ref_cols[0].dtype
+    L_t, L_f, bases = thumb_lengths.astype(dtype), finger_lengths.astype(dtype), bases.astype(dtype)
+    p_ref = _tip_positions_from_columns(L_t, L_f, bases, ref_cols, side)
+    p_rec = _tip_positions_from_columns(L_t, L_f, bases, rec_cols, side)
+    lengths = [jnp.sum(L_t)] + [jnp.sum(L_f[k]) for k in range(4)]
+    mm = tuple(jnp.sqrt(sum((a - b) ** 2 for a, b in zip(p_ref[f], p_rec[f]))) * 1000.0 for f in range(5))
+    pct = tuple(m * (0.1 / lengths[f]) for f, m in enumerate(mm))  # 100 * mm / (1000 * metres)
+    return mm, pct
 
 
-_error_jit = jax.jit(_error_core, static_argnames=("side",))
+@jax.jit
+def _error_assemble(mm, pct):
+    """Second compiled step: stacking in the first would fuse the whole chain into one
+    scalar concatenate loop (see ``analytic_ik``)."""
+    mm, pct = jnp.stack(mm, -1), jnp.stack(pct, -1)
+    return FingertipError(mm, pct, jnp.mean(mm, -1), jnp.mean(pct, -1))
+
+
+@functools.partial(jax.jit, static_argnames=("side",))
+def _error_step(thumb_lengths, finger_lengths, bases, q_ref, q_rec, side):
+    lead = q_ref.shape[:-1]
+    a, b = q_ref.reshape(-1, 24).T, q_rec.reshape(-1, 24).T  # rows are contiguous columns
+    mm, pct = _error_columns(thumb_lengths, finger_lengths, bases, [a[i] for i in range(24)],
+                             [b[i] for i in range(24)], side)
+    return tuple(x.reshape(lead) for x in mm), tuple(x.reshape(lead) for x in pct)
+
+
+def _error_jit(thumb_lengths, finger_lengths, bases, q_ref, q_rec, side):
+    return _error_assemble(*_error_step(thumb_lengths, finger_lengths, bases, q_ref, q_rec, side))
 
 
 def fingertip_error(geometry: HandGeometry, q_ref, q_rec) -> FingertipError:

@@ -82,6 +82,22 @@ def _chain_closed_form(L_thumb, L_fingers, s, c):
     return out
 
 
+def _tip_positions_from_columns(L_thumb, L_fingers, bases, cols, side):
+    """Fingertip positions in the wrist frame from 24 joint-angle arrays ``(...,)``:
+    a list of 5 ``[x, y, z]`` lists of ``(...,)`` arrays. Nothing is stacked, so XLA
+    emits the whole chain as vectorised elementwise loops (see ``analytic_ik``)."""
+    eff = _effective_columns(cols)
+    sc = [sincos(a) for a in eff]
+    chains = _chain_closed_form(L_thumb, L_fingers, [x[0] for x in sc], [x[1] for x in sc])
+    out = []
+    for f, (_R, p) in enumerate(chains):
+        if side == "left":
+            p = [p[0], p[1], -p[2]]
+        B = bases[f]
+        out.append([B[r, 3] + B[r, 0] * p[0] + B[r, 1] * p[1] + B[r, 2] * p[2] for r in range(3)])
+    return out
+
+
 def _mirror_chain(R, p):
     """S R S and S p for S = diag(1, 1, -1)."""
     R = [[(-R[i][j] if (i == 2) != (j == 2) else R[i][j]) for j in range(3)] for i in range(3)]

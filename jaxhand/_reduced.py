@@ -7,6 +7,7 @@ unit rows. Built from a coupling table (relations resolved transitively, e.g.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -15,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._couplings import NINE_DOF_NAMES, SIX_DOF_NAMES, SIX_DOF_RELATIONS, CouplingTable, coupling_table
-from ._error import FingertipError, _error_core
+from ._error import FingertipError, _error_assemble, _error_columns
 from ._geometry import HandGeometry
 from ._limits import JointLimits, joint_limits
 from ._names import JOINT_NAMES, N_JOINTS, joint_index
@@ -200,17 +201,30 @@ class Reconstruction(NamedTuple):
     within_limits: jax.Array
 
 
-def _reconstruct_core(thumb_lengths, finger_lengths, bases, desc, lower, upper, q, side, method):
-    z = q[..., desc.indices] if method == "select" else _project_lstsq.__wrapped__(desc, q)
-    q_rec = _expand.__wrapped__(desc, z)
-    err = _error_core(thumb_lengths, finger_lengths, bases, q, q_rec, side)
-    lo, hi = _lead(lower.astype(q.dtype), q.ndim), _lead(upper.astype(q.dtype), q.ndim)
+@functools.partial(jax.jit, static_argnames=("side", "method"))
+def _reconstruct_step(thumb_lengths, finger_lengths, bases, desc, lower, upper, q, side, method):
+    """Everything per element, on contiguous joint rows ``(24, N)``; the per-finger errors
+    come back unstacked (``_error_assemble`` stacks them in a second compiled step)."""
+    lead = q.shape[:-1]
+    dtype = q.dtype
+    flat = q.reshape(-1, N_JOINTS)
+    z = flat[:, desc.indices] if method == "select" else _project_lstsq.__wrapped__(desc, flat)
+    A, off = desc.matrix.astype(dtype), desc.offset.astype(dtype)
+    q_rec = z @ A.T + off[None, :]
+    refT = flat.T
+    recT = A @ z.T + off[:, None]  # the same numbers, joint-major for the chain
+    mm, pct = _error_columns(thumb_lengths, finger_lengths, bases, [refT[i] for i in range(N_JOINTS)],
+                             [recT[i] for i in range(N_JOINTS)], side)
     tol = 1e-6
-    within = jnp.all((q_rec >= lo - tol) & (q_rec <= hi + tol), axis=-1)
-    return Reconstruction(q_rec, err, within)
+    within = jnp.all((recT >= lower.astype(dtype)[:, None] - tol) & (recT <= upper.astype(dtype)[:, None] + tol), axis=0)
+    return (q_rec.reshape(lead + (N_JOINTS,)), tuple(m.reshape(lead) for m in mm), tuple(x.reshape(lead) for x in pct),
+            within.reshape(lead))
 
 
-_reconstruct_jit = jax.jit(_reconstruct_core, static_argnames=("side", "method"))
+def _reconstruct_jit(thumb_lengths, finger_lengths, bases, desc, lower, upper, q, side, method):
+    q_rec, mm, pct, within = _reconstruct_step(thumb_lengths, finger_lengths, bases, desc, lower, upper, q, side,
+                                               method)
+    return Reconstruction(q_rec, _error_assemble(mm, pct), within)
 
 
 def reconstruct(geometry: HandGeometry, description: ReducedDescription | str, q, method: str = "select",
