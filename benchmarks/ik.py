@@ -89,8 +89,6 @@ def main(argv=None):
             ("solve_ik positions", lambda: jaxhand.solve_ik(hand, pos), lambda r: np.asarray(r.converged).mean()),
             ("solve_ik poses", lambda: jaxhand.solve_ik(hand, poses), lambda r: np.asarray(r.converged).mean()),
         ]:
-            if label == "solve_ik poses" and n > 10_000:
-                continue  # the pose path is the general (vmapped jacfwd) one: measured up to 1e4
             t0 = time.perf_counter()
             res = jax.block_until_ready(fn())
             first = time.perf_counter() - t0
