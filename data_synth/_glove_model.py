@@ -128,6 +128,16 @@ class CyberGloveModel:
         x = np.asarray(raw, float) @ K.T + b
         return x[..., :24], x[..., 24:]
 
+    def representable(self, q, dip_ratio: float = 2 / 3, middle_abd_fraction: float = 0.0) -> np.ndarray:
+        """``q (..., 24)`` as this glove reports it with exact sensors: the joints it does not
+        measure follow its rules (CMC joints from the palm arch, abductions relative to the
+        middle finger, DIPs from PIPs on 18 sensors). Data made this way fit the glove's
+        model exactly, so a fit of its sensors has no rule error to absorb."""
+        from jaxhand.glove import sensor_to_joint_matrix
+
+        W = sensor_to_joint_matrix(self.n_sensors, self.thumb_cross, self.side, dip_ratio, middle_abd_fraction)
+        return np.asarray(q, float) @ (W @ self._M[:, :24]).T
+
     def measured_joints(self) -> tuple[str, ...]:
         """Joints the glove determines without a rule (abductions: relative to middle)."""
         skip = {"middle_mcp_abd", "index_mcp_abd", "ring_mcp_abd", "little_mcp_abd"} | set(ARCH_WEIGHTS)

@@ -179,3 +179,16 @@ def test_write_then_load_bit_identical(tmp_path):
     np.testing.assert_array_max_ulp(back.q, q, maxulp=2)
     np.testing.assert_array_max_ulp(back.markers, m, maxulp=2)
     np.testing.assert_array_equal(back.time, t)
+
+
+@pytest.mark.parametrize("n", [18, 22])
+def test_glove_representable_postures(n):
+    model = ds.CyberGloveModel(n, seed=2, side="left")
+    q = np.random.default_rng(1).uniform(0, 0.6, (40, 24))
+    r = model.representable(q)
+    np.testing.assert_allclose(model.representable(r), r, atol=1e-12)  # a projection
+    # the glove reads the same sensor angles from both, and measures its own joints exactly
+    np.testing.assert_allclose(model.sensor_angles_deg(r), model.sensor_angles_deg(q), atol=1e-9)
+    for j in model.measured_joints():
+        if not j.endswith("_abd"):
+            np.testing.assert_allclose(r[:, joint_index(j)], q[:, joint_index(j)], atol=1e-12)

@@ -286,15 +286,6 @@ def test_hierarchical_population_ratio():
 
 # --- glove sensors fitted with the lengths, and pinches refining a sensor calibration ------
 
-def _glove_representable(model, q):
-    """Postures as the glove's own rules would report them (CMC split, middle reference)."""
-    from jaxhand.glove import joint_to_sensor_matrix, sensor_to_joint_matrix
-
-    P = (sensor_to_joint_matrix(model.n_sensors, model.thumb_cross, model.side)
-         @ joint_to_sensor_matrix(model.n_sensors, model.thumb_cross, model.side)[:, :24])
-    return q @ P.T
-
-
 @pytest.mark.slow
 def test_sensor_gains_fitted_jointly_with_link_lengths():
     from jaxhand.glove import calibration_from_gains
@@ -302,7 +293,7 @@ def test_sensor_gains_fitted_jointly_with_link_lengths():
     u = ds.sample_users(1, 5)[0]
     rec = ds.grasp_recording(u.geometry, "free", 3600, seed=5)
     glove = ds.CyberGloveModel(22, side=u.side, seed=16)
-    q = _glove_representable(glove, rec.q)
+    q = glove.representable(rec.q)
     raw = glove.to_raw(q, seed=8)
     m, _ = ds.marker_positions(u.geometry, q, seed=11, noise_mm=1.0)
     rng = np.random.default_rng(5)
@@ -364,7 +355,7 @@ def test_pinches_refine_a_sensor_calibration_from_imprecise_references():
     u = ds.sample_users(1, 3)[0]
     model = ds.CyberGloveModel(22, seed=6, side=u.side)
     pin = ds.grasp_recording(u.geometry, "pinch", 2000, seed=8)
-    qp = _glove_representable(model, pin.q)
+    qp = model.representable(pin.q)
     idx = np.flatnonzero(pin.pinch_finger > 0)
     # keep the contacts exact for the postures the glove can report (its thumb is measured exactly)
     tips = np.asarray(jaxhand.fingertip_positions(u.geometry, qp[idx]))

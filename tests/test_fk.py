@@ -102,6 +102,30 @@ def test_fast_float32_sincos_accuracy():
     np.testing.assert_allclose(np.asarray(c, float), np.cos(x.astype(float)), atol=3e-7)
 
 
+def test_fast_float32_atan2_arccos_wrap():
+    from jaxhand._trig import arccos, atan2, wrap_angle
+
+    rng = np.random.default_rng(0)
+    y = rng.normal(size=200_000).astype(np.float32)
+    x = rng.normal(size=200_000).astype(np.float32)
+    # axes, the origin, the diagonal and both sides of the branch cut
+    y[:8], x[:8] = [0, 0, 0, 1, -1, 1, -1, 1e-30], [0, 1, -1, 0, 0, 1, -1, -1]
+    a = np.asarray(atan2(jnp.asarray(y), jnp.asarray(x)), float)
+    b = np.arctan2(y.astype(float), x.astype(float))
+    b[0] = 0.0
+    np.testing.assert_allclose(np.angle(np.exp(1j * (a - b))), 0.0, atol=4e-7)
+    assert np.all(np.abs(a) <= np.pi + 1e-6)
+    c = np.linspace(-1, 1, 100_001).astype(np.float32)
+    np.testing.assert_allclose(np.asarray(arccos(jnp.asarray(c)), float), np.arccos(c.astype(float)), atol=5e-7)
+    w = np.asarray(wrap_angle(jnp.asarray(np.linspace(-20, 20, 10_001))))  # float64 under the test config
+    np.testing.assert_allclose(np.angle(np.exp(1j * (w - np.linspace(-20, 20, 10_001)))), 0.0, atol=1e-12)
+    assert np.all((w > -np.pi) & (w <= np.pi))
+    # exact derivative: d atan2 = (x dy - y dx) / (x^2 + y^2), zero at the origin instead of NaN
+    gy, gx = jax.grad(lambda yy, xx: atan2(yy, xx), argnums=(0, 1))(jnp.float32(0.3), jnp.float32(-0.4))
+    np.testing.assert_allclose([gy, gx], [-0.4 / 0.25, -0.3 / 0.25], rtol=1e-6)
+    assert np.isfinite(jax.grad(lambda v: atan2(v, v))(jnp.float32(0.0)))
+
+
 # --- gradients: jacfwd, jacrev and central finite differences ------------------------
 
 def _positions_fn(geometry):
