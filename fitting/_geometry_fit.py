@@ -464,6 +464,9 @@ def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None
             so[nm] = float("nan") if bad else float(offsets[i])
             sos[nm] = float("inf") if bad else float(se[n_geo + m_s + k])
         q_fit = jnp.asarray(fitted_cal.apply(raw_arr))
+        notes.append("sensor standard errors count the marker noise only: noise in the raw counts (quantisation) "
+                     "is an error in the inputs that biases fitted gains by a few per cent on synthetic data, "
+                     "more than these errors say; check the result against reference postures")
         # errors in the raw counts are not modelled: a sensor whose signal spans few counts
         # has its gain pulled towards zero (regression dilution) by at least the rounding's share
         for i in sensor_idx:
