@@ -318,7 +318,8 @@ def test_sensor_gains_fitted_jointly_with_link_lengths():
     assert max(abs(f.sensor_offsets[s] - glove.offsets[names.index(s)]) for s in flex) < 2.0
     assert all(not n.startswith("wrist") for n in f.sensor_gains_deg)  # the wrist never moves a fingertip
     # small-range sensors are flagged for their quantisation bias
-    assert any("quantisation" in note for note in f.notes)
+    assert any("spans only" in note and "abduction" in note for note in f.notes)
+    assert any("marker noise only" in note for note in f.notes)
     # held-out frames: the fitted hand and glove beat the fitted hand with the starting glove
     ev = f.evaluate(None, m[hold], fixed.geometry, raw=raw[hold])
     assert ev["fitted"] < ev["baseline"]
