@@ -149,7 +149,7 @@ def _geometry_lengths_mm(g: HandGeometry) -> dict:
 
 def _unpack(theta, bases0, fit_bases, fit_marker_frame):
     """theta -> (thumb, fingers, bases, R, t); sensor parameters, if any, follow and are
-    read by ``_sensor_angles``."""
+    read by ``_postures_from_raw``."""
     thumb = theta[0:3] / 1000.0
     fingers = theta[3:19].reshape(4, 4) / 1000.0
     bases = bases0
@@ -226,8 +226,8 @@ def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None
                        anthropometric_prior: bool = False, prior_sd: float = 0.04, marker_sd_mm: float = 1.0,
                        contact_mm: float = 0.0, contact_sd_mm: float = 0.5, fit_bases: bool = False,
                        fit_marker_frame: bool = False, raw=None, sensors=None, fit_sensors: bool = False,
-                       sensor_prior_pct: float = 5.0, sensor_prior_counts: float = 3.0, method: str = "lm", bounds: tuple[float, float] = (0.6, 1.6),
-                       max_steps: int = 200) -> GeometryFit:
+                       sensor_prior_pct: float = 5.0, sensor_prior_counts: float = 3.0, method: str = "lm",
+                       bounds: tuple[float, float] = (0.6, 1.6), max_steps: int = 200) -> GeometryFit:
     """Estimate a user's link lengths (and optionally bases, marker frame and glove sensors).
 
     Args:

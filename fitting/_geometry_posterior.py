@@ -107,18 +107,19 @@ def sample_geometry(fit: GeometryFit, *, walkers: int | None = None, steps: int 
     free_idx = jnp.asarray(np.flatnonzero(free))
     base = jnp.asarray(theta_hat)
 
-    def log_post(x):
+    def log_post(x, data):
         theta = base.at[free_idx].set(x, unique_indices=True)
-        r = residuals(theta, args)
+        r = residuals(theta, data)
         lp = -0.5 * jnp.sum(r * r) / s2
         ratio = theta[: L0.shape[0]] / L0
         inside = jnp.all((ratio > 0.25) & (ratio < 4.0))
         return jnp.where(inside & jnp.isfinite(lp), lp, -jnp.inf)
 
-    batched = jax.jit(jax.vmap(log_post))
+    # the data go in as an argument, not as constants baked into the compiled program
+    batched = jax.jit(jax.vmap(log_post, in_axes=(0, None)))
 
     def log_prob(xs):
-        return np.asarray(batched(jnp.asarray(xs)))
+        return np.asarray(batched(jnp.asarray(xs), args))
 
     cov = np.asarray(prob["cov"])[np.ix_(free, free)]
     rng = np.random.default_rng(seed)

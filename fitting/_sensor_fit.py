@@ -19,6 +19,7 @@ frame's tip-to-tip gap (``contact_mm``, ``contact_sd_mm``).
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -184,8 +185,12 @@ def _refine_with_pinches(raw, a_ref, resid_counts, gains, offsets, cross, side, 
     gap = jax.jit(gaps)
     rms = lambda th: float(np.sqrt(np.mean(np.sum(np.asarray(gap(th)) ** 2, -1))))  # noqa: E731
     before, after = rms(theta0), rms(sol.value)
-    if not np.isfinite(after) or after > before:
-        raise ValueError(f"the pinch refinement did not fit (tip gap RMS {before:.1f} -> {after:.1f} mm): check the "
-                         "pinch labels and the geometry")
+    if not np.isfinite(after):
+        raise ValueError("the pinch refinement failed (non-finite tip gap): check the pinch frames and the geometry")
+    if after > 5 * max(contact_sd_mm, 1.0):
+        from ._geometry_fit import IdentifiabilityWarning
+
+        warnings.warn(f"pinches contradict the calibration (tip gap RMS {before:.1f} -> {after:.1f} mm after the "
+                      "refinement): check the pinch labels and the geometry", IdentifiabilityWarning, stacklevel=3)
     g, o = maps(sol.value)
     return np.asarray(g), np.asarray(o), {"before": before, "after": after}

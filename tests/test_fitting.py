@@ -385,6 +385,9 @@ def test_pinches_refine_a_sensor_calibration_from_imprecise_references():
     # the finger flexion sensors, well referenced, stay where they were
     fingers = [i for i, s in enumerate(model.sensor_names) if s.startswith(("index", "middle")) and "abd" not in s]
     np.testing.assert_allclose(f1.gains_deg[fingers], f0.gains_deg[fingers], rtol=0.02)
+    with pytest.warns(fitting.IdentifiabilityWarning, match="contradict"):  # every pinch labelled 'little'
+        fitting.fit_sensor_calibration(raw, told, side=u.side, pinch_raw=model.to_raw(qp[train], seed=9),
+                                       pinch_finger=np.full(len(train), 4), geometry=u.geometry)
     with pytest.raises(ValueError, match="geometry"):
         fitting.fit_sensor_calibration(raw, told, side=u.side, pinch_raw=raw[:10], pinch_finger=np.ones(10, int))
     with pytest.raises(ValueError, match="1..4"):
