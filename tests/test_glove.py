@@ -319,3 +319,5 @@ def test_calibration_file_keeps_gains_and_rules(tmp_path):
     np.testing.assert_allclose(back.with_gains(model.gains, model.offsets).K, cal.K, atol=1e-12)
     with pytest.raises(ValueError, match="affine"):
         SensorCalibration(cal.K, cal.b, cal.sensor_names).with_gains(model.gains, model.offsets)
+    with pytest.raises(ValueError, match="rules"):
+        SensorCalibration(cal.K, cal.b, cal.sensor_names, cal.gains_deg, cal.offsets, {"side": "up"})

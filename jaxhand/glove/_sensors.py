@@ -100,6 +100,11 @@ class SensorCalibration:
             raise ValueError(f"K must be (24, {n}) and b (24,), got {self.K.shape} and {self.b.shape}")
         if not (np.all(np.isfinite(self.K)) and np.all(np.isfinite(self.b))):
             raise ValueError("calibration contains NaN or inf")
+        if self.rules is not None:
+            keys = {"thumb_cross", "side", "dip_ratio", "middle_abd_fraction"}
+            if set(self.rules) != keys or self.rules["side"] not in ("right", "left"):
+                raise ValueError(f"calibration rules must be {sorted(keys)} with side 'right' or 'left', "
+                                 f"got {self.rules}")
 
     @property
     def n_sensors(self) -> int:
