@@ -51,7 +51,7 @@ def _error_columns(thumb_lengths, finger_lengths, bases, ref_cols, rec_cols, sid
 @jax.jit
 def _error_assemble(mm, pct):
     """Second compiled step: stacking in the first would fuse the whole chain into one
-    scalar concatenate loop (see ``analytic_ik``)."""
+    scalar concatenate loop (docs/benchmarks.md)."""
     mm, pct = jnp.stack(mm, -1), jnp.stack(pct, -1)
     return FingertipError(mm, pct, jnp.mean(mm, -1), jnp.mean(pct, -1))
 

@@ -85,7 +85,7 @@ def _chain_closed_form(L_thumb, L_fingers, s, c):
 def _tip_positions_from_columns(L_thumb, L_fingers, bases, cols, side):
     """Fingertip positions in the wrist frame from 24 joint-angle arrays ``(...,)``:
     a list of 5 ``[x, y, z]`` lists of ``(...,)`` arrays. Nothing is stacked, so XLA
-    emits the whole chain as vectorised elementwise loops (see ``analytic_ik``)."""
+    emits the whole chain as vectorised elementwise loops (docs/benchmarks.md)."""
     eff = _effective_columns(cols)
     sc = [sincos(a) for a in eff]
     chains = _chain_closed_form(L_thumb, L_fingers, [x[0] for x in sc], [x[1] for x in sc])

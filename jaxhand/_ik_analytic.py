@@ -138,7 +138,7 @@ def _analytic_columns(thumb_lengths, finger_lengths, bases, tips, cmc_prior, sid
 
     Columns stay separate so XLA emits each as a vectorised loop; stacking them inside
     the same computation fused the whole solution into one scalar concatenate loop,
-    8x slower (see ``analytic_ik``).
+    8x slower (docs/benchmarks.md, inverse kinematics).
     """
     dtype = tips.dtype
     bases = bases.astype(dtype)
