@@ -2,7 +2,8 @@
 
 Run: python benchmarks/ik.py [--sizes 1 1000 100000] [--baseline-solves 300]
 Baselines in the same run, per index-finger position solve: roboticstoolbox's C++
-``ets().ik_LM`` (if installed: pip install roboticstoolbox-python) and scipy's
+``ets().ik_LM``, pinocchio's damped-least-squares CLIK loop on the hand exported by
+``jaxhand.export.to_urdf`` (both if installed: ``pip install -e ".[bench]"``) and scipy's
 ``least_squares`` (always). Compile time is reported apart from steady state.
 """
 
@@ -42,6 +43,40 @@ def _scipy_index_solves(hand, targets, q0, n):
         r = least_squares(lambda x, k=k: tip(x) - targets[k, 1], q0[sl], bounds=(lo[sl], hi[sl]), xtol=1e-12, ftol=1e-12)
         ok += np.linalg.norm(tip(r.x) - targets[k, 1]) < 1e-4
     return (time.perf_counter() - t) / n, ok / n
+
+
+def _pinocchio_index_solves(hand, targets, n, iters=1000, eps=1e-7, damp=1e-12, dt=1.0):
+    """Pinocchio's inverse-kinematics example (CLIK), position only, limits by clipping."""
+    try:
+        import pinocchio as pin
+    except Exception as e:  # noqa: BLE001
+        return None, None, f"pinocchio not available ({type(e).__name__})"
+    import tempfile
+
+    from jaxhand.export import to_urdf
+
+    with tempfile.NamedTemporaryFile("w", suffix=".urdf", delete=False) as fh:
+        fh.write(to_urdf(hand))
+    model = pin.buildModelFromUrdf(fh.name)
+    data = model.createData()
+    fid = model.getFrameId("index_tip")
+    lo, hi = model.lowerPositionLimit.copy(), model.upperPositionLimit.copy()
+    q0 = np.clip(0.5 * (lo + hi) * 0.3, lo, hi)
+    ok = 0
+    t = time.perf_counter()
+    for k in range(n):
+        q = q0.copy()
+        for _ in range(iters):
+            pin.forwardKinematics(model, data, q)
+            pin.updateFramePlacement(model, data, fid)
+            err = data.oMf[fid].translation - targets[k, 1]
+            if np.linalg.norm(err) < eps:
+                ok += 1
+                break
+            J = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL_WORLD_ALIGNED)[:3]
+            v = -J.T @ np.linalg.solve(J @ J.T + damp * np.eye(3), err)
+            q = np.clip(pin.integrate(model, q, v * dt), lo, hi)
+    return (time.perf_counter() - t) / n, ok / n, f"pinocchio {pin.__version__} CLIK loop"
 
 
 def _rtb_index_solves(hand, targets, n):
@@ -99,18 +134,20 @@ def main(argv=None):
     q0 = np.clip(0.5 * (lo + hi) * 0.3, lo, hi)
     sp_t, sp_ok = _scipy_index_solves(hand64, t64, q0, args.baseline_solves)
     rtb_t, rtb_ok, rtb_name = _rtb_index_solves(hand64, t64, args.baseline_solves)
+    pin_t, pin_ok, pin_name = _pinocchio_index_solves(hand64, t64, args.baseline_solves)
     print(f"jaxhand {jaxhand.__version__}, jax {jax.__version__}, {jax.default_backend()}, float32")
     print(f"{'solver':22s} {'batch':>7s} {'first call s':>12s} {'hands/s':>11s} {'success':>8s} {'ms/finger':>10s}")
     for label, n, first, rate, ok, per in rows:
         print(f"{label:22s} {n:7d} {first:12.2f} {rate:11.0f} {ok:8.4f} {per:10.5f}")
     print("\nbaselines (index finger, position target, one solve at a time):")
     print(f"{'scipy least_squares (bounded)':36s} {sp_t * 1e3:8.3f} ms/finger  success {sp_ok:.3f}")
-    if rtb_t is not None:
-        print(f"{rtb_name:36s} {rtb_t * 1e3:8.3f} ms/finger  success {rtb_ok:.3f}")
-    else:
-        print(rtb_name)
+    for name, t_, ok_ in ((rtb_name, rtb_t, rtb_ok), (pin_name, pin_t, pin_ok)):
+        if t_ is not None:
+            print(f"{name:36s} {t_ * 1e3:8.3f} ms/finger  success {ok_:.3f}")
+        else:
+            print(name)
     big = [r for r in rows if r[0] == "solve_ik positions"][-1]
-    for name, t in (("scipy", sp_t), ("roboticstoolbox", rtb_t)):
+    for name, t in (("scipy", sp_t), ("roboticstoolbox", rtb_t), ("pinocchio CLIK", pin_t)):
         if t is not None:
             print(f"solve_ik positions at batch {big[1]}: {t * 1e3 / big[5]:.1f}x faster per finger than {name}")
 
