@@ -31,6 +31,8 @@ from jaxhand import FINGERS, HandGeometry
 from jaxhand._fk import _positions_closed_form
 from jaxhand.glove import sensor_to_joint_matrix
 
+from ._sensor_fit import postures_from_counts, refined_sensor_maps
+
 LENGTH_NAMES = ([f"thumb_L{i}" for i in (1, 2, 3)] +
                 [f"{f}_L{i}" for f in FINGERS[1:] for i in (4, 5, 6, 7)])
 BASE_NAMES = [f"{f}_base_{a}" for f in FINGERS for a in "xyz"]
@@ -170,13 +172,10 @@ def _n_geometric(fit_bases, fit_frame) -> int:
 
 def _postures_from_raw(theta, a, k0, raw):
     """Joint angles (N, 24) from raw counts through the (partly fitted) per-sensor map."""
-    idx = a["sensor_idx"]
-    m = idx.shape[0]
-    n = a["gain0"].shape[0]
-    rel = jnp.zeros(n, theta.dtype).at[idx].set(theta[k0:k0 + m] / 100.0, unique_indices=True)
-    gain = a["gain0"] * (1.0 + rel)
-    offset = a["offset0"] + jnp.zeros(n, theta.dtype).at[idx].set(theta[k0 + m:k0 + 2 * m], unique_indices=True)
-    return ((raw - offset[None, :]) * jnp.deg2rad(gain)[None, :]) @ a["W"].T
+    m = a["sensor_idx"].shape[0]
+    gain, offset = refined_sensor_maps(a["gain0"], a["offset0"], a["sensor_idx"], theta[k0:k0 + m],
+                                       theta[k0 + m:k0 + 2 * m])
+    return postures_from_counts(raw, gain, offset, a["W"])
 
 
 @functools.lru_cache(maxsize=32)

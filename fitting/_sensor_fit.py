@@ -22,6 +22,7 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass, field
 
+import jax.numpy as jnp
 import numpy as np
 
 from jaxhand import joint_index
@@ -38,6 +39,20 @@ class SensorFit:
     model: str
     uncalibrated: tuple[str, ...] = ()  # sensors left out (e.g. wrist, without wrist references)
     pinch_rms_mm: dict = field(default_factory=dict)  # tip-to-tip gap RMS before and after the pinch refinement
+
+
+def refined_sensor_maps(gain0, offset0, idx, pct, d_offset):
+    """Per-sensor gains (degrees per count) and offsets (counts) after changes to the
+    sensors ``idx``: gains by ``pct`` per cent, offsets by ``d_offset`` counts (JAX)."""
+    gain = gain0.at[idx].multiply(1.0 + pct / 100.0, unique_indices=True)
+    offset = offset0.at[idx].add(d_offset, unique_indices=True)
+    return gain, offset
+
+
+def postures_from_counts(raw, gain, offset, W):
+    """``raw (N, n)`` counts -> ``(N, 24)`` radians: sensor angles ``gain * (raw - offset)``
+    through the glove's sensor-to-joint matrix ``W (24, n)`` (JAX, differentiable)."""
+    return ((raw - offset[None, :]) * jnp.deg2rad(gain)[None, :]) @ W.T
 
 
 def fit_sensor_calibration(raw, q_ref, wrist=None, model: str = "per-sensor", side: str = "right",
@@ -126,7 +141,6 @@ def fit_sensor_calibration(raw, q_ref, wrist=None, model: str = "per-sensor", si
 def _refine_with_pinches(raw, a_ref, resid_counts, gains, offsets, cross, side, dip_ratio, skip, names, pinch_raw,
                          pinch_finger, geometry, contact_mm, contact_sd_mm):
     import jax
-    import jax.numpy as jnp
     import optimistix as optx
 
     from jaxhand import HandGeometry
@@ -159,13 +173,11 @@ def _refine_with_pinches(raw, a_ref, resid_counts, gains, offsets, cross, side, 
                    jnp.asarray(geometry.bases, float))
 
     def maps(theta):
-        g = g0.at[idx].multiply(1.0 + theta[:m] / 100.0, unique_indices=True)
-        o = o0.at[idx].add(theta[m:], unique_indices=True)
-        return g, o
+        return refined_sensor_maps(g0, o0, idx, theta[:m], theta[m:])
 
     def gaps(theta):
         g, o = maps(theta)
-        q = ((Pj - o[None, :]) * jnp.deg2rad(g)[None, :]) @ W.T
+        q = postures_from_counts(Pj, g, o, W)
         p = _positions_closed_form(L_t, L_f, B, q, geometry.side)
         return (p[:, 0] - p[jnp.arange(p.shape[0]), fj]) * 1000.0  # mm
 

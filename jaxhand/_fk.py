@@ -33,13 +33,7 @@ HALF_PI = np.pi / 2
 
 def _effective_angles(q):
     """(..., 24) joint angles -> (..., 24) angles whose sin/cos the closed form needs."""
-    cols = [q[..., 0], q[..., 1], q[..., 1] + q[..., 2], q[..., 1] + q[..., 2] + q[..., 3]]
-    for k in range(4):
-        o = 4 + 5 * k
-        a3 = q[..., o + 2]
-        a4 = a3 + q[..., o + 3]
-        cols += [q[..., o], q[..., o + 1], a3, a4, a4 + q[..., o + 4]]
-    return jnp.stack(cols, axis=-1)
+    return jnp.stack(_effective_columns([q[..., i] for i in range(N_JOINTS)]), axis=-1)
 
 
 def _effective_columns(q):
@@ -89,19 +83,25 @@ def _tip_positions_from_columns(L_thumb, L_fingers, bases, cols, side):
     eff = _effective_columns(cols)
     sc = [sincos(a) for a in eff]
     chains = _chain_closed_form(L_thumb, L_fingers, [x[0] for x in sc], [x[1] for x in sc])
-    out = []
-    for f, (_R, p) in enumerate(chains):
-        if side == "left":
-            p = [p[0], p[1], -p[2]]
-        B = bases[f]
-        out.append([B[r, 3] + B[r, 0] * p[0] + B[r, 1] * p[1] + B[r, 2] * p[2] for r in range(3)])
-    return out
+    return [_in_wrist_frame(bases[f], None, p, side)[1] for f, (_R, p) in enumerate(chains)]
 
 
 def _mirror_chain(R, p):
     """S R S and S p for S = diag(1, 1, -1)."""
     R = [[(-R[i][j] if (i == 2) != (j == 2) else R[i][j]) for j in range(3)] for i in range(3)]
     return R, [p[0], p[1], -p[2]]
+
+
+def _in_wrist_frame(B, R, p, side):
+    """A chain pose in its finger's base frame -> the wrist frame: ``B S chain S`` (the
+    mirror ``S`` for a left hand only). ``R``: 3x3 nested list of ``(...,)`` arrays, or
+    None for positions only; ``p``: 3 list. Returns ``(R_w or None, p_w)``."""
+    if side == "left":
+        R, p = _mirror_chain(R, p) if R is not None else (None, [p[0], p[1], -p[2]])
+    p_w = [B[r, 3] + B[r, 0] * p[0] + B[r, 1] * p[1] + B[r, 2] * p[2] for r in range(3)]
+    if R is None:
+        return None, p_w
+    return [[B[r, 0] * R[0][j] + B[r, 1] * R[1][j] + B[r, 2] * R[2][j] for j in range(3)] for r in range(3)], p_w
 
 
 @functools.partial(jax.jit, static_argnames=("side",))
@@ -117,14 +117,8 @@ def _fingertip_poses_core(thumb_lengths, finger_lengths, bases, q, side):
     one = jnp.ones_like(zero)
     mats = []
     for f, (R, p) in enumerate(chains):
-        if side == "left":
-            R, p = _mirror_chain(R, p)
-        B = bases[f]
-        rows = []
-        for r in range(3):
-            row = [B[r, 0] * R[0][j] + B[r, 1] * R[1][j] + B[r, 2] * R[2][j] for j in range(3)]
-            row.append(B[r, 3] + B[r, 0] * p[0] + B[r, 1] * p[1] + B[r, 2] * p[2])
-            rows.append(jnp.stack(row, -1))
+        R_w, p_w = _in_wrist_frame(bases[f], R, p, side)
+        rows = [jnp.stack(R_w[r] + [p_w[r]], -1) for r in range(3)]
         rows.append(jnp.stack([zero, zero, zero, one], -1))
         mats.append(jnp.stack(rows, -2))
     return jnp.stack(mats, -3)
@@ -267,27 +261,12 @@ def _positions_closed_form(thumb_lengths, finger_lengths, bases, q, side):
     dtype = q.dtype
     s, c = sincos(_effective_angles(q))
     s, c = jax.lax.optimization_barrier((s, c))
-    L_t, L_f, bases = thumb_lengths.astype(dtype), finger_lengths.astype(dtype), bases.astype(dtype)
-    ps = []
-    c1, s1 = c[..., 0], s[..., 0]
-    px = L_t[0] * c[..., 1] + L_t[1] * c[..., 2] + L_t[2] * c[..., 3]
-    py = L_t[0] * s[..., 1] + L_t[1] * s[..., 2] + L_t[2] * s[..., 3]
-    ps.append([c1 * px, s1 * px, py])
-    for k in range(4):
-        o = 4 + 5 * k
-        L = L_f[k]
-        c1, s1, c2, s2 = c[..., o], s[..., o], c[..., o + 1], s[..., o + 1]
-        px = L[1] * c[..., o + 2] + L[2] * c[..., o + 3] + L[3] * c[..., o + 4]
-        py = L[1] * s[..., o + 2] + L[2] * s[..., o + 3] + L[3] * s[..., o + 4]
-        x = L[0] + c2 * px
-        ps.append([c1 * x - s1 * py, s1 * x + c1 * py, s2 * px])
-    out = []
-    for f, p in enumerate(ps):
-        if side == "left":
-            p = [p[0], p[1], -p[2]]
-        B = bases[f]
-        out.append(jnp.stack([B[r, 3] + B[r, 0] * p[0] + B[r, 1] * p[1] + B[r, 2] * p[2] for r in range(3)], -1))
-    return jnp.stack(out, -2)
+    chains = _chain_closed_form(thumb_lengths.astype(dtype), finger_lengths.astype(dtype),
+                                [s[..., i] for i in range(N_JOINTS)], [c[..., i] for i in range(N_JOINTS)])
+    bases = bases.astype(dtype)
+    # the rotations are never used, so XLA drops them: only the positions are computed
+    return jnp.stack([jnp.stack(_in_wrist_frame(bases[f], None, p, side)[1], -1) for f, (_R, p) in enumerate(chains)],
+                     -2)
 
 
 _positions_core = jax.jit(_positions_closed_form, static_argnames=("side",))

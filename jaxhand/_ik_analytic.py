@@ -31,7 +31,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from ._fk import _chain_closed_form, _effective_columns, _mirror_chain
+from ._fk import _chain_closed_form, _effective_columns, _in_wrist_frame, _mirror_chain
 from ._geometry import HandGeometry
 from ._trig import arccos, atan2, sincos, wrap_angle
 from ._validate import check_finite, check_geometry, check_last_axes
@@ -45,8 +45,8 @@ def _two_link(jx, jy, La, Lb):
     c = (r2 - La * La - Lb * Lb) / (2 * La * Lb)
     ok = jnp.abs(c) <= 1 + 1e-6  # the forward-kinematics check below is the real test
     c = jnp.clip(c, -1.0, 1.0)
-    second = arccos(c)
     s = jnp.sqrt(jnp.maximum((1 - c) * (1 + c), 0.0))  # sin(second) >= 0
+    second = atan2(s, c)  # arccos(c), sharing the square root
     first = atan2(jy, jx) - atan2(Lb * s, La + Lb * c)
     return first, second, ok
 
@@ -158,17 +158,13 @@ def _analytic_columns(thumb_lengths, finger_lengths, bases, tips, cmc_prior, sid
     tol = 1e-6 if dtype == jnp.float64 else 2e-3  # relative to finger length; radians
     valid = []
     for f, (R, p) in enumerate(chains):
-        if side == "left":
-            R, p = _mirror_chain(R, p)
-        B = bases[f]
+        R_w, p_w = _in_wrist_frame(bases[f], R, p, side)
         scale = jnp.sum(L_t) if f == 0 else jnp.sum(L_f[f - 1])
         pos2, rot = 0.0, 0.0
         for r in range(3):
-            pr = B[r, 3] + B[r, 0] * p[0] + B[r, 1] * p[1] + B[r, 2] * p[2]
-            pos2 = pos2 + (pr - tips[..., f, r, 3]) ** 2
+            pos2 = pos2 + (p_w[r] - tips[..., f, r, 3]) ** 2
             for j in range(3):
-                Rr = B[r, 0] * R[0][j] + B[r, 1] * R[1][j] + B[r, 2] * R[2][j]
-                rot = jnp.maximum(rot, jnp.abs(Rr - tips[..., f, r, j]))
+                rot = jnp.maximum(rot, jnp.abs(R_w[r][j] - tips[..., f, r, j]))
         valid.append((jnp.sqrt(pos2) <= tol * scale) & (rot <= tol) & oks[f])
     return tuple(cols), tuple(valid)
 

@@ -305,13 +305,10 @@ def load_recording(path, calibration=None) -> Recording:
     known = {"time_s", *qcols, *rcols, *mcols}
     labels = {h: table[:, col[h]].astype(np.int64) for h in header if h not in known}
     q_source = "file" if q is not None else ""
-    if calibration is None and (path / "calibration.json").exists():
-        calibration = path / "calibration.json"
-    if calibration is not None:
-        from .glove import SensorCalibration
+    from .glove._sensors import find_calibration
 
-        if not isinstance(calibration, SensorCalibration):
-            calibration = SensorCalibration.load(calibration)
+    calibration = find_calibration(calibration, path)
+    if calibration is not None:
         if raw is None:
             raise RecordingError(f"{csv_path}: a glove calibration was given but the file has no raw_ columns")
         if calibration.n_sensors != raw.shape[1]:

@@ -259,7 +259,7 @@ def load_glove_session(path, calibration=None) -> GloveSession:
     either, ``.q`` is None and only the raw counts are returned.
     """
     from .._recording import RecordingError
-    from ._sensors import SensorCalibration
+    from ._sensors import find_calibration
 
     path = Path(path)
     try:
@@ -296,12 +296,9 @@ def load_glove_session(path, calibration=None) -> GloveSession:
     summary = None
     if (path / "summary.json").exists():
         summary = json.loads((path / "summary.json").read_text())
-    if calibration is None and (path / "calibration.json").exists():
-        calibration = path / "calibration.json"
+    calibration = find_calibration(calibration, path)
     q = None
     if calibration is not None:
-        if not isinstance(calibration, SensorCalibration):
-            calibration = SensorCalibration.load(calibration)
         if calibration.n_sensors != n:
             raise RecordingError(f"{path}: the calibration is for {calibration.n_sensors} sensors, "
                                  f"the session has {n}")

@@ -174,6 +174,16 @@ class SensorCalibration:
             raise ValueError(f"cannot read calibration {path}: {e}") from None
 
 
+def find_calibration(calibration, directory):
+    """``calibration`` as a ``SensorCalibration`` (an object or the path of its file), or by
+    default ``directory/calibration.json`` if there is one, else None."""
+    if calibration is None and (Path(directory) / "calibration.json").exists():
+        calibration = Path(directory) / "calibration.json"
+    if calibration is not None and not isinstance(calibration, SensorCalibration):
+        calibration = SensorCalibration.load(calibration)
+    return calibration
+
+
 def sensor_to_joint_matrix(n_sensors, thumb_cross=0.3, side="right", dip_ratio=2 / 3, middle_abd_fraction=0.0,
                            full=False) -> np.ndarray:
     """``W (24, n)`` radians of joint per radian of sensor angle: ``q = W a``.
