@@ -1,12 +1,17 @@
 """Fingertip poses per second: jaxhand side by side with a vectorised NumPy DH chain.
 
 Run: python benchmarks/fk.py [--sizes 1 1000 100000 1000000] [--repeats 5]
-Compile time (first call for a new shape) is reported apart from steady state.
+
+Compile time (lowering and compiling for a new shape, ahead of time) is reported apart
+from the steady state; "first call" is the first public call for that shape, compile and
+the first run included. float32 uses the native kernel when it is available (the status
+line says); the "xla path" column times the XLA closed form alone in the same run.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 import time
 from pathlib import Path
@@ -17,6 +22,8 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)  # so float64 can be measured too; float32 stays float32
 
 import jaxhand  # noqa: E402
+from jaxhand import _native_kernel  # noqa: E402
+from jaxhand._fk import _fingertip_poses_core, _poses_closed_form  # noqa: E402
 from _timing import best_of  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
@@ -28,8 +35,12 @@ def main(argv=None):
     ap.add_argument("--sizes", type=int, nargs="+", default=[1, 1000, 100_000, 1_000_000])
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    status = _native_kernel.native_kernel_status()
+    status_s = time.perf_counter() - t0
     rng = np.random.default_rng(0)
     g64 = jaxhand.HandGeometry.default()
+    xla_path = jax.jit(functools.partial(_poses_closed_form, side=g64.side))
     rows = []
     for dtype in (np.float32, np.float64):
         g = g64.astype(dtype)
@@ -38,17 +49,28 @@ def main(argv=None):
             q_np = rng.uniform(-1.5, 1.5, (n, 24)).astype(dtype)
             q = jax.device_put(q_np)
             t0 = time.perf_counter()
-            jax.block_until_ready(jaxhand.fingertip_poses(g, q))
+            _fingertip_poses_core.lower(*arrs, q, g.side).compile()
             compile_s = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            jax.block_until_ready(jaxhand.fingertip_poses(g, q))
+            first_s = time.perf_counter() - t0
             t_jax = best_of(lambda: jax.block_until_ready(jaxhand.fingertip_poses(g, q)), args.repeats)
+            t_xla = float("nan")
+            if dtype == np.float32:
+                jax.block_until_ready(xla_path(*arrs, q))
+                t_xla = best_of(lambda: jax.block_until_ready(xla_path(*arrs, q)), args.repeats)
             reps = max(1, min(args.repeats, int(2e6 // max(n, 1))))
             t_np = best_of(lambda: tip_poses(*arrs, q_np), reps if n <= 100_000 else 1)
-            rows.append((np.dtype(dtype).name, n, compile_s, n / t_jax, n / t_np, t_np / t_jax))
+            rows.append((np.dtype(dtype).name, n, compile_s, first_s, n / t_jax, n / t_np, t_np / t_jax, n / t_xla))
     print(f"jaxhand {jaxhand.__version__}, jax {jax.__version__}, backend {jax.default_backend()}, "
           f"{jax.device_count()} device(s)")
-    print(f"{'dtype':8s} {'batch':>9s} {'compile s':>10s} {'jaxhand /s':>13s} {'numpy /s':>13s} {'ratio':>7s}")
-    for d, n, c, a, b, r in rows:
-        print(f"{d:8s} {n:9d} {c:10.3f} {a:13.3e} {b:13.3e} {r:7.1f}")
+    print(f"native float32 kernel: {'in use' if status.available else 'NOT in use'} ({status.reason}; "
+          f"{status_s:.2f} s)")
+    print(f"{'dtype':8s} {'batch':>9s} {'compile s':>10s} {'first s':>8s} {'jaxhand /s':>11s} {'numpy /s':>10s} "
+          f"{'ratio':>6s} {'xla path /s':>12s}")
+    for d, n, c, f, a, b, r, x in rows:
+        xs = f"{x:12.3e}" if np.isfinite(x) else f"{'-':>12s}"
+        print(f"{d:8s} {n:9d} {c:10.3f} {f:8.3f} {a:11.3e} {b:10.3e} {r:6.1f} {xs}")
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ from ._fk import (
 from ._geometry import HandGeometry
 from ._limits import JointLimits, joint_limits, limits_table_deg, named_posture
 from ._names import FINGER_SLICES, FINGERS, JOINT_NAMES, finger_index, joint_index
+from ._native_kernel import NativeKernelStatus, native_kernel_status
 
 __version__ = "0.1.0"
 
@@ -24,6 +25,7 @@ __all__ = [
     "JOINT_NAMES",
     "HandGeometry",
     "JointLimits",
+    "NativeKernelStatus",
     "dh_transform",
     "finger_index",
     "fingertip_jacobian",
@@ -34,6 +36,7 @@ __all__ = [
     "joint_limits",
     "limits_table_deg",
     "named_posture",
+    "native_kernel_status",
     "skeleton_points",
 ]
 

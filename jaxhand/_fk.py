@@ -11,6 +11,11 @@ multiplying 4x4 matrices:
 so each hand needs 24 sin/cos pairs and ~300 multiply-adds. A left hand is the chain
 conjugated by the mirror ``S = diag(1, 1, -1)``: ``B S chain(q) S``.
 
+In float32 on CPU the same closed form runs as a native kernel (``_native_kernel``,
+``_native/fingertip_poses.cc``) when it could be built: XLA's CPU back end writes the
+``(..., 5, 4, 4)`` output through a scalar interleaving loop. Its derivatives are those
+of the XLA closed form (a custom JVP), so gradients do not depend on which ran.
+
 ``forward_kinematics`` returns every joint frame using the plain DH product (the
 general, slower path, used by plots, exports and IK).
 """
@@ -23,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _native_kernel
 from ._geometry import HandGeometry
 from ._names import N_JOINTS
 from ._trig import sincos
@@ -104,15 +110,13 @@ def _in_wrist_frame(B, R, p, side):
     return [[B[r, 0] * R[0][j] + B[r, 1] * R[1][j] + B[r, 2] * R[2][j] for j in range(3)] for r in range(3)], p_w
 
 
-@functools.partial(jax.jit, static_argnames=("side",))
-def _fingertip_poses_core(thumb_lengths, finger_lengths, bases, q, side):
-    dtype = q.dtype
+def _poses_closed_form(thumb_lengths, finger_lengths, bases, q, side):
+    """The XLA closed form: geometry in the dtype of ``q`` -> ``(..., 5, 4, 4)``."""
     s, c = sincos(_effective_angles(q))
     # Materialise sin/cos once; otherwise XLA recomputes them inside each output fusion.
     s, c = jax.lax.optimization_barrier((s, c))
-    chains = _chain_closed_form(thumb_lengths.astype(dtype), finger_lengths.astype(dtype),
+    chains = _chain_closed_form(thumb_lengths, finger_lengths,
                                 [s[..., i] for i in range(N_JOINTS)], [c[..., i] for i in range(N_JOINTS)])
-    bases = bases.astype(dtype)
     zero = jnp.zeros_like(q[..., 0])
     one = jnp.ones_like(zero)
     mats = []
@@ -122,6 +126,56 @@ def _fingertip_poses_core(thumb_lengths, finger_lengths, bases, q, side):
         rows.append(jnp.stack([zero, zero, zero, one], -1))
         mats.append(jnp.stack(rows, -2))
     return jnp.stack(mats, -3)
+
+
+def _native_poses(side):
+    """float32 poses through the native kernel (``_native_kernel``), for one side.
+
+    Batching: a ``vmap`` over ``q`` alone folds into the kernel's batch; one over the
+    geometry falls back to the XLA closed form. Derivatives: the kernel gives the primal,
+    the XLA closed form the tangents (so gradients are those of the same formulas).
+    """
+    left = np.int32(side == "left")
+    closed_form = functools.partial(_poses_closed_form, side=side)
+
+    @jax.custom_batching.custom_vmap
+    def call(thumb_lengths, finger_lengths, bases, q):
+        out = jax.ShapeDtypeStruct(q.shape[:-1] + (5, 4, 4), q.dtype)
+        return jax.ffi.ffi_call(_native_kernel.TARGET, out)(thumb_lengths, finger_lengths, bases, q, left=left)
+
+    @call.def_vmap
+    def _call_vmap(axis_size, in_batched, thumb_lengths, finger_lengths, bases, q):
+        *geometry_batched, q_batched = in_batched
+        if not any(geometry_batched):  # q carries the batch axis in front: one kernel call
+            return call(thumb_lengths, finger_lengths, bases, q), True
+        if not q_batched:
+            q = jnp.broadcast_to(q, (axis_size,) + q.shape)
+        axes = tuple(0 if b else None for b in geometry_batched) + (0,)
+        return jax.vmap(closed_form, in_axes=axes)(thumb_lengths, finger_lengths, bases, q), True
+
+    @jax.custom_jvp
+    def poses(thumb_lengths, finger_lengths, bases, q):
+        return call(thumb_lengths, finger_lengths, bases, q)
+
+    @poses.defjvp
+    def _poses_jvp(primals, tangents):
+        return poses(*primals), jax.jvp(closed_form, primals, tangents)[1]
+
+    return poses
+
+
+_NATIVE_POSES = {side: _native_poses(side) for side in ("right", "left")}
+
+
+@functools.partial(jax.jit, static_argnames=("side",))
+def _fingertip_poses_core(thumb_lengths, finger_lengths, bases, q, side):
+    dtype = q.dtype
+    args = (thumb_lengths.astype(dtype), finger_lengths.astype(dtype), bases.astype(dtype), q)
+    if dtype == jnp.float32 and _native_kernel.available():
+        # the kernel is registered for CPU; other platforms lower the closed form
+        return jax.lax.platform_dependent(*args, cpu=_NATIVE_POSES[side],
+                                          default=functools.partial(_poses_closed_form, side=side))
+    return _poses_closed_form(*args, side)
 
 
 def fingertip_poses(geometry: HandGeometry, q):

@@ -1,0 +1,205 @@
+// Fingertip poses of the 24-DoF hand, float32, as an XLA FFI custom call on CPU.
+//
+// The same closed form as jaxhand/_fk.py (_chain_closed_form and _in_wrist_frame), with
+// the sine/cosine of jaxhand/_trig.py, written on GCC/Clang vector types so that the
+// compiler keeps 16 hands in each SIMD register. XLA's CPU code generator emits the
+// (N, 5, 4, 4) output as a scalar interleaving loop and stops at 5-9 million poses/s
+// here; this kernel writes each hand's 80 floats contiguously and splits the batch over
+// XLA's intra-op thread pool (docs/benchmarks.md).
+//
+// Built at first use by jaxhand/_native_kernel.py with the machine's C++ compiler.
+
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <memory>
+#include <thread>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+constexpr int kB = 16;          // hands per block: one AVX-512 register of float32
+constexpr int kJ = 24;          // joint angles per hand
+constexpr int kOut = 80;        // 5 fingers x 4 x 4 floats per hand
+constexpr int64_t kChunkBlocks = 64;  // blocks per task handed to a thread
+
+typedef float V __attribute__((vector_size(kB * sizeof(float))));
+typedef int32_t VI __attribute__((vector_size(kB * sizeof(int32_t))));
+
+struct Geometry {
+  float thumb[3];
+  float fingers[4][4];
+  float bases[5][3][4];  // top 3 rows of each wrist-to-base transform
+  bool left;
+};
+
+// sin and cos of 16 angles: one Cody-Waite reduction by pi/2, minimax polynomials on
+// [-pi/4, pi/4]; the constants of jaxhand/_trig.py.
+inline void sincos16(V x, V& sn, V& cn) {
+  const V t = x * 0.636619772367581343f + 0.5f;
+  VI ki = __builtin_convertvector(t, VI);        // truncates towards zero ...
+  ki += (t < __builtin_convertvector(ki, V));    // ... so step down where t < 0 (true is -1)
+  const V k = __builtin_convertvector(ki, V);
+  const V r = ((x - k * 1.5703125f) - k * 4.837512969970703125e-4f) - k * 7.54978995489188216e-8f;
+  const V r2 = r * r;
+  const V s = r + r * r2 * (-1.6666654611e-1f + r2 * (8.3321608736e-3f + r2 * -1.9515295891e-4f));
+  const V c = 1.0f - 0.5f * r2 +
+              r2 * r2 * (4.166664568298827e-2f + r2 * (-1.388731625493765e-3f + r2 * 2.443315711809948e-5f));
+  const VI swap = (ki & 1) != 0;
+  const V a = swap ? c : s;
+  const V b = swap ? s : c;
+  sn = ((ki & 2) != 0) ? -a : a;
+  cn = (((ki + 1) & 2) != 0) ? -b : b;
+}
+
+// 16 hands: q (16 x 24, row-major) -> out (16 x 80, row-major).
+void poses_block(const float* __restrict q, float* __restrict out, const Geometry& g) {
+  alignas(64) float cols[kJ][kB];
+  for (int i = 0; i < kB; ++i)
+    for (int j = 0; j < kJ; ++j) cols[j][i] = q[i * kJ + j];
+  V s[kJ], c[kJ];
+  {
+    V a[kJ];
+    for (int j = 0; j < kJ; ++j) std::memcpy(&a[j], cols[j], sizeof(V));
+    // effective angles: the planar links turn by the running sums of their flexions
+    a[2] += a[1];
+    a[3] += a[2];
+    for (int k = 0; k < 4; ++k) {
+      const int o = 4 + 5 * k;
+      a[o + 3] += a[o + 2];
+      a[o + 4] += a[o + 3];
+    }
+    for (int j = 0; j < kJ; ++j) sincos16(a[j], s[j], c[j]);
+  }
+  alignas(64) float T[kB][kOut];
+  const V zero = V{} + 0.0f;
+  for (int f = 0; f < 5; ++f) {
+    V R[3][3], p[3];
+    if (f == 0) {
+      // thumb: Rz(t1) Rx(pi/2) [Rz(phi), (px, py, 0)]
+      const float* L = g.thumb;
+      const V c1 = c[0], s1 = s[0], cp = c[3], sp = s[3];
+      const V px = L[0] * c[1] + L[1] * c[2] + L[2] * cp;
+      const V py = L[0] * s[1] + L[1] * s[2] + L[2] * sp;
+      R[0][0] = c1 * cp; R[0][1] = -c1 * sp; R[0][2] = s1;
+      R[1][0] = s1 * cp; R[1][1] = -s1 * sp; R[1][2] = -c1;
+      R[2][0] = sp;      R[2][1] = cp;       R[2][2] = zero;
+      p[0] = c1 * px; p[1] = s1 * px; p[2] = py;
+    } else {
+      // Rz(t1) Tx(L4) Ry(-t2) [Rz(phi), (px, py, 0)]
+      const int o = 4 + 5 * (f - 1);
+      const float* L = g.fingers[f - 1];
+      const V c1 = c[o], s1 = s[o], c2 = c[o + 1], s2 = s[o + 1], c5 = c[o + 4], s5 = s[o + 4];
+      const V px = L[1] * c[o + 2] + L[2] * c[o + 3] + L[3] * c5;
+      const V py = L[1] * s[o + 2] + L[2] * s[o + 3] + L[3] * s5;
+      const V M[3][3] = {{c2 * c5, -c2 * s5, -s2}, {s5, c5, zero}, {s2 * c5, -s2 * s5, c2}};
+      const V pm0 = L[0] + c2 * px, pm1 = py, pm2 = s2 * px;
+      for (int j = 0; j < 3; ++j) {
+        R[0][j] = c1 * M[0][j] - s1 * M[1][j];
+        R[1][j] = s1 * M[0][j] + c1 * M[1][j];
+        R[2][j] = M[2][j];
+      }
+      p[0] = c1 * pm0 - s1 * pm1; p[1] = s1 * pm0 + c1 * pm1; p[2] = pm2;
+    }
+    if (g.left) {  // S R S and S p, S = diag(1, 1, -1)
+      R[0][2] = -R[0][2]; R[1][2] = -R[1][2]; R[2][0] = -R[2][0]; R[2][1] = -R[2][1];
+      p[2] = -p[2];
+    }
+    const float(*B)[4] = g.bases[f];
+    for (int r = 0; r < 3; ++r) {
+      V row[4];
+      for (int j = 0; j < 3; ++j) row[j] = B[r][0] * R[0][j] + B[r][1] * R[1][j] + B[r][2] * R[2][j];
+      row[3] = B[r][3] + B[r][0] * p[0] + B[r][1] * p[1] + B[r][2] * p[2];
+      for (int j = 0; j < 4; ++j)
+        for (int i = 0; i < kB; ++i) T[i][f * 16 + r * 4 + j] = row[j][i];
+    }
+    for (int i = 0; i < kB; ++i) {
+      float* h = &T[i][f * 16 + 12];
+      h[0] = 0.0f; h[1] = 0.0f; h[2] = 0.0f; h[3] = 1.0f;
+    }
+  }
+  std::memcpy(out, T, sizeof(T));
+}
+
+// hands [begin, end); a partial last block goes through zero-padded scratch
+void poses_range(const float* q, float* out, int64_t begin, int64_t end, const Geometry& g) {
+  int64_t i = begin;
+  for (; i + kB <= end; i += kB) poses_block(q + i * kJ, out + i * kOut, g);
+  if (i < end) {
+    alignas(64) float qb[kB * kJ] = {0.0f};
+    alignas(64) float ob[kB * kOut];
+    const int64_t m = end - i;
+    std::memcpy(qb, q + i * kJ, sizeof(float) * m * kJ);
+    poses_block(qb, ob, g);
+    std::memcpy(out + i * kOut, ob, sizeof(float) * m * kOut);
+  }
+}
+
+// Shared by the calling thread and the pool tasks. Chunks are claimed from a counter, so
+// the caller never waits for a task that has not started (the pool may be busy, or be
+// the caller's own thread); a late task finds nothing left and returns. Held by
+// shared_ptr because such a task may run after this call has returned.
+struct Work {
+  const float* q;
+  float* out;
+  int64_t n, chunks;
+  Geometry g;
+  std::atomic<int64_t> next{0}, done{0};
+};
+
+void run_chunks(Work& w) {
+  const int64_t per = kChunkBlocks * kB;
+  for (int64_t k; (k = w.next.fetch_add(1, std::memory_order_relaxed)) < w.chunks;) {
+    poses_range(w.q, w.out, k * per, std::min(w.n, (k + 1) * per), w.g);
+    w.done.fetch_add(1, std::memory_order_release);
+  }
+}
+
+ffi::Error FingertipPosesF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<ffi::F32> fingers,
+                             ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> q, int32_t left,
+                             ffi::ResultBuffer<ffi::F32> out) {
+  if (thumb.element_count() != 3 || fingers.element_count() != 16 || bases.element_count() != 80)
+    return ffi::Error::InvalidArgument("jaxhand fingertip poses: geometry must be (3,), (4, 4), (5, 4, 4)");
+  const auto qd = q.dimensions();
+  if (qd.size() < 1 || qd.back() != kJ)
+    return ffi::Error::InvalidArgument("jaxhand fingertip poses: q must have shape (..., 24)");
+  const int64_t n = q.element_count() / kJ;
+  if (out->element_count() != n * kOut)
+    return ffi::Error::InvalidArgument("jaxhand fingertip poses: output must have shape (..., 5, 4, 4)");
+
+  auto w = std::make_shared<Work>();
+  w->q = q.typed_data();
+  w->out = out->typed_data();
+  w->n = n;
+  w->chunks = (n + kChunkBlocks * kB - 1) / (kChunkBlocks * kB);
+  std::memcpy(w->g.thumb, thumb.typed_data(), sizeof(w->g.thumb));
+  std::memcpy(w->g.fingers, fingers.typed_data(), sizeof(w->g.fingers));
+  const float* b = bases.typed_data();
+  for (int f = 0; f < 5; ++f)
+    for (int r = 0; r < 3; ++r)
+      for (int k = 0; k < 4; ++k) w->g.bases[f][r][k] = b[f * 16 + r * 4 + k];
+  w->g.left = left != 0;
+
+  const int64_t helpers = std::min<int64_t>(pool.num_threads(), w->chunks) - 1;
+  for (int64_t t = 0; t < helpers; ++t) pool.Schedule([w] { run_chunks(*w); });
+  run_chunks(*w);
+  while (w->done.load(std::memory_order_acquire) < w->chunks) std::this_thread::yield();
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandFingertipPosesF32, FingertipPosesF32,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Attr<int32_t>("left")
+                                  .Ret<ffi::Buffer<ffi::F32>>());

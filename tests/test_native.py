@@ -1,0 +1,165 @@
+"""The native float32 fingertip-poses kernel against the XLA closed form and the NumPy oracle,
+its batching and derivative rules, and the fallback when it cannot be built."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+import jaxhand
+from jaxhand import HandGeometry, fingertip_poses, native_kernel_status
+from jaxhand._fk import _fingertip_poses_core, _poses_closed_form
+
+from oracle import random_geometry_arrays, tip_poses
+
+HAVE_COMPILER = any(shutil.which(c) for c in ("c++", "g++", "clang++")) or bool(os.environ.get("CXX"))
+needs_kernel = pytest.mark.skipif(not HAVE_COMPILER, reason="no C++ compiler on this machine: XLA path only")
+
+# 37 hands: two full SIMD blocks and a partial one; 5000: several chunks, so the thread pool is used
+N_SMALL, N_THREADED = 37, 5000
+
+
+@pytest.fixture(scope="session")
+def closed_form():
+    return jax.jit(_poses_closed_form, static_argnames=("side",))
+
+
+def _f32(g):
+    return g.astype(jnp.float32)
+
+
+def _args(g):
+    return g.thumb_lengths, g.finger_lengths, g.bases
+
+
+@needs_kernel
+def test_kernel_is_built_and_used_where_a_compiler_exists(geometry):
+    status = native_kernel_status()
+    assert status.available, status.reason
+    assert os.path.isfile(status.library)
+    g = _f32(geometry)
+    hlo = _fingertip_poses_core.lower(*_args(g), jnp.zeros((8, 24), jnp.float32), "right").as_text()
+    assert "jaxhand_fingertip_poses_f32" in hlo
+    # float64 keeps the XLA closed form (accurate sin/cos; the 1e-10 oracle test)
+    hlo64 = _fingertip_poses_core.lower(*_args(geometry), jnp.zeros((8, 24)), "right").as_text()
+    assert "jaxhand_fingertip_poses_f32" not in hlo64
+
+
+@needs_kernel
+@pytest.mark.parametrize("side", ["right", "left"])
+@pytest.mark.parametrize("n", [N_SMALL, N_THREADED])
+def test_kernel_matches_closed_form_and_oracle(rng, closed_form, side, n):
+    tl, fl, bs = random_geometry_arrays(rng)
+    g = _f32(HandGeometry(tl, fl, bs, side))
+    q = rng.uniform(-np.pi, np.pi, (n, 24)).astype(np.float32)
+    got = np.asarray(fingertip_poses(g, q))
+    np.testing.assert_allclose(got, np.asarray(closed_form(*_args(g), jnp.asarray(q), side=side)), atol=1e-6)
+    want = tip_poses(*(np.asarray(x, float) for x in _args(g)), q.astype(float), side)
+    np.testing.assert_allclose(got, want, atol=3e-6)
+    assert np.all(got[..., 3, :] == np.array([0, 0, 0, 1], np.float32))
+
+
+@needs_kernel
+@given(arrays(np.float32, (N_SMALL, 24), elements=st.floats(-3.0, 3.0, width=32)))
+def test_property_kernel_matches_closed_form(closed_form, q):
+    g = _f32(HandGeometry.default())
+    np.testing.assert_allclose(np.asarray(fingertip_poses(g, q)),
+                               np.asarray(closed_form(*_args(g), jnp.asarray(q), side="right")), atol=1e-6)
+
+
+@needs_kernel
+@pytest.mark.parametrize("shape", [(), (0,), (1,), (3, 5)])
+def test_kernel_any_leading_shape(closed_form, rng, shape):
+    g = _f32(HandGeometry.default("left"))
+    q = rng.uniform(-1.5, 1.5, shape + (24,)).astype(np.float32)
+    got = fingertip_poses(g, q)
+    assert got.shape == shape + (5, 4, 4) and got.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(got), np.asarray(closed_form(*_args(g), jnp.asarray(q), side="left")),
+                               atol=1e-6)
+
+
+@needs_kernel
+def test_kernel_under_vmap_over_postures_and_over_geometries(closed_form, rng):
+    g = _f32(HandGeometry.default())
+    q = jnp.asarray(rng.uniform(-1.5, 1.5, (4, N_SMALL, 24)).astype(np.float32))
+    core = lambda tl, fl, bs, qq: _fingertip_poses_core(tl, fl, bs, qq, "right")  # noqa: E731
+    # over q only: folded into one kernel call
+    v = jax.vmap(core, in_axes=(None, None, None, 0))(*_args(g), q)
+    np.testing.assert_allclose(np.asarray(v), np.asarray(core(*_args(g), q)), atol=0)
+    # over the geometry (q shared, then q batched too): the closed form per geometry
+    scales = jnp.asarray([0.9, 1.0, 1.1, 1.2], jnp.float32)
+    scaled = lambda s: (g.thumb_lengths * s, g.finger_lengths * s, g.bases)  # noqa: E731
+    for q_axis, qq in ((None, q[0]), (0, q)):
+        got = jax.vmap(lambda s, x: core(*scaled(s), x), in_axes=(0, q_axis))(scales, qq)
+        for i, s in enumerate(scales):
+            want = closed_form(*scaled(s), qq if q_axis is None else qq[i], side="right")
+            np.testing.assert_allclose(np.asarray(got[i]), np.asarray(want), atol=1e-6)
+
+
+@needs_kernel
+def test_kernel_gradients_are_those_of_the_closed_form(closed_form, rng):
+    # the primal mirror is checked above; the derivative rule is the same for both sides
+    g = _f32(HandGeometry.default())
+    q = jnp.asarray(rng.uniform(-1.5, 1.5, (N_SMALL, 24)).astype(np.float32))
+    w = jnp.asarray(rng.normal(size=(N_SMALL, 5, 4, 4)).astype(np.float32))
+    all_args = (0, 1, 2, 3)
+    native = jax.jit(jax.grad(lambda *a: jnp.sum(_fingertip_poses_core(*a, "right") * w), argnums=all_args))
+    xla = jax.jit(jax.grad(lambda *a: jnp.sum(_poses_closed_form(*a, "right") * w), argnums=all_args))
+    for gn, gx in zip(native(*_args(g), q), xla(*_args(g), q)):
+        np.testing.assert_allclose(np.asarray(gn), np.asarray(gx), rtol=1e-5, atol=1e-5)
+    # forward mode through the public Jacobian helper, against float64
+    J32 = jaxhand.fingertip_jacobian(g, q[:4])
+    J64 = jaxhand.fingertip_jacobian(HandGeometry.default(), q[:4].astype(jnp.float64))
+    np.testing.assert_allclose(np.asarray(J32, float), np.asarray(J64), atol=2e-6)
+
+
+def _run_python(code, env_extra):
+    env = {k: v for k, v in os.environ.items() if k not in ("CXX", "JAXHAND_NATIVE")}
+    env.update(env_extra)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+_PROBE = """
+import json, numpy as np, jax.numpy as jnp, jaxhand
+g = jaxhand.HandGeometry.default().astype(jnp.float32)
+q = np.random.default_rng(0).uniform(-1.5, 1.5, (40, 24)).astype(np.float32)
+t = np.asarray(jaxhand.fingertip_poses(g, q))
+ref = np.asarray(jaxhand.fingertip_poses(jaxhand.HandGeometry.default(), q.astype(np.float64)))
+s = jaxhand.native_kernel_status()
+print(json.dumps({"available": s.available, "reason": s.reason, "library": s.library,
+                  "err": float(np.abs(t - ref).max())}))
+"""
+
+
+@pytest.mark.parametrize("env, reason", [
+    ({"JAXHAND_NATIVE": "0"}, "turned off"),
+    ({"CXX": "/nonexistent/c++"}, "no C++ compiler"),
+    ({"CXX": "false"}, "build or load failed"),  # a "compiler" that always fails
+])
+def test_falls_back_to_the_closed_form_and_says_why(tmp_path, env, reason):
+    r = _run_python(_PROBE, {**env, "JAXHAND_CACHE_DIR": str(tmp_path)})
+    assert not r["available"] and reason in r["reason"], r
+    assert r["err"] < 2e-6
+    assert not list(tmp_path.glob("*.so*"))  # nothing half-built left behind
+
+
+@needs_kernel
+@pytest.mark.slow
+def test_build_goes_to_the_cache_and_the_next_process_loads_it(tmp_path):
+    first = _run_python(_PROBE, {"JAXHAND_CACHE_DIR": str(tmp_path)})
+    assert first["available"] and first["reason"].startswith("built with"), first
+    assert first["err"] < 2e-6
+    assert [p.name for p in tmp_path.iterdir()] == [os.path.basename(first["library"])]
+    second = _run_python(_PROBE, {"JAXHAND_CACHE_DIR": str(tmp_path)})
+    assert second["reason"] == "loaded from the cache" and second["library"] == first["library"]
