@@ -17,6 +17,10 @@
 #include <memory>
 #include <thread>
 
+#if defined(__SSE__)
+#include <immintrin.h>
+#endif
+
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -27,6 +31,7 @@ constexpr int kB = 16;          // hands per block: one AVX-512 register of floa
 constexpr int kJ = 24;          // joint angles per hand
 constexpr int kOut = 80;        // 5 fingers x 4 x 4 floats per hand
 constexpr int64_t kChunkBlocks = 64;  // blocks per task handed to a thread
+constexpr int64_t kStreamHands = 16384;  // 5 MB of output and more: non-temporal stores
 
 typedef float V __attribute__((vector_size(kB * sizeof(float))));
 typedef int32_t VI __attribute__((vector_size(kB * sizeof(int32_t))));
@@ -57,8 +62,62 @@ inline void sincos16(V x, V& sn, V& cn) {
   cn = (((ki + 1) & 2) != 0) ? -b : b;
 }
 
+// Store one hand's pose for one finger (16 floats). With ``stream``, non-temporal: the
+// 32 MB of a 1e5 batch would otherwise be read into the cache before being overwritten,
+// doubling the memory traffic (small batches stay in the cache for the next op instead).
+inline void store16(float* __restrict out, V v, bool stream) {
+#if defined(__AVX512F__)
+  if (stream) {
+    _mm512_stream_ps(out, (__m512)v);
+    return;
+  }
+#elif defined(__AVX__)
+  if (stream) {
+    __m256 lo, hi;
+    std::memcpy(&lo, &v, 32);
+    std::memcpy(&hi, reinterpret_cast<const char*>(&v) + 32, 32);
+    _mm256_stream_ps(out, lo);
+    _mm256_stream_ps(out + 8, hi);
+    return;
+  }
+#endif
+  std::memcpy(out, &v, sizeof(V));
+}
+
+inline void store_fence() {
+#if defined(__SSE__)
+  _mm_sfence();  // non-temporal stores are weakly ordered: publish them before "done"
+#endif
+}
+
+// In-register transpose of a 16 x 16 tile (rows: pose entries, lanes: hands -> rows:
+// hands, lanes: entries). Each stage swaps one bit of the row index with the same bit of
+// the lane index, pairing rows i and i + h.
+inline void transpose16(V (&r)[16]) {
+#if defined(__GNUC__) && !defined(__clang__)
+  for (int h = 8; h >= 1; h /= 2) {
+    VI lo, hi;
+    for (int l = 0; l < 16; ++l) {
+      lo[l] = (l & h) ? 16 + l - h : l;
+      hi[l] = (l & h) ? 16 + l : l + h;
+    }
+    for (int i = 0; i < 16; ++i) {
+      if (i & h) continue;
+      const V a = r[i], b = r[i + h];
+      r[i] = __builtin_shuffle(a, b, lo);
+      r[i + h] = __builtin_shuffle(a, b, hi);
+    }
+  }
+#else  // through memory (clang's shuffles need constant masks)
+  alignas(64) float t[16][16];
+  for (int i = 0; i < 16; ++i)
+    for (int l = 0; l < 16; ++l) t[l][i] = r[i][l];
+  std::memcpy(r, t, sizeof(t));
+#endif
+}
+
 // 16 hands: q (16 x 24, row-major) -> out (16 x 80, row-major).
-void poses_block(const float* __restrict q, float* __restrict out, const Geometry& g) {
+void poses_block(const float* __restrict q, float* __restrict out, const Geometry& g, bool stream) {
   alignas(64) float cols[kJ][kB];
   for (int i = 0; i < kB; ++i)
     for (int j = 0; j < kJ; ++j) cols[j][i] = q[i * kJ + j];
@@ -76,7 +135,6 @@ void poses_block(const float* __restrict q, float* __restrict out, const Geometr
     }
     for (int j = 0; j < kJ; ++j) sincos16(a[j], s[j], c[j]);
   }
-  alignas(64) float T[kB][kOut];
   const V zero = V{} + 0.0f;
   for (int f = 0; f < 5; ++f) {
     V R[3][3], p[3];
@@ -111,31 +169,26 @@ void poses_block(const float* __restrict q, float* __restrict out, const Geometr
       p[2] = -p[2];
     }
     const float(*B)[4] = g.bases[f];
+    V E[16];  // the 4 x 4 pose, row-major, each entry over the 16 hands
     for (int r = 0; r < 3; ++r) {
-      V row[4];
-      for (int j = 0; j < 3; ++j) row[j] = B[r][0] * R[0][j] + B[r][1] * R[1][j] + B[r][2] * R[2][j];
-      row[3] = B[r][3] + B[r][0] * p[0] + B[r][1] * p[1] + B[r][2] * p[2];
-      for (int j = 0; j < 4; ++j)
-        for (int i = 0; i < kB; ++i) T[i][f * 16 + r * 4 + j] = row[j][i];
+      for (int j = 0; j < 3; ++j) E[r * 4 + j] = B[r][0] * R[0][j] + B[r][1] * R[1][j] + B[r][2] * R[2][j];
+      E[r * 4 + 3] = B[r][3] + B[r][0] * p[0] + B[r][1] * p[1] + B[r][2] * p[2];
     }
-    for (int i = 0; i < kB; ++i) {
-      float* h = &T[i][f * 16 + 12];
-      h[0] = 0.0f; h[1] = 0.0f; h[2] = 0.0f; h[3] = 1.0f;
-    }
+    E[12] = zero; E[13] = zero; E[14] = zero; E[15] = zero + 1.0f;
+    transpose16(E);  // E[i]: hand i's pose
+    for (int i = 0; i < kB; ++i) store16(out + i * kOut + f * 16, E[i], stream);
   }
-  std::memcpy(out, T, sizeof(T));
 }
 
-// hands [begin, end); a partial last block goes through zero-padded scratch
-void poses_range(const float* q, float* out, int64_t begin, int64_t end, const Geometry& g) {
+void poses_range(const float* q, float* out, int64_t begin, int64_t end, const Geometry& g, bool stream) {
   int64_t i = begin;
-  for (; i + kB <= end; i += kB) poses_block(q + i * kJ, out + i * kOut, g);
+  for (; i + kB <= end; i += kB) poses_block(q + i * kJ, out + i * kOut, g, stream);
   if (i < end) {
     alignas(64) float qb[kB * kJ] = {0.0f};
     alignas(64) float ob[kB * kOut];
     const int64_t m = end - i;
     std::memcpy(qb, q + i * kJ, sizeof(float) * m * kJ);
-    poses_block(qb, ob, g);
+    poses_block(qb, ob, g, false);
     std::memcpy(out + i * kOut, ob, sizeof(float) * m * kOut);
   }
 }
@@ -148,6 +201,7 @@ struct Work {
   const float* q;
   float* out;
   int64_t n, chunks;
+  bool stream;
   Geometry g;
   std::atomic<int64_t> next{0}, done{0};
 };
@@ -155,7 +209,8 @@ struct Work {
 void run_chunks(Work& w) {
   const int64_t per = kChunkBlocks * kB;
   for (int64_t k; (k = w.next.fetch_add(1, std::memory_order_relaxed)) < w.chunks;) {
-    poses_range(w.q, w.out, k * per, std::min(w.n, (k + 1) * per), w.g);
+    poses_range(w.q, w.out, k * per, std::min(w.n, (k + 1) * per), w.g, w.stream);
+    store_fence();
     w.done.fetch_add(1, std::memory_order_release);
   }
 }
@@ -176,6 +231,8 @@ ffi::Error FingertipPosesF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, 
   w->q = q.typed_data();
   w->out = out->typed_data();
   w->n = n;
+  // stream outputs too large to stay in the cache, where the stores can be aligned
+  w->stream = n >= kStreamHands && reinterpret_cast<uintptr_t>(w->out) % 64 == 0;
   w->chunks = (n + kChunkBlocks * kB - 1) / (kChunkBlocks * kB);
   std::memcpy(w->g.thumb, thumb.typed_data(), sizeof(w->g.thumb));
   std::memcpy(w->g.fingers, fingers.typed_data(), sizeof(w->g.fingers));
