@@ -115,6 +115,12 @@ def _compile(compiler: str, out: Path) -> None:
             os.unlink(tmp)
 
 
+def _timed_compile(compiler: str, out: Path) -> float:
+    t0 = time.perf_counter()
+    _compile(compiler, out)
+    return time.perf_counter() - t0
+
+
 def _load() -> NativeKernelStatus:
     if os.environ.get("JAXHAND_NATIVE", "1").strip().lower() in ("0", "false", "no", "off"):
         return NativeKernelStatus(False, "turned off by JAXHAND_NATIVE")
@@ -126,18 +132,23 @@ def _load() -> NativeKernelStatus:
     try:
         version = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=60).stdout
         lib_path = _library_path(compiler, version.splitlines()[0] if version else "")
-        t0 = time.perf_counter()
-        built = False
+        seconds = None  # the build time, where this process built it
         if not lib_path.is_file():
-            _compile(compiler, lib_path)
-            built = True
-        seconds = time.perf_counter() - t0 if built else 0.0
-        lib = ctypes.CDLL(str(lib_path))
+            seconds = _timed_compile(compiler, lib_path)
+        try:
+            lib = ctypes.CDLL(str(lib_path))
+        except OSError:
+            if seconds is not None:
+                raise
+            lib_path.unlink(missing_ok=True)  # a damaged cache entry: build it again, once
+            seconds = _timed_compile(compiler, lib_path)
+            lib = ctypes.CDLL(str(lib_path))
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(getattr(lib, _SYMBOL)), platform="cpu")
     except Exception as e:  # any failure leaves jaxhand on its XLA path, with the reason kept
         return NativeKernelStatus(False, f"build or load failed: {type(e).__name__}: {e}")
-    how = f"built with {compiler} in {seconds:.1f} s" if built else "loaded from the cache"
-    return NativeKernelStatus(True, how, str(lib_path), seconds)
+    if seconds is None:
+        return NativeKernelStatus(True, "loaded from the cache", str(lib_path))
+    return NativeKernelStatus(True, f"built with {compiler} in {seconds:.1f} s", str(lib_path), seconds)
 
 
 def native_kernel_status() -> NativeKernelStatus:

@@ -524,6 +524,26 @@ def cmd_export(args) -> int:
     return 0
 
 
+def cmd_info(args) -> int:
+    """Versions, the JAX backend, and whether float32 FK runs the native kernel (and why)."""
+    import jax
+
+    from . import __version__
+    from ._native_kernel import native_kernel_status
+
+    status = native_kernel_status()  # builds it on first use, so this also prepares a machine
+    info = {"jaxhand": __version__, "jax": jax.__version__, "backend": jax.default_backend(),
+            "devices": [str(d) for d in jax.devices()],
+            "native_fk_kernel": {"available": status.available, "reason": status.reason, "library": status.library}}
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+    print(f"jaxhand {info['jaxhand']}, jax {info['jax']}, backend {info['backend']} ({', '.join(info['devices'])})")
+    print(f"native float32 FK kernel: {'in use' if status.available else 'not in use'} ({status.reason})"
+          + (f"\n  {status.library}" if status.library else ""))
+    return 0
+
+
 def _add_hand_options(p):
     p.add_argument("--side", choices=("right", "left"), default="right", help="hand side (default right)")
     p.add_argument("--hand", metavar="JSON", help="hand geometry file (from `jaxhand calibrate` or HandGeometry.to_dict)")
@@ -672,6 +692,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-plots", action="store_true", help="skip the corner and scatter plots")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=cmd_fit_couplings)
+
+    p = sub.add_parser("info", help="versions, backend, and whether the native float32 FK kernel is in use")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("export", help="write the hand as MJCF (MuJoCo) or URDF")
     p.add_argument("hand", help="hand file (from jaxhand calibrate, or HandGeometry.to_dict JSON)")

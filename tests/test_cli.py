@@ -79,11 +79,24 @@ def test_plot_writes_a_real_png(tmp_path):
     assert coloured.mean() > 0.002
 
 
+def test_info_reports_the_native_kernel(capsys):
+    import jaxhand
+
+    assert main(["info", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    status = jaxhand.native_kernel_status()
+    assert data["jaxhand"] == jaxhand.__version__
+    assert data["native_fk_kernel"] == {"available": status.available, "reason": status.reason,
+                                        "library": status.library}
+    assert main(["info"]) == 0
+    assert "native float32 FK kernel: " in capsys.readouterr().out
+
+
 def test_console_script_help():
     r = subprocess.run([sys.executable, "-m", "jaxhand.cli", "--help"], capture_output=True, text=True)
     assert r.returncode == 0
     for cmd in ("demo", "fk", "plot", "ik", "reconstruct", "report", "synth", "record", "emulate-glove", "calibrate",
-                "fit-couplings", "export"):
+                "fit-couplings", "export", "info"):
         assert cmd in r.stdout
         sub = subprocess.run([sys.executable, "-m", "jaxhand.cli", cmd, "--help"], capture_output=True, text=True)
         assert sub.returncode == 0 and "usage:" in sub.stdout

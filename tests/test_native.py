@@ -156,10 +156,15 @@ def test_falls_back_to_the_closed_form_and_says_why(tmp_path, env, reason):
 
 @needs_kernel
 @pytest.mark.slow
-def test_build_goes_to_the_cache_and_the_next_process_loads_it(tmp_path):
+def test_build_goes_to_the_cache_and_the_next_process_loads_it_or_rebuilds_it(tmp_path):
     first = _run_python(_PROBE, {"JAXHAND_CACHE_DIR": str(tmp_path)})
     assert first["available"] and first["reason"].startswith("built with"), first
     assert first["err"] < 2e-6
     assert [p.name for p in tmp_path.iterdir()] == [os.path.basename(first["library"])]
     second = _run_python(_PROBE, {"JAXHAND_CACHE_DIR": str(tmp_path)})
     assert second["reason"] == "loaded from the cache" and second["library"] == first["library"]
+    with open(first["library"], "wb") as f:  # a damaged cache entry is rebuilt, not a lasting fallback
+        f.write(b"not a shared library")
+    third = _run_python(_PROBE, {"JAXHAND_CACHE_DIR": str(tmp_path)})
+    assert third["available"] and third["reason"].startswith("built with"), third
+    assert third["err"] < 2e-6
