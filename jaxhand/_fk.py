@@ -188,6 +188,10 @@ def fingertip_poses(geometry: HandGeometry, q):
     Returns:
         ``(*, 5, 4, 4)`` homogeneous transforms, fingers in ``FINGERS`` order, metres,
         in the dtype of ``q``.
+
+    float32 on CPU runs a native kernel where one could be built (see
+    ``native_kernel_status``); its values equal the XLA closed form's to float32 rounding
+    and its derivatives are the closed form's.
     """
     check_geometry(geometry)
     q = check_angles(q)

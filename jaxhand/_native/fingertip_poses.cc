@@ -7,7 +7,8 @@
 // here; this kernel writes each hand's 80 floats contiguously and splits the batch over
 // XLA's intra-op thread pool (docs/benchmarks.md).
 //
-// Built at first use by jaxhand/_native_kernel.py with the machine's C++ compiler.
+// Built at first use by jaxhand/_native_kernel.py with the machine's C++ compiler
+// (checked with GCC 12 and Clang 14).
 
 #include <algorithm>
 #include <atomic>
