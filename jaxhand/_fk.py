@@ -82,13 +82,26 @@ def _chain_closed_form(L_thumb, L_fingers, s, c):
     return out
 
 
+def _chains_from_columns(L_thumb, L_fingers, cols):
+    """``_chain_closed_form`` of 24 joint-angle arrays ``(...,)``, each sin/cos taken
+    on its own column (nothing stacked: XLA emits vectorised elementwise loops)."""
+    sc = [sincos(a) for a in _effective_columns(cols)]
+    return _chain_closed_form(L_thumb, L_fingers, [x[0] for x in sc], [x[1] for x in sc])
+
+
+def _chains_from_angles(L_thumb, L_fingers, q):
+    """``_chain_closed_form`` of ``q (..., 24)``: one stacked sin/cos, materialised once
+    (otherwise XLA recomputes it inside each output fusion)."""
+    s, c = jax.lax.optimization_barrier(sincos(_effective_angles(q)))
+    return _chain_closed_form(L_thumb, L_fingers, [s[..., i] for i in range(N_JOINTS)],
+                              [c[..., i] for i in range(N_JOINTS)])
+
+
 def _tip_positions_from_columns(L_thumb, L_fingers, bases, cols, side):
     """Fingertip positions in the wrist frame from 24 joint-angle arrays ``(...,)``:
     a list of 5 ``[x, y, z]`` lists of ``(...,)`` arrays. Nothing is stacked, so XLA
     emits the whole chain as vectorised elementwise loops (docs/benchmarks.md)."""
-    eff = _effective_columns(cols)
-    sc = [sincos(a) for a in eff]
-    chains = _chain_closed_form(L_thumb, L_fingers, [x[0] for x in sc], [x[1] for x in sc])
+    chains = _chains_from_columns(L_thumb, L_fingers, cols)
     return [_in_wrist_frame(bases[f], None, p, side)[1] for f, (_R, p) in enumerate(chains)]
 
 
@@ -112,11 +125,7 @@ def _in_wrist_frame(B, R, p, side):
 
 def _poses_closed_form(thumb_lengths, finger_lengths, bases, q, side):
     """The XLA closed form: geometry in the dtype of ``q`` -> ``(..., 5, 4, 4)``."""
-    s, c = sincos(_effective_angles(q))
-    # Materialise sin/cos once; otherwise XLA recomputes them inside each output fusion.
-    s, c = jax.lax.optimization_barrier((s, c))
-    chains = _chain_closed_form(thumb_lengths, finger_lengths,
-                                [s[..., i] for i in range(N_JOINTS)], [c[..., i] for i in range(N_JOINTS)])
+    chains = _chains_from_angles(thumb_lengths, finger_lengths, q)
     zero = jnp.zeros_like(q[..., 0])
     one = jnp.ones_like(zero)
     mats = []
@@ -317,10 +326,7 @@ def fingertip_jacobian(geometry: HandGeometry, q):
 def _positions_closed_form(thumb_lengths, finger_lengths, bases, q, side):
     """(..., 24) -> (..., 5, 3) fingertip positions; the cheap half of the closed form."""
     dtype = q.dtype
-    s, c = sincos(_effective_angles(q))
-    s, c = jax.lax.optimization_barrier((s, c))
-    chains = _chain_closed_form(thumb_lengths.astype(dtype), finger_lengths.astype(dtype),
-                                [s[..., i] for i in range(N_JOINTS)], [c[..., i] for i in range(N_JOINTS)])
+    chains = _chains_from_angles(thumb_lengths.astype(dtype), finger_lengths.astype(dtype), q)
     bases = bases.astype(dtype)
     # the rotations are never used, so XLA drops them: only the positions are computed
     return jnp.stack([jnp.stack(_in_wrist_frame(bases[f], None, p, side)[1], -1) for f, (_R, p) in enumerate(chains)],

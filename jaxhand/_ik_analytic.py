@@ -31,7 +31,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from ._fk import _chain_closed_form, _effective_columns, _in_wrist_frame, _mirror_chain
+from ._fk import _chains_from_columns, _in_wrist_frame, _mirror_chain
 from ._geometry import HandGeometry
 from ._trig import arccos, atan2, sincos, wrap_angle
 from ._validate import check_finite, check_geometry, check_last_axes
@@ -49,10 +49,6 @@ def _two_link(jx, jy, La, Lb):
     second = atan2(s, c)  # arccos(c), sharing the square root
     first = atan2(jy, jx) - atan2(Lb * s, La + Lb * c)
     return first, second, ok
-
-
-def _wrap(a):
-    return wrap_angle(a)
 
 
 def _finger_ik(R, p, L, cmc_prior):
@@ -78,12 +74,12 @@ def _finger_ik(R, p, L, cmc_prior):
     c_near = (rho * rho + L4 * L4 - (L5 - L6) ** 2) / denom  # cos(psi - t1) <= c_near
     d_min = arccos(jnp.clip(c_near, -1.0, 1.0))
     d_max = arccos(jnp.clip(c_far, -1.0, 1.0))
-    delta = _wrap(cmc_prior - psi)
+    delta = wrap_angle(cmc_prior - psi)
     mag = jnp.clip(jnp.abs(delta), d_min, d_max)
     t1_red = psi + jnp.where(delta < 0, -mag, mag)
     # blend over |sin t2| < REDUNDANCY_EPS so the answer is continuous in the pose
     wgt = jnp.clip(sab / REDUNDANCY_EPS, 0.0, 1.0) ** 2
-    t1 = jnp.where(redundant, t1_orient + (1 - wgt) * _wrap(t1_red - t1_orient), t1_orient)
+    t1 = jnp.where(redundant, t1_orient + (1 - wgt) * wrap_angle(t1_red - t1_orient), t1_orient)
     # materialise the chain's intermediate angles: XLA would otherwise recompute each
     # one inside every later fusion that uses it (5x slower here)
     t1 = jax.lax.optimization_barrier(t1)
@@ -101,8 +97,8 @@ def _finger_ik(R, p, L, cmc_prior):
     phi = jax.lax.optimization_barrier(atan2(n0y, c2 * n0x + s2 * n0z))
     sp, cp = sincos(phi)
     t3, t4, ok = _two_link(px - L7 * cp, py - L7 * sp, L5, L6)
-    t5 = _wrap(phi - t3 - t4)
-    return [t1, t2, _wrap(t3), t4, t5], ok
+    t5 = wrap_angle(phi - t3 - t4)
+    return [t1, t2, wrap_angle(t3), t4, t5], ok
 
 
 def _thumb_ik(R, p, L):
@@ -115,8 +111,8 @@ def _thumb_ik(R, p, L):
     sp, cp = sincos(phi)
     L1, L2, L3 = L[0], L[1], L[2]
     t2, t3, ok = _two_link(px - L3 * cp, py - L3 * sp, L1, L2)
-    t4 = _wrap(phi - t2 - t3)
-    return [t1, _wrap(t2), t3, t4], ok
+    t4 = wrap_angle(phi - t2 - t3)
+    return [t1, wrap_angle(t2), t3, t4], ok
 
 
 def _local_frames(bases, tips, f, side):
@@ -152,9 +148,7 @@ def _analytic_columns(thumb_lengths, finger_lengths, bases, tips, cmc_prior, sid
         cols += qf
         oks.append(ok)
     # verify by forward kinematics: a pose the chain cannot produce is flagged invalid
-    eff = _effective_columns(cols)
-    sc = [sincos(a) for a in eff]
-    chains = _chain_closed_form(L_t, L_f, [x[0] for x in sc], [x[1] for x in sc])
+    chains = _chains_from_columns(L_t, L_f, cols)
     tol = 1e-6 if dtype == jnp.float64 else 2e-3  # relative to finger length; radians
     valid = []
     for f, (R, p) in enumerate(chains):

@@ -27,10 +27,9 @@ import numpy as np
 
 from ._couplings import CouplingTable, coupling_table
 from ._geometry import MIRROR, HandGeometry
-from ._ik_analytic import _wrap
 from ._limits import JointLimits, joint_limits
 from ._names import FINGER_SLICES, FINGERS, joint_index
-from ._trig import sincos
+from ._trig import sincos, wrap_angle
 from ._validate import as_float_array, check_angles, check_finite, check_geometry
 
 # result codes (as optimistix: an integer per element)
@@ -473,7 +472,7 @@ def _seed_from_positions(geo, targets, prior, lower, upper, side, ratios):
             py = p[:, 2][:, None]
             a, b, gap = _planar_coupled(px, py, L[0], L[1], L[2], k, upper[2])
             t1 = jnp.broadcast_to(t1, a.shape)
-            cand = jnp.stack([t1, _wrap(a), b, k * b], -1)  # (N, C, 4)
+            cand = jnp.stack([t1, wrap_angle(a), b, k * b], -1)  # (N, C, 4)
         else:
             L = finger_l[f - 1]
             kk, uu = np.meshgrid(np.asarray(ks), np.asarray(_SEED_CMC), indexing="ij")
@@ -488,7 +487,7 @@ def _seed_from_positions(geo, targets, prior, lower, upper, side, ratios):
             t2 = jnp.arctan2(sg * z0, sg * x0)
             px = sg * jnp.sqrt(x0 * x0 + z0 * z0)
             a, b, gap = _planar_coupled(px, y0, L[1], L[2], L[3], k, upper[sl.start + 3])
-            cand = jnp.stack([jnp.broadcast_to(t1, a.shape), t2, _wrap(a), b, k * b], -1)  # (N, C, 5)
+            cand = jnp.stack([jnp.broadcast_to(t1, a.shape), t2, wrap_angle(a), b, k * b], -1)  # (N, C, 5)
         lo, hi = lower[sl][None, None], upper[sl][None, None]
         # score: radians outside the limits plus reach mismatch (as radians of a 5 cm link)
         score = jnp.sum(jnp.maximum(lo - cand, 0) + jnp.maximum(cand - hi, 0), -1) + gap / 0.05
