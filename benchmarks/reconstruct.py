@@ -58,7 +58,7 @@ def main(argv=None):
         t_np = (time.perf_counter() - t0) / m
         print(f"{n:9d} {first:8.2f} {n / best:17.3e} {1 / t_np:15.3e} {(1 / t_np and (n / best) * t_np):6.1f}")
     if args.file_frames:
-        from jaxhand._recording import write_postures_csv
+        from jaxhand.io import write_postures_csv
 
         with tempfile.TemporaryDirectory() as tmp:
             src = Path(tmp) / "big.csv"

@@ -17,7 +17,7 @@ import numpy as np
 
 from jaxhand import JOINT_NAMES
 
-from jaxhand.glove._sensors import (  # noqa: E402  (the glove's sensor layout is glove knowledge)
+from jaxhand.glove import (  # noqa: E402  (the glove's sensor layout is glove knowledge)
     ARCH_WEIGHTS,
     calibration_from_gains,
     joint_to_sensor_matrix,

@@ -7,7 +7,7 @@ from pathlib import Path
 
 
 from jaxhand import CouplingTable
-from jaxhand._recording import Recording, atomic_output, write_recording
+from jaxhand.io import Recording, atomic_output, write_recording
 
 from ._glove_model import CyberGloveModel
 from ._markers import marker_positions

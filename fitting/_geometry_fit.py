@@ -29,7 +29,7 @@ import numpy as np
 
 from jaxhand import FINGERS, HandGeometry
 from jaxhand._fk import _positions_closed_form
-from jaxhand.glove import sensor_to_joint_matrix
+from jaxhand.glove import sensor_to_joint_matrix, with_gains
 
 from ._sensor_fit import postures_from_counts, refined_sensor_maps
 
@@ -453,7 +453,7 @@ def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None
         offsets = np.array(sensors.offsets, float)
         gains[sensor_idx] *= 1.0 + u / 100.0
         offsets[sensor_idx] += v
-        fitted_cal = sensors.with_gains(gains, offsets)
+        fitted_cal = with_gains(sensors, gains, offsets)
         for k, i in enumerate(sensor_idx):
             nm = sensors.sensor_names[i]
             gname, oname = names[n_geo + k], names[n_geo + m_s + k]

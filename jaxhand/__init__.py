@@ -63,9 +63,9 @@ __all__ += [
     "reduced_description",
 ]
 
-from ._recording import Recording, RecordingError, load_recording, read_postures, write_recording  # noqa: E402
+from .io import Recording, RecordingError, load_recording, load_session, read_postures, write_recording  # noqa: E402
 
-__all__ += ["Recording", "RecordingError", "load_recording", "read_postures", "write_recording"]
+__all__ += ["Recording", "RecordingError", "load_recording", "load_session", "read_postures", "write_recording"]
 
 from ._ik_analytic import analytic_ik  # noqa: E402
 from ._ik_solve import RESULT_NAMES, IKResult, solve_ik  # noqa: E402

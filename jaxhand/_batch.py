@@ -17,7 +17,7 @@ import numpy as np
 from ._geometry import HandGeometry
 from ._limits import JointLimits, joint_limits
 from ._names import FINGERS, JOINT_NAMES
-from ._recording import BadLine, atomic_output, iter_posture_chunks
+from .io import BadLine, atomic_output, iter_posture_chunks
 from ._reduced import ReducedDescription, _reconstruct_jit, reduced_description
 
 
@@ -124,14 +124,15 @@ def reconstruct_file(geometry: HandGeometry, description, src, dst=None, chunk_r
         from tqdm import tqdm
         from pathlib import Path
 
-        total = Path(src).stat().st_size if str(src).lower().endswith(".csv") else None
+        total = Path(src).stat().st_size if str(src).lower().endswith(".csv") and Path(src).is_file() else None
         bar = tqdm(total=total, unit="B" if total else "rows", unit_scale=True, desc="reconstruct", leave=False)
     header = [*JOINT_NAMES, *(f"{f}_err_mm" for f in FINGERS), "mean_err_percent", "within_limits"]
 
     def run(out):
         if out is not None:
             out.write(",".join(header) + "\n")
-        for rows, bad in iter_posture_chunks(src, rec.chunk_rows, on_error, progress=bar.update if bar else None):
+        for rows, bad in iter_posture_chunks(src, rec.chunk_rows, on_error,
+                                             progress=bar.update if bar is not None else None):
             summary.bad_lines.extend(bad)
             if not len(rows):
                 continue
@@ -151,6 +152,6 @@ def reconstruct_file(geometry: HandGeometry, description, src, dst=None, chunk_r
             with atomic_output(dst) as out:
                 run(out)
     finally:
-        if bar:
+        if bar is not None:
             bar.close()
     return summary

@@ -57,7 +57,7 @@ def run_demo(out, session=None, user_seed: int = 0, frames: int = 3000, walkers:
     import fitting
 
     from ._geometry import HandGeometry
-    from ._recording import load_recording
+    from .io import load_recording
     from ._report import PAPER_TABLE_VI, error_versus_k, evaluate_description
     from .plot import plot_postures
 
@@ -166,7 +166,7 @@ def _figures(out, geometry, recs, posts, curve, plot_postures):
     import matplotlib
 
     matplotlib.use("Agg", force=False)
-    from fitting._plots import corner_plot
+    from fitting.plots import corner_plot
 
     from ._report import plot_error_versus_k
 

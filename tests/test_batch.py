@@ -9,7 +9,7 @@ import pytest
 import jaxhand
 from jaxhand import JOINT_NAMES, reduced_description
 from jaxhand._batch import reconstruct_file
-from jaxhand._recording import write_postures_csv
+from jaxhand.io import write_postures_csv
 
 
 @pytest.fixture(scope="module")

@@ -21,6 +21,7 @@ from jaxhand.glove import (
     RecordParser,
     SensorCalibration,
     calibration_from_gains,
+    with_gains,
     encode_record,
     encode_timestamp,
     load_glove_session,
@@ -316,8 +317,8 @@ def test_calibration_file_keeps_gains_and_rules(tmp_path):
     cal.save(tmp_path / "c.json")
     back = SensorCalibration.load(tmp_path / "c.json")
     assert back.rules == {"thumb_cross": 0.25, "side": "left", "dip_ratio": 0.6, "middle_abd_fraction": 0.0}
-    np.testing.assert_allclose(back.with_gains(model.gains, model.offsets).K, cal.K, atol=1e-12)
+    np.testing.assert_allclose(with_gains(back, model.gains, model.offsets).K, cal.K, atol=1e-12)
     with pytest.raises(ValueError, match="affine"):
-        SensorCalibration(cal.K, cal.b, cal.sensor_names).with_gains(model.gains, model.offsets)
+        with_gains(SensorCalibration(cal.K, cal.b, cal.sensor_names), model.gains, model.offsets)
     with pytest.raises(ValueError, match="rules"):
         SensorCalibration(cal.K, cal.b, cal.sensor_names, cal.gains_deg, cal.offsets, {"side": "up"})

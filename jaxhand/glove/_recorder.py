@@ -119,7 +119,7 @@ def record(port: str, out, rate: float = 100.0, minutes: float | None = None, ma
     main thread), when ``stop_event`` is set, or when the glove stays away longer than
     ``reconnect_timeout``. Returns what was kept.
     """
-    from ._sensors import SensorCalibration
+    from ..io import SensorCalibration
 
     if calibration is not None and not isinstance(calibration, SensorCalibration):
         calibration = SensorCalibration.load(calibration)  # a bad file fails before anything is created
@@ -258,8 +258,7 @@ def load_glove_session(path, calibration=None) -> GloveSession:
     its file) or, by default, from the session's own ``calibration.json``; without
     either, ``.q`` is None and only the raw counts are returned.
     """
-    from .._recording import RecordingError
-    from ._sensors import find_calibration
+    from ..io import RecordingError, apply_calibration
 
     path = Path(path)
     try:
@@ -296,12 +295,6 @@ def load_glove_session(path, calibration=None) -> GloveSession:
     summary = None
     if (path / "summary.json").exists():
         summary = json.loads((path / "summary.json").read_text())
-    calibration = find_calibration(calibration, path)
-    q = None
-    if calibration is not None:
-        if calibration.n_sensors != n:
-            raise RecordingError(f"{path}: the calibration is for {calibration.n_sensors} sensors, "
-                                 f"the session has {n}")
-        q = calibration.apply(raw)
+    calibration, q = apply_calibration(calibration, raw, path, path / "frames.csv")
     return GloveSession(path, header, frame, host_time, segment, gts, st, errors, raw, truncated, summary,
                         calibration, q)

@@ -1,0 +1,24 @@
+"""Every file jaxhand reads or writes, in one layer: atomic output, posture tables, the
+recording format, glove calibration files, and importers for other tools' files.
+
+Files hold degrees and millimetres (the unit in each column or field name); arrays in the
+API are radians and metres. Nothing is loaded with pickle. The glove package builds on
+this layer, never the other way round.
+"""
+
+from ._atomic import atomic_output
+from ._calibration import CALIBRATION_FORMAT, SensorCalibration, apply_calibration, find_calibration
+from ._errors import BadLine, RecordingError
+from ._importers import ImportedRecording, ImportSummary, import_angles, read_angles, read_cells
+from ._json import read_json
+from ._layouts import BUILTIN_LAYOUTS, JointRule, Layout, get_layout
+from ._postures import iter_posture_chunks, read_postures, write_postures_csv
+from ._recording import FORMAT_NAME, FORMAT_VERSION, Recording, load_recording, load_session, write_recording
+
+__all__ = [
+    "BUILTIN_LAYOUTS", "BadLine", "CALIBRATION_FORMAT", "FORMAT_NAME", "FORMAT_VERSION", "ImportSummary",
+    "ImportedRecording", "JointRule", "Layout", "Recording", "RecordingError", "SensorCalibration",
+    "apply_calibration", "atomic_output", "find_calibration", "get_layout", "import_angles", "iter_posture_chunks",
+    "load_recording", "load_session", "read_angles", "read_cells", "read_json", "read_postures", "write_postures_csv",
+    "write_recording",
+]

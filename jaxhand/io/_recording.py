@@ -1,0 +1,197 @@
+"""The recording format: a directory with ``recording.csv`` and ``meta.json``.
+
+Files hold degrees and millimetres, with the unit in each column name; arrays in the API
+are radians and metres. Both files are written atomically; the loader names file and
+line for anything it cannot read.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .._names import FINGERS, JOINT_NAMES
+from ._atomic import atomic_output
+from ._calibration import apply_calibration
+from ._errors import RecordingError
+
+FORMAT_NAME = "jaxhand-recording"
+FORMAT_VERSION = 1
+
+
+@dataclass
+class Recording:
+    """One session. Arrays in radians and metres (converted from the file's deg/mm).
+
+    Attributes:
+        time: ``(N,)`` seconds.
+        q: ``(N, 24)`` joint angles (radians) or None if the file has none.
+        raw: ``(N, n_sensors)`` raw glove values (int) or None.
+        markers: ``(N, 5, 3)`` fingertip markers in metres (NaN where occluded) or None.
+        meta: the JSON sidecar (format, version, rate, ground truth, glove identity...).
+        path: where it was read from.
+        labels: integer columns (frame number in the source, phase, pinch finger...).
+        extra: float angle columns the model has no joint for (``wrist_pitch``...),
+            radians, stored as ``<name>_deg`` columns.
+    """
+
+    time: np.ndarray
+    q: np.ndarray | None
+    raw: np.ndarray | None
+    markers: np.ndarray | None
+    meta: dict
+    path: Path | None = None
+    labels: dict | None = None  # extra integer columns (phase, pinch finger...)
+    calibration: object = None  # the glove SensorCalibration found or given when loading, or None
+    q_source: str = ""  # "file" (angle columns), "calibration" (raw counts through it) or "" (no angles)
+    extra: dict | None = None  # other measured angles the model has no joint for (wrist...), radians, by name
+
+    @property
+    def frames(self) -> int:
+        return len(self.time)
+
+
+def raw_columns(n: int) -> list[str]:
+    return [f"raw_{i:02d}" for i in range(n)]
+
+
+def marker_columns() -> list[str]:
+    return [f"{f}_marker_{a}_mm" for f in FINGERS for a in "xyz"]
+
+
+def write_recording(path, rec: Recording) -> Path:
+    """Write ``rec`` as ``path/recording.csv`` + ``path/meta.json`` (atomically, each)."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    cols, data = ["time_s"], [np.asarray(rec.time, float)[:, None]]
+    fmts = ["%.17g"]
+    if rec.q is not None:
+        cols += [f"{n}_deg" for n in JOINT_NAMES]
+        data.append(np.degrees(rec.q))
+        fmts += ["%.17g"] * 24  # exact round trip: loading returns the same floats
+    if rec.raw is not None:
+        cols += raw_columns(rec.raw.shape[1])
+        data.append(np.asarray(rec.raw, float))
+        fmts += ["%d"] * rec.raw.shape[1]
+    if rec.markers is not None:
+        cols += marker_columns()
+        data.append(np.asarray(rec.markers, float).reshape(len(rec.time), 15) * 1000.0)
+        fmts += ["%.17g"] * 15
+    for name, v in (rec.extra or {}).items():
+        cols.append(f"{name}_deg")
+        data.append(np.degrees(np.asarray(v, float))[:, None])
+        fmts.append("%.17g")
+    for name, v in (rec.labels or {}).items():
+        cols.append(name)
+        data.append(np.asarray(v, float)[:, None])
+        fmts.append("%d")
+    table = np.hstack(data)
+    meta = dict(rec.meta)
+    meta.update({"format": FORMAT_NAME, "version": FORMAT_VERSION, "frames": int(len(rec.time)), "columns": cols,
+                 "units": {"time": "s", "angles": "deg", "raw": "counts", "markers": "mm"}})
+    with atomic_output(path / "recording.csv") as fh:
+        fh.write(",".join(cols) + "\n")
+        np.savetxt(fh, table, delimiter=",", fmt=fmts)
+    with atomic_output(path / "meta.json") as fh:
+        json.dump(meta, fh, indent=2, sort_keys=True)
+    return path
+
+
+def load_recording(path, calibration=None) -> Recording:
+    """Read a recording directory; clear errors for unknown versions, missing columns, bad values.
+
+    A glove calibration (``calibration``: a ``jaxhand.glove.SensorCalibration`` or its
+    JSON file; by default the directory's own ``calibration.json``) is applied to the raw
+    counts: a recording without angle columns gets ``q`` from it (``q_source`` says
+    which), and one with both keeps the file's angles, the calibration kept beside them.
+    """
+    path = Path(path)
+    meta_path, csv_path = path / "meta.json", path / "recording.csv"
+    if not path.is_dir():
+        raise RecordingError(f"{path}: not a recording directory")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except FileNotFoundError:
+        raise RecordingError(f"{meta_path}: missing") from None
+    except json.JSONDecodeError as e:
+        raise RecordingError(f"{meta_path}:{e.lineno}: not valid JSON ({e.msg})") from None
+    except UnicodeDecodeError:
+        raise RecordingError(f"{meta_path}: not UTF-8 text") from None
+    if not isinstance(meta, dict):
+        raise RecordingError(f"{meta_path}: expected a JSON object, got {type(meta).__name__}")
+    if meta.get("format") != FORMAT_NAME:
+        raise RecordingError(f"{meta_path}: not a {FORMAT_NAME} file (format={meta.get('format')!r})")
+    if meta.get("version") != FORMAT_VERSION:
+        raise RecordingError(f"{meta_path}: unknown format version {meta.get('version')!r} (this jaxhand reads {FORMAT_VERSION})")
+    if not csv_path.exists():
+        raise RecordingError(f"{csv_path}: missing")
+    with open(csv_path, "rb") as fh:
+        header = [h.strip() for h in fh.readline().decode("utf-8", "replace").strip().split(",")]
+        expected = meta.get("columns", header)
+        if not isinstance(expected, list) or not all(isinstance(c, str) for c in expected):
+            raise RecordingError(f"{meta_path}: 'columns' must be a list of column names")
+        missing = [c for c in expected if c not in header]
+        if missing:
+            raise RecordingError(f"{csv_path}:1: missing columns {', '.join(missing[:4])}")
+        if "time_s" not in header:
+            raise RecordingError(f"{csv_path}:1: missing column time_s")
+        rows = []
+        marker_cols = set(marker_columns())
+        nan_ok = np.array([h in marker_cols for h in header])
+        for lineno, line in enumerate(fh, start=2):
+            text = line.decode("utf-8", "replace").strip()
+            if not text:
+                continue
+            parts = text.split(",")
+            if len(parts) != len(header):
+                raise RecordingError(f"{csv_path}:{lineno}: expected {len(header)} values, got {len(parts)} (truncated or corrupted)")
+            try:
+                vals = np.array([float(p) for p in parts])
+            except ValueError:
+                raise RecordingError(f"{csv_path}:{lineno}: not a number") from None
+            bad = ~np.isfinite(vals) & ~(nan_ok & np.isnan(vals))
+            if bad.any():
+                raise RecordingError(f"{csv_path}:{lineno}: bad value in column {header[int(np.flatnonzero(bad)[0])]}")
+            rows.append(vals)
+    n_expected = meta.get("frames")
+    if n_expected is not None and (isinstance(n_expected, bool) or not isinstance(n_expected, int)):
+        raise RecordingError(f"{meta_path}: 'frames' must be an integer, got {n_expected!r}")
+    if n_expected is not None and len(rows) != n_expected:
+        raise RecordingError(f"{csv_path}:{len(rows) + 1}: file ends after {len(rows)} of {n_expected} frames (truncated)")
+    table = np.array(rows).reshape(-1, len(header))
+    col = {h: i for i, h in enumerate(header)}
+    time = table[:, col["time_s"]]
+    qcols = [f"{n}_deg" for n in JOINT_NAMES]
+    q = np.radians(table[:, [col[c] for c in qcols]]) if all(c in col for c in qcols) else None
+    rcols = [h for h in header if h.startswith("raw_")]
+    raw = table[:, [col[c] for c in rcols]].astype(np.int64) if rcols else None
+    if raw is not None and raw.size and (raw.min() < 0 or raw.max() > 255):
+        raise RecordingError(f"{csv_path}: raw sensor values outside 0..255")
+    mcols = marker_columns()
+    markers = table[:, [col[c] for c in mcols]].reshape(-1, 5, 3) / 1000.0 if all(c in col for c in mcols) else None
+    extra_cols = [h for h in header if h.endswith("_deg") and h not in qcols]
+    extra = {h[:-4]: np.radians(table[:, col[h]]) for h in extra_cols}
+    known = {"time_s", *qcols, *rcols, *mcols, *extra_cols}
+    labels = {h: table[:, col[h]].astype(np.int64) for h in header if h not in known}
+    q_source = "file" if q is not None else ""
+    calibration, q_cal = apply_calibration(calibration, raw, path, csv_path)
+    if q is None and q_cal is not None:
+        q, q_source = q_cal, "calibration"
+    return Recording(time, q, raw, markers, meta, path, labels or None, calibration, q_source, extra or None)
+
+
+def load_session(path, calibration=None) -> dict:
+    """A recording directory, or a session directory of recordings -> ``{name: Recording}``
+    (sorted by name). Raises ``RecordingError`` naming the path when it is neither."""
+    path = Path(path)
+    if not path.exists():
+        raise RecordingError(f"{path}: no such directory")
+    if (path / "meta.json").exists():
+        return {path.name: load_recording(path, calibration)}
+    subs = sorted(p for p in path.iterdir() if (p / "meta.json").exists()) if path.is_dir() else []
+    if not subs:
+        raise RecordingError(f"{path}: neither a recording nor a session of recordings")
+    return {p.name: load_recording(p, calibration) for p in subs}
