@@ -3,38 +3,53 @@
 Model per relation k: ``y = r_k x (+ o_k) + e``, ``e ~ N(0, s_k^2)``, with ``s_k``
 marginalised under a Jeffreys prior, which leaves
 ``log p(r_k | data) = -(n_k / (2 tau_k)) log RSS_k(r_k)``. ``RSS`` is a quadratic in the
-parameters with sufficient statistics, so one evaluation costs O(relations), not O(frames).
-``tau_k``, the integrated autocorrelation time of the least-squares residuals, tempers the
-likelihood so that autocorrelated time series do not give overconfident intervals.
-Uniform prior on each ratio in ``ratio_bounds``; ``-inf`` outside (never NaN).
+parameters with sufficient statistics, so one evaluation costs O(1), not O(frames).
+``tau_k`` is the integrated autocorrelation time of the relation's least-squares score
+(``fitting.fit_couplings``): it tempers the likelihood to the effective number of frames,
+so autocorrelated time series do not give overconfident intervals.
 
-The log-posterior is JAX, ``jit(vmap(...))``, for ``emcee.EnsembleSampler(vectorize=True)``.
-The sampler runs in chunks until the chain is ``min_tau_multiple`` autocorrelation
-times long (or ``max_steps``); the chain is written to disk after every chunk.
+The relations share no parameter, so the posterior is a product: each relation is sampled
+as its own small ensemble (1 or 2 parameters) with differential-evolution moves, which
+mix in a few steps where one stretch-move ensemble over all relations needs hundreds.
+Relations the data cannot determine are listed with their reasons, never sampled.
+The prior on each ratio is uniform on bounds that follow the data (the least-squares
+value +- max(10, 100 standard errors)) unless given; ``-inf`` outside, never NaN.
+
+Each log-posterior is JAX, ``jit(vmap(...))``, for ``emcee.EnsembleSampler(vectorize=True)``;
+one compiled program serves every relation (the statistics are arguments). The samplers
+run in chunks until every chain is ``min_tau_multiple`` autocorrelation times long (or
+``max_steps``); the chains are written to disk after every chunk.
 """
 
 from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from jaxhand import CouplingTable, coupling_table, joint_index
 
-from ._couplings_fit import fit_couplings
+from ._couplings_fit import CouplingFit, _check_postures, fit_couplings
+
+DEFAULT_STEPS = 1000
+DEFAULT_MAX_STEPS = 20000
 
 
 @dataclass
 class CouplingPosterior:
-    """emcee samples of the ratios; keys are ``(dependent, independent)`` pairs."""
+    """emcee samples of the determined ratios; keys are ``(dependent, independent)`` pairs.
+
+    ``undetermined`` maps the pairs the data cannot determine to the reason; they have no
+    samples. ``least_squares`` is the ``CouplingFit`` the walkers started from.
+    """
 
     pairs: list[tuple[str, str]]
     samples: np.ndarray  # (n_samples, n_relations) after burn-in and thinning
-    chain: np.ndarray  # (steps, walkers, dim) full chain
-    tau: np.ndarray  # (dim,) integrated autocorrelation time of the chain, steps
+    chain: np.ndarray  # (steps, walkers, dim) full chains: per relation its ratio (then offset)
+    tau: np.ndarray  # (dim,) integrated autocorrelation time of each parameter's chain, steps
     acceptance: float
     converged: bool
     ess: np.ndarray  # (dim,)
@@ -43,6 +58,9 @@ class CouplingPosterior:
     steps: int
     walkers: int
     message: str
+    undetermined: dict = field(default_factory=dict)
+    least_squares: CouplingFit | None = None
+    all_pairs: list = field(default_factory=list)  # every relation of the table, in order
 
     def _col(self, pair):
         return self.samples[:, self.pairs.index(pair)]
@@ -69,73 +87,116 @@ class CouplingPosterior:
                 for p in self.pairs}
 
     def table(self, base: CouplingTable | None = None) -> CouplingTable:
+        """The table with the posterior means; undetermined relations keep ``base``'s ratios."""
         base = base or coupling_table(self.table_name)
         return base.with_ratios(self.mean, name=f"{self.table_name}-posterior")
 
     def summary(self) -> str:
-        rows = [f"emcee: {self.walkers} walkers x {self.steps} steps, acceptance {self.acceptance:.2f}, "
-                f"max tau {np.max(self.tau):.1f} steps, min ESS {np.min(self.ess):.0f}; {self.message}",
+        rows = [f"emcee: {len(self.pairs)} relations, each {self.walkers} walkers x {self.steps} steps, acceptance "
+                f"{self.acceptance:.2f}, max tau {np.max(self.tau, initial=0):.1f} steps, "
+                f"min ESS {np.min(self.ess, initial=np.inf):.0f}; {self.message}",
                 f"{'relation':44s} {'mean':>7s} {'sd':>7s} {'95 % interval':>19s} {'paper':>7s}  data contradict it?"]
         iv, mean, sd, contra = self.interval, self.mean, self.sd, self.contradicts_paper()
-        for p in self.pairs:
+        for p in self.all_pairs or self.pairs:
             paper = self.paper.get(p)
             ps = f"{paper:7.3f}" if paper is not None else "      -"
+            if p in self.undetermined:
+                rows.append(f"{p[0] + ' / ' + p[1]:44s} {'undetermined':>35s} {ps}  ({self.undetermined[p]})")
+                continue
             rows.append(f"{p[0] + ' / ' + p[1]:44s} {mean[p]:7.3f} {sd[p]:7.3f} [{iv[p][0]:8.3f}, {iv[p][1]:8.3f}] {ps}  "
                         f"{'yes' if contra[p] else 'no'}")
         return "\n".join(rows)
 
     def to_dict(self) -> dict:
         iv, mean, sd, contra = self.interval, self.mean, self.sd, self.contradicts_paper()
+        rels = []
+        for p in self.all_pairs or self.pairs:
+            if p in self.undetermined:
+                rels.append({"dependent": p[0], "independent": p[1], "determined": False,
+                             "reason": self.undetermined[p], "mean": None, "sd": None, "interval95": None,
+                             "paper": self.paper.get(p), "contradicts_paper": None})
+            else:
+                rels.append({"dependent": p[0], "independent": p[1], "determined": True, "mean": mean[p], "sd": sd[p],
+                             "interval95": list(iv[p]), "paper": self.paper.get(p), "contradicts_paper": contra[p]})
         return {"table": self.table_name, "walkers": self.walkers, "steps": self.steps,
                 "acceptance_fraction": self.acceptance, "autocorr_time": self.tau.tolist(), "ess": self.ess.tolist(),
-                "converged": self.converged, "message": self.message,
-                "relations": [{"dependent": p[0], "independent": p[1], "mean": mean[p], "sd": sd[p],
-                               "interval95": list(iv[p]), "paper": self.paper.get(p), "contradicts_paper": contra[p]}
-                              for p in self.pairs]}
+                "converged": self.converged, "message": self.message, "relations": rels,
+                "undetermined": [{"dependent": p[0], "independent": p[1], "reason": r}
+                                 for p, r in self.undetermined.items()]}
 
 
-def _sufficient_stats(q, table, offset, method="auto"):
+def _stats(x, y):
+    return np.array([len(x), x.sum(), y.sum(), x @ x, y @ y, x @ y])
+
+
+def _sufficient_stats(q, table, offset, method="auto", unmeasured=()):
+    """Least-squares fits and, for the determined relations, their sufficient statistics
+    ``(K, 6)`` and score autocorrelation times ``(K,)``."""
+    ls = fit_couplings(q, table, offset=offset, method=method, unmeasured=unmeasured)
     stats, taus = [], []
-    ls = fit_couplings(q, table, offset=offset, method=method)
     for rel in table:
+        f = ls.fits[rel.pair]
+        if not f.determined:
+            continue
         x = q[:, joint_index(rel.independent)]
         y = q[:, joint_index(rel.dependent)]
         ok = np.isfinite(x) & np.isfinite(y)
-        x, y = x[ok], y[ok]
-        f = ls.fits[rel.pair]
-        taus.append(f.tau)  # of the least-squares residuals, computed by fit_couplings
-        stats.append([len(x), x.sum(), y.sum(), x @ x, y @ y, x @ y])
-    return np.array(stats), np.array(taus), ls
+        stats.append(_stats(x[ok], y[ok]))
+        taus.append(f.tau)
+    return np.array(stats).reshape(-1, 6), np.array(taus), ls
+
+
+def _log_post_one(theta, stats, w, bounds, eiv, delta):
+    """Log-posterior of one relation: ``theta`` = (ratio,) or (ratio, offset)."""
+    import jax.numpy as jnp
+
+    n, sx, sy, sxx, syy, sxy = (stats[i] for i in range(6))
+    r = theta[0]
+    o = theta[1] if theta.shape[0] > 1 else jnp.zeros_like(r)
+    rss = syy - 2 * r * sxy - 2 * o * sy + r * r * sxx + 2 * r * o * sx + n * o * o
+    inside = jnp.all((theta > bounds[:, 0]) & (theta < bounds[:, 1])) & (rss > 0)
+    scale = jnp.where(eiv, delta + r * r, 1.0)
+    lp = -w * jnp.log(jnp.maximum(rss / scale, 1e-300))
+    return jnp.where(inside, lp, -jnp.inf)
+
+
+_BATCHED = {}
+
+
+def _batched_log_post():
+    """``jit(vmap(log_post))`` over walkers, compiled once and shared by every relation."""
+    if "f" not in _BATCHED:
+        import jax
+
+        _BATCHED["f"] = jax.jit(jax.vmap(_log_post_one, in_axes=(0, None, None, None, None, None)))
+    return _BATCHED["f"]
 
 
 def make_log_posterior(stats, taus, offset: bool, ratio_bounds=(-5.0, 5.0), offset_bounds=(-1.0, 1.0), eiv=None,
                        delta: float = 1.0):
-    """JAX log-posterior of the parameter vector (ratios, then offsets if fitted).
-
-    ``eiv`` (K,) bool marks relations with noise in the independent joint too: their
-    likelihood is the orthogonal (Deming) profile, ``RSS / (delta + r^2)``.
-    """
-    import jax
+    """JAX log-posterior of the parameter vector (ratios, then offsets if fitted) of K
+    relations; ``ratio_bounds`` is a pair or ``(K, 2)``; ``eiv`` (K,) bool marks
+    relations with noise in the independent joint too (orthogonal likelihood,
+    ``RSS / (delta + r^2)``). The sum of the per-relation terms ``sample_couplings`` uses."""
     import jax.numpy as jnp
 
-    n, sx, sy, sxx, syy, sxy = (jnp.asarray(stats[:, i]) for i in range(6))
-    w = jnp.asarray(n / (2.0 * taus))
     K = stats.shape[0]
-    eiv = jnp.zeros(K, bool) if eiv is None else jnp.asarray(eiv, bool)
+    rb = np.broadcast_to(np.asarray(ratio_bounds, float), (K, 2))
+    ob = np.broadcast_to(np.asarray(offset_bounds, float), (K, 2))
+    eiv = np.zeros(K, bool) if eiv is None else np.asarray(eiv, bool)
+    f = _batched_log_post()
+    w = stats[:, 0] / (2.0 * taus)
 
-    def log_post(theta):
-        r = theta[:K]
-        o = theta[K:] if offset else jnp.zeros_like(r)
-        rss = syy - 2 * r * sxy - 2 * o * sy + r * r * sxx + 2 * r * o * sx + n * o * o
-        inside = jnp.all((r > ratio_bounds[0]) & (r < ratio_bounds[1]))
-        if offset:
-            inside = inside & jnp.all((o > offset_bounds[0]) & (o < offset_bounds[1]))
-        scale = jnp.where(eiv, delta + r * r, 1.0)
-        lp = -jnp.sum(w * jnp.log(jnp.maximum(rss / scale, 1e-300)))
-        return jnp.where(inside & jnp.all(rss > 0), lp, -jnp.inf)
+    def log_prob(thetas):
+        thetas = np.atleast_2d(np.asarray(thetas, float))
+        total = np.zeros(len(thetas))
+        for k in range(K):
+            th = thetas[:, [k, K + k]] if offset else thetas[:, [k]]
+            b = np.stack([rb[k], ob[k]]) if offset else rb[k][None]
+            total += np.asarray(f(jnp.asarray(th), jnp.asarray(stats[k]), w[k], jnp.asarray(b), bool(eiv[k]), delta))
+        return total
 
-    batched = jax.jit(jax.vmap(log_post))
-    return lambda thetas: np.asarray(batched(jnp.asarray(thetas)))
+    return log_prob
 
 
 def _save_chain(path, chain, meta):
@@ -145,113 +206,247 @@ def _save_chain(path, chain, meta):
     os.replace(tmp, path)
 
 
-def run_ensemble(log_prob, p0, moves, seed, steps, max_steps, chunk, chain_path, meta, progress, min_tau_multiple):
-    """Run emcee (``vectorize=True``) in chunks until the chain is ``min_tau_multiple``
-    autocorrelation times long or ``max_steps`` is reached, saving the chain after each
-    chunk. Returns ``(sampler, steps done, tau, converged, flat samples, ESS, message)``."""
+def run_ensembles(problems, seed, steps, max_steps, chunk, chain_path, meta, progress, min_tau_multiple):
+    """Run one emcee ensemble (``vectorize=True``) per problem ``(log_prob, p0, moves)`` in
+    lockstep chunks until every chain is ``min_tau_multiple`` autocorrelation times long or
+    ``max_steps`` is reached, saving the stacked chains after each chunk.
+
+    Returns ``(samplers, steps done, tau (dim,), converged, flat samples per problem, ESS
+    (dim,), message)``; ``tau`` and ESS are concatenated over the problems' dimensions.
+    """
     import emcee
 
-    walkers, dim = p0.shape
-    sampler = emcee.EnsembleSampler(walkers, dim, log_prob, vectorize=True, moves=moves)
-    sampler.random_state = np.random.RandomState(seed).get_state()  # reproducible moves
+    samplers, states = [], []
+    for k, (log_prob, p0, moves) in enumerate(problems):
+        s = emcee.EnsembleSampler(p0.shape[0], p0.shape[1], log_prob, vectorize=True, moves=moves)
+        s.random_state = np.random.RandomState(seed + 7919 * k).get_state()  # reproducible moves
+        samplers.append(s)
+        states.append(p0)
     max_steps = max(max_steps or steps, steps)
-    state = p0
     done = 0
-    tau = np.full(dim, np.inf)
+    taus = [np.full(p0.shape[1], np.inf) for _, p0, _ in problems]
     while True:
         n = min(chunk, (steps if done < steps else max_steps) - done)
         if n <= 0:
             break
-        state = sampler.run_mcmc(state, n, progress=progress, skip_initial_state_check=done > 0)
+        for k, s in enumerate(samplers):
+            states[k] = s.run_mcmc(states[k], n, progress=progress, skip_initial_state_check=done > 0)
         done += n
         if chain_path is not None:
-            _save_chain(chain_path, sampler.get_chain(), {**meta, "steps": done})
-        tau = sampler.get_autocorr_time(tol=0)
-        if done >= steps and (np.all(done >= min_tau_multiple * tau) or done >= max_steps):
+            _save_chain(chain_path, np.concatenate([s.get_chain() for s in samplers], axis=2), {**meta, "steps": done})
+        taus = [s.get_autocorr_time(tol=0) for s in samplers]
+        tau_all = np.concatenate(taus)
+        if done >= steps and (np.all(done >= min_tau_multiple * tau_all) or done >= max_steps):
             break
-    converged = bool(np.all(done >= min_tau_multiple * tau))
-    burn = int(min(2 * np.max(tau), done // 2))
-    thin = max(1, int(np.min(tau) / 2))
-    flat = sampler.get_chain(discard=burn, thin=thin, flat=True)
-    ess = (done - burn) * walkers / tau
-    msg = (f"converged: chain is {done / np.max(tau):.0f} autocorrelation times long" if converged else
-           f"NOT converged: chain is only {done / np.max(tau):.0f} autocorrelation times long "
+    tau_all = np.concatenate(taus)
+    converged = bool(np.all(done >= min_tau_multiple * tau_all))
+    flats, ess = [], []
+    for s, tau in zip(samplers, taus):
+        burn = int(min(2 * np.max(tau), done // 2))
+        thin = max(1, int(np.min(tau) / 2))
+        flats.append(s.get_chain(discard=burn, thin=thin, flat=True))
+        ess.append((done - burn) * s.nwalkers / tau)
+    long = done / np.max(tau_all)
+    msg = (f"converged: every chain is at least {long:.0f} autocorrelation times long" if converged else
+           f"NOT converged: a chain is only {long:.0f} autocorrelation times long "
            f"(want {min_tau_multiple:.0f}); run longer")
-    return sampler, done, tau, converged, flat, ess, msg
+    return samplers, done, tau_all, converged, flats, np.concatenate(ess), msg
 
 
-def sample_couplings(postures, table: CouplingTable | str = "circular", *, walkers: int = 32, steps: int = 5000,
-                     max_steps: int | None = None, seed: int = 0, offset: bool = False, chain_path=None,
-                     progress: bool = False, min_tau_multiple: float = 50.0, chunk: int = 1000,
-                     ratio_bounds=(-5.0, 5.0), errors_in_variables="auto") -> CouplingPosterior:
-    """emcee posterior of every ratio of ``table`` given ``postures (N, 24)`` radians.
+def run_ensemble(log_prob, p0, moves, seed, steps, max_steps, chunk, chain_path, meta, progress, min_tau_multiple):
+    """``run_ensembles`` for a single ensemble: ``(sampler, done, tau, converged, flat, ESS, message)``."""
+    samplers, done, tau, converged, flats, ess, msg = run_ensembles(
+        [(log_prob, p0, moves)], seed, steps, max_steps, chunk, chain_path, meta, progress, min_tau_multiple)
+    return samplers[0], done, tau, converged, flats[0], ess, msg
 
-    Runs ``steps`` steps, then continues in chunks up to ``max_steps`` (default ``steps``)
-    while the chain is shorter than ``min_tau_multiple`` autocorrelation times; reports
-    whether it got there. Walkers start in a small ball around the least-squares optimum.
-    With ``chain_path`` the chain so far is saved (``.npz``, no pickle) after every chunk.
-    ``errors_in_variables``: ``"auto"`` uses the orthogonal likelihood for relations whose
-    independent joint is itself driven by another relation (noisy), ``True`` for all.
+
+def _bounds(centre, se, given, what, name):
+    """Prior bounds for one parameter: data-following by default; given ones must hold
+    the least-squares value."""
+    if given is None:
+        half = max(10.0, 100.0 * se) if what == "ratio" else max(1.0, 100.0 * se)
+        return (centre - half, centre + half)
+    lo, hi = float(given[0]), float(given[1])
+    if not lo < centre < hi:
+        raise ValueError(f"{name}: its least-squares {what} {centre:.4g} lies outside the prior bounds "
+                         f"({lo:g}, {hi:g}); widen them (or leave them to follow the data)")
+    return (lo, hi)
+
+
+def sample_couplings(postures, table: CouplingTable | str = "circular", *, walkers: int = 32,
+                     steps: int = DEFAULT_STEPS, max_steps: int | None = DEFAULT_MAX_STEPS, seed: int = 0,
+                     offset: bool = False, chain_path=None, progress: bool = False, min_tau_multiple: float = 50.0,
+                     chunk: int = 1000, ratio_bounds=None, offset_bounds=None, errors_in_variables="auto",
+                     unmeasured=()) -> CouplingPosterior:
+    """emcee posterior of every determinable ratio of ``table`` given ``postures (N, 24)`` radians.
+
+    Each relation is its own ensemble of ``walkers`` (differential-evolution moves). Runs
+    ``steps`` steps, then continues in chunks up to ``max_steps`` while a chain is shorter
+    than ``min_tau_multiple`` autocorrelation times; reports whether it got there. Walkers
+    start in a small ball around the least-squares optimum. ``ratio_bounds`` (a pair for
+    every relation) replaces the data-following prior bounds; a relation whose
+    least-squares value falls outside them is named in the error. With ``chain_path`` the
+    chains so far are saved (``.npz``, no pickle) after every chunk. ``errors_in_variables``:
+    ``"auto"`` uses the orthogonal likelihood for relations whose independent joint is
+    itself driven by another relation (noisy), ``True`` for all. ``unmeasured``: joints
+    filled by a rule (see ``fit_couplings``).
     """
     import emcee
 
     if isinstance(table, str):
         table = coupling_table(table)
-    q = np.asarray(postures, float)
+    q = _check_postures(postures)
     if errors_in_variables not in ("auto", True, False):
         raise ValueError("errors_in_variables must be 'auto', True or False")
-    stats, taus, ls = _sufficient_stats(q, table, offset,
-                                        {"auto": "auto", True: "deming", False: "ols"}[errors_in_variables])
-    K = len(table)
+    if walkers < 4:
+        raise ValueError(f"{walkers} walkers are too few for an ensemble; use at least 4")
+    method = {"auto": "auto", True: "deming", False: "ols"}[errors_in_variables]
+    stats, taus, ls = _sufficient_stats(q, table, offset, method, unmeasured)
     chained = set(table.dependents)
-    eiv = np.array([errors_in_variables is True or (errors_in_variables == "auto" and r.independent in chained)
-                    for r in table])
-    dim = K * (2 if offset else 1)
-    if walkers < dim + 1:
-        raise ValueError(f"{walkers} walkers cannot span {dim} parameters; use at least {dim + 2}")
-    for k, rel in enumerate(table):
-        f = ls.fits[rel.pair]
-        if f.residual_sd_deg < 1e-9:
-            raise ValueError(f"{rel.dependent} = r * {rel.independent}: the data follow it exactly (zero residual), "
-                             "so it is fixed by construction (e.g. a glove rule), not measured; leave it out")
-    log_prob = make_log_posterior(stats, taus, offset, ratio_bounds, eiv=eiv)
+    rels = [r for r in table if ls.fits[r.pair].determined]
+    f = _batched_log_post()
     rng = np.random.default_rng(seed)
-    centre = np.array([ls.fits[r.pair].ratio for r in table] + ([ls.fits[r.pair].offset for r in table] if offset else []))
-    scale = np.array([max(ls.fits[r.pair].stderr, 1e-6) for r in table] * (2 if offset else 1))
-    p0 = centre + scale * rng.standard_normal((walkers, dim))
-    for _ in range(100):  # every walker starts inside the support
-        bad = ~np.isfinite(log_prob(p0))
-        if not bad.any():
-            break
-        p0[bad] = centre + 0.1 * scale * rng.standard_normal((int(bad.sum()), dim))
-    else:
-        raise ValueError("could not start the walkers inside the prior support; check ratio_bounds")
-    moves = None
-    move_note = ""
-    if walkers < 2 * dim:
-        # emcee's ensemble moves need 2 x dim walkers; with fewer, a Gaussian Metropolis move
-        # scaled from the least-squares errors (the relations are independent given the data,
-        # so the posterior is close to Gaussian with a diagonal covariance)
-        moves = emcee.moves.GaussianMove(np.diag((2.38**2 / dim) * scale**2))
-        move_note = f"; {walkers} walkers < 2 x {dim} parameters: Gaussian Metropolis moves"
-    meta = {"pairs": [list(r.pair) for r in table], "table": table.name, "walkers": walkers, "seed": seed}
-    run = run_ensemble(log_prob, p0, moves, seed, steps, max_steps, chunk, chain_path, meta, progress,
-                       min_tau_multiple)
-    sampler, done, tau, converged, flat, ess, msg = run
-    msg += move_note
+    problems = []
+    import jax.numpy as jnp
+
+    for k, rel in enumerate(rels):
+        fit = ls.fits[rel.pair]
+        name = f"{rel.dependent} = r * {rel.independent}"
+        eiv = errors_in_variables is True or (errors_in_variables == "auto" and rel.independent in chained)
+        b = [_bounds(fit.ratio, fit.stderr, ratio_bounds, "ratio", name)]
+        centre, scale = [fit.ratio], [max(fit.stderr, 1e-6)]
+        if offset:
+            b.append(_bounds(fit.offset, fit.offset_stderr, offset_bounds, "offset", name))
+            centre.append(fit.offset)
+            scale.append(max(fit.offset_stderr, 1e-6))
+        args = (jnp.asarray(stats[k]), float(stats[k, 0] / (2 * taus[k])), jnp.asarray(np.array(b)), bool(eiv), 1.0)
+
+        def log_prob(th, args=args):
+            return np.asarray(f(jnp.asarray(th), *args))
+
+        centre, scale = np.array(centre), np.array(scale)
+        p0 = centre + scale * rng.standard_normal((walkers, len(centre)))
+        for _ in range(100):  # every walker starts inside the support
+            bad = ~np.isfinite(log_prob(p0))
+            if not bad.any():
+                break
+            p0[bad] = centre + 0.1 * scale * rng.standard_normal((int(bad.sum()), len(centre)))
+        else:  # pragma: no cover - the bounds hold the optimum, so this cannot happen
+            raise ValueError(f"{name}: could not start the walkers inside the prior support")
+        problems.append((log_prob, p0, emcee.moves.DEMove()))
+    meta = {"pairs": [list(r.pair) for r in rels], "table": table.name, "walkers": walkers, "seed": seed,
+            "layout": "steps x walkers x parameters: per relation its ratio (then its offset, if fitted)"}
+    samplers, done, tau, converged, flats, ess, msg = run_ensembles(
+        problems, seed, steps, max_steps, chunk, chain_path, meta, progress, min_tau_multiple)
+    m = min(len(fl) for fl in flats)
+    ratios = np.column_stack([fl[:m, 0] for fl in flats])
+    chain = np.concatenate([s.get_chain() for s in samplers], axis=2)
     paper = {r.pair: (float(r.fraction) if r.fraction is not None else None) for r in table}
-    return CouplingPosterior([r.pair for r in table], flat[:, :K], sampler.get_chain(), tau,
-                             float(np.mean(sampler.acceptance_fraction)), converged, ess, paper, table.name, done,
-                             walkers, msg)
+    acc = float(np.mean([s.acceptance_fraction.mean() for s in samplers]))
+    return CouplingPosterior([r.pair for r in rels], ratios, chain, tau, acc, converged, ess, paper, table.name, done,
+                             walkers, msg, dict(ls.undetermined), ls, [r.pair for r in table])
 
 
-def sample_hierarchical(postures_by_user: dict, table: CouplingTable | str, pairs=None, *, walkers=64, steps=4000,
-                        seed=0) -> dict:
-    """Population ratio with per-user ratios around it, for chosen relations.
+# --- pooling across people --------------------------------------------------------------------
 
-    For each relation: ``r_u ~ N(mu, tau^2)``, the per-user likelihoods as in
-    ``sample_couplings``; parameters ``(mu, log tau, r_1..r_U)``. Returns per relation the
-    posterior of ``mu`` and ``tau`` and of each user's ratio.
+@dataclass
+class HierarchicalPosterior:
+    """Population ratios across groups (people), per relation.
+
+    ``relations[pair]`` holds ``mu`` (population mean: value and 95 % interval), ``mu_sd``,
+    ``tau`` (spread between people: value and interval), per-group ``users`` (shrunken
+    means), ``users_interval``, ``users_least_squares`` (each group's own fit) and
+    ``converged``; ``undetermined`` maps relations no group determines to the reason.
+    """
+
+    relations: dict
+    undetermined: dict
+    table_name: str
+    groups: list
+    paper: dict
+    converged: bool
+    message: str
+    all_pairs: list = field(default_factory=list)
+
+    def __getitem__(self, pair):
+        return self.relations[pair]
+
+    def __contains__(self, pair):
+        return pair in self.relations
+
+    @property
+    def mean(self) -> dict:
+        return {p: r["mu"][0] for p, r in self.relations.items()}
+
+    def table(self, base: CouplingTable | None = None) -> CouplingTable:
+        base = base or coupling_table(self.table_name)
+        return base.with_ratios(self.mean, name=f"{self.table_name}-population")
+
+    def to_dict(self) -> dict:
+        rels = []
+        for p in self.all_pairs or list(self.relations):
+            paper = self.paper.get(p)
+            if p in self.undetermined:
+                rels.append({"dependent": p[0], "independent": p[1], "determined": False,
+                             "reason": self.undetermined[p], "mean": None, "sd": None, "interval95": None,
+                             "paper": paper, "contradicts_paper": None})
+                continue
+            r = self.relations[p]
+            lo, hi = r["mu"][1]
+            rels.append({"dependent": p[0], "independent": p[1], "determined": True, "mean": r["mu"][0],
+                         "sd": r["mu_sd"], "interval95": [lo, hi], "paper": paper,
+                         "contradicts_paper": None if paper is None else not lo <= paper <= hi,
+                         "between_groups_sd": r["tau"][0], "between_groups_sd_interval95": list(r["tau"][1]),
+                         "groups": {str(g): {"mean": r["users"][g], "interval95": list(r["users_interval"][g]),
+                                             "least_squares": r["users_least_squares"][g]}
+                                    for g in r["users"]},
+                         "undetermined_groups": {str(g): why for g, why in r["undetermined_users"].items()}})
+        return {"table": self.table_name, "pooling": "hierarchical", "groups": [str(g) for g in self.groups],
+                "converged": self.converged, "message": self.message, "relations": rels,
+                "undetermined": [{"dependent": p[0], "independent": p[1], "reason": r}
+                                 for p, r in self.undetermined.items()]}
+
+    def summary(self) -> str:
+        rows = [f"population ratios over {len(self.groups)} groups (hierarchical: r_g ~ N(mu, sd^2)); {self.message}",
+                f"{'relation':44s} {'mu':>7s} {'95 % interval':>19s} {'sd between':>10s} {'paper':>7s}  contradicts?"]
+        for p in self.all_pairs or list(self.relations):
+            paper = self.paper.get(p)
+            ps = f"{paper:7.3f}" if paper is not None else "      -"
+            if p in self.undetermined:
+                rows.append(f"{p[0] + ' / ' + p[1]:44s} {'undetermined':>38s} {ps}  ({self.undetermined[p]})")
+                continue
+            r = self.relations[p]
+            lo, hi = r["mu"][1]
+            contra = "-" if paper is None else ("yes" if not lo <= paper <= hi else "no")
+            rows.append(f"{p[0] + ' / ' + p[1]:44s} {r['mu'][0]:7.3f} [{lo:8.3f}, {hi:8.3f}] {r['tau'][0]:10.3f} "
+                        f"{ps}  {contra}")
+        return "\n".join(rows)
+
+
+def _log_post_population(theta, r_hat, se2, bounds):
+    """(mu, log sd) given group estimates: ``r_hat_g ~ N(mu, sd^2 + se_g^2)``; a uniform
+    prior on mu and on sd (the Jacobian of log sd included)."""
+    import jax.numpy as jnp
+
+    mu, log_sd = theta[0], theta[1]
+    v = jnp.exp(2 * log_sd) + se2
+    ll = -0.5 * jnp.sum(jnp.log(v) + (r_hat - mu) ** 2 / v)
+    inside = (mu > bounds[0]) & (mu < bounds[1]) & (log_sd > bounds[2]) & (log_sd < bounds[3])
+    return jnp.where(inside, ll + log_sd, -jnp.inf)
+
+
+def sample_hierarchical(postures_by_user: dict, table: CouplingTable | str, pairs=None, *, walkers=32, steps=2000,
+                        max_steps: int | None = 20000, seed=0, offset: bool = False, unmeasured=(),
+                        min_tau_multiple: float = 50.0) -> HierarchicalPosterior:
+    """Population ratio with per-group ratios around it, for the relations of ``table``.
+
+    Per relation: ``r_g ~ N(mu, sd^2)`` over groups ``g`` (people). Each group's own fit
+    gives ``r_hat_g`` with its autocorrelation-aware standard error ``se_g`` (the
+    likelihood of ``fit_couplings`` / ``sample_couplings`` is Gaussian in ``r_g`` to that
+    order), so the ``r_g`` integrate out: ``r_hat_g ~ N(mu, sd^2 + se_g^2)``. emcee samples
+    ``(mu, log sd)`` (uniform priors on ``mu`` and ``sd``), and each group's shrunken ratio
+    is drawn from its Gaussian conditional. Groups in which a relation is undetermined
+    are left out of that relation (and listed).
     """
     import emcee
     import jax
@@ -260,41 +455,61 @@ def sample_hierarchical(postures_by_user: dict, table: CouplingTable | str, pair
     if isinstance(table, str):
         table = coupling_table(table)
     users = list(postures_by_user)
+    if len(users) < 2:
+        raise ValueError(f"pooling across groups needs at least 2 groups, got {len(users)}")
     rels = [r for r in table if pairs is None or r.pair in pairs]
-    out = {}
+    sub = CouplingTable(rels, table.name)
+    fits = {u: fit_couplings(_check_postures(postures_by_user[u]), sub, offset=offset, unmeasured=unmeasured)
+            for u in users}
+    f = jax.jit(jax.vmap(_log_post_population, in_axes=(0, None, None, None)))
     rng = np.random.default_rng(seed)
+    problems, keep, undetermined, per_rel = [], [], {}, {}
     for rel in rels:
-        sub = CouplingTable([rel], table.name)
-        st, ta = [], []
-        for u in users:
-            s, t, _ = _sufficient_stats(np.asarray(postures_by_user[u], float), sub, False)
-            st.append(s[0])
-            ta.append(t[0])
-        st, ta = np.array(st), np.array(ta)
-        n, sx, sy, sxx, syy, sxy = (jnp.asarray(st[:, i]) for i in range(6))
-        w = jnp.asarray(st[:, 0] / (2 * ta))
-        U = len(users)
+        ok = [u for u in users if fits[u].fits[rel.pair].determined]
+        why = {u: fits[u].fits[rel.pair].reason for u in users if u not in ok}
+        if len(ok) < 2:
+            undetermined[rel.pair] = (f"determined in {len(ok)} of {len(users)} groups: "
+                                      + "; ".join(sorted({w for w in why.values()}))[:200])
+            continue
+        r_hat = np.array([fits[u].fits[rel.pair].ratio for u in ok])
+        se = np.array([fits[u].fits[rel.pair].stderr for u in ok])
+        spread = max(float(np.std(r_hat)), float(np.max(se)), 1e-3)
+        bounds = np.array([r_hat.mean() - 100 * spread, r_hat.mean() + 100 * spread, np.log(spread) - 12,
+                           np.log(spread) + np.log(100.0)])
+        args = (jnp.asarray(r_hat), jnp.asarray(se**2), jnp.asarray(bounds))
 
-        def log_post(theta):
-            mu, log_tau, r = theta[0], theta[1], theta[2:]
-            tau = jnp.exp(log_tau)
-            rss = syy - 2 * r * sxy + r * r * sxx
-            ll = -jnp.sum(w * jnp.log(jnp.maximum(rss, 1e-300)))
-            lp_r = -0.5 * jnp.sum(((r - mu) / tau) ** 2) - U * log_tau
-            inside = (jnp.abs(mu) < 5) & (log_tau > -8) & (log_tau < 2) & jnp.all(rss > 0)
-            return jnp.where(inside, ll + lp_r, -jnp.inf)
+        def log_prob(th, args=args):
+            return np.asarray(f(jnp.asarray(th), *args))
 
-        f = jax.jit(jax.vmap(log_post))
-        r0 = st[:, 5] / st[:, 3]
-        centre = np.concatenate([[r0.mean(), np.log(max(r0.std(), 0.02))], r0])
-        p0 = centre + 0.01 * rng.standard_normal((walkers, U + 2))
-        sampler = emcee.EnsembleSampler(walkers, U + 2, lambda t: np.asarray(f(jnp.asarray(t))), vectorize=True)
-        sampler.random_state = np.random.RandomState(seed).get_state()
-        sampler.run_mcmc(p0, steps)
-        tau_c = sampler.get_autocorr_time(tol=0)
-        flat = sampler.get_chain(discard=int(min(2 * tau_c.max(), steps // 2)), flat=True)
-        out[rel.pair] = {"mu": (float(flat[:, 0].mean()), tuple(np.percentile(flat[:, 0], [2.5, 97.5]))),
-                         "tau": (float(np.exp(flat[:, 1]).mean()), tuple(np.exp(np.percentile(flat[:, 1], [2.5, 97.5])))),
-                         "users": {u: float(flat[:, 2 + k].mean()) for k, u in enumerate(users)},
-                         "converged": bool(np.all(steps >= 50 * tau_c))}
-    return out
+        centre = np.array([r_hat.mean(), np.log(spread)])
+        p0 = centre + np.array([spread / np.sqrt(len(ok)), 0.3]) * rng.standard_normal((walkers, 2))
+        problems.append((log_prob, p0, emcee.moves.DEMove()))
+        keep.append(rel)
+        per_rel[rel.pair] = (ok, r_hat, se, why)
+    paper = {r.pair: (float(r.fraction) if r.fraction is not None else None) for r in rels}
+    if not problems:
+        return HierarchicalPosterior({}, undetermined, table.name, users, paper, False,
+                                     "no relation is determined in two groups", [r.pair for r in rels])
+    samplers, done, tau, converged, flats, ess, msg = run_ensembles(
+        problems, seed, steps, max_steps, 1000, None, {}, False, min_tau_multiple)
+    out = {}
+    for rel, flat in zip(keep, flats):
+        ok, r_hat, se, why = per_rel[rel.pair]
+        mu, sd = flat[:, 0], np.exp(flat[:, 1])
+        # each group's ratio given (mu, sd): Gaussian, precision 1/sd^2 + 1/se^2
+        prec = 1 / sd[:, None] ** 2 + 1 / se[None, :] ** 2
+        mean = (mu[:, None] / sd[:, None] ** 2 + r_hat[None, :] / se[None, :] ** 2) / prec
+        draws = mean + rng.standard_normal(mean.shape) / np.sqrt(prec)
+        out[rel.pair] = {
+            "mu": (float(mu.mean()), tuple(float(v) for v in np.percentile(mu, [2.5, 97.5]))),
+            "mu_sd": float(mu.std(ddof=1)),
+            "tau": (float(sd.mean()), tuple(float(v) for v in np.percentile(sd, [2.5, 97.5]))),
+            "users": {u: float(draws[:, i].mean()) for i, u in enumerate(ok)},
+            "users_interval": {u: tuple(float(v) for v in np.percentile(draws[:, i], [2.5, 97.5]))
+                               for i, u in enumerate(ok)},
+            "users_least_squares": {u: {"ratio": float(r_hat[i]), "stderr": float(se[i]),
+                                        "interval95": list(fits[u].fits[rel.pair].interval)} for i, u in enumerate(ok)},
+            "undetermined_users": why,
+            "converged": converged,
+        }
+    return HierarchicalPosterior(out, undetermined, table.name, users, paper, converged, msg, [r.pair for r in rels])

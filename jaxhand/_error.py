@@ -14,6 +14,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._fk import _tip_positions_from_columns
 from ._geometry import HandGeometry
@@ -70,10 +71,15 @@ def _error_jit(thumb_lengths, finger_lengths, bases, q_ref, q_rec, side):
 
 
 def fingertip_error(geometry: HandGeometry, q_ref, q_rec) -> FingertipError:
-    """Fingertip position error of ``q_rec (*, 24)`` against ``q_ref (*, 24)`` (radians)."""
+    """Fingertip position error of ``q_rec (*, 24)`` against ``q_ref (*, 24)`` (radians).
+
+    ``q_ref`` gets the API's angle checks (NaN, degrees); ``q_rec`` is usually computed
+    (a description's map can take a joint past pi, e.g. PIP = 7 x DIP), so only its
+    shape and finiteness are checked: the model is periodic in every angle.
+    """
     check_geometry(geometry)
     q_ref = check_angles(q_ref, "q_ref")
-    q_rec = check_angles(q_rec, "q_rec")
+    q_rec = check_angles(q_rec, "q_rec", limit=np.inf)
     if q_ref.shape != q_rec.shape:
         raise ValueError(f"q_ref and q_rec must have the same shape, got {tuple(q_ref.shape)} and {tuple(q_rec.shape)}")
     dtype = jnp.result_type(q_ref.dtype, q_rec.dtype)

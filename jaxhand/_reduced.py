@@ -23,6 +23,7 @@ from ._names import JOINT_NAMES, N_JOINTS, joint_index
 from ._validate import as_float_array, check_angles, check_geometry
 
 PRESETS = ("circular-9", "prismatic-9", "circular-6", "prismatic-6")
+DESCRIPTION_FORMAT = "jaxhand-description"
 
 
 def _lead(x, ndim):
@@ -101,29 +102,87 @@ class ReducedDescription:
     def fit(cls, q, names: Sequence[str], offset: bool = True, name: str | None = None) -> "ReducedDescription":
         """Least-squares map from the chosen independent joints to the rest.
 
-        ``q`` is ``(N, 24)`` radians. Raises on too few frames, NaN, or a chosen joint
-        that never moves (the map would be undetermined).
+        ``q`` is ``(N, 24)`` radians (frames with NaN are left out). A chosen joint that
+        never moves in the data, or one that is a linear function of the others, adds
+        nothing to the map: its column is left at zero for the other joints (the
+        minimum-norm solution) and a warning names it, instead of refusing the whole
+        description. Raises on too few frames or an unknown name.
         """
+        import warnings
+
         q = np.asarray(q, dtype=float).reshape(-1, N_JOINTS)
-        names = tuple(n for n in JOINT_NAMES if n in set(names))
+        wanted = set(names)
+        for n in wanted:
+            joint_index(n)
+        names = tuple(n for n in JOINT_NAMES if n in wanted)
         idx = [joint_index(n) for n in names]
-        if not np.all(np.isfinite(q)):
-            raise ValueError("recordings contain NaN or inf")
+        q = q[np.all(np.isfinite(q), axis=1)]
         k = len(idx)
         if q.shape[0] < k + 2:
-            raise ValueError(f"need more than {k + 1} frames to fit a {k}-DoF map, got {q.shape[0]}")
+            raise ValueError(f"need more than {k + 1} frames with every joint finite to fit a {k}-DoF map, "
+                             f"got {q.shape[0]}")
         Z = q[:, idx]
-        still = [names[i] for i in range(k) if np.std(Z[:, i]) < 1e-9]
+        still = [i for i in range(k) if np.std(Z[:, i]) < 1e-9]
         if still:
-            raise ValueError(f"independent joint(s) never move in the data: {', '.join(still)}")
-        X = np.hstack([Z, np.ones((len(q), 1))]) if offset else Z
+            warnings.warn(f"independent joint(s) never move in the data: {', '.join(names[i] for i in still)}; "
+                          "they map to themselves only", UserWarning, stacklevel=2)
+        moving = [i for i in range(k) if i not in still]
+        X = np.hstack([Z[:, moving], np.ones((len(q), 1))]) if offset else Z[:, moving]
         if np.linalg.matrix_rank(X) < X.shape[1]:
-            raise ValueError("independent joints are linearly dependent in the data; choose others")
+            warnings.warn("independent joints are linearly dependent in the data: the map uses the minimum-norm "
+                          "solution", UserWarning, stacklevel=2)
         W, *_ = np.linalg.lstsq(X, q, rcond=None)
-        A = W[:k].T.copy()
-        b = W[k].copy() if offset else np.zeros(N_JOINTS)
+        A = np.zeros((N_JOINTS, k))
+        A[:, moving] = W[: len(moving)].T
+        b = W[len(moving)].copy() if offset else np.zeros(N_JOINTS)
         A[idx], b[idx] = np.eye(k), 0.0
         return cls(names, A, b, name or f"fitted-{k}")
+
+    # -- files ---------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        """JSON-ready: the matrix is unitless, the offset in degrees."""
+        return {"format": DESCRIPTION_FORMAT, "version": 1, "name": self.name, "names": list(self.names),
+                "joint_names": list(JOINT_NAMES), "matrix": np.asarray(self.matrix).tolist(),
+                "offset_deg": np.degrees(np.asarray(self.offset)).tolist()}
+
+    @classmethod
+    def from_dict(cls, d) -> "ReducedDescription":
+        if not isinstance(d, dict) or d.get("format") != DESCRIPTION_FORMAT or d.get("version") != 1:
+            raise ValueError(f"not a version-1 {DESCRIPTION_FORMAT}")
+        if list(d.get("joint_names", JOINT_NAMES)) != list(JOINT_NAMES):
+            raise ValueError("description joint order differs from JOINT_NAMES")
+        try:
+            return cls(d["names"], d["matrix"], np.radians(np.asarray(d["offset_deg"], float)), str(d.get("name", "custom")))
+        except KeyError as e:
+            raise ValueError(f"description lacks the field {e}") from None
+
+    def save(self, path, extra: dict | None = None) -> None:
+        """Write the description (and ``extra`` fields, e.g. a fit report) atomically."""
+        import json
+
+        from .io import atomic_output
+
+        with atomic_output(path) as fh:
+            json.dump({**self.to_dict(), **(extra or {})}, fh, indent=2, default=float)
+
+    @classmethod
+    def load(cls, path) -> "ReducedDescription":
+        """A description file, or a ``jaxhand fit-couplings`` output (its fitted table)."""
+        from .io import read_json
+
+        d = read_json(path, "description")
+        if isinstance(d, dict) and d.get("format") == DESCRIPTION_FORMAT:
+            try:
+                return cls.from_dict(d)
+            except ValueError as e:
+                raise ValueError(f"{path}: {e}") from None
+        if isinstance(d, dict) and isinstance(d.get("table"), dict) and "relations" in d["table"]:
+            try:
+                table = CouplingTable.from_dict(d["table"])
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"{path}: its coupling table is invalid ({e})") from None
+            return cls.from_table(table, table.name)
+        raise ValueError(f"{path}: neither a {DESCRIPTION_FORMAT} file nor a fit-couplings output (no 'table')")
 
     # -- maps -----------------------------------------------------------------------
     def expand(self, z):
@@ -158,37 +217,58 @@ def _project(desc, q, method):
     return _project_lstsq(desc, q)
 
 
-def reduced_description(name: str) -> ReducedDescription:
-    """A preset: ``"circular-9"``, ``"prismatic-9"``, ``"circular-6"``, ``"prismatic-6"``."""
-    if name not in PRESETS:
-        raise ValueError(f"unknown description {name!r}; expected one of {', '.join(PRESETS)}")
-    grasp, k = name.split("-")
-    table = coupling_table(grasp)
-    if k == "6":
-        table = table + SIX_DOF_RELATIONS
-    desc = ReducedDescription.from_table(table, name)
-    expected = NINE_DOF_NAMES if k == "9" else SIX_DOF_NAMES
-    assert desc.names == expected, (desc.names, expected)
-    return desc
+def reduced_description(name) -> ReducedDescription:
+    """A preset (``"circular-9"``, ``"prismatic-9"``, ``"circular-6"``, ``"prismatic-6"``), or
+    the path of a description file (``jaxhand fit-description``, ``ReducedDescription.save``)
+    or of a ``jaxhand fit-couplings`` output, whose fitted table gives the description."""
+    if isinstance(name, ReducedDescription):
+        return name
+    if str(name) in PRESETS:
+        grasp, k = str(name).split("-")
+        table = coupling_table(grasp)
+        if k == "6":
+            table = table + SIX_DOF_RELATIONS
+        desc = ReducedDescription.from_table(table, str(name))
+        expected = NINE_DOF_NAMES if k == "9" else SIX_DOF_NAMES
+        assert desc.names == expected, (desc.names, expected)
+        return desc
+    from pathlib import Path
+
+    if str(name).lower().endswith(".json") or Path(name).is_file():
+        return ReducedDescription.load(name)
+    raise ValueError(f"unknown description {str(name)!r}; expected one of {', '.join(PRESETS)} or a description "
+                     "JSON file")
 
 
-def greedy_joint_order(q, k_max: int = N_JOINTS) -> list[str]:
+def greedy_joint_order(q, k_max: int = N_JOINTS, candidates: Sequence[str] | None = None) -> list[str]:
     """Independent joints chosen one at a time, each minimising the joint-space residual
-    (sum of squares, radians) of the fitted map: the order behind an error-versus-k curve."""
+    (sum of squares, radians) of the fitted map: the order behind an error-versus-k curve.
+
+    Works on the ``24 x 24`` covariance (``RSS(S) = tr C - tr(C_.S C_SS^-1 C_S.)``), so
+    its cost does not grow with the number of frames. Frames with NaN are left out;
+    ``candidates`` restricts the joints it may choose (default: every joint that moves).
+    """
     q = np.asarray(q, dtype=float).reshape(-1, N_JOINTS)
+    q = q[np.all(np.isfinite(q), axis=1)]
     qc = q - q.mean(0)
+    C = qc.T @ qc
+    allowed = set(range(N_JOINTS)) if candidates is None else {joint_index(n) for n in candidates}
+    moving = [j for j in range(N_JOINTS) if j in allowed and np.std(q[:, j]) > 1e-9]
     chosen: list[int] = []
-    moving = [j for j in range(N_JOINTS) if np.std(q[:, j]) > 1e-9]
     for _ in range(min(k_max, len(moving))):
         best, best_rss = None, np.inf
         for j in moving:
             if j in chosen:
                 continue
-            Z = qc[:, chosen + [j]]
-            W, *_ = np.linalg.lstsq(Z, qc, rcond=None)
-            rss = float(np.sum((qc - Z @ W) ** 2))
+            S = chosen + [j]
+            Css = C[np.ix_(S, S)]
+            if np.linalg.matrix_rank(Css) < len(S):
+                continue  # a linear function of joints already chosen adds nothing
+            rss = float(np.trace(C) - np.trace(C[:, S] @ np.linalg.solve(Css, C[S, :])))
             if rss < best_rss:
                 best, best_rss = j, rss
+        if best is None:
+            break
         chosen.append(best)
     return [JOINT_NAMES[j] for j in chosen]
 

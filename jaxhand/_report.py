@@ -53,7 +53,7 @@ def error_versus_k(geometry: HandGeometry, q_fit: np.ndarray, q_eval: np.ndarray
         d = ReducedDescription.fit(q_fit, order[:k])
         # expand in NumPy: one compiled error function serves every k
         z = q_eval[:, d.indices]
-        q_rec = np.clip(z @ np.asarray(d.matrix).T + np.asarray(d.offset), -np.pi, np.pi)
+        q_rec = z @ np.asarray(d.matrix).T + np.asarray(d.offset)
         e = fingertip_error(geometry, q_eval, q_rec)
         curve.append({"k": k, "added": order[k - 1], "error_percent": float(np.mean(np.asarray(e.percent))),
                       "error_mm": float(np.mean(np.asarray(e.mm)))})

@@ -43,7 +43,7 @@ def check_angles(q, name: str = "q", n: int = N_JOINTS, limit: float = np.pi):
     if not is_traced(q) and q.size:
         a = np.asarray(q)
         lo, hi = a.min(), a.max()  # one pass each, no temporaries; NaN propagates
-        if not (-limit <= lo and hi <= limit):
+        if not (-limit <= lo and hi <= limit and np.isfinite(lo) and np.isfinite(hi)):
             if not np.isfinite(a).all():
                 bad = np.argwhere(~np.isfinite(a))[0]
                 raise ValueError(f"{name} contains NaN or inf (first at index {tuple(int(i) for i in bad)})")

@@ -62,7 +62,7 @@ def parse_angles_deg(tokens: list[str]) -> np.ndarray:
 
 def read_angles_csv(path) -> np.ndarray:
     """A CSV with ``JOINT_NAMES`` columns in degrees -> ``(n, 24)`` degrees (stops at a bad row)."""
-    from ._recording import RecordingError, iter_posture_chunks
+    from .io import RecordingError, iter_posture_chunks
 
     try:
         blocks = [rows for rows, _ in iter_posture_chunks(path, on_error="stop")]
@@ -196,7 +196,7 @@ def _read_tip_csv(path):
     from ._names import FINGERS
 
     cols = [f"{f}_{a}_mm" for f in FINGERS for a in "xyz"]
-    from ._recording import RecordingError, iter_posture_chunks
+    from .io import RecordingError, iter_posture_chunks
 
     try:
         blocks, bad = [], []
@@ -212,7 +212,7 @@ def _read_tip_csv(path):
 def cmd_ik(args) -> int:
     from ._ik_solve import RESULT_NAMES, solve_ik
     from ._names import JOINT_NAMES
-    from ._recording import atomic_output
+    from .io import atomic_output
 
     geometry = _geometry(args)
     tips = _read_tip_csv(args.input)
@@ -257,7 +257,7 @@ def cmd_ik(args) -> int:
 
 def cmd_reconstruct(args) -> int:
     from ._batch import reconstruct_file
-    from ._recording import RecordingError
+    from .io import RecordingError
 
     geometry = _geometry(args)
     try:
@@ -360,19 +360,28 @@ def cmd_emulate_glove(args) -> int:
 
 
 def _load_session_recordings(path):
-    """A recording directory, or a session directory holding one per grasp."""
-    from ._recording import RecordingError, load_recording
+    """A recording directory, or a session directory holding one per grasp (or per group)."""
+    from .io import RecordingError, load_session
 
-    path = Path(path)
-    if (path / "meta.json").exists():
-        return {path.name: load_recording(path)}
-    subs = sorted(p for p in path.iterdir() if (p / "meta.json").exists()) if path.is_dir() else []
-    if not subs:
-        raise CliError(f"{path}: neither a recording nor a session of recordings")
     try:
-        return {p.name: load_recording(p) for p in subs}
+        return load_session(path)
     except RecordingError as e:
         raise CliError(str(e)) from None
+
+
+def cmd_import(args) -> int:
+    from .io import import_angles
+
+    # a RecordingError is a ValueError: main() prints it as one line
+    summary = import_angles(args.source, args.out, args.layout, variable=args.variable, groups=args.groups,
+                            rate_hz=args.rate_hz, unit=args.unit, force=args.force, grasp=args.grasp)
+    if args.json:
+        print(json.dumps(summary.to_dict()))
+    else:
+        print(summary.report())
+        print(f"wrote session {args.out} ({len(summary.recordings)} recordings: "
+              f"{', '.join(r.name for r in summary.recordings[:8])}{' ...' if len(summary.recordings) > 8 else ''})")
+    return 0
 
 
 def cmd_calibrate(args) -> int:
@@ -381,7 +390,7 @@ def cmd_calibrate(args) -> int:
     import fitting
 
     from ._geometry import HandGeometry
-    from ._recording import atomic_output
+    from .io import atomic_output
     from .glove import SensorCalibration
 
     recs = _load_session_recordings(args.session)
@@ -460,53 +469,136 @@ def cmd_calibrate(args) -> int:
     return 0
 
 
+def _postures_for(args, grasp: str | None):
+    """Joint angles of every recording in ``args.sessions`` (of ``grasp`` where a recording
+    declares one), with per-frame group labels (``args.by`` / ``args.cross_validate``) and
+    the joints the recordings' layouts did not measure."""
+    label = getattr(args, "by", None) or getattr(args, "cross_validate", None)
+    qs, groups, unmeasured, used, skipped = [], [], {}, [], []
+    for s in args.sessions:
+        for name, r in _load_session_recordings(s).items():
+            declared = r.meta.get("grasp")
+            if r.q is None or (grasp and declared and declared != grasp):
+                skipped.append(name)
+                continue
+            if label:
+                labels = r.meta.get("labels") or {}
+                if label == "recording":
+                    value = f"{Path(s).name}/{name}"
+                elif label in labels:
+                    value = labels[label]
+                else:
+                    raise CliError(f"{r.path}: has no label {label!r} (its labels: "
+                                   f"{', '.join(labels) or 'none'}; 'recording' groups by recording)")
+                groups += [value] * len(r.q)
+            qs.append(r.q)
+            used.append(name)
+            unmeasured.update(r.meta.get("filled_joints") or {})
+    if not qs:
+        raise CliError(f"no recording{' of the ' + grasp + ' grasp' if grasp else ''} with joint angles in "
+                       f"{', '.join(args.sessions)}")
+    return np.concatenate(qs), (np.array(groups) if label else None), unmeasured, used, skipped
+
+
 def cmd_fit_couplings(args) -> int:
     import fitting
+    from fitting import report as freport
 
-    from ._recording import atomic_output
+    from .io import atomic_output
 
-    qs, labels = [], []
-    for k, s in enumerate(args.sessions):
-        for name, r in _load_session_recordings(s).items():
-            grasp = r.meta.get("grasp", name)
-            if r.q is None or (args.grasp and grasp != args.grasp):
-                continue
-            qs.append(r.q)
-            labels += [k] * len(r.q)
-    if not qs:
-        raise CliError(f"no recording of the {args.grasp} grasp with joint angles in {', '.join(args.sessions)}")
-    q = np.concatenate(qs)
-    table = args.grasp or "circular"
-    ls = fitting.fit_couplings(q, table, offset=args.offset)
-    post = fitting.sample_couplings(q, table, walkers=args.walkers, steps=args.steps, max_steps=args.max_steps,
-                                    seed=args.seed, offset=args.offset, progress=not args.json,
-                                    chain_path=Path(str(args.output)).with_suffix(".chain.npz"))
-    out = {"least_squares": {f"{d}/{i}": {"ratio": f.ratio, "interval95": list(f.interval), "paper": f.paper}
-                             for (d, i), f in ls.fits.items()},
-           "posterior": post.to_dict(), "table": post.table().to_dict(), "frames": int(len(q)),
-           "sessions": list(args.sessions)}
-    with atomic_output(args.output) as fh:
-        json.dump(out, fh, indent=2, default=float)
+    q, groups, unmeasured, used, skipped = _postures_for(args, args.grasp)
+    table = args.grasp
+    out_path = Path(args.output)
+    base = out_path.with_suffix("")
+    try:
+        ls = fitting.fit_couplings(q, table, offset=args.offset, unmeasured=unmeasured)
+        if args.by:
+            by_group = {g: q[groups == g] for g in dict.fromkeys(groups.tolist())}
+            post = fitting.sample_hierarchical(by_group, table, walkers=args.walkers, steps=args.steps,
+                                               max_steps=args.max_steps, seed=args.seed, offset=args.offset,
+                                               unmeasured=unmeasured)
+        else:
+            post = fitting.sample_couplings(q, table, walkers=args.walkers, steps=args.steps,
+                                            max_steps=args.max_steps, seed=args.seed, offset=args.offset,
+                                            progress=not args.json, unmeasured=unmeasured,
+                                            chain_path=base.with_name(base.name + ".chain.npz"))
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    posterior = post.to_dict()
+    out = {**posterior,
+           "least_squares": {f"{d}/{i}": {"ratio": f.ratio if f.determined else None,
+                                          "interval95": list(f.interval) if f.determined else None,
+                                          "n_eff": f.n_eff, "paper": f.paper, "determined": f.determined,
+                                          "reason": f.reason} for (d, i), f in ls.fits.items()},
+           "fitted_table": post.table().to_dict(), "table": post.table().to_dict(), "frames": int(len(q)),
+           "recordings": used, "sessions": list(args.sessions), "by": args.by,
+           "unmeasured_joints": unmeasured, "out_of_range_frames": ls.out_of_range}
+    written = [out_path]
+    tables = base.with_name(base.name + ".tables.md")
+    text = freport.coupling_tables(post, ls, table, by=args.by)
     figs = []
     if not args.no_plots:
-        from fitting._plots import corner_plot, relation_scatter
+        from fitting import plots
 
-        base = Path(str(args.output)).with_suffix("")
-        figs.append(corner_plot(post, f"{base}.corner.png"))
-        figs.append(relation_scatter(q, ls, f"{base}.relations.png"))
+        if not args.by:
+            figs.append(plots.corner_plot(post, base.with_name(base.name + ".corner.png")))
+        figs.append(plots.relation_scatter(q, ls, base.with_name(base.name + ".relations.png"), groups=groups,
+                                           population=post if args.by else None))
+    with atomic_output(tables) as fh:
+        fh.write(text)
+    with atomic_output(out_path) as fh:
+        json.dump(out, fh, indent=2, default=float)
+    written += [tables, *figs]
     if args.json:
-        print(json.dumps(out["posterior"], default=float))
+        print(json.dumps(posterior, default=float))
         return 0
-    print(f"{len(q)} frames of the {table} grasp from {len(args.sessions)} session(s)")
+    print(f"{len(q)} frames from {len(used)} recording(s) in {len(args.sessions)} session(s), {table} table"
+          + (f", pooled across {args.by} (hierarchical)" if args.by else ""))
     print(post.summary())
-    print(f"wrote {args.output} (chain: {Path(str(args.output)).with_suffix('.chain.npz')})")
-    for f in figs:
-        print(f"figure: {f}")
+    if ls.out_of_range:
+        print(f"frames outside the active Table III range (of {len(q)}): "
+              + ", ".join(f"{j} {n}" for j, n in ls.out_of_range.items()))
+    for path in written:
+        print(f"wrote {path}")
+    return 0
+
+
+def cmd_fit_description(args) -> int:
+    import fitting
+    from fitting import plots
+
+    from .io import atomic_output
+
+    geometry = _geometry(args)
+    q, groups, unmeasured, used, skipped = _postures_for(args, None)
+    try:
+        fit = fitting.fit_description(q, args.k, groups, geometry=geometry, grasp=args.grasp,
+                                      by=args.cross_validate, k_max=max(args.k_max, args.k))
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    out_path = Path(args.output)
+    base = out_path.with_suffix("")
+    report = fit.to_dict()
+    report.update({"recordings": used, "sessions": list(args.sessions), "unmeasured_joints": unmeasured})
+    fit.description.save(out_path, {"fit": report})
+    table = base.with_name(base.name + ".table-vi.txt")
+    with atomic_output(table) as fh:
+        fh.write(fit.report() + "\n")
+    written = [out_path, table]
+    if not args.no_plots:
+        written.append(plots.error_versus_k_plot(fit, base.with_name(base.name + ".error-vs-k.png")))
+    if args.json:
+        print(json.dumps(report, default=float))
+        return 0
+    print(f"{len(q)} frames from {len(used)} recording(s)")
+    print(fit.report())
+    for path in written:
+        print(f"wrote {path}")
     return 0
 
 
 def cmd_export(args) -> int:
-    from ._recording import atomic_output
+    from .io import atomic_output
     from ._reduced import reduced_description
     from .export import to_mjcf, to_urdf
 
@@ -614,10 +706,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_ik)
 
     p = sub.add_parser("reconstruct", help="reduce postures to a 9- or 6-DoF description and back, with errors")
-    p.add_argument("input", help="postures: CSV with JOINT_NAMES columns (degrees), .npy (N, 24) or .npz with q_deg")
+    p.add_argument("input", help="postures: CSV with JOINT_NAMES (or <joint>_deg) columns in degrees, .npy (N, 24), "
+                                 ".npz with q_deg, or a recording directory")
     p.add_argument("output", nargs="?", help="output CSV (reconstructed degrees, errors in mm); omit for a summary only")
-    p.add_argument("--description", default="circular-9",
-                   choices=("circular-9", "prismatic-9", "circular-6", "prismatic-6"), help="reduced description")
+    p.add_argument("--description", default="circular-9", metavar="NAME|FILE",
+                   help="circular-9 (default), prismatic-9, circular-6, prismatic-6, or a description JSON "
+                        "(from fit-description) or a fit-couplings output")
     p.add_argument("--method", choices=("select", "lstsq"), default="select",
                    help="read the independent joints (select) or least-squares projection")
     p.add_argument("--chunk", type=int, default=65536, help="rows per chunk (default 65536)")
@@ -663,6 +757,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=float, help="stop after this many seconds")
     p.set_defaults(func=cmd_emulate_glove)
 
+    p = sub.add_parser("import", help="import another tool's joint-angle file (CSV/TSV, NPY/NPZ, MATLAB) as a session")
+    p.add_argument("source", help="joint-angle file: .csv/.tsv/.txt (header or the layout's column order), "
+                                  ".npy/.npz (frames, columns, group axes...), .mat (v5 or v7.3; arrays or cell arrays)")
+    p.add_argument("out", help="session directory to create (one recording per group cell)")
+    p.add_argument("--layout", required=True, metavar="LAYOUT",
+                   help="column mapping: west-hogan-23, cyberglove-22, jaxhand, or a layout JSON file "
+                        "(docs/real-data.md)")
+    p.add_argument("--variable", metavar="NAME", help="the array or MATLAB variable to read (default: the only one)")
+    p.add_argument("--groups", metavar="NAME[,NAME...]", help="names of the grouping axes: an array's trailing axes "
+                   "after (frames, columns), or a MATLAB cell array's axes (e.g. subject or subject,object)")
+    p.add_argument("--rate-hz", type=float, metavar="HZ", help="frame rate (default: 100 Hz, assumed and said so)")
+    p.add_argument("--unit", choices=("deg", "rad"), help="override the layout's angle unit")
+    p.add_argument("--grasp", choices=("circular", "prismatic"), help="label the recordings with this grasp")
+    p.add_argument("--force", action="store_true", help="replace an existing jaxhand session at OUT")
+    p.add_argument("--json", action="store_true", help="print a JSON summary")
+    p.set_defaults(func=cmd_import)
+
     p = sub.add_parser("calibrate", help="fit a user's link lengths from a session with markers")
     p.add_argument("session", help="a recording directory or a session of recordings")
     p.add_argument("-o", "--output", required=True, help="hand file to write (JSON, lengths in mm)")
@@ -681,17 +792,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("fit-couplings", help="coupling ratios with emcee uncertainty from recordings")
-    p.add_argument("sessions", nargs="+", help="recording or session directories")
-    p.add_argument("--grasp", choices=("circular", "prismatic"), default="circular", help="table to fit")
-    p.add_argument("-o", "--output", required=True, help="JSON output (figures and chain are written beside it)")
-    p.add_argument("--walkers", type=int, default=32, help="emcee walkers (default 32)")
-    p.add_argument("--steps", type=int, default=3000, help="emcee steps (default 3000)")
-    p.add_argument("--max-steps", type=int, help="keep going up to this many steps until 50 autocorrelation times")
+    p.add_argument("sessions", nargs="+", help="recording or session directories (from record, synth or import)")
+    p.add_argument("--grasp", choices=("circular", "prismatic"), default="circular",
+                   help="table to fit (recordings that declare another grasp are left out)")
+    p.add_argument("-o", "--output", required=True, help="JSON output (tables, figures and chain are written beside it)")
+    p.add_argument("--by", metavar="LABEL", help="fit per group of this label (e.g. subject) and pool the groups "
+                   "hierarchically (population ratio and spread between groups)")
+    p.add_argument("--walkers", type=int, default=32, help="emcee walkers per relation (default 32)")
+    p.add_argument("--steps", type=int, default=1000, help="emcee steps (default 1000)")
+    p.add_argument("--max-steps", type=int, default=20000,
+                   help="keep going up to this many steps until 50 autocorrelation times (default 20000)")
     p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument("--offset", action="store_true", help="fit an offset per relation too")
     p.add_argument("--no-plots", action="store_true", help="skip the corner and scatter plots")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=cmd_fit_couplings)
+
+    p = sub.add_parser("fit-description", help="choose K independent joints from recordings and fit the map to all 24")
+    p.add_argument("sessions", nargs="+", help="recording or session directories")
+    p.add_argument("-k", type=int, required=True, help="number of independent joints (9 and 6 compare with the paper)")
+    p.add_argument("--cross-validate", metavar="LABEL", help="hold out one group of this label at a time "
+                   "(e.g. subject); default: 5 contiguous blocks of frames")
+    p.add_argument("--grasp", choices=("circular", "prismatic"), default="circular",
+                   help="which of the paper's descriptions to compare (default circular)")
+    p.add_argument("--k-max", type=int, default=12, help="error-versus-k curve up to this k (default 12)")
+    p.add_argument("-o", "--output", required=True, help="description JSON (usable as --description FILE)")
+    p.add_argument("--no-plots", action="store_true", help="skip the error-versus-k figure")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    _add_hand_options(p)
+    p.set_defaults(func=cmd_fit_description)
 
     p = sub.add_parser("info", help="versions, backend, and whether the native float32 FK kernel is in use")
     p.add_argument("--json", action="store_true", help="print JSON")
@@ -701,8 +830,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("hand", help="hand file (from jaxhand calibrate, or HandGeometry.to_dict JSON)")
     p.add_argument("--format", choices=("mjcf", "urdf"), required=True, help="output format")
     p.add_argument("-o", "--output", required=True, help="output file")
-    p.add_argument("--description", choices=("circular-9", "prismatic-9", "circular-6", "prismatic-6"),
-                   help="add this description's couplings (MuJoCo equality constraints / URDF mimic joints)")
+    p.add_argument("--description", metavar="NAME|FILE",
+                   help="add this description's couplings (MuJoCo equality constraints / URDF mimic joints): a "
+                        "preset, a description JSON or a fit-couplings output")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(func=cmd_export)
     return parser

@@ -78,7 +78,7 @@ def _fmt(v):
 
 
 def _couplings(description):
-    """dependent -> (independent, ratio, offset) from a description's single-column rows."""
+    """dependent -> list of (independent, ratio) terms and the offset, from a description's rows."""
     if description is None:
         return {}
     A = np.asarray(description.matrix)
@@ -88,12 +88,7 @@ def _couplings(description):
         if name in description.names:
             continue
         cols = np.flatnonzero(np.abs(A[j]) > 1e-15)
-        if len(cols) == 0:
-            out[name] = (None, 0.0, float(b[j]))
-        elif len(cols) == 1:
-            out[name] = (description.names[cols[0]], float(A[j, cols[0]]), float(b[j]))
-        else:
-            raise ValueError(f"{name} depends on several joints in {description.name}; MJCF/URDF couplings take one")
+        out[name] = ([(description.names[c], float(A[j, c])) for c in cols], float(b[j]))
     return out
 
 
@@ -133,12 +128,24 @@ def to_mjcf(geometry: HandGeometry, limits: JointLimits | None = None, descripti
         out.append('      </body>')
     out += ['    </body>', '  </worldbody>']
     cpl = _couplings(description)
+    multi = {dep: terms for dep, (terms, _) in cpl.items() if len(terms) > 1}
+    if multi:  # a row of a fitted map follows several joints: a fixed tendon holds the linear combination
+        out.append('  <tendon>')
+        for dep, terms in multi.items():
+            out.append(f'    <fixed name="couple_{dep}"><joint joint="{dep}" coef="1"/>'
+                       + "".join(f'<joint joint="{ind}" coef="{-ratio:.12g}"/>' for ind, ratio in terms) + '</fixed>')
+        out.append('  </tendon>')
     if cpl:
         out.append('  <equality>')
-        for dep, (ind, ratio, off) in cpl.items():
-            if ind is None:
-                continue
-            out.append(f'    <joint name="couple_{dep}" joint1="{dep}" joint2="{ind}" polycoef="{off:.12g} {ratio:.12g} 0 0 0"/>')
+        for dep, (terms, off) in cpl.items():
+            if len(terms) > 1:  # tendon length (dep - sum ratio * ind) held at the offset
+                out.append(f'    <tendon name="couple_{dep}" tendon1="couple_{dep}" polycoef="{off:.12g} 0 0 0 0"/>')
+            elif terms:
+                (ind, ratio), = terms
+                out.append(f'    <joint name="couple_{dep}" joint1="{dep}" joint2="{ind}" '
+                           f'polycoef="{off:.12g} {ratio:.12g} 0 0 0"/>')
+            else:  # a joint the description holds constant
+                out.append(f'    <joint name="couple_{dep}" joint1="{dep}" polycoef="{off:.12g} 0 0 0 0"/>')
         out.append('  </equality>')
     out.append('</mujoco>')
     return "\n".join(out) + "\n"
@@ -151,6 +158,10 @@ def to_urdf(geometry: HandGeometry, limits: JointLimits | None = None, descripti
     hi = dict(zip(JOINT_NAMES, limits.upper))
     axis = "0 0 1"
     cpl = _couplings(description)
+    multi = [dep for dep, (terms, _) in cpl.items() if len(terms) > 1]
+    if multi:
+        raise ValueError(f"URDF mimic joints follow one joint, but in {description.name} {multi[0]} follows "
+                         f"{len(cpl[multi[0]][0])} joints; export it as MJCF (fixed tendons hold such rows)")
     bases = np.asarray(geometry.bases, float)
     out = ['<?xml version="1.0"?>', f'<robot name={quoteattr(name)}>', '  <link name="wrist"/>']
 
@@ -167,8 +178,8 @@ def to_urdf(geometry: HandGeometry, limits: JointLimits | None = None, descripti
             child = f"{jn}_link"
             out.append(f'  <link name="{child}"/>')
             mimic = ""
-            if jn in cpl and cpl[jn][0] is not None:
-                ind, ratio, off = cpl[jn]
+            if jn in cpl and cpl[jn][0]:
+                (ind, ratio), off = cpl[jn][0][0], cpl[jn][1]
                 mimic = f'<mimic joint="{ind}" multiplier="{ratio:.12g}" offset="{off:.12g}"/>'
             out.append(f'  <joint name="{jn}" type="revolute"><parent link="{parent}"/><child link="{child}"/>'
                        f'{origin(R_prev, p_prev)}<axis xyz="{axis}"/>'

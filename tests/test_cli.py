@@ -6,6 +6,7 @@ import sys
 import numpy as np
 import pytest
 
+import jaxhand
 from jaxhand import JOINT_NAMES
 from jaxhand.cli import main
 
@@ -92,14 +93,56 @@ def test_info_reports_the_native_kernel(capsys):
     assert "native float32 FK kernel: " in capsys.readouterr().out
 
 
-def test_console_script_help():
+def test_console_script_help(capsys):
     r = subprocess.run([sys.executable, "-m", "jaxhand.cli", "--help"], capture_output=True, text=True)
     assert r.returncode == 0
+    from jaxhand.cli import build_parser
+
+    parser = build_parser()
     for cmd in ("demo", "fk", "plot", "ik", "reconstruct", "report", "synth", "record", "emulate-glove", "calibrate",
-                "fit-couplings", "export", "info"):
+                "import", "fit-couplings", "fit-description", "export", "info"):
         assert cmd in r.stdout
-        sub = subprocess.run([sys.executable, "-m", "jaxhand.cli", cmd, "--help"], capture_output=True, text=True)
-        assert sub.returncode == 0 and "usage:" in sub.stdout
+        with pytest.raises(SystemExit) as e:  # the parser in process: one interpreter, not fifteen
+            parser.parse_args([cmd, "--help"])
+        assert e.value.code == 0 and "usage:" in capsys.readouterr().out
+
+
+def test_fit_commands_on_a_synthetic_session(tmp_path, capsys):
+    """import -> fit-couplings -> fit-description -> reconstruct with the fitted file, on data
+    whose truth is known (the real-data twin is tests/test_real_data.py)."""
+    import data_synth as ds
+
+    sess = ds.synthesize_session(tmp_path / "s", user_seed=2, grasps=("circular", "prismatic"), frames=1500)
+    assert main(["fit-couplings", str(sess), "--grasp", "circular", "-o", str(tmp_path / "c.json"), "--json"]) == 0
+    c = json.loads(capsys.readouterr().out)
+    assert c["converged"] and len(c["relations"]) == 15
+    truth = json.loads((sess / "circular" / "meta.json").read_text())["ground_truth"]["couplings"]["relations"]
+    want = {(r["dependent"], r["independent"]): r["ratio"] for r in truth}
+    for r in c["relations"]:
+        if r["determined"] and r["dependent"].endswith("pip_flex"):
+            assert r["interval95"][0] - 0.1 < want[(r["dependent"], r["independent"])] < r["interval95"][1] + 0.1
+    assert main(["fit-description", str(sess), "-k", "9", "-o", str(tmp_path / "d.json"), "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert len(d["names"]) == 9 and d["cross_validated_by"].startswith("5 contiguous")
+    assert main(["reconstruct", str(sess / "circular"), "--description", str(tmp_path / "d.json"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["frames"] == 1500
+    assert main(["reconstruct", str(sess / "circular"), "--description", str(tmp_path / "c.json"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["description"] == "circular-posterior"
+    # a posture CSV written by another tool, through the jaxhand layout
+    q = jaxhand.load_recording(sess / "prismatic").q
+    csv_path = tmp_path / "other.csv"
+    csv_path.write_text(",".join(jaxhand.JOINT_NAMES) + "\n" + "\n".join(",".join(f"{v:.9f}" for v in r)
+                                                                      for r in np.degrees(q)) + "\n")
+    assert main(["import", str(csv_path), str(tmp_path / "imp"), "--layout", "jaxhand", "--rate-hz", "100",
+                 "--grasp", "prismatic", "--json"]) == 0
+    imp = json.loads(capsys.readouterr().out)
+    assert imp["frames"] == 1500 and imp["filled_joints"] == {} and not imp["rate_assumed"]
+    assert main(["fit-couplings", str(tmp_path / "imp"), "--grasp", "prismatic", "-o", str(tmp_path / "p.json"),
+                 "--no-plots", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["converged"]
+    assert main(["import", str(csv_path), str(tmp_path / "imp"), "--layout", "nope"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown layout 'nope'" in err and len(err.strip().splitlines()) == 1
 
 
 def test_calibrate_with_glove_sensors_and_posterior(tmp_path, capsys):

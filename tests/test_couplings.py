@@ -127,8 +127,16 @@ def test_fit_description_recovers_a_linear_map(rng):
     q = np.asarray(d.expand(z))
     fit = ReducedDescription.fit(q, d.names)
     np.testing.assert_allclose(np.asarray(fit.matrix), np.asarray(d.matrix), atol=1e-10)
-    with pytest.raises(ValueError, match="never move"):
-        ReducedDescription.fit(np.zeros((50, 24)), d.names)
+    # a joint that never moves (the glove never measures little_cmc_flex) keeps the rest:
+    # it maps to itself, the others are fitted, and a warning names it
+    col = d.names.index("little_cmc_flex")
+    z2 = z.copy()
+    z2[:, col] = 0.1
+    still = np.asarray(d.expand(z2))
+    with pytest.warns(UserWarning, match="never move in the data: little_cmc_flex"):
+        fit2 = ReducedDescription.fit(still, d.names)
+    np.testing.assert_allclose(np.asarray(fit2.matrix)[:, col], np.eye(24)[:, jaxhand.joint_index("little_cmc_flex")])
+    np.testing.assert_allclose(np.asarray(fit2.expand(z2)), still, atol=1e-9)
     with pytest.raises(ValueError, match="more than"):
         ReducedDescription.fit(q[:5], d.names)
     order = jaxhand.greedy_joint_order(q, 12)

@@ -79,3 +79,29 @@ def test_export_cli(tmp_path):
     m = mujoco.MjModel.from_xml_path(str(out))
     assert m.njnt == 24 and m.neq == 18
     assert main(["export", str(hand), "--format", "urdf", "-o", str(tmp_path / "hand.urdf")]) == 0
+
+
+def test_a_fitted_description_exports_to_mujoco_as_fixed_tendons(tmp_path, rng, capsys):
+    """Rows of a least-squares map follow several joints: MJCF holds them with fixed tendons
+    (MuJoCo's equality constraints are satisfied at the description's postures); URDF mimic
+    joints cannot, and the error says so."""
+    paper = reduced_description("circular-9")
+    z = rng.uniform(-0.2, 0.8, (500, 9))
+    q = np.asarray(paper.expand(z)) + rng.normal(0, 0.02, (500, 24))
+    desc = jaxhand.ReducedDescription.fit(q, paper.names, name="fitted-9")
+    desc.save(tmp_path / "d9.json")
+    (tmp_path / "hand.json").write_text(json.dumps(HandGeometry.default().to_dict()))
+    assert main(["export", str(tmp_path / "hand.json"), "--format", "mjcf", "-o", str(tmp_path / "h.xml"),
+                 "--description", str(tmp_path / "d9.json")]) == 0
+    model = mujoco.MjModel.from_xml_path(str(tmp_path / "h.xml"))
+    data = mujoco.MjData(model)
+    assert model.ntendon == 15 and model.neq == 15
+    q_on = np.asarray(desc.expand(rng.uniform(-0.2, 0.8, 9)))
+    for n, v in zip(JOINT_NAMES, q_on):
+        data.qpos[model.joint(n).qposadr[0]] = v
+    mujoco.mj_forward(model, data)
+    assert data.nefc >= model.neq and np.max(np.abs(data.efc_pos[:model.neq])) < 1e-9
+    capsys.readouterr()
+    assert main(["export", str(tmp_path / "hand.json"), "--format", "urdf", "-o", str(tmp_path / "h.urdf"),
+                 "--description", str(tmp_path / "d9.json")]) == 2
+    assert "export it as MJCF" in capsys.readouterr().err

@@ -430,3 +430,135 @@ def test_geometry_posterior_is_seeded_and_finite(small_fit):
     assert np.all(np.isfinite(a.chain)) and not a.converged and "NOT converged" in a.message
     with pytest.raises(ValueError, match="too few"):
         fitting.sample_geometry(f, walkers=10, steps=10)
+
+
+# --- real-data behaviour on synthetic truth: undetermined relations, bounds, AR(1) intervals ---
+
+def _ar1_relation(seed, n=3000, phi=0.95, ratio=1 / 0.35, sd_deg=2.0):
+    """DIP moving slowly, PIP = ratio * DIP + AR(1) deviations (lag-1 autocorrelation phi)."""
+    from scipy.signal import lfilter
+
+    r = np.random.default_rng(seed)
+    x = 0.4 + 0.25 * np.sqrt(1 - 0.995**2) * lfilter([1], [1, -0.995], r.standard_normal(n))
+    e = np.radians(sd_deg) * np.sqrt(1 - phi**2) * lfilter([1], [1, -phi], r.standard_normal(n))
+    q = np.zeros((n, 24))
+    q[:, jaxhand.joint_index("index_dip_flex")] = np.clip(x, 0.0, 1.2)
+    q[:, jaxhand.joint_index("index_pip_flex")] = ratio * q[:, jaxhand.joint_index("index_dip_flex")] + e
+    return q
+
+
+PIP_DIP = ("index_pip_flex", "index_dip_flex")
+
+
+def test_least_squares_intervals_cover_under_ar1_deviations():
+    """phi = 0.95: 3000 frames carry the information of about 75; intervals that treated them
+    as independent would cover about 30 %. Coverage over 1000 seeded data sets: 90-99 %."""
+    sub = CouplingTable([Relation(*PIP_DIP, 1 / 0.35)], "pip")
+    hits, n_eff, naive = 0, [], 0
+    for k in range(1000):
+        f = fitting.fit_couplings(_ar1_relation(k), sub).fits[PIP_DIP]
+        hits += f.interval[0] <= 1 / 0.35 <= f.interval[1]
+        n_eff.append(f.n_eff)
+        naive += abs(f.ratio - 1 / 0.35) < 1.96 * f.stderr * np.sqrt(f.n_eff / f.n)
+    assert 900 <= hits <= 990, hits
+    assert naive < 500  # what ignoring the autocorrelation would give
+    assert 40 < np.median(n_eff) < 120
+
+
+@pytest.mark.slow
+def test_posterior_intervals_cover_under_ar1_deviations():
+    sub = CouplingTable([Relation(*PIP_DIP, 1 / 0.35)], "pip")
+    hits = 0
+    for k in range(200):
+        p = fitting.sample_couplings(_ar1_relation(10_000 + k), sub, walkers=16, steps=400, max_steps=400, seed=k)
+        lo, hi = p.interval[PIP_DIP]
+        hits += lo <= 1 / 0.35 <= hi
+    assert 180 <= hits <= 198, hits
+
+
+def test_each_relation_is_fitted_or_reported_undetermined():
+    u = ds.sample_users(1, 3)[0]
+    q = ds.grasp_recording(u.geometry, "circular", 1500, seed=2, deviation_deg=2.0).q.copy()
+    for f in ("index", "middle", "ring", "little"):
+        q[:, jaxhand.joint_index(f"{f}_cmc_flex")] = 0.0  # a glove that never measures the CMC joints
+    q[:, jaxhand.joint_index("thumb_mcp_flex")] = 0.5 * q[:, jaxhand.joint_index("thumb_ip_flex")]  # a rule
+    fit = fitting.fit_couplings(q, "circular", unmeasured=["middle_mcp_abd"])
+    und = fit.undetermined
+    assert "never moves" in und[("ring_cmc_flex", "little_cmc_flex")]
+    assert "never moves" in und[("index_cmc_flex", "middle_cmc_flex")]
+    assert "exactly" in und[("thumb_mcp_flex", "thumb_ip_flex")]
+    assert "not measured" in und[("middle_mcp_abd", "index_mcp_abd")]
+    assert abs(fit.ratio[("index_pip_flex", "index_dip_flex")] - 1.5) < 0.05  # the others are fitted
+    assert fit.table().relation_for("ring_cmc_flex").ratio == pytest.approx(2 / 3)  # undetermined keep the paper's
+    assert "undetermined" in fit.summary()
+    p = fitting.sample_couplings(q, "circular", unmeasured=["middle_mcp_abd"], seed=1)
+    assert p.converged and set(p.undetermined) == set(und) and len(p.pairs) == 15 - len(und)
+    d = p.to_dict()
+    assert [r["determined"] for r in d["relations"]].count(False) == len(und)
+
+
+def test_prior_bounds_follow_the_data_and_name_the_relation():
+    """A little finger with PIP = 7 DIP (real gloves read 3-8): the default prior holds it;
+    bounds that exclude it are named with the least-squares value."""
+    u = ds.sample_users(1, 4)[0]
+    pair = ("little_pip_flex", "little_dip_flex")
+    table = coupling_table("circular").with_ratios({pair: 7.0})
+    q = ds.grasp_recording(u.geometry, "circular", 2000, seed=3, couplings=table, deviation_deg=1.0).q
+    p = fitting.sample_couplings(q, "circular", seed=2)
+    assert p.converged and abs(p.mean[pair] - 7.0) < 0.3
+    with pytest.raises(ValueError, match=r"little_pip_flex = r \* little_dip_flex: its least-squares ratio [67]\.\d+ "
+                                         r"lies outside the prior bounds \(-5, 5\)"):
+        fitting.sample_couplings(q, "circular", ratio_bounds=(-5, 5))
+
+
+def test_out_of_range_frames_are_counted_not_fatal():
+    u = ds.sample_users(1, 5)[0]
+    q = ds.grasp_recording(u.geometry, "circular", 800, seed=4, deviation_deg=2.0).q.copy()
+    q[:40, jaxhand.joint_index("index_mcp_flex")] = np.radians(120)  # past Table III's 90 deg
+    q[:3, jaxhand.joint_index("ring_pip_flex")] = 3.3  # past pi in a few frames: a glove glitch, not degrees
+    fit = fitting.fit_couplings(q, "circular")
+    assert fit.out_of_range["index_mcp_flex"] >= 40 and "index_mcp_flex" in fit.summary()
+
+
+def test_hierarchical_pooling_converges_by_default_and_shrinks_towards_the_population():
+    users = ds.sample_users(5, 41)
+    by_user = {}
+    truths = [1 / (0.3 + 0.03 * k) for k in range(5)]
+    for k, u in enumerate(users):
+        t = coupling_table("circular").with_ratios({PIP_DIP: truths[k]})
+        by_user[f"s{k}"] = ds.grasp_recording(u.geometry, "circular", 800, seed=k, couplings=t, deviation_deg=1.0).q
+    h = fitting.sample_hierarchical(by_user, "circular", seed=3)
+    assert h.converged
+    res = h[PIP_DIP]
+    lo, hi = res["mu"][1]
+    assert lo < np.mean(truths) < hi and res["tau"][0] > 0.1  # the users differ
+    for k in range(5):
+        own = res["users_least_squares"][f"s{k}"]["ratio"]
+        assert abs(res["users"][f"s{k}"] - truths[k]) < 0.15
+        assert abs(res["users"][f"s{k}"] - res["mu"][0]) <= abs(own - res["mu"][0]) + 1e-9  # shrinkage
+    d = h.to_dict()
+    assert d["pooling"] == "hierarchical" and d["converged"]
+    with pytest.raises(ValueError, match="at least 2 groups"):
+        fitting.sample_hierarchical({"a": by_user["s0"]}, "circular")
+
+
+def test_fit_description_chooses_joints_that_beat_a_wrong_paper_map():
+    """Users whose DIP follows PIP at 0.3 (not the paper's 2/3): the paper's 9-DoF map,
+    read as the paper reads it, errs; nine joints chosen from the data do not."""
+    users = ds.sample_users(3, 51)
+    table = coupling_table("circular").with_ratios(
+        {(f"{f}_pip_flex", f"{f}_dip_flex"): 1 / 0.3 for f in ("index", "middle", "ring", "little")})
+    qs, groups = [], []
+    for k, u in enumerate(users):
+        q = ds.grasp_recording(u.geometry, "circular", 1500, seed=60 + k, couplings=table, deviation_deg=1.0).q
+        qs.append(q)
+        groups += [k] * len(q)
+    fit = fitting.fit_description(np.concatenate(qs), 9, np.array(groups), by="user", k_max=10)
+    assert len(fit.folds) == 3 and len(fit.names) == 9
+    assert fit.fitted_percent < 0.5 * fit.paper_percent
+    assert fit.curve[-1]["error_percent"] < fit.curve[0]["error_percent"]
+    assert "circular-9" in fit.report() and fit.to_dict()["paper_table_vi_percent"] == 7.67
+    blocks = fitting.fit_description(qs[0], 6)
+    assert blocks.cross_validated_by.startswith("5 contiguous") and blocks.paper_description == "circular-6"
+    with pytest.raises(ValueError, match="k must be"):
+        fitting.fit_description(qs[0], 0)

@@ -7,13 +7,19 @@ import pytest
 nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 
-NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
+ROOT = Path(__file__).resolve().parents[1]
+NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
+SHARED_DATA = ROOT.parent / "shared" / "data"
+NEEDS_SHARED = {"06_your_own_recordings"}  # runs on the real recordings in ../shared/data
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
 def test_notebook_executes_and_writes_figures(path, tmp_path, monkeypatch):
+    if path.stem in NEEDS_SHARED and not SHARED_DATA.exists():
+        pytest.skip(f"{path.stem} needs the shared recordings at {SHARED_DATA}")
     monkeypatch.setenv("JAXHAND_FIGURES", str(tmp_path))
+    monkeypatch.setenv("JAXHAND_DATA", str(SHARED_DATA))
     nb = nbformat.read(path, as_version=4)
     client = nbclient.NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}})
     client.execute()
@@ -23,5 +29,5 @@ def test_notebook_executes_and_writes_figures(path, tmp_path, monkeypatch):
     assert figs and all(f.stat().st_size > 5_000 for f in figs)
 
 
-def test_there_are_five_notebooks():
-    assert len(NOTEBOOKS) == 5
+def test_there_are_six_notebooks():
+    assert len(NOTEBOOKS) == 6

@@ -180,14 +180,13 @@ def _cells_from_array(a: np.ndarray, layout: Layout, groups, where: str) -> list
     header = tuple(layout.columns)
     n = len(header)
     if a.dtype == object:  # a cell array: its (non-singleton) axes are the groups
-        shape = [s for s in a.shape if s != 1] if a.ndim > len(groups or []) else list(a.shape)
-        cells_arr = a.reshape(shape) if shape else a.reshape(())
-        names = _group_names(shape, groups, where)
+        squeeze = a.ndim > len(groups or [])
+        axes = [k for k, s in enumerate(a.shape) if s != 1] if squeeze else list(range(a.ndim))
+        names = _group_names([a.shape[k] for k in axes], groups, where)
         out = []
-        for idx in np.ndindex(*shape):
-            item = cells_arr[idx]
-            label = "{" + ",".join(str(i + 1) for i in idx) + "}"
-            cw = f"{where}{label}"
+        for idx in np.ndindex(*a.shape):
+            item = a[idx]
+            cw = f"{where}{{{','.join(str(i + 1) for i in idx)}}}"  # MATLAB's own 1-based index
             if item is None or np.size(item) == 0:
                 continue
             t = _numeric(item, cw)
@@ -197,7 +196,7 @@ def _cells_from_array(a: np.ndarray, layout: Layout, groups, where: str) -> list
                 t = t.T  # stored (columns, frames)
             if t.shape[1] != n:
                 raise RecordingError(f"{cw}: has {t.shape[1]} columns; layout {layout.name!r} needs {n}")
-            out.append(Cell(t, header, {g: i + 1 for g, i in zip(names, idx)}, cw))
+            out.append(Cell(t, header, {g: idx[k] + 1 for g, k in zip(names, axes)}, cw))
         if not out:
             raise RecordingError(f"{where}: every cell is empty")
         return out
@@ -231,6 +230,10 @@ def _pick(names: list[str], variable, path, what="variable") -> str:
 def _read_mat(path: Path, variable, layout, groups) -> list[Cell]:
     import scipy.io
 
+    with open(path, "rb") as fh:
+        head = fh.read(128)
+    if b"MATLAB 7.3" in head or _is_hdf5(path):
+        return _read_mat73(path, variable, layout, groups)
     try:
         d = scipy.io.loadmat(path, squeeze_me=False, struct_as_record=True)
     except NotImplementedError:  # v7.3: an HDF5 file
@@ -240,6 +243,14 @@ def _read_mat(path: Path, variable, layout, groups) -> list[Cell]:
     names = [k for k in d if not k.startswith("__")]
     var = _pick(names, variable, path)
     return _cells_from_array(d[var], layout, groups, f"{path}:{var}")
+
+
+def _is_hdf5(path) -> bool:
+    try:
+        import h5py
+    except ImportError:  # pragma: no cover - h5py is a dependency
+        return False
+    return bool(h5py.is_hdf5(path))
 
 
 def _read_mat73(path: Path, variable, layout, groups) -> list[Cell]:
