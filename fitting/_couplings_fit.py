@@ -33,7 +33,7 @@ from jaxhand import JOINT_NAMES, CouplingTable, coupling_table, joint_index, joi
 
 MIN_FRAMES = 20
 MIN_SPREAD_RAD = np.radians(0.5)
-DEGREES_LOOK = np.pi  # a 99th percentile of |angle| above this means degrees were passed
+DEGREES_LOOK = 2 * np.pi  # a 99th percentile of |angle| above this means degrees were passed
 
 
 class Undetermined(ValueError):
@@ -192,10 +192,11 @@ class CouplingFit:
 
 
 def looks_like_degrees(q: np.ndarray) -> bool:
-    """Whether a posture array is in degrees: its 99th percentile of |angle| beyond pi.
+    """Whether a posture array is in degrees: its 99th percentile of |angle| beyond 2 pi.
 
-    A robust version of the API's check: real glove data in radians read a few joints
-    past pi in places (calibration errors), which must not be mistaken for degrees.
+    A robust version of the API's check: real glove data in radians read some joints past
+    pi in places (calibration errors, wrapped sensors), which must not be mistaken for
+    degrees, while a hand recorded in degrees moves well past 6.3 of them.
     """
     a = np.abs(q[np.isfinite(q)])
     return bool(a.size) and float(np.percentile(a, 99)) > DEGREES_LOOK
@@ -206,7 +207,7 @@ def _check_postures(postures) -> np.ndarray:
     if q.ndim != 2 or q.shape[1] != 24:
         raise ValueError(f"postures must be (N, 24) radians, got {q.shape}")
     if looks_like_degrees(q):
-        raise ValueError("postures beyond pi: angles look like degrees; pass radians")
+        raise ValueError("postures beyond 2 pi: angles look like degrees; pass radians")
     return q
 
 

@@ -151,10 +151,13 @@ def fit_description(postures, k: int, groups=None, *, geometry: HandGeometry | N
         raise ValueError(f"postures must be (N, 24) radians, got {q.shape}")
     if not isinstance(k, (int, np.integer)) or not 1 <= k <= 24:
         raise ValueError(f"k must be an integer from 1 to 24, got {k!r}")
-    ok = np.all(np.isfinite(q), axis=1)
+    finite = np.all(np.isfinite(q), axis=1)
+    ok = finite & np.all(np.abs(np.where(finite[:, None], q, 0.0)) <= np.pi, axis=1)
     notes = []
-    if not ok.all():
-        notes.append(f"{int((~ok).sum())} frames with NaN left out")
+    if not finite.all():
+        notes.append(f"{int((~finite).sum())} frames with NaN left out")
+    if (finite & ~ok).any():
+        notes.append(f"{int((finite & ~ok).sum())} frames with a joint beyond 180 deg (a glove glitch) left out")
     q = q[ok]
     if groups is not None:
         groups = np.asarray(groups)

@@ -110,7 +110,9 @@ def reconstruct_file(geometry: HandGeometry, description, src, dst=None, chunk_r
                      limits: JointLimits | None = None) -> ReconstructionSummary:
     """Reconstruct a posture file (CSV/NPY/NPZ, degrees) in chunks; write a CSV if ``dst``.
 
-    The output holds the reconstructed angles (``JOINT_NAMES`` columns, degrees), each
+    The output holds, per input row it kept, that row's position in the input
+    (``source_row``: its CSV line, header = 1, or array index), so skipped rows never
+    misalign the rest; the reconstructed angles (``JOINT_NAMES`` columns, degrees), each
     finger's error (``<finger>_err_mm``), the frame's mean percentage error and whether
     it is within the joint limits. It is written to a temporary file and renamed at the
     end, so a stopped run leaves no half-written output. Returns the summary.
@@ -126,24 +128,34 @@ def reconstruct_file(geometry: HandGeometry, description, src, dst=None, chunk_r
 
         total = Path(src).stat().st_size if str(src).lower().endswith(".csv") and Path(src).is_file() else None
         bar = tqdm(total=total, unit="B" if total else "rows", unit_scale=True, desc="reconstruct", leave=False)
-    header = [*JOINT_NAMES, *(f"{f}_err_mm" for f in FINGERS), "mean_err_percent", "within_limits"]
+    header = ["source_row", *JOINT_NAMES, *(f"{f}_err_mm" for f in FINGERS), "mean_err_percent", "within_limits"]
 
     def run(out):
         if out is not None:
             out.write(",".join(header) + "\n")
-        for rows, bad in iter_posture_chunks(src, rec.chunk_rows, on_error,
-                                             progress=bar.update if bar is not None else None):
+        for rows, bad, where in iter_posture_chunks(src, rec.chunk_rows, on_error, positions=True,
+                                                    progress=bar.update if bar is not None else None):
             summary.bad_lines.extend(bad)
             if not len(rows):
                 continue
             q = np.radians(rows)
-            if np.max(np.abs(q)) > np.pi:
-                raise ValueError(f"{src}: angles beyond 180 degrees; the file's angle columns must be in degrees")
+            beyond = np.any(np.abs(q) > np.pi, axis=1)
+            if beyond.all() and len(q) > 10:
+                raise ValueError(f"{src}: every angle row reads beyond 180 degrees; the angle columns must be in "
+                                 "degrees")
+            if beyond.any():  # a glitch past 180 deg: that row is reported and skipped, like a malformed one
+                bad_rows = [BadLine(int(where[i]), "an angle beyond 180 degrees") for i in np.flatnonzero(beyond)]
+                if on_error == "stop":
+                    raise ValueError(f"{src}: row {bad_rows[0].line}: {bad_rows[0].reason}")
+                summary.bad_lines.extend(bad_rows)
+                q, where = q[~beyond], where[~beyond]
+                if not len(q):
+                    continue
             q_rec, mm, pct, within = rec(q)
             summary.add(mm, pct, within)
             if out is not None:
-                data = np.column_stack([np.degrees(q_rec), mm, pct.mean(1), within.astype(int)])
-                np.savetxt(out, data, delimiter=",", fmt=["%.6f"] * 24 + ["%.4f"] * 6 + ["%d"])
+                data = np.column_stack([where, np.degrees(q_rec), mm, pct.mean(1), within.astype(int)])
+                np.savetxt(out, data, delimiter=",", fmt=["%d"] + ["%.6f"] * 24 + ["%.4f"] * 6 + ["%d"])
 
     try:
         if dst is None:

@@ -30,8 +30,9 @@ def test_stream_matches_in_memory(tmp_path, postures, geometry):
     assert s.frames == len(postures)
     np.testing.assert_allclose(s.mean_mm, np.asarray(r.error.mm).mean(0), rtol=1e-3)
     data = np.loadtxt(out, delimiter=",", skiprows=1)
-    assert data.shape == (3000, 24 + 5 + 2)
-    np.testing.assert_allclose(np.radians(data[:, :24]), np.asarray(r.q), atol=1e-5)
+    assert data.shape == (3000, 1 + 24 + 5 + 2)
+    np.testing.assert_array_equal(data[:, 0], np.arange(2, 3002))  # the CSV line each row came from
+    np.testing.assert_allclose(np.radians(data[:, 1:25]), np.asarray(r.q), atol=1e-5)
 
 
 def test_malformed_rows_reported_with_line_numbers(tmp_path, postures, geometry):
@@ -45,6 +46,8 @@ def test_malformed_rows_reported_with_line_numbers(tmp_path, postures, geometry)
     s = reconstruct_file(geometry, "prismatic-9", src, tmp_path / "o.csv", chunk_rows=64)
     assert [(b.line, b.reason.split()[0]) for b in s.bad_lines] == [(6, "expected"), (8, "not"), (10, "NaN")]
     assert s.frames == 97
+    kept = np.loadtxt(tmp_path / "o.csv", delimiter=",", skiprows=1)[:, 0].astype(int)
+    assert list(kept[:8]) == [2, 3, 4, 5, 7, 9, 11, 12]  # skipped rows never misalign the rest
     with pytest.raises(jaxhand.RecordingError, match=r"q\.csv:6"):
         reconstruct_file(geometry, "prismatic-9", src, tmp_path / "o2.csv", on_error="stop")
     assert not (tmp_path / "o2.csv").exists()  # nothing half-written
@@ -53,6 +56,18 @@ def test_malformed_rows_reported_with_line_numbers(tmp_path, postures, geometry)
     src.write_text("\n".join(lines) + "\n")
     with pytest.raises(jaxhand.RecordingError, match=r"q\.csv:8: not a number"):
         reconstruct_file(geometry, "prismatic-9", src, tmp_path / "o3.csv", on_error="stop")
+
+
+def test_a_glitch_past_180_degrees_skips_that_row_only(tmp_path, postures, geometry):
+    """Real gloves read a joint past 180 deg now and then: the row is reported, not the run."""
+    deg = np.degrees(postures[:200])
+    deg[17, 3] = 200.0
+    np.save(tmp_path / "q.npy", deg)
+    s = reconstruct_file(geometry, "circular-9", tmp_path / "q.npy", tmp_path / "o.csv", chunk_rows=64)
+    assert s.frames == 199 and [(b.line, b.reason) for b in s.bad_lines] == [(17, "an angle beyond 180 degrees")]
+    assert 17 not in np.loadtxt(tmp_path / "o.csv", delimiter=",", skiprows=1)[:, 0]
+    with pytest.raises(ValueError, match="row 17: an angle beyond 180 degrees"):
+        reconstruct_file(geometry, "circular-9", tmp_path / "q.npy", None, on_error="stop")
 
 
 def test_npy_input(tmp_path, postures, geometry):

@@ -114,12 +114,31 @@ def test_groups_of_a_numeric_array_and_of_a_cell_array(tmp_path, rng):
             for o in range(2):
                 refs[o, s] = grp.create_dataset(f"c{s}{o}", data=cells[s, o].T).ref
         f.create_dataset("data", data=refs, dtype=h5py.ref_dtype)
+        f.create_dataset("rate", data=np.array([[100.0]]))  # not a table: the table is picked
     import_angles(tmp_path / "cells73.mat", tmp_path / "c73", "west-hogan-23", groups="subject,object")
     c73 = load_session(tmp_path / "c73")
     np.testing.assert_allclose(c73["subject-3_object-2"].q, c["subject-3_object-2"].q, atol=1e-12)
+    # a cell of cells (data{subject}{object}) beside variables that are not tables
+    nested = np.empty((1, 3), dtype=object)
+    for s in range(3):
+        inner = np.empty((1, 2), dtype=object)
+        inner[0, 0], inner[0, 1] = cells[s, 0], cells[s, 1]
+        nested[0, s] = inner
+    names = np.empty((1, 3), dtype=object)
+    names[0, :] = ["ann", "bob", "cy"]
+    scipy.io.savemat(tmp_path / "nested.mat", {"trials": nested, "subject_names": names, "rate": 100.0})
+    import_angles(tmp_path / "nested.mat", tmp_path / "n", "west-hogan-23", groups="subject,object")
+    n = load_session(tmp_path / "n")
+    assert sorted(n) == sorted(c)
+    np.testing.assert_allclose(n["subject-2_object-1"].q, c["subject-2_object-1"].q, atol=1e-12)
+    assert n["subject-2_object-1"].meta["variable"] is None  # chosen as the only table in the file
     # one name for two cell axes: the unnamed axis gets a default name, nothing is lost
     summary = import_angles(tmp_path / "cells.mat", tmp_path / "c1", "west-hogan-23", groups="subject")
     assert summary.frames == 360 and load_session(tmp_path / "c1")["subject-1_group2-2"].meta["labels"]["subject"] == 1
+    # a plain 2-D array named as one subject: its table is labelled subject 1
+    scipy.io.savemat(tmp_path / "one.mat", {"X": x[:, :, 0]})
+    import_angles(tmp_path / "one.mat", tmp_path / "one", "west-hogan-23", groups="subject")
+    assert load_session(tmp_path / "one")["subject-1"].meta["labels"] == {"subject": 1}
     # a 1 x 3 cell array (MATLAB's row of cells) squeezes to one axis
     row = np.empty((1, 3), dtype=object)
     for s in range(3):

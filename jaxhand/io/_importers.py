@@ -165,41 +165,71 @@ def _numeric(a, where: str) -> np.ndarray:
 
 
 def _group_names(shape, groups, where) -> list[str]:
+    """A name for every grouping axis: the ones given, then ``group2``, ``group3``...
+    Names beyond the axes there are label a singleton axis (index 1)."""
     groups = list(groups or [])
-    if len(groups) > len(shape):
-        raise RecordingError(f"{where}: --groups names {len(groups)} axes ({', '.join(groups)}), "
-                             f"but it has {len(shape)} grouping axis/axes (shape {tuple(shape)})")
     if not groups and len(shape):
         raise RecordingError(f"{where}: it has {len(shape)} grouping axis/axes (shape {tuple(shape)}); "
                              "name them with --groups, e.g. --groups subject")
     return groups + [f"group{k + 1}" for k in range(len(groups), len(shape))]
 
 
+def _labels(names, key) -> dict:
+    """Labels of one table; names beyond its index path label singleton axes (index 1)."""
+    return {g: (key[i] if i < len(key) else 1) for i, g in enumerate(names)}
+
+
+def _leaves(a: np.ndarray, where: str, squeeze: bool):
+    """``(index path, where, table)`` of every non-empty leaf of a (possibly nested) cell
+    array. The path holds the 1-based indices along the non-singleton axes of each level
+    (``data{3}{2}`` and ``data{3,2}`` both give ``(3, 2)``)."""
+    axes = [k for k, s in enumerate(a.shape) if s != 1] if squeeze else list(range(a.ndim))
+    for idx in np.ndindex(*a.shape):
+        item = a[idx]
+        cw = f"{where}{{{','.join(str(i + 1) for i in idx)}}}"  # MATLAB's own 1-based index
+        if item is None or np.size(item) == 0:
+            continue
+        key = tuple(idx[k] + 1 for k in axes)
+        if isinstance(item, np.ndarray) and item.dtype == object:  # a cell of cells
+            for sub, sub_where, table in _leaves(item, cw, True):
+                yield key + sub, sub_where, table
+        else:
+            yield key, cw, item
+
+
+def _table(item, n: int, layout: Layout, where: str) -> np.ndarray:
+    t = _numeric(item, where)
+    if t.ndim != 2:
+        raise RecordingError(f"{where}: a cell must be a (frames, {n}) table, got shape {t.shape}")
+    if t.shape[1] != n and t.shape[0] == n:
+        t = t.T  # stored (columns, frames)
+    if t.shape[1] != n:
+        raise RecordingError(f"{where}: has {t.shape[1]} columns; layout {layout.name!r} needs {n}")
+    return t
+
+
+def _fits_layout(a, n: int) -> bool:
+    """Whether a file variable could be a table (or tables) for a layout of ``n`` columns."""
+    a = np.asarray(a) if not isinstance(a, np.ndarray) else a
+    if a.dtype == object:
+        return any(_fits_layout(item, n) for _, _, item in _leaves(a, "", True))
+    if not (np.issubdtype(a.dtype, np.number) and a.ndim >= 2):
+        return False
+    return a.shape[1] == n or (a.ndim == 2 and a.shape[0] == n)
+
+
 def _cells_from_array(a: np.ndarray, layout: Layout, groups, where: str) -> list[Cell]:
-    """A numeric array ``(frames, columns, g1, ...)`` or an object (cell) array of tables."""
+    """A numeric array ``(frames, columns, g1, ...)`` or a (nested) cell array of tables."""
     header = tuple(layout.columns)
     n = len(header)
-    if a.dtype == object:  # a cell array: its (non-singleton) axes are the groups
-        squeeze = a.ndim > len(groups or [])
-        axes = [k for k, s in enumerate(a.shape) if s != 1] if squeeze else list(range(a.ndim))
-        names = _group_names([a.shape[k] for k in axes], groups, where)
-        out = []
-        for idx in np.ndindex(*a.shape):
-            item = a[idx]
-            cw = f"{where}{{{','.join(str(i + 1) for i in idx)}}}"  # MATLAB's own 1-based index
-            if item is None or np.size(item) == 0:
-                continue
-            t = _numeric(item, cw)
-            if t.ndim != 2:
-                raise RecordingError(f"{cw}: a cell must be a (frames, {n}) table, got shape {t.shape}")
-            if t.shape[1] != n and t.shape[0] == n:
-                t = t.T  # stored (columns, frames)
-            if t.shape[1] != n:
-                raise RecordingError(f"{cw}: has {t.shape[1]} columns; layout {layout.name!r} needs {n}")
-            out.append(Cell(t, header, {g: idx[k] + 1 for g, k in zip(names, axes)}, cw))
-        if not out:
+    if a.dtype == object:  # a cell array: its non-singleton axes, level by level, are the groups
+        leaves = list(_leaves(a, where, squeeze=True))
+        if not leaves:
             raise RecordingError(f"{where}: every cell is empty")
-        return out
+        depth = max(len(k) for k, _, _ in leaves)
+        sizes = tuple(max((k[i] for k, _, _ in leaves if len(k) > i), default=1) for i in range(depth))
+        names = _group_names(sizes, groups, where)
+        return [Cell(_table(item, n, layout, cw), header, _labels(names, key), cw) for key, cw, item in leaves]
     a = _numeric(a, where)
     if a.ndim < 2:
         raise RecordingError(f"{where}: expected a (frames, {n}, ...) array, got shape {a.shape}")
@@ -212,19 +242,25 @@ def _cells_from_array(a: np.ndarray, layout: Layout, groups, where: str) -> list
     out = []
     for idx in np.ndindex(*a.shape[2:]):
         label = "[" + ",".join([":", ":"] + [str(i) for i in idx]) + "]"
-        out.append(Cell(a[(slice(None), slice(None), *idx)], header, {g: i + 1 for g, i in zip(names, idx)},
+        out.append(Cell(a[(slice(None), slice(None), *idx)], header, _labels(names, tuple(i + 1 for i in idx)),
                         f"{where}{label}"))
     return out
 
 
-def _pick(names: list[str], variable, path, what="variable") -> str:
+def _pick(names: list[str], variable, path, what="variable", fits=None) -> str:
+    """The variable to read: the one named, the only one, or the only one whose shape
+    fits the layout (``fits(name)``), which is said in the error when there are several."""
     if variable is not None:
         if variable not in names:
             raise RecordingError(f"{path}: no {what} named {variable!r} (it has {', '.join(names) or 'none'})")
         return variable
-    if len(names) != 1:
-        raise RecordingError(f"{path}: holds {len(names)} {what}s ({', '.join(names)}); choose one with --variable")
-    return names[0]
+    if len(names) == 1:
+        return names[0]
+    usable = [v for v in names if fits is not None and fits(v)]
+    if len(usable) == 1:
+        return usable[0]
+    which = f"; {len(usable)} fit the layout ({', '.join(usable)})" if fits is not None else ""
+    raise RecordingError(f"{path}: holds {len(names)} {what}s ({', '.join(names)}){which}; choose one with --variable")
 
 
 def _read_mat(path: Path, variable, layout, groups) -> list[Cell]:
@@ -241,7 +277,7 @@ def _read_mat(path: Path, variable, layout, groups) -> list[Cell]:
     except (ValueError, TypeError, OSError) as e:
         raise RecordingError(f"{path}: not a MATLAB file scipy can read ({e})") from None
     names = [k for k in d if not k.startswith("__")]
-    var = _pick(names, variable, path)
+    var = _pick(names, variable, path, fits=lambda v: _fits_layout(d[v], len(layout.columns)))
     return _cells_from_array(d[var], layout, groups, f"{path}:{var}")
 
 
@@ -258,25 +294,37 @@ def _read_mat73(path: Path, variable, layout, groups) -> list[Cell]:
         import h5py
     except ImportError:  # pragma: no cover - h5py is a dependency
         raise RecordingError(f"{path}: a MATLAB v7.3 (HDF5) file needs h5py") from None
-    with h5py.File(path, "r") as f:
-        names = [k for k in f.keys() if not k.startswith("#")]
-        var = _pick(names, variable, path)
-        node = f[var]
+    def load(ds):  # MATLAB stores column-major: reverse the axes
+        return np.asarray(ds[()]).T
+
+    def value(f, node):
+        """A dataset as an array, or a cell array (object references) as nested object arrays."""
         if not isinstance(node, h5py.Dataset):
-            raise RecordingError(f"{path}:{var}: a MATLAB struct, not an array or cell array")
-
-        def load(ds):  # MATLAB stores column-major: reverse the axes
-            return np.asarray(ds[()]).T
-
+            return None  # a struct or group: not a table
+        if node.attrs.get("MATLAB_empty", 0):
+            return None
         if node.dtype == h5py.ref_dtype:
             refs = load(node)
             cells = np.empty(refs.shape, dtype=object)
             for idx in np.ndindex(*refs.shape):
-                target = f[refs[idx]]
-                cells[idx] = None if target.attrs.get("MATLAB_empty", 0) else load(target)
-            arr = cells
-        else:
-            arr = load(node)
+                cells[idx] = value(f, f[refs[idx]])
+            return cells
+        return load(node)
+
+    with h5py.File(path, "r") as f:
+        names = [k for k in f.keys() if not k.startswith("#")]
+        values = {}
+
+        def get(v):
+            if v not in values:
+                values[v] = value(f, f[v])
+            return values[v]
+
+        var = _pick(names, variable, path, fits=lambda v: get(v) is not None and _fits_layout(get(v),
+                                                                                             len(layout.columns)))
+        arr = get(var)
+        if arr is None:
+            raise RecordingError(f"{path}:{var}: a MATLAB struct or empty value, not an array or cell array")
     return _cells_from_array(arr, layout, groups, f"{path}:{var}")
 
 
@@ -285,7 +333,7 @@ def _read_numpy(path: Path, variable, layout, groups) -> list[Cell]:
         if path.suffix.lower() == ".npy":
             return _cells_from_array(np.load(path, allow_pickle=False), layout, groups, str(path))
         with np.load(path, allow_pickle=False) as z:
-            var = _pick(list(z.files), variable, path, "array")
+            var = _pick(list(z.files), variable, path, "array", fits=lambda v: _fits_layout(z[v], len(layout.columns)))
             return _cells_from_array(z[var], layout, groups, f"{path}:{var}")
     except ValueError as e:  # object arrays need pickle, which is never used
         if isinstance(e, RecordingError):

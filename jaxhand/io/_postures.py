@@ -35,7 +35,7 @@ def _parse_header(path, header_line: bytes, required=JOINT_NAMES) -> tuple[list[
 
 
 def iter_posture_chunks(path, chunk_rows: int = 65536, on_error: str = "skip", columns=JOINT_NAMES,
-                        progress=None) -> Iterator[tuple[np.ndarray, list[BadLine]]]:
+                        progress=None, positions: bool = False, nan_ok=()) -> Iterator[tuple]:
     """Stream ``(rows, bad_lines)`` from a posture file; ``rows`` is ``(n, len(columns))``.
 
     CSV files need a header naming the columns (any order, extra columns ignored; posture
@@ -43,7 +43,12 @@ def iter_posture_chunks(path, chunk_rows: int = 65536, on_error: str = "skip", c
     ``.npy`` files are memory-mapped ``(N, 24)`` arrays; ``.npz`` files hold ``q_deg``.
     ``on_error="skip"`` reports malformed rows (wrong column count, text, NaN) with their
     line number and goes on; ``"stop"`` raises ``RecordingError`` at the first one.
-    ``progress`` (optional) is called with the number of bytes or rows consumed.
+    ``progress`` (optional) is called with the number of bytes or rows consumed. With
+    ``positions``, each chunk also gives the source position of every row it returns
+    (``(n,)``: the file line of a CSV row, header = 1, or the index of an array row), so
+    an output can say which input row each of its rows came from. ``nan_ok`` names
+    columns where an empty cell or NaN is a missing value (an occluded marker), not an
+    error. This is the one reader of jaxhand's own CSV tables (recordings included).
     """
     if on_error not in ("skip", "stop"):
         raise ValueError(f"on_error must be 'skip' or 'stop', got {on_error!r}")
@@ -73,7 +78,7 @@ def iter_posture_chunks(path, chunk_rows: int = 65536, on_error: str = "skip", c
                 raise RecordingError(f"{path}: row {bad[0].line}: {bad[0].reason}")
             if progress:
                 progress(len(block))
-            yield block[ok], bad
+            yield (block[ok], bad, start + np.flatnonzero(ok)) if positions else (block[ok], bad)
         return
     with open(path, "rb") as fh:
         header_line = fh.readline()
@@ -81,6 +86,7 @@ def iter_posture_chunks(path, chunk_rows: int = 65536, on_error: str = "skip", c
             raise RecordingError(f"{path}:1: empty file (no header)")
         header, cols = _parse_header(path, header_line, columns)
         ncol = len(header)
+        missing_ok = np.array([c in set(nan_ok) for c in columns], bool)
         line_no = 1
         while True:
             lines = list(islice(fh, chunk_rows))
@@ -90,36 +96,44 @@ def iter_posture_chunks(path, chunk_rows: int = 65536, on_error: str = "skip", c
             line_no += len(lines)
             try:
                 block = np.loadtxt(io.BytesIO(b"".join(lines)), delimiter=",", ndmin=2, dtype=float)
-                if block.shape != (len(lines), ncol) or not np.all(np.isfinite(block)):
+                if block.shape != (len(lines), ncol):
+                    raise ValueError
+                rows = block[:, cols]
+                if not np.all(np.isfinite(rows) | (np.isnan(rows) & missing_ok[None, :])):
                     raise ValueError
                 bad: list[BadLine] = []
-                rows = block[:, cols]
+                where = first + np.arange(len(lines))
             except ValueError:
-                rows_list, bad = [], []
+                rows_list, bad, where_list = [], [], []
                 for k, raw in enumerate(lines):
                     text = raw.decode("utf-8", "replace").strip()
                     if not text:
                         continue
                     parts = text.split(",")
                     if len(parts) != ncol:
-                        bad.append(BadLine(first + k, f"expected {ncol} values, got {len(parts)}"))
+                        bad.append(BadLine(first + k, f"expected {ncol} values, got {len(parts)} (truncated or "
+                                                      "corrupted)"))
                     else:
                         try:
-                            vals = [float(parts[c]) for c in cols]
+                            vals = np.array([float(parts[c]) if parts[c].strip() or not m else np.nan
+                                             for c, m in zip(cols, missing_ok)])
                         except ValueError:
                             vals = None
                             bad.append(BadLine(first + k, "not a number"))
                         if vals is not None:
-                            if not np.all(np.isfinite(vals)):
-                                bad.append(BadLine(first + k, "NaN or inf"))
+                            okv = np.isfinite(vals) | (np.isnan(vals) & missing_ok)
+                            if not okv.all():
+                                bad.append(BadLine(first + k, f"NaN or inf in {columns[int(np.argmin(okv))]}"))
                             else:
                                 rows_list.append(vals)
+                                where_list.append(first + k)
                     if bad and on_error == "stop":  # every kind of bad row stops the run
                         raise RecordingError(f"{path}:{bad[0].line}: {bad[0].reason}") from None
                 rows = np.array(rows_list, dtype=float).reshape(-1, len(columns))
+                where = np.array(where_list, dtype=np.int64)
             if progress:
                 progress(sum(len(x) for x in lines))
-            yield rows, bad
+            yield (rows, bad, where) if positions else (rows, bad)
 
 
 def read_postures(path, on_error: str = "stop") -> np.ndarray:

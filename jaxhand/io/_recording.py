@@ -17,6 +17,7 @@ from .._names import FINGERS, JOINT_NAMES
 from ._atomic import atomic_output
 from ._calibration import apply_calibration
 from ._errors import RecordingError
+from ._postures import iter_posture_chunks
 
 FORMAT_NAME = "jaxhand-recording"
 FORMAT_VERSION = 1
@@ -129,33 +130,19 @@ def load_recording(path, calibration=None) -> Recording:
     if not csv_path.exists():
         raise RecordingError(f"{csv_path}: missing")
     with open(csv_path, "rb") as fh:
-        header = [h.strip() for h in fh.readline().decode("utf-8", "replace").strip().split(",")]
-        expected = meta.get("columns", header)
-        if not isinstance(expected, list) or not all(isinstance(c, str) for c in expected):
-            raise RecordingError(f"{meta_path}: 'columns' must be a list of column names")
-        missing = [c for c in expected if c not in header]
-        if missing:
-            raise RecordingError(f"{csv_path}:1: missing columns {', '.join(missing[:4])}")
-        if "time_s" not in header:
-            raise RecordingError(f"{csv_path}:1: missing column time_s")
-        rows = []
-        marker_cols = set(marker_columns())
-        nan_ok = np.array([h in marker_cols for h in header])
-        for lineno, line in enumerate(fh, start=2):
-            text = line.decode("utf-8", "replace").strip()
-            if not text:
-                continue
-            parts = text.split(",")
-            if len(parts) != len(header):
-                raise RecordingError(f"{csv_path}:{lineno}: expected {len(header)} values, got {len(parts)} (truncated or corrupted)")
-            try:
-                vals = np.array([float(p) for p in parts])
-            except ValueError:
-                raise RecordingError(f"{csv_path}:{lineno}: not a number") from None
-            bad = ~np.isfinite(vals) & ~(nan_ok & np.isnan(vals))
-            if bad.any():
-                raise RecordingError(f"{csv_path}:{lineno}: bad value in column {header[int(np.flatnonzero(bad)[0])]}")
-            rows.append(vals)
+        header = [h.strip() for h in fh.readline().decode("utf-8", "replace").lstrip("\ufeff").strip().split(",")]
+    expected = meta.get("columns", header)
+    if not isinstance(expected, list) or not all(isinstance(c, str) for c in expected):
+        raise RecordingError(f"{meta_path}: 'columns' must be a list of column names")
+    missing = [c for c in expected if c not in header]
+    if missing:
+        raise RecordingError(f"{csv_path}:1: missing columns {', '.join(missing[:4])}")
+    if "time_s" not in header:
+        raise RecordingError(f"{csv_path}:1: missing column time_s")
+    # the one reader of jaxhand's CSV tables; NaN (or an empty cell) only where a marker was occluded
+    blocks = [rows for rows, _ in iter_posture_chunks(csv_path, on_error="stop", columns=tuple(header),
+                                                      nan_ok=marker_columns())]
+    rows = np.concatenate(blocks) if blocks else np.zeros((0, len(header)))
     n_expected = meta.get("frames")
     if n_expected is not None and (isinstance(n_expected, bool) or not isinstance(n_expected, int)):
         raise RecordingError(f"{meta_path}: 'frames' must be an integer, got {n_expected!r}")
