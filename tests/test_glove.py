@@ -322,3 +322,67 @@ def test_calibration_file_keeps_gains_and_rules(tmp_path):
         with_gains(SensorCalibration(cal.K, cal.b, cal.sensor_names), model.gains, model.offsets)
     with pytest.raises(ValueError, match="rules"):
         SensorCalibration(cal.K, cal.b, cal.sensor_names, cal.gains_deg, cal.offsets, {"side": "up"})
+
+
+# --- a parser that loses nothing it could have kept -------------------------------------
+
+def test_a_stray_head_byte_costs_no_valid_record():
+    good = [encode_record([k + 1] * 22, "S") for k in range(3)]
+    evs = RecordParser(22, heads="S").feed(b"S" + good[0] + good[1] + b"\x07S\x01" + good[2])
+    assert [e.raw[0] for e in evs if isinstance(e, Record)] == [1, 2, 3]
+    assert sum(len(e.data) for e in evs if isinstance(e, Dropped)) == 4  # only the stray bytes
+
+
+def test_heads_are_accepted_by_mode():
+    g, s = encode_record([5] * 18, "G"), encode_record([6] * 18, "S")
+    assert [e.head for e in RecordParser(18, heads="S").feed(g + s) if isinstance(e, Record)] == ["S"]
+    assert [e.head for e in RecordParser(18, heads="G").feed(s + g) if isinstance(e, Record)] == ["G"]
+    p = RecordParser(18)
+    p.expect("S")
+    assert [e.head for e in p.feed(s + g + s) if isinstance(e, Record)] == ["S", "S"]
+    with pytest.raises(ValueError, match="heads"):
+        p.expect("X")
+
+
+@pytest.mark.parametrize("flag, byte0, ok", [(0x80, 0xD2, True), (0x81, 0x01, True), (0x0F, 0xD2, False),
+                                             (0x90, 0xD2, False), (0x81, 0x05, False)])
+def test_time_stamp_flag_byte_is_validated(flag, byte0, ok):
+    rec = bytearray(encode_record([9] * 18, "S", timestamp=0x01020304))
+    rec[19], rec[20] = flag, byte0
+    evs = RecordParser(18, timestamp=True, heads="S").feed(bytes(rec))
+    assert any(isinstance(e, Record) for e in evs) == ok
+    if not ok:
+        assert any(isinstance(e, Dropped) and "time-stamp" in e.reason for e in evs)
+
+
+_NO_HEADS = st.binary(max_size=40).map(lambda b: bytes(x for x in b if x not in b"SGe"))
+
+
+@given(records=st.lists(st.lists(st.integers(1, 254), min_size=22, max_size=22), min_size=1, max_size=5),
+       garbage=st.lists(_NO_HEADS, min_size=6, max_size=6), splits=st.lists(st.integers(0, 300), max_size=6),
+       ts=st.booleans())
+def test_every_valid_record_after_garbage_is_recovered_exactly(records, garbage, splits, ts):
+    """Garbage that holds no possible head (no 'S', 'G' or 'e'), zeros included, costs no
+    record: the parser yields exactly the valid ones, whatever the split points."""
+    stream, expected = bytearray(), []
+    for k, r in enumerate(records):
+        stream += garbage[k]
+        stream += encode_record(r, "S", timestamp=k * 1000 if ts else None, status=1)
+        expected.append(tuple(r))
+    stream += garbage[-1]
+    p = RecordParser(22, timestamp=ts, status=True, heads="S")
+    got = [e.raw for e in _parse_all(p, bytes(stream), [s for s in splits if s <= len(stream)])
+           if isinstance(e, Record)]
+    assert got == expected
+
+
+def test_random_bytes_never_yield_a_malformed_record():
+    """A seeded run of 20,000 random strings (the million-string run is benchmarks/glove_parser.py)."""
+    rng = np.random.default_rng(7)
+    for mode in ("S", "G"):
+        p = RecordParser(22, timestamp=True, status=True, heads=mode)
+        for _ in range(10_000):
+            for e in p.feed(rng.integers(0, 256, rng.integers(0, 64), dtype=np.uint8).tobytes()):
+                if isinstance(e, Record):
+                    assert e.head == mode and len(e.data) >= 30 and 0 not in e.data[:-1] and e.data[-1] == 0
+                    assert all(1 <= v <= 254 for v in e.raw) and e.status & 0x80

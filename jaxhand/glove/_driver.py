@@ -209,6 +209,7 @@ class CyberGlove:
         """One record (``G``). Corrupt replies are dropped and the read retried once."""
         if self.streaming:
             self.stop_stream()
+        self._parser.expect("G")  # the answer to a single read; an S record here is garbage
         for _attempt in range(2):
             self._write(b"G")
             deadline = time.monotonic() + self.timeout
@@ -225,6 +226,7 @@ class CyberGlove:
 
     def start_stream(self) -> None:
         self._parser.reset()
+        self._parser.expect("S")  # a G record in the middle of a stream is garbage
         self._write(b"S")
         self.streaming = True
 

@@ -12,7 +12,8 @@ No I/O here: the driver, the emulator and the fuzz tests share it. Facts from
 * error replies outside records: ``e?`` (unknown command), ``en`` (bad number).
 
 Assumption (not in the notes): the time-stamp flag byte carries its four flags in bits
-0-3 with bit 7 set, so it is never 0. The encoder here writes it that way.
+0-3 with bit 7 set and bits 4-6 clear, so it is never 0. The encoder here writes it that
+way and the parser rejects any other flag byte (and an escaped byte that is not 1).
 """
 
 from __future__ import annotations
@@ -74,20 +75,39 @@ class Dropped:
 class RecordParser:
     """Incremental parser: ``feed(chunk)`` returns the events completed by that chunk.
 
-    The split points of the input never matter for the records and errors it yields, nor
-    for the number of bytes it discards: feeding bytes one at a time gives the same
-    records as feeding them all at once (tested by a property test); only the grouping
-    of a run of garbage into ``Dropped`` events may differ.
+    ``heads`` are the record heads it accepts: ``"S"`` while streaming, ``"G"`` for the
+    answer to a single read (``expect``); a head the mode does not expect is garbage.
+    Every candidate (an accepted head, or ``e`` for an error reply) is checked byte by
+    byte as bytes arrive: sensor bytes 1..254, the time-stamp flag byte (bit 7 set,
+    bits 4-6 clear, an escaped byte reads 1), the status byte (bit 7 set), error pairs,
+    then the 0 terminator. A candidate that fails drops only the bytes up to the next
+    possible head, where parsing restarts: garbage never costs a valid record that it
+    does not overlap.
+
+    Decisions are taken only once the bytes that decide them have arrived, so the split
+    points of the input never matter for the records and errors it yields: feeding bytes
+    one at a time gives the same records as feeding them all at once (tested by a
+    property test); only the grouping of a run of garbage into ``Dropped`` events may
+    differ.
     """
 
     n_sensors: int
     timestamp: bool = False
     status: bool = False
+    heads: str = "GS"
     _buf: bytearray = field(default_factory=bytearray, repr=False)
 
     def __post_init__(self):
         if self.n_sensors not in (18, 22):
             raise ProtocolError(f"a CyberGlove has 18 or 22 sensors, got {self.n_sensors}")
+        self.expect(self.heads)
+
+    def expect(self, heads: str) -> None:
+        """Accept records with these heads only: ``"S"`` while streaming, ``"G"`` for a single read."""
+        if not heads or any(h not in "GS" for h in heads):
+            raise ProtocolError(f"heads must be made of 'G' and 'S', got {heads!r}")
+        self.heads = heads
+        self._starts = frozenset(ord(h) for h in heads) | {ord("e")}
 
     @property
     def body_length(self) -> int:
@@ -117,38 +137,63 @@ class RecordParser:
         self._buf.clear()
         return [ev]
 
+    def _skip(self, reason: str):
+        """Drop from the failed candidate at 0 up to the next possible head (at least 1 byte)."""
+        buf, k = self._buf, 1
+        while k < len(buf) and buf[k] not in self._starts:
+            k += 1
+        return Dropped(reason, bytes(buf[:k])), k
+
     def _next(self):
         buf = self._buf
         if not buf:
             return None, 0
         b0 = buf[0]
+        if b0 not in self._starts:
+            return self._skip("garbage between records")
         if b0 == ord("e"):
-            if len(buf) < 2:
-                return None, 0
-            if len(buf) >= 3 and buf[2] == 0:
-                code = ERROR_CODES.get(buf[1], f"unknown_error_{buf[1]:02x}")
-                return GloveErrorEvent(code, bytes(buf[:3])), 3
-            if buf[1] in ERROR_CODES and len(buf) >= 3:
-                return GloveErrorEvent(ERROR_CODES[buf[1]], bytes(buf[:2])), 2
             if len(buf) < 3:
                 return None, 0
-        if b0 not in HEADS:
-            # garbage: skip to the next possible head (or error reply)
-            k = 1
-            while k < len(buf) and buf[k] not in HEADS and buf[k] != ord("e"):
-                k += 1
-            return Dropped("garbage between records", bytes(buf[:k])), k
-        n = 1 + self.body_length
-        # a 0 inside the fixed-length part: corrupt record, resynchronise after that 0
-        for i in range(1, min(len(buf), n)):
+            if buf[2] == 0:
+                code = ERROR_CODES.get(buf[1], f"unknown_error_{buf[1]:02x}")
+                return GloveErrorEvent(code, bytes(buf[:3])), 3
+            if buf[1] in ERROR_CODES:  # a bare error pair (``eg``, ``es``) outside a record
+                return GloveErrorEvent(ERROR_CODES[buf[1]], bytes(buf[:2])), 2
+            return self._skip("garbage between records")
+        return self._record()
+
+    def _record(self):
+        buf = self._buf
+        ns = self.n_sensors
+        end = min(len(buf), 1 + ns)
+        for i in range(1, end):  # sensor bytes: 1..254 (0 ends records, 255 is never sent)
             if buf[i] == 0:
-                return Dropped("zero inside record", bytes(buf[: i + 1])), i + 1
-        if len(buf) < n + 1:
+                return self._skip("zero inside record")
+            if buf[i] == 255:
+                return self._skip("sensor byte out of range")
+        o = 1 + ns
+        if self.timestamp:
+            if len(buf) > o:
+                flags = buf[o]
+                if not flags & 0x80 or flags & 0x70:
+                    return self._skip("bad time-stamp flag byte")
+                for k in range(4):
+                    if len(buf) > o + 1 + k:
+                        b = buf[o + 1 + k]
+                        if b == 0 or ((flags >> k) & 1 and b != 1):
+                            return self._skip("bad time-stamp byte")
+            o += 5
+        if self.status:
+            if len(buf) > o:
+                if buf[o] == 0:
+                    return self._skip("zero inside record")
+                if not buf[o] & STATUS_ALWAYS:
+                    return self._skip("status byte without bit 7")
+            o += 1
+        if len(buf) <= o:
             return None, 0
-        # optional error pairs, then the terminator
-        i = n
-        errors = []
-        while True:
+        i, errors = o, []
+        while True:  # optional error pairs, then the terminator
             if i >= len(buf):
                 return None, 0
             if buf[i] == 0:
@@ -160,25 +205,17 @@ class RecordParser:
                     errors.append(ERROR_CODES[buf[i + 1]])
                     i += 2
                     continue
-            # anything else where the terminator belongs: the record is corrupt
-            return Dropped("missing terminator", bytes(buf[: i])), i
+            return self._skip("missing terminator")
         data = bytes(buf[: i + 1])
-        sensors = data[1:1 + self.n_sensors]
-        if any(v == 255 for v in sensors):
-            return Dropped("sensor byte out of range", data), i + 1
-        o = 1 + self.n_sensors
+        o = 1 + ns
         ts = None
         if self.timestamp:
             flags = data[o]
             vals = [data[o + 1 + k] ^ ((flags >> k) & 1) for k in range(4)]
             ts = vals[0] | vals[1] << 8 | vals[2] << 16 | vals[3] << 24
             o += 5
-        st = None
-        if self.status:
-            st = data[o]
-            if not st & STATUS_ALWAYS:
-                return Dropped("status byte without bit 7", data), i + 1
-        return Record(tuple(sensors), ts, st, tuple(errors), chr(data[0]), data), i + 1
+        st = data[o] if self.status else None
+        return Record(tuple(data[1:1 + ns]), ts, st, tuple(errors), chr(data[0]), data), i + 1
 
 
 def encode_timestamp(ticks: int) -> bytes:
