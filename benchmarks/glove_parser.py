@@ -46,13 +46,15 @@ def recovery(args, timestamp, status):
     rng = np.random.default_rng(args.seed + 1)
     stream = bytearray()
     n = 20_000
+    expected = set()
     for k in range(n):
         stream += rng.integers(0, 256, rng.integers(0, 32), dtype=np.uint8).tobytes()
-        stream += encode_record(rng.integers(1, 255, 22), "S", timestamp=k + 1 if timestamp else None,
-                                status=1 if status else None)
+        raw = tuple(int(v) for v in rng.integers(1, 255, 22))
+        expected.add(raw)
+        stream += encode_record(raw, "S", timestamp=k + 1 if timestamp else None, status=1 if status else None)
     p = RecordParser(22, timestamp=timestamp, status=status, heads="S")
-    valid = sum(isinstance(e, Record) and e.raw is not None for e in p.feed(bytes(stream)))
-    return valid / n
+    got = {e.raw for e in p.feed(bytes(stream)) if isinstance(e, Record)}
+    return len(got & expected) / n  # records the bursts made up themselves are not counted
 
 
 def main(argv=None):

@@ -62,6 +62,8 @@ class GloveEmulator:
         self.n_sensors = n_sensors
         self.right_handed = right_handed
         self.speed = float(speed)
+        if not (np.isfinite(self.speed) and self.speed > 0):
+            raise ValueError(f"speed must be a positive factor of emulated time per wall second, got {speed!r}")
         self.link = link
         self.version = version
         self.settings = _Settings()
@@ -83,13 +85,15 @@ class GloveEmulator:
 
     # -- pty ------------------------------------------------------------------------------
     def _open_pty(self):
+        # a symlink at the link path (ours, from a previous start) is replaced; anything else is refused
+        if self.link and os.path.lexists(self.link) and not os.path.islink(self.link):
+            raise ValueError(f"{self.link}: exists and is not a symlink; refusing to replace it with the "
+                             "emulator's port link")
         self._master, self._slave = os.openpty()
         tty.setraw(self._slave)
         self.slave_name = os.ttyname(self._slave)
         if self.link:
-            tmp = self.link + ".tmp"
-            if os.path.lexists(tmp):
-                os.unlink(tmp)
+            tmp = f"{self.link}.{os.getpid()}-{id(self):x}.tmp"
             os.symlink(self.slave_name, tmp)
             os.replace(tmp, self.link)
 

@@ -24,7 +24,6 @@ run in chunks until every chain is ``min_tau_multiple`` autocorrelation times lo
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -200,10 +199,10 @@ def make_log_posterior(stats, taus, offset: bool, ratio_bounds=(-5.0, 5.0), offs
 
 
 def _save_chain(path, chain, meta):
-    path = Path(path)
-    tmp = path.with_name(path.name + ".part.npz")
-    np.savez(tmp, chain=chain, meta=np.array(json.dumps(meta)))
-    os.replace(tmp, path)
+    from jaxhand.io import atomic_output
+
+    with atomic_output(Path(path), "wb") as fh:
+        np.savez(fh, chain=chain, meta=np.array(json.dumps(meta)))
 
 
 def run_ensembles(problems, seed, steps, max_steps, chunk, chain_path, meta, progress, min_tau_multiple):

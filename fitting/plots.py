@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from jaxhand import joint_index
+from jaxhand.io import save_figure
 
 
 def corner_plot(posterior, path, max_relations: int = 8):
@@ -25,7 +26,7 @@ def corner_plot(posterior, path, max_relations: int = 8):
     fig = corner.corner(posterior.samples[:, keep], labels=labels, truths=truths, truth_color="tab:red",
                         quantiles=[0.025, 0.5, 0.975], label_kwargs={"fontsize": 7})
     fig.suptitle("coupling ratios: posterior (paper's value in red)", fontsize=10)
-    fig.savefig(path, dpi=90)
+    save_figure(fig, path, dpi=90)
     plt.close(fig)
     return path
 
@@ -98,7 +99,7 @@ def relation_scatter(q, fit, path, max_relations: int = 15, groups=None, populat
         fig.suptitle("coloured: one group each, with its own least-squares line; black: population; "
                      "red dashed: paper", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    save_figure(fig, path, dpi=90)
     plt.close(fig)
     return path
 
@@ -132,6 +133,6 @@ def error_versus_k_plot(fit, path):
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    save_figure(fig, path, dpi=100)
     plt.close(fig)
     return path

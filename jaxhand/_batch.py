@@ -18,6 +18,7 @@ from ._geometry import HandGeometry
 from ._limits import JointLimits, joint_limits
 from ._names import FINGERS, JOINT_NAMES
 from .io import BadLine, atomic_output, iter_posture_chunks
+from .io._postures import posture_source
 from ._reduced import ReducedDescription, _reconstruct_jit, reduced_description
 
 
@@ -117,16 +118,16 @@ def reconstruct_file(geometry: HandGeometry, description, src, dst=None, chunk_r
     it is within the joint limits. It is written to a temporary file and renamed at the
     end, so a stopped run leaves no half-written output. Returns the summary.
     """
-    if isinstance(description, str):
+    src = posture_source(src)  # a missing input fails before anything starts
+    if not isinstance(description, ReducedDescription):
         description = reduced_description(description)
     rec = ChunkReconstructor(geometry, description, chunk_rows, method, limits)
     summary = ReconstructionSummary(description.name)
     bar = None
     if progress:
         from tqdm import tqdm
-        from pathlib import Path
 
-        total = Path(src).stat().st_size if str(src).lower().endswith(".csv") and Path(src).is_file() else None
+        total = src.stat().st_size if src.suffix.lower() == ".csv" else None
         bar = tqdm(total=total, unit="B" if total else "rows", unit_scale=True, desc="reconstruct", leave=False)
     header = ["source_row", *JOINT_NAMES, *(f"{f}_err_mm" for f in FINGERS), "mean_err_percent", "within_limits"]
 

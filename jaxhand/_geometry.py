@@ -256,9 +256,25 @@ class HandGeometry:
 
     @classmethod
     def from_dict(cls, d: Mapping) -> "HandGeometry":
-        """Inverse of ``to_dict``; validates everything."""
+        """Inverse of ``to_dict``; validates everything (units included: millimetres)."""
+        if not isinstance(d, Mapping):
+            raise ValueError(f"a hand geometry is a mapping with lengths_mm, got {type(d).__name__}")
         try:
-            lengths = {f: np.asarray(v, float) / 1000.0 for f, v in d["lengths_mm"].items()}
+            if not isinstance(d["lengths_mm"], Mapping):
+                raise ValueError("lengths_mm must map each finger to its link lengths in mm")
+            lengths = {}
+            for f, v in d["lengths_mm"].items():
+                try:
+                    mm = np.asarray(v, float)
+                except (TypeError, ValueError):
+                    raise ValueError(f"lengths_mm[{f!r}] must be numbers (mm), got {v!r}") from None
+                if mm.ndim != 1 or not np.all(np.isfinite(mm)) or np.any(mm < 0):
+                    raise ValueError(f"lengths_mm[{f!r}] must be non-negative link lengths in mm, got {v!r}")
+                if mm.max(initial=0.0) < 1.0:
+                    raise ValueError(f"lengths_mm[{f!r}] = {mm.tolist()} look like metres; lengths_mm holds millimetres")
+                if mm.max() > 300.0:
+                    raise ValueError(f"lengths_mm[{f!r}] = {mm.tolist()} is no human finger (mm)")
+                lengths[f] = mm / 1000.0
             bases = {}
             for f, T in d.get("bases_translation_mm", {}).items():
                 T = np.asarray(T, float).copy()

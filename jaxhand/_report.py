@@ -74,6 +74,8 @@ def plot_error_versus_k(curve: list[dict], path):
     ax.set_title("reconstruction error versus DoF (fitted maps, held-out frames)")
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    from .io import save_figure
+
+    save_figure(fig, path, dpi=100)
     plt.close(fig)
     return path

@@ -19,16 +19,86 @@ class CliError(Exception):
     """An error reported to the user as one line, exit status 2."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (``jaxhand CMD: error: ...``), as every other error."""
+
+    def error(self, message):
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        sys.exit(2)
+
+
+def _number(kind, lo=None, hi=None, lo_open=False, what="a number"):
+    """An argparse type: ``kind`` (int/float), finite, within ``[lo, hi]`` (``lo`` open if asked)."""
+
+    def parse(text):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
+        if kind is float and not np.isfinite(v):
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}")
+        if lo is not None and (v < lo or (lo_open and v == lo)) or hi is not None and v > hi:
+            raise argparse.ArgumentTypeError(f"{text} is out of range: expected {what}")
+        return v
+
+    return parse
+
+
+COUNT = _number(int, 1, what="a whole number >= 1")
+POSITIVE = _number(float, 0.0, lo_open=True, what="a positive number")
+NONNEGATIVE = _number(float, 0.0, what="a number >= 0")
+FRACTION = _number(float, 0.0, 0.5, lo_open=True, what="a fraction in (0, 0.5]")
+WALKERS = _number(int, 4, what="a whole number >= 4")
+
+
+def _hand_mm(what, lo, hi):
+    def parse(text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a length in mm") from None
+        if not np.isfinite(v) or v <= 0:
+            raise argparse.ArgumentTypeError(f"{text}: the {what} must be a positive length in mm")
+        if v < 1.0:
+            raise argparse.ArgumentTypeError(f"{text} looks like metres; give the {what} in millimetres "
+                                             f"(e.g. {v * 1000:g})")
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{text} mm is not a human {what} (expected {lo:g}-{hi:g} mm)")
+        return v
+
+    return parse
+
+
+HAND_LENGTH = _hand_mm("hand length", 80, 300)
+HAND_BREADTH = _hand_mm("hand breadth", 40, 160)
+
+
+def _claim(args, *paths, inputs=()):
+    """The output policy for this command's outputs, checked before any work: never an
+    input, a directory or a device; an existing file only with ``--force``."""
+    from .io import check_output
+
+    for p in paths:
+        if p is not None:
+            check_output(p, force=getattr(args, "force", False), inputs=[i for i in inputs if i is not None])
+
+
 def _geometry(args):
     from ._geometry import HandGeometry
+    from .io import read_json
 
     if getattr(args, "hand", None):
+        d = read_json(args.hand, "hand file")
+        if isinstance(d, dict) and isinstance(d.get("geometry"), dict):
+            d = d["geometry"]
+        if not isinstance(d, dict):
+            raise CliError(f"{args.hand}: a hand file holds a JSON object (from jaxhand calibrate or "
+                           f"HandGeometry.to_dict), got a {type(d).__name__}")
         try:
-            d = json.loads(Path(args.hand).read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise CliError(f"cannot read hand file {args.hand}: {e}") from None
-        return HandGeometry.from_dict(d.get("geometry", d))
-    if getattr(args, "hand_length", None):
+            return HandGeometry.from_dict(d)
+        except ValueError as e:
+            raise CliError(f"{args.hand}: {e}") from None
+    if getattr(args, "hand_length", None) is not None:
         return HandGeometry.from_hand_size(args.hand_length / 1000.0, args.hand_breadth / 1000.0, args.side)
     return HandGeometry.default(args.side)
 
@@ -89,16 +159,17 @@ def _tip_columns():
 def cmd_fk(args) -> int:
     from ._names import FINGERS
 
+    from .io import atomic_output
+
+    _claim(args, args.output, inputs=[args.csv])
     geometry = _geometry(args)
     q_deg = read_angles_csv(args.csv) if args.csv else parse_angles_deg(args.angles)[None]
     tips = _tips_mm(geometry, q_deg)
     if args.output:
-        tmp = Path(str(args.output) + ".part")
-        with open(tmp, "w", newline="") as fh:
+        with atomic_output(args.output) as fh:
             w = csv.writer(fh)
             w.writerow(_tip_columns())
             w.writerows(np.round(tips.reshape(len(tips), -1), 6).tolist())
-        tmp.replace(args.output)
         print(f"wrote {len(tips)} rows of fingertip positions (mm) to {args.output}")
     elif args.json:
         print(json.dumps({"units": "mm", "frame": "wrist", "fingertips": [
@@ -118,6 +189,13 @@ def cmd_plot(args) -> int:
     from ._limits import POSTURES, named_posture
     from .plot import plot_postures
 
+    out = Path(args.output)
+    if not out.suffix:
+        out = out.with_suffix(".png")  # what matplotlib would write: say so, and check that path
+    if out.suffix.lower() not in (".png", ".pdf", ".svg", ".jpg", ".jpeg"):
+        raise CliError(f"{args.output}: a figure is .png, .pdf, .svg or .jpg, not {out.suffix}")
+    args.output = str(out)
+    _claim(args, out, inputs=[args.csv])
     geometry = _geometry(args)
     postures, titles = [], []
     for p in args.posture or []:
@@ -168,7 +246,8 @@ def cmd_demo(args) -> int:
     return 0
 
 def _progress_enabled(args) -> bool:
-    return not getattr(args, "no_progress", False) and not getattr(args, "json", False)
+    """A progress bar on a terminal only (never in a pipe, a log or with --json)."""
+    return not getattr(args, "no_progress", False) and not getattr(args, "json", False) and sys.stderr.isatty()
 
 
 def cmd_synth(args) -> int:
@@ -176,10 +255,12 @@ def cmd_synth(args) -> int:
         import data_synth
     except ImportError:  # pragma: no cover
         raise CliError("data_synth is not installed (pip install -e .)") from None
-    user = data_synth.sample_users(1, args.user_seed)[0]
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CliError(f"{out}: exists and is not a directory")
     if out.exists() and any(out.iterdir()) and not args.force:
         raise CliError(f"{out} exists and is not empty (use --force to overwrite)")
+    user = data_synth.sample_users(1, args.user_seed)[0]
     data_synth.synthesize_recording(out, user, args.grasp, args.frames, args.rate, seed=args.seed,
                                     n_sensors=args.sensors, deviation_deg=args.deviation,
                                     markers=not args.no_markers, marker_noise_mm=args.marker_noise)
@@ -200,7 +281,8 @@ def _read_tip_csv(path):
 
     try:
         blocks, bad = [], []
-        for rows, b in iter_posture_chunks(path, columns=cols, on_error="stop"):
+        # an empty cell (or NaN) is an occluded fingertip: that finger has no target in that row
+        for rows, b in iter_posture_chunks(path, columns=cols, on_error="stop", nan_ok=cols):
             blocks.append(rows)
             bad += b
     except RecordingError as e:
@@ -214,10 +296,11 @@ def cmd_ik(args) -> int:
     from ._names import JOINT_NAMES
     from .io import atomic_output
 
+    _claim(args, args.output, inputs=[args.input])
     geometry = _geometry(args)
     tips = _read_tip_csv(args.input)
     n = len(tips)
-    chunk = max(1, args.chunk)
+    chunk = args.chunk
     bar = None
     if _progress_enabled(args) and n > chunk:
         from tqdm import tqdm
@@ -235,16 +318,18 @@ def cmd_ik(args) -> int:
             r = solve_ik(geometry, block, q0=q_prev, iterations=args.iterations)
             q = np.asarray(r.q)[: chunk - pad]
             codes = np.asarray(r.result)[: chunk - pad]
-            res = np.asarray(r.residual_mm)[: chunk - pad].max(1)
-            if args.warm_start:
-                q_prev = np.asarray(r.q)
+            resid = np.asarray(r.residual_mm)[: chunk - pad]
+            res = np.where(np.isfinite(resid).any(1), np.nanmax(np.where(np.isfinite(resid), resid, -np.inf), 1),
+                           np.nan)
+            if args.warm_start:  # an invalid (all-occluded) row starts the next from the zero posture
+                q_prev = np.where(np.isfinite(np.asarray(r.q)), np.asarray(r.q), 0.0)
             for c in codes:
                 counts[RESULT_NAMES[int(c)]] += 1
             data = np.column_stack([np.degrees(q), codes, res])
             np.savetxt(fh, data, delimiter=",", fmt=["%.6f"] * 24 + ["%d", "%.4f"])
-            if bar:
+            if bar is not None:
                 bar.update(len(q))
-    if bar:
+    if bar is not None:
         bar.close()
     summary = {"frames": n, "output": str(args.output), "status_counts": counts,
                "status_codes": {str(k): v for k, v in RESULT_NAMES.items()}}
@@ -259,6 +344,7 @@ def cmd_reconstruct(args) -> int:
     from ._batch import reconstruct_file
     from .io import RecordingError
 
+    _claim(args, args.output, inputs=[args.input, Path(args.input) / "recording.csv"])
     geometry = _geometry(args)
     try:
         summary = reconstruct_file(geometry, args.description, args.input, args.output, chunk_rows=args.chunk,
@@ -283,6 +369,7 @@ def cmd_report(args) -> int:
 
     if args.what != "table-vi":
         raise CliError(f"unknown report {args.what!r}")
+    _claim(args, args.plot)
     import data_synth
 
     user = data_synth.sample_users(1, args.user_seed)[0]
@@ -393,6 +480,10 @@ def cmd_calibrate(args) -> int:
     from .io import atomic_output
     from .glove import SensorCalibration
 
+    out_path = Path(args.output)
+    _claim(args, out_path, out_path.with_name(out_path.stem + ".glove.json") if args.fit_sensors else None,
+           out_path.with_name(out_path.stem + ".chain.npz") if args.posterior_steps else None,
+           inputs=[args.glove_calibration])
     recs = _load_session_recordings(args.session)
     glove_cal = None
     if args.glove_calibration:
@@ -413,9 +504,15 @@ def cmd_calibrate(args) -> int:
         if not use:
             raise CliError(f"{args.session}: no recording with joint angles and fingertip markers")
         data, m = np.concatenate([r.q for r in use]), np.concatenate([r.markers for r in use])
+    if args.side is None:  # the side the recordings store (a left-handed user is calibrated as one)
+        sides = {r.meta.get("side") or (r.meta.get("ground_truth") or {}).get("user", {}).get("side") for r in use}
+        sides.discard(None)
+        if len(sides) > 1:
+            raise CliError(f"{args.session}: recordings of both hands ({', '.join(sorted(sides))}); give --side")
+        args.side = sides.pop() if sides else "right"
     n_hold = max(int(len(data) * args.holdout), 1)
     init = (HandGeometry.from_hand_size(args.hand_length / 1000, args.hand_breadth / 1000, args.side)
-            if args.hand_length else HandGeometry.default(args.side))
+            if args.hand_length is not None else HandGeometry.default(args.side))
     kw = dict(markers=m[:-n_hold], initial=init, marker_sd_mm=args.marker_sd, fit_marker_frame=args.fit_marker_frame)
     if glove_cal is not None:
         kw.update(raw=data[:-n_hold], sensors=glove_cal, fit_sensors=args.fit_sensors)
@@ -506,10 +603,14 @@ def cmd_fit_couplings(args) -> int:
 
     from .io import atomic_output
 
-    q, groups, unmeasured, used, skipped = _postures_for(args, args.grasp)
-    table = args.grasp
     out_path = Path(args.output)
     base = out_path.with_suffix("")
+    _claim(args, out_path, base.with_name(base.name + ".tables.md"),
+           *([] if args.no_plots else [base.with_name(base.name + ".relations.png")]
+             + ([] if args.by else [base.with_name(base.name + ".corner.png")])),
+           None if args.by else base.with_name(base.name + ".chain.npz"))
+    q, groups, unmeasured, used, skipped = _postures_for(args, args.grasp)
+    table = args.grasp
     try:
         ls = fitting.fit_couplings(q, table, offset=args.offset, unmeasured=unmeasured)
         if args.by:
@@ -569,6 +670,10 @@ def cmd_fit_description(args) -> int:
 
     from .io import atomic_output
 
+    out_path = Path(args.output)
+    base = out_path.with_suffix("")
+    _claim(args, out_path, base.with_name(base.name + ".table-vi.txt"),
+           None if args.no_plots else base.with_name(base.name + ".error-vs-k.png"))
     geometry = _geometry(args)
     q, groups, unmeasured, used, skipped = _postures_for(args, None)
     try:
@@ -576,8 +681,6 @@ def cmd_fit_description(args) -> int:
                                       by=args.cross_validate, k_max=max(args.k_max, args.k))
     except ValueError as e:
         raise CliError(str(e)) from None
-    out_path = Path(args.output)
-    base = out_path.with_suffix("")
     report = fit.to_dict()
     report.update({"recordings": used, "sessions": list(args.sessions), "unmeasured_joints": unmeasured})
     fit.description.save(out_path, {"fit": report})
@@ -602,6 +705,7 @@ def cmd_export(args) -> int:
     from ._reduced import reduced_description
     from .export import to_mjcf, to_urdf
 
+    _claim(args, args.output, inputs=[args.hand])
     geometry = _geometry(argparse.Namespace(hand=args.hand, hand_length=None, side="right"))
     desc = reduced_description(args.description) if args.description else None
     text = (to_mjcf if args.format == "mjcf" else to_urdf)(geometry, description=desc)
@@ -636,28 +740,34 @@ def cmd_info(args) -> int:
     return 0
 
 
-def _add_hand_options(p):
-    p.add_argument("--side", choices=("right", "left"), default="right", help="hand side (default right)")
+def _add_hand_options(p, side_default="right"):
+    p.add_argument("--side", choices=("right", "left"), default=side_default,
+                   help="hand side (default right)" if side_default else
+                   "hand side (default: the side the recordings store, else right)")
     p.add_argument("--hand", metavar="JSON", help="hand geometry file (from `jaxhand calibrate` or HandGeometry.to_dict)")
-    p.add_argument("--hand-length", type=float, metavar="MM", help="hand length in mm (wrist crease to middle tip)")
-    p.add_argument("--hand-breadth", type=float, metavar="MM", default=85.0, help="hand breadth in mm (default 85)")
+    p.add_argument("--hand-length", type=HAND_LENGTH, metavar="MM", help="hand length in mm (wrist crease to middle tip)")
+    p.add_argument("--hand-breadth", type=HAND_BREADTH, metavar="MM", default=85.0,
+                   help="hand breadth in mm (default 85)")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="jaxhand",
         description="24-DoF human hand kinematics (Cobos et al. 2008). Angles in degrees and lengths in mm on the command line.",
     )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    def force(p):
+        p.add_argument("--force", action="store_true", help="overwrite existing output files")
 
     p = sub.add_parser("demo", help="run the main job (calibrate, fit couplings, reconstruct) on built-in data")
     p.add_argument("--out", default="jaxhand-demo", help="output folder for figures and the report (default ./jaxhand-demo)")
     p.add_argument("--session", help="run on this session directory (recordings with raw glove values, "
                                      "reference angles and markers) instead of the built-in synthetic one")
     p.add_argument("--user-seed", type=int, default=0, help="which synthetic user (default 0)")
-    p.add_argument("--frames", type=int, default=3000, help="frames per synthetic recording (default 3000)")
-    p.add_argument("--walkers", type=int, default=32, help="emcee walkers (default 32)")
-    p.add_argument("--steps", type=int, default=3000, help="emcee steps per grasp (default 3000)")
+    p.add_argument("--frames", type=COUNT, default=3000, help="frames per synthetic recording (default 3000)")
+    p.add_argument("--walkers", type=WALKERS, default=32, help="emcee walkers (default 32)")
+    p.add_argument("--steps", type=COUNT, default=3000, help="emcee steps per grasp (default 3000)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the fits")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=cmd_demo)
@@ -667,6 +777,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--csv", help="CSV file with JOINT_NAMES columns in degrees, one posture a row")
     p.add_argument("-o", "--output", help="write a CSV of fingertip positions (mm) instead of printing")
     p.add_argument("--json", action="store_true", help="print JSON")
+    force(p)
     _add_hand_options(p)
     p.set_defaults(func=cmd_fk)
 
@@ -674,8 +785,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("angles", nargs="*", help="24 angles in degrees or name=value pairs")
     p.add_argument("--posture", action="append", help="a named posture (flat, fist, spread, pinch); repeatable")
     p.add_argument("--csv", help="CSV file with JOINT_NAMES columns in degrees, one posture a row")
-    p.add_argument("-o", "--output", default="hand.png", help="PNG path (default hand.png)")
+    p.add_argument("-o", "--output", default="hand.png", help="figure path, .png (default hand.png), .pdf or .svg")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
+    force(p)
     _add_hand_options(p)
     p.set_defaults(func=cmd_plot)
 
@@ -683,12 +795,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("out", help="output recording directory")
     p.add_argument("--user-seed", type=int, default=0, help="which synthetic user (default 0)")
     p.add_argument("--grasp", choices=("circular", "prismatic", "pinch", "free"), default="circular")
-    p.add_argument("--frames", type=int, default=2000, help="number of frames (default 2000)")
-    p.add_argument("--rate", type=float, default=100.0, help="frame rate in Hz (default 100)")
+    p.add_argument("--frames", type=COUNT, default=2000, help="number of frames (default 2000)")
+    p.add_argument("--rate", type=POSITIVE, default=100.0, help="frame rate in Hz (default 100)")
     p.add_argument("--seed", type=int, default=0, help="trajectory seed (default 0)")
     p.add_argument("--sensors", type=int, choices=(18, 22), default=22, help="glove sensors (default 22)")
-    p.add_argument("--deviation", type=float, default=2.0, help="SD of deviations from the couplings, degrees")
-    p.add_argument("--marker-noise", type=float, default=1.0, help="marker noise SD, mm (default 1)")
+    p.add_argument("--deviation", type=NONNEGATIVE, default=2.0, help="SD of deviations from the couplings, degrees")
+    p.add_argument("--marker-noise", type=NONNEGATIVE, default=1.0, help="marker noise SD, mm (default 1)")
     p.add_argument("--no-markers", action="store_true", help="leave out the marker columns")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty output directory")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
@@ -697,8 +809,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("ik", help="joint angles (degrees) from fingertip positions (CSV, mm)")
     p.add_argument("input", help="CSV with columns <finger>_x_mm, <finger>_y_mm, <finger>_z_mm (wrist frame)")
     p.add_argument("output", help="CSV of JOINT_NAMES columns (degrees), status code and max residual (mm)")
-    p.add_argument("--iterations", type=int, default=8, help="LM iterations per frame (default 8)")
-    p.add_argument("--chunk", type=int, default=4096, help="frames solved together (default 4096)")
+    p.add_argument("--iterations", type=COUNT, default=8, help="LM iterations per frame (default 8)")
+    p.add_argument("--chunk", type=COUNT, default=4096, help="frames solved together (default 4096)")
+    force(p)
     p.add_argument("--warm-start", action="store_true", help="start each chunk from the previous solution (tracking)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
@@ -714,7 +827,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "(from fit-description) or a fit-couplings output")
     p.add_argument("--method", choices=("select", "lstsq"), default="select",
                    help="read the independent joints (select) or least-squares projection")
-    p.add_argument("--chunk", type=int, default=65536, help="rows per chunk (default 65536)")
+    p.add_argument("--chunk", type=COUNT, default=65536, help="rows per chunk (default 65536)")
+    force(p)
     p.add_argument("--on-error", choices=("skip", "stop"), default="skip", help="malformed rows: report and skip, or stop")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -724,21 +838,24 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="reports: table-vi (the paper's Table VI on synthetic data)")
     p.add_argument("what", choices=("table-vi",), help="which report")
     p.add_argument("--user-seed", type=int, default=0, help="synthetic user (default 0)")
-    p.add_argument("--frames", type=int, default=3000, help="frames per grasp (default 3000)")
-    p.add_argument("--deviation", type=float, default=4.0, help="deviation from the couplings, degrees (default 4)")
-    p.add_argument("--k-max", type=int, default=24, help="largest k in the error-versus-k curve")
+    p.add_argument("--frames", type=COUNT, default=3000, help="frames per grasp (default 3000)")
+    p.add_argument("--deviation", type=NONNEGATIVE, default=4.0, help="deviation from the couplings, degrees (default 4)")
+    p.add_argument("--k-max", type=_number(int, 1, 24, what="a whole number from 1 to 24"), default=24,
+                   help="largest k in the error-versus-k curve")
     p.add_argument("--plot", help="write the error-versus-k curve to this PNG")
+    force(p)
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("record", help="record a CyberGlove session to disk (crash-safe)")
     p.add_argument("--port", required=True, help="serial port or pyserial URL (e.g. /dev/ttyUSB0)")
     p.add_argument("--out", required=True, help="session directory (a new name is chosen if it exists)")
-    p.add_argument("--rate", type=float, default=100.0, help="sample rate in Hz (default 100)")
-    p.add_argument("--minutes", type=float, help="stop after this many minutes")
-    p.add_argument("--max-frames", type=int, help="stop after this many frames")
-    p.add_argument("--baud", type=int, default=115200, help="baud rate (default 115200)")
-    p.add_argument("--timeout", type=float, default=1.0, help="seconds of silence before the glove counts as gone")
+    p.add_argument("--rate", type=POSITIVE, default=100.0, help="sample rate in Hz (default 100)")
+    p.add_argument("--minutes", type=POSITIVE, help="stop after this many minutes")
+    p.add_argument("--max-frames", type=COUNT, help="stop after this many frames")
+    p.add_argument("--baud", type=_number(int, 300, 1_000_000, what="a baud rate from 300 to 1000000"), default=115200,
+                   help="baud rate (default 115200)")
+    p.add_argument("--timeout", type=POSITIVE, default=1.0, help="seconds of silence before the glove counts as gone")
     p.add_argument("--no-timestamp", action="store_true", help="do not ask the glove for time stamps")
     p.add_argument("--no-status", action="store_true", help="do not ask the glove for status bytes")
     p.add_argument("--no-reconnect", action="store_true", help="stop at a disconnect instead of reconnecting")
@@ -751,10 +868,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sensors", type=int, choices=(18, 22), default=22, help="sensor count (default 22)")
     p.add_argument("--user-seed", type=int, default=0, help="synthetic user whose data it plays")
     p.add_argument("--grasp", choices=("circular", "prismatic", "pinch", "free"), default="circular")
-    p.add_argument("--frames", type=int, default=2000, help="frames of synthetic data, looped")
-    p.add_argument("--speed", type=float, default=1.0, help="emulated time per wall second (default 1)")
+    p.add_argument("--frames", type=COUNT, default=2000, help="frames of synthetic data, looped")
+    p.add_argument("--speed", type=POSITIVE, default=1.0, help="emulated time per wall second (default 1)")
     p.add_argument("--link", help="also expose the port as this symlink (stable across reconnects)")
-    p.add_argument("--seconds", type=float, help="stop after this many seconds")
+    p.add_argument("--seconds", type=POSITIVE, help="stop after this many seconds")
     p.set_defaults(func=cmd_emulate_glove)
 
     p = sub.add_parser("import", help="import another tool's joint-angle file (CSV/TSV, NPY/NPZ, MATLAB) as a session")
@@ -767,7 +884,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--variable", metavar="NAME", help="the array or MATLAB variable to read (default: the only one)")
     p.add_argument("--groups", metavar="NAME[,NAME...]", help="names of the grouping axes: an array's trailing axes "
                    "after (frames, columns), or a MATLAB cell array's axes (e.g. subject or subject,object)")
-    p.add_argument("--rate-hz", type=float, metavar="HZ", help="frame rate (default: 100 Hz, assumed and said so)")
+    p.add_argument("--rate-hz", type=POSITIVE, metavar="HZ", help="frame rate (default: 100 Hz, assumed and said so)")
     p.add_argument("--unit", choices=("deg", "rad"), help="override the layout's angle unit")
     p.add_argument("--grasp", choices=("circular", "prismatic"), help="label the recordings with this grasp")
     p.add_argument("--force", action="store_true", help="replace an existing jaxhand session at OUT")
@@ -777,18 +894,19 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("calibrate", help="fit a user's link lengths from a session with markers")
     p.add_argument("session", help="a recording directory or a session of recordings")
     p.add_argument("-o", "--output", required=True, help="hand file to write (JSON, lengths in mm)")
-    p.add_argument("--marker-sd", type=float, default=1.0, help="marker noise SD in mm (default 1)")
+    p.add_argument("--marker-sd", type=POSITIVE, default=1.0, help="marker noise SD in mm (default 1)")
     p.add_argument("--fit-marker-frame", action="store_true", help="also fit the marker-to-wrist transform")
-    p.add_argument("--holdout", type=float, default=0.2, help="fraction of frames held out to check the fit")
+    p.add_argument("--holdout", type=FRACTION, default=0.2, help="fraction of frames held out to check the fit")
     p.add_argument("--glove-calibration", metavar="JSON", help="read the angles from the raw glove counts through this "
                    "calibration (instead of the angle columns)")
     p.add_argument("--fit-sensors", action="store_true", help="refine the glove's gains and offsets jointly with the "
                    "lengths; writes OUTPUT.glove.json beside the hand file")
-    p.add_argument("--posterior-steps", type=int, default=0, metavar="N",
+    p.add_argument("--posterior-steps", type=_number(int, 0, what="a whole number >= 0"), default=0, metavar="N",
                    help="also sample the posterior with emcee for N steps (chain in OUTPUT.chain.npz)")
     p.add_argument("--seed", type=int, default=0, help="emcee seed (default 0)")
     p.add_argument("--json", action="store_true", help="print JSON")
-    _add_hand_options(p)
+    force(p)
+    _add_hand_options(p, side_default=None)
     p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("fit-couplings", help="coupling ratios with emcee uncertainty from recordings")
@@ -798,27 +916,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, help="JSON output (tables, figures and chain are written beside it)")
     p.add_argument("--by", metavar="LABEL", help="fit per group of this label (e.g. subject) and pool the groups "
                    "hierarchically (population ratio and spread between groups)")
-    p.add_argument("--walkers", type=int, default=32, help="emcee walkers per relation (default 32)")
-    p.add_argument("--steps", type=int, default=1000, help="emcee steps (default 1000)")
-    p.add_argument("--max-steps", type=int, default=20000,
+    p.add_argument("--walkers", type=WALKERS, default=32, help="emcee walkers per relation (default 32)")
+    p.add_argument("--steps", type=COUNT, default=1000, help="emcee steps (default 1000)")
+    p.add_argument("--max-steps", type=COUNT, default=20000,
                    help="keep going up to this many steps until 50 autocorrelation times (default 20000)")
     p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument("--offset", action="store_true", help="fit an offset per relation too")
     p.add_argument("--no-plots", action="store_true", help="skip the corner and scatter plots")
     p.add_argument("--json", action="store_true", help="print JSON")
+    force(p)
     p.set_defaults(func=cmd_fit_couplings)
 
     p = sub.add_parser("fit-description", help="choose K independent joints from recordings and fit the map to all 24")
     p.add_argument("sessions", nargs="+", help="recording or session directories")
-    p.add_argument("-k", type=int, required=True, help="number of independent joints (9 and 6 compare with the paper)")
+    p.add_argument("-k", type=_number(int, 1, 24, what="a whole number from 1 to 24"), required=True,
+                   help="number of independent joints (9 and 6 compare with the paper)")
     p.add_argument("--cross-validate", metavar="LABEL", help="hold out one group of this label at a time "
                    "(e.g. subject); default: 5 contiguous blocks of frames")
     p.add_argument("--grasp", choices=("circular", "prismatic"), default="circular",
                    help="which of the paper's descriptions to compare (default circular)")
-    p.add_argument("--k-max", type=int, default=12, help="error-versus-k curve up to this k (default 12)")
+    p.add_argument("--k-max", type=_number(int, 1, 24, what="a whole number from 1 to 24"), default=12,
+                   help="error-versus-k curve up to this k (default 12)")
     p.add_argument("-o", "--output", required=True, help="description JSON (usable as --description FILE)")
     p.add_argument("--no-plots", action="store_true", help="skip the error-versus-k figure")
     p.add_argument("--json", action="store_true", help="print JSON")
+    force(p)
     _add_hand_options(p)
     p.set_defaults(func=cmd_fit_description)
 
@@ -834,8 +956,24 @@ def build_parser() -> argparse.ArgumentParser:
                    help="add this description's couplings (MuJoCo equality constraints / URDF mimic joints): a "
                         "preset, a description JSON or a fit-couplings output")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
+    force(p)
     p.set_defaults(func=cmd_export)
     return parser
+
+
+def _sigterm_as_interrupt():
+    """SIGTERM stops a command the way Ctrl-C does: outputs are cleaned up, never half-written."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        def handler(signum, frame):
+            raise KeyboardInterrupt
+
+        try:
+            signal.signal(signal.SIGTERM, handler)
+        except ValueError:  # pragma: no cover - not the main interpreter thread
+            pass
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -844,8 +982,22 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    _sigterm_as_interrupt()
     try:
         return args.func(args)
+    except BrokenPipeError:  # the reader went away (``jaxhand synth --json | head``): stop quietly
+        import os
+
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        except OSError:
+            pass
+        return 141
+    except OSError as e:  # a file or device the system refused: one line, never a traceback
+        where = f"{e.filename}: " if getattr(e, "filename", None) else ""
+        print(f"jaxhand {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
+        return 2
     except CliError as e:
         print(f"jaxhand {args.command}: error: {e}", file=sys.stderr)
         return 2
@@ -857,5 +1009,19 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def console(argv: list[str] | None = None) -> None:
+    """The ``jaxhand`` command: ``main``, then exit with its status. After an interrupt
+    (Ctrl-C, SIGTERM; outputs already cleaned up) the process ends at once: interpreter
+    teardown can crash in XLA's thread pool while a computation is still in flight."""
+    code = main(argv)
+    if code == 130:
+        import os
+
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    console()

@@ -61,6 +61,8 @@ def plot_postures(geometry: HandGeometry, postures: Sequence, titles: Sequence[s
     fig.suptitle(f"{geometry.side} hand (wrist frame, mm)")
     fig.tight_layout()
     if path is not None:
-        fig.savefig(path, dpi=dpi)
+        from .io import save_figure
+
+        save_figure(fig, path, dpi=dpi)
         plt.close(fig)
     return fig

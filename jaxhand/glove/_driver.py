@@ -10,6 +10,8 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 
+import numpy as np
+
 from ._protocol import ERROR_CODES, Dropped, GloveErrorEvent, Record, RecordParser
 
 try:  # a vanished pty or USB adapter raises termios.error (not an OSError) from tcflush/ioctl
@@ -170,10 +172,17 @@ class CyberGlove:
         return BASE_CLOCK_HZ / (w1 * w2)
 
     def set_rate(self, hz: float) -> float:
-        """Nearest achievable sample rate (Hz) with ``w2 = 1``."""
-        if hz <= 0:
-            raise ValueError("rate must be positive")
-        return self.set_sample_period(max(1, round(BASE_CLOCK_HZ / hz)), 1)
+        """The sample period nearest ``hz`` (Hz) with ``w2 = 1``; returns the rate it gives.
+        A rate the period command cannot make within 1 % (above 115200 Hz, or between two
+        periods at high rates, or below 1.76 Hz) is refused, not silently changed."""
+        if not (np.isfinite(hz) and hz > 0):
+            raise ValueError(f"rate must be a positive number of Hz, got {hz!r}")
+        w1 = round(BASE_CLOCK_HZ / hz)
+        if not 1 <= w1 <= 65535 or abs(BASE_CLOCK_HZ / w1 - hz) > 0.01 * hz:
+            near = BASE_CLOCK_HZ / min(max(w1, 1), 65535)
+            raise ValueError(f"the glove's sample period cannot make {hz:g} Hz (period w1/115200 s; nearest "
+                             f"{near:.4g} Hz)")
+        return self.set_sample_period(w1, 1)
 
     def set_timestamp(self, on: bool) -> None:
         self._command(f"d {int(bool(on))}\r".encode(), b"d")

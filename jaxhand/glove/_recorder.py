@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..io import atomic_output
 from ._driver import CyberGlove, GloveDisconnected, GloveError, GloveTimeout
 
 FLUSH_EVERY_S = 0.25
@@ -31,15 +32,43 @@ FSYNC_EVERY_S = 2.0
 SESSION_FORMAT = "jaxhand-glove-session"
 
 
+CLAIM = ".jaxhand-session"  # created with O_EXCL: whoever creates it owns the directory
+
+
 def new_session_dir(out) -> Path:
-    """``out`` if it does not exist or is empty, else ``out-2``, ``out-3``..."""
+    """A new session directory: ``out`` if it does not exist or is empty, else ``out-2``,
+    ``out-3``... Claimed atomically (a marker file created with ``O_EXCL``), so two
+    recorders started together on one ``out`` always get two sessions."""
     out = Path(out)
-    cand, k = out, 1
-    while cand.exists() and (not cand.is_dir() or any(cand.iterdir())):
+    out.parent.mkdir(parents=True, exist_ok=True)
+    k = 1
+    while True:
+        cand = out if k == 1 else out.with_name(f"{out.name}-{k}")
         k += 1
-        cand = out.with_name(f"{out.name}-{k}")
-    cand.mkdir(parents=True, exist_ok=True)
-    return cand
+        try:
+            cand.mkdir()
+        except FileExistsError:
+            if not cand.is_dir():
+                continue
+        try:
+            fd = os.open(cand / CLAIM, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            continue  # another recorder owns it
+        os.close(fd)
+        if any(p.name != CLAIM for p in cand.iterdir()):  # someone's files: not ours to write into
+            os.unlink(cand / CLAIM)
+            continue
+        return cand
+
+
+def _release_if_empty(path: Path) -> None:
+    """Remove a claimed session directory that holds nothing but the claim (a failed start)."""
+    try:
+        if [p.name for p in path.iterdir()] == [CLAIM]:
+            os.unlink(path / CLAIM)
+            path.rmdir()
+    except OSError:
+        pass
 
 
 @dataclass
@@ -76,6 +105,7 @@ class _Writer:
         if self.ev.tell() == 0:
             self.ev.write("host_time_s,event,detail\n")
         self.last_flush = self.last_sync = time.monotonic()
+        self.failed = False
 
     def frame(self, line: str) -> None:
         self.fh.write(line)
@@ -101,7 +131,10 @@ class _Writer:
             try:
                 f.flush()
                 os.fsync(f.fileno())
-                f.close()
+            except (OSError, ValueError):
+                pass
+            try:
+                f.close()  # after a failed flush the buffer cannot be written: it is let go
             except (OSError, ValueError):
                 pass
 
@@ -121,6 +154,13 @@ def record(port: str, out, rate: float = 100.0, minutes: float | None = None, ma
     """
     from ..io import SensorCalibration
 
+    for name, v, lo in (("rate", rate, 0.0), ("minutes", minutes, 0.0), ("max_frames", max_frames, 0),
+                        ("timeout", timeout, 0.0), ("reconnect_timeout", reconnect_timeout, 0.0)):
+        if v is not None and not (np.isfinite(v) and v > lo):
+            raise ValueError(f"{name} must be positive, got {v!r}")
+    w1 = round(115200 / rate)  # the glove's sample period is w1 / 115200 s: refuse what it cannot make
+    if not 1 <= w1 <= 65535 or abs(115200 / w1 - rate) > 0.01 * rate:
+        raise ValueError(f"rate {rate:g} Hz: the glove's sample period (w1/115200 s) cannot make it within 1 %")
     if calibration is not None and not isinstance(calibration, SensorCalibration):
         calibration = SensorCalibration.load(calibration)  # a bad file fails before anything is created
     path = new_session_dir(out)
@@ -171,9 +211,8 @@ def record(port: str, out, rate: float = 100.0, minutes: float | None = None, ma
                         if calibration is not None:
                             calibration.save(path / "calibration.json")
                             header["calibration"] = "calibration.json"
-                        tmp = path / "header.json.part"
-                        tmp.write_text(json.dumps(header, indent=2))
-                        os.replace(tmp, path / "header.json")
+                        with atomic_output(path / "header.json") as fh:
+                            json.dump(header, fh, indent=2)
                         writer = _Writer(path, n)
                         writer.event(0.0, "start", f"{n} sensors at {actual:.2f} Hz")
                     else:
@@ -186,8 +225,14 @@ def record(port: str, out, rate: float = 100.0, minutes: float | None = None, ma
                         t = time.monotonic() - t0
                         ts = "" if rec.timestamp is None else str(rec.timestamp)
                         st = "" if rec.status is None else str(rec.status)
-                        writer.frame(f"{frame},{t:.6f},{segment},{ts},{st},{'|'.join(rec.errors)},"
-                                     + ",".join(map(str, rec.raw)) + "\n")
+                        try:
+                            writer.frame(f"{frame},{t:.6f},{segment},{ts},{st},{'|'.join(rec.errors)},"
+                                         + ",".join(map(str, rec.raw)) + "\n")
+                        except OSError as e:  # disk full, file too large, device gone: stop, keep what is there
+                            why["by"] = f"write failed ({e.strerror or e}); frames up to the last flush are kept"
+                            writer.failed = True
+                            stop.set()
+                            break
                         frame += 1
                         for e in rec.errors:
                             summary.errors[e] = summary.errors.get(e, 0) + 1
@@ -220,16 +265,34 @@ def record(port: str, out, rate: float = 100.0, minutes: float | None = None, ma
         summary.elapsed_s = time.monotonic() - t0
         summary.stopped_by = why["by"] or "stop"
         if writer is not None:
-            writer.event(summary.elapsed_s, "stop", summary.stopped_by)
+            try:  # on a full disk these may fail too: the summary still comes back to the caller
+                writer.event(summary.elapsed_s, "stop", summary.stopped_by)
+            except OSError:
+                pass
             writer.close()
-            tmp = path / "summary.json.part"
-            tmp.write_text(json.dumps(summary.to_dict(), indent=2))
-            os.replace(tmp, path / "summary.json")
+            summary.frames = _frames_on_disk(path) if writer.failed else frame
+            try:
+                with atomic_output(path / "summary.json") as fh:
+                    json.dump(summary.to_dict(), fh, indent=2)
+            except OSError:
+                pass
+        else:
+            _release_if_empty(path)
         for sig, h in old_handlers.items():
             signal.signal(sig, h)
         if status_line:
             sys.stderr.write("\n")
     return summary
+
+
+def _frames_on_disk(path: Path) -> int:
+    """Complete frame lines in ``frames.csv`` (what a write failure left): what was kept."""
+    try:
+        with open(path / "frames.csv", "rb") as fh:
+            data = fh.read()
+    except OSError:
+        return 0
+    return max(data.count(b"\n") - 1, 0)
 
 
 @dataclass
@@ -258,43 +321,68 @@ def load_glove_session(path, calibration=None) -> GloveSession:
     its file) or, by default, from the session's own ``calibration.json``; without
     either, ``.q`` is None and only the raw counts are returned.
     """
-    from ..io import RecordingError, apply_calibration
+    from ..io import RecordingError, apply_calibration, read_json
 
     path = Path(path)
-    try:
-        header = json.loads((path / "header.json").read_text())
-    except FileNotFoundError:
-        raise RecordingError(f"{path / 'header.json'}: missing (not a glove session)") from None
-    if header.get("format") != SESSION_FORMAT or header.get("version") != 1:
+    if not (path / "header.json").exists():
+        raise RecordingError(f"{path / 'header.json'}: missing (not a glove session)")
+    header = read_json(path / "header.json", "glove session header")
+    if not isinstance(header, dict) or header.get("format") != SESSION_FORMAT or header.get("version") != 1:
         raise RecordingError(f"{path / 'header.json'}: not a version-1 {SESSION_FORMAT}")
-    text = (path / "frames.csv").read_text()
+    frames_path = path / "frames.csv"
+    try:
+        data = frames_path.read_bytes()
+    except OSError as e:
+        raise RecordingError(f"{frames_path}: cannot read ({e.strerror or e})") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = data[:e.start].count(b"\n") + 1
+        raise RecordingError(f"{frames_path}:{line}: not UTF-8 text") from None
     lines = text.split("\n")
     truncated = bool(lines and lines[-1] != "")
     body = lines[1:-1] if truncated else lines[1:]
-    body = [b for b in body if b]
     cols = lines[0].split(",")
+    fixed = ["frame", "host_time_s", "segment", "glove_timestamp", "status", "errors"]
     n = len([c for c in cols if c.startswith("raw_")])
+    if cols[:6] != fixed or cols[6:] != [f"raw_{i:02d}" for i in range(n)] or n not in (18, 22):
+        raise RecordingError(f"{frames_path}:1: expected the columns {', '.join(fixed)}, raw_00... (18 or 22 "
+                             f"sensors), got {lines[0][:80]!r}")
     rows = []
     for k, line in enumerate(body, start=2):
+        if not line:
+            continue
         parts = line.split(",")
         if len(parts) != len(cols):
-            raise RecordingError(f"{path / 'frames.csv'}:{k}: expected {len(cols)} values, got {len(parts)}")
-        rows.append(parts)
+            raise RecordingError(f"{frames_path}:{k}: expected {len(cols)} values, got {len(parts)}")
+        try:
+            raw_k = [int(v) for v in parts[6:]]
+            t_k = float(parts[1])
+            ints = [int(parts[0]), int(parts[2] or 0), int(parts[3] or -1), int(parts[4] or -1)]
+        except ValueError:
+            raise RecordingError(f"{frames_path}:{k}: not a number where a count or time belongs") from None
+        if not all(1 <= v <= 254 for v in raw_k):
+            bad = next(v for v in raw_k if not 1 <= v <= 254)
+            raise RecordingError(f"{frames_path}:{k}: raw value {bad} outside the glove's 1..254")
+        if not np.isfinite(t_k):
+            raise RecordingError(f"{frames_path}:{k}: host time {parts[1]!r} is not a finite number of seconds")
+        if rows and t_k < rows[-1][1]:
+            raise RecordingError(f"{frames_path}:{k}: host time goes back ({rows[-1][1]:g} s, then {t_k:g} s)")
+        rows.append((ints, t_k, parts[5], raw_k))
     if rows:
-        arr = np.array(rows, dtype=object)
-        num = lambda c, fill: np.array([float(v) if v != "" else fill for v in arr[:, c]])  # noqa: E731
-        raw = arr[:, 6:6 + n].astype(np.int64)
-        frame, host_time, segment = num(0, -1).astype(int), num(1, np.nan), num(2, 0).astype(int)
-        gts, st = num(3, -1).astype(np.int64), num(4, -1).astype(int)
-        errors = [e.split("|") if e else [] for e in arr[:, 5]]
+        frame = np.array([r[0][0] for r in rows], int)
+        segment = np.array([r[0][1] for r in rows], int)
+        gts = np.array([r[0][2] for r in rows], np.int64)
+        st = np.array([r[0][3] for r in rows], int)
+        host_time = np.array([r[1] for r in rows])
+        errors = [r[2].split("|") if r[2] else [] for r in rows]
+        raw = np.array([r[3] for r in rows], np.int64)
     else:
         raw = np.zeros((0, n), int)
         frame = segment = gts = st = np.zeros(0, int)
         host_time = np.zeros(0)
         errors = []
-    summary = None
-    if (path / "summary.json").exists():
-        summary = json.loads((path / "summary.json").read_text())
+    summary = read_json(path / "summary.json", "glove session summary") if (path / "summary.json").exists() else None
     calibration, q = apply_calibration(calibration, raw, path, path / "frames.csv")
     return GloveSession(path, header, frame, host_time, segment, gts, st, errors, raw, truncated, summary,
                         calibration, q)

@@ -6,7 +6,7 @@ API are radians and metres. Nothing is loaded with pickle. The glove package bui
 this layer, never the other way round.
 """
 
-from ._atomic import atomic_output
+from ._atomic import OutputError, atomic_output, check_output, remove_stale_parts, save_figure
 from ._calibration import CALIBRATION_FORMAT, SensorCalibration, apply_calibration, find_calibration
 from ._errors import BadLine, RecordingError
 from ._importers import ImportedRecording, ImportSummary, import_angles, read_angles, read_cells
@@ -16,7 +16,7 @@ from ._postures import iter_posture_chunks, read_postures, write_postures_csv
 from ._recording import FORMAT_NAME, FORMAT_VERSION, Recording, load_recording, load_session, write_recording
 
 __all__ = [
-    "BUILTIN_LAYOUTS", "BadLine", "CALIBRATION_FORMAT", "FORMAT_NAME", "FORMAT_VERSION", "ImportSummary",
+    "BUILTIN_LAYOUTS", "BadLine", "OutputError", "check_output", "remove_stale_parts", "save_figure", "CALIBRATION_FORMAT", "FORMAT_NAME", "FORMAT_VERSION", "ImportSummary",
     "ImportedRecording", "JointRule", "Layout", "Recording", "RecordingError", "SensorCalibration",
     "apply_calibration", "atomic_output", "find_calibration", "get_layout", "import_angles", "iter_posture_chunks",
     "load_recording", "load_session", "read_angles", "read_cells", "read_json", "read_postures", "write_postures_csv",

@@ -34,6 +34,19 @@ def _parse_header(path, header_line: bytes, required=JOINT_NAMES) -> tuple[list[
     return header, [header.index(n) for n in names]
 
 
+def posture_source(path) -> Path:
+    """The file a posture table is read from (a recording directory's ``recording.csv``);
+    ``RecordingError`` naming the path when there is none."""
+    path = Path(path)
+    if not path.exists():
+        raise RecordingError(f"{path}: no such file")
+    if path.is_dir():
+        if not (path / "recording.csv").exists():
+            raise RecordingError(f"{path}: a directory, but not a recording (no recording.csv)")
+        path = path / "recording.csv"
+    return path
+
+
 def iter_posture_chunks(path, chunk_rows: int = 65536, on_error: str = "skip", columns=JOINT_NAMES,
                         progress=None, positions: bool = False, nan_ok=()) -> Iterator[tuple]:
     """Stream ``(rows, bad_lines)`` from a posture file; ``rows`` is ``(n, len(columns))``.
@@ -52,13 +65,7 @@ def iter_posture_chunks(path, chunk_rows: int = 65536, on_error: str = "skip", c
     """
     if on_error not in ("skip", "stop"):
         raise ValueError(f"on_error must be 'skip' or 'stop', got {on_error!r}")
-    path = Path(path)
-    if not path.exists():
-        raise RecordingError(f"{path}: no such file")
-    if path.is_dir():
-        if not (path / "recording.csv").exists():
-            raise RecordingError(f"{path}: a directory, but not a recording (no recording.csv)")
-        path = path / "recording.csv"
+    path = posture_source(path)
     suffix = path.suffix.lower()
     if suffix in (".npy", ".npz"):
         if suffix == ".npy":

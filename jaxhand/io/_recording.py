@@ -154,9 +154,17 @@ def load_recording(path, calibration=None) -> Recording:
     qcols = [f"{n}_deg" for n in JOINT_NAMES]
     q = np.radians(table[:, [col[c] for c in qcols]]) if all(c in col for c in qcols) else None
     rcols = [h for h in header if h.startswith("raw_")]
-    raw = table[:, [col[c] for c in rcols]].astype(np.int64) if rcols else None
-    if raw is not None and raw.size and (raw.min() < 0 or raw.max() > 255):
-        raise RecordingError(f"{csv_path}: raw sensor values outside 0..255")
+    raw = table[:, [col[c] for c in rcols]] if rcols else None
+    if raw is not None and raw.size:
+        bad = np.flatnonzero(np.any((raw < 1) | (raw > 254) | (raw != np.round(raw)), axis=1))
+        if bad.size:
+            v = raw[bad[0]][(raw[bad[0]] < 1) | (raw[bad[0]] > 254) | (raw[bad[0]] != np.round(raw[bad[0]]))][0]
+            raise RecordingError(f"{csv_path}:{bad[0] + 2}: raw value {v:g} is not a glove count (1..254)")
+        raw = raw.astype(np.int64)
+    back = np.flatnonzero(np.diff(time) < 0)
+    if back.size:
+        raise RecordingError(f"{csv_path}:{back[0] + 3}: time_s goes back ({time[back[0]]:g} s, then "
+                             f"{time[back[0] + 1]:g} s)")
     mcols = marker_columns()
     markers = table[:, [col[c] for c in mcols]].reshape(-1, 5, 3) / 1000.0 if all(c in col for c in mcols) else None
     extra_cols = [h for h in header if h.endswith("_deg") and h not in qcols]
