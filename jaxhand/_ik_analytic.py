@@ -34,7 +34,7 @@ import jax.numpy as jnp
 from ._fk import _chains_from_columns, _in_wrist_frame, _mirror_chain
 from ._geometry import HandGeometry
 from ._trig import arccos, atan2, sincos, wrap_angle
-from ._validate import check_finite, check_geometry, check_last_axes
+from ._validate import check_geometry, check_last_axes
 
 REDUNDANCY_EPS = 1e-6  # |sin(MCP abduction)| below this: CMC blends towards the redundancy rule
 
@@ -184,11 +184,12 @@ def analytic_ik(geometry: HandGeometry, tip_poses, cmc_prior=None):
 
     Returns:
         ``(q, valid)``: ``q (*, 24)`` radians, ``valid (*, 5)`` per finger: True where the
-        angles reproduce the pose (1e-6 of the finger length in float64).
+        angles reproduce the pose (1e-6 of the finger length in float64); a finger whose
+        pose holds NaN (missing) gets NaN angles and ``valid`` False, the others are solved.
     """
     check_geometry(geometry)
     tips = check_last_axes(tip_poses, (5, 4, 4), "tip_poses", "five 4x4 fingertip poses")
-    check_finite(tips, "tip_poses")
+    # a NaN pose (a missing fingertip) gives that finger NaN angles and valid False, per element
     prior = jnp.zeros(tips.shape[:-3] + (4,), tips.dtype) if cmc_prior is None else jnp.broadcast_to(
         jnp.asarray(cmc_prior, tips.dtype), tips.shape[:-3] + (4,))
     return _analytic_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, tips, prior, geometry.side)

@@ -30,11 +30,12 @@ from ._geometry import MIRROR, HandGeometry
 from ._limits import JointLimits, joint_limits
 from ._names import FINGER_SLICES, FINGERS, joint_index
 from ._trig import sincos, wrap_angle
-from ._validate import as_float_array, check_angles, check_finite, check_geometry
+from ._validate import as_float_array, check_angles, check_geometry
 
 # result codes (as optimistix: an integer per element)
-SUCCESS, MAX_STEPS, UNREACHABLE = 0, 1, 2
-RESULT_NAMES = {SUCCESS: "converged", MAX_STEPS: "max_steps_reached", UNREACHABLE: "unreachable"}
+SUCCESS, MAX_STEPS, UNREACHABLE, INVALID_INPUT = 0, 1, 2, 3
+RESULT_NAMES = {SUCCESS: "converged", MAX_STEPS: "max_steps_reached", UNREACHABLE: "unreachable",
+                INVALID_INPUT: "invalid_input"}
 _SL = [FINGER_SLICES[f] for f in FINGERS]
 _N = [s.stop - s.start for s in _SL]
 
@@ -43,12 +44,14 @@ class IKResult(NamedTuple):
     """Per-element outcome of ``solve_ik``.
 
     Attributes:
-        q: ``(*, 24)`` radians, inside the limits.
+        q: ``(*, 24)`` radians, inside the limits (NaN for an invalid element).
         converged: ``(*,)`` every targeted finger within ``tol_mm``.
         result: ``(*,)`` int code: 0 converged, 1 max steps reached, 2 unreachable
-            (stationary but off target: ``q`` is the nearest reachable posture).
+            (a target beyond the finger's reach, or stationary but off target: ``q`` is
+            the nearest reachable posture), 3 invalid input (no finite target at all).
         iterations: ``(*,)`` iterations that changed the solution.
-        residual_mm: ``(*, 5)`` fingertip distance to the target, millimetres.
+        residual_mm: ``(*, 5)`` fingertip distance to the target, millimetres (NaN for
+            a finger whose target is missing).
     """
 
     q: jax.Array
@@ -584,14 +587,27 @@ def solve_ik(geometry: HandGeometry, targets, *, mask=None, weights=None, q0=Non
         batch = targets.shape[:-2]
     else:
         raise ValueError(f"targets must be fingertip positions (..., 5, 3) or poses (..., 5, 4, 4), got {tuple(targets.shape)}")
-    check_finite(targets, "targets")
-    if np.size(targets) and not isinstance(targets, jax.core.Tracer) and np.nanmax(np.abs(np.asarray(targets))) > 1.0:
-        raise ValueError("targets more than 1 m from the wrist: positions look like millimetres, not metres")
+    if not isinstance(targets, jax.core.Tracer) and np.size(targets):
+        a = np.abs(np.asarray(targets))
+        if np.isinf(a).any():
+            raise ValueError("targets contain inf (a missing fingertip is NaN)")
+        finite = a[np.isfinite(a)]
+        if finite.size and finite.max() > 1.0:
+            raise ValueError("targets more than 1 m from the wrist: positions look like millimetres, not metres")
     if iterations < 1:
         raise ValueError("iterations must be >= 1")
     dtype = targets.dtype
     n = int(np.prod(batch)) if batch else 1
+    if n == 0:  # an empty batch: an empty result
+        z = jnp.zeros(batch, dtype)
+        return IKResult(jnp.zeros(batch + (24,), dtype), z.astype(bool), z.astype(jnp.int32), z.astype(jnp.int32),
+                        jnp.zeros(batch + (5,), dtype))
     flat_t = targets.reshape((n,) + targets.shape[len(batch):])
+    # a fingertip with a NaN (occluded, missing) is a finger without a target, per element:
+    # the same eagerly and under jit; an element with no finite target is invalid input
+    present = jnp.all(jnp.isfinite(flat_t.reshape(n, 5, -1)), -1)
+    flat_t = jnp.where(present.reshape((n, 5) + (1,) * (flat_t.ndim - 2)), flat_t,
+                       jnp.eye(4, dtype=dtype)[:flat_t.shape[-2], :flat_t.shape[-1]] if pose_mode else 0.0)
     if pose_mode:
         pos, rot = flat_t[:, :, :3, 3], flat_t[:, :, :3, :3]
     else:
@@ -608,7 +624,7 @@ def solve_ik(geometry: HandGeometry, targets, *, mask=None, weights=None, q0=Non
         except ValueError:
             raise ValueError(f"{name} must have shape {shape} or (*batch, {', '.join(map(str, shape))})") from None
 
-    w = per_elem(weights, (5,), "weights", 1.0)
+    w = per_elem(weights, (5,), "weights", 1.0) * present.astype(dtype)
     if mask is not None:
         w = w * per_elem(jnp.asarray(mask, dtype), (5,), "mask", 1.0)
     if weights is not None and not isinstance(weights, jax.core.Tracer) and np.any(np.asarray(weights) < 0):
@@ -633,6 +649,11 @@ def solve_ik(geometry: HandGeometry, targets, *, mask=None, weights=None, q0=Non
     ratios = tuple(_default_ratios(couplings))
     res = _solve_jit(theta, q_start, geometry.side, pose_mode, seed_kind, ratios, int(iterations), float(tol_mm))
     q, converged, code, iters, resid = res
+    valid = jnp.any(present, -1)
+    q = jnp.where(valid[:, None], q, jnp.nan)
+    converged = converged & valid
+    code = jnp.where(valid, code, INVALID_INPUT).astype(jnp.int32)
+    resid = jnp.where(present, resid, jnp.nan)
     return IKResult(q.reshape(batch + (24,)), converged.reshape(batch), code.reshape(batch), iters.reshape(batch),
                     resid.reshape(batch + (5,)))
 
@@ -669,7 +690,11 @@ def _solve_jit(theta, q_start, side, pose_mode, seed_kind, ratios, iterations, t
     finger_ok = (resid <= tol_mm) | ~targeted
     ok = jnp.all(finger_ok, -1)
     stationary = jnp.broadcast_to(stationary.reshape(stationary.shape[0], -1), finger_ok.shape)
-    # unreachable: every finger off target is at a stationary point (nearest reachable posture)
-    unreachable = jnp.all(finger_ok | stationary, -1)
+    # unreachable, decided from the target: beyond the finger's reach (the sum of its links
+    # from its base), whatever the step count; or every finger off target stationary
+    reach = jnp.stack([jnp.sum(geo[0])] + [jnp.sum(geo[1][k]) for k in range(4)])
+    dist = jnp.linalg.norm(pos - geo[2][None, :, :3, 3], axis=-1)
+    beyond = targeted & (dist > reach[None] + tol_mm / 1000.0)
+    unreachable = jnp.any(beyond & ~finger_ok, -1) | jnp.all(finger_ok | stationary, -1)
     code = jnp.where(ok, SUCCESS, jnp.where(unreachable, UNREACHABLE, MAX_STEPS))
     return q, ok, code.astype(jnp.int32), iters, resid

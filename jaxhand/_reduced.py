@@ -274,11 +274,14 @@ def greedy_joint_order(q, k_max: int = N_JOINTS, candidates: Sequence[str] | Non
 
 
 class Reconstruction(NamedTuple):
-    """Result of ``reconstruct``: ``q (*, 24)``, ``error`` (FingertipError), ``within_limits (*,)``."""
+    """Result of ``reconstruct``: ``q (*, 24)``, ``error`` (FingertipError), ``within_limits (*,)``
+    and ``valid (*,)`` (the input posture was finite; a NaN posture, e.g. a frame a glove
+    dropped, gives NaN outputs and ``valid`` False without failing the batch)."""
 
     q: jax.Array
     error: FingertipError
     within_limits: jax.Array
+    valid: jax.Array
 
 
 @functools.partial(jax.jit, static_argnames=("side", "method"))
@@ -304,7 +307,8 @@ def _reconstruct_step(thumb_lengths, finger_lengths, bases, desc, lower, upper, 
 def _reconstruct_jit(thumb_lengths, finger_lengths, bases, desc, lower, upper, q, side, method):
     q_rec, mm, pct, within = _reconstruct_step(thumb_lengths, finger_lengths, bases, desc, lower, upper, q, side,
                                                method)
-    return Reconstruction(q_rec, _error_assemble(mm, pct), within)
+    valid = jnp.all(jnp.isfinite(q), -1)
+    return Reconstruction(q_rec, _error_assemble(mm, pct), within & valid, valid)
 
 
 def reconstruct(geometry: HandGeometry, description: ReducedDescription | str, q, method: str = "select",
@@ -322,7 +326,7 @@ def reconstruct(geometry: HandGeometry, description: ReducedDescription | str, q
         description = reduced_description(description)
     if method not in ("lstsq", "select"):
         raise ValueError(f"method must be 'lstsq' or 'select', got {method!r}")
-    q = check_angles(q)
+    q = check_angles(q, allow_missing=True)
     limits = limits or joint_limits("active")
     return _reconstruct_jit(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, description,
                             jnp.asarray(limits.lower), jnp.asarray(limits.upper), q, geometry.side, method)

@@ -23,17 +23,21 @@ def as_float_array(x, name: str):
         x = np.asarray(x)
         if x.dtype == object or not (np.issubdtype(x.dtype, np.number) or x.dtype == bool):
             raise TypeError(f"{name} must be numeric, got dtype {x.dtype}")
+    if jnp.iscomplexobj(x):
+        raise TypeError(f"{name} must be real, got complex values (dtype {x.dtype})")
     x = jnp.asarray(x)
     if not jnp.issubdtype(x.dtype, jnp.floating):
         x = x.astype(jnp.result_type(float))
     return x
 
 
-def check_angles(q, name: str = "q", n: int = N_JOINTS, limit: float = np.pi):
+def check_angles(q, name: str = "q", n: int = N_JOINTS, limit: float = np.pi, allow_missing: bool = False):
     """Validate joint angles ``(..., n)`` in radians and return them as a float array.
 
     Raises ``ValueError`` for a wrong last axis, NaN or inf, or values beyond
-    ``limit`` (default pi), which for a hand means degrees were passed.
+    ``limit`` (default pi), which for a hand means degrees were passed. With
+    ``allow_missing``, NaN marks a missing posture (per-element results) and only the
+    finite values are checked.
     """
     q = as_float_array(q, name)
     if q.ndim == 0 or q.shape[-1] != n:
@@ -42,6 +46,12 @@ def check_angles(q, name: str = "q", n: int = N_JOINTS, limit: float = np.pi):
         )
     if not is_traced(q) and q.size:
         a = np.asarray(q)
+        if allow_missing:
+            if np.isinf(a).any():
+                raise ValueError(f"{name} contains inf (a missing posture is NaN)")
+            a = a[np.isfinite(a)]
+            if not a.size:
+                return q
         lo, hi = a.min(), a.max()  # one pass each, no temporaries; NaN propagates
         if not (-limit <= lo and hi <= limit and np.isfinite(lo) and np.isfinite(hi)):
             if not np.isfinite(a).all():

@@ -109,8 +109,12 @@ def test_analytic_flags_unreachable(geometry):
 def test_analytic_bad_input(geometry):
     with pytest.raises(ValueError, match=r"\(\.\.\., 5, 4, 4\)"):
         analytic_ik(geometry, np.zeros((5, 3)))
-    with pytest.raises(ValueError, match="NaN"):
-        analytic_ik(geometry, np.full((5, 4, 4), np.nan))
+    # a missing (NaN) fingertip pose is per element: that finger NaN and not valid, the rest solved
+    T = np.array(jaxhand.fingertip_poses(geometry, np.zeros((2, 24))))
+    T[1, 3] = np.nan
+    q, valid = analytic_ik(geometry, T)
+    assert np.asarray(valid).tolist() == [[True] * 5, [True, True, True, False, True]]
+    assert np.isnan(np.asarray(q)[1, 14:19]).all() and np.isfinite(np.asarray(q)[0]).all()
 
 
 # --- solve_ik -------------------------------------------------------------------------
@@ -225,7 +229,7 @@ def test_implicit_derivative_matches_finite_differences(geometry, rng):
     "targets, kwargs, match",
     [
         (np.zeros((5, 2)), {}, "positions"),
-        (np.full((5, 3), np.nan), {}, "NaN"),
+        (np.full((5, 3), np.inf), {}, "inf"),
         (np.full((5, 3), 120.0), {}, "millimetres"),
         (np.zeros((5, 3)), {"iterations": 0}, "iterations"),
         (np.zeros((5, 3)), {"q0": np.zeros(23)}, "24"),
@@ -235,3 +239,26 @@ def test_implicit_derivative_matches_finite_differences(geometry, rng):
 def test_solve_bad_input(geometry, targets, kwargs, match):
     with pytest.raises(ValueError, match=match):
         solve_ik(geometry, targets, **kwargs)
+
+
+def test_solve_per_element_status(geometry):
+    """NaN fingertips (occluded) leave that finger untargeted; an element with none is
+    invalid input (code 3); a target beyond a finger's reach is unreachable (2) at any
+    step count; an empty batch gives an empty result; the same under jit."""
+    q = np.zeros((4, 24))
+    q[:, 7] = 0.5
+    t = np.array(jaxhand.fingertip_positions(geometry, q))
+    t[1, 2] = np.nan
+    t[2] = np.nan
+    t[3, 1] += [0.123, 0.0, 0.0]
+    for iterations in (2, 8, 30):
+        r = solve_ik(geometry, t, iterations=iterations)
+        assert np.asarray(r.result).tolist() == [0, 0, 3, 2]
+    assert np.isnan(np.asarray(r.q)[2]).all() and np.isfinite(np.asarray(r.q)[[0, 1, 3]]).all()
+    res = np.asarray(r.residual_mm)
+    assert np.isnan(res[1, 2]) and np.isfinite(res[1, [0, 1, 3, 4]]).all() and res[1].max(initial=0, where=~np.isnan(res[1])) < 0.1
+    jitted = jax.jit(lambda x: solve_ik(geometry, x).result)(t)
+    assert np.asarray(jitted).tolist() == [0, 0, 3, 2]
+    empty = solve_ik(geometry, np.zeros((0, 5, 3)))
+    assert empty.q.shape == (0, 24) and empty.result.shape == (0,) and empty.residual_mm.shape == (0, 5)
+    assert jaxhand.RESULT_NAMES[3] == "invalid_input"
