@@ -7,7 +7,7 @@ import numpy as np
 import jaxhand
 from jaxhand import joint_limits
 
-from ._trajectories import GraspRecording, _next_cycle, _smooth_noise
+from ._motion import GraspRecording, _next_cycle, _smooth_noise
 
 _PARTNERS = (1, 2)  # index and middle pinches
 CONTACT_TOL_M = 1e-7

@@ -6,10 +6,11 @@ Every fit here is shown to recover a known truth on ``data_synth`` data (tests/)
 from ._bounded import BoundedResult, minimize_bounded
 from ._couplings_fit import CouplingFit, RelationFit, fit_couplings, integrated_autocorr_time, score_autocorr_time
 from ._description_fit import DescriptionFit, fit_description, table_vi_index
-from ._geometry_fit import GeometryFit, IdentifiabilityWarning, calibrate_geometry
+from ._geometry_fit import GeometryFit, calibrate_geometry
 from ._geometry_posterior import GeometryPosterior, sample_geometry
 from ._posterior import CouplingPosterior, HierarchicalPosterior, sample_couplings, sample_hierarchical
 from ._sensor_fit import SensorFit, fit_sensor_calibration
+from ._warnings import IdentifiabilityWarning
 
 __all__ = [
     "BoundedResult", "CouplingFit", "CouplingPosterior", "DescriptionFit", "HierarchicalPosterior", "GeometryFit", "GeometryPosterior", "IdentifiabilityWarning", "RelationFit",

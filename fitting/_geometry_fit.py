@@ -32,15 +32,12 @@ from jaxhand._fk import _positions_closed_form
 from jaxhand.glove import sensor_to_joint_matrix, with_gains
 
 from ._sensor_fit import postures_from_counts, refined_sensor_maps
+from ._warnings import IdentifiabilityWarning
 
 LENGTH_NAMES = ([f"thumb_L{i}" for i in (1, 2, 3)] +
                 [f"{f}_L{i}" for f in FINGERS[1:] for i in (4, 5, 6, 7)])
 BASE_NAMES = [f"{f}_base_{a}" for f in FINGERS for a in "xyz"]
 FRAME_NAMES = ["marker_rot_x", "marker_rot_y", "marker_rot_z", "marker_t_x", "marker_t_y", "marker_t_z"]
-
-
-class IdentifiabilityWarning(UserWarning):
-    """Some parameters are not determined by the data."""
 
 
 def _rodrigues(w):

@@ -200,7 +200,7 @@ def _refine_with_pinches(raw, a_ref, resid_counts, gains, offsets, cross, side, 
     if not np.isfinite(after):
         raise ValueError("the pinch refinement failed (non-finite tip gap): check the pinch frames and the geometry")
     if after > 5 * max(contact_sd_mm, 1.0):
-        from ._geometry_fit import IdentifiabilityWarning
+        from ._warnings import IdentifiabilityWarning
 
         warnings.warn(f"pinches contradict the calibration (tip gap RMS {before:.1f} -> {after:.1f} mm after the "
                       "refinement): check the pinch labels and the geometry", IdentifiabilityWarning, stacklevel=3)

@@ -17,8 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._fk import _tip_positions_from_columns
-from ._geometry import HandGeometry
-from ._validate import check_angles, check_geometry
+from ._geometry import HandGeometry, check_geometry
+from ._validate import check_angles
 
 
 class FingertipError(NamedTuple):

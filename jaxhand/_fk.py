@@ -29,10 +29,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _native_kernel
-from ._geometry import HandGeometry
+from ._geometry import HandGeometry, check_geometry
 from ._names import N_JOINTS
 from ._trig import sincos
-from ._validate import check_angles, check_geometry
+from ._validate import check_angles
 
 HALF_PI = np.pi / 2
 

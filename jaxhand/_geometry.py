@@ -290,3 +290,10 @@ class HandGeometry:
         except Exception:  # traced leaves
             mm = "traced"
         return f"HandGeometry(side={self.side!r}, lengths_mm={mm})"
+
+
+def check_geometry(geometry) -> HandGeometry:
+    """``geometry`` if it is a ``HandGeometry``; a clear ``TypeError`` otherwise."""
+    if not isinstance(geometry, HandGeometry):
+        raise TypeError(f"geometry must be a jaxhand.HandGeometry, got {type(geometry).__name__}")
+    return geometry

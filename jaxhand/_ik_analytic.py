@@ -32,9 +32,9 @@ import jax
 import jax.numpy as jnp
 
 from ._fk import _chains_from_columns, _in_wrist_frame, _mirror_chain
-from ._geometry import HandGeometry
+from ._geometry import HandGeometry, check_geometry
 from ._trig import arccos, atan2, sincos, wrap_angle
-from ._validate import check_geometry, check_last_axes
+from ._validate import check_last_axes
 
 REDUNDANCY_EPS = 1e-6  # |sin(MCP abduction)| below this: CMC blends towards the redundancy rule
 

@@ -26,11 +26,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._couplings import CouplingTable, coupling_table
-from ._geometry import MIRROR, HandGeometry
+from ._geometry import MIRROR, HandGeometry, check_geometry
 from ._limits import JointLimits, joint_limits
 from ._names import FINGER_SLICES, FINGERS, joint_index
 from ._trig import sincos, wrap_angle
-from ._validate import as_float_array, check_angles, check_geometry
+from ._validate import as_float_array, check_angles
 
 # result codes (as optimistix: an integer per element)
 SUCCESS, MAX_STEPS, UNREACHABLE, INVALID_INPUT = 0, 1, 2, 3

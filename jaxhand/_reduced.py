@@ -17,10 +17,10 @@ import numpy as np
 
 from ._couplings import NINE_DOF_NAMES, SIX_DOF_NAMES, SIX_DOF_RELATIONS, CouplingTable, coupling_table
 from ._error import FingertipError, _error_assemble, _error_columns
-from ._geometry import HandGeometry
+from ._geometry import HandGeometry, check_geometry
 from ._limits import JointLimits, joint_limits
 from ._names import JOINT_NAMES, N_JOINTS, joint_index
-from ._validate import as_float_array, check_angles, check_geometry
+from ._validate import as_float_array, check_angles
 
 PRESETS = ("circular-9", "prismatic-9", "circular-6", "prismatic-6")
 DESCRIPTION_FORMAT = "jaxhand-description"

@@ -78,10 +78,3 @@ def check_last_axes(x, shape: tuple, name: str, what: str):
         raise ValueError(f"{name} must have shape (..., {', '.join(map(str, shape))}) ({what}), got {tuple(x.shape)}")
     return x
 
-
-def check_geometry(geometry):
-    from ._geometry import HandGeometry
-
-    if not isinstance(geometry, HandGeometry):
-        raise TypeError(f"geometry must be a jaxhand.HandGeometry, got {type(geometry).__name__}")
-    return geometry
