@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from jaxhand.glove._protocol import STATUS_ALWAYS, STATUS_LIGHT, STATUS_PLUGGED, encode_record
+from jaxhand.glove import STATUS_ALWAYS, STATUS_LIGHT, STATUS_PLUGGED, encode_record
 
 BASE_CLOCK_HZ = 115200
 FAULTS = ("garbage", "zero", "bad_byte", "unplug", "replug", "stall", "disconnect")

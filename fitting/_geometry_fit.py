@@ -27,15 +27,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxhand import FINGERS, HandGeometry
-from jaxhand._fk import _positions_closed_form
+from jaxhand import FINGERS, LINK_NAMES, HandGeometry, fingertip_positions
 from jaxhand.glove import sensor_to_joint_matrix, with_gains
 
 from ._sensor_fit import postures_from_counts, refined_sensor_maps
 from ._warnings import IdentifiabilityWarning
 
-LENGTH_NAMES = ([f"thumb_L{i}" for i in (1, 2, 3)] +
-                [f"{f}_L{i}" for f in FINGERS[1:] for i in (4, 5, 6, 7)])
+LENGTH_NAMES = list(LINK_NAMES)
 BASE_NAMES = [f"{f}_base_{a}" for f in FINGERS for a in "xyz"]
 FRAME_NAMES = ["marker_rot_x", "marker_rot_y", "marker_rot_z", "marker_t_x", "marker_t_y", "marker_t_z"]
 
@@ -88,7 +86,7 @@ class GeometryFit:
 
     def report(self, truth: HandGeometry | None = None) -> str:
         rows = [f"{'parameter':16s} {'fitted (mm)':>12s} {'SE (mm)':>8s}" + (f" {'truth (mm)':>11s} {'error':>7s}" if truth else "")]
-        tv = _geometry_lengths_mm(truth) if truth is not None else {}
+        tv = truth.link_lengths_mm() if truth is not None else {}
         for n in self.names:
             if n not in self.values_mm:
                 continue  # sensor parameters: their own table below
@@ -129,7 +127,7 @@ class GeometryFit:
         else:
             qs = {"fitted": q, "baseline": q}
         for label, g in (("fitted", self.geometry), ("baseline", baseline)):
-            p = np.asarray(_positions_closed_form(g.thumb_lengths, g.finger_lengths, g.bases, jnp.asarray(qs[label]),
+            p = np.asarray(_positions(g.thumb_lengths, g.finger_lengths, g.bases, jnp.asarray(qs[label]),
                                                   g.side))
             if self.marker_frame is not None:
                 R, t = self.marker_frame
@@ -141,9 +139,9 @@ class GeometryFit:
         return out
 
 
-def _geometry_lengths_mm(g: HandGeometry) -> dict:
-    v = np.concatenate([np.asarray(g.thumb_lengths), np.asarray(g.finger_lengths).ravel()]) * 1000
-    return dict(zip(LENGTH_NAMES, v))
+def _positions(thumb, fingers, bases, q, side):
+    """Fingertip positions ``(..., 5, 3)`` of (possibly traced) link lengths and bases."""
+    return fingertip_positions(HandGeometry.from_arrays(thumb, fingers, bases, side), q)
 
 
 def _unpack(theta, bases0, fit_bases, fit_marker_frame):
@@ -186,19 +184,19 @@ def _residual_function(cfg):
         parts = []
         if has_markers:
             q = _postures_from_raw(theta, a, k0, a["raw"]) if fit_sensors else a["q"]
-            p = _positions_closed_form(thumb, fingers, bases, q, side)
+            p = _positions(thumb, fingers, bases, q, side)
             p = p @ R.T + t[None, None, :]
             parts.append((((p - a["m"]) * 1000.0 / a["marker_sd"]) * a["valid"][..., None]).reshape(-1))
         if has_pinches:
             pin_q = _postures_from_raw(theta, a, k0, a["pin_raw"]) if fit_sensors else a["pin_q"]
-            p = _positions_closed_form(thumb, fingers, bases, pin_q, side)
+            p = _positions(thumb, fingers, bases, pin_q, side)
             d = p[:, 0] - p[jnp.arange(p.shape[0]), a["pin_f"]]
             if point_contact:
                 parts.append((d * 1000.0 / a["contact_sd"]).reshape(-1))
             else:
                 parts.append((jnp.sqrt(jnp.sum(d * d, -1)) * 1000.0 - a["contact"]) / a["contact_sd"])
         if has_hl:
-            tip = _positions_closed_form(thumb, fingers, bases, jnp.zeros((1, 24), theta.dtype), side)[0, 2]
+            tip = _positions(thumb, fingers, bases, jnp.zeros((1, 24), theta.dtype), side)[0, 2]
             parts.append(jnp.atleast_1d((jnp.sqrt(jnp.sum(tip * tip)) - a["hand_length"]) / a["hand_length_sd"]))
         if has_prior:
             parts.append((theta[:19] - a["prior_L"]) / (a["prior_sd"] * a["prior_L"]))
@@ -318,7 +316,7 @@ def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None
     if anthropometric_prior and hand_length is None:
         raise ValueError("anthropometric priors need hand_length (and optionally hand_breadth)")
 
-    L0 = np.array(list(_geometry_lengths_mm(initial).values()))
+    L0 = np.array(list(initial.link_lengths_mm().values()))
     names = list(LENGTH_NAMES)
     p0 = [L0]
     if fit_bases:
@@ -339,8 +337,8 @@ def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None
     bases0 = jnp.asarray(initial.bases)
     prior_L = None
     if anthropometric_prior:
-        prior_L = jnp.asarray(list(_geometry_lengths_mm(
-            HandGeometry.from_hand_size(hand_length, hand_breadth or 0.085, side)).values()))
+        prior_L = jnp.asarray(list(HandGeometry.from_hand_size(hand_length, hand_breadth or 0.085, side)
+                                   .link_lengths_mm().values()))
     qj = jnp.asarray(q)
     mj = jnp.asarray(np.where(np.isfinite(m), m, 0.0))
     vj = jnp.asarray(valid.astype(float))
@@ -474,11 +472,11 @@ def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None
         pin_q_fit = q_fit[pin_idx] if len(pin_idx) else None
     rms = {}
     if markers is not None:
-        p = np.asarray(_positions_closed_form(thumb, fingers, bases, q_fit, side)) @ np.asarray(R).T + np.asarray(t)
+        p = np.asarray(_positions(thumb, fingers, bases, q_fit, side)) @ np.asarray(R).T + np.asarray(t)
         dd = np.linalg.norm(p - m, axis=-1) * 1000
         rms["markers"] = float(np.sqrt(np.nanmean(dd**2)))
     if len(pin_idx):
-        p = np.asarray(_positions_closed_form(thumb, fingers, bases, pin_q_fit, side))
+        p = np.asarray(_positions(thumb, fingers, bases, pin_q_fit, side))
         dd = np.linalg.norm(p[:, 0] - p[np.arange(len(pin_f)), pin_f], axis=-1) * 1000
         rms["pinch_contact"] = float(np.sqrt(np.mean((dd - contact_mm) ** 2)))
         if rms["pinch_contact"] > 5 * max(contact_sd_mm, 1.0):

@@ -144,7 +144,7 @@ def _refine_with_pinches(raw, a_ref, resid_counts, gains, offsets, cross, side, 
     import optimistix as optx
 
     from jaxhand import HandGeometry
-    from jaxhand._fk import _positions_closed_form
+    from jaxhand import fingertip_positions
     from jaxhand.glove import sensor_to_joint_matrix
 
     if not isinstance(geometry, HandGeometry):
@@ -178,7 +178,7 @@ def _refine_with_pinches(raw, a_ref, resid_counts, gains, offsets, cross, side, 
     def gaps(theta):
         g, o = maps(theta)
         q = postures_from_counts(Pj, g, o, W)
-        p = _positions_closed_form(L_t, L_f, B, q, geometry.side)
+        p = fingertip_positions(HandGeometry.from_arrays(L_t, L_f, B, geometry.side), q)
         return (p[:, 0] - p[jnp.arange(p.shape[0]), fj]) * 1000.0  # mm
 
     def residuals(theta, _):

@@ -14,7 +14,7 @@ from ._fk import (
 )
 from ._geometry import HandGeometry
 from ._limits import JointLimits, joint_limits, limits_table_deg, named_posture
-from ._names import FINGER_SLICES, FINGERS, JOINT_NAMES, finger_index, joint_index
+from ._names import FINGER_SLICES, FINGERS, JOINT_NAMES, LINK_NAMES, finger_index, joint_index
 from ._native_kernel import NativeKernelStatus, native_kernel_status
 
 __version__ = "0.1.0"
@@ -23,6 +23,7 @@ __all__ = [
     "FINGERS",
     "FINGER_SLICES",
     "JOINT_NAMES",
+    "LINK_NAMES",
     "HandGeometry",
     "JointLimits",
     "NativeKernelStatus",

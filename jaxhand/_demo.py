@@ -192,11 +192,10 @@ def _figures(out, geometry, recs, posts, curve, plot_postures):
 
 def _report(out, gfit, held, truth, sfit, truth_glove, posts, ls_fits, table_vi, curve, paper_vi, S, figs, warns,
             session):
-    from fitting._geometry_fit import _geometry_lengths_mm
 
     lines = [f"jaxhand demo: session {session}", ""]
     lines.append("== Hand model: link lengths (mm) ==")
-    tv = _geometry_lengths_mm(truth) if truth is not None else {}
+    tv = truth.link_lengths_mm() if truth is not None else {}
     lines.append(f"{'link':12s} {'fitted':>8s} {'2 SE':>6s}" + (f" {'truth':>8s} {'error':>7s}" if tv else ""))
     worst = 0.0
     for n in gfit.names:

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._names import FINGERS, N_LINKS, finger_index
+from ._names import FINGERS, LINK_NAMES, N_LINKS, finger_index
 from ._validate import is_traced
 
 SIDES = ("right", "left")
@@ -212,6 +212,20 @@ class HandGeometry:
         )
 
     # -- accessors -----------------------------------------------------------------
+    @classmethod
+    def from_arrays(cls, thumb_lengths, finger_lengths, bases, side: str = "right") -> "HandGeometry":
+        """A geometry from its three leaves as they are (``(3,)``, ``(4, 4)``, ``(5, 4, 4)``,
+        metres): no validation, so the values may be traced (a fit differentiating through
+        the kinematics in its parameters)."""
+        if side not in SIDES:
+            raise ValueError(f"side must be 'right' or 'left', got {side!r}")
+        return cls.tree_unflatten(side, (thumb_lengths, finger_lengths, bases))
+
+    def link_lengths_mm(self) -> dict:
+        """``{name: millimetres}`` for the 19 links, in ``LINK_NAMES`` order (concrete values)."""
+        v = np.concatenate([np.asarray(self.thumb_lengths), np.asarray(self.finger_lengths).ravel()]) * 1000.0
+        return dict(zip(LINK_NAMES, v.tolist()))
+
     def lengths(self, finger: str):
         """Link lengths of ``finger``: ``(3,)`` for the thumb, ``(4,)`` otherwise, metres."""
         i = finger_index(finger)

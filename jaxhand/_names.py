@@ -31,6 +31,9 @@ FINGER_OF_JOINT: tuple[int, ...] = tuple(
     FINGERS.index(name.split("_", 1)[0]) for name in JOINT_NAMES
 )
 N_LINKS: dict[str, int] = {"thumb": 3, "index": 4, "middle": 4, "ring": 4, "little": 4}
+# Link lengths in the order of HandGeometry's leaves: thumb L1-L3, then L4-L7 per finger (Table II)
+LINK_NAMES: tuple[str, ...] = tuple([f"thumb_L{i}" for i in (1, 2, 3)] +
+                                    [f"{f}_L{i}" for f in FINGERS[1:] for i in (4, 5, 6, 7)])
 
 
 def finger_index(finger: str) -> int:

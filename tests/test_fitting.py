@@ -7,8 +7,9 @@ import pytest
 import data_synth as ds
 import fitting
 import jaxhand
-from jaxhand import CouplingTable, HandGeometry, Relation, coupling_table, joint_index
-from fitting._geometry_fit import LENGTH_NAMES, _geometry_lengths_mm
+from jaxhand import LINK_NAMES, CouplingTable, HandGeometry, Relation, coupling_table, joint_index
+
+LENGTH_NAMES = list(LINK_NAMES)
 
 FRAMES = 1500
 
@@ -30,7 +31,7 @@ def test_link_lengths_recovered_for_20_users_within_1mm_and_calibrated_intervals
             warnings.simplefilter("error", fitting.IdentifiabilityWarning)
             f = fitting.calibrate_geometry(q, markers=m, initial=init)
         assert f.converged and not f.undetermined
-        truth = _geometry_lengths_mm(u.geometry)
+        truth = u.geometry.link_lengths_mm()
         for n in LENGTH_NAMES:
             err = abs(f.values_mm[n] - truth[n])
             worst = max(worst, err)
@@ -77,7 +78,7 @@ def test_pinches_with_measured_hand_length_within_3mm():
         f = fitting.calibrate_geometry(rec.q, pinches=rec.pinch_finger, hand_length=u.hand_length + 0.002,
                                        hand_breadth=u.hand_breadth, anthropometric_prior=True,
                                        initial=HandGeometry.from_hand_size(u.hand_length, u.hand_breadth, u.side))
-    truth = _geometry_lengths_mm(u.geometry)
+    truth = u.geometry.link_lengths_mm()
     determined = [n for n in LENGTH_NAMES if n not in f.undetermined]
     assert {"thumb_L1", "thumb_L2", "index_L5", "middle_L5"} <= set(determined)
     assert all(abs(f.values_mm[n] - truth[n]) < 3.0 for n in determined)
@@ -93,7 +94,7 @@ def test_bounded_variant_through_jaxopt():
         assert abs(f_lm.values_mm[n] - f_b.values_mm[n]) < 0.05
     # tight bounds: the solution stays inside and says so
     f_t = fitting.calibrate_geometry(q, markers=m, initial=init.astype(jnp.float64), method="lbfgsb", bounds=(0.999, 1.001))
-    L0 = _geometry_lengths_mm(init)
+    L0 = init.link_lengths_mm()
     assert all(0.999 * L0[n] - 1e-6 <= f_t.values_mm[n] <= 1.001 * L0[n] + 1e-6 for n in LENGTH_NAMES)
     assert any("at a bound" in note for note in f_t.notes)
 
@@ -307,7 +308,7 @@ def test_sensor_gains_fitted_jointly_with_link_lengths():
         f = fitting.calibrate_geometry(raw=raw[fit_n], sensors=start, markers=m[fit_n], initial=init, fit_sensors=True)
         fixed = fitting.calibrate_geometry(raw=raw[fit_n], sensors=start, markers=m[fit_n], initial=init, method="lbfgsb")
     assert f.converged
-    truth = _geometry_lengths_mm(u.geometry)
+    truth = u.geometry.link_lengths_mm()
     assert max(abs(f.values_mm[n] - truth[n]) for n in LENGTH_NAMES) < 2.0
     # the well-exercised sensors come back within 2 % and 2 counts, from 5 % and 3 counts
     names = glove.sensor_names

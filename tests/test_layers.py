@@ -72,3 +72,20 @@ def test_jaxhand_imports_neither_fitting_nor_data_synth_outside_the_cli():
     bad = sorted((m, t) for m, ts in graph.items() if m.startswith("jaxhand") and m not in ("jaxhand.cli", "jaxhand._demo")
                  for t in ts if t.split(".")[0] in ("fitting", "data_synth"))
     assert not bad, bad
+
+
+def test_packages_use_each_others_public_names_only():
+    """fitting and data_synth reach jaxhand through its public API (no ``jaxhand._x`` or
+    ``jaxhand.glove._x`` module), and jaxhand's CLI and demo reach fitting the same way."""
+    bad = []
+    for pkg, other in (("fitting", "jaxhand"), ("data_synth", "jaxhand"), ("jaxhand", "fitting"),
+                       ("jaxhand", "data_synth")):
+        for p in (ROOT / pkg).rglob("*.py"):
+            for node in ast.walk(ast.parse(p.read_text())):
+                names = ([node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else
+                         [a.name for a in node.names] if isinstance(node, ast.Import) else [])
+                for n in names:
+                    parts = n.split(".")
+                    if parts[0] == other and any(x.startswith("_") for x in parts[1:]):
+                        bad.append(f"{p.relative_to(ROOT)}: {n}")
+    assert not bad, bad
