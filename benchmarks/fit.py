@@ -69,7 +69,7 @@ def main():
     q = data_synth.grasp_recording(user.geometry, "circular", 10_000, seed=4, couplings=table, deviation_deg=2.0).q
     q = q + np.random.default_rng(0).normal(0, 0.01, q.shape)  # every relation has a residual
     t = time.perf_counter()
-    p = fitting.sample_couplings(q, t20, walkers=32, steps=5000, chunk=5000)
+    p = fitting.sample_couplings(q, t20)  # the defaults: one small ensemble per relation, until 50 tau
     t_mc = time.perf_counter() - t
     import emcee
 
@@ -80,10 +80,11 @@ def main():
 
     s = emcee.EnsembleSampler(32, len(t20), lp_numpy, moves=emcee.moves.GaussianMove(1e-6))
     t = time.perf_counter()
-    s.run_mcmc(p.chain[-1] if p.chain.ndim == 3 else None, 100)
+    s.run_mcmc(p.chain[-1], 100)
     t_np = (time.perf_counter() - t) * 50
-    print(f"emcee 32 walkers x 5,000 steps, 20 relations, 10,000 frames: {t_mc:.1f} s "
-          f"({p.message}); NumPy per-frame log-prob baseline: {t_np:.0f} s (extrapolated from 100 steps), "
+    print(f"emcee with its defaults ({p.walkers} walkers x {p.steps} steps per relation), 20 relations, "
+          f"10,000 frames: {t_mc:.1f} s, max tau {p.tau.max():.1f} steps ({p.message}); NumPy per-frame "
+          f"log-prob baseline (one 20-parameter ensemble): {t_np:.0f} s for 5,000 steps (extrapolated from 100), "
           f"{t_np / t_mc:.0f}x slower")
 
 

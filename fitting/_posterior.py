@@ -33,7 +33,7 @@ from jaxhand import CouplingTable, coupling_table, joint_index
 
 from ._couplings_fit import CouplingFit, _check_postures, fit_couplings
 
-DEFAULT_STEPS = 1000
+DEFAULT_STEPS = 500  # about 100 autocorrelation times of a 1-parameter DE ensemble (tau 4-8)
 DEFAULT_MAX_STEPS = 20000
 
 

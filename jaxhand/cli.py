@@ -917,7 +917,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--by", metavar="LABEL", help="fit per group of this label (e.g. subject) and pool the groups "
                    "hierarchically (population ratio and spread between groups)")
     p.add_argument("--walkers", type=WALKERS, default=32, help="emcee walkers per relation (default 32)")
-    p.add_argument("--steps", type=COUNT, default=1000, help="emcee steps (default 1000)")
+    p.add_argument("--steps", type=COUNT, default=500, help="emcee steps per relation (default 500; about 100 autocorrelation times)")
     p.add_argument("--max-steps", type=COUNT, default=20000,
                    help="keep going up to this many steps until 50 autocorrelation times (default 20000)")
     p.add_argument("--seed", type=int, default=0, help="random seed")
@@ -1009,10 +1009,36 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def _persistent_compilation_cache() -> str | None:
+    """The command is an application: it keeps XLA's compiled programs on disk, so that a
+    second process starts warm (``JAXHAND_XLA_CACHE`` moves the folder, ``0`` turns it off).
+    The library never does this; a user's own program turns it on the same way
+    (``jax.config.update("jax_compilation_cache_dir", path)``, docs/benchmarks.md)."""
+    import os
+
+    where = os.environ.get("JAXHAND_XLA_CACHE")
+    if where == "0":
+        return None
+    if not where:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        where = os.path.join(base, "jaxhand", "xla")
+    try:
+        os.makedirs(where, exist_ok=True)
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", where)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
+    except (OSError, AttributeError):  # a read-only home or an old jax: compile as before
+        return None
+    return where
+
+
 def console(argv: list[str] | None = None) -> None:
-    """The ``jaxhand`` command: ``main``, then exit with its status. After an interrupt
-    (Ctrl-C, SIGTERM; outputs already cleaned up) the process ends at once: interpreter
-    teardown can crash in XLA's thread pool while a computation is still in flight."""
+    """The ``jaxhand`` command: ``main`` (with the persistent compilation cache), then exit
+    with its status. After an interrupt (Ctrl-C, SIGTERM; outputs already cleaned up) the
+    process ends at once: interpreter teardown can crash in XLA's thread pool while a
+    computation is still in flight."""
+    _persistent_compilation_cache()
     code = main(argv)
     if code == 130:
         import os

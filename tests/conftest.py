@@ -3,6 +3,7 @@
 import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+os.environ.setdefault("JAXHAND_XLA_CACHE", "0")  # `jaxhand` subprocesses leave the user's cache alone
 
 import jax  # noqa: E402
 

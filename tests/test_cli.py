@@ -171,3 +171,18 @@ def test_calibrate_with_glove_sensors_and_posterior(tmp_path, capsys):
     assert post["steps"] == 150 and len(post["parameters"]) == 19 and (tmp_path / "p.chain.npz").exists()
     assert main(["calibrate", str(sess), "-o", str(tmp_path / "x.json"), "--fit-sensors"]) == 2
     assert "--glove-calibration" in capsys.readouterr().err
+
+
+def test_the_command_keeps_compiled_programs_between_processes(tmp_path):
+    """`jaxhand` (an application) uses JAX's persistent compilation cache; the library and
+    in-process `main()` calls do not touch global flags."""
+    env = {**__import__("os").environ, "JAXHAND_XLA_CACHE": str(tmp_path / "xla")}
+    code = "from jaxhand.cli import console; console(['fk', 'index_mcp_flex=30', '--json'])"
+    for _ in range(2):
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+        assert r.returncode == 0, r.stderr
+    assert any((tmp_path / "xla").iterdir())
+    import jax
+
+    assert main(["fk", "index_mcp_flex=30", "--json"]) == 0
+    assert not jax.config.jax_compilation_cache_dir  # untouched in this process
