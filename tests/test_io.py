@@ -132,6 +132,12 @@ def test_groups_of_a_numeric_array_and_of_a_cell_array(tmp_path, rng):
     assert sorted(n) == sorted(c)
     np.testing.assert_allclose(n["subject-2_object-1"].q, c["subject-2_object-1"].q, atol=1e-12)
     assert n["subject-2_object-1"].meta["variable"] is None  # chosen as the only table in the file
+    # two tables in one file (reach and manipulation): both imported, labelled by variable
+    scipy.io.savemat(tmp_path / "two.mat", {"X_Reach": x[:60], "X_Manip": x, "rate": 100.0})
+    import_angles(tmp_path / "two.mat", tmp_path / "two", "west-hogan-23", groups="subject")
+    two = load_session(tmp_path / "two")
+    assert len(two) == 6 and two["variable-X_Manip_subject-2"].meta["labels"] == {"variable": "X_Manip", "subject": 2}
+    np.testing.assert_allclose(two["variable-X_Manip_subject-2"].q, a["subject-2"].q, atol=1e-12)
     # one name for two cell axes: the unnamed axis gets a default name, nothing is lost
     summary = import_angles(tmp_path / "cells.mat", tmp_path / "c1", "west-hogan-23", groups="subject")
     assert summary.frames == 360 and load_session(tmp_path / "c1")["subject-1_group2-2"].meta["labels"]["subject"] == 1
@@ -188,7 +194,7 @@ def test_user_layout_json_and_jaxhand_layout(tmp_path, rng):
     ("ungrouped_axis", "name them with --groups"),
     ("degrees_as_radians", "look like degrees"),
     ("not_a_number", r"x.csv:3: 'T MCP' is not a number"),
-    ("two_variables", "choose one with --variable"),
+    ("no_table_variable", "none of its 2 variables"),
     ("directory", "is a directory"),
     ("unknown_suffix", "unknown file type '.xlsx'"),
 ])
@@ -218,8 +224,8 @@ def test_bad_input_is_one_line_naming_it(tmp_path, rng, case, match):
         src = tmp_path / "x.csv"
         src.write_text(",".join(WH.columns) + "\n" + ",".join("0" for _ in WH.columns) + "\n"
                        + ",".join(["0", "abc"] + ["0"] * 21) + "\n")
-    elif case == "two_variables":
-        scipy.io.savemat(src, {"X": x, "Y": x})
+    elif case == "no_table_variable":
+        scipy.io.savemat(src, {"names": np.array(["a", "b"]), "rate": 100.0})
     elif case == "directory":
         src = tmp_path / "d.csv"
         src.mkdir()

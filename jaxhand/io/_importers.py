@@ -247,20 +247,32 @@ def _cells_from_array(a: np.ndarray, layout: Layout, groups, where: str) -> list
     return out
 
 
-def _pick(names: list[str], variable, path, what="variable", fits=None) -> str:
-    """The variable to read: the one named, the only one, or the only one whose shape
-    fits the layout (``fits(name)``), which is said in the error when there are several."""
+def _pick(names: list[str], variable, path, what="variable", fits=None) -> list[str]:
+    """The variables to read: the one named, the only one, or every one whose shape fits
+    the layout (``fits(name)``; several are imported side by side, labelled ``variable``)."""
     if variable is not None:
         if variable not in names:
             raise RecordingError(f"{path}: no {what} named {variable!r} (it has {', '.join(names) or 'none'})")
-        return variable
+        return [variable]
     if len(names) == 1:
-        return names[0]
+        return names
     usable = [v for v in names if fits is not None and fits(v)]
-    if len(usable) == 1:
-        return usable[0]
-    which = f"; {len(usable)} fit the layout ({', '.join(usable)})" if fits is not None else ""
-    raise RecordingError(f"{path}: holds {len(names)} {what}s ({', '.join(names)}){which}; choose one with --variable")
+    if not usable:
+        raise RecordingError(f"{path}: none of its {len(names)} {what}s ({', '.join(names)}) is a table of the "
+                             "layout's columns; choose one with --variable")
+    return usable
+
+
+def _cells_of(values: dict, layout, groups, path) -> list[Cell]:
+    """Cells of each chosen variable; with several, each cell also carries its variable."""
+    out = []
+    for var, value in values.items():
+        cells = _cells_from_array(value, layout, groups, f"{path}:{var}")
+        if len(values) > 1:
+            for c in cells:
+                c.labels = {"variable": var, **c.labels}
+        out += cells
+    return out
 
 
 def _read_mat(path: Path, variable, layout, groups) -> list[Cell]:
@@ -277,8 +289,8 @@ def _read_mat(path: Path, variable, layout, groups) -> list[Cell]:
     except (ValueError, TypeError, OSError) as e:
         raise RecordingError(f"{path}: not a MATLAB file scipy can read ({e})") from None
     names = [k for k in d if not k.startswith("__")]
-    var = _pick(names, variable, path, fits=lambda v: _fits_layout(d[v], len(layout.columns)))
-    return _cells_from_array(d[var], layout, groups, f"{path}:{var}")
+    chosen = _pick(names, variable, path, fits=lambda v: _fits_layout(d[v], len(layout.columns)))
+    return _cells_of({v: d[v] for v in chosen}, layout, groups, path)
 
 
 def _is_hdf5(path) -> bool:
@@ -320,12 +332,13 @@ def _read_mat73(path: Path, variable, layout, groups) -> list[Cell]:
                 values[v] = value(f, f[v])
             return values[v]
 
-        var = _pick(names, variable, path, fits=lambda v: get(v) is not None and _fits_layout(get(v),
-                                                                                             len(layout.columns)))
-        arr = get(var)
-        if arr is None:
-            raise RecordingError(f"{path}:{var}: a MATLAB struct or empty value, not an array or cell array")
-    return _cells_from_array(arr, layout, groups, f"{path}:{var}")
+        chosen = _pick(names, variable, path, fits=lambda v: get(v) is not None and _fits_layout(get(v),
+                                                                                                len(layout.columns)))
+        for var in chosen:
+            if get(var) is None:
+                raise RecordingError(f"{path}:{var}: a MATLAB struct or empty value, not an array or cell array")
+        values = {v: get(v) for v in chosen}
+    return _cells_of(values, layout, groups, path)
 
 
 def _read_numpy(path: Path, variable, layout, groups) -> list[Cell]:
@@ -333,8 +346,9 @@ def _read_numpy(path: Path, variable, layout, groups) -> list[Cell]:
         if path.suffix.lower() == ".npy":
             return _cells_from_array(np.load(path, allow_pickle=False), layout, groups, str(path))
         with np.load(path, allow_pickle=False) as z:
-            var = _pick(list(z.files), variable, path, "array", fits=lambda v: _fits_layout(z[v], len(layout.columns)))
-            return _cells_from_array(z[var], layout, groups, f"{path}:{var}")
+            chosen = _pick(list(z.files), variable, path, "array",
+                           fits=lambda v: _fits_layout(z[v], len(layout.columns)))
+            return _cells_of({v: z[v] for v in chosen}, layout, groups, path)
     except ValueError as e:  # object arrays need pickle, which is never used
         if isinstance(e, RecordingError):
             raise
