@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from jaxhand import (
+    PAPER_TABLE_VI,
     HandGeometry,
     ReducedDescription,
     fingertip_error,
@@ -24,8 +25,7 @@ from jaxhand import (
     reduced_description,
 )
 
-PAPER_TABLE_VI = {("9", "circular"): 7.67, ("9", "prismatic"): 5.90, ("6", "circular"): 13.14,
-                  ("6", "prismatic"): 9.18}
+from ._couplings_fit import _check_postures
 
 
 def _bucket(n: int) -> int:
@@ -146,9 +146,7 @@ def fit_description(postures, k: int, groups=None, *, geometry: HandGeometry | N
     """
     if grasp not in ("circular", "prismatic"):
         raise ValueError(f"grasp must be 'circular' or 'prismatic', got {grasp!r}")
-    q = np.asarray(postures, float)
-    if q.ndim != 2 or q.shape[1] != 24:
-        raise ValueError(f"postures must be (N, 24) radians, got {q.shape}")
+    q = _check_postures(postures)  # (N, 24), radians (the fits' degrees test)
     if not isinstance(k, (int, np.integer)) or not 1 <= k <= 24:
         raise ValueError(f"k must be an integer from 1 to 24, got {k!r}")
     finite = np.all(np.isfinite(q), axis=1)
@@ -208,4 +206,4 @@ def fit_description(postures, k: int, groups=None, *, geometry: HandGeometry | N
                           paper_name, curve, paper_curve, int(len(q)), notes)
 
 
-__all__ = ["DescriptionFit", "PAPER_TABLE_VI", "fit_description", "table_vi_index"]
+__all__ = ["DescriptionFit", "fit_description", "table_vi_index"]

@@ -66,6 +66,10 @@ __all__ += [
 
 from .io import Recording, RecordingError, load_recording, load_session, read_postures, write_recording  # noqa: E402
 
+from ._report import PAPER_TABLE_VI  # noqa: E402
+
+__all__ += ["PAPER_TABLE_VI"]
+
 __all__ += ["Recording", "RecordingError", "load_recording", "load_session", "read_postures", "write_recording"]
 
 from ._ik_analytic import analytic_ik  # noqa: E402

@@ -58,6 +58,20 @@ _ERRORS = {"glove_unplugged": GloveUnplugged, "sample_rate_too_fast": SampleRate
            "unknown_command": UnknownCommand, "bad_number": BadNumber}
 
 
+def sample_period(hz: float) -> int:
+    """``w1`` of the glove's sample period ``w1 / 115200`` s nearest ``hz``. A rate the
+    period cannot make within 1 % (above 115200 Hz, below 1.76 Hz, or between two periods
+    at high rates) is refused, not silently changed."""
+    if not (np.isfinite(hz) and hz > 0):
+        raise ValueError(f"rate must be a positive number of Hz, got {hz!r}")
+    w1 = round(BASE_CLOCK_HZ / hz)
+    if not 1 <= w1 <= 65535 or abs(BASE_CLOCK_HZ / w1 - hz) > 0.01 * hz:
+        near = BASE_CLOCK_HZ / min(max(w1, 1), 65535)
+        raise ValueError(f"rate {hz:g} Hz: the glove's sample period (w1/115200 s) cannot make it within 1 % "
+                         f"(nearest {near:.4g} Hz)")
+    return w1
+
+
 def error_for(code: str) -> GloveError:
     return _ERRORS.get(code, GloveError)(code)
 
@@ -172,17 +186,9 @@ class CyberGlove:
         return BASE_CLOCK_HZ / (w1 * w2)
 
     def set_rate(self, hz: float) -> float:
-        """The sample period nearest ``hz`` (Hz) with ``w2 = 1``; returns the rate it gives.
-        A rate the period command cannot make within 1 % (above 115200 Hz, or between two
-        periods at high rates, or below 1.76 Hz) is refused, not silently changed."""
-        if not (np.isfinite(hz) and hz > 0):
-            raise ValueError(f"rate must be a positive number of Hz, got {hz!r}")
-        w1 = round(BASE_CLOCK_HZ / hz)
-        if not 1 <= w1 <= 65535 or abs(BASE_CLOCK_HZ / w1 - hz) > 0.01 * hz:
-            near = BASE_CLOCK_HZ / min(max(w1, 1), 65535)
-            raise ValueError(f"the glove's sample period cannot make {hz:g} Hz (period w1/115200 s; nearest "
-                             f"{near:.4g} Hz)")
-        return self.set_sample_period(w1, 1)
+        """The sample period nearest ``hz`` (Hz) with ``w2 = 1`` (``sample_period``); returns
+        the rate it gives."""
+        return self.set_sample_period(sample_period(hz), 1)
 
     def set_timestamp(self, on: bool) -> None:
         self._command(f"d {int(bool(on))}\r".encode(), b"d")

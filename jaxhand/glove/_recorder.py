@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io import atomic_output
-from ._driver import CyberGlove, GloveDisconnected, GloveError, GloveTimeout
+from ._driver import CyberGlove, GloveDisconnected, GloveError, GloveTimeout, sample_period
 
 FLUSH_EVERY_S = 0.25
 FSYNC_EVERY_S = 2.0
@@ -158,9 +158,7 @@ def record(port: str, out, rate: float = 100.0, minutes: float | None = None, ma
                         ("timeout", timeout, 0.0), ("reconnect_timeout", reconnect_timeout, 0.0)):
         if v is not None and not (np.isfinite(v) and v > lo):
             raise ValueError(f"{name} must be positive, got {v!r}")
-    w1 = round(115200 / rate)  # the glove's sample period is w1 / 115200 s: refuse what it cannot make
-    if not 1 <= w1 <= 65535 or abs(115200 / w1 - rate) > 0.01 * rate:
-        raise ValueError(f"rate {rate:g} Hz: the glove's sample period (w1/115200 s) cannot make it within 1 %")
+    sample_period(rate)  # a rate the glove cannot make fails before anything is created
     if calibration is not None and not isinstance(calibration, SensorCalibration):
         calibration = SensorCalibration.load(calibration)  # a bad file fails before anything is created
     path = new_session_dir(out)

@@ -22,7 +22,7 @@ import numpy as np
 
 from .._limits import joint_limits
 from .._names import JOINT_NAMES
-from ._atomic import atomic_output
+from ._atomic import _umask, atomic_output
 from ._errors import RecordingError
 from ._layouts import UNITS, Layout, get_layout
 from ._recording import Recording, write_recording
@@ -489,9 +489,3 @@ def import_angles(source, out_dir, layout, variable=None, groups=None, rate_hz: 
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return summary
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
