@@ -29,11 +29,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from jaxhand import JOINT_NAMES, CouplingTable, coupling_table, joint_index, joint_limits
+from jaxhand import CouplingTable, coupling_table, joint_index, joint_limits
+from jaxhand.io import looks_like_degrees
 
 MIN_FRAMES = 20
 MIN_SPREAD_RAD = np.radians(0.5)
-DEGREES_LOOK = 2 * np.pi  # a 99th percentile of |angle| above this means degrees were passed
 
 
 class Undetermined(ValueError):
@@ -191,17 +191,6 @@ class CouplingFit:
         return "\n".join(rows)
 
 
-def looks_like_degrees(q: np.ndarray) -> bool:
-    """Whether a posture array is in degrees: its 99th percentile of |angle| beyond 2 pi.
-
-    A robust version of the API's check: real glove data in radians read some joints past
-    pi in places (calibration errors, wrapped sensors), which must not be mistaken for
-    degrees, while a hand recorded in degrees moves well past 6.3 of them.
-    """
-    a = np.abs(q[np.isfinite(q)])
-    return bool(a.size) and float(np.percentile(a, 99)) > DEGREES_LOOK
-
-
 def _check_postures(postures) -> np.ndarray:
     q = np.asarray(postures, dtype=float)
     if q.ndim != 2 or q.shape[1] != 24:
@@ -316,10 +305,7 @@ def fit_couplings(postures, table: CouplingTable | str = "circular", *, offset: 
         out = {g: fit_couplings(q[groups == g], table, **kw) for g in np.unique(groups)}
         out["pooled"] = fit_couplings(q, table, **kw)
         return out
-    limits = limits or joint_limits("active")
-    with np.errstate(invalid="ignore"):
-        outside = np.sum((q < limits.lower - 1e-9) | (q > limits.upper + 1e-9), axis=0)
-    out_of_range = {j: int(n) for j, n in zip(JOINT_NAMES, outside) if n}
+    out_of_range = (limits or joint_limits("active")).outside_counts(q)
     fits, warnings = {}, []
     chained = set(table.dependents)
     for rel in table:

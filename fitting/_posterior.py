@@ -303,11 +303,8 @@ def sample_couplings(postures, table: CouplingTable | str = "circular", *, walke
     stats, taus, ls = _sufficient_stats(q, table, offset, method, unmeasured)
     chained = set(table.dependents)
     rels = [r for r in table if ls.fits[r.pair].determined]
-    f = _batched_log_post()
     rng = np.random.default_rng(seed)
     problems = []
-    import jax.numpy as jnp
-
     for k, rel in enumerate(rels):
         fit = ls.fits[rel.pair]
         name = f"{rel.dependent} = r * {rel.independent}"
@@ -318,11 +315,8 @@ def sample_couplings(postures, table: CouplingTable | str = "circular", *, walke
             b.append(_bounds(fit.offset, fit.offset_stderr, offset_bounds, "offset", name))
             centre.append(fit.offset)
             scale.append(max(fit.offset_stderr, 1e-6))
-        args = (jnp.asarray(stats[k]), float(stats[k, 0] / (2 * taus[k])), jnp.asarray(np.array(b)), bool(eiv), 1.0)
-
-        def log_prob(th, args=args):
-            return np.asarray(f(jnp.asarray(th), *args))
-
+        log_prob = make_log_posterior(stats[k:k + 1], taus[k:k + 1], offset, ratio_bounds=b[0],
+                                      offset_bounds=b[1] if offset else (-1.0, 1.0), eiv=[eiv])
         centre, scale = np.array(centre), np.array(scale)
         p0 = centre + scale * rng.standard_normal((walkers, len(centre)))
         for _ in range(100):  # every walker starts inside the support

@@ -74,6 +74,13 @@ class JointLimits(NamedTuple):
         v = np.maximum(self.lower - q, 0.0) + np.maximum(q - self.upper, 0.0)
         return np.where(v > atol, v, 0.0)
 
+    def outside_counts(self, q, atol: float = 1e-9) -> dict:
+        """``{joint: frames}`` of ``q (N, 24)`` outside the limits, for the joints with any
+        (NaN counts as inside: a missing value is not out of range)."""
+        with np.errstate(invalid="ignore"):
+            n = np.count_nonzero(self.violations(q, atol), axis=0)
+        return {j: int(k) for j, k in zip(JOINT_NAMES, np.atleast_1d(n)) if k}
+
     def clip(self, q):
         return np.clip(q, self.lower, self.upper)
 

@@ -78,3 +78,12 @@ def check_last_axes(x, shape: tuple, name: str, what: str):
         raise ValueError(f"{name} must have shape (..., {', '.join(map(str, shape))}) ({what}), got {tuple(x.shape)}")
     return x
 
+
+def looks_like_degrees(a) -> bool:
+    """Whether angle data are in degrees: the 99th percentile of ``|a|`` (finite values)
+    beyond 2 pi. The robust test for recorded data: real glove angles in radians read a
+    few joints past pi (calibration errors, wrapped sensors), while a hand recorded in
+    degrees moves well past 6.3 of them."""
+    a = np.abs(np.asarray(a, float))
+    a = a[np.isfinite(a)]
+    return bool(a.size) and float(np.percentile(a, 99)) > 2 * np.pi

@@ -73,6 +73,13 @@ HAND_LENGTH = _hand_mm("hand length", 80, 300)
 HAND_BREADTH = _hand_mm("hand breadth", 40, 160)
 
 
+def _beside(output: Path):
+    """``suffix -> path`` of the files a command writes beside its main output (``c.json``
+    -> ``c.tables.md``...), named in one place for the output check and the writing."""
+    base = output.with_suffix("")
+    return lambda suffix: base.with_name(base.name + suffix)
+
+
 def _claim(args, *paths, inputs=()):
     """The output policy for this command's outputs, checked before any work: never an
     input, a directory or a device; an existing file only with ``--force``."""
@@ -604,16 +611,17 @@ def cmd_fit_couplings(args) -> int:
     from .io import atomic_output
 
     out_path = Path(args.output)
-    base = out_path.with_suffix("")
-    _claim(args, out_path, base.with_name(base.name + ".tables.md"),
-           *([] if args.no_plots else [base.with_name(base.name + ".relations.png")]
-             + ([] if args.by else [base.with_name(base.name + ".corner.png")])),
-           None if args.by else base.with_name(base.name + ".chain.npz"))
+    beside = _beside(out_path)
+    tables = beside(".tables.md")
+    relations = None if args.no_plots else beside(".relations.png")
+    corner = None if args.no_plots or args.by else beside(".corner.png")
+    chain = None if args.by else beside(".chain.npz")
+    _claim(args, out_path, tables, relations, corner, chain)
     q, groups, unmeasured, used, skipped = _postures_for(args, args.grasp)
     table = args.grasp
     try:
-        ls = fitting.fit_couplings(q, table, offset=args.offset, unmeasured=unmeasured)
         if args.by:
+            ls = fitting.fit_couplings(q, table, offset=args.offset, unmeasured=unmeasured)  # all frames pooled
             by_group = {g: q[groups == g] for g in dict.fromkeys(groups.tolist())}
             post = fitting.sample_hierarchical(by_group, table, walkers=args.walkers, steps=args.steps,
                                                max_steps=args.max_steps, seed=args.seed, offset=args.offset,
@@ -621,8 +629,8 @@ def cmd_fit_couplings(args) -> int:
         else:
             post = fitting.sample_couplings(q, table, walkers=args.walkers, steps=args.steps,
                                             max_steps=args.max_steps, seed=args.seed, offset=args.offset,
-                                            progress=not args.json, unmeasured=unmeasured,
-                                            chain_path=base.with_name(base.name + ".chain.npz"))
+                                            progress=not args.json, unmeasured=unmeasured, chain_path=chain)
+            ls = post.least_squares  # the fit the walkers started from: not computed twice
     except ValueError as e:
         raise CliError(str(e)) from None
     posterior = post.to_dict()
@@ -631,20 +639,18 @@ def cmd_fit_couplings(args) -> int:
                                           "interval95": list(f.interval) if f.determined else None,
                                           "n_eff": f.n_eff, "paper": f.paper, "determined": f.determined,
                                           "reason": f.reason} for (d, i), f in ls.fits.items()},
-           "fitted_table": post.table().to_dict(), "table": post.table().to_dict(), "frames": int(len(q)),
+           "table": post.table().to_dict(), "frames": int(len(q)),
            "recordings": used, "sessions": list(args.sessions), "by": args.by,
            "unmeasured_joints": unmeasured, "out_of_range_frames": ls.out_of_range}
     written = [out_path]
-    tables = base.with_name(base.name + ".tables.md")
     text = freport.coupling_tables(post, ls, table, by=args.by)
     figs = []
     if not args.no_plots:
         from fitting import plots
 
-        if not args.by:
-            figs.append(plots.corner_plot(post, base.with_name(base.name + ".corner.png")))
-        figs.append(plots.relation_scatter(q, ls, base.with_name(base.name + ".relations.png"), groups=groups,
-                                           population=post if args.by else None))
+        if corner is not None:
+            figs.append(plots.corner_plot(post, corner))
+        figs.append(plots.relation_scatter(q, ls, relations, groups=groups, population=post if args.by else None))
     with atomic_output(tables) as fh:
         fh.write(text)
     with atomic_output(out_path) as fh:
@@ -671,9 +677,9 @@ def cmd_fit_description(args) -> int:
     from .io import atomic_output
 
     out_path = Path(args.output)
-    base = out_path.with_suffix("")
-    _claim(args, out_path, base.with_name(base.name + ".table-vi.txt"),
-           None if args.no_plots else base.with_name(base.name + ".error-vs-k.png"))
+    beside = _beside(out_path)
+    table, figure = beside(".table-vi.txt"), None if args.no_plots else beside(".error-vs-k.png")
+    _claim(args, out_path, table, figure)
     geometry = _geometry(args)
     q, groups, unmeasured, used, skipped = _postures_for(args, None)
     try:
@@ -684,12 +690,11 @@ def cmd_fit_description(args) -> int:
     report = fit.to_dict()
     report.update({"recordings": used, "sessions": list(args.sessions), "unmeasured_joints": unmeasured})
     fit.description.save(out_path, {"fit": report})
-    table = base.with_name(base.name + ".table-vi.txt")
     with atomic_output(table) as fh:
         fh.write(fit.report() + "\n")
     written = [out_path, table]
-    if not args.no_plots:
-        written.append(plots.error_versus_k_plot(fit, base.with_name(base.name + ".error-vs-k.png")))
+    if figure is not None:
+        written.append(plots.error_versus_k_plot(fit, figure))
     if args.json:
         print(json.dumps(report, default=float))
         return 0

@@ -6,6 +6,7 @@ API are radians and metres. Nothing is loaded with pickle. The glove package bui
 this layer, never the other way round.
 """
 
+from .._validate import looks_like_degrees
 from ._atomic import OutputError, atomic_output, check_output, remove_stale_parts, save_figure
 from ._calibration import CALIBRATION_FORMAT, SensorCalibration, apply_calibration, find_calibration
 from ._errors import BadLine, RecordingError
@@ -19,6 +20,6 @@ __all__ = [
     "BUILTIN_LAYOUTS", "BadLine", "OutputError", "check_output", "remove_stale_parts", "save_figure", "CALIBRATION_FORMAT", "FORMAT_NAME", "FORMAT_VERSION", "ImportSummary",
     "ImportedRecording", "JointRule", "Layout", "Recording", "RecordingError", "SensorCalibration",
     "apply_calibration", "atomic_output", "find_calibration", "get_layout", "import_angles", "iter_posture_chunks",
-    "load_recording", "load_session", "read_angles", "read_cells", "read_json", "read_postures", "write_postures_csv",
+    "load_recording", "load_session", "looks_like_degrees", "read_angles", "read_cells", "read_json", "read_postures", "write_postures_csv",
     "write_recording",
 ]

@@ -22,6 +22,7 @@ import numpy as np
 
 from .._limits import joint_limits
 from .._names import JOINT_NAMES
+from .._validate import looks_like_degrees
 from ._atomic import _umask, atomic_output
 from ._errors import RecordingError
 from ._layouts import UNITS, Layout, get_layout
@@ -407,7 +408,7 @@ def read_angles(source, layout, variable=None, groups=None, unit: str | None = N
         used = [cell.header.index(c) for c in layout.used_columns]
         vals = cell.data[:, used]
         ok = np.all(np.isfinite(vals), axis=1)
-        if layout.unit == "rad" and ok.any() and np.percentile(np.abs(vals[ok]), 99) > 2 * np.pi:
+        if layout.unit == "rad" and looks_like_degrees(vals[ok]):
             raise RecordingError(f"{cell.where}: values up to {np.max(np.abs(vals[ok])):.3g} look like degrees, "
                                  f"but layout {layout.name!r} reads radians (use --unit deg)")
         if layout.unit == "deg" and ok.sum() > 10 and np.max(np.abs(vals[ok])) < np.pi:
@@ -416,8 +417,7 @@ def read_angles(source, layout, variable=None, groups=None, unit: str | None = N
         table = np.where(np.isfinite(cell.data), cell.data, 0.0)[ok]
         q = table @ M.T + b[None, :]
         extra = {n: table @ E[i] + e[i] for i, n in enumerate(layout.extra)}
-        oor = {j: int(n) for j, n in zip(JOINT_NAMES, np.sum((q < limits.lower - 1e-9) | (q > limits.upper + 1e-9), 0))
-               if n}
+        oor = limits.outside_counts(q)
         bp = {j: int(n) for j, n in zip(JOINT_NAMES, np.sum(np.abs(q) > np.pi, 0)) if n}
         if not ok.any():
             notes.append(f"{cell.where}: no frame has every column the layout reads; left out")
