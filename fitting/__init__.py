@@ -7,13 +7,15 @@ from ._bounded import BoundedResult, minimize_bounded
 from ._couplings_fit import CouplingFit, RelationFit, fit_couplings, integrated_autocorr_time, score_autocorr_time
 from ._description_fit import DescriptionFit, fit_description, table_vi_index
 from ._geometry_fit import GeometryFit, calibrate_geometry
+from ._keypoint_file import KeypointFileSummary, fit_keypoint_file
+from ._keypoint_fit import CALIBRATED_LINKS, KeypointFit, bone_length_table, fit_keypoints
 from ._geometry_posterior import GeometryPosterior, sample_geometry
 from ._posterior import CouplingPosterior, HierarchicalPosterior, sample_couplings, sample_hierarchical
 from ._sensor_fit import SensorFit, fit_sensor_calibration
 from ._warnings import IdentifiabilityWarning
 
 __all__ = [
-    "BoundedResult", "CouplingFit", "CouplingPosterior", "DescriptionFit", "HierarchicalPosterior", "GeometryFit", "GeometryPosterior", "IdentifiabilityWarning", "RelationFit",
-    "SensorFit", "calibrate_geometry", "fit_couplings", "fit_description", "fit_sensor_calibration", "integrated_autocorr_time",
+    "BoundedResult", "CALIBRATED_LINKS", "bone_length_table", "CouplingFit", "CouplingPosterior", "DescriptionFit", "HierarchicalPosterior", "GeometryFit", "GeometryPosterior", "IdentifiabilityWarning", "KeypointFileSummary", "KeypointFit", "RelationFit",
+    "SensorFit", "calibrate_geometry", "fit_couplings", "fit_description", "fit_keypoint_file", "fit_keypoints", "fit_sensor_calibration", "integrated_autocorr_time",
     "minimize_bounded", "sample_couplings", "sample_geometry", "sample_hierarchical", "score_autocorr_time", "table_vi_index",
 ]

@@ -44,42 +44,76 @@ def _effective_angles(q):
 
 def _effective_columns(q):
     """A sequence of 24 joint-angle arrays -> the 24 effective angles, as a list."""
-    out = [q[0], q[1], q[1] + q[2], q[1] + q[2] + q[3]]
+    out = _finger_effective(0, q[0:4])
     for k in range(4):
         o = 4 + 5 * k
-        a3 = q[o + 2]
-        a4 = a3 + q[o + 3]
-        out += [q[o], q[o + 1], a3, a4, a4 + q[o + 4]]
+        out += _finger_effective(k + 1, q[o:o + 5])
+    return out
+
+
+def _finger_effective(f, q):
+    """One finger's joint angles (a sequence) -> the angles its chain takes sin/cos of:
+    the planar joints as running sums (thumb: from its 2nd joint, others from the 3rd)."""
+    if f == 0:
+        return [q[0], q[1], q[1] + q[2], q[1] + q[2] + q[3]]
+    a3 = q[2]
+    a4 = a3 + q[3]
+    return [q[0], q[1], a3, a4, a4 + q[4]]
+
+
+def _planar_ends(L, cs, ss):
+    """Running sums of a planar chain: the end ``(px, py)`` of each link."""
+    px, py, ends = None, None, []
+    for length, ck, sk in zip(L, cs, ss):
+        px = length * ck if px is None else px + length * ck
+        py = length * sk if py is None else py + length * sk
+        ends.append((px, py))
+    return ends
+
+
+def _thumb_chain(L, s, c):
+    """The thumb's chain in its base frame from the sines and cosines of its 4 effective
+    angles: ``(R, points)``, ``points`` the ends of L1, L2, L3 (each ``[x, y, z]``).
+    ``Rz(t1) Rx(pi/2) [Rz(phi), (px, py, 0)]``."""
+    c1, s1, cp, sp = c[0], s[0], c[3], s[3]
+    R = [[c1 * cp, -c1 * sp, s1], [s1 * cp, -s1 * sp, -c1], [sp, cp, jnp.zeros_like(c1)]]
+    return R, [[c1 * px, s1 * px, py] for px, py in _planar_ends([L[0], L[1], L[2]], c[1:4], s[1:4])]
+
+
+def _finger_chain(L, s, c):
+    """An index..little chain in its base frame from its 5 effective angles' sines and
+    cosines: ``(R, points)``, points the ends of L4 (the MCP), L5, L6, L7.
+    ``Rz(t1) Tx(L4) Ry(-t2) [Rz(phi), (px, py, 0)]``."""
+    c1, s1, c2, s2, c5, s5 = c[0], s[0], c[1], s[1], c[4], s[4]
+    zero = jnp.zeros_like(c1)
+    M = [[c2 * c5, -c2 * s5, -s2], [s5, c5, zero], [s2 * c5, -s2 * s5, c2]]  # Ry(-t2) Rz(phi)
+    R = [[c1 * M[0][j] - s1 * M[1][j] for j in range(3)], [s1 * M[0][j] + c1 * M[1][j] for j in range(3)], M[2]]
+    points = [[c1 * L[0], s1 * L[0], zero]]  # the MCP: the end of the metacarpal
+    for px, py in _planar_ends([L[1], L[2], L[3]], c[2:5], s[2:5]):
+        pm = [L[0] + c2 * px, py, s2 * px]
+        points.append([c1 * pm[0] - s1 * pm[1], s1 * pm[0] + c1 * pm[1], pm[2]])
+    return R, points
+
+
+def _chain_points_closed_form(L_thumb, L_fingers, s, c):
+    """Per finger, the chain's tip rotation and every link end, in its base frame.
+
+    ``s``, ``c``: sequences of 24 ``(...,)`` arrays, the sines and cosines of the
+    effective angles (``_effective_angles``). Returns, per finger, ``(R, points)``
+    (``_thumb_chain``, ``_finger_chain``); the last point is the fingertip. This is the
+    one closed form of the chains: fingertip poses, positions and keypoints all read it.
+    """
+    out = [_thumb_chain(L_thumb, s[0:4], c[0:4])]
+    for k in range(4):
+        o = 4 + 5 * k
+        out.append(_finger_chain(L_fingers[k], s[o:o + 5], c[o:o + 5]))
     return out
 
 
 def _chain_closed_form(L_thumb, L_fingers, s, c):
-    """Per finger, the chain pose as (R: 3x3 nested list, p: 3 list) of (...,) arrays.
-
-    ``s``, ``c``: sequences of 24 ``(...,)`` arrays, the sines and cosines of the
-    effective angles (``_effective_angles``).
-    """
-    out = []
-    zero = jnp.zeros_like(c[0])
-    # thumb: Rz(t1) Rx(pi/2) [Rz(phi), (px, py, 0)]
-    c1, s1, cp, sp = c[0], s[0], c[3], s[3]
-    px = L_thumb[0] * c[1] + L_thumb[1] * c[2] + L_thumb[2] * cp
-    py = L_thumb[0] * s[1] + L_thumb[1] * s[2] + L_thumb[2] * sp
-    R = [[c1 * cp, -c1 * sp, s1], [s1 * cp, -s1 * sp, -c1], [sp, cp, zero]]
-    out.append((R, [c1 * px, s1 * px, py]))
-    for k in range(4):
-        o = 4 + 5 * k
-        L = L_fingers[k]
-        c1, s1, c2, s2, c5, s5 = c[o], s[o], c[o + 1], s[o + 1], c[o + 4], s[o + 4]
-        px = L[1] * c[o + 2] + L[2] * c[o + 3] + L[3] * c5
-        py = L[1] * s[o + 2] + L[2] * s[o + 3] + L[3] * s5
-        # Ry(-t2) Rz(phi)
-        M = [[c2 * c5, -c2 * s5, -s2], [s5, c5, zero], [s2 * c5, -s2 * s5, c2]]
-        pm = [L[0] + c2 * px, py, s2 * px]
-        R = [[c1 * M[0][j] - s1 * M[1][j] for j in range(3)], [s1 * M[0][j] + c1 * M[1][j] for j in range(3)], M[2]]
-        p = [c1 * pm[0] - s1 * pm[1], s1 * pm[0] + c1 * pm[1], pm[2]]
-        out.append((R, p))
-    return out
+    """Per finger, the tip pose in its base frame as ``(R: 3x3 nested list, p: 3 list)``
+    of ``(...,)`` arrays (``_chain_points_closed_form``'s rotation and last point)."""
+    return [(R, points[-1]) for R, points in _chain_points_closed_form(L_thumb, L_fingers, s, c)]
 
 
 def _chains_from_columns(L_thumb, L_fingers, cols):

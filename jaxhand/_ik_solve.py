@@ -27,7 +27,8 @@ import numpy as np
 
 from ._couplings import CouplingTable, coupling_table
 from ._geometry import MIRROR, HandGeometry, check_geometry
-from ._limits import JointLimits, joint_limits
+from ._limits import JointLimits, joint_limits, resting_prior
+from ._lm import chol_solve_rows
 from ._names import FINGER_SLICES, FINGERS, joint_index
 from ._trig import sincos, wrap_angle
 from ._validate import as_float_array, check_angles
@@ -118,7 +119,7 @@ def _finger_residual(f, geo, qf, target, rot_target, side, w, w_rot, pose_mode):
 def _chol_solve(A, b):
     """Solve SPD ``A (..., n, n) x = b (..., n)`` by an unrolled Cholesky (n <= 6)."""
     n = A.shape[-1]
-    x = _chol_solve_rows([[A[..., i, j] for j in range(n)] for i in range(n)], [b[..., i] for i in range(n)])
+    x = chol_solve_rows([[A[..., i, j] for j in range(n)] for i in range(n)], [b[..., i] for i in range(n)])
     return jnp.stack(x, -1)
 
 
@@ -280,31 +281,6 @@ def _tip_and_jacobian_group(kind, L, B, rows, side):
     return pw, J
 
 
-def _chol_solve_rows(A, b):
-    """Unrolled Cholesky solve on nested lists of equal-shape arrays: A[i][j], b[i]."""
-    n = len(b)
-    L = [[None] * n for _ in range(n)]
-    for i in range(n):
-        for j in range(i + 1):
-            acc = A[i][j]
-            for k in range(j):
-                acc = acc - L[i][k] * L[j][k]
-            L[i][j] = jnp.sqrt(jnp.maximum(acc, 1e-30)) if i == j else acc / L[j][j]
-    y = []
-    for i in range(n):
-        acc = b[i]
-        for k in range(i):
-            acc = acc - L[i][k] * y[k]
-        y.append(acc / L[i][i])
-    x = [None] * n
-    for i in reversed(range(n)):
-        acc = y[i]
-        for k in range(i + 1, n):
-            acc = acc - L[k][i] * x[k]
-        x[i] = acc / L[i][i]
-    return x
-
-
 def _group_geometry(geo, kind, fingers):
     thumb_l, finger_l, bases = geo
     L = thumb_l[None] if kind == 0 else finger_l
@@ -375,7 +351,7 @@ def _lm_positions(geo, pos, w, prior, pw, C, c_off, cw, lower, upper, side, iter
             A = [[H[i][j] * free[i] * free[j] if i != j else
                   H[i][i] * free[i] + mu_g * (H[i][i] + 1e-12) * free[i] + (1.0 - free[i]) for j in range(nj)]
                  for i in range(nj)]
-            dq = _chol_solve_rows(A, [grad[i] * free[i] for i in range(nj)])
+            dq = chol_solve_rows(A, [grad[i] * free[i] for i in range(nj)])
             trial = [jnp.clip(rows[i] - dq[i] * free[i], _col(lower[idx[:, i]]), _col(upper[idx[:, i]]))
                      for i in range(nj)]
             r_try, _ = evaluate(g, trial)
@@ -629,7 +605,7 @@ def solve_ik(geometry: HandGeometry, targets, *, mask=None, weights=None, q0=Non
         w = w * per_elem(jnp.asarray(mask, dtype), (5,), "mask", 1.0)
     if weights is not None and not isinstance(weights, jax.core.Tracer) and np.any(np.asarray(weights) < 0):
         raise ValueError("weights must be >= 0")
-    default_prior = np.clip(0.5 * (np.asarray(limits.lower) + np.asarray(limits.upper)) * 0.3, limits.lower, limits.upper)
+    default_prior = resting_prior(limits)
     if prior is not None:
         prior = check_angles(prior, "prior")
     pr = per_elem(prior, (24,), "prior", default_prior)

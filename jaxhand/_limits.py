@@ -149,3 +149,9 @@ def _check_at_import() -> None:
 
 
 _check_at_import()
+
+
+def resting_prior(limits: JointLimits) -> np.ndarray:
+    """``(24,)`` the posture solvers resolve redundancy towards: 0.3 of each range's
+    midpoint, within the limits (a nearly straight, relaxed hand)."""
+    return np.clip(0.5 * (np.asarray(limits.lower) + np.asarray(limits.upper)) * 0.3, limits.lower, limits.upper)

@@ -705,6 +705,29 @@ def cmd_fit_description(args) -> int:
     return 0
 
 
+def cmd_fit_keypoints(args) -> int:
+    import fitting
+
+    out = Path(args.output)
+    if out.suffix.lower() != ".csv":
+        raise CliError(f"{args.output}: the output is a CSV table (OUT.csv; OUT.json and OUT.png go beside it)")
+    beside = _beside(out)
+    figure = None if args.no_plots else beside(".png")
+    wanted = args.hand or (args.hand_length is not None and not args.rescale)
+    geometry = _geometry(argparse.Namespace(**{**vars(args), "side": args.side or "right"})) if wanted else None
+    summary = fitting.fit_keypoint_file(
+        args.input, out, format=args.format, calibrate=args.calibrate, side=args.side, geometry=geometry,
+        hand_length=args.hand_length / 1000.0 if args.rescale and args.hand_length is not None else None,
+        figure=figure, force=args.force, progress=_progress_enabled(args), temporal_weight=args.temporal_weight)
+    if args.json:
+        print(json.dumps(summary.to_dict(), default=float))
+        return 0
+    print(summary.report())
+    for p in summary.written:
+        print(f"wrote {p}")
+    return 0
+
+
 def cmd_export(args) -> int:
     from .io import atomic_output
     from ._reduced import reduced_description
@@ -948,6 +971,27 @@ def build_parser() -> argparse.ArgumentParser:
     force(p)
     _add_hand_options(p)
     p.set_defaults(func=cmd_fit_description)
+
+    p = sub.add_parser("fit-keypoints", help="joint angles and wrist pose from 21 keypoints per frame "
+                       "(MediaPipe, Leap Motion, CSV, NPY), optionally calibrating the hand")
+    p.add_argument("input", help="keypoint file: MediaPipe .pbtxt/.json, Leap CSV, <keypoint>_{x,y,z}_mm CSV, "
+                   "or .npy (N, 21, 3) metres")
+    p.add_argument("output", help="OUT.csv (angles in degrees, one row per frame); OUT.json and OUT.png beside it")
+    p.add_argument("--format", choices=("mediapipe", "leap", "csv", "npy"), help="default: from the file")
+    p.add_argument("--calibrate", action="store_true", help="also fit the hand's link lengths and palm")
+    p.add_argument("--side", choices=("right", "left"), help="which hand (default: what the file says, else right)")
+    p.add_argument("--hand", metavar="JSON", help="hand geometry file (from `jaxhand calibrate` or HandGeometry.to_dict)")
+    p.add_argument("--hand-length", type=HAND_LENGTH, metavar="MM",
+                   help="hand length in mm: the starting hand's size (default: estimated from the points)")
+    p.add_argument("--hand-breadth", type=HAND_BREADTH, metavar="MM", default=85.0, help="hand breadth in mm")
+    p.add_argument("--rescale", action="store_true", help="the points' scale is arbitrary: rescale them so the "
+                   "hand measures --hand-length")
+    p.add_argument("--temporal-weight", type=_number(float, 0.0, what="a number >= 0"), default=0.0,
+                   metavar="M_PER_RAD", help="smoothness prior across frames (default 0: frames independent)")
+    p.add_argument("--no-plots", action="store_true", help="skip the figure")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    force(p)
+    p.set_defaults(func=cmd_fit_keypoints)
 
     p = sub.add_parser("info", help="versions, backend, and whether the native float32 FK kernel is in use")
     p.add_argument("--json", action="store_true", help="print JSON")

@@ -100,7 +100,7 @@ def test_console_script_help(capsys):
 
     parser = build_parser()
     for cmd in ("demo", "fk", "plot", "ik", "reconstruct", "report", "synth", "record", "emulate-glove", "calibrate",
-                "import", "fit-couplings", "fit-description", "export", "info"):
+                "import", "fit-couplings", "fit-description", "fit-keypoints", "export", "info"):
         assert cmd in r.stdout
         with pytest.raises(SystemExit) as e:  # the parser in process: one interpreter, not fifteen
             parser.parse_args([cmd, "--help"])

@@ -102,3 +102,50 @@ def test_real_data_bad_input_is_one_line(tmp_path, capsys):
                  "--variable", "X_Reach"])
     err = capsys.readouterr().err
     assert code == 2 and "no variable named 'X_Reach' (it has X_Manipulation_bySubject)" in err
+
+
+LEAP = ROOT.parent / "shared" / "data" / "leap-motion" / "leap-recordings.csv.gz"
+MEDIAPIPE = ROOT.parent / "shared" / "data" / "mediapipe"
+
+
+@pytest.mark.skipif(not LEAP.exists(), reason=f"shared Leap Motion data not found at {LEAP}")
+def test_leap_hands_calibrate_to_their_bone_lengths():
+    """Leap's skeleton has nearly constant bones: calibrated, the fit must find them (within
+    1 mm) and follow the points (median residual under 2 mm), hand by hand. Three hands of
+    different recordings (both sides) keep the suite short; docs/keypoints.md reports all."""
+    import warnings
+
+    import fitting
+    from jaxhand.io import read_keypoints
+
+    seqs = read_keypoints(LEAP)
+    assert len(seqs) == 22 and {s.side for s in seqs} == {"left", "right"}
+    picked = [s for s in seqs if s.label in ("Waiting-110fps", "grab", "three-claps hand 23")]
+    assert len(picked) == 3 and {s.side for s in picked} == {"left", "right"}
+    for seq in picked:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # identifiability notes on weakly seen bases
+            fit = fitting.fit_keypoints(seq.points, side=seq.side, calibrate=True)
+        bones = fitting.bone_length_table(seq.points)
+        for name in fitting.CALIBRATED_LINKS:
+            assert abs(fit.calibration["values_mm"][name] - 1000 * bones[name]) < 1.0, (seq.label, name)
+        assert np.nanmedian(fit.residual_mm) < 2.0, seq.label
+        assert (fit.status != 3).all()
+
+
+@pytest.mark.skipif(not MEDIAPIPE.exists(), reason=f"shared MediaPipe data not found at {MEDIAPIPE}")
+def test_mediapipe_frames_fit_within_limits(tmp_path, capsys):
+    import jaxhand
+
+    files = sorted(MEDIAPIPE.glob("*_landmarks.pbtxt"))
+    assert len(files) == 4
+    for path in files:
+        out = tmp_path / f"{path.stem}.csv"
+        _run(capsys, "fit-keypoints", path, out, "--calibrate", "--no-plots")
+        report = json.loads(out.with_suffix(".json").read_text())
+        (seq,) = report["sequences"]
+        assert seq["status"] == {"converged": 1} and seq["side_from"] == "file"
+        assert seq["residual_median_mm"] < 6.0
+        q = jaxhand.read_postures(out)
+        lim = jaxhand.joint_limits("active")
+        assert ((q >= lim.lower - 1e-6) & (q <= lim.upper + 1e-6)).all()

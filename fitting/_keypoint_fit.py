@@ -1,0 +1,461 @@
+"""Fit the hand to 21 keypoints per frame: wrist pose, joint angles and, optionally, the
+person's link lengths and palm, with standard errors.
+
+Per frame the work is ``jaxhand.solve_keypoints`` (the LM core). Around it:
+
+* **weights**: a confidence per point (``confidence``), times a robust loss's weights
+  (Huber, by iteratively reweighted least squares: points far off the fitted hand count
+  less), zero for missing (NaN) points;
+* **calibration** (``calibrate=True``): the 15 phalanx lengths (thumb L1-L3, each
+  finger's L5-L7) and the 5 finger bases' positions (the palm) shared by all frames.
+  Each outer step is a Gauss-Newton step on these parameters in which every frame's pose
+  and angles are eliminated (the Schur complement of the frames' normal equations, as in
+  bundle adjustment), then the frames are solved again; a step is kept only if the total
+  cost falls. The metacarpal lengths L4 are not separable from the base positions by
+  keypoints (only the MCP is seen) and are kept; without a wrist point, the palm's
+  position in the wrist frame is not observable either, and the middle finger's base is
+  kept as the anchor;
+* **standard errors** of every angle per frame, from the frame's Jacobian and the
+  keypoint noise (estimated from the residuals, or given), and of the calibrated
+  lengths from the Schur complement (the frames' own uncertainty integrated out);
+* an optional **temporal prior**: each frame's angles drawn towards the mean of its
+  neighbours' (a second pass), for sequences.
+"""
+
+from __future__ import annotations
+
+import functools
+import warnings
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxhand import (
+    BONES,
+    LINK_NAMES,
+    RESULT_NAMES,
+    HandGeometry,
+    bucket_size,
+    JointLimits,
+    estimate_hand_length,
+    joint_limits,
+    keypoints,
+    solve_keypoints,
+)
+
+from ._warnings import IdentifiabilityWarning
+
+_BREADTH_PER_LENGTH = 0.0850 / 0.1893  # the average hand's breadth / length
+CALIBRATED_LINKS = ("thumb_L1", "thumb_L2", "thumb_L3") + tuple(
+    f"{f}_L{i}" for f in ("index", "middle", "ring", "little") for i in (5, 6, 7))
+BASE_NAMES = tuple(f"{f}_base_{a}" for f in ("thumb", "index", "middle", "ring", "little") for a in "xyz")
+_LENGTH_SLOTS = [LINK_NAMES.index(n) for n in CALIBRATED_LINKS]
+
+
+@dataclass
+class KeypointFit:
+    """Result of ``fit_keypoints``.
+
+    Attributes:
+        q: ``(N, 24)`` radians, within the limits (NaN for an invalid frame).
+        wrist: ``(N, 4, 4)`` the wrist frame in the data's frame (metres).
+        geometry: the hand used (calibrated with ``calibrate=True``).
+        residual_mm: ``(N, 21)`` fitted-to-data distance per keypoint (NaN where missing).
+        status: ``(N,)`` per-frame result codes (``jaxhand.RESULT_NAMES``).
+        q_stderr: ``(N, 24)`` standard error of each angle, radians (from the frame's
+            Jacobian and ``noise_mm``).
+        noise_mm: the keypoint noise used for the errors (per axis), estimated from the
+            residuals unless given.
+        weights: ``(N, 21)`` the final per-point weights (confidence x robust loss).
+        scale: factor the points were multiplied by (1 unless ``hand_length`` rescaled them).
+        calibration: with ``calibrate=True``: ``values_mm``, ``stderr_mm``,
+            ``undetermined`` (names), ``kept`` (parameters not fitted, and why),
+            ``steps``, ``converged``; else None.
+        notes: what the fit decided and why.
+    """
+
+    q: np.ndarray
+    wrist: np.ndarray
+    geometry: HandGeometry
+    residual_mm: np.ndarray
+    status: np.ndarray
+    q_stderr: np.ndarray
+    noise_mm: float
+    weights: np.ndarray
+    scale: float = 1.0
+    calibration: dict | None = None
+    notes: list = field(default_factory=list)
+
+    @property
+    def status_names(self) -> list[str]:
+        return [RESULT_NAMES[int(c)] for c in self.status]
+
+    def summary(self) -> str:
+        counts = {RESULT_NAMES[c]: int(np.sum(self.status == c)) for c in np.unique(self.status)}
+        med = np.nanmedian(self.residual_mm) if np.isfinite(self.residual_mm).any() else float("nan")
+        lines = [f"{len(self.q)} frames: " + ", ".join(f"{v} {k}" for k, v in counts.items()),
+                 f"median keypoint residual {med:.2f} mm; noise {self.noise_mm:.2f} mm per axis"]
+        if self.calibration:
+            c = self.calibration
+            lines.append(f"calibrated in {c['steps']} steps (converged: {c['converged']}):")
+            for name in CALIBRATED_LINKS:
+                lines.append(f"  {name:14s} {c['values_mm'][name]:7.2f} +- {c['stderr_mm'][name]:.2f} mm")
+        lines += self.notes
+        return "\n".join(lines)
+
+
+def _check_points(points):
+    y = np.asarray(points, dtype=float)
+    if y.ndim != 3 or y.shape[1:] != (21, 3):
+        if y.ndim == 2 and y.shape == (21, 3):
+            y = y[None]
+        else:
+            raise ValueError(f"points must have shape (N, 21, 3) (KEYPOINT_NAMES order, metres), got {y.shape}")
+    if np.isinf(y).any():
+        raise ValueError("points contain inf (a missing point is NaN)")
+    present = np.isfinite(y).all(-1)
+    if not present.any():
+        raise ValueError("no point is finite: every keypoint is missing")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # frames with no point at all
+        c = np.nanmean(np.where(present[..., None], y, np.nan), axis=1, keepdims=True)
+        extent = np.nanmax(np.linalg.norm(y - c, axis=-1), axis=1)
+        med = float(np.nanmedian(extent))
+    if med > 0.5:
+        raise ValueError(f"the hand spans {med:.3g} units from its centre: points look like millimetres or pixels; "
+                         "pass metres (or state hand_length to rescale)")
+    if med < 0.01:
+        raise ValueError(f"the hand spans only {med:.3g} units from its centre: points look normalised; "
+                         "pass metres (or state hand_length to rescale)")
+    return y
+
+
+def _huber_weights(residual_mm, scale_mm):
+    r = np.nan_to_num(residual_mm, nan=0.0)
+    return np.where(r > scale_mm, scale_mm / np.maximum(r, 1e-12), 1.0)
+
+
+def _geometry(theta_mm, leaves, side, fit_bases):
+    """Calibration parameters (mm) over a start geometry's leaves -> a geometry (traced
+    or concrete). ``fit_bases``: the fingers whose base position is fitted."""
+    thumb0, fingers0, bases0 = leaves
+    th = jnp.asarray(theta_mm) / 1000.0
+    lengths = jnp.concatenate([jnp.asarray(thumb0), jnp.asarray(fingers0).ravel()])
+    lengths = lengths.at[np.asarray(_LENGTH_SLOTS)].set(th[:15])
+    offsets = jnp.zeros((5, 3), th.dtype)
+    if fit_bases:
+        offsets = offsets.at[np.asarray(fit_bases)].set(th[15:].reshape(-1, 3))
+    bases = jnp.asarray(bases0).at[:, :3, 3].add(offsets)
+    return HandGeometry.from_arrays(lengths[:3], lengths[3:].reshape(4, 4), bases, side)
+
+
+def _skew(v):
+    z = jnp.zeros_like(v[..., 0])
+    return jnp.stack([jnp.stack([z, -v[..., 2], v[..., 1]], -1), jnp.stack([v[..., 2], z, -v[..., 0]], -1),
+                      jnp.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+
+
+@functools.partial(jax.jit, static_argnames=("side", "fit_bases", "fit_theta", "fix_limits"))
+def _jacobians_jit(theta, leaves, q, wrist, y, sw, lo, hi, side, fit_bases, fit_theta, fix_limits):
+    R, t = wrist[:, :3, :3], wrist[:, :3, 3]
+
+    def one(qq, Rn, tn, yn, swn):
+        def model(th, qx):
+            return keypoints(_geometry(th, leaves, side, fit_bases), qx) @ Rn.T + tn[None]
+
+        def res(th, qx):
+            return (swn[:, None] * (model(th, qx) - yn)).ravel()
+
+        r = res(theta, qq)
+        Jq = jax.jacfwd(res, argnums=1)(theta, qq)
+        v = model(theta, qq) - tn[None]  # R k: the points about the wrist origin
+        J_rot = -(swn[:, None, None] * _skew(v)).reshape(-1, 3)  # d((I + [w]x) R k)/dw
+        J_t = (swn[:, None, None] * jnp.eye(3, dtype=v.dtype)[None]).reshape(-1, 3)
+        free = ~((qq <= lo + 1e-9) | (qq >= hi - 1e-9)) if fix_limits else jnp.ones(qq.shape, bool)
+        Jx = jnp.concatenate([J_rot, J_t, Jq * free[None]], -1)
+        Jth = jax.jacfwd(res, argnums=0)(theta, qq) if fit_theta else jnp.zeros((r.shape[0], 0), r.dtype)
+        return r, Jx, Jth, free
+
+    return jax.vmap(one)(q, R, t, jnp.where(jnp.isfinite(y), y, 0.0), sw)
+
+
+def _frame_jacobians(g0: HandGeometry, fit_bases, theta, q, wrist, y, sw, limits, fit_theta: bool,
+                     fix_limits: bool = True):
+    """Per frame: residual ``r (63,)``, ``J_x (63, 30)`` (wrist rotation, translation,
+    angles; with ``fix_limits``, joints at a limit are held: zero columns) and, if
+    ``fit_theta``, ``J_theta``."""
+    leaves = (jnp.asarray(g0.thumb_lengths), jnp.asarray(g0.finger_lengths), jnp.asarray(g0.bases))
+    n = len(q)
+    m = bucket_size(n)  # padded (zero weights) so that few programs are compiled
+
+    def pad(x, fill=0.0):
+        x = np.asarray(x, float)
+        return jnp.asarray(np.concatenate([x, np.full((m - n,) + x.shape[1:], fill)]))
+
+    out = _jacobians_jit(jnp.asarray(theta, float), leaves, pad(q), jnp.asarray(np.concatenate(
+        [np.asarray(wrist, float), np.broadcast_to(np.eye(4), (m - n, 4, 4))])), pad(y), pad(sw),
+        jnp.asarray(limits.lower), jnp.asarray(limits.upper), g0.side, tuple(fit_bases), bool(fit_theta),
+        bool(fix_limits))
+    return tuple(x[:n] for x in out)
+
+
+def _frame_information(Jx, free):
+    """``J_x^T J_x`` with fixed (limit) joints' rows and columns replaced by identity."""
+    H = jnp.einsum("nmi,nmj->nij", Jx, Jx)
+    fixed = jnp.concatenate([jnp.zeros(free.shape[:1] + (6,), bool), ~free], -1)
+    return H + jnp.eye(H.shape[-1])[None] * (fixed[:, None, :] | (jnp.diagonal(H, axis1=1, axis2=2) <= 0)[:, None, :])
+
+
+def fit_keypoints(points, confidence=None, geometry: HandGeometry | None = None, calibrate: bool = False, *,
+                  side: str | None = None, hand_length: float | None = None, loss: str = "huber",
+                  loss_scale_mm: float = 10.0, noise_mm: float | None = None, temporal_weight: float = 0.0,
+                  limits: JointLimits | None = None, max_steps: int = 40, robust_rounds: int = 2,
+                  calibration_steps: int = 12, prior_sd: float = 0.3, base_prior_sd_mm: float = 10.0) -> KeypointFit:
+    """Fit wrist pose and joint angles (and, with ``calibrate``, the hand) to keypoints.
+
+    Args:
+        points: ``(N, 21, 3)`` metres, ``jaxhand.KEYPOINT_NAMES`` (MediaPipe) order, any
+            frame; NaN for a missing point (``jaxhand.convert_keypoints`` reorders other
+            tools' points).
+        confidence: ``(N, 21)`` or ``(21,)`` per-point confidence in [0, 1] (a weight).
+        geometry: the hand; default: the average hand scaled to the points' hand length
+            (``jaxhand.estimate_hand_length``), on ``side``.
+        calibrate: also fit the phalanx lengths and finger bases shared by all frames.
+        side: ``"right"`` or ``"left"`` (default: the geometry's, else right).
+        hand_length: metres; states the hand's length, and the points are rescaled to it
+            (for keypoints whose scale is arbitrary, e.g. normalised).
+        loss: ``"huber"`` (robust: points further than ``loss_scale_mm`` from the fitted
+            hand count less) or ``"l2"``.
+        noise_mm: the keypoints' noise per axis for the standard errors (default:
+            estimated from the residuals, pooled over frames).
+        temporal_weight: metres per radian pulling each frame's angles towards the mean of
+            its neighbours' (0: frames are independent).
+        limits: joint limits (active Table III ranges by default).
+        prior_sd, base_prior_sd_mm: the calibration's weak priors: each length's relative
+            sd about its start, each base's offset sd (they matter only for few frames).
+
+    Returns:
+        ``KeypointFit``. Frames that fail keep their place, with their status.
+    """
+    y = _check_points(points)
+    n = y.shape[0]
+    notes = []
+    if loss not in ("huber", "l2"):
+        raise ValueError(f"loss must be 'huber' or 'l2', got {loss!r}")
+    if side is not None and side not in ("right", "left"):
+        raise ValueError(f"side must be 'right' or 'left', got {side!r}")
+    scale = 1.0
+    estimated = estimate_hand_length(y)
+    if hand_length is not None:
+        hand_length = float(hand_length)
+        if not 0.05 < hand_length < 0.4:
+            raise ValueError(f"hand_length is metres (wrist crease to middle fingertip), got {hand_length}")
+        if not np.isfinite(estimated):
+            raise ValueError("hand_length needs the middle finger's points to rescale the keypoints")
+        scale = hand_length / estimated
+        y = y * scale
+        notes.append(f"points rescaled by {scale:.4g} to a hand length of {hand_length * 1000:.1f} mm")
+        estimated = hand_length
+    if geometry is None:
+        if not np.isfinite(estimated):
+            raise ValueError("cannot estimate the hand's size (no middle finger points): pass geometry or hand_length")
+        geometry = HandGeometry.from_hand_size(estimated, estimated * _BREADTH_PER_LENGTH, side or "right")
+        notes.append(f"geometry: the average hand scaled to {estimated * 1000:.1f} mm (estimated from the points)")
+    elif side is not None and geometry.side != side:
+        geometry = geometry.mirrored()
+    limits = limits or joint_limits("active")
+    present = np.isfinite(y).all(-1)
+    conf = np.ones((n, 21)) if confidence is None else np.broadcast_to(np.asarray(confidence, float), (n, 21)).copy()
+    if np.any(~np.isfinite(conf) & present) or np.any(conf < 0):
+        raise ValueError("confidence must be finite and >= 0")
+    base_w = np.where(present, conf, 0.0)
+    weights = base_w.copy()
+
+    def solve(g, w, warm=None, prior=None, prior_weight=1e-5):
+        kw = {} if warm is None else {"q0": warm[0], "wrist0": warm[1]}
+        return solve_keypoints(g, y, weights=w, prior=prior, prior_weight=prior_weight, limits=limits,
+                               max_steps=max_steps, **kw)
+
+    sol = solve(geometry, weights)
+    for _ in range(robust_rounds if loss == "huber" else 0):
+        weights = base_w * _huber_weights(np.asarray(sol.residual_mm), loss_scale_mm)
+        sol = solve(geometry, weights, _warm(sol))
+
+    calibration = None
+    if calibrate:
+        geometry, sol, weights, calibration = _calibrate(y, geometry, sol, base_w, weights, solve, limits, loss,
+                                                         loss_scale_mm, prior_sd, base_prior_sd_mm, notes,
+                                                         calibration_steps)
+    if temporal_weight > 0 and n > 2:
+        q = np.asarray(sol.q)
+        neighbours = np.copy(q)
+        neighbours[1:-1] = 0.5 * (q[:-2] + q[2:])
+        ok = np.isfinite(neighbours).all(-1)
+        neighbours[~ok] = np.asarray(sol.q)[~ok]
+        prior = np.where(np.isfinite(neighbours), neighbours, 0.0)
+        sol = solve(geometry, weights, _warm(sol), prior=np.clip(prior, limits.lower, limits.upper),
+                    prior_weight=temporal_weight)
+        notes.append(f"temporal prior: {temporal_weight:g} m/rad towards the neighbours' mean")
+
+    q = np.asarray(sol.q)
+    status = np.asarray(sol.result)
+    stderr, noise = _angle_stderr(geometry, sol, y, weights, limits, noise_mm)
+    if (status != 0).any():
+        notes.append("frames not converged: " + ", ".join(
+            f"{int(np.sum(status == c))} {RESULT_NAMES[int(c)]}" for c in np.unique(status) if c != 0))
+    return KeypointFit(q, np.asarray(sol.wrist), geometry, np.asarray(sol.residual_mm), status, stderr, noise,
+                       weights, scale, calibration, notes)
+
+
+def _concrete(g) -> HandGeometry:
+    """A validated geometry with NumPy leaves (from a fit's arrays)."""
+    return HandGeometry(np.asarray(g.thumb_lengths), np.asarray(g.finger_lengths), np.asarray(g.bases), g.side)
+
+
+def _warm(sol):
+    ok = np.isfinite(np.asarray(sol.q)).all(-1)
+    if not ok.any():
+        return None
+    q = np.where(ok[:, None], np.asarray(sol.q), 0.0)
+    W = np.where(ok[:, None, None], np.asarray(sol.wrist), np.eye(4))
+    return q, W
+
+
+def _angle_stderr(geometry, sol, y, weights, limits, noise_mm):
+    """Per-frame angle standard errors: ``sigma^2 (J^T W J)^-1``, the frame's 30 unknowns."""
+    ok = np.asarray(sol.result) != 3
+    q = np.where(ok[:, None], np.asarray(sol.q), 0.0)
+    W = np.where(ok[:, None, None], np.asarray(sol.wrist), np.eye(4))
+    sw = np.sqrt(np.where(ok[:, None], weights, 0.0))
+    theta = np.concatenate([np.concatenate([np.asarray(geometry.thumb_lengths), np.asarray(geometry.finger_lengths).ravel()])[_LENGTH_SLOTS] * 1000.0])
+    # joints at a limit: their errors from the same curvature as if free (a held joint would
+    # claim no uncertainty at all)
+    r, Jx, _, free = _frame_jacobians(geometry, (), theta, q, W, y, sw, limits, False, fix_limits=False)
+    H = _frame_information(Jx, free)
+    ridge = 1e-12 * jnp.trace(H, axis1=1, axis2=2)[:, None, None] * jnp.eye(30)[None]
+    cov = jnp.linalg.inv(H + ridge)
+    if noise_mm is None:
+        present = (weights > 0) & ok[:, None]
+        dof = 3 * present.sum(-1) - 30
+        use = dof > 0
+        rss = np.sum(np.asarray(r) ** 2, -1)
+        sigma2 = float(np.sum(rss[use]) / max(np.sum(dof[use]), 1)) if use.any() else float("nan")
+        noise_mm = float(np.sqrt(sigma2) * 1000.0)
+    sigma = noise_mm / 1000.0
+    se = sigma * np.sqrt(np.maximum(np.asarray(jnp.diagonal(cov, axis1=1, axis2=2))[:, 6:], 0.0))
+    se[~ok] = np.nan
+    return se, float(noise_mm)
+
+
+def _reduced_system(g0, fit_bases, theta, sol, y, weights, limits):
+    """The calibration's normal equations with every frame's unknowns eliminated:
+    ``(S, g, r, ok, weights)``: ``S = sum_n J_t^T (I - J_x H_n^-1 J_x^T) J_t`` and the
+    reduced gradient, over the frames ``ok`` (not invalid), at the frames' solutions."""
+    ok = np.asarray(sol.result) != 3
+    q = np.where(ok[:, None], np.asarray(sol.q), 0.0)
+    Wr = np.where(ok[:, None, None], np.asarray(sol.wrist), np.eye(4))
+    weights = np.where(ok[:, None], weights, 0.0)
+    r, Jx, Jt, free = _frame_jacobians(g0, fit_bases, theta, q, Wr, y, np.sqrt(weights), limits, True)
+    H = _frame_information(Jx, free)
+    JtJx = jnp.einsum("nmk,nmi->nki", Jt, Jx)
+    Hinv_b = jnp.linalg.solve(H, jnp.concatenate([jnp.swapaxes(JtJx, 1, 2), jnp.einsum("nmi,nm->ni", Jx, r)[..., None]],
+                                                 -1))
+    S = np.asarray(jnp.sum(jnp.einsum("nmk,nml->nkl", Jt, Jt) - JtJx @ Hinv_b[..., :-1], 0))
+    g = np.asarray(jnp.sum(jnp.einsum("nmk,nm->nk", Jt, r) - (JtJx @ Hinv_b[..., -1:])[..., 0], 0))
+    return S, g, np.asarray(r), ok, weights
+
+
+def _calibrate(y, g0, sol, base_w, weights, solve, limits, loss, loss_scale_mm, prior_sd, base_prior_sd_mm, notes,
+               calibration_steps):
+    """Gauss-Newton on the shared lengths and bases, frames eliminated (Schur complement)."""
+    has_wrist = bool(np.isfinite(y[:, 0]).all(-1).any())
+    fit_bases = [0, 1, 2, 3, 4] if has_wrist else [0, 1, 3, 4]
+    names = list(CALIBRATED_LINKS) + [BASE_NAMES[3 * b + a] for b in fit_bases for a in range(3)]
+    kept = {f"{f}_L4": "not separable from the finger's base position by keypoints (only its MCP is seen)"
+            for f in ("index", "middle", "ring", "little")}
+    if not has_wrist:
+        kept.update({f"middle_base_{a}": "no wrist point: the palm's place in the wrist frame is not observed; "
+                     "the middle finger's base anchors it" for a in "xyz"})
+    lengths0 = np.concatenate([np.asarray(g0.thumb_lengths), np.asarray(g0.finger_lengths).ravel()])[_LENGTH_SLOTS]
+    theta0 = np.concatenate([lengths0 * 1000.0, np.zeros(3 * len(fit_bases))])
+    prior_sd_v = np.concatenate([prior_sd * lengths0 * 1000.0, np.full(3 * len(fit_bases), base_prior_sd_mm)])
+    P = 1.0 / prior_sd_v ** 2  # per parameter (mm^-2), scaled below to the data's units (m)
+
+    leaves = (np.asarray(g0.thumb_lengths), np.asarray(g0.finger_lengths), np.asarray(g0.bases))
+
+    def geometry_of(th):
+        return _geometry(th, leaves, g0.side, fit_bases)
+
+    def total_cost(s, th):
+        c = np.asarray(s.cost)
+        return float(np.sum(c[np.isfinite(c)]) + 0.5e-6 * np.sum(P * (th - theta0) ** 2))
+
+    theta = theta0.copy()
+    cost = total_cost(sol, theta)
+    lam = 1e-3
+    steps, converged = 0, False
+    for steps in range(1, calibration_steps + 1):
+        S, g, _r, _ok, _w = _reduced_system(g0, fit_bases, theta, sol, y, weights, limits)
+        S_post = S + 1e-6 * np.diag(P)
+        g_post = g + 1e-6 * P * (theta - theta0)
+        accepted = False
+        for _ in range(8):
+            step = -np.linalg.solve(S_post + lam * np.diag(np.diag(S_post)), g_post)
+            trial = theta + step
+            if np.any(trial[:15] <= 1.0):  # lengths stay positive (mm)
+                lam *= 8
+                continue
+            g_try = _concrete(geometry_of(trial))
+            # the robust weights stay as they are within the calibration (the cost compared
+            # must be one function); they are renewed once it has converged
+            s_try = solve(g_try, weights, _warm(sol))
+            c_try = total_cost(s_try, trial)
+            if c_try < cost:
+                rel = (cost - c_try) / max(cost, 1e-300)
+                theta, sol, cost = trial, s_try, c_try
+                lam = max(lam / 3, 1e-9)
+                accepted = True
+                break
+            lam *= 8
+        if not accepted or rel < 1e-7 or np.max(np.abs(step)) < 1e-4:
+            converged = True
+            break
+    if loss == "huber":
+        weights = base_w * _huber_weights(np.asarray(sol.residual_mm), loss_scale_mm)
+        sol = solve(_concrete(geometry_of(theta)), weights, _warm(sol))
+    # final information, for the errors
+    S, _g, r, ok, weights = _reduced_system(g0, fit_bases, theta, sol, y, weights, limits)
+    present = (weights > 0) & ok[:, None]
+    dof = max(int(3 * present.sum() - 30 * ok.sum() - len(theta)), 1)
+    sigma2 = float(np.sum(np.asarray(r) ** 2) / dof)  # m^2 per weighted coordinate
+    info = S / sigma2 + np.diag(P)  # mm^-2: data (J in m per mm) plus prior
+    cov = np.linalg.inv(info)
+    se = np.sqrt(np.maximum(np.diag(cov), 0))
+    # identifiable from the data alone? a parameter whose data information is far below the prior's
+    data_info = np.diag(S) / sigma2
+    undetermined = [nm for nm, d, p in zip(names, data_info, P) if d < p]
+    if undetermined:
+        warnings.warn("keypoints barely determine " + ", ".join(undetermined) + " (their values follow the prior)",
+                      IdentifiabilityWarning, stacklevel=3)
+    geometry = _concrete(geometry_of(theta))
+    values = dict(zip(names, theta.tolist()))
+    for b in fit_bases:  # report base positions, not offsets
+        for a in range(3):
+            values[BASE_NAMES[3 * b + a]] = float(np.asarray(geometry.bases)[b, a, 3] * 1000.0)
+    calibration = {"values_mm": values, "stderr_mm": dict(zip(names, se.tolist())), "undetermined": undetermined,
+                   "kept": kept, "steps": steps, "converged": converged, "names": names,
+                   "correlation": cov / np.outer(se, se)}
+    notes.append(f"calibrated {len(names)} parameters over {int(ok.sum())} frames; kept: "
+                 + ", ".join(sorted(kept)))
+    return geometry, sol, weights, calibration
+
+
+def bone_length_table(points) -> dict:
+    """Median length of each model bone in keypoints ``(N, 21, 3)`` (metres), by link name."""
+    from jaxhand import bone_lengths
+
+    med = np.nanmedian(bone_lengths(points).reshape(-1, len(BONES)), axis=0)
+    return {name: float(v) for (_p, _c, name), v in zip(BONES, med)}
+

@@ -1,0 +1,180 @@
+"""The 21 keypoints of the model (MediaPipe's order) and converters to other orders.
+
+A keypoint is a joint centre or a fingertip, read off the one closed form of the chains
+(``_fk._chain_points_closed_form``):
+
+* ``wrist``: the wrist frame's origin (the wrist crease centre);
+* ``thumb_cmc``: the thumb's base, on the TMC joint; ``thumb_mcp``, ``thumb_ip``,
+  ``thumb_tip``: the ends of links L1, L2, L3;
+* ``<finger>_mcp``: the end of the metacarpal link L4 (the MCP joint); ``_pip``, ``_dip``,
+  ``_tip``: the ends of L5, L6, L7.
+
+Other tools order and name the hand's points differently; ``KEYPOINT_ORDERS`` holds
+each as a table of jaxhand keypoint names (``None`` where the model has no such point),
+and ``convert_keypoints`` maps arrays between them.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._fk import _chain_points_closed_form, _effective_angles, _finger_chain, _finger_effective, _in_wrist_frame, _thumb_chain
+from ._geometry import HandGeometry, check_geometry
+from ._names import FINGERS, N_JOINTS
+from ._trig import sincos
+from ._validate import check_angles, check_last_axes
+
+KEYPOINT_NAMES: tuple[str, ...] = ("wrist", "thumb_cmc", "thumb_mcp", "thumb_ip", "thumb_tip") + tuple(
+    f"{f}_{p}" for f in FINGERS[1:] for p in ("mcp", "pip", "dip", "tip"))
+N_KEYPOINTS = len(KEYPOINT_NAMES)  # 21
+KEYPOINT_INDEX = {name: i for i, name in enumerate(KEYPOINT_NAMES)}
+# Which keypoints move with which finger's joints (the wrist and thumb_cmc move with none)
+KEYPOINT_FINGER: tuple[int, ...] = (-1, -1, 0, 0, 0) + tuple(k for k in range(1, 5) for _ in range(4))
+
+# MANO's 16 joints (wrist, then index, middle, little, ring, thumb, three each, in the
+# order of the MANO layer's J_regressor) followed by the five tips in the common
+# "thumb, index, middle, ring, little" convention of the MANO keypoint layers.
+_MANO = (["wrist"]
+         + [f"{f}_{p}" for f in ("index", "middle", "little", "ring") for p in ("mcp", "pip", "dip")]
+         + ["thumb_cmc", "thumb_mcp", "thumb_ip"]
+         + [f"{f}_tip" for f in FINGERS])
+# Leap Motion (v2 skeletal API, the bones' joints): per finger carp, mcp, pip, dip, tip.
+# Leap's thumb has a zero-length metacarpal, so its "carp" and "mcp" both lie on the TMC
+# joint and its "pip" is the thumb's MCP (docs/keypoints.md argues the mapping). Leap
+# gives no wrist point in its finger data; its finger "carp" points (the carpal ends of
+# the metacarpals) are not model points.
+_LEAP = []
+for _f in FINGERS:
+    if _f == "thumb":
+        _LEAP += [None, "thumb_cmc", "thumb_mcp", "thumb_ip", "thumb_tip"]
+    else:
+        _LEAP += [None, f"{_f}_mcp", f"{_f}_pip", f"{_f}_dip", f"{_f}_tip"]
+
+KEYPOINT_ORDERS: dict[str, tuple[str | None, ...]] = {
+    "jaxhand": KEYPOINT_NAMES,
+    "mediapipe": KEYPOINT_NAMES,  # the model's order is MediaPipe's
+    "openpose": KEYPOINT_NAMES,  # OpenPose's 21 hand points are ordered as MediaPipe's
+    "mano": tuple(_MANO),
+    "leap": tuple(_LEAP),
+}
+LEAP_POINT_NAMES: tuple[str, ...] = tuple(f"{f}_{p}" for f in FINGERS for p in ("carp", "mcp", "pip", "dip", "tip"))
+
+
+def _order(name: str) -> tuple:
+    try:
+        return KEYPOINT_ORDERS[name]
+    except KeyError:
+        raise ValueError(f"unknown keypoint order {name!r}; known: {', '.join(KEYPOINT_ORDERS)}") from None
+
+
+def convert_keypoints(points, source: str, target: str = "jaxhand"):
+    """Reorder keypoints ``(*, n_source, 3)`` from one tool's order to another's.
+
+    Orders are the tables of ``KEYPOINT_ORDERS`` (``"mediapipe"``, ``"openpose"``,
+    ``"mano"`` (16 joints + 5 tips), ``"leap"`` (5 fingers x carp, mcp, pip, dip, tip)).
+    A target point the source does not have is NaN (a missing point, which
+    ``fit_keypoints`` skips); source points the target has no place for are dropped.
+    Works on NumPy and JAX arrays alike; units are untouched.
+    """
+    src, dst = _order(source), _order(target)
+    shape = np.shape(points)
+    if len(shape) < 2 or shape[-2] != len(src) or shape[-1] != 3:
+        raise ValueError(f"{source} keypoints must have shape (..., {len(src)}, 3), got {tuple(shape)}")
+    where = {name: i for i, name in enumerate(src) if name is not None}
+    xp = jnp if isinstance(points, jax.Array) else np
+    points = xp.asarray(points)
+    if not xp.issubdtype(points.dtype, xp.floating):
+        points = points.astype(float)
+    nan = xp.full(shape[:-2] + (3,), np.nan, points.dtype)
+    cols = [points[..., where[name], :] if name in where else nan for name in dst]
+    return xp.stack(cols, axis=-2)
+
+
+def _keypoints_from_angles(thumb_lengths, finger_lengths, bases, q, side):
+    """``(..., 24)`` -> ``(..., 21, 3)``: the closed form's link ends in the wrist frame."""
+    dtype = q.dtype
+    thumb_lengths, finger_lengths, bases = thumb_lengths.astype(dtype), finger_lengths.astype(dtype), bases.astype(dtype)
+    s, c = sincos(_effective_angles(q))
+    chains = _chain_points_closed_form(thumb_lengths, finger_lengths, [s[..., i] for i in range(N_JOINTS)],
+                                       [c[..., i] for i in range(N_JOINTS)])
+    zero = jnp.zeros_like(q[..., 0])
+    points = [[zero, zero, zero], [bases[0, r, 3] + zero for r in range(3)]]
+    for f, (_R, ends) in enumerate(chains):
+        points += [_in_wrist_frame(bases[f], None, p, side)[1] for p in ends]
+    return jnp.stack([jnp.stack(p, -1) for p in points], -2)
+
+
+def _finger_keypoints(f, lengths, base, qf, side):
+    """One finger's moving keypoints from its own angles ``qf (..., n_f)``: ``(..., 3, 3)``
+    for the thumb (MCP, IP, tip), ``(..., 4, 3)`` for the others (MCP, PIP, DIP, tip), in
+    the wrist frame; the same closed form as ``keypoints`` (a small program for solvers)."""
+    s, c = sincos(jnp.stack(_finger_effective(f, [qf[..., i] for i in range(qf.shape[-1])]), -1))
+    s, c = [s[..., i] for i in range(s.shape[-1])], [c[..., i] for i in range(c.shape[-1])]
+    _R, ends = (_thumb_chain if f == 0 else _finger_chain)(lengths, s, c)
+    return jnp.stack([jnp.stack(_in_wrist_frame(base, None, p, side)[1], -1) for p in ends], -2)
+
+
+_keypoints_core = jax.jit(_keypoints_from_angles, static_argnames=("side",))
+
+
+def keypoints(geometry: HandGeometry, q):
+    """The 21 keypoints of ``KEYPOINT_NAMES`` in the wrist frame.
+
+    Args:
+        geometry: a ``HandGeometry``.
+        q: ``(*, 24)`` joint angles, radians.
+
+    Returns:
+        ``(*, 21, 3)`` metres, in the dtype of ``q``. ``keypoints(g, q)[..., [4, 8, 12,
+        16, 20], :]`` are ``fingertip_positions(g, q)``.
+    """
+    check_geometry(geometry)
+    q = check_angles(q)
+    return _keypoints_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, q, geometry.side)
+
+
+# consecutive keypoints joined by a link of the model: (parent, child, link name)
+BONES: tuple[tuple[str, str, str], ...] = (
+    ("thumb_cmc", "thumb_mcp", "thumb_L1"), ("thumb_mcp", "thumb_ip", "thumb_L2"), ("thumb_ip", "thumb_tip", "thumb_L3"),
+) + tuple((f"{f}_{a}", f"{f}_{b}", f"{f}_L{n}") for f in FINGERS[1:]
+          for a, b, n in (("mcp", "pip", 5), ("pip", "dip", 6), ("dip", "tip", 7)))
+
+
+def bone_lengths(points) -> np.ndarray:
+    """``(*, 21, 3)`` keypoints -> ``(*, 15)`` distances along ``BONES`` (same unit; NaN
+    where a point is missing). For a model hand these are its link lengths."""
+    points = check_last_axes(np.asarray(points, float), (21, 3), "points", "21 keypoints")
+    a = np.asarray(points)
+    i = [KEYPOINT_INDEX[p] for p, _c, _n in BONES]
+    j = [KEYPOINT_INDEX[c] for _p, c, _n in BONES]
+    return np.linalg.norm(a[..., j, :] - a[..., i, :], axis=-1)
+
+
+@functools.lru_cache(maxsize=1)
+def _middle_fractions() -> float:
+    from ._geometry import _PHALANX_FRACTIONS
+
+    return float(sum(_PHALANX_FRACTIONS["middle"]))
+
+
+def estimate_hand_length(points) -> float:
+    """Hand length (wrist crease to middle fingertip, the unit of ``points``) from
+    keypoints ``(*, 21, 3)``: the median over frames of the wrist-to-middle-MCP distance
+    plus the middle finger's three phalanges, or, without a wrist point, the phalanges
+    over their anthropometric fraction of hand length. NaN when neither is measurable."""
+    a = np.asarray(points, float).reshape(-1, 21, 3)
+    k = KEYPOINT_INDEX
+    phal = (np.linalg.norm(a[:, k["middle_pip"]] - a[:, k["middle_mcp"]], axis=-1)
+            + np.linalg.norm(a[:, k["middle_dip"]] - a[:, k["middle_pip"]], axis=-1)
+            + np.linalg.norm(a[:, k["middle_tip"]] - a[:, k["middle_dip"]], axis=-1))
+    palm = np.linalg.norm(a[:, k["middle_mcp"]] - a[:, k["wrist"]], axis=-1)
+    with_wrist = palm + phal
+    if np.isfinite(with_wrist).any():
+        return float(np.nanmedian(with_wrist))
+    if np.isfinite(phal).any():
+        return float(np.nanmedian(phal) / _middle_fractions())
+    return float("nan")

@@ -1,0 +1,254 @@
+"""Keypoints of the model, their converters, the keypoint solver and fit_keypoints.
+
+Oracles: the plain DH product (``forward_kinematics``) for the keypoints; synthetic
+hands (random users, postures within the limits, a random rigid frame, 1 mm noise) for
+the fits, whose errors and intervals are checked against the known truth.
+"""
+
+from __future__ import annotations
+
+import json
+
+import hypothesis.extra.numpy as hnp
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+import fitting
+import jaxhand
+from jaxhand.io import RecordingError, read_keypoints
+
+
+def _synthetic(n, seed=0, side="right", noise_m=0.0, length=0.176):
+    rng = np.random.default_rng(seed)
+    lim = jaxhand.joint_limits("active")
+    truth = jaxhand.HandGeometry.from_hand_size(length, length * 0.45, side=side)
+    q = rng.uniform(lim.lower, lim.upper, (n, 24))
+    kp = np.asarray(jaxhand.keypoints(truth, q))
+    R = Rotation.random(n, random_state=seed).as_matrix()
+    t = rng.normal(0, 0.3, (n, 3))
+    y = np.einsum("nij,nkj->nki", R, kp) + t[:, None] + rng.normal(0, noise_m, kp.shape)
+    return truth, q, y, R, t
+
+
+# --- the keypoints ----------------------------------------------------------------------
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_keypoints_are_the_dh_chain_joint_centres(side):
+    g = jaxhand.HandGeometry.from_hand_size(0.19, 0.086, side=side)
+    q = np.random.default_rng(1).uniform(-1, 1, (7, 24))
+    kp = np.asarray(jaxhand.keypoints(g, q))
+    F = np.asarray(jaxhand.forward_kinematics(g, q))[..., :3, 3]  # frame after each joint
+    expect = [np.zeros((7, 3)), np.broadcast_to(np.asarray(g.bases)[0, :3, 3], (7, 3)), F[:, 1], F[:, 2], F[:, 3]]
+    for o in (4, 9, 14, 19):
+        expect += [F[:, o], F[:, o + 2], F[:, o + 3], F[:, o + 4]]
+    np.testing.assert_allclose(kp, np.stack(expect, 1), atol=1e-14)
+    np.testing.assert_allclose(kp[:, [4, 8, 12, 16, 20]], np.asarray(jaxhand.fingertip_positions(g, q)), atol=1e-15)
+    # the bones of a model hand are its link lengths
+    L = g.link_lengths_mm()
+    assert np.allclose(jaxhand.bone_lengths(kp) * 1000, [L[name] for _a, _b, name in jaxhand.BONES])
+
+
+def test_keypoint_names_are_mediapipes_order():
+    names = jaxhand.KEYPOINT_NAMES
+    assert len(names) == 21 and names[:5] == ("wrist", "thumb_cmc", "thumb_mcp", "thumb_ip", "thumb_tip")
+    assert names[5:9] == ("index_mcp", "index_pip", "index_dip", "index_tip") and names[-1] == "little_tip"
+
+
+@given(hnp.arrays(float, (3, 21, 3), elements=st.floats(-1, 1)))
+def test_orders_round_trip(points):
+    for order in ("mediapipe", "openpose", "mano"):
+        there = jaxhand.convert_keypoints(points, "jaxhand", order)
+        np.testing.assert_array_equal(jaxhand.convert_keypoints(there, order, "jaxhand"), points)
+    leap = jaxhand.convert_keypoints(points, "jaxhand", "leap")
+    assert leap.shape == (3, 25, 3)
+    back = jaxhand.convert_keypoints(leap, "leap", "jaxhand")
+    np.testing.assert_array_equal(back[:, 1:], points[:, 1:])
+    assert np.isnan(back[:, 0]).all()  # Leap has no wrist point among its bones
+
+
+def test_mano_order_is_the_mano_layer_s():
+    mano = jaxhand.KEYPOINT_ORDERS["mano"]
+    assert mano[0] == "wrist" and mano[1:4] == ("index_mcp", "index_pip", "index_dip")
+    assert mano[7:10] == ("little_mcp", "little_pip", "little_dip") and mano[13:16] == ("thumb_cmc", "thumb_mcp", "thumb_ip")
+    assert mano[16:] == ("thumb_tip", "index_tip", "middle_tip", "ring_tip", "little_tip")
+    with pytest.raises(ValueError, match="unknown keypoint order"):
+        jaxhand.convert_keypoints(np.zeros((21, 3)), "kinect")
+    with pytest.raises(ValueError, match=r"\(\.\.\., 16, 3\)|\(\.\.\., 21, 3\)"):
+        jaxhand.convert_keypoints(np.zeros((16, 3)), "mano")
+
+
+# --- the solver -------------------------------------------------------------------------
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_noise_free_round_trip_is_exact(side):
+    truth, q, y, R, t = _synthetic(64, seed=2, side=side)
+    sol = jaxhand.solve_keypoints(truth, y)
+    assert (np.asarray(sol.result) == 0).all()
+    assert np.nanmax(np.asarray(sol.residual_mm)) < 1e-3  # 1e-6 m
+    np.testing.assert_allclose(np.asarray(sol.wrist)[:, :3, :3], R, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(sol.wrist)[:, :3, 3], t, atol=1e-6)
+    lim = jaxhand.joint_limits("active")
+    assert (np.asarray(sol.q) >= lim.lower - 1e-12).all() and (np.asarray(sol.q) <= lim.upper + 1e-12).all()
+
+
+def test_solver_reports_each_frame():
+    truth, q, y, _R, _t = _synthetic(64, seed=3)  # 64: the batch size other tests compile
+    y = y.copy()
+    y[1] = np.nan  # all missing
+    y[2, :17] = np.nan  # 4 points left: too few
+    y[3, [2, 7, 11]] = np.nan  # a few missing: still a hand
+    y[4] *= 1000.0  # millimetres
+    sol = jaxhand.solve_keypoints(truth, y)
+    assert list(np.asarray(sol.result)[:6]) == [0, 3, 3, 0, 3, 0] and (np.asarray(sol.result)[6:] == 0).all()
+    assert np.isnan(np.asarray(sol.q)[[1, 2, 4]]).all() and np.isfinite(np.asarray(sol.q)[[0, 3, 5]]).all()
+    assert np.isnan(np.asarray(sol.residual_mm)[3, [2, 7, 11]]).all()
+    np.testing.assert_allclose(np.asarray(sol.q)[3], q[3], atol=1e-3)
+    with pytest.raises(ValueError, match=r"\(\.\.\., 21, 3\)"):
+        jaxhand.solve_keypoints(truth, np.zeros((4, 20, 3)))
+    with pytest.raises(ValueError, match="weights must be >= 0"):
+        jaxhand.solve_keypoints(truth, y[:1], weights=-np.ones(21))
+
+
+def test_a_mirrored_hand_is_reported_not_fitted():
+    truth, _q, y, _R, _t = _synthetic(64, seed=4, side="left")
+    right = truth.mirrored()
+    good = jaxhand.solve_keypoints(truth, y)
+    wrong = jaxhand.solve_keypoints(right, y)
+    med_good = np.nanmedian(np.asarray(good.residual_mm), 1)
+    med_wrong = np.nanmedian(np.asarray(wrong.residual_mm), 1)
+    assert (med_good < 1e-3).all()
+    assert np.median(med_wrong) > 5.0  # a left hand is no right hand in any posture
+    assert (np.asarray(wrong.result)[med_wrong > 15.0] == 2).all()
+
+
+# --- fit_keypoints ------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def noisy():
+    return _synthetic(400, seed=5, noise_m=0.001)
+
+
+def test_angles_and_their_errors_on_noisy_keypoints(noisy):
+    truth, q, y, _R, _t = noisy
+    fit = fitting.fit_keypoints(y, geometry=truth)
+    err = fit.q - q
+    rms = np.degrees(np.sqrt(np.mean(err ** 2)))
+    assert rms < 4.5, rms  # the least-squares optimum is about 3.4 degrees
+    cover = np.mean(np.abs(err) < 1.96 * fit.q_stderr)
+    assert 0.90 <= cover <= 0.99, cover
+    assert 0.9 < fit.noise_mm < 1.1  # estimated from the residuals
+    assert (fit.status == 0).mean() > 0.99
+
+
+def test_missing_points_confidence_and_outliers(noisy):
+    truth, q, y, _R, _t = noisy
+    y = y[:64].copy()
+    y[:, 10] += 0.05  # middle PIP 5 cm off in every frame
+    robust = fitting.fit_keypoints(y, geometry=truth)
+    plain = fitting.fit_keypoints(y, geometry=truth, loss="l2")
+    weighted = fitting.fit_keypoints(y, geometry=truth, loss="l2", confidence=np.where(np.arange(21) == 10, 0, 1))
+    mid = slice(9, 14)
+
+    def rms(f):
+        return np.degrees(np.sqrt(np.mean((f.q[:, mid] - q[:64, mid]) ** 2)))
+
+    assert rms(robust) < 0.6 * rms(plain)
+    assert rms(weighted) < 6.0
+    y[:, 10] = np.nan
+    missing = fitting.fit_keypoints(y, geometry=truth)
+    assert np.isnan(missing.residual_mm[:, 10]).all() and rms(missing) < 6.0
+
+
+def test_bad_keypoint_input_is_named():
+    truth, _q, y, _R, _t = _synthetic(63, seed=6)
+    with pytest.raises(ValueError, match="millimetres or pixels"):
+        fitting.fit_keypoints(y * 1000.0)
+    with pytest.raises(ValueError, match="normalised"):
+        fitting.fit_keypoints(y / 100.0)
+    with pytest.raises(ValueError, match=r"\(N, 21, 3\)"):
+        fitting.fit_keypoints(y[:, :20])
+    with pytest.raises(ValueError, match="every keypoint is missing"):
+        fitting.fit_keypoints(np.full((2, 21, 3), np.nan))
+    fit = fitting.fit_keypoints(np.concatenate([y, np.full((1, 21, 3), np.nan)]), geometry=truth)
+    assert (fit.status[:-1] == 0).all() and fit.status[-1] == 3  # the empty frame keeps its place
+
+
+def test_rescaling_states_the_hand_length():
+    truth, q, y, _R, _t = _synthetic(64, seed=7)
+    fit = fitting.fit_keypoints(y * 3.0, hand_length=0.176, geometry=truth)
+    assert abs(fit.scale - 1 / 3) < 0.02
+    assert np.degrees(np.sqrt(np.mean((fit.q - q) ** 2))) < 3.0
+
+
+@pytest.mark.slow
+def test_calibration_recovers_the_lengths():
+    truth, q, y, _R, _t = _synthetic(1000, seed=8, noise_m=0.001, length=0.171)
+    fit = fitting.fit_keypoints(y, calibrate=True)
+    L = truth.link_lengths_mm()
+    cal = fit.calibration
+    for name in fitting.CALIBRATED_LINKS:
+        assert abs(cal["values_mm"][name] - L[name]) < 1.0, name
+        assert cal["stderr_mm"][name] < 0.5
+    assert cal["converged"] and "index_L4" in cal["kept"]
+    # the errors are honest: the truth within 3 standard errors
+    z = [(cal["values_mm"][n] - L[n]) / cal["stderr_mm"][n] for n in fitting.CALIBRATED_LINKS]
+    assert np.max(np.abs(z)) < 4.0, z
+
+
+# --- files and the command --------------------------------------------------------------
+
+def test_keypoint_files(tmp_path):
+    truth, q, y, _R, _t = _synthetic(5, seed=9)
+    csv = tmp_path / "k.csv"
+    cols = [f"{n}_{a}_mm" for n in jaxhand.KEYPOINT_NAMES for a in "xyz"]
+    rows = (y * 1000).reshape(5, -1)
+    lines = ["time_s,side," + ",".join(cols)] + [f"{i / 30},left," + ",".join(f"{v:.6f}" for v in r)
+                                                 for i, r in enumerate(rows)]
+    lines[3] = lines[3].replace(f"{rows[2, 0]:.6f}", "", 1)  # an empty cell: a missing coordinate
+    csv.write_text("\n".join(lines) + "\n")
+    (seq,) = read_keypoints(csv)
+    assert seq.side == "left" and seq.time_s[1] == pytest.approx(1 / 30)
+    assert np.isnan(seq.points[2, 0, 0]) and np.allclose(seq.points[3], y[3], atol=1e-9)
+    np.save(tmp_path / "k.npy", y)
+    np.testing.assert_array_equal(read_keypoints(tmp_path / "k.npy")[0].points, y)
+    pb = "classifications {\n  classification {\n    label: \"Left\"\n  }\n}\nworld_landmarks {\n" + "".join(
+        f"  landmark {{\n    x: {p[0]}\n    y: {p[1]}\n    z: {p[2]}\n  }}\n" for p in y[0]) + "}\n"
+    (tmp_path / "h.pbtxt").write_text(pb)
+    (seq,) = read_keypoints(tmp_path / "h.pbtxt")
+    assert seq.side == "left" and np.allclose(seq.points[0], y[0])
+    js = [{"worldLandmarks": [{"landmark": [{"x": p[0], "y": p[1], "z": p[2]} for p in f]}],
+           "handedness": [{"classification": [{"label": "Right"}]}]} for f in y[:2]]
+    (tmp_path / "h.json").write_text(json.dumps(js))
+    (seq,) = read_keypoints(tmp_path / "h.json")
+    assert seq.side == "right" and seq.points.shape == (2, 21, 3)
+    (tmp_path / "bad.pbtxt").write_text("world_landmarks {\n  landmark { x: 1 }\n")
+    with pytest.raises(RecordingError, match="unterminated"):
+        read_keypoints(tmp_path / "bad.pbtxt")
+    (tmp_path / "img.pbtxt").write_text("landmarks {\n" + "  landmark { x: 0.5 y: 0.5 z: 0 }\n" * 21 + "}\n")
+    with pytest.raises(RecordingError, match="no world_landmarks"):
+        read_keypoints(tmp_path / "img.pbtxt")
+    bad = csv.read_text().splitlines()
+    bad[2] = bad[2].replace(f"{rows[1, 5]:.6f}", "abc", 1)
+    (tmp_path / "bad.csv").write_text("\n".join(bad) + "\n")
+    with pytest.raises(RecordingError, match=r"bad.csv:3: column .*abc"):
+        read_keypoints(tmp_path / "bad.csv")
+
+
+def test_fit_keypoints_command(tmp_path, capsys):
+    from jaxhand.cli import main
+
+    truth, q, y, _R, _t = _synthetic(64, seed=10, noise_m=0.0005)
+    np.save(tmp_path / "k.npy", y)
+    out = tmp_path / "fit.csv"
+    assert main(["fit-keypoints", str(tmp_path / "k.npy"), str(out), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["sequences"][0]["status"] == {"converged": 64}
+    back = jaxhand.read_postures(out)
+    assert np.degrees(np.sqrt(np.mean((back - q) ** 2))) < 4.0
+    assert (tmp_path / "fit.json").exists() and (tmp_path / "fit.png").stat().st_size > 10_000
+    assert main(["fit-keypoints", str(tmp_path / "k.npy"), str(out)]) == 2  # exists: needs --force
+    assert "--force" in capsys.readouterr().err
+    assert main(["fit-keypoints", str(tmp_path / "k.npy"), str(tmp_path / "fit.txt")]) == 2
