@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxhand import JOINT_NAMES, KEYPOINT_NAMES, RESULT_NAMES, HandGeometry
+from jaxhand import JOINT_NAMES, KEYPOINT_NAMES, RESULT_NAMES, HandGeometry, estimate_hand_length
 from jaxhand.io import atomic_output, read_keypoints
 
 from ._keypoint_fit import CALIBRATED_LINKS, KeypointFit, fit_keypoints
@@ -90,6 +90,12 @@ def _rows(index: int, fit: KeypointFit, time_s) -> np.ndarray:
 
 def _fit_sequence(points, side, calibrate, hand_length, geometry, calibration_frames, progress, **options):
     n = len(points)
+    if hand_length is not None and not calibrate and n > CHUNK_FRAMES:
+        # one scale for the whole sequence, not one per chunk
+        scale = hand_length / estimate_hand_length(points)
+        points = points * scale
+        geometry = geometry or HandGeometry.from_hand_size(hand_length, hand_length * 0.449, side)
+        hand_length = None
     if calibrate and n > calibration_frames:
         pick = np.unique(np.linspace(0, n - 1, calibration_frames).round().astype(int))
         cal = fit_keypoints(points[pick], geometry=geometry, calibrate=True, side=side, hand_length=hand_length,
@@ -104,7 +110,7 @@ def _fit_sequence(points, side, calibrate, hand_length, geometry, calibration_fr
     parts = []
     for start in range(0, n, CHUNK_FRAMES):
         parts.append(fit_keypoints(points[start:start + CHUNK_FRAMES] * scale, geometry=geometry, side=side,
-                                   noise_mm=None, **options))
+                                   **options))
         if progress is not None:
             progress(min(start + CHUNK_FRAMES, n))
     cat = {k: np.concatenate([getattr(p, k) for p in parts]) for k in

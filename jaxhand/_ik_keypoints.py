@@ -259,8 +259,8 @@ def solve_keypoints(geometry: HandGeometry, points, *, weights=None, q0=None, wr
             it a temporal prior).
         limits: joint limits (active Table III ranges by default).
         max_steps: LM steps at most per frame.
-        poor_fit_mm: a converged frame whose median residual exceeds this is reported
-            as unreachable (result 2).
+        poor_fit_mm: a frame whose median residual exceeds this is reported as
+            unreachable (result 2), converged or not.
 
     Returns:
         ``KeypointSolution``; never raises for a frame that failed: its ``result`` says why.

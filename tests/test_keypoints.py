@@ -112,6 +112,21 @@ def test_solver_reports_each_frame():
         jaxhand.solve_keypoints(truth, y[:1], weights=-np.ones(21))
 
 
+def test_same_outcome_under_jit():
+    """Inside a user's jit the solver runs one pass of the full step count (no host-side
+    second pass), and reports the same frames the same way."""
+    import jax
+
+    truth, q, y, _R, _t = _synthetic(64, seed=11)
+    y = y.copy()
+    y[0] = np.nan
+    eager = jaxhand.solve_keypoints(truth, y)
+    jitted = jax.jit(lambda pts: jaxhand.solve_keypoints(truth, pts))(y)
+    np.testing.assert_array_equal(np.asarray(jitted.result), np.asarray(eager.result))
+    np.testing.assert_allclose(np.asarray(jitted.q)[1:], np.asarray(eager.q)[1:], atol=1e-6)
+    assert np.isnan(np.asarray(jitted.q)[0]).all()
+
+
 def test_a_mirrored_hand_is_reported_not_fitted():
     truth, _q, y, _R, _t = _synthetic(64, seed=4, side="left")
     right = truth.mirrored()
