@@ -27,7 +27,7 @@ import numpy as np
 from jaxhand import JOINT_NAMES, KEYPOINT_NAMES, RESULT_NAMES, HandGeometry, estimate_hand_length
 from jaxhand.io import atomic_output, read_keypoints
 
-from ._keypoint_fit import CALIBRATED_LINKS, KeypointFit, fit_keypoints
+from ._keypoint_fit import CALIBRATED_LINKS, KeypointFit, average_hand, fit_keypoints
 
 CHUNK_FRAMES = 8192
 
@@ -94,7 +94,7 @@ def _fit_sequence(points, side, calibrate, hand_length, geometry, calibration_fr
         # one scale for the whole sequence, not one per chunk
         scale = hand_length / estimate_hand_length(points)
         points = points * scale
-        geometry = geometry or HandGeometry.from_hand_size(hand_length, hand_length * 0.449, side)
+        geometry = geometry or average_hand(hand_length, side)
         hand_length = None
     if calibrate and n > calibration_frames:
         pick = np.unique(np.linspace(0, n - 1, calibration_frames).round().astype(int))

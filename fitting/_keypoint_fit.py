@@ -37,6 +37,7 @@ from jaxhand import (
     LINK_NAMES,
     RESULT_NAMES,
     HandGeometry,
+    bone_lengths,
     bucket_size,
     JointLimits,
     estimate_hand_length,
@@ -47,7 +48,7 @@ from jaxhand import (
 
 from ._warnings import IdentifiabilityWarning
 
-_BREADTH_PER_LENGTH = 0.0850 / 0.1893  # the average hand's breadth / length
+_BREADTH_PER_LENGTH = 0.0850 / 0.1893  # the average hand's breadth / length (HandGeometry.default)
 CALIBRATED_LINKS = ("thumb_L1", "thumb_L2", "thumb_L3") + tuple(
     f"{f}_L{i}" for f in ("index", "middle", "ring", "little") for i in (5, 6, 7))
 BASE_NAMES = tuple(f"{f}_base_{a}" for f in ("thumb", "index", "middle", "ring", "little") for a in "xyz")
@@ -104,6 +105,11 @@ class KeypointFit:
                 lines.append(f"  {name:14s} {c['values_mm'][name]:7.2f} +- {c['stderr_mm'][name]:.2f} mm")
         lines += self.notes
         return "\n".join(lines)
+
+
+def average_hand(length: float, side: str) -> HandGeometry:
+    """The average hand's proportions scaled to a hand length of ``length`` metres."""
+    return HandGeometry.from_hand_size(length, length * _BREADTH_PER_LENGTH, side)
 
 
 def _check_points(points):
@@ -261,7 +267,7 @@ def fit_keypoints(points, confidence=None, geometry: HandGeometry | None = None,
     if geometry is None:
         if not np.isfinite(estimated):
             raise ValueError("cannot estimate the hand's size (no middle finger points): pass geometry or hand_length")
-        geometry = HandGeometry.from_hand_size(estimated, estimated * _BREADTH_PER_LENGTH, side or "right")
+        geometry = average_hand(estimated, side or "right")
         notes.append(f"geometry: the average hand scaled to {estimated * 1000:.1f} mm (estimated from the points)")
     elif side is not None and geometry.side != side:
         geometry = geometry.mirrored()
@@ -454,8 +460,6 @@ def _calibrate(y, g0, sol, base_w, weights, solve, limits, loss, loss_scale_mm, 
 
 def bone_length_table(points) -> dict:
     """Median length of each model bone in keypoints ``(N, 21, 3)`` (metres), by link name."""
-    from jaxhand import bone_lengths
-
     med = np.nanmedian(bone_lengths(points).reshape(-1, len(BONES)), axis=0)
     return {name: float(v) for (_p, _c, name), v in zip(BONES, med)}
 

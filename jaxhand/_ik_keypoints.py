@@ -22,10 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._geometry import MIRROR, HandGeometry, check_geometry
-from ._ik_solve import INVALID_INPUT, MAX_STEPS, UNREACHABLE
 from ._keypoints import KEYPOINT_INDEX, N_KEYPOINTS, _finger_keypoints, _keypoints_from_angles
 from ._limits import JointLimits, joint_limits, resting_prior
-from ._lm import ArrowProblem, cayley, solve_arrow
+from ._lm import INVALID_INPUT, MAX_STEPS, UNREACHABLE, ArrowProblem, cayley, solve_arrow
 from ._names import FINGER_SLICES, FINGERS
 from ._trig import wrap_angle
 from ._validate import as_float_array, check_angles
@@ -152,6 +151,14 @@ def _kabsch(model, y, w):
     return R, yc - R @ mc
 
 
+def _segment_joint_angles(u, v):
+    """Joint angles of a planar chain from its link ends ``(u, v)`` (from its origin): the
+    first segment's absolute angle, then each segment's angle relative to the previous."""
+    zero = jnp.zeros(1, u.dtype)
+    absolute = jnp.arctan2(jnp.diff(jnp.concatenate([zero, v])), jnp.diff(jnp.concatenate([zero, u])))
+    return jnp.concatenate([absolute[:1], wrap_angle(jnp.diff(absolute))])
+
+
 def _seed(thumb_lengths, finger_lengths, bases, side, y, w, prior, lower, upper):
     """One frame: closed-form wrist pose and angles (see the module docstring)."""
     rest = _keypoints_from_angles(thumb_lengths, finger_lengths, bases, prior, side)
@@ -176,11 +183,7 @@ def _seed(thumb_lengths, finger_lengths, bases, side, y, w, prior, lower, upper)
             far = pb[2]
             t1 = jnp.arctan2(far[1], far[0])
             u = jnp.cos(t1) * pb[:, 0] + jnp.sin(t1) * pb[:, 1]
-            v = pb[:, 2]
-            u0 = jnp.concatenate([jnp.zeros(1, y.dtype), u])
-            v0 = jnp.concatenate([jnp.zeros(1, y.dtype), v])
-            cum = jnp.arctan2(jnp.diff(v0), jnp.diff(u0))  # absolute segment angles
-            ang = jnp.concatenate([t1[None], cum[:1], wrap_angle(jnp.diff(cum))])
+            ang = jnp.concatenate([t1[None], _segment_joint_angles(u, pb[:, 2])])
         else:
             m = pb[0]
             t1 = jnp.arctan2(m[1], m[0])
@@ -191,11 +194,7 @@ def _seed(thumb_lengths, finger_lengths, bases, side, y, w, prior, lower, upper)
             sg = jnp.where(tot[0] < 0, -1.0, 1.0).astype(y.dtype)  # principal branch of the abduction
             t2 = jnp.arctan2(sg * tot[2], sg * tot[0])
             u = jnp.cos(t2) * rel[:, 0] + jnp.sin(t2) * rel[:, 2]
-            v = rel[:, 1]
-            u0 = jnp.concatenate([jnp.zeros(1, y.dtype), u])
-            v0 = jnp.concatenate([jnp.zeros(1, y.dtype), v])
-            cum = jnp.arctan2(jnp.diff(v0), jnp.diff(u0))
-            ang = jnp.concatenate([jnp.stack([t1, t2]), cum[:1], wrap_angle(jnp.diff(cum))])
+            ang = jnp.concatenate([jnp.stack([t1, t2]), _segment_joint_angles(u, rel[:, 1])])
         full = jnp.all(present[idx])
         q = q.at[_SL[k]].set(jnp.where(full, ang, prior[_SL[k]]))
     q = jnp.clip(q, lower, upper)

@@ -28,13 +28,11 @@ import numpy as np
 from ._couplings import CouplingTable, coupling_table
 from ._geometry import MIRROR, HandGeometry, check_geometry
 from ._limits import JointLimits, joint_limits, resting_prior
-from ._lm import chol_solve_rows
+from ._lm import INVALID_INPUT, MAX_STEPS, SUCCESS, UNREACHABLE, chol_solve_rows
 from ._names import FINGER_SLICES, FINGERS, joint_index
 from ._trig import sincos, wrap_angle
 from ._validate import as_float_array, check_angles
 
-# result codes (as optimistix: an integer per element)
-SUCCESS, MAX_STEPS, UNREACHABLE, INVALID_INPUT = 0, 1, 2, 3
 RESULT_NAMES = {SUCCESS: "converged", MAX_STEPS: "max_steps_reached", UNREACHABLE: "unreachable",
                 INVALID_INPUT: "invalid_input"}
 _SL = [FINGER_SLICES[f] for f in FINGERS]

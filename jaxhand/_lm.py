@@ -28,7 +28,8 @@ from typing import Callable, NamedTuple, Sequence
 import jax
 import jax.numpy as jnp
 
-CONVERGED, MAX_STEPS = 0, 1
+# result codes of every jaxhand solver (as optimistix: an integer per element)
+SUCCESS, MAX_STEPS, UNREACHABLE, INVALID_INPUT = 0, 1, 2, 3
 
 
 def cholesky_rows(A):
@@ -261,7 +262,7 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
         s, blocks, mu, cost, it, done, n_acc, cosine = jax.lax.while_loop(cond, body, st0)
         # the cosine is the last iterate's before its step: a converged run's is small
         ok = done & ((cosine <= 1e3 * gtol) | (cost <= 0))
-        return s, blocks, cost, n_acc, jnp.where(ok, CONVERGED, MAX_STEPS).astype(jnp.int32), cosine
+        return s, blocks, cost, n_acc, jnp.where(ok, SUCCESS, MAX_STEPS).astype(jnp.int32), cosine
 
     s, blocks, cost, iters, result, cosine = jax.vmap(one)(s0, tuple(blocks0), data)
     return LMSolution(s, blocks, cost, iters, result, cosine)
