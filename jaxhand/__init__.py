@@ -5,7 +5,6 @@ Spec: Cobos, Ferre et al., "Efficient Human Hand Kinematics for Manipulation Tas
 """
 
 from ._fk import (
-    dh_transform,
     fingertip_jacobian,
     fingertip_poses,
     fingertip_positions,
@@ -27,7 +26,6 @@ __all__ = [
     "HandGeometry",
     "JointLimits",
     "NativeKernelStatus",
-    "dh_transform",
     "finger_index",
     "fingertip_jacobian",
     "fingertip_poses",

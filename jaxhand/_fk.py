@@ -16,8 +16,8 @@ In float32 on CPU the same closed form runs as a native kernel (``_native_kernel
 ``(..., 5, 4, 4)`` output through a scalar interleaving loop. Its derivatives are those
 of the XLA closed form (a custom JVP), so gradients do not depend on which ran.
 
-``forward_kinematics`` returns every joint frame using the plain DH product (the
-general, slower path, used by plots, exports and IK).
+``forward_kinematics`` returns every joint frame from the same closed form (plots,
+exports, markers); the plain DH product lives in the tests, as their oracle.
 """
 
 from __future__ import annotations
@@ -33,9 +33,6 @@ from ._geometry import HandGeometry, check_geometry
 from ._names import N_JOINTS
 from ._trig import sincos
 from ._validate import check_angles
-
-HALF_PI = np.pi / 2
-
 
 def _effective_angles(q):
     """(..., 24) joint angles -> (..., 24) angles whose sin/cos the closed form needs."""
@@ -71,28 +68,55 @@ def _planar_ends(L, cs, ss):
     return ends
 
 
+def _thumb_frames(L, s, c):
+    """The thumb's 4 DH frames in its base frame from the sines and cosines of its 4
+    effective angles: a list of ``(R, p)`` (nested lists of arrays). Frame 0 (after the
+    TMC abduction) ``Rz(t1) Rx(pi/2)`` at the base; frames 1-3 ``Rz(t1) Rx(pi/2) Rz(phi_j)``
+    at the ends of L1, L2, L3."""
+    c1, s1 = c[0], s[0]
+    zero = jnp.zeros_like(c1)
+    frames = [([[c1, zero, s1], [s1, zero, -c1], [zero, zero + 1, zero]], [zero, zero, zero])]
+    ends = _planar_ends([L[0], L[1], L[2]], c[1:4], s[1:4])
+    for (px, py), cp, sp in zip(ends, c[1:4], s[1:4]):
+        R = [[c1 * cp, -c1 * sp, s1], [s1 * cp, -s1 * sp, -c1], [sp, cp, zero]]
+        frames.append((R, [c1 * px, s1 * px, py]))
+    return frames
+
+
 def _thumb_chain(L, s, c):
-    """The thumb's chain in its base frame from the sines and cosines of its 4 effective
-    angles: ``(R, points)``, ``points`` the ends of L1, L2, L3 (each ``[x, y, z]``).
-    ``Rz(t1) Rx(pi/2) [Rz(phi), (px, py, 0)]``."""
-    c1, s1, cp, sp = c[0], s[0], c[3], s[3]
-    R = [[c1 * cp, -c1 * sp, s1], [s1 * cp, -s1 * sp, -c1], [sp, cp, jnp.zeros_like(c1)]]
-    return R, [[c1 * px, s1 * px, py] for px, py in _planar_ends([L[0], L[1], L[2]], c[1:4], s[1:4])]
+    """The thumb's chain in its base frame: ``(R, points)``, ``R`` the tip rotation and
+    ``points`` the ends of L1, L2, L3 (each ``[x, y, z]``) (``_thumb_frames``)."""
+    frames = _thumb_frames(L, s, c)
+    return frames[-1][0], [p for _R, p in frames[1:]]
+
+
+def _finger_frames(L, s, c):
+    """An index..little finger's 5 DH frames in its base frame from its 5 effective
+    angles' sines and cosines: a list of ``(R, p)``. Frame 0 (after the CMC joint)
+    ``Rz(t1) Rx(pi/2)`` at the end of L4 (the MCP); frame 1 (after the abduction)
+    ``Rz(t1) Ry(-t2)`` there too; frames 2-4 ``Rz(t1) Ry(-t2) Rz(phi_j)`` at the ends of
+    L5, L6, L7. ``Rz(t1) Tx(L4) Ry(-t2) [Rz(phi), (px, py, 0)]``."""
+    c1, s1, c2, s2 = c[0], s[0], c[1], s[1]
+    zero = jnp.zeros_like(c1)
+
+    def rz1(M):  # Rz(t1) M, M nested 3x3
+        return [[c1 * M[0][j] - s1 * M[1][j] for j in range(3)], [s1 * M[0][j] + c1 * M[1][j] for j in range(3)], M[2]]
+
+    mcp = [c1 * L[0], s1 * L[0], zero]  # the end of the metacarpal
+    frames = [([[c1, zero, s1], [s1, zero, -c1], [zero, zero + 1, zero]], mcp),
+              (rz1([[c2, zero, -s2], [zero, zero + 1, zero], [s2, zero, c2]]), mcp)]
+    for (px, py), ck, sk in zip(_planar_ends([L[1], L[2], L[3]], c[2:5], s[2:5]), c[2:5], s[2:5]):
+        M = [[c2 * ck, -c2 * sk, -s2], [sk, ck, zero], [s2 * ck, -s2 * sk, c2]]  # Ry(-t2) Rz(phi)
+        pm = [L[0] + c2 * px, py, s2 * px]
+        frames.append((rz1(M), [c1 * pm[0] - s1 * pm[1], s1 * pm[0] + c1 * pm[1], pm[2]]))
+    return frames
 
 
 def _finger_chain(L, s, c):
-    """An index..little chain in its base frame from its 5 effective angles' sines and
-    cosines: ``(R, points)``, points the ends of L4 (the MCP), L5, L6, L7.
-    ``Rz(t1) Tx(L4) Ry(-t2) [Rz(phi), (px, py, 0)]``."""
-    c1, s1, c2, s2, c5, s5 = c[0], s[0], c[1], s[1], c[4], s[4]
-    zero = jnp.zeros_like(c1)
-    M = [[c2 * c5, -c2 * s5, -s2], [s5, c5, zero], [s2 * c5, -s2 * s5, c2]]  # Ry(-t2) Rz(phi)
-    R = [[c1 * M[0][j] - s1 * M[1][j] for j in range(3)], [s1 * M[0][j] + c1 * M[1][j] for j in range(3)], M[2]]
-    points = [[c1 * L[0], s1 * L[0], zero]]  # the MCP: the end of the metacarpal
-    for px, py in _planar_ends([L[1], L[2], L[3]], c[2:5], s[2:5]):
-        pm = [L[0] + c2 * px, py, s2 * px]
-        points.append([c1 * pm[0] - s1 * pm[1], s1 * pm[0] + c1 * pm[1], pm[2]])
-    return R, points
+    """An index..little chain in its base frame: ``(R, points)``, ``R`` the tip rotation
+    and points the ends of L4 (the MCP), L5, L6, L7 (``_finger_frames``)."""
+    frames = _finger_frames(L, s, c)
+    return frames[-1][0], [frames[0][1]] + [p for _R, p in frames[2:]]
 
 
 def _chain_points_closed_form(L_thumb, L_fingers, s, c):
@@ -241,59 +265,26 @@ def fingertip_poses(geometry: HandGeometry, q):
     return _fingertip_poses_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, q, geometry.side)
 
 
-# --- the general DH path -------------------------------------------------------------
-
-def dh_transform(theta, d, a, alpha):
-    """Standard DH ``Rz(theta) Tz(d) Tx(a) Rx(alpha)``: ``(*, 4, 4)`` from ``(*,)`` inputs."""
-    theta, d, a, alpha = jnp.broadcast_arrays(theta, d, a, alpha)
-    st, ct = sincos(theta)
-    sa, ca = jnp.sin(alpha), jnp.cos(alpha)
-    z, o = jnp.zeros_like(theta), jnp.ones_like(theta)
-    return jnp.stack(
-        [
-            jnp.stack([ct, -st * ca, st * sa, a * ct], -1),
-            jnp.stack([st, ct * ca, -ct * sa, a * st], -1),
-            jnp.stack([z, sa, ca, d], -1),
-            jnp.stack([z, z, z, o], -1),
-        ],
-        -2,
-    )
-
-
-def dh_table(geometry: HandGeometry, finger_index: int):
-    """``(a, alpha)`` DH columns of Table I (index..little) or II (thumb); ``d = 0``.
-
-    The row order is the joint order; ``a`` is an array (from the geometry), ``alpha`` a
-    NumPy constant.
-    """
-    if finger_index == 0:
-        L = geometry.thumb_lengths
-        zero = jnp.zeros_like(L[..., :1])
-        return jnp.concatenate([zero, L], -1), np.array([HALF_PI, 0.0, 0.0, 0.0])
-    L = geometry.finger_lengths[..., finger_index - 1, :]
-    zero = jnp.zeros_like(L[..., :1])
-    a = jnp.concatenate([L[..., :1], zero, L[..., 1:]], -1)
-    return a, np.array([HALF_PI, -HALF_PI, 0.0, 0.0, 0.0])
-
-
-@functools.partial(jax.jit, static_argnames=("side",))
-def _joint_frames_core(thumb_lengths, finger_lengths, bases, q, side):
-    geometry = HandGeometry.tree_unflatten(side, (thumb_lengths, finger_lengths, bases))
+def _frames_closed_form(thumb_lengths, finger_lengths, bases, q, side):
+    """Every DH frame of every finger in the wrist frame: ``(..., 24, 4, 4)`` (the closed
+    form's ``_thumb_frames`` / ``_finger_frames``, mirrored for a left hand)."""
     dtype = q.dtype
-    S = jnp.asarray(np.diag([1.0, 1.0, -1.0, 1.0]), dtype)
-    frames = []
-    o = 0
-    for f in range(5):
-        a, alpha = dh_table(geometry, f)
-        n = alpha.shape[0]
-        T = dh_transform(q[..., o:o + n], jnp.zeros((), dtype), a.astype(dtype), jnp.asarray(alpha, dtype))
-        acc = bases[f].astype(dtype) @ S if side == "left" else bases[f].astype(dtype)
-        acc = jnp.broadcast_to(acc, q.shape[:-1] + (4, 4))
-        for j in range(n):
-            acc = acc @ T[..., j, :, :]
-            frames.append(acc @ S if side == "left" else acc)
-        o += n
-    return jnp.stack(frames, -3)
+    thumb_lengths, finger_lengths, bases = thumb_lengths.astype(dtype), finger_lengths.astype(dtype), bases.astype(dtype)
+    s, c = sincos(_effective_angles(q))
+    s, c = [s[..., i] for i in range(N_JOINTS)], [c[..., i] for i in range(N_JOINTS)]
+    per_finger = [_thumb_frames(thumb_lengths, s[0:4], c[0:4])]
+    per_finger += [_finger_frames(finger_lengths[k], s[4 + 5 * k:9 + 5 * k], c[4 + 5 * k:9 + 5 * k]) for k in range(4)]
+    zero = jnp.zeros_like(q[..., 0])
+    bottom = jnp.stack([zero, zero, zero, zero + 1], -1)
+    mats = []
+    for f, frames in enumerate(per_finger):
+        for R, p in frames:
+            R_w, p_w = _in_wrist_frame(bases[f], R, p, side)
+            mats.append(jnp.stack([jnp.stack(R_w[r] + [p_w[r]], -1) for r in range(3)] + [bottom], -2))
+    return jnp.stack(mats, -3)
+
+
+_frames_core = jax.jit(_frames_closed_form, static_argnames=("side",))
 
 
 def forward_kinematics(geometry: HandGeometry, q):
@@ -304,17 +295,16 @@ def forward_kinematics(geometry: HandGeometry, q):
         q: ``(*, 24)`` joint angles, radians.
 
     Returns:
-        ``(*, 24, 4, 4)``: frame ``j`` is DH frame ``j`` of its finger (the frame carried
-        by the link after joint ``j``), in ``JOINT_NAMES`` order. The last frame of each
+        ``(*, 24, 4, 4)``: frame ``j`` is DH frame ``j`` of its finger (Tables I, II: the
+        frame carried by the link after joint ``j``, its origin at that link's distal
+        end, ``x`` along the link), in ``JOINT_NAMES`` order. The last frame of each
         finger is its fingertip pose; the origin of the frame before joint ``j`` (the
-        finger's base for its first joint) lies on joint ``j``'s axis.
+        finger's base for its first joint) lies on joint ``j``'s axis. The same closed
+        form as ``fingertip_poses`` (tests check it against a plain DH product).
     """
     check_geometry(geometry)
     q = check_angles(q)
-    return _joint_frames_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, q, geometry.side)
-
-
-TIP_FRAME_INDEX = (3, 8, 13, 18, 23)
+    return _frames_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, q, geometry.side)
 
 
 def skeleton_points(geometry: HandGeometry, q):

@@ -18,25 +18,30 @@ def dh(theta, d, a, alpha):
     return T
 
 
-def tip_poses(thumb_lengths, finger_lengths, bases, q, side="right"):
-    """q (N, 24) -> (N, 5, 4, 4)."""
+def joint_frames(thumb_lengths, finger_lengths, bases, q, side="right"):
+    """q (N, 24) -> (N, 24, 4, 4): every DH frame, the full product of Tables I and II."""
     q = np.asarray(q, float)
     S = np.diag([1.0, 1.0, -1.0, 1.0]) if side == "left" else np.eye(4)
-    out = np.zeros(q.shape[:-1] + (5, 4, 4))
+    out = np.zeros(q.shape[:-1] + (24, 4, 4))
     L1, L2, L3 = thumb_lengths
     rows = [(0.0, 0.0, PI2), (0.0, L1, 0.0), (0.0, L2, 0.0), (0.0, L3, 0.0)]
     T = bases[0] @ S
     for j, (d, a, al) in enumerate(rows):
         T = T @ dh(q[..., j], d, a, al)
-    out[..., 0, :, :] = T @ S
+        out[..., j, :, :] = T @ S
     for k in range(4):
         L4, L5, L6, L7 = finger_lengths[k]
         rows = [(0.0, L4, PI2), (0.0, 0.0, -PI2), (0.0, L5, 0.0), (0.0, L6, 0.0), (0.0, L7, 0.0)]
         T = bases[k + 1] @ S
         for j, (d, a, al) in enumerate(rows):
             T = T @ dh(q[..., 4 + 5 * k + j], d, a, al)
-        out[..., k + 1, :, :] = T @ S
+            out[..., 4 + 5 * k + j, :, :] = T @ S
     return out
+
+
+def tip_poses(thumb_lengths, finger_lengths, bases, q, side="right"):
+    """q (N, 24) -> (N, 5, 4, 4)."""
+    return joint_frames(thumb_lengths, finger_lengths, bases, q, side)[..., [3, 8, 13, 18, 23], :, :]
 
 
 def random_rotation(rng):

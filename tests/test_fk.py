@@ -9,6 +9,7 @@ from hypothesis.extra.numpy import arrays
 import jaxhand
 from jaxhand import FINGERS, HandGeometry, fingertip_poses, forward_kinematics
 
+import oracle
 from oracle import random_geometry_arrays, tip_poses
 
 BATCH = 64  # one compiled shape shared by the property tests
@@ -54,6 +55,10 @@ def test_forward_kinematics_frames_end_at_tips_and_are_rigid(geometry, left_geom
     for g in (geometry, left_geometry):
         F = np.asarray(forward_kinematics(g, q))
         assert F.shape == (BATCH, 24, 4, 4)
+        # every frame of the closed form against the plain DH product
+        want = oracle.joint_frames(np.asarray(g.thumb_lengths), np.asarray(g.finger_lengths), np.asarray(g.bases), q,
+                                   g.side)
+        np.testing.assert_allclose(F, want, atol=1e-12)
         np.testing.assert_allclose(F[:, [3, 8, 13, 18, 23]], np.asarray(fingertip_poses(g, q)), atol=1e-12)
         R = F[..., :3, :3]
         np.testing.assert_allclose(np.einsum("...ji,...jk->...ik", R, R), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
