@@ -26,7 +26,9 @@ from __future__ import annotations
 
 import functools
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -37,9 +39,9 @@ from jaxhand import (
     LINK_NAMES,
     RESULT_NAMES,
     HandGeometry,
+    JointLimits,
     bone_lengths,
     bucket_size,
-    JointLimits,
     estimate_hand_length,
     joint_limits,
     keypoints,
@@ -163,20 +165,27 @@ def _skew(v):
                       jnp.stack([-v[..., 1], v[..., 0], z], -1)], -2)
 
 
-@functools.partial(jax.jit, static_argnames=("side", "fit_bases", "fit_theta", "fix_limits"))
-def _jacobians_jit(theta, leaves, q, wrist, y, sw, lo, hi, side, fit_bases, fit_theta, fix_limits):
+def keypoint_model(theta, leaves, statics, q):
+    """The keypoints ``(21, 3)`` in the wrist frame of the hand ``leaves`` with the
+    calibration parameters ``theta`` (mm; ``_geometry``); ``statics = (side, fit_bases)``."""
+    side, fit_bases = statics
+    return keypoints(_geometry(theta, leaves, side, fit_bases), q)
+
+
+@functools.partial(jax.jit, static_argnames=("model", "statics", "fit_theta", "fix_limits"))
+def _jacobians_jit(theta, consts, q, wrist, y, sw, lo, hi, model, statics, fit_theta, fix_limits):
     R, t = wrist[:, :3, :3], wrist[:, :3, 3]
 
     def one(qq, Rn, tn, yn, swn):
-        def model(th, qx):
-            return keypoints(_geometry(th, leaves, side, fit_bases), qx) @ Rn.T + tn[None]
+        def placed(th, qx):
+            return model(th, consts, statics, qx) @ Rn.T + tn[None]
 
         def res(th, qx):
-            return (swn[:, None] * (model(th, qx) - yn)).ravel()
+            return (swn[:, None] * (placed(th, qx) - yn)).ravel()
 
         r = res(theta, qq)
         Jq = jax.jacfwd(res, argnums=1)(theta, qq)
-        v = model(theta, qq) - tn[None]  # R k: the points about the wrist origin
+        v = placed(theta, qq) - tn[None]  # R k: the points about the wrist origin
         J_rot = -(swn[:, None, None] * _skew(v)).reshape(-1, 3)  # d((I + [w]x) R k)/dw
         J_t = (swn[:, None, None] * jnp.eye(3, dtype=v.dtype)[None]).reshape(-1, 3)
         free = ~((qq <= lo + 1e-9) | (qq >= hi - 1e-9)) if fix_limits else jnp.ones(qq.shape, bool)
@@ -187,12 +196,22 @@ def _jacobians_jit(theta, leaves, q, wrist, y, sw, lo, hi, side, fit_bases, fit_
     return jax.vmap(one)(q, R, t, jnp.where(jnp.isfinite(y), y, 0.0), sw)
 
 
-def _frame_jacobians(g0: HandGeometry, fit_bases, theta, q, wrist, y, sw, limits, fit_theta: bool,
-                     fix_limits: bool = True):
-    """Per frame: residual ``r (63,)``, ``J_x (63, 30)`` (wrist rotation, translation,
+class PointModel(NamedTuple):
+    """What a frame's residuals are made of: ``model(theta, consts, statics, q) -> (M, 3)``
+    wrist-frame points (a module-level function: it is a static argument of the compiled
+    Jacobians), its hashable ``statics``, its array ``consts``, and the shared parameters
+    ``theta`` (mm) it is evaluated at."""
+
+    model: Callable
+    statics: tuple
+    consts: tuple
+    theta: np.ndarray
+
+
+def _frame_jacobians(pm: PointModel, q, wrist, y, sw, limits, fit_theta: bool, fix_limits: bool = True):
+    """Per frame: residual ``r (3M,)``, ``J_x (3M, 30)`` (wrist rotation, translation,
     angles; with ``fix_limits``, joints at a limit are held: zero columns) and, if
     ``fit_theta``, ``J_theta``."""
-    leaves = (jnp.asarray(g0.thumb_lengths), jnp.asarray(g0.finger_lengths), jnp.asarray(g0.bases))
     n = len(q)
     m = bucket_size(n)  # padded (zero weights) so that few programs are compiled
 
@@ -200,10 +219,10 @@ def _frame_jacobians(g0: HandGeometry, fit_bases, theta, q, wrist, y, sw, limits
         x = np.asarray(x, float)
         return jnp.asarray(np.concatenate([x, np.full((m - n,) + x.shape[1:], fill)]))
 
-    out = _jacobians_jit(jnp.asarray(theta, float), leaves, pad(q), jnp.asarray(np.concatenate(
+    out = _jacobians_jit(jnp.asarray(pm.theta, float), pm.consts, pad(q), jnp.asarray(np.concatenate(
         [np.asarray(wrist, float), np.broadcast_to(np.eye(4), (m - n, 4, 4))])), pad(y), pad(sw),
-        jnp.asarray(limits.lower), jnp.asarray(limits.upper), g0.side, tuple(fit_bases), bool(fit_theta),
-        bool(fix_limits))
+        jnp.asarray(limits.lower), jnp.asarray(limits.upper), model=pm.model, statics=pm.statics,
+        fit_theta=bool(fit_theta), fix_limits=bool(fix_limits))
     return tuple(x[:n] for x in out)
 
 
@@ -307,7 +326,7 @@ def fit_keypoints(points, confidence=None, geometry: HandGeometry | None = None,
 
     q = np.asarray(sol.q)
     status = np.asarray(sol.result)
-    stderr, noise = _angle_stderr(geometry, sol, y, weights, limits, noise_mm)
+    stderr, noise = _angle_stderr(_keypoint_point_model(geometry), sol, y, weights, limits, noise_mm)
     if (status != 0).any():
         notes.append("frames not converged: " + ", ".join(
             f"{int(np.sum(status == c))} {RESULT_NAMES[int(c)]}" for c in np.unique(status) if c != 0))
@@ -329,16 +348,25 @@ def _warm(sol):
     return q, W
 
 
-def _angle_stderr(geometry, sol, y, weights, limits, noise_mm):
+def _keypoint_point_model(g: HandGeometry, fit_bases=(), theta=None) -> PointModel:
+    """The keypoints of ``g`` as a ``PointModel``; ``theta`` default: ``g``'s own lengths
+    (no base offsets)."""
+    leaves = (jnp.asarray(g.thumb_lengths), jnp.asarray(g.finger_lengths), jnp.asarray(g.bases))
+    if theta is None:
+        lengths = np.concatenate([np.asarray(g.thumb_lengths), np.asarray(g.finger_lengths).ravel()])
+        theta = np.concatenate([lengths[_LENGTH_SLOTS] * 1000.0, np.zeros(3 * len(fit_bases))])
+    return PointModel(keypoint_model, (g.side, tuple(fit_bases)), leaves, np.asarray(theta, float))
+
+
+def _angle_stderr(pm: PointModel, sol, y, weights, limits, noise_mm):
     """Per-frame angle standard errors: ``sigma^2 (J^T W J)^-1``, the frame's 30 unknowns."""
     ok = np.asarray(sol.result) != 3
     q = np.where(ok[:, None], np.asarray(sol.q), 0.0)
     W = np.where(ok[:, None, None], np.asarray(sol.wrist), np.eye(4))
     sw = np.sqrt(np.where(ok[:, None], weights, 0.0))
-    theta = np.concatenate([np.concatenate([np.asarray(geometry.thumb_lengths), np.asarray(geometry.finger_lengths).ravel()])[_LENGTH_SLOTS] * 1000.0])
     # joints at a limit: their errors from the same curvature as if free (a held joint would
     # claim no uncertainty at all)
-    r, Jx, _, free = _frame_jacobians(geometry, (), theta, q, W, y, sw, limits, False, fix_limits=False)
+    r, Jx, _, free = _frame_jacobians(pm, q, W, y, sw, limits, False, fix_limits=False)
     H = _frame_information(Jx, free)
     ridge = 1e-12 * jnp.trace(H, axis1=1, axis2=2)[:, None, None] * jnp.eye(30)[None]
     cov = jnp.linalg.inv(H + ridge)
@@ -355,7 +383,7 @@ def _angle_stderr(geometry, sol, y, weights, limits, noise_mm):
     return se, float(noise_mm)
 
 
-def _reduced_system(g0, fit_bases, theta, sol, y, weights, limits):
+def _reduced_system(pm: PointModel, sol, y, weights, limits):
     """The calibration's normal equations with every frame's unknowns eliminated:
     ``(S, g, r, ok, weights)``: ``S = sum_n J_t^T (I - J_x H_n^-1 J_x^T) J_t`` and the
     reduced gradient, over the frames ``ok`` (not invalid), at the frames' solutions."""
@@ -363,7 +391,7 @@ def _reduced_system(g0, fit_bases, theta, sol, y, weights, limits):
     q = np.where(ok[:, None], np.asarray(sol.q), 0.0)
     Wr = np.where(ok[:, None, None], np.asarray(sol.wrist), np.eye(4))
     weights = np.where(ok[:, None], weights, 0.0)
-    r, Jx, Jt, free = _frame_jacobians(g0, fit_bases, theta, q, Wr, y, np.sqrt(weights), limits, True)
+    r, Jx, Jt, free = _frame_jacobians(pm, q, Wr, y, np.sqrt(weights), limits, True)
     H = _frame_information(Jx, free)
     JtJx = jnp.einsum("nmk,nmi->nki", Jt, Jx)
     Hinv_b = jnp.linalg.solve(H, jnp.concatenate([jnp.swapaxes(JtJx, 1, 2), jnp.einsum("nmi,nm->ni", Jx, r)[..., None]],
@@ -371,6 +399,68 @@ def _reduced_system(g0, fit_bases, theta, sol, y, weights, limits):
     S = np.asarray(jnp.sum(jnp.einsum("nmk,nml->nkl", Jt, Jt) - JtJx @ Hinv_b[..., :-1], 0))
     g = np.asarray(jnp.sum(jnp.einsum("nmk,nm->nk", Jt, r) - (JtJx @ Hinv_b[..., -1:])[..., 0], 0))
     return S, g, np.asarray(r), ok, weights
+
+
+def shared_gauss_newton(theta0, P, sol, point_model, solve_at, y, weights, limits, max_steps, valid=None):
+    """Levenberg-Marquardt on parameters shared by all frames (mm), every frame's pose
+    and angles eliminated (the Schur complement, as in bundle adjustment); after each
+    step the frames are solved again, and the step is kept only if the total cost (data
+    plus the Gaussian prior ``P (mm^-2)`` about ``theta0``) falls. The weights stay fixed
+    within it (the cost compared must be one function).
+
+    ``point_model(theta) -> PointModel``; ``solve_at(theta, weights, warm) -> solution``
+    of the frames; ``valid(theta) -> bool`` rejects a step outside the parameters' domain.
+    Returns ``(theta, sol, steps, converged)``."""
+
+    def total_cost(s, th):
+        c = np.asarray(s.cost)
+        return float(np.sum(c[np.isfinite(c)]) + 0.5e-6 * np.sum(P * (th - theta0) ** 2))
+
+    theta = np.asarray(theta0, float).copy()
+    cost = total_cost(sol, theta)
+    lam = 1e-3
+    steps, converged = 0, False
+    for steps in range(1, max_steps + 1):
+        S, g, _r, _ok, _w = _reduced_system(point_model(theta), sol, y, weights, limits)
+        S_post = S + 1e-6 * np.diag(P)
+        g_post = g + 1e-6 * P * (theta - theta0)
+        accepted, rel = False, 0.0
+        for _ in range(8):
+            step = -np.linalg.solve(S_post + lam * np.diag(np.diag(S_post)), g_post)
+            trial = theta + step
+            if valid is not None and not valid(trial):
+                lam *= 8
+                continue
+            s_try = solve_at(trial, weights, _warm(sol))
+            c_try = total_cost(s_try, trial)
+            if c_try < cost:
+                rel = (cost - c_try) / max(cost, 1e-300)
+                theta, sol, cost = trial, s_try, c_try
+                lam = max(lam / 3, 1e-9)
+                accepted = True
+                break
+            lam *= 8
+        if not accepted or rel < 1e-7 or np.max(np.abs(step)) < 1e-4:
+            converged = True
+            break
+    return theta, sol, steps, converged
+
+
+def shared_errors(pm: PointModel, sol, y, weights, limits, P, names):
+    """Standard errors (mm) of the shared parameters from the reduced information (the
+    frames' own uncertainty integrated out) plus the prior ``P``; the noise is estimated
+    from the residuals. Returns ``(se, cov, undetermined, ok)``: ``undetermined`` the names
+    whose data information is below the prior's (their values follow the prior)."""
+    S, _g, r, ok, weights = _reduced_system(pm, sol, y, weights, limits)
+    present = (weights > 0) & ok[:, None]
+    dof = max(int(3 * present.sum() - 30 * ok.sum() - len(pm.theta)), 1)
+    sigma2 = float(np.sum(np.asarray(r) ** 2) / dof)  # m^2 per weighted coordinate
+    info = S / sigma2 + np.diag(P)  # mm^-2: data (J in m per mm) plus prior
+    cov = np.linalg.inv(info)
+    se = np.sqrt(np.maximum(np.diag(cov), 0))
+    data_info = np.diag(S) / sigma2
+    undetermined = [nm for nm, d, p in zip(names, data_info, P) if d < p]
+    return se, cov, undetermined, ok
 
 
 def _calibrate(y, g0, sol, base_w, weights, solve, limits, loss, loss_scale_mm, prior_sd, base_prior_sd_mm, notes,
@@ -394,54 +484,19 @@ def _calibrate(y, g0, sol, base_w, weights, solve, limits, loss, loss_scale_mm, 
     def geometry_of(th):
         return _geometry(th, leaves, g0.side, fit_bases)
 
-    def total_cost(s, th):
-        c = np.asarray(s.cost)
-        return float(np.sum(c[np.isfinite(c)]) + 0.5e-6 * np.sum(P * (th - theta0) ** 2))
+    def point_model(th):
+        return _keypoint_point_model(g0, fit_bases, th)
 
-    theta = theta0.copy()
-    cost = total_cost(sol, theta)
-    lam = 1e-3
-    steps, converged = 0, False
-    for steps in range(1, calibration_steps + 1):
-        S, g, _r, _ok, _w = _reduced_system(g0, fit_bases, theta, sol, y, weights, limits)
-        S_post = S + 1e-6 * np.diag(P)
-        g_post = g + 1e-6 * P * (theta - theta0)
-        accepted = False
-        for _ in range(8):
-            step = -np.linalg.solve(S_post + lam * np.diag(np.diag(S_post)), g_post)
-            trial = theta + step
-            if np.any(trial[:15] <= 1.0):  # lengths stay positive (mm)
-                lam *= 8
-                continue
-            g_try = _concrete(geometry_of(trial))
-            # the robust weights stay as they are within the calibration (the cost compared
-            # must be one function); they are renewed once it has converged
-            s_try = solve(g_try, weights, _warm(sol))
-            c_try = total_cost(s_try, trial)
-            if c_try < cost:
-                rel = (cost - c_try) / max(cost, 1e-300)
-                theta, sol, cost = trial, s_try, c_try
-                lam = max(lam / 3, 1e-9)
-                accepted = True
-                break
-            lam *= 8
-        if not accepted or rel < 1e-7 or np.max(np.abs(step)) < 1e-4:
-            converged = True
-            break
+    def solve_at(th, w, warm):
+        return solve(_concrete(geometry_of(th)), w, warm)
+
+    theta, sol, steps, converged = shared_gauss_newton(theta0, P, sol, point_model, solve_at, y, weights, limits,
+                                                       calibration_steps, valid=lambda th: bool(np.all(th[:15] > 1.0)))
     if loss == "huber":
         weights = base_w * _huber_weights(np.asarray(sol.residual_mm), loss_scale_mm)
-        sol = solve(_concrete(geometry_of(theta)), weights, _warm(sol))
-    # final information, for the errors
-    S, _g, r, ok, weights = _reduced_system(g0, fit_bases, theta, sol, y, weights, limits)
-    present = (weights > 0) & ok[:, None]
-    dof = max(int(3 * present.sum() - 30 * ok.sum() - len(theta)), 1)
-    sigma2 = float(np.sum(np.asarray(r) ** 2) / dof)  # m^2 per weighted coordinate
-    info = S / sigma2 + np.diag(P)  # mm^-2: data (J in m per mm) plus prior
-    cov = np.linalg.inv(info)
-    se = np.sqrt(np.maximum(np.diag(cov), 0))
-    # identifiable from the data alone? a parameter whose data information is far below the prior's
-    data_info = np.diag(S) / sigma2
-    undetermined = [nm for nm, d, p in zip(names, data_info, P) if d < p]
+        sol = solve_at(theta, weights, _warm(sol))
+    se, cov, undetermined, ok = shared_errors(point_model(theta), sol, y, weights, limits, P, names)
+    weights = np.where(ok[:, None], weights, 0.0)
     if undetermined:
         warnings.warn("keypoints barely determine " + ", ".join(undetermined) + " (their values follow the prior)",
                       IdentifiabilityWarning, stacklevel=3)

@@ -75,7 +75,8 @@ from ._ik_solve import RESULT_NAMES, IKResult, solve_ik  # noqa: E402
 
 __all__ += ["IKResult", "RESULT_NAMES", "analytic_ik", "solve_ik"]
 
-from ._ik_keypoints import KeypointSolution, bucket_size, solve_keypoints  # noqa: E402
+from ._ik_points import KeypointSolution, bucket_size, solve_keypoints, solve_markers  # noqa: E402
+from ._markers import SEGMENTS, MarkerSet, marker_positions  # noqa: E402
 from ._keypoints import (  # noqa: E402
     BONES,
     KEYPOINT_NAMES,
@@ -86,5 +87,6 @@ from ._keypoints import (  # noqa: E402
     keypoints,
 )
 
+__all__ += ["MarkerSet", "SEGMENTS", "marker_positions", "solve_markers"]
 __all__ += ["BONES", "bucket_size", "KEYPOINT_NAMES", "KEYPOINT_ORDERS", "KeypointSolution", "bone_lengths", "convert_keypoints",
             "estimate_hand_length", "keypoints", "solve_keypoints"]

@@ -34,6 +34,7 @@ from ._names import N_JOINTS
 from ._trig import sincos
 from ._validate import check_angles
 
+
 def _effective_angles(q):
     """(..., 24) joint angles -> (..., 24) angles whose sin/cos the closed form needs."""
     return jnp.stack(_effective_columns([q[..., i] for i in range(N_JOINTS)]), axis=-1)

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._fk import _chain_points_closed_form, _effective_angles, _finger_chain, _finger_effective, _in_wrist_frame, _thumb_chain
+from ._fk import _chain_points_closed_form, _effective_angles, _in_wrist_frame
 from ._geometry import HandGeometry, check_geometry
 from ._names import FINGERS, N_JOINTS
 from ._trig import sincos
@@ -108,14 +108,9 @@ def _keypoints_from_angles(thumb_lengths, finger_lengths, bases, q, side):
     return jnp.stack([jnp.stack(p, -1) for p in points], -2)
 
 
-def _finger_keypoints(f, lengths, base, qf, side):
-    """One finger's moving keypoints from its own angles ``qf (..., n_f)``: ``(..., 3, 3)``
-    for the thumb (MCP, IP, tip), ``(..., 4, 3)`` for the others (MCP, PIP, DIP, tip), in
-    the wrist frame; the same closed form as ``keypoints`` (a small program for solvers)."""
-    s, c = sincos(jnp.stack(_finger_effective(f, [qf[..., i] for i in range(qf.shape[-1])]), -1))
-    s, c = [s[..., i] for i in range(s.shape[-1])], [c[..., i] for i in range(c.shape[-1])]
-    _R, ends = (_thumb_chain if f == 0 else _finger_chain)(lengths, s, c)
-    return jnp.stack([jnp.stack(_in_wrist_frame(base, None, p, side)[1], -1) for p in ends], -2)
+# the local DH frames whose origins are a finger's moving keypoints: the thumb's MCP, IP
+# and tip (frames 1-3), a finger's MCP, PIP, DIP and tip (frames 0, 2, 3, 4)
+KEYPOINT_FRAMES = ((1, 2, 3), (0, 2, 3, 4))
 
 
 _keypoints_core = jax.jit(_keypoints_from_angles, static_argnames=("side",))

@@ -13,13 +13,14 @@ from ._errors import BadLine, RecordingError
 from ._importers import ImportedRecording, ImportSummary, import_angles, read_angles, read_cells
 from ._json import read_json
 from ._keypoint_files import KeypointSequence, parse_pbtxt, read_keypoints
+from ._markers_tsv import MarkerSequence, read_qualisys_tsv
 from ._layouts import BUILTIN_LAYOUTS, JointRule, Layout, get_layout
 from ._postures import iter_posture_chunks, read_postures, write_postures_csv
 from ._recording import FORMAT_NAME, FORMAT_VERSION, Recording, load_recording, load_session, write_recording
 
 __all__ = [
     "BUILTIN_LAYOUTS", "BadLine", "OutputError", "check_output", "remove_stale_parts", "save_figure", "CALIBRATION_FORMAT", "FORMAT_NAME", "FORMAT_VERSION", "ImportSummary",
-    "ImportedRecording", "JointRule", "KeypointSequence", "parse_pbtxt", "read_keypoints", "Layout", "Recording", "RecordingError", "SensorCalibration",
+    "ImportedRecording", "JointRule", "KeypointSequence", "MarkerSequence", "read_qualisys_tsv", "parse_pbtxt", "read_keypoints", "Layout", "Recording", "RecordingError", "SensorCalibration",
     "apply_calibration", "atomic_output", "find_calibration", "get_layout", "import_angles", "iter_posture_chunks",
     "load_recording", "load_session", "looks_like_degrees", "read_angles", "read_cells", "read_json", "read_postures", "write_postures_csv",
     "write_recording",

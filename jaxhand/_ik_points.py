@@ -1,0 +1,507 @@
+"""Joint angles and wrist pose from points fixed on the hand: ``solve_keypoints`` (the
+21 keypoints) and ``solve_markers`` (motion-capture markers at offsets on segments).
+
+Per frame, minimise ``sum_i w_i |R m_i(q) + t - y_i|^2 + lambda^2 |q - q_prior|^2`` over
+the wrist pose ``(R, t)`` (the rigid transform from the wrist frame to the data's frame)
+and ``q`` within the joint limits; ``m_i(q)`` is point ``i`` of the model: fixed in the
+wrist frame (the wrist and thumb base keypoints, markers on the back of the hand) or fixed
+in one DH frame of a finger (``_markers._finger_points``: a keypoint is a frame's
+origin, a marker a point at an offset in it). The wrist pose is shared by all points;
+each finger's joints move only its own points, so the problem is an arrow and
+``_lm.solve_arrow`` solves it (6 shared parameters, blocks of 4 and 5 joints).
+
+Seeds are closed form. Keypoints: the wrist pose from the palm points (wrist, thumb
+base, the four MCPs) by a weighted Kabsch fit to the model's palm, then each finger's
+angles read from its points in its base frame (the plane of the finger, then the angle
+of each segment in it); most frames then need a few steps. Markers: the wrist pose by a
+Kabsch fit of the palm markers, the angles at the prior (or a warm start).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._geometry import MIRROR, HandGeometry, check_geometry
+from ._keypoints import (
+    KEYPOINT_FRAMES,
+    KEYPOINT_INDEX,
+    N_KEYPOINTS,
+    _keypoints_from_angles,
+)
+from ._limits import JointLimits, joint_limits, resting_prior
+from ._lm import (
+    INVALID_INPUT,
+    MAX_STEPS,
+    UNREACHABLE,
+    ArrowProblem,
+    cayley,
+    solve_arrow,
+)
+from ._markers import MarkerSet, _finger_points
+from ._names import FINGER_SLICES, FINGERS
+from ._trig import wrap_angle
+from ._validate import as_float_array, check_angles
+
+_SL = [FINGER_SLICES[f] for f in FINGERS]
+MIN_POINTS = 6  # fewer present points cannot fix a wrist pose and a posture
+
+
+class _Layout(NamedTuple):
+    """Which data point is which model point (static: part of the compiled program).
+
+    ``shared``: the points fixed in the wrist frame; ``thumb``: the thumb's points;
+    ``fingers``: per finger (4) its points, as many slots each (``-1``: an empty slot, a
+    finger with fewer points); ``frames``: the local DH frame of each slot, for the thumb
+    and for the fingers' slots; ``n_points``: how many points a frame has."""
+
+    shared: tuple
+    thumb: tuple
+    fingers: tuple
+    frames: tuple
+    n_points: int
+
+
+KEYPOINT_LAYOUT = _Layout((0, 1), (2, 3, 4), tuple(tuple(range(5 + 4 * k, 9 + 4 * k)) for k in range(4)),
+                          KEYPOINT_FRAMES, N_KEYPOINTS)
+# the points each block moves (keypoint seed): thumb MCP, IP, tip; each finger's MCP, PIP, DIP, tip
+BLOCK_POINTS = (np.array(KEYPOINT_LAYOUT.thumb),) + tuple(np.array(f) for f in KEYPOINT_LAYOUT.fingers)
+PALM_POINTS = np.array([KEYPOINT_INDEX[n] for n in
+                        ("wrist", "thumb_cmc", "index_mcp", "middle_mcp", "ring_mcp", "little_mcp")])
+
+
+def _marker_layout(markers: MarkerSet):
+    """A marker set's ``_Layout`` and its offsets as the solver takes them: ``(layout,
+    palm (n_palm, 3), (thumb (n_t, 3), fingers (4, n_f, 3)))``. The fingers share one
+    slot structure (they are mapped as one group): the union of their frames' markers."""
+    palm, per_finger = markers.layout()
+    thumb = tuple(i for i, _j in per_finger[0])
+    thumb_frames = tuple(j for _i, j in per_finger[0])
+    counts = {}
+    for f in range(1, 5):
+        for j in {j for _i, j in per_finger[f]}:
+            counts[j] = max(counts.get(j, 0), sum(1 for _i, jj in per_finger[f] if jj == j))
+    finger_frames = tuple(j for j in sorted(counts) for _ in range(counts[j]))
+    fingers = []
+    for f in range(1, 5):
+        left = list(per_finger[f])
+        slots = []
+        for j in finger_frames:
+            hit = next((m for m in left if m[1] == j), None)
+            slots.append(-1 if hit is None else hit[0])
+            if hit is not None:
+                left.remove(hit)
+        fingers.append(tuple(slots))
+    layout = _Layout(palm, thumb, tuple(fingers), (thumb_frames, finger_frames), len(markers))
+    off = jnp.concatenate([jnp.asarray(markers.offsets), jnp.zeros((1, 3), jnp.result_type(markers.offsets))])
+    thumb_off = off[np.asarray(thumb, int).reshape(-1)]
+    finger_off = off[np.asarray(fingers, int).reshape(4, -1)]
+    return layout, off[np.asarray(palm, int).reshape(-1)], (thumb_off, finger_off)
+
+
+class KeypointSolution(NamedTuple):
+    """Per-frame outcome of ``solve_keypoints``.
+
+    Attributes:
+        q: ``(*, 24)`` radians, within the limits (NaN for an invalid frame).
+        wrist: ``(*, 4, 4)`` the wrist frame in the data's frame (metres): model points
+            ``k`` map to ``wrist[:3, :3] @ k + wrist[:3, 3]``.
+        residual_mm: ``(*, 21)`` distance of each fitted keypoint to its data point,
+            millimetres (NaN where the point is missing).
+        result: ``(*,)`` int code (``RESULT_NAMES``): 0 converged, 1 max steps reached,
+            2 unreachable (the median residual exceeds ``poor_fit_mm``: no posture of this
+            hand fits, e.g. a left hand fitted as a right one), 3 invalid
+            input (fewer than 6 points, or a scale that cannot be a hand in metres).
+        iterations: ``(*,)`` accepted LM steps.
+        cost: ``(*,)`` half the weighted sum of squares at the solution (m^2).
+    """
+
+    q: jax.Array
+    wrist: jax.Array
+    residual_mm: jax.Array
+    result: jax.Array
+    iterations: jax.Array
+    cost: jax.Array
+
+
+def bucket_size(n: int) -> int:
+    """The padded batch size for ``n`` elements: the next power of two (at least 1)."""
+    return 1 << max(int(n) - 1, 0).bit_length()
+
+
+FIRST_PASS_STEPS = 12
+STRAGGLER_BUCKET = 64  # the second pass's batch (one program to compile)
+
+
+def _bucketed(leaves, y, w, pr, s0, qs, consts, side, layout, seed, steps, at_least=1, xp=np):
+    """``_solve_jit`` with the batch padded to a bucket size (a power of two), so that a
+    stream of varying batch sizes compiles a few programs, not one per size; padded
+    frames are all-NaN (invalid, and cheap). ``xp``: NumPy for eager calls (the padding
+    and slicing then compile nothing), ``jax.numpy`` under a trace. ``consts``: the
+    arguments shared by the batch."""
+    n = y.shape[0]
+    m = bucket_size(max(n, at_least))
+    dtype = y.dtype
+
+    def pad(x):
+        return xp.concatenate([x, xp.broadcast_to(x[:1], (m - n,) + x.shape[1:])])
+
+    yp = xp.concatenate([y, xp.full((m - n,) + y.shape[1:], np.nan, dtype)])
+    res = _solve_jit(*leaves, yp, pad(w), pad(pr), pad(s0), pad(qs), *consts, side=side, layout=layout, seed=seed,
+                     max_steps=steps)
+    if xp is np:
+        return tuple(np.array(x)[:n] for x in res)  # writable copies
+    return tuple(x[:n] for x in res)
+
+
+def _pose(s, ds):
+    return cayley(ds[:3]) @ s[:9].reshape(3, 3), s[9:] + ds[3:]
+
+
+def _apply(R, t, p):
+    """``p (n, 3) -> R p + t``."""
+    return p @ R.T + t[None]
+
+
+def _retract(s, ds):
+    R, t = _pose(s, ds)
+    return jnp.concatenate([R.ravel(), t])
+
+
+def _problem(side, frames):
+    def shared_residual(s, ds, d):
+        R, t = _pose(s, ds)
+        return (d["sqrt_w"][:, None] * (_apply(R, t, d["model"]) - d["points"])).ravel()
+
+    def block_residual(group, s, ds, x, d):
+        prior = d["prior_weight"] * (x - d["prior"])
+        if not frames[group]:  # a finger without points: only the prior decides it
+            return prior
+        R, t = _pose(s, ds)
+        model = _finger_points(0 if group == 0 else 1, d["lengths"], d["base"], x, side, frames[group], d.get("offsets"))
+        r = d["sqrt_w"][:, None] * (_apply(R, t, model) - d["points"])
+        return jnp.concatenate([r.ravel(), prior])
+
+    return ArrowProblem(shared_residual, block_residual, _retract, 6, ((1, 4), (4, 5)))
+
+
+def _arrow_data(thumb_lengths, finger_lengths, bases, y, sw, prior, prior_weight, layout, shared_model, offsets):
+    """Per frame, each block's own slice of the data (member axis first), so the core maps
+    over members instead of indexing by a traced member. An empty slot reads a zero point
+    of zero weight."""
+    n, m = y.shape[0], y.shape[1]
+    ye = jnp.concatenate([y, jnp.zeros((n, 1, 3), y.dtype)], 1)
+    swe = jnp.concatenate([sw, jnp.zeros((n, 1), sw.dtype)], 1)
+    ti = np.asarray(layout.thumb, int).reshape(-1) % (m + 1)
+    fi = np.asarray(layout.fingers, int).reshape(4, -1) % (m + 1)
+    pw = jnp.broadcast_to(prior_weight, (n,))
+    thumb = {"lengths": jnp.broadcast_to(thumb_lengths, (n, 1, 3)), "base": jnp.broadcast_to(bases[:1], (n, 1, 4, 4)),
+             "points": ye[:, None, ti], "sqrt_w": swe[:, None, ti], "prior": prior[:, None, :4], "prior_weight": pw[:, None]}
+    fingers = {"lengths": jnp.broadcast_to(finger_lengths, (n, 4, 4)), "base": jnp.broadcast_to(bases[1:], (n, 4, 4, 4)),
+               "points": ye[:, fi], "sqrt_w": swe[:, fi], "prior": prior[:, 4:].reshape(n, 4, 5),
+               "prior_weight": jnp.broadcast_to(pw[:, None], (n, 4))}
+    if offsets is not None:
+        thumb["offsets"] = jnp.broadcast_to(offsets[0], (n, 1) + offsets[0].shape)
+        fingers["offsets"] = jnp.broadcast_to(offsets[1], (n,) + offsets[1].shape)
+    si = np.asarray(layout.shared, int).reshape(-1)
+    shared = {"model": jnp.broadcast_to(shared_model, (n,) + shared_model.shape), "points": y[:, si],
+              "sqrt_w": sw[:, si]}
+    return dict(shared, blocks=(thumb, fingers))
+
+
+def _layout_points(thumb_lengths, finger_lengths, bases, q, side, layout, shared_model, offsets):
+    """The model's points ``(n, n_points, 3)`` in the wrist frame at ``q (n, 24)``."""
+    n = q.shape[0]
+    out = [None] * layout.n_points
+    for k, i in enumerate(layout.shared):
+        out[i] = jnp.broadcast_to(shared_model[k], (n, 3))
+    members = [(0, thumb_lengths, layout.thumb, None if offsets is None else offsets[0])]
+    members += [(k + 1, finger_lengths[k], layout.fingers[k], None if offsets is None else offsets[1][k])
+                for k in range(4)]
+    for f, L, idx, off in members:
+        frames = layout.frames[min(f, 1)]
+        if not frames:
+            continue
+        o = None if off is None else jnp.broadcast_to(off, (n,) + off.shape)
+        pts = _finger_points(min(f, 1), L, bases[f], q[:, _SL[f]], side, frames, o)
+        for slot, i in enumerate(idx):
+            if i >= 0:
+                out[i] = pts[:, slot]
+    return jnp.stack(out, 1)
+
+
+def _kabsch(model, y, w):
+    """Weighted rigid fit ``y ~ R model + t`` of ``(n, 3)`` point sets; returns (R, t)."""
+    wsum = jnp.maximum(jnp.sum(w), 1e-30)
+    mc = jnp.sum(w[:, None] * model, 0) / wsum
+    yc = jnp.sum(w[:, None] * y, 0) / wsum
+    H = ((model - mc[None]) * w[:, None]).T @ (y - yc[None])
+    U, _S, Vt = jnp.linalg.svd(H)
+    d = jnp.sign(jnp.linalg.det(Vt.T @ U.T))
+    d = jnp.where(d == 0, 1.0, d)
+    R = Vt.T @ jnp.diag(jnp.stack([jnp.ones_like(d), jnp.ones_like(d), d])) @ U.T
+    return R, yc - R @ mc
+
+
+def _segment_joint_angles(u, v):
+    """Joint angles of a planar chain from its link ends ``(u, v)`` (from its origin): the
+    first segment's absolute angle, then each segment's angle relative to the previous."""
+    zero = jnp.zeros(1, u.dtype)
+    absolute = jnp.arctan2(jnp.diff(jnp.concatenate([zero, v])), jnp.diff(jnp.concatenate([zero, u])))
+    return jnp.concatenate([absolute[:1], wrap_angle(jnp.diff(absolute))])
+
+
+def _seed(thumb_lengths, finger_lengths, bases, side, y, w, prior, lower, upper):
+    """One frame: closed-form wrist pose and angles (see the module docstring)."""
+    rest = _keypoints_from_angles(thumb_lengths, finger_lengths, bases, prior, side)
+    present = w > 0
+    wp = w[PALM_POINTS]
+    # fewer than 3 palm points: all points against the resting hand (a rough start)
+    enough = jnp.sum(wp > 0) >= 3
+    R_p, t_p = _kabsch(rest[PALM_POINTS], y[PALM_POINTS], wp)
+    R_a, t_a = _kabsch(rest, y, w)
+    R = jnp.where(enough, R_p, R_a)
+    t = jnp.where(enough, t_p, t_a)
+    p_wrist = (y - t[None]) @ R  # R^T (y - t): the points in the wrist frame
+    S = jnp.asarray(MIRROR[:3, :3], y.dtype)
+    q = prior
+    for k in range(5):
+        B = bases[k]
+        idx = BLOCK_POINTS[k]
+        pb = (p_wrist[idx] - B[None, :3, 3]) @ B[:3, :3]  # base frame
+        if side == "left":
+            pb = pb @ S
+        if k == 0:
+            far = pb[2]
+            t1 = jnp.arctan2(far[1], far[0])
+            u = jnp.cos(t1) * pb[:, 0] + jnp.sin(t1) * pb[:, 1]
+            ang = jnp.concatenate([t1[None], _segment_joint_angles(u, pb[:, 2])])
+        else:
+            m = pb[0]
+            t1 = jnp.arctan2(m[1], m[0])
+            c1, s1 = jnp.cos(t1), jnp.sin(t1)
+            rel = pb[1:] - m[None]
+            rel = jnp.stack([c1 * rel[:, 0] + s1 * rel[:, 1], -s1 * rel[:, 0] + c1 * rel[:, 1], rel[:, 2]], -1)
+            tot = jnp.sum(rel, 0)
+            sg = jnp.where(tot[0] < 0, -1.0, 1.0).astype(y.dtype)  # principal branch of the abduction
+            t2 = jnp.arctan2(sg * tot[2], sg * tot[0])
+            u = jnp.cos(t2) * rel[:, 0] + jnp.sin(t2) * rel[:, 2]
+            ang = jnp.concatenate([jnp.stack([t1, t2]), _segment_joint_angles(u, rel[:, 1])])
+        full = jnp.all(present[idx])
+        q = q.at[_SL[k]].set(jnp.where(full, ang, prior[_SL[k]]))
+    q = jnp.clip(q, lower, upper)
+    return jnp.concatenate([R.ravel(), t]), q
+
+
+def _palm_seed(y, w, prior, shared_model, layout, model_at_prior):
+    """One frame: the wrist pose by a Kabsch fit of the points fixed in the wrist frame
+    (all points against the model at the prior when fewer than 3 are present); the
+    angles at the prior."""
+    si = np.asarray(layout.shared, int).reshape(-1)
+    ws = w[si]
+    enough = jnp.sum(ws > 0) >= 3
+    if si.size >= 3:
+        R_p, t_p = _kabsch(shared_model, y[si], ws)
+    else:
+        R_p, t_p = jnp.eye(3, dtype=y.dtype), jnp.zeros(3, y.dtype)
+    R_a, t_a = _kabsch(model_at_prior, y, w)
+    return jnp.concatenate([jnp.where(enough, R_p, R_a).ravel(), jnp.where(enough, t_p, t_a)]), prior
+
+
+@functools.partial(jax.jit, static_argnames=("side", "layout", "seed", "max_steps"))
+def _solve_jit(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, prior_weight, lower, upper, poor_fit_mm,
+               shared_model, offsets, *, side, layout, seed, max_steps):
+    """``seed``: ``"keypoints"`` (the closed-form keypoint seed), ``"palm"`` (the palm
+    points' Kabsch fit) or ``None`` (start at ``s0``, ``q0``)."""
+    dtype = y.dtype
+    present = jnp.all(jnp.isfinite(y), -1) & (w > 0)
+    y0 = jnp.where(present[..., None], y, 0.0)
+    w0 = jnp.where(present, w, 0.0)
+    leaves = (thumb_lengths, finger_lengths, bases)
+    if seed == "keypoints":
+        s0, q0 = jax.vmap(lambda a, b, c: _seed(*leaves, side, a, b, c, lower, upper))(y0, w0, prior)
+    elif seed == "palm":
+        at_prior = _layout_points(*leaves, prior, side, layout, shared_model, offsets)
+        s0, q0 = jax.vmap(lambda a, b, c, d: _palm_seed(a, b, c, shared_model, layout, d))(y0, w0, prior, at_prior)
+        q0 = jnp.clip(q0, lower, upper)
+    data = _arrow_data(*leaves, y0, jnp.sqrt(w0), prior, prior_weight, layout, shared_model, offsets)
+    prob = _problem(side, layout.frames)
+    blocks0 = (q0[:, None, :4], q0[:, 4:].reshape(-1, 4, 5))
+    lo = [lower[None, :4], lower[4:].reshape(4, 5)]
+    hi = [upper[None, :4], upper[4:].reshape(4, 5)]
+    sol = solve_arrow(prob, s0, blocks0, data, lo, hi, max_steps=max_steps)
+    q = jnp.concatenate([sol.blocks[0][:, 0], sol.blocks[1].reshape(-1, 20)], -1)
+    R = sol.shared[:, :9].reshape(-1, 3, 3)
+    t = sol.shared[:, 9:]
+    model = jnp.einsum("nij,nkj->nki", R, _layout_points(*leaves, q, side, layout, shared_model, offsets)) + t[:, None]
+    resid = jnp.where(present, jnp.linalg.norm(model - y0, axis=-1) * 1000.0, jnp.nan)
+    median = jnp.nanmedian(resid, axis=-1)
+    # a frame that cannot be a hand in metres: too few points, or bones of implausible size
+    n_present = jnp.sum(present, -1)
+    # its extent: the largest distance of a point from the points' centroid (a hand: 5-25 cm)
+    centroid = jnp.sum(y0, 1) / jnp.maximum(n_present, 1)[:, None].astype(dtype)
+    extent = jnp.max(jnp.where(present, jnp.linalg.norm(y0 - centroid[:, None], axis=-1), 0.0), -1)
+    sane = (n_present >= MIN_POINTS) & (extent < 0.5) & (extent > 0.01)
+    code = jnp.where(~sane, INVALID_INPUT,
+                     jnp.where(median > poor_fit_mm, UNREACHABLE, sol.result))
+    bottom = jnp.broadcast_to(jnp.asarray([0, 0, 0, 1], dtype), (q.shape[0], 1, 4))
+    wrist = jnp.concatenate([jnp.concatenate([R, t[..., None]], -1), bottom], -2)
+    q = jnp.where(sane[:, None], q, jnp.nan)
+    wrist = jnp.where(sane[:, None, None], wrist, jnp.nan)
+    return q, wrist, resid, code.astype(jnp.int32), sol.iterations, sol.cost
+
+
+_COMMON_ARGS = """weights: ``(*, M)`` or ``(M,)`` per-point weights >= 0 (a confidence, or a
+            robust loss's weights; default 1). Residuals are in metres times sqrt(weight).
+        q0, wrist0: ``(*, 24)`` and ``(*, 4, 4)`` a warm start (both, e.g. the previous
+            frame's solution); default: the closed-form seed.
+        prior: ``(*, 24)`` or ``(24,)`` posture the redundant directions are resolved
+            towards (default: ``resting_prior``); ``prior_weight`` its weight, metres per
+            radian (small: it only decides what the points leave open; larger values make
+            it a temporal prior).
+        limits: joint limits (active Table III ranges by default).
+        max_steps: LM steps at most per frame.
+        poor_fit_mm: a frame whose median residual exceeds this is reported as
+            unreachable (result 2), converged or not."""
+
+
+def solve_keypoints(geometry: HandGeometry, points, *, weights=None, q0=None, wrist0=None, prior=None,
+                    prior_weight: float = 1e-5, limits: JointLimits | None = None, max_steps: int = 40,
+                    poor_fit_mm: float = 15.0) -> KeypointSolution:
+    """Joint angles and wrist pose of a hand from its 21 keypoints, for whole batches.
+
+    Args:
+        geometry: the hand (its ``side`` says which hand the points are).
+        points: ``(*, 21, 3)`` metres, ``KEYPOINT_NAMES`` order, in any frame (camera,
+            world, device); NaN marks a missing point.
+        {common}
+
+    Returns:
+        ``KeypointSolution``; never raises for a frame that failed: its ``result`` says why.
+    """
+    check_geometry(geometry)
+    y = _check_points(points, N_KEYPOINTS, "points", "KEYPOINT_NAMES order")
+    shared_model = jnp.stack([jnp.zeros(3, y.dtype), jnp.asarray(geometry.bases, y.dtype)[0, :3, 3]])
+    return _solve_points(geometry, y, KEYPOINT_LAYOUT, shared_model, None, "keypoints", weights, q0, wrist0, prior,
+                         prior_weight, limits, max_steps, poor_fit_mm)
+
+
+def solve_markers(geometry: HandGeometry, markers, marker_set: MarkerSet, *, weights=None, q0=None, wrist0=None,
+                  prior=None, prior_weight: float = 1e-5, limits: JointLimits | None = None, max_steps: int = 40,
+                  poor_fit_mm: float = 15.0) -> KeypointSolution:
+    """Joint angles and wrist pose of a hand from motion-capture markers at known
+    offsets on its segments (``MarkerSet``), for whole batches.
+
+    Args:
+        geometry: the hand (its ``side`` says which hand the markers are on).
+        markers: ``(*, M, 3)`` metres, in ``marker_set.names`` order, in the capture
+            system's frame; NaN marks an occluded marker.
+        marker_set: the markers' segments and offsets (``fitting.fit_markers`` fits the
+            offsets). Palm markers fix the wrist pose; at least 3 are needed for the seed.
+        {common}
+
+    Returns:
+        ``KeypointSolution`` (``residual_mm (*, M)``); never raises for a frame that
+        failed: its ``result`` says why. Without a warm start the angles start at the
+        prior, so a sequence is best solved with the previous frames' solution.
+    """
+    check_geometry(geometry)
+    if not isinstance(marker_set, MarkerSet):
+        raise TypeError(f"marker_set must be a MarkerSet, got {type(marker_set).__name__}")
+    y = _check_points(markers, len(marker_set), "markers", "marker_set.names order")
+    layout, palm, offsets = _marker_layout(marker_set)
+    offsets = tuple(jnp.asarray(o, y.dtype) for o in offsets)
+    return _solve_points(geometry, y, layout, jnp.asarray(palm, y.dtype), offsets, "palm", weights, q0, wrist0, prior,
+                         prior_weight, limits, max_steps, poor_fit_mm)
+
+
+solve_keypoints.__doc__ = solve_keypoints.__doc__.replace("{common}", _COMMON_ARGS)
+solve_markers.__doc__ = solve_markers.__doc__.replace("{common}", _COMMON_ARGS)
+
+
+def _check_points(points, m, name, order):
+    y = as_float_array(points, name)
+    if y.ndim < 2 or y.shape[-2:] != (m, 3):
+        raise ValueError(f"{name} must have shape (..., {m}, 3) ({order}, metres), got {tuple(y.shape)}")
+    return y
+
+
+def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights, q0, wrist0, prior, prior_weight,
+                  limits, max_steps, poor_fit_mm) -> KeypointSolution:
+    """The batch around ``_solve_jit``: per-frame arguments, buckets, the second pass."""
+    if max_steps < 1:
+        raise ValueError("max_steps must be >= 1")
+    m = layout.n_points
+    batch = y.shape[:-2]
+    n = int(np.prod(batch)) if batch else 1
+    dtype = y.dtype
+    leaves = (geometry.thumb_lengths, geometry.finger_lengths, geometry.bases)
+    inputs = (y, weights, q0, wrist0, prior, shared_model, offsets, *leaves)
+    traced = any(isinstance(x, jax.core.Tracer) for x in inputs)
+    # Eagerly, everything around the compiled solver is NumPy: a JAX op on the host side
+    # would compile a small program for every new batch size of a stream.
+    xp = jnp if traced else np
+    y = y if traced else np.asarray(y)
+    limits = limits or joint_limits("active")
+    lower, upper = xp.asarray(limits.lower, dtype), xp.asarray(limits.upper, dtype)
+
+    def per_frame(x, shape, name, default):
+        if x is None:
+            return xp.broadcast_to(xp.asarray(default, dtype), (n,) + shape)
+        x = as_float_array(x, name).astype(dtype)
+        x = x if traced else np.asarray(x)
+        try:
+            return xp.broadcast_to(x, batch + shape).reshape((n,) + shape)
+        except ValueError:
+            raise ValueError(f"{name} must have shape {shape} or (*batch, {', '.join(map(str, shape))}), "
+                             f"got {tuple(x.shape)}") from None
+
+    w = per_frame(weights, (m,), "weights", 1.0)
+    if weights is not None and not traced and bool(np.any(w < 0)):
+        raise ValueError("weights must be >= 0")
+    pr = per_frame(None if prior is None else check_angles(prior, "prior"), (24,), "prior", resting_prior(limits))
+    if n == 0:
+        z = jnp.zeros(batch, dtype)
+        return KeypointSolution(jnp.zeros(batch + (24,), dtype), jnp.zeros(batch + (4, 4), dtype),
+                                jnp.zeros(batch + (m,), dtype), z.astype(jnp.int32), z.astype(jnp.int32), z)
+    if (q0 is None) != (wrist0 is None):
+        raise ValueError("a warm start needs both q0 and wrist0")
+    seed = seed_kind if q0 is None else None
+    if seed:
+        s0 = xp.zeros((n, 12), dtype)
+        qs = xp.zeros((n, 24), dtype)
+    else:
+        qs = xp.clip(per_frame(check_angles(q0, "q0"), (24,), "q0", 0.0), lower[None], upper[None])
+        W = per_frame(wrist0, (4, 4), "wrist0", 0.0)
+        s0 = xp.concatenate([W[:, :3, :3].reshape(n, 9), W[:, :3, 3]], -1)
+    leaves = tuple(jnp.asarray(x, dtype) for x in leaves)
+    y = y.reshape(n, m, 3)
+    consts = (jnp.asarray(prior_weight, dtype), jnp.asarray(lower), jnp.asarray(upper),
+              jnp.asarray(poor_fit_mm, dtype), shared_model, offsets)
+    # Every frame of a batch runs until the slowest is done, so a first pass stops at
+    # FIRST_PASS_STEPS and only the frames still going continue, in batches of one size
+    # (eager calls only: under a user's jit all frames run the full count in one pass).
+    first = int(max_steps) if traced else min(int(max_steps), FIRST_PASS_STEPS)
+    res = _bucketed(leaves, y, w, pr, s0, qs, consts, geometry.side, layout, seed, first, xp=xp)
+    q, wrist, resid, code, iters, cost = res
+    if not traced and first < max_steps:
+        again = np.flatnonzero(code == MAX_STEPS)
+        if again.size:
+            s1 = np.concatenate([wrist[again, :3, :3].reshape(-1, 9), wrist[again, :3, 3]], -1)
+            parts = [_bucketed(leaves, y[c], w[c], pr[c], s1[i:i + STRAGGLER_BUCKET], q[c], consts, geometry.side,
+                               layout, None, int(max_steps) - first, at_least=STRAGGLER_BUCKET, xp=np)
+                     for i in range(0, again.size, STRAGGLER_BUCKET)
+                     for c in [again[i:i + STRAGGLER_BUCKET]]]
+            more = [np.concatenate(x) for x in zip(*parts)]
+            for a, b in zip((q, wrist, resid, code, cost), (more[0], more[1], more[2], more[3], more[5])):
+                a[again] = b
+            iters[again] += more[4]
+    if not traced:
+        q, wrist, resid, code, iters, cost = (jnp.asarray(x) for x in (q, wrist, resid, code, iters, cost))
+    return KeypointSolution(q.reshape(batch + (24,)), wrist.reshape(batch + (4, 4)),
+                            resid.reshape(batch + (m,)), code.reshape(batch), iters.reshape(batch),
+                            cost.reshape(batch))
