@@ -226,11 +226,18 @@ def _frame_jacobians(pm: PointModel, q, wrist, y, sw, limits, fit_theta: bool, f
     return tuple(x[:n] for x in out)
 
 
+PRIOR_WEIGHT = 1e-5  # the per-frame solvers' default prior weight (m/rad): part of each frame's curvature
+
+
 def _frame_information(Jx, free):
-    """``J_x^T J_x`` with fixed (limit) joints' rows and columns replaced by identity."""
+    """``J_x^T J_x`` plus the solvers' weak prior on the angles (so that a posture the
+    points leave open, a finger with one marker, is still a regular system), with fixed
+    (limit) joints' rows and columns replaced by identity."""
     H = jnp.einsum("nmi,nmj->nij", Jx, Jx)
+    n = H.shape[-1]
+    H = H + jnp.diag(jnp.concatenate([jnp.zeros(6), jnp.full(n - 6, PRIOR_WEIGHT ** 2)]))[None]
     fixed = jnp.concatenate([jnp.zeros(free.shape[:1] + (6,), bool), ~free], -1)
-    return H + jnp.eye(H.shape[-1])[None] * (fixed[:, None, :] | (jnp.diagonal(H, axis1=1, axis2=2) <= 0)[:, None, :])
+    return H + jnp.eye(n)[None] * (fixed[:, None, :] | (jnp.diagonal(H, axis1=1, axis2=2) <= 0)[:, None, :])
 
 
 def fit_keypoints(points, confidence=None, geometry: HandGeometry | None = None, calibrate: bool = False, *,
@@ -428,7 +435,7 @@ def shared_gauss_newton(theta0, P, sol, point_model, solve_at, y, weights, limit
         for _ in range(8):
             step = -np.linalg.solve(S_post + lam * np.diag(np.diag(S_post)), g_post)
             trial = theta + step
-            if valid is not None and not valid(trial):
+            if not np.all(np.isfinite(trial)) or (valid is not None and not valid(trial)):
                 lam *= 8
                 continue
             s_try = solve_at(trial, weights, _warm(sol))

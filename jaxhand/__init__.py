@@ -12,7 +12,7 @@ from ._fk import (
     skeleton_points,
 )
 from ._geometry import HandGeometry
-from ._limits import JointLimits, joint_limits, limits_table_deg, named_posture
+from ._limits import JointLimits, joint_limits, limits_table_deg, named_posture, resting_prior
 from ._names import FINGER_SLICES, FINGERS, JOINT_NAMES, LINK_NAMES, finger_index, joint_index
 from ._native_kernel import NativeKernelStatus, native_kernel_status
 
@@ -35,6 +35,7 @@ __all__ = [
     "joint_limits",
     "limits_table_deg",
     "named_posture",
+    "resting_prior",
     "native_kernel_status",
     "skeleton_points",
 ]

@@ -42,7 +42,7 @@ from ._lm import (
     cayley,
     solve_arrow,
 )
-from ._markers import MarkerSet, _finger_points
+from ._markers import MarkerSet, _finger_points, _palm_points
 from ._names import FINGER_SLICES, FINGERS
 from ._trig import wrap_angle
 from ._validate import as_float_array, check_angles
@@ -413,9 +413,11 @@ def solve_markers(geometry: HandGeometry, markers, marker_set: MarkerSet, *, wei
     if not isinstance(marker_set, MarkerSet):
         raise TypeError(f"marker_set must be a MarkerSet, got {type(marker_set).__name__}")
     y = _check_points(markers, len(marker_set), "markers", "marker_set.names order")
+    if not isinstance(marker_set.offsets, jax.core.Tracer) and not np.isfinite(np.asarray(marker_set.offsets)).all():
+        raise ValueError("marker_set.offsets must be finite (fitting.fit_markers places unknown ones)")
     layout, palm, offsets = _marker_layout(marker_set)
     offsets = tuple(jnp.asarray(o, y.dtype) for o in offsets)
-    return _solve_points(geometry, y, layout, jnp.asarray(palm, y.dtype), offsets, "palm", weights, q0, wrist0, prior,
+    return _solve_points(geometry, y, layout, _palm_points(jnp.asarray(palm, y.dtype), geometry.side), offsets, "palm", weights, q0, wrist0, prior,
                          prior_weight, limits, max_steps, poor_fit_mm)
 
 

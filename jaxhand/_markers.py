@@ -102,6 +102,13 @@ class MarkerSet:
         return palm, fingers
 
 
+def _palm_points(offsets, side):
+    """Palm markers' offsets ``(..., 3)`` -> wrist-frame points (mirrored for a left hand)."""
+    if side != "left":
+        return offsets
+    return offsets * jnp.asarray([1.0, 1.0, -1.0], offsets.dtype).reshape((1,) * (offsets.ndim - 1) + (3,))
+
+
 def _marker_positions_from_angles(thumb_lengths, finger_lengths, bases, offsets, q, side, segments):
     dtype = q.dtype
     offsets = jnp.asarray(offsets).astype(dtype)
@@ -109,9 +116,10 @@ def _marker_positions_from_angles(thumb_lengths, finger_lengths, bases, offsets,
     bases = bases.astype(dtype)
     out = [None] * len(segments)
     batch = q.shape[:-1]
+    palm = _palm_points(offsets, side)
     for i, s in enumerate(segments):
         if s == PALM:
-            out[i] = jnp.broadcast_to(offsets[i], batch + (3,))
+            out[i] = jnp.broadcast_to(palm[i], batch + (3,))
     for f in range(5):
         idx = [i for i, s in enumerate(segments) if s != PALM and SEGMENT_FRAME[s][0] == f]
         if not idx:

@@ -1,0 +1,418 @@
+"""Fit the hand to motion-capture markers that sit on the skin or a glove, not at joint
+centres: per-marker offsets on their segments once per session, with the hand, then
+per-frame wrist pose and joint angles.
+
+* **the marker set** (``glove_markers``): which segment carries each marker, by the usual
+  names (``<finger>_tip`` on the distal phalanx, ``<finger>_middle`` on the proximal
+  phalanx, ``hand_*`` / ``palm_*`` on the back of the hand), with nominal offsets on the
+  back of each finger; the back-of-hand markers' offsets are unknown (NaN) until the data
+  place them;
+* **initial palm offsets** from the data: the finger markers of the most open frames
+  against the model's open hand (a Kabsch fit), which places the back-of-hand markers in
+  the wrist frame; their side of the palm also says whether the hand is the side given;
+* **per frame** (``jaxhand.solve_markers``): the wrist pose from the back-of-hand markers,
+  then the angles by the LM core; a sequence is solved again from each frame's
+  neighbours' solutions (100 Hz frames are close), keeping the better fit;
+* **offsets** (``fit_offsets``): every marker's offset is a parameter shared by all
+  frames, fitted by the keypoint calibration's Gauss-Newton with the frames eliminated
+  (``shared_gauss_newton``), about a Gaussian prior (the nominal placement); standard
+  errors from the reduced information, and an identifiability warning for offsets the
+  motion does not determine (a session in which the fingers hardly move).
+"""
+
+from __future__ import annotations
+
+import re
+import warnings
+from dataclasses import dataclass, field
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxhand import (
+    RESULT_NAMES,
+    HandGeometry,
+    JointLimits,
+    MarkerSet,
+    joint_limits,
+    marker_positions,
+    resting_prior,
+    solve_markers,
+)
+
+from ._keypoint_fit import (
+    PointModel,
+    _angle_stderr,
+    _huber_weights,
+    average_hand,
+    shared_errors,
+    shared_gauss_newton,
+)
+from ._warnings import IdentifiabilityWarning
+
+_DORSAL_MM = 12.0  # a glove marker's centre above the bone's axis: half a finger's thickness + the marker's radius
+_FINGER_ALIASES = {"pinky": "little", "thumb": "thumb", "index": "index", "middle": "middle", "ring": "ring",
+                   "little": "little"}
+_NAME = re.compile(r"^(thumb|index|middle|ring|little|pinky)[_ ]?(tip|middle|proximal|distal)$", re.IGNORECASE)
+_PALM_NAME = re.compile(r"^(hand|palm|dorsum)[_ ]", re.IGNORECASE)
+
+
+def glove_markers(names, geometry: HandGeometry | None = None) -> tuple[MarkerSet, list[str]]:
+    """The marker set of a glove or skin marker layout, by the markers' names.
+
+    ``<finger>_tip`` (or ``_distal``): the distal phalanx (thumb L3, a finger's L7), 35 %
+    of it back from the tip; ``<finger>_middle`` (or ``_proximal``): the middle of the
+    proximal phalanx (thumb L2, a finger's L5) -- on the shared Qualisys glove the tip to
+    middle marker distances (60-66 mm on index, middle and ring) exceed the middle and
+    distal phalanges together, so "middle" names the middle of the finger;
+    ``hand_*``, ``palm_*``, ``dorsum_*``: the back of the hand (offsets NaN: placed from
+    the data by ``fit_markers``). All on the back of the segment, ``12 mm`` above its axis.
+
+    Returns ``(marker_set, ignored)``: the names no rule matched (an elbow, an object).
+    """
+    g = geometry or HandGeometry.default()
+    kept, segments, offsets, ignored = [], [], [], []
+    for name in names:
+        m = _NAME.match(name)
+        if m:
+            finger, where = _FINGER_ALIASES[m.group(1).lower()], m.group(2).lower()
+            distal = where in ("tip", "distal")
+            if finger == "thumb":
+                link = "thumb_L3" if distal else "thumb_L2"
+            else:
+                link = f"{finger}_L7" if distal else f"{finger}_L5"
+            length = float(np.asarray(g.lengths(finger))[-1 if distal else 1])  # thumb L3/L2, a finger's L7/L5
+            along = -0.35 * length if distal else -0.5 * length
+            kept.append(name)
+            segments.append(link)
+            offsets.append([along, -_DORSAL_MM / 1000.0, 0.0])
+        elif _PALM_NAME.match(name):
+            kept.append(name)
+            segments.append("palm")
+            offsets.append([np.nan] * 3)
+        else:
+            ignored.append(name)
+    if not kept:
+        raise ValueError("no marker name follows the glove conventions (<finger>_tip, <finger>_middle, hand_*): "
+                         "build a jaxhand.MarkerSet instead")
+    return MarkerSet(kept, segments, np.asarray(offsets, float)), ignored
+
+
+@dataclass
+class MarkerFit:
+    """Result of ``fit_markers``.
+
+    Attributes:
+        q: ``(N, 24)`` radians within the limits (NaN for an invalid frame).
+        wrist: ``(N, 4, 4)`` the wrist frame in the capture frame (metres).
+        markers: the ``MarkerSet`` with the fitted offsets.
+        offsets_stderr_mm: ``(M, 3)`` standard errors of the offsets (NaN if not fitted).
+        geometry: the hand used.
+        residual_mm: ``(N, M)`` fitted-to-measured distance per marker (NaN where unseen).
+        status: ``(N,)`` result codes (``jaxhand.RESULT_NAMES``).
+        q_stderr: ``(N, 24)`` standard error of each angle (radians), from the frame's
+            Jacobian and ``noise_mm``: a joint the markers do not see has a large one.
+        noise_mm: the marker noise used (per axis), estimated from the residuals.
+        undetermined: offsets the data barely determine (they follow the prior).
+        notes: what the fit decided and why.
+    """
+
+    q: np.ndarray
+    wrist: np.ndarray
+    markers: MarkerSet
+    offsets_stderr_mm: np.ndarray
+    geometry: HandGeometry
+    residual_mm: np.ndarray
+    status: np.ndarray
+    q_stderr: np.ndarray
+    noise_mm: float
+    undetermined: list = field(default_factory=list)
+    notes: list = field(default_factory=list)
+
+    def summary(self) -> str:
+        counts = {RESULT_NAMES[c]: int(np.sum(self.status == c)) for c in np.unique(self.status)}
+        lines = [f"{len(self.q)} frames: " + ", ".join(f"{v} {k}" for k, v in counts.items()),
+                 (f"median marker residual {np.nanmedian(self.residual_mm):.2f} mm; noise {self.noise_mm:.2f} mm "
+                  "per axis"), "offsets (mm, segment frame: x along, y palmar, z):"]
+        off = np.asarray(self.markers.offsets) * 1000.0
+        for i, (n, s) in enumerate(zip(self.markers.names, self.markers.segments)):
+            se = self.offsets_stderr_mm[i]
+            lines.append(f"  {n:16s} {s:10s} " + " ".join(f"{v:7.1f}" for v in off[i])
+                         + "  +- " + " ".join(f"{v:.1f}" for v in se)
+                         + f"  median residual {np.nanmedian(self.residual_mm[:, i]):.1f} mm")
+        return "\n".join(lines + self.notes)
+
+
+def marker_model(theta, leaves, statics, q):
+    """The markers ``(M, 3)`` in the wrist frame, offsets ``theta (3M,)`` in mm;
+    ``statics = (side, names, segments)``."""
+    side, names, segments = statics
+    g = HandGeometry.from_arrays(*leaves, side)
+    return marker_positions(g, q, MarkerSet(names, segments, jnp.reshape(theta, (-1, 3)) / 1000.0))
+
+
+def _point_model(g: HandGeometry, ms: MarkerSet, theta_mm) -> PointModel:
+    leaves = (jnp.asarray(g.thumb_lengths), jnp.asarray(g.finger_lengths), jnp.asarray(g.bases))
+    return PointModel(marker_model, (g.side, ms.names, ms.segments), leaves, np.asarray(theta_mm, float).ravel())
+
+
+def _check_markers(markers, m):
+    y = np.asarray(markers, float)
+    if y.ndim == 2:
+        y = y[None]
+    if y.ndim != 3 or y.shape[1:] != (m, 3):
+        raise ValueError(f"markers must have shape (N, {m}, 3) (the marker set's order, metres), got {y.shape}")
+    if np.isinf(y).any():
+        raise ValueError("markers contain inf (an unseen marker is NaN)")
+    present = np.isfinite(y).all(-1)
+    if not present.any():
+        raise ValueError("no marker is seen in any frame")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        c = np.nanmean(np.where(present[..., None], y, np.nan), axis=1, keepdims=True)
+        spread = float(np.nanmedian(np.nanmax(np.linalg.norm(y - c, axis=-1), axis=1)))
+    if spread > 0.5:
+        raise ValueError(f"the markers spread {spread:.3g} units from their centre: they look like millimetres; "
+                         "pass metres")
+    if spread < 0.01:
+        raise ValueError(f"the markers spread only {spread:.3g} units from their centre: not metres")
+    return y
+
+
+def _initial_palm(y, ms: MarkerSet, g: HandGeometry, notes):
+    """Offsets for the back-of-hand markers whose offsets are NaN, from the frames in
+    which the finger markers are furthest from the palm (the most open hand): a Kabsch
+    fit of the finger markers to the model's open hand (and to its resting posture, the
+    better kept) gives the wrist pose there, and with it the palm markers' offsets."""
+    off = np.asarray(ms.offsets, float).copy()
+    palm = [i for i, s in enumerate(ms.segments) if s == "palm"]
+    fingers = [i for i, s in enumerate(ms.segments) if s != "palm"]
+    unknown = [i for i in palm if not np.isfinite(off[i]).all()]
+    if not unknown:
+        return off
+    known = ms.with_offsets(np.where(np.isfinite(off), off, 0.0))
+    full = np.isfinite(y[:, fingers]).all((-1, -2)) & np.isfinite(y[:, palm]).all((-1, -2))
+    if len(fingers) < 3 or not full.any():
+        raise ValueError("placing the back-of-hand markers needs frames in which they and 3 or more finger markers "
+                         "are all seen; give their offsets in the MarkerSet")
+    idx = np.flatnonzero(full)
+    centre = y[idx][:, palm].mean(1)
+    spread = np.linalg.norm(y[idx][:, fingers] - centre[:, None], axis=-1).mean(-1)
+    best = idx[np.argsort(-spread)[:20]]
+    lim = joint_limits("active")
+    candidates = [np.clip(np.zeros(24), lim.lower, lim.upper), np.asarray(resting_prior(lim))]
+    models = [np.asarray(marker_positions(g, q, known))[fingers] for q in candidates]
+    per_frame, costs = [], []
+    for k in best:
+        fits = [_kabsch(mdl, y[k, fingers]) for mdl in models]
+        errs = [np.sum((mdl @ R.T + t - y[k, fingers]) ** 2) for mdl, (R, t) in zip(models, fits)]
+        R, t = fits[int(np.argmin(errs))]
+        per_frame.append((y[k, palm] - t) @ R)  # R^T (p - t): the palm markers in the wrist frame
+        costs.append(min(errs))
+    placed = np.median(np.stack(per_frame), 0)
+    if g.side == "left":  # offsets are the right hand's mirrored (jaxhand.MarkerSet)
+        placed = placed * [1.0, 1.0, -1.0]
+    for j, i in enumerate(palm):
+        if i in unknown:
+            off[i] = placed[j]
+    rms = float(np.sqrt(np.median(costs) / len(fingers)) * 1000.0)
+    notes.append(f"back-of-hand markers placed from the {len(best)} most open frames (finger markers against the "
+                 f"model's open hand: {rms:.1f} mm rms)")
+    if np.median(off[palm, 1]) > 0:
+        notes.append("the back-of-hand markers come out on the palm's side: is the hand the other side?")
+    return off
+
+
+def _kabsch(model, y):
+    """Rigid fits ``y ~ R model + t`` of point sets ``(..., n, 3)`` (NumPy, batched over
+    the leading axes): ``R (..., 3, 3)``, ``t (..., 3)``."""
+    model, y = np.broadcast_arrays(model, y)
+    mc, yc = model.mean(-2), y.mean(-2)
+    U, _s, Vt = np.linalg.svd(np.swapaxes(model - mc[..., None, :], -1, -2) @ (y - yc[..., None, :]))
+    V = np.swapaxes(Vt, -1, -2)
+    d = np.sign(np.linalg.det(V @ np.swapaxes(U, -1, -2)))
+    V = V * np.stack([np.ones_like(d), np.ones_like(d), np.where(d == 0, 1.0, d)], -1)[..., None, :]
+    R = V @ np.swapaxes(U, -1, -2)
+    return R, yc - np.einsum("...ij,...j->...i", R, mc)
+
+
+def _palm_start(y, ms: MarkerSet, g: HandGeometry, prior):
+    """A start for every frame: the wrist pose by Kabsch from the back-of-hand markers
+    (a frame with fewer than 3 seen takes the next such frame's), the angles at the
+    prior. NumPy, so the solver compiles one program (its warm-started one)."""
+    palm = [i for i, s in enumerate(ms.segments) if s == "palm"]
+    n = len(y)
+    W = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
+    if len(palm) >= 3:
+        yp = y[:, palm]
+        ok = np.isfinite(yp).all((-1, -2))
+        if ok.any():
+            model = np.asarray(marker_positions(g, prior, ms))[palm]  # the palm markers in the wrist frame
+            R, t = _kabsch(model, np.where(ok[:, None, None], yp, model))
+            near = np.flatnonzero(ok)[np.clip(np.searchsorted(np.flatnonzero(ok), np.arange(n)), 0, ok.sum() - 1)]
+            W[:, :3, :3], W[:, :3, 3] = R[near], t[near]
+    return _Solution(np.broadcast_to(prior, (n, 24)).copy(), W, None, None, None)
+
+
+def _solve_sequence(g, y, ms, w, limits, max_steps, warm=None):
+    """Every frame, then again from each neighbour's solution (frames of a sequence are
+    close), keeping per frame the lower cost. ``warm``: a previous solution to start from.
+    Returns a ``_Solution``."""
+    kw = {} if warm is None else {"q0": warm.q, "wrist0": warm.wrist}
+    sol = solve_markers(g, y, ms, weights=w, limits=limits, max_steps=max_steps, **kw)
+    q, W, cost = (np.array(x) for x in (sol.q, sol.wrist, sol.cost))
+    code, resid = np.array(sol.result), np.array(sol.residual_mm)
+    n = len(y)
+    for shift in (1, -1, 1):
+        ok = np.isfinite(q).all(-1)
+        src = np.clip(np.arange(n) - shift, 0, n - 1)
+        use = ok[src]
+        if not use.any():
+            continue
+        q0 = np.where(use[:, None], q[src], q)
+        W0 = np.where(use[:, None, None], W[src], W)
+        q0 = np.where(np.isfinite(q0), q0, 0.0)
+        W0 = np.where(np.isfinite(W0), W0, np.eye(4))
+        s2 = solve_markers(g, y, ms, weights=w, limits=limits, max_steps=max_steps, q0=q0, wrist0=W0)
+        c2 = np.array(s2.cost)
+        better = (c2 < cost) & (np.array(s2.result) != 3)
+        q[better], W[better], cost[better] = np.array(s2.q)[better], np.array(s2.wrist)[better], c2[better]
+        resid[better], code[better] = np.array(s2.residual_mm)[better], np.array(s2.result)[better]
+    return _Solution(q, W, resid, code, cost)
+
+
+class _Solution:
+    """A frames' solution in the shape the shared fits read (``q``, ``wrist``, ``cost``,
+    ``result``, ``residual_mm``)."""
+
+    def __init__(self, q, wrist, residual_mm, result, cost):
+        self.q, self.wrist, self.residual_mm, self.result, self.cost = q, wrist, residual_mm, result, cost
+
+    def warm(self) -> "_Solution":
+        """Itself with invalid frames' NaN replaced by a neutral start."""
+        return _Solution(np.where(np.isfinite(self.q), self.q, 0.0), np.where(np.isfinite(self.wrist), self.wrist,
+                                                                               np.eye(4)), None, None, None)
+
+
+def fit_markers(markers, marker_set: MarkerSet | None = None, *, names=None, geometry: HandGeometry | None = None,
+                side: str = "right", fit_offsets: bool = True, loss: str = "huber", loss_scale_mm: float = 10.0,
+                limits: JointLimits | None = None, max_steps: int = 40, calibration_frames: int = 1000,
+                calibration_steps: int = 12, palm_prior_sd_mm: float = 20.0, finger_prior_sd_mm: float = 10.0,
+                finger_side_sd_mm: float = 3.0, hand_length: float | None = None,
+                noise_mm: float | None = None) -> MarkerFit:
+    """Fit per-marker offsets (once per session) and per-frame poses to motion capture.
+
+    Args:
+        markers: ``(N, M, 3)`` metres in the capture frame, NaN where unseen, in the order
+            of ``marker_set.names`` (or of ``names``).
+        marker_set: which segment carries each marker and a first guess of its offset
+            (NaN offsets on the palm are placed from the data); default:
+            ``glove_markers(names)``, markers it does not recognise dropped (named in the
+            notes).
+        names: the markers' names (a ``jaxhand.io.MarkerSequence``'s ``names``), needed
+            without a ``marker_set``.
+        geometry: the hand (default: the average hand on ``side``; markers on a glove
+            cannot separate the link lengths from the offsets, so they are kept).
+        fit_offsets: fit the offsets (else use the marker set's).
+        loss: ``"huber"`` (markers further than ``loss_scale_mm`` from the fit count
+            less: swapped or ghost markers) or ``"l2"``.
+        calibration_frames: the offsets are fitted on at most this many frames, evenly
+            spread over the session; then every frame is solved with them.
+        palm_prior_sd_mm: the back-of-hand offsets' prior sd about their start (mm);
+        finger_prior_sd_mm, finger_side_sd_mm: a finger marker's prior sd along its
+            segment, and across it (its height above the bone and its side), about the
+            nominal placement (mm): a glove's markers sit on the back's midline.
+        hand_length: metres, wrist crease to middle fingertip: the average hand scaled to
+            it (when no ``geometry`` is given).
+
+    Returns:
+        ``MarkerFit``; frames that fail keep their place, with their status.
+    """
+    notes = []
+    if side not in ("right", "left"):
+        raise ValueError(f"side must be 'right' or 'left', got {side!r}")
+    if loss not in ("huber", "l2"):
+        raise ValueError(f"loss must be 'huber' or 'l2', got {loss!r}")
+    if geometry is None:
+        if hand_length is not None:
+            geometry = average_hand(float(hand_length), side)
+            notes.append(f"geometry: the average hand scaled to {float(hand_length) * 1000:.0f} mm")
+        else:
+            geometry = HandGeometry.default(side)
+            notes.append("geometry: the average hand (markers on a glove do not separate link lengths from offsets; "
+                         "state hand_length or a calibrated geometry)")
+    elif geometry.side != side:
+        geometry = geometry.mirrored()
+    y = np.asarray(markers, float)
+    if marker_set is None:
+        if names is None:
+            raise ValueError("give a marker_set, or the markers' names for glove_markers")
+        if y.ndim != 3 or y.shape[1] != len(names):
+            raise ValueError(f"markers must have shape (N, {len(names)}, 3) for {len(names)} names, got {y.shape}")
+        marker_set, ignored = glove_markers(names, geometry)
+        if ignored:
+            notes.append("markers not on the hand, left out: " + ", ".join(ignored))
+        y = y[:, [list(names).index(n) for n in marker_set.names]]
+    y = _check_markers(y, len(marker_set))
+    limits = limits or joint_limits("active")
+    n, m = y.shape[:2]
+    offsets = _initial_palm(y, marker_set, geometry, notes)
+    if not np.isfinite(offsets).all():
+        raise ValueError("marker offsets must be finite (NaN only for back-of-hand markers, placed from the data)")
+    ms = marker_set.with_offsets(offsets)
+    base_w = np.isfinite(y).all(-1).astype(float)
+
+    sol = _solve_sequence(geometry, y, ms, base_w, limits, max_steps, _palm_start(y, ms, geometry, resting_prior(limits)))
+    weights = base_w * (_huber_weights(sol.residual_mm, loss_scale_mm) if loss == "huber" else 1.0)
+    se_mm = np.full((m, 3), np.nan)
+    undetermined = []
+    if fit_offsets:
+        sub = np.unique(np.linspace(0, n - 1, min(n, calibration_frames)).round().astype(int))
+        sub = sub[sol.result[sub] != 3]
+        ys, ws = y[sub], weights[sub]
+        theta0 = offsets.ravel() * 1000.0
+        # a finger marker's place along its segment is uncertain; its height above the bone and
+        # its side (on the back's midline) much less so
+        sd = np.array([[palm_prior_sd_mm] * 3 if s == "palm" else
+                       [finger_prior_sd_mm, finger_side_sd_mm, finger_side_sd_mm] for s in ms.segments])
+        P = (1.0 / sd ** 2).ravel()
+
+        def point_model(th):
+            return _point_model(geometry, ms, th)
+
+        def solve_at(th, w, warm):  # from the current solution: the offsets move little in a step
+            kw = {} if warm is None else {"q0": warm[0], "wrist0": warm[1]}
+            return solve_markers(geometry, ys, ms.with_offsets(th.reshape(-1, 3) / 1000.0), weights=w, limits=limits,
+                                 max_steps=max_steps, **kw)
+
+        start = _Solution(sol.q[sub], sol.wrist[sub], sol.residual_mm[sub], sol.result[sub], sol.cost[sub])
+        theta, sol_sub, steps, converged = shared_gauss_newton(theta0, P, start, point_model, solve_at, ys, ws, limits,
+                                                               calibration_steps)
+        se, _cov, undetermined_idx, _ok = shared_errors(point_model(theta), sol_sub, ys, ws, limits, P,
+                                                        list(range(3 * m)))
+        se_mm = se.reshape(m, 3)
+        undetermined = sorted({f"{ms.names[i // 3]}.{'xyz'[i % 3]}" for i in undetermined_idx})
+        if undetermined:
+            warnings.warn("the markers' motion barely determines the offsets " + ", ".join(undetermined)
+                          + " (they follow the prior: the fingers hardly moved?)", IdentifiabilityWarning, stacklevel=2)
+        ms = ms.with_offsets(theta.reshape(-1, 3) / 1000.0)
+        notes.append(f"offsets fitted on {len(sub)} frames in {steps} steps (converged: {converged})")
+        pulled = np.abs(theta - theta0) / np.sqrt(1.0 / P) > 3.0
+        pulled = pulled.reshape(m, 3)
+        moved = np.abs(theta - theta0).reshape(m, 3)
+        far = [f"{ms.names[i]} {moved[i][pulled[i]].max():.0f} mm" for i in np.flatnonzero(pulled.any(-1))
+               if ms.segments[i] != "palm"]
+        if far:
+            notes.append("the data pull these markers more than 3 prior sd from their placement (the hand model's "
+                         "palm or lengths differ from this person's, or a marker sits elsewhere): " + ", ".join(far))
+        sol = _solve_sequence(geometry, y, ms, weights, limits, max_steps, sol.warm())
+    if loss == "huber":
+        weights = base_w * _huber_weights(sol.residual_mm, loss_scale_mm)
+        sol = _solve_sequence(geometry, y, ms, weights, limits, max_steps, sol.warm())
+    stderr, noise = _angle_stderr(_point_model(geometry, ms, np.asarray(ms.offsets) * 1000.0), sol, y, weights,
+                                  limits, noise_mm)
+    code = sol.result
+    if (code != 0).any():
+        notes.append("frames not converged: " + ", ".join(
+            f"{int(np.sum(code == c))} {RESULT_NAMES[int(c)]}" for c in np.unique(code) if c != 0))
+    return MarkerFit(sol.q, sol.wrist, ms, se_mm, geometry, sol.residual_mm, code, stderr, noise, undetermined, notes)

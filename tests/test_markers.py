@@ -1,0 +1,140 @@
+"""Markers on segments: positions against the plain DH product, the Qualisys reader, the
+marker solver and fit_markers, whose offsets and angles are checked against a known truth
+(a synthetic glove with markers off the joint centres, a hand moving in the room, 1 mm noise).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import data_synth
+import fitting
+import jaxhand
+import oracle
+from jaxhand.io import read_qualisys_tsv
+
+NAMES = ["hand_top", "hand_left", "hand_right"] + [f"{f}_{p}" for f in jaxhand.FINGERS for p in ("middle", "tip")]
+# each link's DH frame in forward_kinematics' 24 frames
+FRAME = {"thumb_L1": 1, "thumb_L2": 2, "thumb_L3": 3}
+FRAME.update({f"{f}_L{i}": 4 + 5 * k + j for k, f in enumerate(jaxhand.FINGERS[1:])
+              for i, j in ((4, 0), (5, 2), (6, 3), (7, 4))})
+
+
+def _every_segment(rng):
+    segs = list(jaxhand.SEGMENTS)
+    return jaxhand.MarkerSet([f"m{i}" for i in range(len(segs))], segs, rng.normal(0, 0.01, (len(segs), 3)))
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_marker_positions_are_points_fixed_in_the_dh_frames(side):
+    rng = np.random.default_rng(3)
+    g = jaxhand.HandGeometry.from_hand_size(0.18, 0.08, side=side)
+    ms = _every_segment(rng)
+    lim = jaxhand.joint_limits("active")
+    q = rng.uniform(lim.lower, lim.upper, (16, 24))
+    got = np.asarray(jaxhand.marker_positions(g, q, ms))
+    F = oracle.joint_frames(np.asarray(g.thumb_lengths), np.asarray(g.finger_lengths), np.asarray(g.bases), q, side)
+    S = np.diag([1.0, 1.0, -1.0]) if side == "left" else np.eye(3)
+    for i, s in enumerate(ms.segments):
+        o = np.asarray(ms.offsets)[i]
+        # a left hand's offset is the right hand's mirrored: the same anatomical place
+        want = S @ o if s == "palm" else np.einsum("nij,j->ni", F[:, FRAME[s], :3, :3], S @ o) + F[:, FRAME[s], :3, 3]
+        np.testing.assert_allclose(got[:, i], np.broadcast_to(want, got[:, i].shape), atol=1e-12, err_msg=s)
+
+
+def test_markers_at_link_ends_are_the_keypoints():
+    g = jaxhand.HandGeometry.default()
+    links = ["thumb_L1", "thumb_L2", "thumb_L3"] + [f"{f}_L{i}" for f in jaxhand.FINGERS[1:] for i in (4, 5, 6, 7)]
+    ms = jaxhand.MarkerSet(links, links, np.zeros((len(links), 3)))
+    q = np.asarray(jaxhand.resting_prior(jaxhand.joint_limits("active")))
+    kp = np.asarray(jaxhand.keypoints(g, q))
+    np.testing.assert_allclose(np.asarray(jaxhand.marker_positions(g, q, ms)), kp[2:], atol=1e-12)
+
+
+def test_marker_set_and_solver_reject_bad_input():
+    with pytest.raises(ValueError, match="unknown segment"):
+        jaxhand.MarkerSet(["a"], ["index_L9"], np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="shape"):
+        jaxhand.MarkerSet(["a", "b"], ["palm", "palm"], np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="unique"):
+        jaxhand.MarkerSet(["a", "a"], ["palm", "palm"], np.zeros((2, 3)))
+    ms, ignored = fitting.glove_markers(NAMES + ["right_elbow", "pillow_top"])
+    assert ignored == ["right_elbow", "pillow_top"]
+    assert ms.segments[:3] == ("palm",) * 3 and dict(zip(ms.names, ms.segments))["index_middle"] == "index_L5"
+    assert dict(zip(ms.names, ms.segments))["thumb_tip"] == "thumb_L3"
+    g = jaxhand.HandGeometry.default()
+    with pytest.raises(ValueError, match="finite"):  # the palm offsets are unknown until the data place them
+        jaxhand.solve_markers(g, np.zeros((2, len(ms), 3)), ms)
+    with pytest.raises(ValueError, match=r"\(\.\.\., 13, 3\)"):
+        jaxhand.solve_markers(g, np.zeros((2, 12, 3)), ms.with_offsets(np.zeros((13, 3))))
+    with pytest.raises(ValueError, match="millimetres"):
+        fitting.fit_markers(np.random.default_rng(0).normal(0, 100, (4, 13, 3)), names=NAMES)
+    with pytest.raises(ValueError, match="names"):
+        fitting.fit_markers(np.zeros((4, 13, 3)))
+
+
+def _glove_session(n=600, seed=1):
+    """A glove whose markers sit off their nominal places (4 mm sd), a hand moving and
+    turning in the room, every joint swept through its range."""
+    rng = np.random.default_rng(seed)
+    g = jaxhand.HandGeometry.default()
+    nominal, _ = fitting.glove_markers(NAMES, g)
+    off = np.asarray(nominal.offsets).copy()
+    off[:3] = [[0.07, -0.025, 0.0], [0.04, -0.022, 0.025], [0.04, -0.022, -0.03]]
+    off[3:] += rng.normal(0, 0.004, off[3:].shape)
+    truth = nominal.with_offsets(off)
+    lim = jaxhand.joint_limits("active")
+    lo, hi = np.asarray(lim.lower), np.asarray(lim.upper)
+    t = np.linspace(0, 1, n)[:, None]
+    q = lo + (hi - lo) * (0.5 + 0.45 * np.sin(2 * np.pi * rng.uniform(1.5, 9, 24) * t + rng.uniform(0, 6.3, 24)))
+    R = Rotation.from_rotvec(np.cumsum(rng.normal(0, 0.02, (n, 3)), 0)).as_matrix()
+    p = np.array([0.2, 0.1, 0.5]) + np.cumsum(rng.normal(0, 0.002, (n, 3)), 0)
+    y, _ = data_synth.marker_positions(g, q, seed=seed, noise_mm=1.0, marker_set=truth, wrist_offset=(R, p),
+                                       occlusion_rate=0.02)
+    return g, truth, q, y
+
+
+def test_fit_markers_recovers_offsets_and_honest_angle_errors():
+    g, truth, q, y = _glove_session()
+    fit = fitting.fit_markers(y, names=NAMES)
+    assert fit.markers.names == tuple(NAMES)
+    err = np.abs(np.asarray(fit.markers.offsets) - np.asarray(truth.offsets)) * 1000
+    assert np.median(err) < 1.5 and np.percentile(err, 90) < 4.0, err.round(1)
+    assert np.all(np.isfinite(fit.offsets_stderr_mm))
+    assert (fit.status == 0).mean() > 0.75 and (fit.status != 3).all()
+    assert np.nanmedian(fit.residual_mm) < 1.5
+    assert 0.8 < fit.noise_mm < 1.5  # 1 mm per axis, plus what the fit cannot follow
+    # the reported errors are honest: 95 % intervals cover about 95 % of the true angles,
+    # and the joints the markers see best (each finger's MCP flexion) are recovered
+    z = (fit.q - q) / fit.q_stderr
+    assert 0.9 < np.nanmean(np.abs(z) < 1.96) < 0.99
+    mcp = [jaxhand.joint_index(f"{f}_mcp_flex") for f in jaxhand.FINGERS[1:]]
+    assert np.degrees(np.sqrt(np.nanmean((fit.q - q)[:, mcp] ** 2))) < 10
+    lim = jaxhand.joint_limits("active")
+    ok = np.isfinite(fit.q).all(-1)
+    assert ((fit.q[ok] >= lim.lower - 1e-9) & (fit.q[ok] <= lim.upper + 1e-9)).all()
+
+
+def test_qualisys_reader(tmp_path):
+    head = ("NO_OF_FRAMES\t3\nNO_OF_CAMERAS\t7\nNO_OF_MARKERS\t2\nFREQUENCY\t100\nDATA_INCLUDED\t3D\n"
+            "MARKER_NAMES\ta\tb\nTRAJECTORY_TYPES\tMeasured\tMeasured\n"
+            "Frame\tTime\ta X\ta Y\ta Z\tb X\tb Y\tb Z\t\n")
+    rows = "1\t0.00\t1\t2\t3\t4\t5\t6\n2\t0.01\t\t\t\t4\t5\t6\n3\t0.02\t1\t2\t3\t0\t0\t0\n"
+    p = tmp_path / "r.tsv"
+    p.write_text(head + rows)
+    m = read_qualisys_tsv(p)
+    assert m.names == ("a", "b") and m.rate_hz == 100 and m.points.shape == (3, 2, 3)
+    np.testing.assert_allclose(m.points[0], [[0.001, 0.002, 0.003], [0.004, 0.005, 0.006]])
+    assert np.isnan(m.points[1, 0]).all() and np.isnan(m.points[2, 1]).all()  # empty cells, and 0 0 0
+    np.testing.assert_allclose(m.time_s, [0, 0.01, 0.02])
+    assert m.select(["b"]).shape == (3, 1, 3)
+    with pytest.raises(KeyError, match="no marker"):
+        m.select(["c"])
+    p.write_text(head + rows.splitlines()[0] + "\n")
+    with pytest.raises(ValueError, match="NO_OF_FRAMES says 3"):
+        read_qualisys_tsv(p)
+    p.write_text("hello\tworld\n")
+    with pytest.raises(ValueError, match="header line"):
+        read_qualisys_tsv(p)
