@@ -169,9 +169,11 @@ def test_every_fault_is_detected_and_handled():
             if k == 80:
                 emu.inject("stall", 1.0)
                 break
+        # the records still in the port's buffer when the stall begins count too: on a
+        # loaded machine the reader can lag the emulator by more than 20 records
         with pytest.raises(GloveTimeout):
-            for _ in g.stream():
-                pass
+            for rec in g.stream():
+                got.append(rec)
         assert g.dropped >= 2 and g.garbage_bytes > 0
         assert any("glove_unplugged" in r.errors and r.plugged is False for r in got)
         valid = [s.data for s in emu.valid_sent if s.data[:1] == b"S"]
