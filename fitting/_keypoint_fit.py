@@ -114,30 +114,37 @@ def average_hand(length: float, side: str) -> HandGeometry:
     return HandGeometry.from_hand_size(length, length * _BREADTH_PER_LENGTH, side)
 
 
-def _check_points(points):
+def check_point_frames(points, m, what, item, order, hint=""):
+    """Points ``(N, m, 3)`` (or one frame ``(m, 3)``) in metres, NaN where missing, as a
+    float array; a clear error for the wrong shape, inf, nothing seen, or a spread (the
+    median over frames of the largest distance from the frame's centroid) that cannot be
+    a hand in metres. ``what`` names them (``"points"``), ``item`` one (``"keypoint"``),
+    ``order`` their order, ``hint`` what else the caller accepts."""
     y = np.asarray(points, dtype=float)
-    if y.ndim != 3 or y.shape[1:] != (21, 3):
-        if y.ndim == 2 and y.shape == (21, 3):
-            y = y[None]
-        else:
-            raise ValueError(f"points must have shape (N, 21, 3) (KEYPOINT_NAMES order, metres), got {y.shape}")
+    if y.ndim == 2 and y.shape == (m, 3):
+        y = y[None]
+    if y.ndim != 3 or y.shape[1:] != (m, 3):
+        raise ValueError(f"{what} must have shape (N, {m}, 3) ({order}, metres), got {y.shape}")
     if np.isinf(y).any():
-        raise ValueError("points contain inf (a missing point is NaN)")
+        raise ValueError(f"{what} contain inf (a missing point is NaN)")
     present = np.isfinite(y).all(-1)
     if not present.any():
-        raise ValueError("no point is finite: every keypoint is missing")
+        raise ValueError(f"no point is finite: every {item} is missing")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # frames with no point at all
         c = np.nanmean(np.where(present[..., None], y, np.nan), axis=1, keepdims=True)
-        extent = np.nanmax(np.linalg.norm(y - c, axis=-1), axis=1)
-        med = float(np.nanmedian(extent))
+        med = float(np.nanmedian(np.nanmax(np.linalg.norm(y - c, axis=-1), axis=1)))
     if med > 0.5:
-        raise ValueError(f"the hand spans {med:.3g} units from its centre: points look like millimetres or pixels; "
-                         "pass metres (or state hand_length to rescale)")
+        raise ValueError(f"the hand spans {med:.3g} units from its centre: {what} look like millimetres or pixels; "
+                         f"pass metres{hint}")
     if med < 0.01:
-        raise ValueError(f"the hand spans only {med:.3g} units from its centre: points look normalised; "
-                         "pass metres (or state hand_length to rescale)")
+        raise ValueError(f"the hand spans only {med:.3g} units from its centre: {what} look normalised; "
+                         f"pass metres{hint}")
     return y
+
+
+def _check_points(points):
+    return check_point_frames(points, 21, "points", "keypoint", "KEYPOINT_NAMES order", " (or state hand_length to rescale)")
 
 
 def _huber_weights(residual_mm, scale_mm):

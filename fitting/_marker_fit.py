@@ -45,6 +45,7 @@ from ._keypoint_fit import (
     _angle_stderr,
     _huber_weights,
     average_hand,
+    check_point_frames,
     shared_errors,
     shared_gauss_newton,
 )
@@ -156,29 +157,6 @@ def _point_model(g: HandGeometry, ms: MarkerSet, theta_mm) -> PointModel:
     return PointModel(marker_model, (g.side, ms.names, ms.segments), leaves, np.asarray(theta_mm, float).ravel())
 
 
-def _check_markers(markers, m):
-    y = np.asarray(markers, float)
-    if y.ndim == 2:
-        y = y[None]
-    if y.ndim != 3 or y.shape[1:] != (m, 3):
-        raise ValueError(f"markers must have shape (N, {m}, 3) (the marker set's order, metres), got {y.shape}")
-    if np.isinf(y).any():
-        raise ValueError("markers contain inf (an unseen marker is NaN)")
-    present = np.isfinite(y).all(-1)
-    if not present.any():
-        raise ValueError("no marker is seen in any frame")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        c = np.nanmean(np.where(present[..., None], y, np.nan), axis=1, keepdims=True)
-        spread = float(np.nanmedian(np.nanmax(np.linalg.norm(y - c, axis=-1), axis=1)))
-    if spread > 0.5:
-        raise ValueError(f"the markers spread {spread:.3g} units from their centre: they look like millimetres; "
-                         "pass metres")
-    if spread < 0.01:
-        raise ValueError(f"the markers spread only {spread:.3g} units from their centre: not metres")
-    return y
-
-
 def _initial_palm(y, ms: MarkerSet, g: HandGeometry, notes):
     """Offsets for the back-of-hand markers whose offsets are NaN, from the frames in
     which the finger markers are furthest from the palm (the most open hand): a Kabsch
@@ -288,7 +266,7 @@ class _Solution:
     def __init__(self, q, wrist, residual_mm, result, cost):
         self.q, self.wrist, self.residual_mm, self.result, self.cost = q, wrist, residual_mm, result, cost
 
-    def warm(self) -> "_Solution":
+    def warm(self) -> _Solution:
         """Itself with invalid frames' NaN replaced by a neutral start."""
         return _Solution(np.where(np.isfinite(self.q), self.q, 0.0), np.where(np.isfinite(self.wrist), self.wrist,
                                                                                np.eye(4)), None, None, None)
@@ -353,7 +331,7 @@ def fit_markers(markers, marker_set: MarkerSet | None = None, *, names=None, geo
         if ignored:
             notes.append("markers not on the hand, left out: " + ", ".join(ignored))
         y = y[:, [list(names).index(n) for n in marker_set.names]]
-    y = _check_markers(y, len(marker_set))
+    y = check_point_frames(y, len(marker_set), "markers", "marker", "the marker set's order")
     limits = limits or joint_limits("active")
     n, m = y.shape[:2]
     offsets = _initial_palm(y, marker_set, geometry, notes)

@@ -84,13 +84,6 @@ def _thumb_frames(L, s, c):
     return frames
 
 
-def _thumb_chain(L, s, c):
-    """The thumb's chain in its base frame: ``(R, points)``, ``R`` the tip rotation and
-    ``points`` the ends of L1, L2, L3 (each ``[x, y, z]``) (``_thumb_frames``)."""
-    frames = _thumb_frames(L, s, c)
-    return frames[-1][0], [p for _R, p in frames[1:]]
-
-
 def _finger_frames(L, s, c):
     """An index..little finger's 5 DH frames in its base frame from its 5 effective
     angles' sines and cosines: a list of ``(R, p)``. Frame 0 (after the CMC joint)
@@ -113,32 +106,19 @@ def _finger_frames(L, s, c):
     return frames
 
 
-def _finger_chain(L, s, c):
-    """An index..little chain in its base frame: ``(R, points)``, ``R`` the tip rotation
-    and points the ends of L4 (the MCP), L5, L6, L7 (``_finger_frames``)."""
-    frames = _finger_frames(L, s, c)
-    return frames[-1][0], [frames[0][1]] + [p for _R, p in frames[2:]]
-
-
-def _chain_points_closed_form(L_thumb, L_fingers, s, c):
-    """Per finger, the chain's tip rotation and every link end, in its base frame.
-
-    ``s``, ``c``: sequences of 24 ``(...,)`` arrays, the sines and cosines of the
-    effective angles (``_effective_angles``). Returns, per finger, ``(R, points)``
-    (``_thumb_chain``, ``_finger_chain``); the last point is the fingertip. This is the
-    one closed form of the chains: fingertip poses, positions and keypoints all read it.
-    """
-    out = [_thumb_chain(L_thumb, s[0:4], c[0:4])]
-    for k in range(4):
-        o = 4 + 5 * k
-        out.append(_finger_chain(L_fingers[k], s[o:o + 5], c[o:o + 5]))
-    return out
-
-
 def _chain_closed_form(L_thumb, L_fingers, s, c):
     """Per finger, the tip pose in its base frame as ``(R: 3x3 nested list, p: 3 list)``
-    of ``(...,)`` arrays (``_chain_points_closed_form``'s rotation and last point)."""
-    return [(R, points[-1]) for R, points in _chain_points_closed_form(L_thumb, L_fingers, s, c)]
+    of ``(...,)`` arrays: the last of its frames (``_thumb_frames``, ``_finger_frames``).
+
+    ``s``, ``c``: sequences of 24 ``(...,)`` arrays, the sines and cosines of the
+    effective angles (``_effective_angles``). This is the one closed form of the chains:
+    fingertip poses and positions read it, keypoints and markers read its other frames.
+    """
+    out = [_thumb_frames(L_thumb, s[0:4], c[0:4])[-1]]
+    for k in range(4):
+        o = 4 + 5 * k
+        out.append(_finger_frames(L_fingers[k], s[o:o + 5], c[o:o + 5])[-1])
+    return out
 
 
 def _chains_from_columns(L_thumb, L_fingers, cols):

@@ -28,9 +28,10 @@ import numpy as np
 
 from ._geometry import MIRROR, HandGeometry, check_geometry
 from ._keypoints import (
-    KEYPOINT_FRAMES,
     KEYPOINT_INDEX,
+    KEYPOINT_LAYOUT,
     N_KEYPOINTS,
+    _keypoint_shared_model,
     _keypoints_from_angles,
 )
 from ._limits import JointLimits, joint_limits, resting_prior
@@ -42,7 +43,13 @@ from ._lm import (
     cayley,
     solve_arrow,
 )
-from ._markers import MarkerSet, _finger_points, _palm_points
+from ._markers import (
+    MarkerSet,
+    _finger_points,
+    _layout_points,
+    _marker_layout,
+    _palm_points,
+)
 from ._names import FINGER_SLICES, FINGERS
 from ._trig import wrap_angle
 from ._validate import as_float_array, check_angles
@@ -51,56 +58,10 @@ _SL = [FINGER_SLICES[f] for f in FINGERS]
 MIN_POINTS = 6  # fewer present points cannot fix a wrist pose and a posture
 
 
-class _Layout(NamedTuple):
-    """Which data point is which model point (static: part of the compiled program).
-
-    ``shared``: the points fixed in the wrist frame; ``thumb``: the thumb's points;
-    ``fingers``: per finger (4) its points, as many slots each (``-1``: an empty slot, a
-    finger with fewer points); ``frames``: the local DH frame of each slot, for the thumb
-    and for the fingers' slots; ``n_points``: how many points a frame has."""
-
-    shared: tuple
-    thumb: tuple
-    fingers: tuple
-    frames: tuple
-    n_points: int
-
-
-KEYPOINT_LAYOUT = _Layout((0, 1), (2, 3, 4), tuple(tuple(range(5 + 4 * k, 9 + 4 * k)) for k in range(4)),
-                          KEYPOINT_FRAMES, N_KEYPOINTS)
 # the points each block moves (keypoint seed): thumb MCP, IP, tip; each finger's MCP, PIP, DIP, tip
 BLOCK_POINTS = (np.array(KEYPOINT_LAYOUT.thumb),) + tuple(np.array(f) for f in KEYPOINT_LAYOUT.fingers)
 PALM_POINTS = np.array([KEYPOINT_INDEX[n] for n in
                         ("wrist", "thumb_cmc", "index_mcp", "middle_mcp", "ring_mcp", "little_mcp")])
-
-
-def _marker_layout(markers: MarkerSet):
-    """A marker set's ``_Layout`` and its offsets as the solver takes them: ``(layout,
-    palm (n_palm, 3), (thumb (n_t, 3), fingers (4, n_f, 3)))``. The fingers share one
-    slot structure (they are mapped as one group): the union of their frames' markers."""
-    palm, per_finger = markers.layout()
-    thumb = tuple(i for i, _j in per_finger[0])
-    thumb_frames = tuple(j for _i, j in per_finger[0])
-    counts = {}
-    for f in range(1, 5):
-        for j in {j for _i, j in per_finger[f]}:
-            counts[j] = max(counts.get(j, 0), sum(1 for _i, jj in per_finger[f] if jj == j))
-    finger_frames = tuple(j for j in sorted(counts) for _ in range(counts[j]))
-    fingers = []
-    for f in range(1, 5):
-        left = list(per_finger[f])
-        slots = []
-        for j in finger_frames:
-            hit = next((m for m in left if m[1] == j), None)
-            slots.append(-1 if hit is None else hit[0])
-            if hit is not None:
-                left.remove(hit)
-        fingers.append(tuple(slots))
-    layout = _Layout(palm, thumb, tuple(fingers), (thumb_frames, finger_frames), len(markers))
-    off = jnp.concatenate([jnp.asarray(markers.offsets), jnp.zeros((1, 3), jnp.result_type(markers.offsets))])
-    thumb_off = off[np.asarray(thumb, int).reshape(-1)]
-    finger_off = off[np.asarray(fingers, int).reshape(4, -1)]
-    return layout, off[np.asarray(palm, int).reshape(-1)], (thumb_off, finger_off)
 
 
 class KeypointSolution(NamedTuple):
@@ -211,27 +172,6 @@ def _arrow_data(thumb_lengths, finger_lengths, bases, y, sw, prior, prior_weight
     shared = {"model": jnp.broadcast_to(shared_model, (n,) + shared_model.shape), "points": y[:, si],
               "sqrt_w": sw[:, si]}
     return dict(shared, blocks=(thumb, fingers))
-
-
-def _layout_points(thumb_lengths, finger_lengths, bases, q, side, layout, shared_model, offsets):
-    """The model's points ``(n, n_points, 3)`` in the wrist frame at ``q (n, 24)``."""
-    n = q.shape[0]
-    out = [None] * layout.n_points
-    for k, i in enumerate(layout.shared):
-        out[i] = jnp.broadcast_to(shared_model[k], (n, 3))
-    members = [(0, thumb_lengths, layout.thumb, None if offsets is None else offsets[0])]
-    members += [(k + 1, finger_lengths[k], layout.fingers[k], None if offsets is None else offsets[1][k])
-                for k in range(4)]
-    for f, L, idx, off in members:
-        frames = layout.frames[min(f, 1)]
-        if not frames:
-            continue
-        o = None if off is None else jnp.broadcast_to(off, (n,) + off.shape)
-        pts = _finger_points(min(f, 1), L, bases[f], q[:, _SL[f]], side, frames, o)
-        for slot, i in enumerate(idx):
-            if i >= 0:
-                out[i] = pts[:, slot]
-    return jnp.stack(out, 1)
 
 
 def _kabsch(model, y, w):
@@ -385,7 +325,7 @@ def solve_keypoints(geometry: HandGeometry, points, *, weights=None, q0=None, wr
     """
     check_geometry(geometry)
     y = _check_points(points, N_KEYPOINTS, "points", "KEYPOINT_NAMES order")
-    shared_model = jnp.stack([jnp.zeros(3, y.dtype), jnp.asarray(geometry.bases, y.dtype)[0, :3, 3]])
+    shared_model = _keypoint_shared_model(jnp.asarray(geometry.bases, y.dtype))
     return _solve_points(geometry, y, KEYPOINT_LAYOUT, shared_model, None, "keypoints", weights, q0, wrist0, prior,
                          prior_weight, limits, max_steps, poor_fit_mm)
 
@@ -415,7 +355,7 @@ def solve_markers(geometry: HandGeometry, markers, marker_set: MarkerSet, *, wei
     y = _check_points(markers, len(marker_set), "markers", "marker_set.names order")
     if not isinstance(marker_set.offsets, jax.core.Tracer) and not np.isfinite(np.asarray(marker_set.offsets)).all():
         raise ValueError("marker_set.offsets must be finite (fitting.fit_markers places unknown ones)")
-    layout, palm, offsets = _marker_layout(marker_set)
+    layout, palm, offsets = _marker_layout(marker_set.segments, marker_set.offsets)
     offsets = tuple(jnp.asarray(o, y.dtype) for o in offsets)
     return _solve_points(geometry, y, layout, _palm_points(jnp.asarray(palm, y.dtype), geometry.side), offsets, "palm", weights, q0, wrist0, prior,
                          prior_weight, limits, max_steps, poor_fit_mm)

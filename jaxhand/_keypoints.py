@@ -1,7 +1,7 @@
 """The 21 keypoints of the model (MediaPipe's order) and converters to other orders.
 
 A keypoint is a joint centre or a fingertip, read off the one closed form of the chains
-(``_fk._chain_points_closed_form``):
+(``_markers._layout_points``: the origins of the DH frames at the link ends):
 
 * ``wrist``: the wrist frame's origin (the wrist crease centre);
 * ``thumb_cmc``: the thumb's base, on the TMC joint; ``thumb_mcp``, ``thumb_ip``,
@@ -22,10 +22,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._fk import _chain_points_closed_form, _effective_angles, _in_wrist_frame
 from ._geometry import HandGeometry, check_geometry
-from ._names import FINGERS, N_JOINTS
-from ._trig import sincos
+from ._markers import _Layout, _layout_points
+from ._names import FINGERS
 from ._validate import check_angles, check_last_axes
 
 KEYPOINT_NAMES: tuple[str, ...] = ("wrist", "thumb_cmc", "thumb_mcp", "thumb_ip", "thumb_tip") + tuple(
@@ -94,23 +93,23 @@ def convert_keypoints(points, source: str, target: str = "jaxhand"):
     return xp.stack(cols, axis=-2)
 
 
+# the points of the 21: the wrist and thumb base fixed in the wrist frame, then the origins
+# of the DH frames at the link ends: the thumb's MCP, IP, tip (its frames 1-3), a
+# finger's MCP, PIP, DIP, tip (frames 0, 2, 3, 4)
+KEYPOINT_LAYOUT = _Layout((0, 1), (2, 3, 4), tuple(tuple(range(5 + 4 * k, 9 + 4 * k)) for k in range(4)),
+                          ((1, 2, 3), (0, 2, 3, 4)), N_KEYPOINTS)
+
+
+def _keypoint_shared_model(bases):
+    """``(2, 3)`` the keypoints fixed in the wrist frame: the wrist (its origin) and the
+    thumb's base."""
+    return jnp.stack([jnp.zeros(3, bases.dtype), bases[0, :3, 3]])
+
+
 def _keypoints_from_angles(thumb_lengths, finger_lengths, bases, q, side):
     """``(..., 24)`` -> ``(..., 21, 3)``: the closed form's link ends in the wrist frame."""
-    dtype = q.dtype
-    thumb_lengths, finger_lengths, bases = thumb_lengths.astype(dtype), finger_lengths.astype(dtype), bases.astype(dtype)
-    s, c = sincos(_effective_angles(q))
-    chains = _chain_points_closed_form(thumb_lengths, finger_lengths, [s[..., i] for i in range(N_JOINTS)],
-                                       [c[..., i] for i in range(N_JOINTS)])
-    zero = jnp.zeros_like(q[..., 0])
-    points = [[zero, zero, zero], [bases[0, r, 3] + zero for r in range(3)]]
-    for f, (_R, ends) in enumerate(chains):
-        points += [_in_wrist_frame(bases[f], None, p, side)[1] for p in ends]
-    return jnp.stack([jnp.stack(p, -1) for p in points], -2)
-
-
-# the local DH frames whose origins are a finger's moving keypoints: the thumb's MCP, IP
-# and tip (frames 1-3), a finger's MCP, PIP, DIP and tip (frames 0, 2, 3, 4)
-KEYPOINT_FRAMES = ((1, 2, 3), (0, 2, 3, 4))
+    return _layout_points(thumb_lengths, finger_lengths, bases, q, side, KEYPOINT_LAYOUT,
+                          _keypoint_shared_model(bases), None)
 
 
 _keypoints_core = jax.jit(_keypoints_from_angles, static_argnames=("side",))

@@ -15,6 +15,8 @@ closed form of the chains (the keypoints are markers with zero offsets at link e
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -93,14 +95,6 @@ class MarkerSet:
     def __repr__(self) -> str:
         return f"MarkerSet({len(self)} markers: " + ", ".join(f"{n}@{s}" for n, s in zip(self.names, self.segments)) + ")"
 
-    def layout(self):
-        """The static structure solvers use: ``(palm, fingers)``, ``palm`` the indices of
-        the palm markers, ``fingers`` per finger a tuple of ``(marker index, local frame)``."""
-        palm = tuple(i for i, s in enumerate(self.segments) if s == PALM)
-        fingers = tuple(tuple((i, SEGMENT_FRAME[s][1]) for i, s in enumerate(self.segments)
-                              if s != PALM and SEGMENT_FRAME[s][0] == f) for f in range(5))
-        return palm, fingers
-
 
 def _palm_points(offsets, side):
     """Palm markers' offsets ``(..., 3)`` -> wrist-frame points (mirrored for a left hand)."""
@@ -109,27 +103,79 @@ def _palm_points(offsets, side):
     return offsets * jnp.asarray([1.0, 1.0, -1.0], offsets.dtype).reshape((1,) * (offsets.ndim - 1) + (3,))
 
 
-def _marker_positions_from_angles(thumb_lengths, finger_lengths, bases, offsets, q, side, segments):
+class _Layout(NamedTuple):
+    """Which point is which model point (static: part of a compiled program).
+
+    ``shared``: the points fixed in the wrist frame; ``thumb``: the thumb's points;
+    ``fingers``: per finger (4) its points, as many slots each (``-1``: an empty slot, a
+    finger with fewer points); ``frames``: the local DH frame of each slot, for the thumb
+    and for the fingers' slots; ``n_points``: how many points there are."""
+
+    shared: tuple
+    thumb: tuple
+    fingers: tuple
+    frames: tuple
+    n_points: int
+
+
+def _marker_layout(segments, offsets):
+    """Markers' ``_Layout`` and their offsets as ``_layout_points`` takes them: ``(layout,
+    palm (n_palm, 3), (thumb (n_t, 3), fingers (4, n_f, 3)))``. The fingers share one slot
+    structure (solvers map them as one group): the union of their frames' markers."""
+    palm = tuple(i for i, s in enumerate(segments) if s == PALM)
+    per_finger = [[(i, SEGMENT_FRAME[s][1]) for i, s in enumerate(segments) if s != PALM and SEGMENT_FRAME[s][0] == f]
+                  for f in range(5)]
+    counts = {}
+    for f in range(1, 5):
+        for j in {j for _i, j in per_finger[f]}:
+            counts[j] = max(counts.get(j, 0), sum(1 for _i, jj in per_finger[f] if jj == j))
+    finger_frames = tuple(j for j in sorted(counts) for _ in range(counts[j]))
+    fingers = []
+    for f in range(1, 5):
+        left = list(per_finger[f])
+        slots = []
+        for j in finger_frames:
+            hit = next((m for m in left if m[1] == j), None)
+            slots.append(-1 if hit is None else hit[0])
+            if hit is not None:
+                left.remove(hit)
+        fingers.append(tuple(slots))
+    thumb = tuple(i for i, _j in per_finger[0])
+    layout = _Layout(palm, thumb, tuple(fingers), (tuple(j for _i, j in per_finger[0]), finger_frames), len(segments))
+    off = jnp.concatenate([jnp.asarray(offsets), jnp.zeros((1, 3), jnp.result_type(offsets))])
+    return layout, off[np.asarray(palm, int).reshape(-1)], (off[np.asarray(thumb, int).reshape(-1)],
+                                                           off[np.asarray(fingers, int).reshape(4, -1)])
+
+
+def _layout_points(thumb_lengths, finger_lengths, bases, q, side, layout, shared_model, offsets):
+    """The model's points ``(..., n_points, 3)`` in the wrist frame at ``q (..., 24)``, in
+    the dtype of ``q``: ``shared_model (n_shared, 3)`` wrist-frame points, and per finger
+    its slots' frame origins (``offsets`` None: the keypoints) or points at ``offsets``
+    (``_marker_layout``) in those frames. Keypoints, markers and the solvers all read it."""
     dtype = q.dtype
-    offsets = jnp.asarray(offsets).astype(dtype)
-    L = [thumb_lengths.astype(dtype)] + [finger_lengths.astype(dtype)[k] for k in range(4)]
-    bases = bases.astype(dtype)
-    out = [None] * len(segments)
     batch = q.shape[:-1]
-    palm = _palm_points(offsets, side)
-    for i, s in enumerate(segments):
-        if s == PALM:
-            out[i] = jnp.broadcast_to(palm[i], batch + (3,))
-    for f in range(5):
-        idx = [i for i, s in enumerate(segments) if s != PALM and SEGMENT_FRAME[s][0] == f]
-        if not idx:
+    thumb_lengths, finger_lengths, bases = thumb_lengths.astype(dtype), finger_lengths.astype(dtype), bases.astype(dtype)
+    out = [None] * layout.n_points
+    for k, i in enumerate(layout.shared):
+        out[i] = jnp.broadcast_to(shared_model[k].astype(dtype), batch + (3,))
+    members = [(0, thumb_lengths, layout.thumb, None if offsets is None else offsets[0])]
+    members += [(k + 1, finger_lengths[k], layout.fingers[k], None if offsets is None else offsets[1][k])
+                for k in range(4)]
+    for f, L, idx, off in members:
+        frames = layout.frames[min(f, 1)]
+        if not frames:
             continue
-        frames = tuple(SEGMENT_FRAME[segments[i]][1] for i in idx)
-        o = jnp.broadcast_to(offsets[np.asarray(idx)], batch + (len(idx), 3))
-        pts = _finger_points(f, L[f], bases[f], q[..., FINGER_SLICES[FINGERS[f]]], side, frames, o)
-        for n, i in enumerate(idx):
-            out[i] = pts[..., n, :]
+        o = None if off is None else jnp.broadcast_to(off.astype(dtype), batch + off.shape)
+        pts = _finger_points(min(f, 1), L, bases[f], q[..., FINGER_SLICES[FINGERS[f]]], side, frames, o)
+        for slot, i in enumerate(idx):
+            if i >= 0:
+                out[i] = pts[..., slot, :]
     return jnp.stack(out, -2)
+
+
+def _marker_positions_from_angles(thumb_lengths, finger_lengths, bases, offsets, q, side, segments):
+    layout, palm, slot_offsets = _marker_layout(segments, offsets)
+    return _layout_points(thumb_lengths, finger_lengths, bases, q, side, layout, _palm_points(palm, side), slot_offsets)
 
 
 _marker_positions_core = jax.jit(_marker_positions_from_angles, static_argnames=("side", "segments"))
