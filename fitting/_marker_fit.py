@@ -33,6 +33,7 @@ from jaxhand import (
     RESULT_NAMES,
     HandGeometry,
     JointLimits,
+    KeypointSolution,
     MarkerSet,
     joint_limits,
     marker_positions,
@@ -44,6 +45,7 @@ from ._keypoint_fit import (
     PointModel,
     _angle_stderr,
     _huber_weights,
+    _warm,
     average_hand,
     check_point_frames,
     shared_errors,
@@ -215,9 +217,10 @@ def _kabsch(model, y):
 
 
 def _palm_start(y, ms: MarkerSet, g: HandGeometry, prior):
-    """A start for every frame: the wrist pose by Kabsch from the back-of-hand markers
-    (a frame with fewer than 3 seen takes the next such frame's), the angles at the
-    prior. NumPy, so the solver compiles one program (its warm-started one)."""
+    """A start ``(q (N, 24), wrist (N, 4, 4))`` for every frame: the wrist pose by Kabsch
+    from the back-of-hand markers (a frame with fewer than 3 seen takes the next such
+    frame's), the angles at the prior. NumPy, so the solver compiles one program (its
+    warm-started one)."""
     palm = [i for i, s in enumerate(ms.segments) if s == "palm"]
     n = len(y)
     W = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
@@ -229,47 +232,31 @@ def _palm_start(y, ms: MarkerSet, g: HandGeometry, prior):
             R, t = _kabsch(model, np.where(ok[:, None, None], yp, model))
             near = np.flatnonzero(ok)[np.clip(np.searchsorted(np.flatnonzero(ok), np.arange(n)), 0, ok.sum() - 1)]
             W[:, :3, :3], W[:, :3, 3] = R[near], t[near]
-    return _Solution(np.broadcast_to(prior, (n, 24)).copy(), W, None, None, None)
+    return np.broadcast_to(prior, (n, 24)).copy(), W
 
 
-def _solve_sequence(g, y, ms, w, limits, max_steps, warm=None):
-    """Every frame, then again from each neighbour's solution (frames of a sequence are
-    close), keeping per frame the lower cost. ``warm``: a previous solution to start from.
-    Returns a ``_Solution``."""
-    kw = {} if warm is None else {"q0": warm.q, "wrist0": warm.wrist}
-    sol = solve_markers(g, y, ms, weights=w, limits=limits, max_steps=max_steps, **kw)
-    q, W, cost = (np.array(x) for x in (sol.q, sol.wrist, sol.cost))
-    code, resid = np.array(sol.result), np.array(sol.residual_mm)
+def _solve_sequence(g, y, ms, w, limits, max_steps, warm=None, neighbours=True):
+    """Every frame (from ``warm = (q, wrist)`` if given), then, with ``neighbours``, again
+    from each neighbour's solution (frames of a sequence are close), keeping per frame the
+    lower cost. Returns a ``jaxhand.KeypointSolution`` of NumPy arrays."""
+    kw = {} if warm is None else {"q0": warm[0], "wrist0": warm[1]}
+    sol = KeypointSolution(*(np.array(x) for x in solve_markers(g, y, ms, weights=w, limits=limits,
+                                                                 max_steps=max_steps, **kw)))
     n = len(y)
-    for shift in (1, -1, 1):
-        ok = np.isfinite(q).all(-1)
+    for shift in ((1, -1, 1) if neighbours else ()):
+        ok = np.isfinite(sol.q).all(-1)
         src = np.clip(np.arange(n) - shift, 0, n - 1)
         use = ok[src]
         if not use.any():
             continue
-        q0 = np.where(use[:, None], q[src], q)
-        W0 = np.where(use[:, None, None], W[src], W)
-        q0 = np.where(np.isfinite(q0), q0, 0.0)
-        W0 = np.where(np.isfinite(W0), W0, np.eye(4))
-        s2 = solve_markers(g, y, ms, weights=w, limits=limits, max_steps=max_steps, q0=q0, wrist0=W0)
-        c2 = np.array(s2.cost)
-        better = (c2 < cost) & (np.array(s2.result) != 3)
-        q[better], W[better], cost[better] = np.array(s2.q)[better], np.array(s2.wrist)[better], c2[better]
-        resid[better], code[better] = np.array(s2.residual_mm)[better], np.array(s2.result)[better]
-    return _Solution(q, W, resid, code, cost)
-
-
-class _Solution:
-    """A frames' solution in the shape the shared fits read (``q``, ``wrist``, ``cost``,
-    ``result``, ``residual_mm``)."""
-
-    def __init__(self, q, wrist, residual_mm, result, cost):
-        self.q, self.wrist, self.residual_mm, self.result, self.cost = q, wrist, residual_mm, result, cost
-
-    def warm(self) -> _Solution:
-        """Itself with invalid frames' NaN replaced by a neutral start."""
-        return _Solution(np.where(np.isfinite(self.q), self.q, 0.0), np.where(np.isfinite(self.wrist), self.wrist,
-                                                                               np.eye(4)), None, None, None)
+        q0 = np.where(use[:, None], sol.q[src], sol.q)
+        W0 = np.where(use[:, None, None], sol.wrist[src], sol.wrist)
+        s2 = solve_markers(g, y, ms, weights=w, limits=limits, max_steps=max_steps,
+                           q0=np.where(np.isfinite(q0), q0, 0.0), wrist0=np.where(np.isfinite(W0), W0, np.eye(4)))
+        better = (np.array(s2.cost) < sol.cost) & (np.array(s2.result) != 3)
+        for mine, theirs in zip(sol, s2):
+            mine[better] = np.array(theirs)[better]
+    return sol
 
 
 def fit_markers(markers, marker_set: MarkerSet | None = None, *, names=None, geometry: HandGeometry | None = None,
@@ -359,11 +346,10 @@ def fit_markers(markers, marker_set: MarkerSet | None = None, *, names=None, geo
             return _point_model(geometry, ms, th)
 
         def solve_at(th, w, warm):  # from the current solution: the offsets move little in a step
-            kw = {} if warm is None else {"q0": warm[0], "wrist0": warm[1]}
-            return solve_markers(geometry, ys, ms.with_offsets(th.reshape(-1, 3) / 1000.0), weights=w, limits=limits,
-                                 max_steps=max_steps, **kw)
+            return _solve_sequence(geometry, ys, ms.with_offsets(th.reshape(-1, 3) / 1000.0), w, limits, max_steps,
+                                   warm, neighbours=False)
 
-        start = _Solution(sol.q[sub], sol.wrist[sub], sol.residual_mm[sub], sol.result[sub], sol.cost[sub])
+        start = KeypointSolution(*(x[sub] for x in sol))
         theta, sol_sub, steps, converged = shared_gauss_newton(theta0, P, start, point_model, solve_at, ys, ws, limits,
                                                                calibration_steps)
         se, _cov, undetermined_idx, _ok = shared_errors(point_model(theta), sol_sub, ys, ws, limits, P,
@@ -383,10 +369,10 @@ def fit_markers(markers, marker_set: MarkerSet | None = None, *, names=None, geo
         if far:
             notes.append("the data pull these markers more than 3 prior sd from their placement (the hand model's "
                          "palm or lengths differ from this person's, or a marker sits elsewhere): " + ", ".join(far))
-        sol = _solve_sequence(geometry, y, ms, weights, limits, max_steps, sol.warm())
+        sol = _solve_sequence(geometry, y, ms, weights, limits, max_steps, _warm(sol))
     if loss == "huber":
         weights = base_w * _huber_weights(sol.residual_mm, loss_scale_mm)
-        sol = _solve_sequence(geometry, y, ms, weights, limits, max_steps, sol.warm())
+        sol = _solve_sequence(geometry, y, ms, weights, limits, max_steps, _warm(sol))
     stderr, noise = _angle_stderr(_point_model(geometry, ms, np.asarray(ms.offsets) * 1000.0), sol, y, weights,
                                   limits, noise_mm)
     code = sol.result
