@@ -10,7 +10,7 @@ nbclient = pytest.importorskip("nbclient")
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 SHARED_DATA = ROOT.parent / "shared" / "data"
-NEEDS_SHARED = {"06_your_own_recordings"}  # runs on the real recordings in ../shared/data
+NEEDS_SHARED = {"06_your_own_recordings", "07_keypoints_to_angles"}  # run on the real recordings in ../shared/data
 
 
 @pytest.mark.slow
@@ -29,5 +29,5 @@ def test_notebook_executes_and_writes_figures(path, tmp_path, monkeypatch):
     assert figs and all(f.stat().st_size > 5_000 for f in figs)
 
 
-def test_there_are_six_notebooks():
-    assert len(NOTEBOOKS) == 6
+def test_there_are_seven_notebooks():
+    assert len(NOTEBOOKS) == 7
