@@ -1,162 +1,111 @@
-"""The native float32 fingertip-poses kernel: built at first use, cached, registered with XLA.
+"""The native float32 fingertip-poses kernel: built when jaxhand is installed, loaded and
+registered with XLA at the first float32 ``fingertip_poses`` on a CPU backend.
 
 ``jaxhand/_native/fingertip_poses.cc`` is the closed form of ``_fk.py`` written on SIMD
-vector types, as an XLA FFI custom call on CPU (why: docs/benchmarks.md). The first
-float32 ``fingertip_poses`` call on a machine compiles it with the machine's C++ compiler
-(about 5 s, once) into a cache keyed on the source, compiler, jaxlib and CPU; later
-processes load it in milliseconds. Where there is no compiler, or the build fails,
-jaxhand uses the XLA closed form (same results to float32 rounding, slower) and
-``native_kernel_status()`` says why.
+vector types, as an XLA FFI custom call on CPU (why: docs/benchmarks.md). ``setup.py``
+compiles it at install (``jaxhand/_native/build.py``), with one variant per instruction
+set that the library chooses between on the running CPU. Nothing is compiled at run time:
+where the install could not build it (no compiler, a failed build, another jaxlib than
+it was built against), jaxhand uses the XLA closed form (same results to float32
+rounding, slower), warns once, and ``native_kernel_status()`` says why. Reinstalling
+(``pip install -e .``) builds it again.
 
-Environment: ``JAXHAND_NATIVE=0`` turns the kernel off; ``CXX`` names the compiler;
-``JAXHAND_CACHE_DIR`` (default ``$XDG_CACHE_HOME/jaxhand`` or ``~/.cache/jaxhand``) is where
-the built library goes.
+Environment: ``JAXHAND_NATIVE=0`` turns the kernel off.
 """
 
 from __future__ import annotations
 
 import ctypes
 import dataclasses
-import hashlib
+import importlib.machinery
+import json
 import os
-import platform
-import shutil
-import subprocess
-import tempfile
 import threading
-import time
+import warnings
 from pathlib import Path
 
 import jax
 
-SOURCE = Path(__file__).parent / "_native" / "fingertip_poses.cc"
+NATIVE_DIR = Path(__file__).parent / "_native"
+LIBRARY_STEM = "_fingertip_poses"
 TARGET = "jaxhand_fingertip_poses_f32"
 _SYMBOL = "JaxhandFingertipPosesF32"
-_FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-w")
+_VARIANT_SYMBOL = "JaxhandFingertipPosesVariant"
 
 
 @dataclasses.dataclass(frozen=True)
 class NativeKernelStatus:
     """Whether float32 ``fingertip_poses`` runs the native kernel on CPU, and why (not).
 
-    ``library``: the shared library's path; ``build_seconds``: the compile time in this
-    process (0 when it came from the cache).
+    ``library``: the shared library's path; ``variant``: the instruction set it runs on
+    this CPU (``"avx512f"``, ``"avx2"`` or ``"generic"``).
     """
 
     available: bool
     reason: str
     library: str | None = None
-    build_seconds: float = 0.0
+    variant: str | None = None
 
 
 _lock = threading.Lock()
 _status: NativeKernelStatus | None = None
 
 
-def cache_dir() -> Path:
-    if os.environ.get("JAXHAND_CACHE_DIR"):
-        return Path(os.environ["JAXHAND_CACHE_DIR"])
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "jaxhand"
+def library_path() -> Path:
+    """Where the install put the kernel (the extension-module name setuptools gives it)."""
+    return NATIVE_DIR / (LIBRARY_STEM + importlib.machinery.EXTENSION_SUFFIXES[0])
 
 
-def _compiler() -> str | None:
-    cxx = os.environ.get("CXX")
-    if cxx:
-        return shutil.which(cxx) or (cxx if os.path.isfile(cxx) else None)
-    for name in ("c++", "g++", "clang++"):
-        found = shutil.which(name)
-        if found:
-            return found
-    return None
-
-
-def _cpu_signature() -> str:
-    """What a ``-march=native`` build depends on: the instruction-set flags of this CPU."""
+def _record(library: Path) -> dict | None:
+    path = library.with_name(LIBRARY_STEM + ".json")
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(("flags", "Features")):
-                return line
-    except OSError:
-        pass
-    return platform.processor()
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
 
 
-def _library_path(compiler: str, compiler_version: str) -> Path:
-    import jaxlib
-
-    h = hashlib.sha256()
-    for part in (SOURCE.read_bytes(), compiler.encode(), compiler_version.encode(), jaxlib.__version__.encode(),
-                 " ".join(_FLAGS).encode(), platform.machine().encode(), _cpu_signature().encode()):
-        h.update(part)
-        h.update(b"\0")
-    return cache_dir() / f"fingertip_poses-{h.hexdigest()[:20]}.so"
-
-
-def _compile(compiler: str, out: Path) -> None:
-    """Compile into a temporary file next to ``out`` and rename it (atomic, so parallel
-    processes never load a half-written library)."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=out.stem, suffix=".so.tmp", dir=out.parent)
-    os.close(fd)
-    base = [compiler, *_FLAGS, "-I", jax.ffi.include_dir(), str(SOURCE), "-o", tmp]
-    try:
-        errors = []
-        for extra in (["-march=native"], []):  # not every compiler knows -march=native
-            r = subprocess.run(base[:1] + extra + base[1:], capture_output=True, text=True, timeout=600)
-            if r.returncode == 0:
-                os.replace(tmp, out)
-                return
-            lines = r.stderr.strip().splitlines()
-            errors.append(next((x for x in lines if "error" in x), lines[-1] if lines else f"exit {r.returncode}"))
-        raise RuntimeError(f"{compiler} failed: {errors[-1]}")
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def _timed_compile(compiler: str, out: Path) -> float:
-    t0 = time.perf_counter()
-    _compile(compiler, out)
-    return time.perf_counter() - t0
-
-
-def _load() -> NativeKernelStatus:
+def _load(library: Path) -> NativeKernelStatus:
     if os.environ.get("JAXHAND_NATIVE", "1").strip().lower() in ("0", "false", "no", "off"):
         return NativeKernelStatus(False, "turned off by JAXHAND_NATIVE")
-    if not SOURCE.is_file():
-        return NativeKernelStatus(False, f"kernel source missing ({SOURCE})")
-    compiler = _compiler()
-    if compiler is None:
-        return NativeKernelStatus(False, "no C++ compiler found (install g++ or set CXX)")
+    backend = jax.default_backend()
+    if backend != "cpu":  # the kernel is CPU-only: never registered beside another default backend
+        return NativeKernelStatus(False, f"the default backend is {backend}; the kernel is for CPU only")
+    record = _record(library)
+    if record is None:
+        return NativeKernelStatus(False, "no build record: jaxhand was not installed with its build step "
+                                         "(pip install -e . builds the kernel)")
+    if not record.get("built"):
+        return NativeKernelStatus(False, f"not built at install: {record.get('reason', 'no reason recorded')}")
+    import jaxlib
+
+    if record.get("jaxlib") != jaxlib.__version__:
+        return NativeKernelStatus(False, f"built against jaxlib {record.get('jaxlib')}, running jaxlib "
+                                         f"{jaxlib.__version__}: reinstall jaxhand to rebuild it")
     try:
-        version = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=60).stdout
-        lib_path = _library_path(compiler, version.splitlines()[0] if version else "")
-        seconds = None  # the build time, where this process built it
-        if not lib_path.is_file():
-            seconds = _timed_compile(compiler, lib_path)
-        try:
-            lib = ctypes.CDLL(str(lib_path))
-        except OSError:
-            if seconds is not None:
-                raise
-            lib_path.unlink(missing_ok=True)  # a damaged cache entry: build it again, once
-            seconds = _timed_compile(compiler, lib_path)
-            lib = ctypes.CDLL(str(lib_path))
+        lib = ctypes.CDLL(str(library))
+        variant_of = getattr(lib, _VARIANT_SYMBOL)
+        variant_of.restype = ctypes.c_char_p
+        variant = variant_of().decode()
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(getattr(lib, _SYMBOL)), platform="cpu")
-    except Exception as e:  # any failure leaves jaxhand on its XLA path, with the reason kept
-        return NativeKernelStatus(False, f"build or load failed: {type(e).__name__}: {e}")
-    if seconds is None:
-        return NativeKernelStatus(True, "loaded from the cache", str(lib_path))
-    return NativeKernelStatus(True, f"built with {compiler} in {seconds:.1f} s", str(lib_path), seconds)
+    except (OSError, AttributeError) as e:  # a damaged or foreign file: the XLA path, with the reason
+        return NativeKernelStatus(False, f"load failed: {type(e).__name__}: {e}")
+    built = f"built at install with {record.get('compiler_version') or record.get('compiler')}"
+    return NativeKernelStatus(True, f"{built}; {variant} code on this CPU", str(library), variant)
 
 
 def native_kernel_status() -> NativeKernelStatus:
-    """Build or load the native kernel (once per process) and say whether it is in use."""
+    """Load the native kernel (once per process) and say whether it is in use.
+
+    When it is not (other than turned off or another backend), this warns once.
+    """
     global _status
     with _lock:
         if _status is None:
-            _status = _load()
+            _status = _load(library_path())
+            quiet = _status.reason.startswith(("turned off", "the default backend"))
+            if not _status.available and not quiet:
+                warnings.warn(f"jaxhand: float32 fingertip poses use the XLA path (slower): {_status.reason}",
+                              RuntimeWarning, stacklevel=2)
         return _status
 
 

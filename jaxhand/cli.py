@@ -755,10 +755,11 @@ def cmd_info(args) -> int:
     from . import __version__
     from ._native_kernel import native_kernel_status
 
-    status = native_kernel_status()  # builds it on first use, so this also prepares a machine
+    status = native_kernel_status()  # built at install; this loads it, or says why not
     info = {"jaxhand": __version__, "jax": jax.__version__, "backend": jax.default_backend(),
             "devices": [str(d) for d in jax.devices()],
-            "native_fk_kernel": {"available": status.available, "reason": status.reason, "library": status.library}}
+            "native_fk_kernel": {"available": status.available, "reason": status.reason, "library": status.library,
+                                 "variant": status.variant}}
     if args.json:
         print(json.dumps(info, indent=2))
         return 0

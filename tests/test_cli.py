@@ -88,7 +88,7 @@ def test_info_reports_the_native_kernel(capsys):
     status = jaxhand.native_kernel_status()
     assert data["jaxhand"] == jaxhand.__version__
     assert data["native_fk_kernel"] == {"available": status.available, "reason": status.reason,
-                                        "library": status.library}
+                                        "library": status.library, "variant": status.variant}
     assert main(["info"]) == 0
     assert "native float32 FK kernel: " in capsys.readouterr().out
 

@@ -1,11 +1,16 @@
 """The native float32 fingertip-poses kernel against the XLA closed form and the NumPy oracle,
 its batching and derivative rules, and the fallback when it cannot be built."""
 
+import importlib.machinery
+import importlib.util
 import json
 import os
+import platform
+import re
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -122,49 +127,111 @@ def test_kernel_gradients_are_those_of_the_closed_form(closed_form, rng):
     np.testing.assert_allclose(np.asarray(J32, float), np.asarray(J64), atol=2e-6)
 
 
-def _run_python(code, env_extra):
+def _run_python(code, env_extra=None):
     env = {k: v for k, v in os.environ.items() if k not in ("CXX", "JAXHAND_NATIVE")}
-    env.update(env_extra)
+    env.update(env_extra or {})
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 0, out.stderr
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return json.loads(out.stdout.strip().splitlines()[-1]), out.stderr
 
 
+# float32 poses through whichever path the status gives, against float64; LIBRARY (a path
+# or None) points the loader at another build, as another install would
 _PROBE = """
 import json, numpy as np, jax.numpy as jnp, jaxhand
+from jaxhand import _native_kernel
+from pathlib import Path
+library = {library!r}
+if library is not None:
+    _native_kernel.library_path = lambda: Path(library)
 g = jaxhand.HandGeometry.default().astype(jnp.float32)
 q = np.random.default_rng(0).uniform(-1.5, 1.5, (40, 24)).astype(np.float32)
 t = np.asarray(jaxhand.fingertip_poses(g, q))
 ref = np.asarray(jaxhand.fingertip_poses(jaxhand.HandGeometry.default(), q.astype(np.float64)))
 s = jaxhand.native_kernel_status()
-print(json.dumps({"available": s.available, "reason": s.reason, "library": s.library,
-                  "err": float(np.abs(t - ref).max())}))
+print(json.dumps({{"available": s.available, "reason": s.reason, "library": s.library, "variant": s.variant,
+                   "err": float(np.abs(t - ref).max())}}))
 """
 
 
-@pytest.mark.parametrize("env, reason", [
-    ({"JAXHAND_NATIVE": "0"}, "turned off"),
-    ({"CXX": "/nonexistent/c++"}, "no C++ compiler"),
-    ({"CXX": "false"}, "build or load failed"),  # a "compiler" that always fails
+def _build_module():
+    spec = importlib.util.spec_from_file_location("native_build", Path(jaxhand.__file__).parent / "_native" / "build.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _include_dir():
+    import jaxlib
+
+    return Path(jaxlib.__file__).parent / "include"
+
+
+def test_turned_off_uses_the_closed_form_and_says_so():
+    r, err = _run_python(_PROBE.format(library=None), {"JAXHAND_NATIVE": "0"})
+    assert not r["available"] and "turned off by JAXHAND_NATIVE" in r["reason"], r
+    assert r["err"] < 2e-6
+    assert "XLA path" not in err  # turning it off is not worth a warning
+
+
+@pytest.mark.parametrize("record, reason", [
+    (None, "no build record"),
+    ({"built": False, "reason": "no C++ compiler found (install g++ or set CXX)"}, "not built at install: no C++"),
+    ({"built": True, "jaxlib": "0.0.1"}, "built against jaxlib 0.0.1"),
 ])
-def test_falls_back_to_the_closed_form_and_says_why(tmp_path, env, reason):
-    r = _run_python(_PROBE, {**env, "JAXHAND_CACHE_DIR": str(tmp_path)})
+def test_an_install_without_the_kernel_uses_the_closed_form_says_why_and_warns_once(tmp_path, record, reason):
+    library = tmp_path / ("_fingertip_poses" + importlib.machinery.EXTENSION_SUFFIXES[0])
+    if record is not None:
+        (tmp_path / "_fingertip_poses.json").write_text(json.dumps(record))
+    r, err = _run_python(_PROBE.format(library=str(library)))
     assert not r["available"] and reason in r["reason"], r
     assert r["err"] < 2e-6
-    assert not list(tmp_path.glob("*.so*"))  # nothing half-built left behind
+    assert err.count("float32 fingertip poses use the XLA path") == 1, err
+
+
+@pytest.mark.parametrize("cxx, reason", [("/nonexistent/c++", "no C++ compiler"), ("false", "false failed")])
+def test_a_build_that_cannot_run_says_why_and_leaves_nothing(tmp_path, cxx, reason):
+    build = _build_module()
+    out = tmp_path / "kernel.so"
+    with pytest.raises(build.BuildError, match=re.escape(reason)):
+        build.build(out, _include_dir(), compiler=build.find_compiler({"CXX": cxx}) if "/" in cxx else cxx)
+    assert list(tmp_path.iterdir()) == []  # nothing half-built left behind
 
 
 @needs_kernel
 @pytest.mark.slow
-def test_build_goes_to_the_cache_and_the_next_process_loads_it_or_rebuilds_it(tmp_path):
-    first = _run_python(_PROBE, {"JAXHAND_CACHE_DIR": str(tmp_path)})
-    assert first["available"] and first["reason"].startswith("built with"), first
-    assert first["err"] < 2e-6
-    assert [p.name for p in tmp_path.iterdir()] == [os.path.basename(first["library"])]
-    second = _run_python(_PROBE, {"JAXHAND_CACHE_DIR": str(tmp_path)})
-    assert second["reason"] == "loaded from the cache" and second["library"] == first["library"]
-    with open(first["library"], "wb") as f:  # a damaged cache entry is rebuilt, not a lasting fallback
-        f.write(b"not a shared library")
-    third = _run_python(_PROBE, {"JAXHAND_CACHE_DIR": str(tmp_path)})
-    assert third["available"] and third["reason"].startswith("built with"), third
-    assert third["err"] < 2e-6
+def test_a_fresh_build_loads_runs_the_widest_variant_and_a_damaged_one_falls_back(tmp_path):
+    build = _build_module()
+    library = tmp_path / ("_fingertip_poses" + importlib.machinery.EXTENSION_SUFFIXES[0])
+    import jaxlib
+
+    record = build.build(library, _include_dir())
+    assert record["built"] and sorted(p.name for p in tmp_path.iterdir()) == [library.name]
+    build.write_record(build.record_path(library), {**record, "jaxlib": jaxlib.__version__})
+    r, _ = _run_python(_PROBE.format(library=str(library)))
+    assert r["available"] and r["library"] == str(library), r
+    assert r["reason"].startswith("built at install with") and r["err"] < 2e-6
+    if platform.machine().lower() in ("x86_64", "amd64"):  # the widest this CPU (and OS) runs
+        flags = Path("/proc/cpuinfo").read_text()
+        want = "avx512f" if " avx512f" in flags else "avx2" if (" avx2" in flags and " fma" in flags) else "generic"
+        assert r["variant"] == want, r
+    library.write_bytes(b"not a shared library")
+    r, err = _run_python(_PROBE.format(library=str(library)))
+    assert not r["available"] and r["reason"].startswith("load failed"), r
+    assert r["err"] < 2e-6 and "XLA path" in err
+
+
+def test_setup_build_ext_without_a_working_compiler_still_succeeds_and_records_why(tmp_path):
+    """The install's build step (setup.py build_ext) with CXX set to a failing compiler:
+    it succeeds, builds no library and writes the reason where jaxhand reads it."""
+    root = Path(jaxhand.__file__).parents[1]
+    env = {**os.environ, "CXX": "false"}
+    r = subprocess.run([sys.executable, str(root / "setup.py"), "-q", "build_ext", "--build-lib", str(tmp_path),
+                        "--build-temp", str(tmp_path / "tmp")], cwd=root, capture_output=True, text=True, env=env,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "native FK kernel not built" in r.stderr
+    native = tmp_path / "jaxhand" / "_native"
+    record = json.loads((native / "_fingertip_poses.json").read_text())
+    assert record["built"] is False and "false failed" in record["reason"], record
+    assert not list(native.glob("*.so"))

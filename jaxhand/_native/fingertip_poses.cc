@@ -7,8 +7,13 @@
 // here; this kernel writes each hand's 80 floats contiguously and splits the batch over
 // XLA's intra-op thread pool (docs/benchmarks.md).
 //
-// Built at first use by jaxhand/_native_kernel.py with the machine's C++ compiler
-// (checked with GCC 12 and Clang 14).
+// Built when jaxhand is installed (setup.py runs jaxhand/_native/build.py; checked with
+// GCC 12 and Clang 14). The file compiles in two roles:
+// - with JAXHAND_VARIANT=<name>, the block kernel alone, once per instruction set
+//   (on x86-64: generic SSE2, avx2 with FMA, avx512f), exported as
+//   jaxhand_poses_range_<name>;
+// - without it, the XLA FFI handler, which picks the widest variant this CPU runs
+//   (__builtin_cpu_supports, once) instead of a -march=native build for the build machine.
 
 #include <algorithm>
 #include <atomic>
@@ -22,10 +27,6 @@
 #include <immintrin.h>
 #endif
 
-#include "xla/ffi/api/ffi.h"
-
-namespace ffi = xla::ffi;
-
 namespace {
 
 constexpr int kB = 16;          // hands per block: one AVX-512 register of float32
@@ -34,15 +35,26 @@ constexpr int kOut = 80;        // 5 fingers x 4 x 4 floats per hand
 constexpr int64_t kChunkBlocks = 64;  // blocks per task handed to a thread
 constexpr int64_t kStreamHands = 16384;  // 5 MB of output and more: non-temporal stores
 
-typedef float V __attribute__((vector_size(kB * sizeof(float))));
-typedef int32_t VI __attribute__((vector_size(kB * sizeof(int32_t))));
+}  // namespace
 
-struct Geometry {
+// Shared by every variant (the same layout in each object file).
+struct JaxhandGeometry {
   float thumb[3];
   float fingers[4][4];
   float bases[5][3][4];  // top 3 rows of each wrist-to-base transform
   bool left;
 };
+
+#define JAXHAND_CAT2(a, b) a##b
+#define JAXHAND_CAT(a, b) JAXHAND_CAT2(a, b)
+
+#if defined(JAXHAND_VARIANT)
+
+namespace {
+
+using Geometry = JaxhandGeometry;
+typedef float V __attribute__((vector_size(kB * sizeof(float))));
+typedef int32_t VI __attribute__((vector_size(kB * sizeof(int32_t))));
 
 // sin and cos of 16 angles: one Cody-Waite reduction by pi/2, minimax polynomials on
 // [-pi/4, pi/4]; the constants of jaxhand/_trig.py.
@@ -83,12 +95,6 @@ inline void store16(float* __restrict out, V v, bool stream) {
   }
 #endif
   std::memcpy(out, &v, sizeof(V));
-}
-
-inline void store_fence() {
-#if defined(__SSE__)
-  _mm_sfence();  // non-temporal stores are weakly ordered: publish them before "done"
-#endif
 }
 
 // In-register transpose of a 16 x 16 tile (rows: pose entries, lanes: hands -> rows:
@@ -194,6 +200,62 @@ void poses_range(const float* q, float* out, int64_t begin, int64_t end, const G
   }
 }
 
+}  // namespace
+
+extern "C" void JAXHAND_CAT(jaxhand_poses_range_, JAXHAND_VARIANT)(const float* q, float* out, int64_t begin,
+                                                                   int64_t end, const JaxhandGeometry* g,
+                                                                   int stream) {
+  poses_range(q, out, begin, end, *g, stream != 0);
+}
+
+#else  // the FFI handler and the dispatch
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+using RangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);
+
+extern "C" {
+void jaxhand_poses_range_generic(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);
+#if defined(JAXHAND_X86_VARIANTS)
+void jaxhand_poses_range_avx2(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);
+void jaxhand_poses_range_avx512f(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);
+#endif
+}
+
+namespace {
+
+struct Variant {
+  RangeFn range;
+  const char* name;
+};
+
+Variant pick_variant() {
+#if defined(JAXHAND_X86_VARIANTS)
+  __builtin_cpu_init();
+  // __builtin_cpu_supports also asks whether the OS saves the wide registers
+  if (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma"))
+    return {jaxhand_poses_range_avx512f, "avx512f"};
+  if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) return {jaxhand_poses_range_avx2, "avx2"};
+#endif
+  return {jaxhand_poses_range_generic, "generic"};
+}
+
+const Variant& variant() {
+  static const Variant chosen = pick_variant();
+  return chosen;
+}
+
+inline void store_fence() {
+#if defined(__SSE__)
+  _mm_sfence();  // non-temporal stores are weakly ordered: publish them before "done"
+#endif
+}
+
+using Geometry = JaxhandGeometry;
+
+
 // Shared by the calling thread and the pool tasks. Chunks are claimed from a counter, so
 // the caller never waits for a task that has not started (the pool may be busy, or be
 // the caller's own thread); a late task finds nothing left and returns. Held by
@@ -210,7 +272,7 @@ struct Work {
 void run_chunks(Work& w) {
   const int64_t per = kChunkBlocks * kB;
   for (int64_t k; (k = w.next.fetch_add(1, std::memory_order_relaxed)) < w.chunks;) {
-    poses_range(w.q, w.out, k * per, std::min(w.n, (k + 1) * per), w.g, w.stream);
+    variant().range(w.q, w.out, k * per, std::min(w.n, (k + 1) * per), &w.g, w.stream ? 1 : 0);
     store_fence();
     w.done.fetch_add(1, std::memory_order_release);
   }
@@ -261,3 +323,8 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandFingertipPosesF32, FingertipPosesF32,
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Attr<int32_t>("left")
                                   .Ret<ffi::Buffer<ffi::F32>>());
+
+// Which variant this CPU runs ("avx512f", "avx2" or "generic"), for jaxhand info.
+extern "C" const char* JaxhandFingertipPosesVariant() { return variant().name; }
+
+#endif  // JAXHAND_VARIANT
