@@ -10,6 +10,7 @@ import csv
 import json
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -755,7 +756,9 @@ def cmd_info(args) -> int:
     from . import __version__
     from ._native_kernel import native_kernel_status
 
-    status = native_kernel_status()  # built at install; this loads it, or says why not
+    with warnings.catch_warnings():  # the fallback's warning: said below, in full
+        warnings.simplefilter("ignore", RuntimeWarning)
+        status = native_kernel_status()  # built at install; this loads it, or says why not
     info = {"jaxhand": __version__, "jax": jax.__version__, "backend": jax.default_backend(),
             "devices": [str(d) for d in jax.devices()],
             "native_fk_kernel": {"available": status.available, "reason": status.reason, "library": status.library,
