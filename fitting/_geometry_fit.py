@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxhand import FINGERS, LINK_NAMES, HandGeometry, fingertip_positions
+from jaxhand import FINGERS, LINK_NAMES, HandGeometry, fingertip_positions, value_checks
 from jaxhand.glove import sensor_to_joint_matrix, with_gains
 
 from ._sensor_fit import postures_from_counts, refined_sensor_maps
@@ -141,7 +141,8 @@ class GeometryFit:
 
 def _positions(thumb, fingers, bases, q, side):
     """Fingertip positions ``(..., 5, 3)`` of (possibly traced) link lengths and bases."""
-    return fingertip_positions(HandGeometry.from_arrays(thumb, fingers, bases, side), q)
+    with value_checks(False):  # traced inside the fit's solvers: no run-time checks in their programs
+        return fingertip_positions(HandGeometry.from_arrays(thumb, fingers, bases, side), q)
 
 
 def _unpack(theta, bases0, fit_bases, fit_marker_frame):

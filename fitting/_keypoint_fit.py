@@ -46,6 +46,7 @@ from jaxhand import (
     joint_limits,
     keypoints,
     solve_keypoints,
+    value_checks,
 )
 
 from ._warnings import IdentifiabilityWarning
@@ -176,7 +177,8 @@ def keypoint_model(theta, leaves, statics, q):
     """The keypoints ``(21, 3)`` in the wrist frame of the hand ``leaves`` with the
     calibration parameters ``theta`` (mm; ``_geometry``); ``statics = (side, fit_bases)``."""
     side, fit_bases = statics
-    return keypoints(_geometry(theta, leaves, side, fit_bases), q)
+    with value_checks(False):  # traced inside the fit's solvers: no run-time checks in their programs
+        return keypoints(_geometry(theta, leaves, side, fit_bases), q)
 
 
 @functools.partial(jax.jit, static_argnames=("model", "statics", "fit_theta", "fix_limits"))

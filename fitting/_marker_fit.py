@@ -39,6 +39,7 @@ from jaxhand import (
     marker_positions,
     resting_prior,
     solve_markers,
+    value_checks,
 )
 
 from ._keypoint_fit import (
@@ -151,7 +152,8 @@ def marker_model(theta, leaves, statics, q):
     ``statics = (side, names, segments)``."""
     side, names, segments = statics
     g = HandGeometry.from_arrays(*leaves, side)
-    return marker_positions(g, q, MarkerSet(names, segments, jnp.reshape(theta, (-1, 3)) / 1000.0))
+    with value_checks(False):  # traced inside the fit's solvers: no run-time checks in their programs
+        return marker_positions(g, q, MarkerSet(names, segments, jnp.reshape(theta, (-1, 3)) / 1000.0))
 
 
 def _point_model(g: HandGeometry, ms: MarkerSet, theta_mm) -> PointModel:

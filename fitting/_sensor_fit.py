@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import jax.numpy as jnp
 import numpy as np
 
-from jaxhand import joint_index
+from jaxhand import joint_index, value_checks
 from jaxhand.glove import SensorCalibration, calibration_from_gains, joint_to_sensor_matrix, sensor_names
 
 
@@ -178,7 +178,8 @@ def _refine_with_pinches(raw, a_ref, resid_counts, gains, offsets, cross, side, 
     def gaps(theta):
         g, o = maps(theta)
         q = postures_from_counts(Pj, g, o, W)
-        p = fingertip_positions(HandGeometry.from_arrays(L_t, L_f, B, geometry.side), q)
+        with value_checks(False):  # a trial of the optimiser, not user input: no run-time checks in its trace
+            p = fingertip_positions(HandGeometry.from_arrays(L_t, L_f, B, geometry.side), q)
         return (p[:, 0] - p[jnp.arange(p.shape[0]), fj]) * 1000.0  # mm
 
     def residuals(theta, _):

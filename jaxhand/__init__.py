@@ -15,6 +15,7 @@ from ._geometry import HandGeometry
 from ._limits import JointLimits, joint_limits, limits_table_deg, named_posture, resting_prior
 from ._names import FINGER_SLICES, FINGERS, JOINT_NAMES, LINK_NAMES, finger_index, joint_index
 from ._native_kernel import NativeKernelStatus, native_kernel_status
+from ._validate import value_checks
 
 __version__ = "0.1.0"
 
@@ -38,6 +39,7 @@ __all__ = [
     "resting_prior",
     "native_kernel_status",
     "skeleton_points",
+    "value_checks",
 ]
 
 from ._couplings import CouplingTable, Relation, coupling_table  # noqa: E402

@@ -1,20 +1,77 @@
 """Checks at the API edge: clear errors instead of NaNs from deep inside XLA.
 
-Checks run on concrete inputs only; inside a user's ``jit`` the values are traced and
-the checks are skipped (shape checks still run, since shapes are static).
+Shape checks always run (shapes are static). Value checks (NaN, inf, degrees passed as
+radians) give the same outcome eagerly and inside a user's ``jax.jit``: eagerly a
+``ValueError`` before anything runs; traced, the same message raised when the program
+runs (``equinox.error_if``). They read on the device only what they need: arrays on the
+host (NumPy, or JAX on CPU) are looked at in place, others are reduced where they lie.
+``value_checks(False)`` turns them off (``JAXHAND_VALUE_CHECKS=0`` for a whole process).
+Batched solvers take NaN as a missing value and report it per element instead.
 """
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+import os
+
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ._names import N_JOINTS
 
+_VALUE_CHECKS = contextvars.ContextVar(
+    "jaxhand_value_checks",
+    default=os.environ.get("JAXHAND_VALUE_CHECKS", "1").strip().lower() not in ("0", "false", "no", "off"))
+
+
+@contextlib.contextmanager
+def value_checks(enabled: bool = True):
+    """Turn jaxhand's value checks (NaN, inf, degrees) on or off inside a ``with`` block.
+
+    Shape checks always run. Under ``jax.jit`` the setting that counts is the one in force
+    when the function is traced (a compiled function keeps the checks it was traced with).
+    Off, bad values pass through as they are: NaN in, NaN out.
+    """
+    token = _VALUE_CHECKS.set(bool(enabled))
+    try:
+        yield
+    finally:
+        _VALUE_CHECKS.reset(token)
+
+
+def value_checks_enabled() -> bool:
+    return _VALUE_CHECKS.get()
+
 
 def is_traced(x) -> bool:
     return isinstance(x, jax.core.Tracer)
+
+
+def _on_host(x):
+    """``x`` as a NumPy array without a copy where it already lies on the host, else None."""
+    if isinstance(x, np.ndarray):
+        return x
+    if isinstance(x, jax.Array) and all(d.platform == "cpu" for d in x.devices()):
+        return np.asarray(x)
+    return None
+
+
+@jax.jit
+def _value_summary(x, limit):
+    finite = jnp.isfinite(x)
+    return jnp.all(finite), jnp.any(jnp.isinf(x)), jnp.max(jnp.where(finite, jnp.abs(x), 0.0), initial=0.0) > limit
+
+
+def _summary(x, limit):
+    """(all finite, any inf, any finite |x| beyond limit), reading on the device only 3 flags."""
+    a = _on_host(x)
+    if a is None:
+        return tuple(bool(v) for v in _value_summary(x, limit))
+    finite = np.isfinite(a)
+    return bool(finite.all()), bool(np.isinf(a).any()), bool(np.any(np.abs(a, where=finite, out=np.zeros(a.shape)) > limit))
 
 
 def as_float_array(x, name: str):
@@ -44,31 +101,28 @@ def check_angles(q, name: str = "q", n: int = N_JOINTS, limit: float = np.pi, al
         raise ValueError(
             f"{name} must have shape (..., {n}) (one angle per joint, radians), got shape {tuple(q.shape)}"
         )
-    if not is_traced(q) and q.size:
+    if not q.size or not value_checks_enabled():
+        return q
+    inf_msg = f"{name} contains inf (a missing posture is NaN)"
+    nan_msg = f"{name} contains NaN or inf"
+    deg_msg = f"{name} has angles beyond pi: they look like degrees; the API takes radians (use numpy.radians)"
+    if is_traced(q):
+        finite = jnp.isfinite(q)
+        beyond = jnp.any(jnp.where(finite, jnp.abs(q), 0.0) > limit)
+        bad = jnp.any(jnp.isinf(q)) if allow_missing else ~jnp.all(finite)
+        return eqx.branched_error_if(q, bad | beyond, jnp.where(bad, 0, 1), [inf_msg if allow_missing else nan_msg,
+                                                                              deg_msg])
+    all_finite, any_inf, beyond = _summary(q, limit)
+    if allow_missing and any_inf:
+        raise ValueError(inf_msg)
+    if not allow_missing and not all_finite:
+        first = np.argwhere(~np.isfinite(np.asarray(q)))[0]  # an error: now the copy is worth it
+        raise ValueError(f"{nan_msg} (first at index {tuple(int(i) for i in first)})")
+    if beyond:
         a = np.asarray(q)
-        if allow_missing:
-            if np.isinf(a).any():
-                raise ValueError(f"{name} contains inf (a missing posture is NaN)")
-            a = a[np.isfinite(a)]
-            if not a.size:
-                return q
-        lo, hi = a.min(), a.max()  # one pass each, no temporaries; NaN propagates
-        if not (-limit <= lo and hi <= limit and np.isfinite(lo) and np.isfinite(hi)):
-            if not np.isfinite(a).all():
-                bad = np.argwhere(~np.isfinite(a))[0]
-                raise ValueError(f"{name} contains NaN or inf (first at index {tuple(int(i) for i in bad)})")
-            m = float(max(-lo, hi))
-            raise ValueError(
-                f"{name} has |angle| up to {m:.3g} > pi: angles look like degrees; "
-                "the API takes radians (use numpy.radians)"
-            )
+        m = float(np.max(np.abs(a[np.isfinite(a)])))
+        raise ValueError(f"{deg_msg}; largest |angle| {m:.3g}")
     return q
-
-
-def check_finite(x, name: str):
-    if not is_traced(x) and np.size(x) and not np.isfinite(np.asarray(x)).all():
-        raise ValueError(f"{name} contains NaN or inf")
-    return x
 
 
 def check_last_axes(x, shape: tuple, name: str, what: str):

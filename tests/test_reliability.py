@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -263,6 +264,53 @@ def test_api_bad_input_is_a_clear_error(call, exc, expect):
     with pytest.raises(exc, match=expect) as e:
         call()
     assert "\n" not in str(e.value)
+
+
+def _nan_at(i, j):
+    q = np.zeros((3, 24))
+    q[i, j] = np.nan
+    return q
+
+
+def _degrees_at(i, j):
+    q = np.zeros((3, 24))
+    q[i, j] = 40.0
+    return q
+
+
+MARKERS = jaxhand.MarkerSet(("index_tip",), ("index_L7",), np.zeros((1, 3)))
+# (public function of q, bad q, the message): NaN is an error where it is not a missing value
+JIT_CHECKS = [
+    (lambda q: jaxhand.fingertip_poses(G, q), _nan_at(1, 5), "q contains NaN or inf"),
+    (lambda q: jaxhand.fingertip_poses(G.astype(np.float32), q.astype(np.float32)), _degrees_at(2, 3), "look like degrees"),
+    (lambda q: jaxhand.fingertip_positions(G, q), _degrees_at(0, 0), "look like degrees"),
+    (lambda q: jaxhand.keypoints(G, q), _nan_at(2, 23), "q contains NaN or inf"),
+    (lambda q: jaxhand.skeleton_points(G, q), _degrees_at(1, 7), "look like degrees"),
+    (lambda q: jaxhand.marker_positions(G, q, MARKERS), _nan_at(0, 6), "q contains NaN or inf"),
+    (lambda q: jaxhand.reconstruct(G, "circular-9", q).q, _degrees_at(1, 1), "look like degrees"),
+    (lambda q: jaxhand.reconstruct(G, "circular-9", q).q, np.where(_nan_at(0, 0) != 0, np.inf, 0.0), "contains inf"),
+]
+
+
+@pytest.mark.parametrize("f, q, message", JIT_CHECKS, ids=[str(i) for i in range(len(JIT_CHECKS))])
+def test_the_same_bad_input_gives_the_same_error_eagerly_and_under_jit_unless_checks_are_off(f, q, message):
+    with pytest.raises(ValueError, match=message):
+        f(q)
+    with pytest.raises(Exception, match=message):  # raised when the compiled program runs
+        jax.block_until_ready(jax.jit(f)(q))
+    good = jax.block_until_ready(jax.jit(f)(np.zeros_like(q)))  # the checked program, on good input
+    np.testing.assert_array_equal(np.asarray(good), np.asarray(f(np.zeros_like(q))))
+    with jaxhand.value_checks(False):  # off: no error either way, and the bad values flow through
+        eager = np.asarray(f(q))
+        # a new function: jax.jit(f) would reuse f's trace, made with the checks on
+        jitted = np.asarray(jax.block_until_ready(jax.jit(lambda x: f(x))(q)))
+    np.testing.assert_array_equal(eager, jitted)
+    assert not np.isfinite(eager).all() or "degrees" in message
+
+
+def test_missing_postures_stay_per_element_under_jit():
+    r = jax.jit(lambda q: jaxhand.reconstruct(G, "circular-9", q))(_nan_at(1, 4))
+    assert np.asarray(r.valid).tolist() == [True, False, True]
 
 
 def test_api_per_element_status_for_missing_values():
