@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from jaxhand import JOINT_NAMES
+from jaxhand import JOINT_NAMES, Side
 
 from jaxhand.glove import (  # noqa: E402  (the glove's sensor layout is glove knowledge)
     ARCH_WEIGHTS,
@@ -45,7 +45,7 @@ class CyberGloveModel:
     noise_counts: float = 0.3
     drop_prob: float = 0.0
     corrupt_prob: float = 0.0
-    side: str = "right"
+    side: Side = "right"
     seed: int = 0
     _M: np.ndarray = field(init=False, repr=False)
 

@@ -11,6 +11,8 @@ leaves its range).
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 
 from jaxhand import JOINT_NAMES, CouplingTable, ReducedDescription, coupling_table, joint_limits
@@ -18,6 +20,7 @@ from jaxhand import JOINT_NAMES, CouplingTable, ReducedDescription, coupling_tab
 from ._motion import GraspRecording, _min_jerk, _next_cycle, _smooth_noise  # noqa: F401 (GraspRecording re-exported)
 
 GRASP_KINDS = ("circular", "prismatic", "pinch", "free")
+GraspKind = Literal["circular", "prismatic", "pinch", "free"]
 
 
 
@@ -43,7 +46,7 @@ def feasible_box(desc: ReducedDescription, lower, upper, margin=0.0):
     return lo, hi
 
 
-def grasp_recording(geometry, grasp: str = "circular", frames: int = 2000, rate_hz: float = 100.0, seed: int = 0,
+def grasp_recording(geometry, grasp: GraspKind = "circular", frames: int = 2000, rate_hz: float = 100.0, seed: int = 0,
                     couplings: CouplingTable | None = None, deviation_deg: float = 0.0,
                     cycle_seconds: tuple[float, float] = (2.0, 4.0)) -> GraspRecording:
     """Ground-truth grasp trajectories for one hand.

@@ -7,6 +7,8 @@ individual factor (SD ``segment_sd``, 3 % by default).
 
 from __future__ import annotations
 
+from typing import Literal
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,7 +38,7 @@ class SyntheticUser:
                 "geometry": self.geometry.to_dict()}
 
 
-def sample_users(n: int, seed: int, population: str = "adult", left_fraction: float = 0.5,
+def sample_users(n: int, seed: int, population: Literal["adult", "men", "women"] = "adult", left_fraction: float = 0.5,
                  segment_sd: float = 0.03) -> list[SyntheticUser]:
     """``n`` users; ``population`` is ``"adult"`` (men and women, half each), ``"men"`` or ``"women"``.
 

@@ -25,6 +25,8 @@ their variance from the curvature of the orthogonal profile likelihood tempered 
 
 from __future__ import annotations
 
+from typing import Literal
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -266,8 +268,9 @@ def slope_fit(x, y, offset: bool, method: str, delta: float = 1.0):
     return r, o, se, (r - t * se, r + t * se), n_eff, np.sqrt(s2), tau, se_o
 
 
-def fit_couplings(postures, table: CouplingTable | str = "circular", *, offset: bool = False, method: str = "auto",
-                  delta: float = 1.0, groups=None, unmeasured=(), limits=None) -> CouplingFit | dict:
+def fit_couplings(postures, table: CouplingTable | str = "circular", *, offset: bool = False,
+                  method: Literal["auto", "ols", "deming"] = "auto", delta: float = 1.0, groups=None, unmeasured=(),
+                  limits=None) -> CouplingFit | dict:
     """Fit every relation of ``table`` to ``postures (N, 24)`` radians, one by one.
 
     Args:

@@ -18,6 +18,7 @@ import numpy as np
 
 from jaxhand import (
     PAPER_TABLE_VI,
+    Grasp,
     HandGeometry,
     ReducedDescription,
     fingertip_error,
@@ -131,7 +132,7 @@ def _folds(n: int, groups, by: str):
     return out
 
 
-def fit_description(postures, k: int, groups=None, *, geometry: HandGeometry | None = None, grasp: str = "circular",
+def fit_description(postures, k: int, groups=None, *, geometry: HandGeometry | None = None, grasp: Grasp = "circular",
                     by: str | None = None, k_max: int = 12, candidates=None, name: str | None = None) -> DescriptionFit:
     """Choose ``k`` independent joints from ``postures (N, 24)`` radians, fit the map, and
     report its held-out Table VI index beside the paper's ``k``-joint description.

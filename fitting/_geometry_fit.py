@@ -19,6 +19,8 @@ determine are named, not given a number.
 
 from __future__ import annotations
 
+from typing import Literal
+
 import functools
 import warnings
 from dataclasses import dataclass, field
@@ -221,7 +223,8 @@ def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None
                        anthropometric_prior: bool = False, prior_sd: float = 0.04, marker_sd_mm: float = 1.0,
                        contact_mm: float = 0.0, contact_sd_mm: float = 0.5, fit_bases: bool = False,
                        fit_marker_frame: bool = False, raw=None, sensors=None, fit_sensors: bool = False,
-                       sensor_prior_pct: float = 5.0, sensor_prior_counts: float = 3.0, method: str = "lm",
+                       sensor_prior_pct: float = 5.0, sensor_prior_counts: float = 3.0,
+                       method: Literal["lm", "lbfgsb"] = "lm",
                        bounds: tuple[float, float] = (0.6, 1.6), max_steps: int = 200) -> GeometryFit:
     """Estimate a user's link lengths (and optionally bases, marker frame and glove sensors).
 

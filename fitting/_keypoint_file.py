@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxhand import JOINT_NAMES, KEYPOINT_NAMES, RESULT_NAMES, HandGeometry, estimate_hand_length
+from jaxhand import JOINT_NAMES, KEYPOINT_NAMES, RESULT_NAMES, HandGeometry, KeypointFormat, Side, estimate_hand_length
 from jaxhand.io import atomic_output, read_keypoints
 
 from ._keypoint_fit import CALIBRATED_LINKS, KeypointFit, average_hand, fit_keypoints
@@ -122,8 +122,8 @@ def _fit_sequence(points, side, calibrate, hand_length, geometry, calibration_fr
                        calibration=None if cal is None else cal.calibration, notes=notes, **cat)
 
 
-def fit_keypoint_file(source, output, *, format: str | None = None, calibrate: bool = False,
-                      hand_length: float | None = None, side: str | None = None,
+def fit_keypoint_file(source, output, *, format: KeypointFormat | None = None, calibrate: bool = False,
+                      hand_length: float | None = None, side: Side | None = None,
                       geometry: HandGeometry | None = None, figure=None, force: bool = False,
                       calibration_frames: int = 2000, progress: bool = False, **options) -> KeypointFileSummary:
     """Fit every hand of a keypoint file and write the CSV and JSON (and ``figure``).

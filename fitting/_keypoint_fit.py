@@ -28,7 +28,7 @@ import functools
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -40,6 +40,7 @@ from jaxhand import (
     RESULT_NAMES,
     HandGeometry,
     JointLimits,
+    Side,
     bone_lengths,
     bucket_size,
     estimate_hand_length,
@@ -250,7 +251,7 @@ def _frame_information(Jx, free):
 
 
 def fit_keypoints(points, confidence=None, geometry: HandGeometry | None = None, calibrate: bool = False, *,
-                  side: str | None = None, hand_length: float | None = None, loss: str = "huber",
+                  side: Side | None = None, hand_length: float | None = None, loss: Literal["huber", "l2"] = "huber",
                   loss_scale_mm: float = 10.0, noise_mm: float | None = None, temporal_weight: float = 0.0,
                   limits: JointLimits | None = None, max_steps: int = 40, robust_rounds: int = 2,
                   calibration_steps: int = 12, prior_sd: float = 0.3, base_prior_sd_mm: float = 10.0) -> KeypointFit:

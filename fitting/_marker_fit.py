@@ -22,6 +22,8 @@ per-frame wrist pose and joint angles.
 
 from __future__ import annotations
 
+from typing import Literal
+
 import re
 import warnings
 from dataclasses import dataclass, field
@@ -35,6 +37,7 @@ from jaxhand import (
     JointLimits,
     KeypointSolution,
     MarkerSet,
+    Side,
     joint_limits,
     marker_positions,
     resting_prior,
@@ -262,10 +265,10 @@ def _solve_sequence(g, y, ms, w, limits, max_steps, warm=None, neighbours=True):
 
 
 def fit_markers(markers, marker_set: MarkerSet | None = None, *, names=None, geometry: HandGeometry | None = None,
-                side: str = "right", fit_offsets: bool = True, loss: str = "huber", loss_scale_mm: float = 10.0,
-                limits: JointLimits | None = None, max_steps: int = 40, calibration_frames: int = 1000,
-                calibration_steps: int = 12, palm_prior_sd_mm: float = 20.0, finger_prior_sd_mm: float = 10.0,
-                finger_side_sd_mm: float = 3.0, hand_length: float | None = None,
+                side: Side = "right", fit_offsets: bool = True, loss: Literal["huber", "l2"] = "huber",
+                loss_scale_mm: float = 10.0, limits: JointLimits | None = None, max_steps: int = 40,
+                calibration_frames: int = 1000, calibration_steps: int = 12, palm_prior_sd_mm: float = 20.0,
+                finger_prior_sd_mm: float = 10.0, finger_side_sd_mm: float = 3.0, hand_length: float | None = None,
                 noise_mm: float | None = None) -> MarkerFit:
     """Fit per-marker offsets (once per session) and per-frame poses to motion capture.
 

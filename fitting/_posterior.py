@@ -23,6 +23,8 @@ run in chunks until every chain is ``min_tau_multiple`` autocorrelation times lo
 
 from __future__ import annotations
 
+from typing import Literal
+
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -275,7 +277,7 @@ def _bounds(centre, se, given, what, name):
 def sample_couplings(postures, table: CouplingTable | str = "circular", *, walkers: int = 32,
                      steps: int = DEFAULT_STEPS, max_steps: int | None = DEFAULT_MAX_STEPS, seed: int = 0,
                      offset: bool = False, chain_path=None, progress: bool = False, min_tau_multiple: float = 50.0,
-                     chunk: int = 1000, ratio_bounds=None, offset_bounds=None, errors_in_variables="auto",
+                     chunk: int = 1000, ratio_bounds=None, offset_bounds=None, errors_in_variables: Literal["auto"] | bool = "auto",
                      unmeasured=()) -> CouplingPosterior:
     """emcee posterior of every determinable ratio of ``table`` given ``postures (N, 24)`` radians.
 

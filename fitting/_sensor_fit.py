@@ -19,13 +19,17 @@ frame's tip-to-tip gap (``contact_mm``, ``contact_sd_mm``).
 
 from __future__ import annotations
 
+from typing import Literal
+
 import warnings
 from dataclasses import dataclass, field
 
 import jax.numpy as jnp
 import numpy as np
 
-from jaxhand import joint_index, value_checks
+from jaxhand import Side, joint_index, value_checks
+
+SensorModel = Literal["per-sensor", "affine"]
 from jaxhand.glove import SensorCalibration, calibration_from_gains, joint_to_sensor_matrix, sensor_names
 
 
@@ -36,7 +40,7 @@ class SensorFit:
     offsets: np.ndarray | None
     thumb_cross: float | None
     residual_counts: np.ndarray  # RMS per sensor
-    model: str
+    model: SensorModel
     uncalibrated: tuple[str, ...] = ()  # sensors left out (e.g. wrist, without wrist references)
     pinch_rms_mm: dict = field(default_factory=dict)  # tip-to-tip gap RMS before and after the pinch refinement
 
@@ -55,7 +59,8 @@ def postures_from_counts(raw, gain, offset, W):
     return ((raw - offset[None, :]) * jnp.deg2rad(gain)[None, :]) @ W.T
 
 
-def fit_sensor_calibration(raw, q_ref, wrist=None, model: str = "per-sensor", side: str = "right",
+def fit_sensor_calibration(raw, q_ref, wrist=None, model: SensorModel = "per-sensor",
+                           side: Side = "right",
                            ridge: float = 1e-6, dip_ratio: float = 2 / 3, *, pinch_raw=None, pinch_finger=None,
                            geometry=None, contact_mm: float = 0.0, contact_sd_mm: float = 1.0) -> SensorFit:
     """Fit a calibration from ``raw (N, n)`` counts and known ``q_ref (N, 24)`` radians.

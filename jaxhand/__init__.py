@@ -16,6 +16,7 @@ from ._limits import JointLimits, joint_limits, limits_table_deg, named_posture,
 from ._names import FINGER_SLICES, FINGERS, JOINT_NAMES, LINK_NAMES, finger_index, joint_index
 from ._native_kernel import NativeKernelStatus, native_kernel_status
 from ._validate import value_checks
+from ._typing import Grasp, KeypointFormat, KeypointOrder, LimitKind, OnBadRow, Projection, Side
 
 __version__ = "0.1.0"
 
@@ -41,6 +42,9 @@ __all__ = [
     "skeleton_points",
     "value_checks",
 ]
+
+# the mode arguments' Literal types, for annotating code that passes them on
+__all__ += ["Grasp", "KeypointFormat", "KeypointOrder", "LimitKind", "OnBadRow", "Projection", "Side"]
 
 from ._couplings import CouplingTable, Relation, coupling_table  # noqa: E402
 from ._error import FingertipError, fingertip_error  # noqa: E402

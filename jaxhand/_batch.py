@@ -20,6 +20,7 @@ from ._names import FINGERS, JOINT_NAMES
 from .io import BadLine, atomic_output, iter_posture_chunks
 from .io._postures import posture_source
 from ._reduced import ReducedDescription, _reconstruct_jit, reduced_description
+from ._typing import OnBadRow, Projection
 
 
 @dataclass
@@ -80,7 +81,7 @@ class ChunkReconstructor:
     """Compiled, sharded reconstruction of fixed-size chunks (pads the last one)."""
 
     def __init__(self, geometry: HandGeometry, description: ReducedDescription, chunk_rows: int = 65536,
-                 method: str = "select", limits: JointLimits | None = None, dtype=jnp.float32, devices=None):
+                 method: Projection = "select", limits: JointLimits | None = None, dtype=jnp.float32, devices=None):
         self.devices = list(devices or jax.devices())
         n = len(self.devices)
         self.chunk_rows = int(np.ceil(chunk_rows / n) * n)
@@ -107,7 +108,7 @@ class ChunkReconstructor:
 
 
 def reconstruct_file(geometry: HandGeometry, description, src, dst=None, chunk_rows: int = 65536,
-                     method: str = "select", on_error: str = "skip", progress: bool = False,
+                     method: Projection = "select", on_error: OnBadRow = "skip", progress: bool = False,
                      limits: JointLimits | None = None) -> ReconstructionSummary:
     """Reconstruct a posture file (CSV/NPY/NPZ, degrees) in chunks; write a CSV if ``dst``.
 

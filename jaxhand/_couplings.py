@@ -14,6 +14,7 @@ from fractions import Fraction
 import numpy as np
 
 from ._names import JOINT_NAMES, joint_index
+from ._typing import Grasp
 
 GRASPS = ("circular", "prismatic")
 _FINGERS4 = ("index", "middle", "ring", "little")
@@ -166,7 +167,7 @@ def _paper_table(grasp: str) -> CouplingTable:
     return CouplingTable(rels, grasp)
 
 
-def coupling_table(grasp: str = "circular") -> CouplingTable:
+def coupling_table(grasp: Grasp = "circular") -> CouplingTable:
     """Table IV (``"circular"``) or Table V (``"prismatic"``) of the paper."""
     if grasp not in GRASPS:
         raise ValueError(f"unknown grasp {grasp!r}; expected one of {', '.join(GRASPS)}")

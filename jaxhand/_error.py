@@ -15,6 +15,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import ArrayLike, Real
 
 from ._fk import _tip_positions_from_columns
 from ._geometry import HandGeometry, check_geometry
@@ -70,7 +71,8 @@ def _error_jit(thumb_lengths, finger_lengths, bases, q_ref, q_rec, side):
     return _error_assemble(*_error_step(thumb_lengths, finger_lengths, bases, q_ref, q_rec, side))
 
 
-def fingertip_error(geometry: HandGeometry, q_ref, q_rec) -> FingertipError:
+def fingertip_error(geometry: HandGeometry, q_ref: Real[ArrayLike, "*batch 24"],
+                    q_rec: Real[ArrayLike, "*batch 24"]) -> FingertipError:
     """Fingertip position error of ``q_rec (*, 24)`` against ``q_ref (*, 24)`` (radians).
 
     ``q_ref`` gets the API's angle checks (NaN, degrees); ``q_rec`` is usually computed

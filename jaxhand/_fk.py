@@ -27,6 +27,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, ArrayLike, Float, Real
 
 from . import _native_kernel
 from ._geometry import HandGeometry, check_geometry
@@ -226,7 +227,7 @@ def _fingertip_poses_core(thumb_lengths, finger_lengths, bases, q, side):
     return _poses_closed_form(*args, side)
 
 
-def fingertip_poses(geometry: HandGeometry, q):
+def fingertip_poses(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) -> Float[Array, "*batch 5 4 4"]:
     """Pose of each fingertip in the wrist frame.
 
     Args:
@@ -268,7 +269,7 @@ def _frames_closed_form(thumb_lengths, finger_lengths, bases, q, side):
 _frames_core = jax.jit(_frames_closed_form, static_argnames=("side",))
 
 
-def forward_kinematics(geometry: HandGeometry, q):
+def forward_kinematics(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) -> Float[Array, "*batch 24 4 4"]:
     """Every joint frame of every finger, in the wrist frame.
 
     Args:
@@ -288,7 +289,7 @@ def forward_kinematics(geometry: HandGeometry, q):
     return _frames_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, q, geometry.side)
 
 
-def skeleton_points(geometry: HandGeometry, q):
+def skeleton_points(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) -> Float[Array, "*batch 5 6 3"]:
     """``(*, 5, 6, 3)`` joint centres of each finger for drawing: base, then each link end.
 
     Thumb rows hold base, TMC (=base), MCP, IP, tip, tip; other fingers base, MCP, MCP,
@@ -315,7 +316,7 @@ def _positions_jacobian_core(thumb_lengths, finger_lengths, bases, q, side):
     return J.reshape(q.shape[:-1] + (5, 3, N_JOINTS))
 
 
-def fingertip_jacobian(geometry: HandGeometry, q):
+def fingertip_jacobian(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) -> Float[Array, "*batch 5 3 24"]:
     """Jacobian of the fingertip positions with respect to ``q``.
 
     Returns ``(*, 5, 3, 24)`` in metres per radian; each finger's block is non-zero
@@ -341,7 +342,7 @@ def _positions_closed_form(thumb_lengths, finger_lengths, bases, q, side):
 _positions_core = jax.jit(_positions_closed_form, static_argnames=("side",))
 
 
-def fingertip_positions(geometry: HandGeometry, q):
+def fingertip_positions(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) -> Float[Array, "*batch 5 3"]:
     """``(*, 5, 3)`` fingertip positions in the wrist frame, metres (cheaper than poses)."""
     check_geometry(geometry)
     q = check_angles(q)

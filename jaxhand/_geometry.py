@@ -24,6 +24,7 @@ import numpy as np
 
 from ._names import FINGERS, LINK_NAMES, N_LINKS, finger_index
 from ._validate import is_traced
+from ._typing import Side
 
 SIDES = ("right", "left")
 # Reflection through the wrist x-y plane: turns a right hand into a left one.
@@ -117,7 +118,7 @@ class HandGeometry:
 
     __slots__ = ("thumb_lengths", "finger_lengths", "bases", "side")
 
-    def __init__(self, thumb_lengths, finger_lengths, bases, side: str = "right"):
+    def __init__(self, thumb_lengths, finger_lengths, bases, side: Side = "right"):
         if side not in SIDES:
             raise ValueError(f"side must be 'right' or 'left', got {side!r}")
         leaves = (thumb_lengths, finger_lengths, bases)
@@ -155,7 +156,7 @@ class HandGeometry:
 
     # -- constructors --------------------------------------------------------------
     @classmethod
-    def from_hand_size(cls, length: float, breadth: float, side: str = "right") -> "HandGeometry":
+    def from_hand_size(cls, length: float, breadth: float, side: Side = "right") -> "HandGeometry":
         """Geometry from hand length (wrist crease to middle tip) and breadth, metres."""
         length, breadth = float(length), float(breadth)
         if not (np.isfinite(length) and np.isfinite(breadth)) or length <= 0 or breadth <= 0:
@@ -176,12 +177,12 @@ class HandGeometry:
         return cls(thumb, np.array(fingers), bases, side)
 
     @classmethod
-    def default(cls, side: str = "right") -> "HandGeometry":
+    def default(cls, side: Side = "right") -> "HandGeometry":
         """An average adult hand (length 189.3 mm, breadth 85.0 mm)."""
         return cls.from_hand_size(DEFAULT_HAND_LENGTH, DEFAULT_HAND_BREADTH, side)
 
     @classmethod
-    def from_lengths(cls, lengths: Mapping, bases: Mapping | None = None, side: str = "right") -> "HandGeometry":
+    def from_lengths(cls, lengths: Mapping, bases: Mapping | None = None, side: Side = "right") -> "HandGeometry":
         """Geometry from ``{finger: lengths}`` (3 for the thumb, 4 otherwise), metres.
 
         ``bases`` maps finger names to 4x4 wrist-to-base transforms; fingers not named
@@ -213,7 +214,7 @@ class HandGeometry:
 
     # -- accessors -----------------------------------------------------------------
     @classmethod
-    def from_arrays(cls, thumb_lengths, finger_lengths, bases, side: str = "right") -> "HandGeometry":
+    def from_arrays(cls, thumb_lengths, finger_lengths, bases, side: Side = "right") -> "HandGeometry":
         """A geometry from its three leaves as they are (``(3,)``, ``(4, 4)``, ``(5, 4, 4)``,
         metres): no validation, so the values may be traced (a fit differentiating through
         the kinematics in its parameters)."""

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._names import JOINT_NAMES, joint_index
+from ._typing import Side
 
 SENSORS_22 = (
     "thumb_rotation", "thumb_mcp", "thumb_ip", "thumb_abduction",
@@ -31,7 +32,7 @@ def sensor_names(n_sensors: int) -> tuple[str, ...]:
     return SENSORS_22 if n_sensors == 22 else SENSORS_18
 
 
-def joint_to_sensor_matrix(n_sensors: int, thumb_cross: float = 0.3, side: str = "right") -> np.ndarray:
+def joint_to_sensor_matrix(n_sensors: int, thumb_cross: float = 0.3, side: Side = "right") -> np.ndarray:
     """``(n_sensors, 26)``: sensor angles from the 24 joints then wrist pitch and yaw."""
     names = sensor_names(n_sensors)
     M = np.zeros((len(names), 26))
@@ -63,7 +64,7 @@ def joint_to_sensor_matrix(n_sensors: int, thumb_cross: float = 0.3, side: str =
     return M
 
 
-def sensor_to_joint_matrix(n_sensors, thumb_cross=0.3, side="right", dip_ratio=2 / 3, middle_abd_fraction=0.0,
+def sensor_to_joint_matrix(n_sensors, thumb_cross=0.3, side: Side = "right", dip_ratio=2 / 3, middle_abd_fraction=0.0,
                            full=False) -> np.ndarray:
     """``W (24, n)`` radians of joint per radian of sensor angle: ``q = W a``.
 

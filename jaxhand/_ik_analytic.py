@@ -30,6 +30,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+from jaxtyping import ArrayLike, Real
 
 from ._fk import _chains_from_columns, _in_wrist_frame, _mirror_chain
 from ._geometry import HandGeometry, check_geometry
@@ -173,7 +174,8 @@ def _analytic_core(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):
     return _stack_last(*_analytic_columns(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side))
 
 
-def analytic_ik(geometry: HandGeometry, tip_poses, cmc_prior=None):
+def analytic_ik(geometry: HandGeometry, tip_poses: Real[ArrayLike, "*batch 5 4 4"],
+                cmc_prior: Real[ArrayLike, "*#batch 4"] | None = None):
     """Closed-form IK from fingertip poses.
 
     Args:

@@ -25,6 +25,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import ArrayLike, Real
 
 from ._geometry import MIRROR, HandGeometry, check_geometry
 from ._keypoints import (
@@ -309,8 +310,8 @@ _COMMON_ARGS = """weights: ``(*, M)`` or ``(M,)`` per-point weights >= 0 (a conf
             unreachable (result 2), converged or not."""
 
 
-def solve_keypoints(geometry: HandGeometry, points, *, weights=None, q0=None, wrist0=None, prior=None,
-                    prior_weight: float = 1e-5, limits: JointLimits | None = None, max_steps: int = 40,
+def solve_keypoints(geometry: HandGeometry, points: Real[ArrayLike, "*batch 21 3"], *, weights=None, q0=None,
+                    wrist0=None, prior=None, prior_weight: float = 1e-5, limits: JointLimits | None = None, max_steps: int = 40,
                     poor_fit_mm: float = 15.0) -> KeypointSolution:
     """Joint angles and wrist pose of a hand from its 21 keypoints, for whole batches.
 
@@ -330,8 +331,8 @@ def solve_keypoints(geometry: HandGeometry, points, *, weights=None, q0=None, wr
                          prior_weight, limits, max_steps, poor_fit_mm)
 
 
-def solve_markers(geometry: HandGeometry, markers, marker_set: MarkerSet, *, weights=None, q0=None, wrist0=None,
-                  prior=None, prior_weight: float = 1e-5, limits: JointLimits | None = None, max_steps: int = 40,
+def solve_markers(geometry: HandGeometry, markers: Real[ArrayLike, "*batch markers 3"], marker_set: MarkerSet, *,
+                  weights=None, q0=None, wrist0=None, prior=None, prior_weight: float = 1e-5, limits: JointLimits | None = None, max_steps: int = 40,
                   poor_fit_mm: float = 15.0) -> KeypointSolution:
     """Joint angles and wrist pose of a hand from motion-capture markers at known
     offsets on its segments (``MarkerSet``), for whole batches.

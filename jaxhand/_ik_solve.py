@@ -24,6 +24,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import ArrayLike, Real
 
 from ._couplings import CouplingTable, coupling_table
 from ._geometry import MIRROR, HandGeometry, check_geometry
@@ -524,7 +525,9 @@ def _default_ratios(table):
     return ks
 
 
-def solve_ik(geometry: HandGeometry, targets, *, mask=None, weights=None, q0=None, prior=None,
+def solve_ik(geometry: HandGeometry, targets: Real[ArrayLike, "*batch 5 3"] | Real[ArrayLike, "*batch 5 4 4"], *,
+             mask=None, weights=None, q0: Real[ArrayLike, "*#batch 24"] | None = None,
+             prior: Real[ArrayLike, "*#batch 24"] | None = None,
              prior_weight: float = 1e-4, couplings: CouplingTable | str | None = None, coupling_weight: float = 1e-3,
              rotation_weight: float = 0.02, limits: JointLimits | None = None, iterations: int = 8,
              tol_mm: float = 0.1) -> IKResult:

@@ -21,11 +21,13 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, ArrayLike, Float, Real
 
 from ._geometry import HandGeometry, check_geometry
 from ._markers import _Layout, _layout_points
 from ._names import FINGERS
 from ._validate import check_angles, check_last_axes
+from ._typing import KeypointOrder
 
 KEYPOINT_NAMES: tuple[str, ...] = ("wrist", "thumb_cmc", "thumb_mcp", "thumb_ip", "thumb_tip") + tuple(
     f"{f}_{p}" for f in FINGERS[1:] for p in ("mcp", "pip", "dip", "tip"))
@@ -70,7 +72,8 @@ def _order(name: str) -> tuple:
         raise ValueError(f"unknown keypoint order {name!r}; known: {', '.join(KEYPOINT_ORDERS)}") from None
 
 
-def convert_keypoints(points, source: str, target: str = "jaxhand"):
+def convert_keypoints(points: Real[ArrayLike, "*batch n_source 3"], source: KeypointOrder,
+                      target: KeypointOrder = "jaxhand") -> Float[ArrayLike, "*batch n_target 3"]:
     """Reorder keypoints ``(*, n_source, 3)`` from one tool's order to another's.
 
     Orders are the tables of ``KEYPOINT_ORDERS`` (``"mediapipe"``, ``"openpose"``,
@@ -115,7 +118,7 @@ def _keypoints_from_angles(thumb_lengths, finger_lengths, bases, q, side):
 _keypoints_core = jax.jit(_keypoints_from_angles, static_argnames=("side",))
 
 
-def keypoints(geometry: HandGeometry, q):
+def keypoints(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) -> Float[Array, "*batch 21 3"]:
     """The 21 keypoints of ``KEYPOINT_NAMES`` in the wrist frame.
 
     Args:
@@ -138,7 +141,7 @@ BONES: tuple[tuple[str, str, str], ...] = (
           for a, b, n in (("mcp", "pip", 5), ("pip", "dip", 6), ("dip", "tip", 7)))
 
 
-def bone_lengths(points) -> np.ndarray:
+def bone_lengths(points: Real[ArrayLike, "*batch 21 3"]) -> Float[np.ndarray, "*batch 15"]:
     """``(*, 21, 3)`` keypoints -> ``(*, 15)`` distances along ``BONES`` (same unit; NaN
     where a point is missing). For a model hand these are its link lengths."""
     points = check_last_axes(np.asarray(points, float), (21, 3), "points", "21 keypoints")
@@ -155,7 +158,7 @@ def _middle_fractions() -> float:
     return float(sum(_PHALANX_FRACTIONS["middle"]))
 
 
-def estimate_hand_length(points) -> float:
+def estimate_hand_length(points: Real[ArrayLike, "*batch 21 3"]) -> float:
     """Hand length (wrist crease to middle fingertip, the unit of ``points``) from
     keypoints ``(*, 21, 3)``: the median over frames of the wrist-to-middle-MCP distance
     plus the middle finger's three phalanges, or, without a wrist point, the phalanges

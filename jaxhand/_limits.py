@@ -19,6 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ._names import JOINT_NAMES, N_JOINTS, joint_index
+from ._typing import LimitKind
 
 # name: (active lower, active upper, passive lower, passive upper), degrees
 _TABLE_III_DEG: dict[str, tuple[float, float, float, float]] = {
@@ -85,7 +86,7 @@ class JointLimits(NamedTuple):
         return np.clip(q, self.lower, self.upper)
 
 
-def joint_limits(kind: str = "active") -> JointLimits:
+def joint_limits(kind: LimitKind = "active") -> JointLimits:
     """Table III ranges, ``(lower, upper)`` each ``(24,)`` radians, ``JOINT_NAMES`` order.
 
     ``kind`` is ``"active"`` (voluntary range, the default) or ``"passive"``.

@@ -20,6 +20,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, ArrayLike, Float, Real
 
 from ._fk import _finger_effective, _finger_frames, _in_wrist_frame, _thumb_frames
 from ._geometry import HandGeometry, check_geometry
@@ -181,7 +182,8 @@ def _marker_positions_from_angles(thumb_lengths, finger_lengths, bases, offsets,
 _marker_positions_core = jax.jit(_marker_positions_from_angles, static_argnames=("side", "segments"))
 
 
-def marker_positions(geometry: HandGeometry, q, markers: MarkerSet):
+def marker_positions(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"],
+                     markers: MarkerSet) -> Float[Array, "*batch markers 3"]:
     """Where each marker of ``markers`` is, in the wrist frame.
 
     Args:

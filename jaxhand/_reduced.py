@@ -14,6 +14,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, ArrayLike, Float, Real
 
 from ._couplings import NINE_DOF_NAMES, SIX_DOF_NAMES, SIX_DOF_RELATIONS, CouplingTable, coupling_table
 from ._error import FingertipError, _error_assemble, _error_columns
@@ -21,6 +22,7 @@ from ._geometry import HandGeometry, check_geometry
 from ._limits import JointLimits, joint_limits
 from ._names import JOINT_NAMES, N_JOINTS, joint_index
 from ._validate import as_float_array, check_angles
+from ._typing import Projection
 
 PRESETS = ("circular-9", "prismatic-9", "circular-6", "prismatic-6")
 DESCRIPTION_FORMAT = "jaxhand-description"
@@ -185,14 +187,14 @@ class ReducedDescription:
         raise ValueError(f"{path}: neither a {DESCRIPTION_FORMAT} file nor a fit-couplings output (no 'table')")
 
     # -- maps -----------------------------------------------------------------------
-    def expand(self, z):
+    def expand(self, z: Real[ArrayLike, "*batch k"]) -> Float[Array, "*batch 24"]:
         """``z (*, k)`` radians -> ``q (*, 24)`` radians."""
         z = as_float_array(z, "z")
         if z.ndim == 0 or z.shape[-1] != self.k:
             raise ValueError(f"z must have shape (..., {self.k}) for {self.name}, got {tuple(z.shape)}")
         return _expand(self, z)
 
-    def project(self, q, method: str = "lstsq"):
+    def project(self, q: Real[ArrayLike, "*batch 24"], method: Projection = "lstsq") -> Float[Array, "*batch k"]:
         """``q (*, 24)`` -> ``z (*, k)``: least-squares inverse, or ``"select"`` (read the joints)."""
         q = check_angles(q)
         if method not in ("lstsq", "select"):
@@ -311,7 +313,8 @@ def _reconstruct_jit(thumb_lengths, finger_lengths, bases, desc, lower, upper, q
     return Reconstruction(q_rec, _error_assemble(mm, pct), within & valid, valid)
 
 
-def reconstruct(geometry: HandGeometry, description: ReducedDescription | str, q, method: str = "select",
+def reconstruct(geometry: HandGeometry, description: ReducedDescription | str, q: Real[ArrayLike, "*batch 24"],
+                method: Projection = "select",
                 limits: JointLimits | None = None) -> Reconstruction:
     """Reduce postures ``q (*, 24)`` to a description and expand them back.
 

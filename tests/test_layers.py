@@ -89,3 +89,91 @@ def test_packages_use_each_others_public_names_only():
                     if parts[0] == other and any(x.startswith("_") for x in parts[1:]):
                         bad.append(f"{p.relative_to(ROOT)}: {n}")
     assert not bad, bad
+
+
+NAMESPACES = ("jaxhand", "jaxhand.io", "jaxhand.glove", "fitting", "data_synth")
+
+
+def _documented_names():
+    """``{namespace: {names}}`` from docs/api.md: the backticked names that open each
+    ``- `` line (a line may list several before its colon), under ``## `namespace` ``."""
+    import re
+
+    out, current = {}, None
+    for line in (ROOT / "docs" / "api.md").read_text().splitlines():
+        m = re.match(r"## `([\w.]+)`", line)
+        if m:
+            current = out.setdefault(m.group(1), set())
+        elif line.startswith("- `") and current is not None:
+            head, sep, text = line[2:].partition(": ")
+            assert sep and text.strip(), f"api.md: {line!r} has no description"
+            current |= set(re.findall(r"`(\w+)`", head))
+    return out
+
+
+def test_every_exported_name_is_documented_in_api_md_and_nothing_else():
+    import importlib
+
+    documented = _documented_names()
+    assert sorted(documented) == sorted(NAMESPACES)
+    for ns in NAMESPACES:
+        exported = set(importlib.import_module(ns).__all__)
+        assert len(exported) == len(importlib.import_module(ns).__all__), f"{ns}.__all__ repeats a name"
+        assert not exported - documented[ns], f"{ns}: exported, not in docs/api.md: {sorted(exported - documented[ns])}"
+        assert not documented[ns] - exported, f"{ns}: in docs/api.md, not exported: {sorted(documented[ns] - exported)}"
+
+
+def test_the_packages_are_marked_typed():
+    import tomllib
+
+    data = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    for pkg in PACKAGES:
+        assert (ROOT / pkg / "py.typed").is_file(), pkg
+        assert "py.typed" in data.get(pkg, []), f"py.typed of {pkg} is not shipped"
+
+
+# parameters that choose a mode: each public function's must be typed as a Literal
+MODE_PARAMETERS = {"side", "kind", "grasp", "method", "on_error", "format", "loss", "model", "population",
+                   "errors_in_variables", "source", "target"}
+NOT_MODES = {("jaxhand.io.KeypointSequence", "source"), ("jaxhand.io.MarkerSequence", "source"),
+             ("jaxhand.io.ImportSummary", "source"), ("fitting.KeypointFileSummary", "source"),
+             ("jaxhand.io.read_angles", "source"), ("jaxhand.io.import_angles", "source"),
+             ("jaxhand.io.read_cells", "source"), ("fitting.fit_keypoint_file", "source"),
+             ("fitting.CouplingFit", "method"), ("fitting.DescriptionFit", "grasp"),
+             ("data_synth.GraspRecording", "grasp"), ("data_synth.SyntheticUser", "side"),
+             ("jaxhand.io.KeypointSequence", "side"), ("jaxhand.io.import_angles", "grasp"),
+             ("data_synth.synthesize_recording", "grasp"),
+             ("jaxhand.HandGeometry.tree_unflatten", "side"), ("jaxhand.io.remove_stale_parts", "target")}  # results' fields, paths, free text
+
+
+def _public_callables():
+    import importlib
+    import inspect
+
+    for ns in NAMESPACES:
+        module = importlib.import_module(ns)
+        for name in module.__all__:
+            obj = getattr(module, name)
+            if inspect.isfunction(obj):
+                yield f"{ns}.{name}", obj
+            elif inspect.isclass(obj) and obj.__module__.split(".")[0] in PACKAGES:
+                for attr, member in vars(obj).items():
+                    fn = getattr(member, "__func__", member)
+                    if inspect.isfunction(fn) and (attr == "__init__" or not attr.startswith("_")):
+                        yield f"{ns}.{name}" + ("" if attr == "__init__" else f".{attr}"), fn
+
+
+def test_every_mode_argument_is_a_literal_type():
+    import typing
+
+    untyped = []
+    for where, fn in _public_callables():
+        hints = typing.get_type_hints(fn)
+        for p in __import__("inspect").signature(fn).parameters:
+            if p not in MODE_PARAMETERS or (where, p) in NOT_MODES or (where.rsplit(".", 1)[0], p) in NOT_MODES:
+                continue
+            hint = hints.get(p)
+            options = [hint, *typing.get_args(hint)]
+            if not any(typing.get_origin(h) is typing.Literal for h in options):
+                untyped.append(f"{where}({p}: {hint})")
+    assert not untyped, "mode arguments without a Literal type: " + ", ".join(sorted(set(untyped)))

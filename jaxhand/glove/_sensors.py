@@ -19,9 +19,10 @@ from .._glove_rules import (  # noqa: F401  (re-exported by jaxhand.glove)
     sensor_to_joint_matrix,
 )
 from ..io._calibration import SensorCalibration
+from .._typing import Side
 
 
-def calibration_from_gains(n_sensors, gains_deg, offsets, thumb_cross=0.3, side="right", dip_ratio=2 / 3,
+def calibration_from_gains(n_sensors, gains_deg, offsets, thumb_cross=0.3, side: Side = "right", dip_ratio=2 / 3,
                            middle_abd_fraction=0.0, full=False):
     """Joint angles from per-sensor gains and offsets, as an affine map of the raw values.
 

@@ -30,6 +30,7 @@ import numpy as np
 
 from .._keypoints import KEYPOINT_NAMES, LEAP_POINT_NAMES, convert_keypoints
 from ._errors import RecordingError
+from .._typing import KeypointFormat
 
 FORMATS = ("mediapipe", "leap", "csv", "npy")
 
@@ -294,7 +295,7 @@ def _read_npy(path: Path) -> list[KeypointSequence]:
 _READERS = {"mediapipe": _read_mediapipe, "leap": _read_leap, "csv": _read_csv, "npy": _read_npy}
 
 
-def read_keypoints(path, format: str | None = None) -> list[KeypointSequence]:
+def read_keypoints(path, format: KeypointFormat | None = None) -> list[KeypointSequence]:
     """Read a keypoint file (see the module docstring) -> one ``KeypointSequence`` per hand.
 
     Raises ``RecordingError`` naming the file (and line) for anything it cannot read.

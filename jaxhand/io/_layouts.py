@@ -28,6 +28,7 @@ import numpy as np
 
 from .._glove_rules import ARCH_WEIGHTS, SENSORS_22, sensor_to_joint_matrix
 from .._names import JOINT_NAMES, joint_index
+from .._typing import Side
 from ._errors import RecordingError
 from ._json import read_json
 
@@ -58,7 +59,7 @@ class Layout:
     unit: str
     joints: dict  # joint name -> JointRule
     extra: dict = field(default_factory=dict)  # extra angle name -> JointRule (wrist...)
-    side: str = "right"
+    side: Side = "right"
     notes: str = ""
 
     def __post_init__(self):

@@ -16,6 +16,7 @@ import numpy as np
 from .._names import JOINT_NAMES
 from ._atomic import atomic_output
 from ._errors import BadLine, RecordingError
+from .._typing import OnBadRow
 
 
 def _parse_header(path, header_line: bytes, required=JOINT_NAMES) -> tuple[list[str], list[int]]:
@@ -47,7 +48,7 @@ def posture_source(path) -> Path:
     return path
 
 
-def iter_posture_chunks(path, chunk_rows: int = 65536, on_error: str = "skip", columns=JOINT_NAMES,
+def iter_posture_chunks(path, chunk_rows: int = 65536, on_error: OnBadRow = "skip", columns=JOINT_NAMES,
                         progress=None, positions: bool = False, nan_ok=()) -> Iterator[tuple]:
     """Stream ``(rows, bad_lines)`` from a posture file; ``rows`` is ``(n, len(columns))``.
 
@@ -143,7 +144,7 @@ def iter_posture_chunks(path, chunk_rows: int = 65536, on_error: str = "skip", c
             yield (rows, bad, where) if positions else (rows, bad)
 
 
-def read_postures(path, on_error: str = "stop") -> np.ndarray:
+def read_postures(path, on_error: OnBadRow = "stop") -> np.ndarray:
     """Whole posture file -> ``(N, 24)`` radians."""
     blocks = [rows for rows, _ in iter_posture_chunks(path, on_error=on_error)]
     return np.radians(np.concatenate(blocks) if blocks else np.zeros((0, len(JOINT_NAMES))))
