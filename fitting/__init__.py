@@ -4,7 +4,14 @@ Every fit here is shown to recover a known truth on ``data_synth`` data (tests/)
 """
 
 from ._bounded import BoundedResult, minimize_bounded
-from ._couplings_fit import CouplingFit, RelationFit, fit_couplings, integrated_autocorr_time, score_autocorr_time
+from ._couplings_fit import (
+    CouplingFit,
+    RelationFit,
+    fit_couplings,
+    fit_grouped_couplings,
+    integrated_autocorr_time,
+    score_autocorr_time,
+)
 from ._description_fit import DescriptionFit, fit_description, table_vi_index
 from ._geometry_fit import GeometryFit, calibrate_geometry
 from ._keypoint_file import KeypointFileSummary, fit_keypoint_file
@@ -17,6 +24,6 @@ from ._warnings import IdentifiabilityWarning
 
 __all__ = [
     "BoundedResult", "CALIBRATED_LINKS", "bone_length_table", "CouplingFit", "CouplingPosterior", "DescriptionFit", "HierarchicalPosterior", "GeometryFit", "GeometryPosterior", "IdentifiabilityWarning", "KeypointFileSummary", "KeypointFit", "MarkerFit", "fit_markers", "glove_markers", "RelationFit",
-    "SensorFit", "calibrate_geometry", "fit_couplings", "fit_description", "fit_keypoint_file", "fit_keypoints", "fit_sensor_calibration", "integrated_autocorr_time",
+    "SensorFit", "calibrate_geometry", "fit_couplings", "fit_grouped_couplings", "fit_description", "fit_keypoint_file", "fit_keypoints", "fit_sensor_calibration", "integrated_autocorr_time",
     "minimize_bounded", "sample_couplings", "sample_geometry", "sample_hierarchical", "score_autocorr_time", "table_vi_index",
 ]

@@ -268,9 +268,23 @@ def slope_fit(x, y, offset: bool, method: str, delta: float = 1.0):
     return r, o, se, (r - t * se, r + t * se), n_eff, np.sqrt(s2), tau, se_o
 
 
+def fit_grouped_couplings(postures, groups, table: CouplingTable | str = "circular", **options) -> dict:
+    """``fit_couplings`` per group of frames: ``groups (N,)`` labels (user ids) ->
+    ``{label: CouplingFit}`` plus ``"pooled"``, all frames as one data set
+    (``sample_hierarchical`` gives the population ratio across people). ``options``:
+    those of ``fit_couplings``."""
+    q = _check_postures(postures)
+    groups = np.asarray(groups)
+    if groups.shape != (len(q),):
+        raise ValueError(f"groups must label every frame: shape ({len(q)},), got {groups.shape}")
+    out = {g: fit_couplings(q[groups == g], table, **options) for g in np.unique(groups)}
+    out["pooled"] = fit_couplings(q, table, **options)
+    return out
+
+
 def fit_couplings(postures, table: CouplingTable | str = "circular", *, offset: bool = False,
-                  method: Literal["auto", "ols", "deming"] = "auto", delta: float = 1.0, groups=None, unmeasured=(),
-                  limits=None) -> CouplingFit | dict:
+                  method: Literal["auto", "ols", "deming"] = "auto", delta: float = 1.0, unmeasured=(),
+                  limits=None) -> CouplingFit:
     """Fit every relation of ``table`` to ``postures (N, 24)`` radians, one by one.
 
     Args:
@@ -281,9 +295,6 @@ def fit_couplings(postures, table: CouplingTable | str = "circular", *, offset: 
             ``"auto"`` (default): Deming for relations whose independent joint is itself
             driven by another relation (a chain: MCP = 4/3 PIP where PIP follows DIP), whose
             least-squares slope would be attenuated by the noise in that joint.
-        groups: optional ``(N,)`` labels (user ids): returns ``{label: CouplingFit}``
-            plus ``"pooled"`` (all frames as one data set; ``sample_hierarchical`` gives
-            the population ratio across people).
         unmeasured: joint names the data do not measure (filled by a layout's or glove's
             rule): relations that use one are reported undetermined, not fitted to the rule.
         limits: the ``JointLimits`` whose out-of-range frames are counted (active Table III).
@@ -300,14 +311,6 @@ def fit_couplings(postures, table: CouplingTable | str = "circular", *, offset: 
     unmeasured = set(unmeasured or ())
     for j in unmeasured:
         joint_index(j)
-    if groups is not None:
-        groups = np.asarray(groups)
-        if len(groups) != len(q):
-            raise ValueError("groups must label every frame")
-        kw = dict(offset=offset, method=method, delta=delta, unmeasured=unmeasured, limits=limits)
-        out = {g: fit_couplings(q[groups == g], table, **kw) for g in np.unique(groups)}
-        out["pooled"] = fit_couplings(q, table, **kw)
-        return out
     out_of_range = (limits or joint_limits("active")).outside_counts(q)
     fits, warnings = {}, []
     chained = set(table.dependents)

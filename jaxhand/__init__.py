@@ -77,10 +77,10 @@ __all__ += ["PAPER_TABLE_VI"]
 
 __all__ += ["Recording", "RecordingError", "load_recording", "load_session", "read_postures", "write_recording"]
 
-from ._ik_analytic import analytic_ik  # noqa: E402
+from ._ik_analytic import AnalyticIKResult, analytic_ik  # noqa: E402
 from ._ik_solve import RESULT_NAMES, IKResult, solve_ik  # noqa: E402
 
-__all__ += ["IKResult", "RESULT_NAMES", "analytic_ik", "solve_ik"]
+__all__ += ["AnalyticIKResult", "IKResult", "RESULT_NAMES", "analytic_ik", "solve_ik"]
 
 from ._ik_points import KeypointSolution, bucket_size, solve_keypoints, solve_markers  # noqa: E402
 from ._markers import SEGMENTS, MarkerSet, marker_positions  # noqa: E402

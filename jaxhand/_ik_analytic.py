@@ -27,6 +27,7 @@ reproduced (a target the finger cannot reach).
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -36,6 +37,28 @@ from ._fk import _chains_from_columns, _in_wrist_frame, _mirror_chain
 from ._geometry import HandGeometry, check_geometry
 from ._trig import arccos, atan2, sincos, wrap_angle
 from ._validate import check_last_axes
+from ._lm import INVALID_INPUT, SUCCESS, UNREACHABLE
+
+
+class AnalyticIKResult(NamedTuple):
+    """Per-element outcome of ``analytic_ik`` (unpacks as ``q, valid``).
+
+    Attributes:
+        q: ``(*, 24)`` radians (NaN for a finger whose pose is missing).
+        valid: ``(*, 5)`` per finger: the angles reproduce the pose (1e-6 of the finger
+            length in float64).
+
+    ``result`` gives ``(*,)`` codes as ``solve_ik``'s (``RESULT_NAMES``): 0 every finger
+    reproduced, 3 a finger's pose missing (NaN), 2 a finite pose the chain cannot take.
+    """
+
+    q: jax.Array
+    valid: jax.Array
+
+    @property
+    def result(self) -> jax.Array:
+        missing = jnp.isnan(self.q).any(-1)
+        return jnp.where(jnp.all(self.valid, -1), SUCCESS, jnp.where(missing, INVALID_INPUT, UNREACHABLE))
 
 REDUNDANCY_EPS = 1e-6  # |sin(MCP abduction)| below this: CMC blends towards the redundancy rule
 
@@ -175,7 +198,7 @@ def _analytic_core(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):
 
 
 def analytic_ik(geometry: HandGeometry, tip_poses: Real[ArrayLike, "*batch 5 4 4"],
-                cmc_prior: Real[ArrayLike, "*#batch 4"] | None = None):
+                cmc_prior: Real[ArrayLike, "*#batch 4"] | None = None) -> AnalyticIKResult:
     """Closed-form IK from fingertip poses.
 
     Args:
@@ -185,13 +208,15 @@ def analytic_ik(geometry: HandGeometry, tip_poses: Real[ArrayLike, "*batch 5 4 4
             redundant (MCP abduction 0); default 0.
 
     Returns:
-        ``(q, valid)``: ``q (*, 24)`` radians, ``valid (*, 5)`` per finger: True where the
-        angles reproduce the pose (1e-6 of the finger length in float64); a finger whose
-        pose holds NaN (missing) gets NaN angles and ``valid`` False, the others are solved.
+        ``AnalyticIKResult(q, valid)``: ``q (*, 24)`` radians, ``valid (*, 5)`` per finger:
+        True where the angles reproduce the pose (1e-6 of the finger length in float64); a
+        finger whose pose holds NaN (missing) gets NaN angles and ``valid`` False, the
+        others are solved; ``.result`` the per-element codes of ``RESULT_NAMES``.
     """
     check_geometry(geometry)
     tips = check_last_axes(tip_poses, (5, 4, 4), "tip_poses", "five 4x4 fingertip poses")
     # a NaN pose (a missing fingertip) gives that finger NaN angles and valid False, per element
     prior = jnp.zeros(tips.shape[:-3] + (4,), tips.dtype) if cmc_prior is None else jnp.broadcast_to(
         jnp.asarray(cmc_prior, tips.dtype), tips.shape[:-3] + (4,))
-    return _analytic_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, tips, prior, geometry.side)
+    return AnalyticIKResult(*_analytic_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, tips,
+                                            prior, geometry.side))

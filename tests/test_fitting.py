@@ -204,7 +204,7 @@ def test_per_user_and_pooled():
         q = ds.grasp_recording(u.geometry, "prismatic", 800, seed=k, deviation_deg=2.0).q
         qs.append(q)
         labels += [k] * len(q)
-    res = fitting.fit_couplings(np.concatenate(qs), "prismatic", groups=np.array(labels))
+    res = fitting.fit_grouped_couplings(np.concatenate(qs), np.array(labels), "prismatic")
     assert set(res) == {0, 1, 2, "pooled"}
     assert abs(res["pooled"].ratio[("index_pip_flex", "index_dip_flex")] - 2.0) < 0.05
 

@@ -102,8 +102,9 @@ def test_analytic_flags_unreachable(geometry):
     T = np.array(fingertip_poses(geometry, np.zeros(24)))
     T[1, :3, 3] += [0.05, 0, 0]  # index tip 5 cm beyond full reach
     T[3, :3, :3] = T[3, :3, :3] @ np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0.0]])  # ring: impossible roll
-    _, valid = analytic_ik(geometry, T)
-    assert np.asarray(valid).tolist() == [True, False, True, False, True]
+    r = analytic_ik(geometry, T)
+    assert np.asarray(r.valid).tolist() == [True, False, True, False, True]
+    assert int(r.result) == 2 and np.isfinite(np.asarray(r.q)).all()  # unreachable: finite nearest angles
 
 
 def test_analytic_bad_input(geometry):
@@ -115,6 +116,9 @@ def test_analytic_bad_input(geometry):
     q, valid = analytic_ik(geometry, T)
     assert np.asarray(valid).tolist() == [[True] * 5, [True, True, True, False, True]]
     assert np.isnan(np.asarray(q)[1, 14:19]).all() and np.isfinite(np.asarray(q)[0]).all()
+    r = analytic_ik(geometry, T)
+    assert isinstance(r, jaxhand.AnalyticIKResult) and np.asarray(r.result).tolist() == [0, 3]
+    assert [jaxhand.RESULT_NAMES[c] for c in np.asarray(r.result).tolist()] == ["converged", "invalid_input"]
 
 
 # --- solve_ik -------------------------------------------------------------------------
