@@ -1,9 +1,19 @@
 """Tests run in float64 with rank promotion raising; the library itself flips no flags."""
 
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("MPLBACKEND", "Agg")
-os.environ.setdefault("JAXHAND_XLA_CACHE", "0")  # `jaxhand` subprocesses leave the user's cache alone
+
+# One persistent compilation cache per test run, in a fresh folder: the two xdist workers,
+# the notebooks' kernels and `jaxhand` subprocesses load what another has compiled instead
+# of compiling it again (the suite's time is mostly XLA compiling), and the user's own
+# cache is left alone. Removed when the run ends.
+_RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID") or f"pid{os.getpid()}"
+TEST_XLA_CACHE = os.path.join(tempfile.gettempdir(), f"jaxhand-tests-xla-{_RUN}")
+os.environ["JAX_COMPILATION_CACHE_DIR"] = TEST_XLA_CACHE
+os.environ["JAXHAND_XLA_CACHE"] = TEST_XLA_CACHE
 
 import jax  # noqa: E402
 
@@ -17,6 +27,11 @@ from hypothesis import settings  # noqa: E402
 settings.register_profile("ci", max_examples=40, deadline=None, derandomize=True)
 settings.register_profile("dev", max_examples=25, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+def pytest_unconfigure(config):
+    if not hasattr(config, "workerinput"):  # the controlling process (or a run without xdist)
+        shutil.rmtree(TEST_XLA_CACHE, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")

@@ -184,5 +184,6 @@ def test_the_command_keeps_compiled_programs_between_processes(tmp_path):
     assert any((tmp_path / "xla").iterdir())
     import jax
 
+    before = jax.config.jax_compilation_cache_dir  # the test run's own cache (conftest)
     assert main(["fk", "index_mcp_flex=30", "--json"]) == 0
-    assert not jax.config.jax_compilation_cache_dir  # untouched in this process
+    assert jax.config.jax_compilation_cache_dir == before  # untouched by main() in this process

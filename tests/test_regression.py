@@ -7,7 +7,6 @@ import importlib.util
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 HERE = Path(__file__).parent
 spec = importlib.util.spec_from_file_location("make_regression_fixtures", HERE / "make_regression_fixtures.py")
@@ -17,12 +16,15 @@ spec.loader.exec_module(fixtures)
 REFERENCE = np.load(HERE / "data" / "regression.npz")
 
 
-@pytest.fixture(scope="module")
-def current():
-    return fixtures.outputs()
-
-
-@pytest.mark.parametrize("name", sorted(REFERENCE.files))
-def test_outputs_match_the_reference(current, name):
-    # IK solutions: the solver's arithmetic is the reference's, so 1e-12 holds there too
-    np.testing.assert_allclose(current[name], REFERENCE[name], rtol=0, atol=1e-12, err_msg=name)
+def test_outputs_match_the_reference():
+    """One test, so the outputs are computed once (not on each xdist worker); every
+    mismatching output is named. IK solutions: the solver's arithmetic is the
+    reference's, so 1e-12 holds there too."""
+    current = fixtures.outputs()
+    assert sorted(current) == sorted(REFERENCE.files)
+    bad = []
+    for name in sorted(REFERENCE.files):
+        err = float(np.max(np.abs(current[name] - REFERENCE[name]), initial=0.0))
+        if not err <= 1e-12:  # NaN counts as a mismatch
+            bad.append(f"{name}: max |difference| {err:.3g}")
+    assert not bad, "outputs differ from the reference: " + "; ".join(bad)
