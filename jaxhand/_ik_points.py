@@ -28,6 +28,7 @@ import numpy as np
 from jaxtyping import ArrayLike, Real
 
 from ._geometry import MIRROR, HandGeometry, check_geometry
+from ._bucket import bucket_size, pad_rows
 from ._keypoints import (
     KEYPOINT_INDEX,
     KEYPOINT_LAYOUT,
@@ -90,11 +91,6 @@ class KeypointSolution(NamedTuple):
     cost: jax.Array
 
 
-def bucket_size(n: int) -> int:
-    """The padded batch size for ``n`` elements: the next power of two (at least 1)."""
-    return 1 << max(int(n) - 1, 0).bit_length()
-
-
 FIRST_PASS_STEPS = 12
 STRAGGLER_BUCKET = 64  # the second pass's batch (one program to compile)
 
@@ -107,12 +103,11 @@ def _bucketed(leaves, y, w, pr, s0, qs, consts, side, layout, seed, steps, at_le
     arguments shared by the batch."""
     n = y.shape[0]
     m = bucket_size(max(n, at_least))
-    dtype = y.dtype
 
     def pad(x):
-        return xp.concatenate([x, xp.broadcast_to(x[:1], (m - n,) + x.shape[1:])])
+        return pad_rows(x, m, xp=xp)
 
-    yp = xp.concatenate([y, xp.full((m - n,) + y.shape[1:], np.nan, dtype)])
+    yp = pad_rows(y, m, fill=np.nan, xp=xp)
     res = _solve_jit(*leaves, yp, pad(w), pad(pr), pad(s0), pad(qs), *consts, side=side, layout=layout, seed=seed,
                      max_steps=steps)
     if xp is np:

@@ -29,10 +29,11 @@ from jaxtyping import ArrayLike, Real
 from ._couplings import CouplingTable, coupling_table
 from ._geometry import MIRROR, HandGeometry, check_geometry
 from ._limits import JointLimits, joint_limits, resting_prior
+from ._bucket import bucket_size, pad_rows
 from ._lm import INVALID_INPUT, MAX_STEPS, SUCCESS, UNREACHABLE, chol_solve_rows
 from ._names import FINGER_SLICES, FINGERS, joint_index
 from ._trig import sincos, wrap_angle
-from ._validate import as_float_array, check_angles
+from ._validate import as_float_array, check_angles, check_positions
 
 RESULT_NAMES = {SUCCESS: "converged", MAX_STEPS: "max_steps_reached", UNREACHABLE: "unreachable",
                 INVALID_INPUT: "invalid_input"}
@@ -564,13 +565,7 @@ def solve_ik(geometry: HandGeometry, targets: Real[ArrayLike, "*batch 5 3"] | Re
         batch = targets.shape[:-2]
     else:
         raise ValueError(f"targets must be fingertip positions (..., 5, 3) or poses (..., 5, 4, 4), got {tuple(targets.shape)}")
-    if not isinstance(targets, jax.core.Tracer) and np.size(targets):
-        a = np.abs(np.asarray(targets))
-        if np.isinf(a).any():
-            raise ValueError("targets contain inf (a missing fingertip is NaN)")
-        finite = a[np.isfinite(a)]
-        if finite.size and finite.max() > 1.0:
-            raise ValueError("targets more than 1 m from the wrist: positions look like millimetres, not metres")
+    targets = check_positions(targets, "targets")
     if iterations < 1:
         raise ValueError("iterations must be >= 1")
     dtype = targets.dtype
@@ -579,31 +574,38 @@ def solve_ik(geometry: HandGeometry, targets: Real[ArrayLike, "*batch 5 3"] | Re
         z = jnp.zeros(batch, dtype)
         return IKResult(jnp.zeros(batch + (24,), dtype), z.astype(bool), z.astype(jnp.int32), z.astype(jnp.int32),
                         jnp.zeros(batch + (5,), dtype))
-    flat_t = targets.reshape((n,) + targets.shape[len(batch):])
+    traced = any(isinstance(x, jax.core.Tracer) for x in (targets, mask, weights, q0, prior))
+    # Eagerly the batch is padded to a bucket size (copies of its first element) and
+    # reshaped in NumPy around the compiled solver: a stream of batch sizes compiles one
+    # program per bucket, not one (and a few small eager ones) per size
+    xp = jnp if traced else np
+    m = n if traced else bucket_size(n)
+
+    def per_elem(x, shape, name, default):
+        """``x`` of ``shape`` or ``(*batch, *shape)`` (``None``: ``default``) -> ``(m, *shape)``."""
+        x = xp.asarray(default if x is None else x, dtype)
+        try:
+            x = xp.broadcast_to(x, batch + shape).reshape((n,) + shape)
+        except ValueError:
+            raise ValueError(f"{name} must have shape {shape} or (*batch, {', '.join(map(str, shape))})") from None
+        return pad_rows(x, m, xp=xp)
+
+    flat_t = per_elem(targets, targets.shape[len(batch):], "targets", None)
     # a fingertip with a NaN (occluded, missing) is a finger without a target, per element:
     # the same eagerly and under jit; an element with no finite target is invalid input
-    present = jnp.all(jnp.isfinite(flat_t.reshape(n, 5, -1)), -1)
-    flat_t = jnp.where(present.reshape((n, 5) + (1,) * (flat_t.ndim - 2)), flat_t,
+    present = jnp.all(jnp.isfinite(flat_t.reshape(m, 5, -1)), -1)
+    flat_t = jnp.where(present.reshape((m, 5) + (1,) * (flat_t.ndim - 2)), flat_t,
                        jnp.eye(4, dtype=dtype)[:flat_t.shape[-2], :flat_t.shape[-1]] if pose_mode else 0.0)
     if pose_mode:
         pos, rot = flat_t[:, :, :3, 3], flat_t[:, :, :3, :3]
     else:
-        pos, rot = flat_t, jnp.broadcast_to(jnp.eye(3, dtype=dtype), (n, 5, 3, 3))
+        pos, rot = flat_t, jnp.broadcast_to(jnp.eye(3, dtype=dtype), (m, 5, 3, 3))
     limits = limits or joint_limits("active")
     lower, upper = jnp.asarray(limits.lower, dtype), jnp.asarray(limits.upper, dtype)
 
-    def per_elem(x, shape, name, default):
-        if x is None:
-            return jnp.broadcast_to(jnp.asarray(default, dtype), (n,) + shape)
-        x = jnp.asarray(x, dtype)
-        try:
-            return jnp.broadcast_to(x, batch + shape).reshape((n,) + shape)
-        except ValueError:
-            raise ValueError(f"{name} must have shape {shape} or (*batch, {', '.join(map(str, shape))})") from None
-
     w = per_elem(weights, (5,), "weights", 1.0) * present.astype(dtype)
     if mask is not None:
-        w = w * per_elem(jnp.asarray(mask, dtype), (5,), "mask", 1.0)
+        w = w * per_elem(mask, (5,), "mask", 1.0)
     if weights is not None and not isinstance(weights, jax.core.Tracer) and np.any(np.asarray(weights) < 0):
         raise ValueError("weights must be >= 0")
     default_prior = resting_prior(limits)
@@ -621,7 +623,7 @@ def solve_ik(geometry: HandGeometry, targets: Real[ArrayLike, "*batch 5 3"] | Re
         q_start = jnp.clip(per_elem(check_angles(q0, "q0"), (24,), "q0", 0.0), lower[None], upper[None])
         seed_kind = "given"
     else:
-        q_start = jnp.zeros((n, 24), dtype)
+        q_start = jnp.zeros((m, 24), dtype)
         seed_kind = "pose" if pose_mode else "position"
     ratios = tuple(_default_ratios(couplings))
     res = _solve_jit(theta, q_start, geometry.side, pose_mode, seed_kind, ratios, int(iterations), float(tol_mm))
@@ -631,8 +633,10 @@ def solve_ik(geometry: HandGeometry, targets: Real[ArrayLike, "*batch 5 3"] | Re
     converged = converged & valid
     code = jnp.where(valid, code, INVALID_INPUT).astype(jnp.int32)
     resid = jnp.where(present, resid, jnp.nan)
-    return IKResult(q.reshape(batch + (24,)), converged.reshape(batch), code.reshape(batch), iters.reshape(batch),
-                    resid.reshape(batch + (5,)))
+    out = ((q, (24,)), (converged, ()), (code, ()), (iters, ()), (resid, (5,)))
+    if traced:
+        return IKResult(*(x.reshape(batch + tail) for x, tail in out))
+    return IKResult(*(jnp.asarray(np.asarray(x)[:n].reshape(batch + tail)) for x, tail in out))
 
 
 @functools.partial(jax.jit, static_argnames=("side", "pose_mode", "seed_kind", "ratios", "iterations", "tol_mm"))

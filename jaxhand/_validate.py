@@ -70,6 +70,9 @@ def _summary(x, limit):
     a = _on_host(x)
     if a is None:
         return tuple(bool(v) for v in _value_summary(x, limit))
+    lo, hi = a.min(), a.max()  # one pass each, no temporaries; NaN propagates
+    if -limit <= lo and hi <= limit:  # the usual case: all finite and in range
+        return True, False, False
     finite = np.isfinite(a)
     return bool(finite.all()), bool(np.isinf(a).any()), bool(np.any(np.abs(a, where=finite, out=np.zeros(a.shape)) > limit))
 
@@ -101,28 +104,42 @@ def check_angles(q, name: str = "q", n: int = N_JOINTS, limit: float = np.pi, al
         raise ValueError(
             f"{name} must have shape (..., {n}) (one angle per joint, radians), got shape {tuple(q.shape)}"
         )
-    if not q.size or not value_checks_enabled():
-        return q
-    inf_msg = f"{name} contains inf (a missing posture is NaN)"
-    nan_msg = f"{name} contains NaN or inf"
     deg_msg = f"{name} has angles beyond pi: they look like degrees; the API takes radians (use numpy.radians)"
-    if is_traced(q):
-        finite = jnp.isfinite(q)
-        beyond = jnp.any(jnp.where(finite, jnp.abs(q), 0.0) > limit)
-        bad = jnp.any(jnp.isinf(q)) if allow_missing else ~jnp.all(finite)
-        return eqx.branched_error_if(q, bad | beyond, jnp.where(bad, 0, 1), [inf_msg if allow_missing else nan_msg,
-                                                                              deg_msg])
-    all_finite, any_inf, beyond = _summary(q, limit)
+    return _check_values(q, name, limit, allow_missing, "posture", deg_msg, "largest |angle|")
+
+
+def check_positions(x, name: str, limit_m: float = 1.0):
+    """Value checks of positions in metres (``x`` a float array): NaN marks a missing
+    point (per-element results), inf is an error, and a coordinate beyond ``limit_m``
+    means millimetres were passed."""
+    mm_msg = f"{name} more than {limit_m:g} m from the wrist: positions look like millimetres, not metres"
+    return _check_values(x, name, limit_m, True, "fingertip", mm_msg, "largest |coordinate|")
+
+
+def _check_values(x, name, limit, allow_missing, missing_what, beyond_msg, largest_what):
+    """The value checks (see the module): NaN or inf (NaN allowed where it marks a missing
+    ``missing_what``), and finite values beyond ``limit`` (``beyond_msg``). Eagerly a
+    ``ValueError``; traced, the same message when the program runs."""
+    if not x.size or not value_checks_enabled():
+        return x
+    inf_msg = f"{name} contains inf (a missing {missing_what} is NaN)"
+    nan_msg = f"{name} contains NaN or inf"
+    if is_traced(x):
+        finite = jnp.isfinite(x)
+        beyond = jnp.any(jnp.where(finite, jnp.abs(x), 0.0) > limit)
+        bad = jnp.any(jnp.isinf(x)) if allow_missing else ~jnp.all(finite)
+        return eqx.branched_error_if(x, bad | beyond, jnp.where(bad, 0, 1),
+                                     [inf_msg if allow_missing else nan_msg, beyond_msg])
+    all_finite, any_inf, beyond = _summary(x, limit)
     if allow_missing and any_inf:
         raise ValueError(inf_msg)
     if not allow_missing and not all_finite:
-        first = np.argwhere(~np.isfinite(np.asarray(q)))[0]  # an error: now the copy is worth it
+        first = np.argwhere(~np.isfinite(np.asarray(x)))[0]  # an error: now the copy is worth it
         raise ValueError(f"{nan_msg} (first at index {tuple(int(i) for i in first)})")
     if beyond:
-        a = np.asarray(q)
-        m = float(np.max(np.abs(a[np.isfinite(a)])))
-        raise ValueError(f"{deg_msg}; largest |angle| {m:.3g}")
-    return q
+        a = np.asarray(x)
+        raise ValueError(f"{beyond_msg}; {largest_what} {float(np.max(np.abs(a[np.isfinite(a)]))):.3g}")
+    return x
 
 
 def check_last_axes(x, shape: tuple, name: str, what: str):

@@ -319,14 +319,11 @@ def cmd_ik(args) -> int:
     with atomic_output(args.output) as fh:
         fh.write(",".join([*JOINT_NAMES, "status", "max_residual_mm"]) + "\n")
         for start in range(0, n, chunk):
-            block = tips[start:start + chunk]
-            pad = chunk - len(block)
-            if pad:  # one compiled shape for every chunk
-                block = np.concatenate([block, np.repeat(block[-1:], pad, 0)])
-            r = solve_ik(geometry, block, q0=q_prev, iterations=args.iterations)
-            q = np.asarray(r.q)[: chunk - pad]
-            codes = np.asarray(r.result)[: chunk - pad]
-            resid = np.asarray(r.residual_mm)[: chunk - pad]
+            block = tips[start:start + chunk]  # solve_ik pads a short last block to its bucket
+            r = solve_ik(geometry, block, q0=None if q_prev is None else q_prev[:len(block)], iterations=args.iterations)
+            q = np.asarray(r.q)
+            codes = np.asarray(r.result)
+            resid = np.asarray(r.residual_mm)
             res = np.where(np.isfinite(resid).any(1), np.nanmax(np.where(np.isfinite(resid), resid, -np.inf), 1),
                            np.nan)
             if args.warm_start:  # an invalid (all-occluded) row starts the next from the zero posture

@@ -202,6 +202,24 @@ def test_pose_targets(geometry, rng):
     assert np.asarray(r.converged).mean() > 0.98
 
 
+def test_a_stream_of_batch_sizes_compiles_one_solver_per_bucket(geometry, rng):
+    """solve_ik pads the batch to a power of two (copies of its first element): sizes 5-8
+    run the one program of the bucket of 8, and padding changes no element's result."""
+    from jaxhand._ik_solve import _solve_jit
+
+    t = np.asarray(fingertip_positions(geometry, _postures(rng, 8)))
+    full = solve_ik(geometry, t)
+    programs = _solve_jit._cache_size()
+    for n in (5, 6, 7):
+        r = solve_ik(geometry, t[:n])
+        assert r.q.shape == (n, 24) and r.result.shape == (n,) and r.residual_mm.shape == (n, 5)
+        np.testing.assert_array_equal(np.asarray(r.q), np.asarray(full.q)[:n])
+        np.testing.assert_array_equal(np.asarray(r.result), np.asarray(full.result)[:n])
+    r = solve_ik(geometry, t[:6].reshape(2, 3, 5, 3))  # two batch axes, flattened into the same bucket
+    np.testing.assert_array_equal(np.asarray(r.q).reshape(6, 24), np.asarray(full.q)[:6])
+    assert _solve_jit._cache_size() == programs
+
+
 def test_implicit_derivative_matches_finite_differences(geometry, rng):
     q = _postures(rng, 2, margin=0.25)
     t = jnp.asarray(np.asarray(fingertip_positions(geometry, q)))

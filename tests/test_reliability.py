@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -306,6 +307,25 @@ def test_the_same_bad_input_gives_the_same_error_eagerly_and_under_jit_unless_ch
         jitted = np.asarray(jax.block_until_ready(jax.jit(lambda x: f(x))(q)))
     np.testing.assert_array_equal(eager, jitted)
     assert not np.isfinite(eager).all() or "degrees" in message
+
+
+@pytest.mark.parametrize("bad, message", [(np.inf, "contains inf"), (120.0, "look like millimetres")])
+def test_solve_ik_target_checks_are_the_same_under_jit(bad, message):
+    """solve_ik's checks of its targets (NaN missing, inf and millimetres errors) through
+    the same path as the angles', on a cheap function instead of the solver's compile."""
+    from jaxhand._validate import check_positions
+
+    t = np.full((2, 5, 3), 0.05)
+    t[1, 2, 0] = bad
+    f = lambda x: check_positions(jnp.asarray(x), "targets") * 2  # noqa: E731
+    with pytest.raises(ValueError, match=message):
+        f(t)
+    with pytest.raises(Exception, match=message):
+        jax.block_until_ready(jax.jit(f)(t))
+    t[1, 2, 0] = np.nan  # a missing fingertip: no error either way
+    np.testing.assert_array_equal(np.asarray(jax.jit(f)(t)), np.asarray(f(t)))
+    with pytest.raises(ValueError, match=message):
+        jaxhand.solve_ik(G, np.where(np.isnan(t), bad, t))  # and the solver says it, eagerly
 
 
 def test_missing_postures_stay_per_element_under_jit():
