@@ -29,6 +29,12 @@ settings.register_profile("dev", max_examples=25, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
+def pytest_collection_modifyitems(config, items):
+    """The slow tests first (a stable sort): xdist hands tests out in this order, so the
+    longest start early and the run does not end on one worker with the other idle."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
 def pytest_unconfigure(config):
     if not hasattr(config, "workerinput"):  # the controlling process (or a run without xdist)
         shutil.rmtree(TEST_XLA_CACHE, ignore_errors=True)

@@ -107,6 +107,7 @@ def test_console_script_help(capsys):
         assert e.value.code == 0 and "usage:" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_fit_commands_on_a_synthetic_session(tmp_path, capsys):
     """import -> fit-couplings -> fit-description -> reconstruct with the fitted file, on data
     whose truth is known (the real-data twin is tests/test_real_data.py)."""

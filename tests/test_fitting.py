@@ -225,6 +225,7 @@ def test_degenerate_coupling_input(q, match):
 
 # --- emcee ---------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_emcee_posterior_reports_convergence_and_saves_chains(dip_035, tmp_path):
     path = tmp_path / "chain.npz"
     p = fitting.sample_couplings(dip_035, "circular", walkers=40, steps=1500, max_steps=6000, seed=3, chain_path=path)
@@ -351,6 +352,7 @@ def test_glove_input_errors():
         fitting.calibrate_geometry(raw=raw, sensors=cal, markers=m, fit_sensors=True, sensor_prior_pct=0.0)
 
 
+@pytest.mark.slow
 def test_pinches_refine_a_sensor_calibration_from_imprecise_references():
     from data_synth._trajectories import _smooth_noise
 

@@ -220,6 +220,7 @@ def test_a_stream_of_batch_sizes_compiles_one_solver_per_bucket(geometry, rng):
     assert _solve_jit._cache_size() == programs
 
 
+@pytest.mark.slow
 def test_implicit_derivative_matches_finite_differences(geometry, rng):
     q = _postures(rng, 2, margin=0.25)
     t = jnp.asarray(np.asarray(fingertip_positions(geometry, q)))
@@ -263,6 +264,7 @@ def test_solve_bad_input(geometry, targets, kwargs, match):
         solve_ik(geometry, targets, **kwargs)
 
 
+@pytest.mark.slow
 def test_solve_per_element_status(geometry):
     """NaN fingertips (occluded) leave that finger untargeted; an element with none is
     invalid input (code 3); a target beyond a finger's reach is unreachable (2) at any

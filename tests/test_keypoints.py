@@ -146,6 +146,7 @@ def noisy():
     return _synthetic(400, seed=5, noise_m=0.001)
 
 
+@pytest.mark.slow
 def test_angles_and_their_errors_on_noisy_keypoints(noisy):
     truth, q, y, _R, _t = noisy
     fit = fitting.fit_keypoints(y, geometry=truth)

@@ -96,6 +96,7 @@ def _glove_session(n=600, seed=1):
     return g, truth, q, y
 
 
+@pytest.mark.slow
 def test_fit_markers_recovers_offsets_and_honest_angle_errors():
     g, truth, q, y = _glove_session()
     fit = fitting.fit_markers(y, names=NAMES)

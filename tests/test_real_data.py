@@ -44,6 +44,7 @@ def _pipeline(capsys, session, tmp):
     return c, d, r
 
 
+@pytest.mark.slow
 def test_glove_set_end_to_end_with_defaults(session, tmp_path, capsys):
     meta = json.loads((session / "session.json").read_text())
     assert meta["frames"] == 35000 and [r["name"] for r in meta["recordings"]] == [f"subject-{k}" for k in range(1, 8)]
@@ -108,6 +109,7 @@ LEAP = ROOT.parent / "shared" / "data" / "leap-motion" / "leap-recordings.csv.gz
 MEDIAPIPE = ROOT.parent / "shared" / "data" / "mediapipe"
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not LEAP.exists(), reason=f"shared Leap Motion data not found at {LEAP}")
 def test_leap_hands_calibrate_to_their_bone_lengths():
     """Leap's skeleton has nearly constant bones: calibrated, the fit must find them (within
@@ -133,6 +135,7 @@ def test_leap_hands_calibrate_to_their_bone_lengths():
         assert (fit.status != 3).all()
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not MEDIAPIPE.exists(), reason=f"shared MediaPipe data not found at {MEDIAPIPE}")
 def test_mediapipe_frames_fit_within_limits(tmp_path, capsys):
     import jaxhand
@@ -154,6 +157,7 @@ def test_mediapipe_frames_fit_within_limits(tmp_path, capsys):
 QUALISYS = ROOT.parent / "shared" / "data" / "mocap-qualisys" / "recording.tsv"
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not QUALISYS.exists(), reason=f"shared Qualisys data not found at {QUALISYS}")
 def test_qualisys_glove_markers_fit_with_defaults():
     """A glove's markers (two per finger, three on the back of the hand) off the joint

@@ -7,6 +7,7 @@ import importlib.util
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 HERE = Path(__file__).parent
 spec = importlib.util.spec_from_file_location("make_regression_fixtures", HERE / "make_regression_fixtures.py")
@@ -16,6 +17,7 @@ spec.loader.exec_module(fixtures)
 REFERENCE = np.load(HERE / "data" / "regression.npz")
 
 
+@pytest.mark.slow
 def test_outputs_match_the_reference():
     """One test, so the outputs are computed once (not on each xdist worker); every
     mismatching output is named. IK solutions: the solver's arithmetic is the
