@@ -574,7 +574,8 @@ def solve_ik(geometry: HandGeometry, targets: Real[ArrayLike, "*batch 5 3"] | Re
         z = jnp.zeros(batch, dtype)
         return IKResult(jnp.zeros(batch + (24,), dtype), z.astype(bool), z.astype(jnp.int32), z.astype(jnp.int32),
                         jnp.zeros(batch + (5,), dtype))
-    traced = any(isinstance(x, jax.core.Tracer) for x in (targets, mask, weights, q0, prior))
+    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(
+        (geometry, targets, mask, weights, q0, prior, prior_weight, coupling_weight, rotation_weight, limits)))
     # Eagerly the batch is padded to a bucket size (copies of its first element) and
     # reshaped in NumPy around the compiled solver: a stream of batch sizes compiles one
     # program per bucket, not one (and a few small eager ones) per size
