@@ -54,7 +54,7 @@ from ._markers import (
 )
 from ._names import FINGER_SLICES, FINGERS
 from ._trig import wrap_angle
-from ._validate import as_float_array, check_angles
+from ._validate import any_traced, as_float_array, check_angles
 
 _SL = [FINGER_SLICES[f] for f in FINGERS]
 MIN_POINTS = 6  # fewer present points cannot fix a wrist pose and a posture
@@ -379,7 +379,7 @@ def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights
     dtype = y.dtype
     leaves = (geometry.thumb_lengths, geometry.finger_lengths, geometry.bases)
     inputs = (y, weights, q0, wrist0, prior, shared_model, offsets, *leaves)
-    traced = any(isinstance(x, jax.core.Tracer) for x in inputs)
+    traced = any_traced(*inputs)
     # Eagerly, everything around the compiled solver is NumPy: a JAX op on the host side
     # would compile a small program for every new batch size of a stream.
     xp = jnp if traced else np

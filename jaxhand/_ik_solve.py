@@ -33,7 +33,7 @@ from ._bucket import bucket_size, pad_rows
 from ._lm import INVALID_INPUT, MAX_STEPS, SUCCESS, UNREACHABLE, chol_solve_rows
 from ._names import FINGER_SLICES, FINGERS, joint_index
 from ._trig import sincos, wrap_angle
-from ._validate import as_float_array, check_angles, check_positions
+from ._validate import any_traced, as_float_array, check_angles, check_positions
 
 RESULT_NAMES = {SUCCESS: "converged", MAX_STEPS: "max_steps_reached", UNREACHABLE: "unreachable",
                 INVALID_INPUT: "invalid_input"}
@@ -574,8 +574,8 @@ def solve_ik(geometry: HandGeometry, targets: Real[ArrayLike, "*batch 5 3"] | Re
         z = jnp.zeros(batch, dtype)
         return IKResult(jnp.zeros(batch + (24,), dtype), z.astype(bool), z.astype(jnp.int32), z.astype(jnp.int32),
                         jnp.zeros(batch + (5,), dtype))
-    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(
-        (geometry, targets, mask, weights, q0, prior, prior_weight, coupling_weight, rotation_weight, limits)))
+    traced = any_traced(geometry, targets, mask, weights, q0, prior, prior_weight, coupling_weight, rotation_weight,
+                        limits)
     # Eagerly the batch is padded to a bucket size (copies of its first element) and
     # reshaped in NumPy around the compiled solver: a stream of batch sizes compiles one
     # program per bucket, not one (and a few small eager ones) per size
@@ -607,7 +607,7 @@ def solve_ik(geometry: HandGeometry, targets: Real[ArrayLike, "*batch 5 3"] | Re
     w = per_elem(weights, (5,), "weights", 1.0) * present.astype(dtype)
     if mask is not None:
         w = w * per_elem(mask, (5,), "mask", 1.0)
-    if weights is not None and not isinstance(weights, jax.core.Tracer) and np.any(np.asarray(weights) < 0):
+    if weights is not None and not traced and np.any(np.asarray(weights) < 0):
         raise ValueError("weights must be >= 0")
     default_prior = resting_prior(limits)
     if prior is not None:

@@ -50,6 +50,11 @@ def is_traced(x) -> bool:
     return isinstance(x, jax.core.Tracer)
 
 
+def any_traced(*trees) -> bool:
+    """Whether any leaf of ``trees`` is traced (the call is inside a user's transform)."""
+    return any(is_traced(x) for x in jax.tree_util.tree_leaves(trees))
+
+
 def _on_host(x):
     """``x`` as a NumPy array without a copy where it already lies on the host, else None."""
     if isinstance(x, np.ndarray):
