@@ -212,9 +212,14 @@ def test_recorder_survives_disconnect_and_never_overwrites(tmp_path):
     finally:
         emu.stop()
     sess = load_glove_session(s.path)
-    assert s.frames == len(sess.raw) > 50 and set(sess.segment) == {0, 1}
+    # the injected unplugging gives at least one reconnection; on a loaded machine a read
+    # can also pass the 0.3 s timeout and count as another, so the segments are 0..k, k >= 1,
+    # one reconnect event each, numbered in order
+    k = s.segments - 1
+    assert s.frames == len(sess.raw) > 50 and k >= 1 and set(sess.segment) == set(range(k + 1))
+    assert np.all(np.diff(sess.segment) >= 0)
     events = (s.path / "events.csv").read_text()
-    assert "disconnect" in events and "reconnect" in events
+    assert "disconnect" in events and events.count(",reconnect,") == k
     # every recorded frame is one the emulator sent intact, in order
     sent = [tuple(x.data[1:23]) for x in emu.valid_sent if x.data[:1] == b"S"]
     got = [tuple(r) for r in sess.raw]
