@@ -92,15 +92,16 @@ class KeypointSolution(NamedTuple):
 
 
 FIRST_PASS_STEPS = 12
-STRAGGLER_BUCKET = 64  # the second pass's batch (one program to compile)
+STRAGGLER_BUCKET = 64  # the second pass's batch (one program for every call of a process)
 
 
-def _bucketed(leaves, y, w, pr, s0, qs, consts, side, layout, seed, steps, at_least=1, xp=np):
+def _bucketed(leaves, y, w, pr, s0, qs, consts, side, layout, seed, warm, steps, at_least=1, xp=np):
     """``_solve_jit`` with the batch padded to a bucket size (a power of two), so that a
     stream of varying batch sizes compiles a few programs, not one per size; padded
     frames are all-NaN (invalid, and cheap). ``xp``: NumPy for eager calls (the padding
     and slicing then compile nothing), ``jax.numpy`` under a trace. ``consts``: the
-    arguments shared by the batch."""
+    arguments shared by the batch. ``warm`` (start at ``s0``, ``qs`` instead of the seed)
+    and ``steps`` are traced: one program serves cold and warm starts and both passes."""
     n = y.shape[0]
     m = bucket_size(max(n, at_least))
 
@@ -108,8 +109,8 @@ def _bucketed(leaves, y, w, pr, s0, qs, consts, side, layout, seed, steps, at_le
         return pad_rows(x, m, xp=xp)
 
     yp = pad_rows(y, m, fill=np.nan, xp=xp)
-    res = _solve_jit(*leaves, yp, pad(w), pad(pr), pad(s0), pad(qs), *consts, side=side, layout=layout, seed=seed,
-                     max_steps=steps)
+    res = _solve_jit(*leaves, yp, pad(w), pad(pr), pad(s0), pad(qs), *consts, xp.asarray(warm), xp.asarray(steps, np.int32),
+                     side=side, layout=layout, seed=seed)
     if xp is np:
         return tuple(np.array(x)[:n] for x in res)  # writable copies
     return tuple(x[:n] for x in res)
@@ -248,22 +249,26 @@ def _palm_seed(y, w, prior, shared_model, layout, model_at_prior):
     return jnp.concatenate([jnp.where(enough, R_p, R_a).ravel(), jnp.where(enough, t_p, t_a)]), prior
 
 
-@functools.partial(jax.jit, static_argnames=("side", "layout", "seed", "max_steps"))
+@functools.partial(jax.jit, static_argnames=("side", "layout", "seed"))
 def _solve_jit(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, prior_weight, lower, upper, poor_fit_mm,
-               shared_model, offsets, *, side, layout, seed, max_steps):
-    """``seed``: ``"keypoints"`` (the closed-form keypoint seed), ``"palm"`` (the palm
-    points' Kabsch fit) or ``None`` (start at ``s0``, ``q0``)."""
+               shared_model, offsets, warm, max_steps, *, side, layout, seed):
+    """``seed``: ``"keypoints"`` (the closed-form keypoint seed) or ``"palm"`` (the palm
+    points' Kabsch fit), used unless ``warm`` (a traced bool: start at ``s0``, ``q0``);
+    ``max_steps`` a traced int."""
     dtype = y.dtype
     present = jnp.all(jnp.isfinite(y), -1) & (w > 0)
     y0 = jnp.where(present[..., None], y, 0.0)
     w0 = jnp.where(present, w, 0.0)
     leaves = (thumb_lengths, finger_lengths, bases)
-    if seed == "keypoints":
-        s0, q0 = jax.vmap(lambda a, b, c: _seed(*leaves, side, a, b, c, lower, upper))(y0, w0, prior)
-    elif seed == "palm":
+
+    def cold(_start):
+        if seed == "keypoints":
+            return jax.vmap(lambda a, b, c: _seed(*leaves, side, a, b, c, lower, upper))(y0, w0, prior)
         at_prior = _layout_points(*leaves, prior, side, layout, shared_model, offsets)
-        s0, q0 = jax.vmap(lambda a, b, c, d: _palm_seed(a, b, c, shared_model, layout, d))(y0, w0, prior, at_prior)
-        q0 = jnp.clip(q0, lower, upper)
+        s, q = jax.vmap(lambda a, b, c, d: _palm_seed(a, b, c, shared_model, layout, d))(y0, w0, prior, at_prior)
+        return s, jnp.clip(q, lower[None], upper[None])
+
+    s0, q0 = jax.lax.cond(warm, lambda start: start, cold, (s0, q0))
     data = _arrow_data(*leaves, y0, jnp.sqrt(w0), prior, prior_weight, layout, shared_model, offsets)
     prob = _problem(side, layout.frames)
     blocks0 = (q0[:, None, :4], q0[:, 4:].reshape(-1, 4, 5))
@@ -408,8 +413,8 @@ def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights
                                 jnp.zeros(batch + (m,), dtype), z.astype(jnp.int32), z.astype(jnp.int32), z)
     if (q0 is None) != (wrist0 is None):
         raise ValueError("a warm start needs both q0 and wrist0")
-    seed = seed_kind if q0 is None else None
-    if seed:
+    warm = q0 is not None
+    if not warm:
         s0 = xp.zeros((n, 12), dtype)
         qs = xp.zeros((n, 24), dtype)
     else:
@@ -424,14 +429,14 @@ def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights
     # FIRST_PASS_STEPS and only the frames still going continue, in batches of one size
     # (eager calls only: under a user's jit all frames run the full count in one pass).
     first = int(max_steps) if traced else min(int(max_steps), FIRST_PASS_STEPS)
-    res = _bucketed(leaves, y, w, pr, s0, qs, consts, geometry.side, layout, seed, first, xp=xp)
+    res = _bucketed(leaves, y, w, pr, s0, qs, consts, geometry.side, layout, seed_kind, warm, first, xp=xp)
     q, wrist, resid, code, iters, cost = res
     if not traced and first < max_steps:
         again = np.flatnonzero(code == MAX_STEPS)
         if again.size:
             s1 = np.concatenate([wrist[again, :3, :3].reshape(-1, 9), wrist[again, :3, 3]], -1)
             parts = [_bucketed(leaves, y[c], w[c], pr[c], s1[i:i + STRAGGLER_BUCKET], q[c], consts, geometry.side,
-                               layout, None, int(max_steps) - first, at_least=STRAGGLER_BUCKET, xp=np)
+                               layout, seed_kind, True, int(max_steps) - first, at_least=STRAGGLER_BUCKET, xp=np)
                      for i in range(0, again.size, STRAGGLER_BUCKET)
                      for c in [again[i:i + STRAGGLER_BUCKET]]]
             more = [np.concatenate(x) for x in zip(*parts)]

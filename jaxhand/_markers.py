@@ -159,18 +159,25 @@ def _layout_points(thumb_lengths, finger_lengths, bases, q, side, layout, shared
     out = [None] * layout.n_points
     for k, i in enumerate(layout.shared):
         out[i] = jnp.broadcast_to(shared_model[k].astype(dtype), batch + (3,))
-    members = [(0, thumb_lengths, layout.thumb, None if offsets is None else offsets[0])]
-    members += [(k + 1, finger_lengths[k], layout.fingers[k], None if offsets is None else offsets[1][k])
-                for k in range(4)]
-    for f, L, idx, off in members:
-        frames = layout.frames[min(f, 1)]
-        if not frames:
-            continue
-        o = None if off is None else jnp.broadcast_to(off.astype(dtype), batch + off.shape)
-        pts = _finger_points(min(f, 1), L, bases[f], q[..., FINGER_SLICES[FINGERS[f]]], side, frames, o)
-        for slot, i in enumerate(idx):
-            if i >= 0:
-                out[i] = pts[..., slot, :]
+    if layout.frames[0]:
+        o = None if offsets is None else jnp.broadcast_to(offsets[0].astype(dtype), batch + offsets[0].shape)
+        pts = _finger_points(0, thumb_lengths, bases[0], q[..., FINGER_SLICES["thumb"]], side, layout.frames[0], o)
+        for slot, i in enumerate(layout.thumb):
+            out[i] = pts[..., slot, :]
+    if layout.frames[1]:
+        # the four fingers share one structure: one traced program mapped over them
+        qf = jnp.stack([q[..., FINGER_SLICES[f]] for f in FINGERS[1:]])  # (4, ..., 5)
+        if offsets is None:
+            pts = jax.vmap(lambda L, B, x: _finger_points(1, L, B, x, side, layout.frames[1]))(
+                finger_lengths, bases[1:], qf)
+        else:
+            o = jnp.moveaxis(jnp.broadcast_to(offsets[1].astype(dtype), batch + offsets[1].shape), -3, 0)
+            pts = jax.vmap(lambda L, B, x, oo: _finger_points(1, L, B, x, side, layout.frames[1], oo))(
+                finger_lengths, bases[1:], qf, o)
+        for k, idx in enumerate(layout.fingers):
+            for slot, i in enumerate(idx):
+                if i >= 0:
+                    out[i] = pts[k, ..., slot, :]
     return jnp.stack(out, -2)
 
 

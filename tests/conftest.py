@@ -14,6 +14,9 @@ _RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID") or f"pid{os.getpid()}"
 TEST_XLA_CACHE = os.path.join(tempfile.gettempdir(), f"jaxhand-tests-xla-{_RUN}")
 os.environ["JAX_COMPILATION_CACHE_DIR"] = TEST_XLA_CACHE
 os.environ["JAXHAND_XLA_CACHE"] = TEST_XLA_CACHE
+# small programs too (JAX's default keeps only those that took a second or more): the
+# fits' eager steps compile dozens of them, the same in test after test
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.05"
 
 import jax  # noqa: E402
 

@@ -92,6 +92,14 @@ def test_noise_free_round_trip_is_exact(side):
     np.testing.assert_allclose(np.asarray(sol.wrist)[:, :3, 3], t, atol=1e-6)
     lim = jaxhand.joint_limits("active")
     assert (np.asarray(sol.q) >= lim.lower - 1e-12).all() and (np.asarray(sol.q) <= lim.upper + 1e-12).all()
+    # a warm start and another step count run the same compiled program (they are traced)
+    from jaxhand._ik_points import _solve_jit
+
+    programs = _solve_jit._cache_size()
+    warm = jaxhand.solve_keypoints(truth, y, q0=sol.q, wrist0=sol.wrist, max_steps=7)
+    assert _solve_jit._cache_size() == programs
+    assert (np.asarray(warm.result) == 0).all() and np.asarray(warm.iterations).max() <= 7
+    np.testing.assert_allclose(np.asarray(warm.q), np.asarray(sol.q), atol=1e-9)
 
 
 def test_solver_reports_each_frame():
