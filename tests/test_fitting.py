@@ -538,7 +538,11 @@ def test_hierarchical_pooling_converges_by_default_and_shrinks_towards_the_popul
     for k in range(5):
         own = res["users_least_squares"][f"s{k}"]["ratio"]
         assert abs(res["users"][f"s{k}"] - truths[k]) < 0.15
-        assert abs(res["users"][f"s{k}"] - res["mu"][0]) <= abs(own - res["mu"][0]) + 1e-9  # shrinkage
+        # shrinkage, up to Monte Carlo error: with 800 frames a user's own fit is sharp and
+        # moves by ~1e-4 towards the mean, the size of the sampling noise (a run on another
+        # CPU missed by 4e-5); 1 % of the user's 95 % interval is about one MC standard error
+        lo_k, hi_k = res["users_interval"][f"s{k}"]
+        assert abs(res["users"][f"s{k}"] - res["mu"][0]) <= abs(own - res["mu"][0]) + 0.01 * (hi_k - lo_k)
     d = h.to_dict()
     assert d["pooling"] == "hierarchical" and d["converged"]
     with pytest.raises(ValueError, match="at least 2 groups"):

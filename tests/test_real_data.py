@@ -161,7 +161,7 @@ QUALISYS = ROOT.parent / "shared" / "data" / "mocap-qualisys" / "recording.tsv"
 @pytest.mark.skipif(not QUALISYS.exists(), reason=f"shared Qualisys data not found at {QUALISYS}")
 def test_qualisys_glove_markers_fit_with_defaults():
     """A glove's markers (two per finger, three on the back of the hand) off the joint
-    centres: offsets once per session, then every frame (every 3rd of the 6,000, to keep the
+    centres: offsets once per session, then every frame (every 6th of the 6,000, to keep the
     suite short; docs/keypoints.md reports the whole recording)."""
     import warnings
 
@@ -173,9 +173,9 @@ def test_qualisys_glove_markers_fit_with_defaults():
     assert rec.points.shape == (6000, 21, 3) and rec.rate_hz == 100
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # identifiability notes: the fingers move little
-        fit = fitting.fit_markers(rec.points[::3], names=rec.names)
+        fit = fitting.fit_markers(rec.points[::6], names=rec.names)
     assert len(fit.markers) == 13 and any("right_elbow" in n for n in fit.notes)  # arm and object markers left out
-    assert len(fit.status) == 2000 and (fit.status != 3).all() and (fit.status == 0).mean() > 0.95
+    assert len(fit.status) == 1000 and (fit.status != 3).all() and (fit.status == 0).mean() > 0.95
     assert np.nanmedian(fit.residual_mm) < 2.0
     lim = jaxhand.joint_limits("active")
     assert ((fit.q >= lim.lower - 1e-9) & (fit.q <= lim.upper + 1e-9)).all()

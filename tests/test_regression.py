@@ -20,13 +20,17 @@ REFERENCE = np.load(HERE / "data" / "regression.npz")
 @pytest.mark.slow
 def test_outputs_match_the_reference():
     """One test, so the outputs are computed once (not on each xdist worker); every
-    mismatching output is named. IK solutions: the solver's arithmetic is the
-    reference's, so 1e-12 holds there too."""
+    mismatching output is named. Closed forms (kinematics, Jacobians, analytic IK,
+    reconstruction) to 1e-12. Iterative solutions to 1e-8 rad: the same code on an AVX2
+    machine ends the pose-mode LM 2.5e-9 to 3.8e-9 rad from the fixtures, which AVX-512
+    machines reproduce exactly (XLA's vector width changes the rounding of its sums, and a
+    solver that stops at a tolerance carries such differences to its answer)."""
     current = fixtures.outputs()
     assert sorted(current) == sorted(REFERENCE.files)
     bad = []
     for name in sorted(REFERENCE.files):
         err = float(np.max(np.abs(current[name] - REFERENCE[name]), initial=0.0))
-        if not err <= 1e-12:  # NaN counts as a mismatch
+        tol = 1e-8 if name.endswith(("_ik_positions", "_ik_poses")) else 1e-12
+        if not err <= tol:  # NaN counts as a mismatch
             bad.append(f"{name}: max |difference| {err:.3g}")
     assert not bad, "outputs differ from the reference: " + "; ".join(bad)
