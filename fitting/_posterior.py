@@ -350,7 +350,8 @@ class HierarchicalPosterior:
 
     ``relations[pair]`` holds ``mu`` (population mean: value and 95 % interval), ``mu_sd``,
     ``tau`` (spread between people: value and interval), per-group ``users`` (shrunken
-    means), ``users_interval``, ``users_least_squares`` (each group's own fit) and
+    posterior means, averaged over the conditional means given ``mu`` and ``tau``),
+    ``users_interval``, ``users_least_squares`` (each group's own fit) and
     ``converged``; ``undetermined`` maps relations no group determines to the reason.
     """
 
@@ -499,7 +500,9 @@ def sample_hierarchical(postures_by_user: dict, table: CouplingTable | str, pair
             "mu": (float(mu.mean()), tuple(float(v) for v in np.percentile(mu, [2.5, 97.5]))),
             "mu_sd": float(mu.std(ddof=1)),
             "tau": (float(sd.mean()), tuple(float(v) for v in np.percentile(sd, [2.5, 97.5]))),
-            "users": {u: float(draws[:, i].mean()) for i, u in enumerate(ok)},
+            # the posterior mean as the mean of the conditional means (Rao-Blackwell): the
+            # draws' own noise would add Monte Carlo error of the size of the shrinkage itself
+            "users": {u: float(mean[:, i].mean()) for i, u in enumerate(ok)},
             "users_interval": {u: tuple(float(v) for v in np.percentile(draws[:, i], [2.5, 97.5]))
                                for i, u in enumerate(ok)},
             "users_least_squares": {u: {"ratio": float(r_hat[i]), "stderr": float(se[i]),

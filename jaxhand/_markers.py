@@ -163,7 +163,8 @@ def _layout_points(thumb_lengths, finger_lengths, bases, q, side, layout, shared
         o = None if offsets is None else jnp.broadcast_to(offsets[0].astype(dtype), batch + offsets[0].shape)
         pts = _finger_points(0, thumb_lengths, bases[0], q[..., FINGER_SLICES["thumb"]], side, layout.frames[0], o)
         for slot, i in enumerate(layout.thumb):
-            out[i] = pts[..., slot, :]
+            if i >= 0:
+                out[i] = pts[..., slot, :]
     if layout.frames[1]:
         # the four fingers share one structure: one traced program mapped over them
         qf = jnp.stack([q[..., FINGER_SLICES[f]] for f in FINGERS[1:]])  # (4, ..., 5)
