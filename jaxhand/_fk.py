@@ -146,18 +146,33 @@ def _tip_positions_from_columns(L_thumb, L_fingers, bases, cols, side):
     return [_in_wrist_frame(bases[f], None, p, side)[1] for f, (_R, p) in enumerate(chains)]
 
 
-def _mirror_chain(R, p):
-    """S R S and S p for S = diag(1, 1, -1)."""
-    R = [[(-R[i][j] if (i == 2) != (j == 2) else R[i][j]) for j in range(3)] for i in range(3)]
-    return R, [p[0], p[1], -p[2]]
+def side_sign(side, dtype):
+    """A side as a traced sign, ``+1`` right, ``-1`` left (the mirror ``S = diag(1, 1, -1)``
+    acts on z): solvers take it as an argument, so that one program serves both hands."""
+    return np.asarray(-1.0 if side == "left" else 1.0, dtype)
+
+
+def _mirror_z(v, side):
+    """``v`` negated for a left hand. ``side``: ``"right"``/``"left"`` (static), or a
+    traced sign (``side_sign``); a product by +-1 is exact, so both give the same numbers."""
+    if isinstance(side, str):
+        return -v if side == "left" else v
+    return v * side
+
+
+def _mirror_chain(R, p, side="left"):
+    """S R S and S p for S = diag(1, 1, -1) (for a left hand; ``side`` as ``_mirror_z``)."""
+    R = [[(_mirror_z(R[i][j], side) if (i == 2) != (j == 2) else R[i][j]) for j in range(3)] for i in range(3)]
+    return R, [p[0], p[1], _mirror_z(p[2], side)]
 
 
 def _in_wrist_frame(B, R, p, side):
     """A chain pose in its finger's base frame -> the wrist frame: ``B S chain S`` (the
-    mirror ``S`` for a left hand only). ``R``: 3x3 nested list of ``(...,)`` arrays, or
-    None for positions only; ``p``: 3 list. Returns ``(R_w or None, p_w)``."""
-    if side == "left":
-        R, p = _mirror_chain(R, p) if R is not None else (None, [p[0], p[1], -p[2]])
+    mirror ``S`` for a left hand only; ``side`` as ``_mirror_z``). ``R``: 3x3 nested list
+    of ``(...,)`` arrays, or None for positions only; ``p``: 3 list. Returns
+    ``(R_w or None, p_w)``."""
+    if not (isinstance(side, str) and side == "right"):
+        R, p = _mirror_chain(R, p, side) if R is not None else (None, [p[0], p[1], _mirror_z(p[2], side)])
     p_w = [B[r, 3] + B[r, 0] * p[0] + B[r, 1] * p[1] + B[r, 2] * p[2] for r in range(3)]
     if R is None:
         return None, p_w

@@ -28,7 +28,8 @@ import numpy as np
 from jaxtyping import ArrayLike, Real
 
 from ._compile import jit
-from ._geometry import MIRROR, HandGeometry, check_geometry
+from ._fk import _mirror_z, side_sign
+from ._geometry import HandGeometry, check_geometry
 from ._bucket import bucket_size, pad_rows
 from ._keypoints import (
     KEYPOINT_INDEX,
@@ -111,7 +112,7 @@ def _bucketed(leaves, y, w, pr, s0, qs, consts, side, layout, seed, warm, steps,
 
     yp = pad_rows(y, m, fill=np.nan, xp=xp)
     res = _solve_jit(*leaves, yp, pad(w), pad(pr), pad(s0), pad(qs), *consts, xp.asarray(warm), xp.asarray(steps, np.int32),
-                     side=side, layout=layout, seed=seed)
+                     xp.asarray(side_sign(side, y.dtype)), layout=layout, seed=seed)
     if xp is np:
         return tuple(np.array(x)[:n] for x in res)  # writable copies
     return tuple(x[:n] for x in res)
@@ -205,14 +206,13 @@ def _seed(thumb_lengths, finger_lengths, bases, side, y, w, prior, lower, upper)
     R = jnp.where(enough, R_p, R_a)
     t = jnp.where(enough, t_p, t_a)
     p_wrist = (y - t[None]) @ R  # R^T (y - t): the points in the wrist frame
-    S = jnp.asarray(MIRROR[:3, :3], y.dtype)
+    one = jnp.ones((), y.dtype)
     q = prior
     for k in range(5):
         B = bases[k]
         idx = BLOCK_POINTS[k]
         pb = (p_wrist[idx] - B[None, :3, 3]) @ B[:3, :3]  # base frame
-        if side == "left":
-            pb = pb @ S
+        pb = pb * jnp.stack([one, one, _mirror_z(one, side)])[None]  # S: the mirror, for a left hand
         if k == 0:
             far = pb[2]
             t1 = jnp.arctan2(far[1], far[0])
@@ -250,12 +250,13 @@ def _palm_seed(y, w, prior, shared_model, layout, model_at_prior):
     return jnp.concatenate([jnp.where(enough, R_p, R_a).ravel(), jnp.where(enough, t_p, t_a)]), prior
 
 
-@functools.partial(jit, static_argnames=("side", "layout", "seed"))
+@functools.partial(jit, static_argnames=("layout", "seed"))
 def _solve_jit(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, prior_weight, lower, upper, poor_fit_mm,
-               shared_model, offsets, warm, max_steps, *, side, layout, seed):
+               shared_model, offsets, warm, max_steps, side, *, layout, seed):
     """``seed``: ``"keypoints"`` (the closed-form keypoint seed) or ``"palm"`` (the palm
     points' Kabsch fit), used unless ``warm`` (a traced bool: start at ``s0``, ``q0``);
-    ``max_steps`` a traced int."""
+    ``max_steps`` a traced int; ``side`` a traced sign (``side_sign``: one program for
+    both hands)."""
     dtype = y.dtype
     present = jnp.all(jnp.isfinite(y), -1) & (w > 0)
     y0 = jnp.where(present[..., None], y, 0.0)

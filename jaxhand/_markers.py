@@ -100,9 +100,10 @@ class MarkerSet:
 
 def _palm_points(offsets, side):
     """Palm markers' offsets ``(..., 3)`` -> wrist-frame points (mirrored for a left hand)."""
-    if side != "left":
+    if isinstance(side, str) and side != "left":
         return offsets
-    return offsets * jnp.asarray([1.0, 1.0, -1.0], offsets.dtype).reshape((1,) * (offsets.ndim - 1) + (3,))
+    z = -1.0 if isinstance(side, str) else jnp.asarray(side, offsets.dtype)
+    return offsets * jnp.stack([1.0, 1.0, z]).astype(offsets.dtype).reshape((1,) * (offsets.ndim - 1) + (3,))
 
 
 class _Layout(NamedTuple):

@@ -100,6 +100,12 @@ def test_noise_free_round_trip_is_exact(side):
     assert _solve_jit._cache_size() == programs
     assert (np.asarray(warm.result) == 0).all() and np.asarray(warm.iterations).max() <= 7
     np.testing.assert_allclose(np.asarray(warm.q), np.asarray(sol.q), atol=1e-9)
+    # the other hand too (its side is traced): the mirror image of these points is that
+    # hand in the same posture
+    other = jaxhand.solve_keypoints(truth.mirrored(), y * np.array([1.0, 1.0, -1.0]))
+    assert _solve_jit._cache_size() == programs
+    assert (np.asarray(other.result) == 0).all()
+    np.testing.assert_allclose(np.asarray(other.q), np.asarray(sol.q), atol=1e-6)
 
 
 def test_solver_reports_each_frame():

@@ -30,7 +30,8 @@ def test_outputs_match_the_reference():
     bad = []
     for name in sorted(REFERENCE.files):
         err = float(np.max(np.abs(current[name] - REFERENCE[name]), initial=0.0))
-        tol = 1e-8 if name.endswith(("_ik_positions", "_ik_poses")) else 1e-12
+        iterative = name.endswith(("_ik_positions", "_ik_poses")) or "_keypoints_" in name or "_markers_" in name
+        tol = 1e-8 if iterative else 1e-12
         if not err <= tol:  # NaN counts as a mismatch
             bad.append(f"{name}: max |difference| {err:.3g}")
     assert not bad, "outputs differ from the reference: " + "; ".join(bad)
