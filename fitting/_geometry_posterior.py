@@ -23,7 +23,7 @@ import numpy as np
 from jaxhand import jit
 
 from ._geometry_fit import GeometryFit
-from ._posterior import run_ensemble
+from ._lockstep import run_ensembles
 
 
 @dataclass
@@ -86,7 +86,6 @@ def sample_geometry(fit: GeometryFit, *, walkers: int | None = None, steps: int 
     autocorrelation times; with ``chain_path`` it is saved (``.npz``, no pickle) after
     every chunk. Seeded and reproducible.
     """
-    import emcee
     import jax
     import jax.numpy as jnp
 
@@ -136,12 +135,13 @@ def sample_geometry(fit: GeometryFit, *, walkers: int | None = None, steps: int 
         p0[bad] = centre + 0.05 * rng.standard_normal((int(bad.sum()), dim)) @ root.T
     else:
         raise ValueError("could not start the walkers where the posterior is finite")
-    moves = emcee.moves.DEMove()
     sampled = [n for n, f in zip(names, free) if f]
     meta = {"names": sampled, "walkers": walkers, "seed": seed}
-    sampler, done, tau, converged, flat, ess, msg = run_ensemble(
-        log_prob, p0, moves, seed, steps, max_steps, chunk, chain_path, meta, progress, min_tau_multiple)
+    # the lengths are one block: differential evolution over all of them jointly
+    sampler, done, tau, converged, (flat,), ess, acceptance, msg = run_ensembles(
+        lambda xs: log_prob(xs)[:, None], [p0], seed, steps, max_steps, chunk, chain_path, meta, progress,
+        min_tau_multiple)
     se = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    return GeometryPosterior(sampled, flat, sampler.get_chain(), tau, float(np.mean(sampler.acceptance_fraction)),
+    return GeometryPosterior(sampled, flat, sampler.get_chain(), tau, float(np.mean(acceptance)),
                              converged, ess, dict(zip(sampled, se.tolist())), dict(zip(sampled, centre.tolist())),
                              done, walkers, msg)

@@ -11,12 +11,14 @@ so autocorrelated time series do not give overconfident intervals.
 The relations share no parameter, so the posterior is a product: each relation is sampled
 as its own small ensemble (1 or 2 parameters) with differential-evolution moves, which
 mix in a few steps where one stretch-move ensemble over all relations needs hundreds.
-Relations the data cannot determine are listed with their reasons, never sampled.
+The ensembles run in lockstep in one emcee sampler (``_lockstep``): one log-posterior
+call for all relations per half-step. Relations the data cannot determine are listed
+with their reasons, never sampled.
 The prior on each ratio is uniform on bounds that follow the data (the least-squares
 value +- max(10, 100 standard errors)) unless given; ``-inf`` outside, never NaN.
 
 Each log-posterior is JAX, ``jit(vmap(...))``, for ``emcee.EnsembleSampler(vectorize=True)``;
-one compiled program serves every relation (the statistics are arguments). The samplers
+one compiled program serves all relations (the statistics are arguments). The sampler
 run in chunks until every chain is ``min_tau_multiple`` autocorrelation times long (or
 ``max_steps``); the chains are written to disk after every chunk.
 """
@@ -25,15 +27,14 @@ from __future__ import annotations
 
 from typing import Literal
 
-import json
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from jaxhand import CouplingTable, coupling_table, jit, joint_index
 
 from ._couplings_fit import CouplingFit, _check_postures, fit_couplings
+from ._lockstep import run_ensembles
 
 DEFAULT_STEPS = 500  # about 100 autocorrelation times of a 1-parameter DE ensemble (tau 4-8)
 DEFAULT_MAX_STEPS = 20000
@@ -165,103 +166,57 @@ _BATCHED = {}
 
 
 def _batched_log_post():
-    """``jit(vmap(log_post))`` over walkers, compiled once and shared by every relation."""
+    """``jit(vmap(vmap(log_post)))`` over relations and walkers: ``(n, K, d)`` parameters
+    and per-relation constants -> ``(K, n)``; one program per relation count."""
     if "f" not in _BATCHED:
         import jax
 
-        _BATCHED["f"] = jit(jax.vmap(_log_post_one, in_axes=(0, None, None, None, None, None)))
+        over_walkers = jax.vmap(_log_post_one, in_axes=(0, None, None, None, None, None))
+        _BATCHED["f"] = jit(jax.vmap(over_walkers, in_axes=(1, 0, 0, 0, 0, None)))
     return _BATCHED["f"]
 
 
-def make_log_posterior(stats, taus, offset: bool, ratio_bounds=(-5.0, 5.0), offset_bounds=(-1.0, 1.0), eiv=None,
-                       delta: float = 1.0):
-    """JAX log-posterior of the parameter vector (ratios, then offsets if fitted) of K
-    relations; ``ratio_bounds`` is a pair or ``(K, 2)``; ``eiv`` (K,) bool marks
-    relations with noise in the independent joint too (orthogonal likelihood,
-    ``RSS / (delta + r^2)``). The sum of the per-relation terms ``sample_couplings`` uses."""
+def block_log_posterior(stats, taus, offset: bool, ratio_bounds=(-5.0, 5.0), offset_bounds=(-1.0, 1.0), eiv=None,
+                        delta: float = 1.0):
+    """Per-relation log-posteriors of K relations, for ``run_ensembles``:
+    ``coords (n, K d) -> (n, K)``, each relation's ``d`` parameters (its ratio, then its
+    offset if fitted) consecutive. ``ratio_bounds``, ``offset_bounds``: a pair or
+    ``(K, 2)``; ``eiv`` (K,) bool marks relations with noise in the independent joint
+    too (orthogonal likelihood, ``RSS / (delta + r^2)``). All relations are one call."""
     import jax.numpy as jnp
 
     K = stats.shape[0]
+    d = 2 if offset else 1
     rb = np.broadcast_to(np.asarray(ratio_bounds, float), (K, 2))
     ob = np.broadcast_to(np.asarray(offset_bounds, float), (K, 2))
     eiv = np.zeros(K, bool) if eiv is None else np.asarray(eiv, bool)
     f = _batched_log_post()
     w = stats[:, 0] / (2.0 * taus)
-    # each relation's constants on the device once: emcee calls this every step, and
-    # converting them per call cost more than the evaluation itself
-    consts = [tuple(jnp.asarray(v) for v in (stats[k], w[k], np.stack([rb[k], ob[k]]) if offset else rb[k][None],
-                                             bool(eiv[k]), float(delta))) for k in range(K)]
-    cols = [[k, K + k] if offset else [k] for k in range(K)]
+    bounds = np.stack([rb, ob], 1) if offset else rb[:, None]  # (K, d, 2)
+    # the constants on the device once: emcee calls this every step, and converting them
+    # per call cost more than the evaluation itself
+    consts = tuple(jnp.asarray(v) for v in (np.asarray(stats, float), w, bounds, eiv)) + (float(delta),)
+
+    def block_log_prob(coords):
+        coords = np.atleast_2d(np.asarray(coords, float))
+        return np.asarray(f(coords.reshape(len(coords), K, d), *consts)).T
+
+    return block_log_prob
+
+
+def make_log_posterior(stats, taus, offset: bool, ratio_bounds=(-5.0, 5.0), offset_bounds=(-1.0, 1.0), eiv=None,
+                       delta: float = 1.0):
+    """The joint log-posterior of the parameter vector (the K ratios, then the K offsets
+    if fitted): the sum of ``block_log_posterior``'s terms (same arguments)."""
+    K = stats.shape[0]
+    blocks = block_log_posterior(stats, taus, offset, ratio_bounds, offset_bounds, eiv, delta)
+    order = np.ravel([[k, K + k] if offset else [k] for k in range(K)])
 
     def log_prob(thetas):
         thetas = np.atleast_2d(np.asarray(thetas, float))
-        total = np.zeros(len(thetas))
-        for c, args in zip(cols, consts):
-            total += np.asarray(f(thetas[:, c], *args))
-        return total
+        return blocks(thetas[:, order]).sum(1)
 
     return log_prob
-
-
-def _save_chain(path, chain, meta):
-    from jaxhand.io import atomic_output
-
-    with atomic_output(Path(path), "wb") as fh:
-        np.savez(fh, chain=chain, meta=np.array(json.dumps(meta)))
-
-
-def run_ensembles(problems, seed, steps, max_steps, chunk, chain_path, meta, progress, min_tau_multiple):
-    """Run one emcee ensemble (``vectorize=True``) per problem ``(log_prob, p0, moves)`` in
-    lockstep chunks until every chain is ``min_tau_multiple`` autocorrelation times long or
-    ``max_steps`` is reached, saving the stacked chains after each chunk.
-
-    Returns ``(samplers, steps done, tau (dim,), converged, flat samples per problem, ESS
-    (dim,), message)``; ``tau`` and ESS are concatenated over the problems' dimensions.
-    """
-    import emcee
-
-    samplers, states = [], []
-    for k, (log_prob, p0, moves) in enumerate(problems):
-        s = emcee.EnsembleSampler(p0.shape[0], p0.shape[1], log_prob, vectorize=True, moves=moves)
-        s.random_state = np.random.RandomState(seed + 7919 * k).get_state()  # reproducible moves
-        samplers.append(s)
-        states.append(p0)
-    max_steps = max(max_steps or steps, steps)
-    done = 0
-    taus = [np.full(p0.shape[1], np.inf) for _, p0, _ in problems]
-    while True:
-        n = min(chunk, (steps if done < steps else max_steps) - done)
-        if n <= 0:
-            break
-        for k, s in enumerate(samplers):
-            states[k] = s.run_mcmc(states[k], n, progress=progress, skip_initial_state_check=done > 0)
-        done += n
-        if chain_path is not None:
-            _save_chain(chain_path, np.concatenate([s.get_chain() for s in samplers], axis=2), {**meta, "steps": done})
-        taus = [s.get_autocorr_time(tol=0) for s in samplers]
-        tau_all = np.concatenate(taus)
-        if done >= steps and (np.all(done >= min_tau_multiple * tau_all) or done >= max_steps):
-            break
-    tau_all = np.concatenate(taus)
-    converged = bool(np.all(done >= min_tau_multiple * tau_all))
-    flats, ess = [], []
-    for s, tau in zip(samplers, taus):
-        burn = int(min(2 * np.max(tau), done // 2))
-        thin = max(1, int(np.min(tau) / 2))
-        flats.append(s.get_chain(discard=burn, thin=thin, flat=True))
-        ess.append((done - burn) * s.nwalkers / tau)
-    long = done / np.max(tau_all)
-    msg = (f"converged: every chain is at least {long:.0f} autocorrelation times long" if converged else
-           f"NOT converged: a chain is only {long:.0f} autocorrelation times long "
-           f"(want {min_tau_multiple:.0f}); run longer")
-    return samplers, done, tau_all, converged, flats, np.concatenate(ess), msg
-
-
-def run_ensemble(log_prob, p0, moves, seed, steps, max_steps, chunk, chain_path, meta, progress, min_tau_multiple):
-    """``run_ensembles`` for a single ensemble: ``(sampler, done, tau, converged, flat, ESS, message)``."""
-    samplers, done, tau, converged, flats, ess, msg = run_ensembles(
-        [(log_prob, p0, moves)], seed, steps, max_steps, chunk, chain_path, meta, progress, min_tau_multiple)
-    return samplers[0], done, tau, converged, flats[0], ess, msg
 
 
 def _bounds(centre, se, given, what, name):
@@ -295,8 +250,6 @@ def sample_couplings(postures, table: CouplingTable | str = "circular", *, walke
     itself driven by another relation (noisy), ``True`` for all. ``unmeasured``: joints
     filled by a rule (see ``fit_couplings``).
     """
-    import emcee
-
     if isinstance(table, str):
         table = coupling_table(table)
     q = _check_postures(postures)
@@ -309,38 +262,45 @@ def sample_couplings(postures, table: CouplingTable | str = "circular", *, walke
     chained = set(table.dependents)
     rels = [r for r in table if ls.fits[r.pair].determined]
     rng = np.random.default_rng(seed)
-    problems = []
-    for k, rel in enumerate(rels):
+    names, rb, ob, eivs, centres, scales = [], [], [], [], [], []
+    for rel in rels:
         fit = ls.fits[rel.pair]
         name = f"{rel.dependent} = r * {rel.independent}"
-        eiv = errors_in_variables is True or (errors_in_variables == "auto" and rel.independent in chained)
-        b = [_bounds(fit.ratio, fit.stderr, ratio_bounds, "ratio", name)]
+        names.append(name)
+        eivs.append(errors_in_variables is True or (errors_in_variables == "auto" and rel.independent in chained))
+        rb.append(_bounds(fit.ratio, fit.stderr, ratio_bounds, "ratio", name))
         centre, scale = [fit.ratio], [max(fit.stderr, 1e-6)]
         if offset:
-            b.append(_bounds(fit.offset, fit.offset_stderr, offset_bounds, "offset", name))
+            ob.append(_bounds(fit.offset, fit.offset_stderr, offset_bounds, "offset", name))
             centre.append(fit.offset)
             scale.append(max(fit.offset_stderr, 1e-6))
-        log_prob = make_log_posterior(stats[k:k + 1], taus[k:k + 1], offset, ratio_bounds=b[0],
-                                      offset_bounds=b[1] if offset else (-1.0, 1.0), eiv=[eiv])
-        centre, scale = np.array(centre), np.array(scale)
-        p0 = centre + scale * rng.standard_normal((walkers, len(centre)))
-        for _ in range(100):  # every walker starts inside the support
-            bad = ~np.isfinite(log_prob(p0))
-            if not bad.any():
-                break
-            p0[bad] = centre + 0.1 * scale * rng.standard_normal((int(bad.sum()), len(centre)))
-        else:  # pragma: no cover - the bounds hold the optimum, so this cannot happen
-            raise ValueError(f"{name}: could not start the walkers inside the prior support")
-        problems.append((log_prob, p0, emcee.moves.DEMove()))
+        centres.append(centre)
+        scales.append(scale)
+    d = 2 if offset else 1
+    K = len(rels)
+    block_log_prob = block_log_posterior(stats, taus, offset, ratio_bounds=np.reshape(rb, (K, 2)),
+                                         offset_bounds=np.reshape(ob, (K, 2)) if offset else (-1.0, 1.0), eiv=eivs)
+    centre, scale = np.ravel(centres), np.ravel(scales)
+    p0 = centre + scale * rng.standard_normal((walkers, K * d))
+    for _ in range(100):  # every walker starts inside the support
+        bad = np.repeat(~np.isfinite(block_log_prob(p0)), d, axis=1)  # per walker and parameter
+        if not bad.any():
+            break
+        redraw = centre + 0.1 * scale * rng.standard_normal((walkers, K * d))
+        p0 = np.where(bad, redraw, p0)
+    else:  # pragma: no cover - the bounds hold the optimum, so this cannot happen
+        stuck = np.flatnonzero(bad.reshape(walkers, K, d).any((0, 2)))
+        raise ValueError(f"{names[stuck[0]]}: could not start the walkers inside the prior support")
     meta = {"pairs": [list(r.pair) for r in rels], "table": table.name, "walkers": walkers, "seed": seed,
             "layout": "steps x walkers x parameters: per relation its ratio (then its offset, if fitted)"}
-    samplers, done, tau, converged, flats, ess, msg = run_ensembles(
-        problems, seed, steps, max_steps, chunk, chain_path, meta, progress, min_tau_multiple)
+    sampler, done, tau, converged, flats, ess, acceptance, msg = run_ensembles(
+        block_log_prob, [p0[:, k * d:(k + 1) * d] for k in range(K)], seed, steps, max_steps, chunk, chain_path,
+        meta, progress, min_tau_multiple)
     m = min(len(fl) for fl in flats)
     ratios = np.column_stack([fl[:m, 0] for fl in flats])
-    chain = np.concatenate([s.get_chain() for s in samplers], axis=2)
+    chain = sampler.get_chain()
     paper = {r.pair: (float(r.fraction) if r.fraction is not None else None) for r in table}
-    acc = float(np.mean([s.acceptance_fraction.mean() for s in samplers]))
+    acc = float(np.mean(acceptance))
     return CouplingPosterior([r.pair for r in rels], ratios, chain, tau, acc, converged, ess, paper, table.name, done,
                              walkers, msg, dict(ls.undetermined), ls, [r.pair for r in table])
 
@@ -447,7 +407,6 @@ def sample_hierarchical(postures_by_user: dict, table: CouplingTable | str, pair
     is drawn from its Gaussian conditional. Groups in which a relation is undetermined
     are left out of that relation (and listed).
     """
-    import emcee
     import jax
     import jax.numpy as jnp
 
@@ -462,7 +421,7 @@ def sample_hierarchical(postures_by_user: dict, table: CouplingTable | str, pair
             for u in users}
     f = jit(jax.vmap(_log_post_population, in_axes=(0, None, None, None)))
     rng = np.random.default_rng(seed)
-    problems, keep, undetermined, per_rel = [], [], {}, {}
+    args, p0s, keep, undetermined, per_rel = [], [], [], {}, {}
     for rel in rels:
         ok = [u for u in users if fits[u].fits[rel.pair].determined]
         why = {u: fits[u].fits[rel.pair].reason for u in users if u not in ok}
@@ -475,22 +434,22 @@ def sample_hierarchical(postures_by_user: dict, table: CouplingTable | str, pair
         spread = max(float(np.std(r_hat)), float(np.max(se)), 1e-3)
         bounds = np.array([r_hat.mean() - 100 * spread, r_hat.mean() + 100 * spread, np.log(spread) - 12,
                            np.log(spread) + np.log(100.0)])
-        args = (jnp.asarray(r_hat), jnp.asarray(se**2), jnp.asarray(bounds))
-
-        def log_prob(th, args=args):
-            return np.asarray(f(np.asarray(th, float), *args))
-
+        args.append((jnp.asarray(r_hat), jnp.asarray(se**2), jnp.asarray(bounds)))
         centre = np.array([r_hat.mean(), np.log(spread)])
-        p0 = centre + np.array([spread / np.sqrt(len(ok)), 0.3]) * rng.standard_normal((walkers, 2))
-        problems.append((log_prob, p0, emcee.moves.DEMove()))
+        p0s.append(centre + np.array([spread / np.sqrt(len(ok)), 0.3]) * rng.standard_normal((walkers, 2)))
         keep.append(rel)
         per_rel[rel.pair] = (ok, r_hat, se, why)
     paper = {r.pair: (float(r.fraction) if r.fraction is not None else None) for r in rels}
-    if not problems:
+    if not p0s:
         return HierarchicalPosterior({}, undetermined, table.name, users, paper, False,
                                      "no relation is determined in two groups", [r.pair for r in rels])
-    samplers, done, tau, converged, flats, ess, msg = run_ensembles(
-        problems, seed, steps, max_steps, 1000, None, {}, False, min_tau_multiple)
+
+    def block_log_prob(coords):  # (n, 2 K): each relation's (mu, log sd)
+        coords = np.asarray(coords, float)
+        return np.column_stack([np.asarray(f(coords[:, 2 * k:2 * k + 2], *a)) for k, a in enumerate(args)])
+
+    _sampler, done, tau, converged, flats, ess, _acc, msg = run_ensembles(
+        block_log_prob, p0s, seed, steps, max_steps, 1000, None, {}, False, min_tau_multiple)
     out = {}
     for rel, flat in zip(keep, flats):
         ok, r_hat, se, why = per_rel[rel.pair]

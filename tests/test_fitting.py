@@ -241,6 +241,34 @@ def test_emcee_posterior_reports_convergence_and_saves_chains(dip_035, tmp_path)
     assert "data contradict it" in p.summary()
 
 
+def test_lockstep_blocks_sample_each_posterior_as_its_own_ensemble():
+    """Three independent Gaussians (1-D, a correlated 2-D one, a narrow 1-D one) sampled
+    in lockstep: each block's mean, sd and correlation are its own target's."""
+    from fitting._lockstep import BlockDEMove, run_ensembles
+
+    cov = np.array([[1.0, 1.8], [1.8, 4.0]])  # sd 1 and 2, correlation 0.9
+    prec = np.linalg.inv(cov)
+
+    def block_log_prob(x):
+        d2 = x[:, 1:3] - [0.0, 5.0]
+        return np.column_stack([-0.5 * ((x[:, 0] - 1.0) / 0.5) ** 2, -0.5 * np.einsum("ni,ij,nj->n", d2, prec, d2),
+                                np.where(np.abs(x[:, 3] + 3.0) < 0.05, -0.5 * ((x[:, 3] + 3.0) / 0.01) ** 2, -np.inf)])
+
+    rng = np.random.default_rng(0)
+    p0s = [1.0 + 0.1 * rng.standard_normal((24, 1)), [0.0, 5.0] + 0.1 * rng.standard_normal((24, 2)),
+           -3.0 + 0.001 * rng.standard_normal((24, 1))]
+    sampler, done, tau, converged, flats, ess, acceptance, msg = run_ensembles(
+        block_log_prob, p0s, 1, 3000, 3000, 1000, None, {}, False, 50.0)
+    assert converged and sampler.get_chain().shape == (done, 24, 4) and np.all(tau < 20)
+    assert np.all((acceptance > 0.2) & (acceptance < 0.9)), acceptance
+    for flat, mean, sd in zip(flats, ([1.0], [0.0, 5.0], [-3.0]), ([0.5], [1.0, 2.0], [0.01])):
+        np.testing.assert_allclose(flat.mean(0), mean, atol=0.08 * np.max(sd))
+        np.testing.assert_allclose(flat.std(0), sd, rtol=0.08)
+    assert abs(np.corrcoef(flats[1].T)[0, 1] - 0.9) < 0.02
+    with pytest.raises(ValueError, match="partition"):
+        BlockDEMove(block_log_prob, [[0], [2, 3]])
+
+
 def test_log_posterior_is_minus_inf_outside_the_support_never_nan(dip_035):
     from fitting._posterior import _sufficient_stats, make_log_posterior
 
