@@ -160,6 +160,11 @@ def _mirror_z(v, side):
     return v * side
 
 
+def _may_mirror(side) -> bool:
+    """False only for a static right hand: nothing to mirror."""
+    return not (isinstance(side, str) and side == "right")
+
+
 def _mirror_chain(R, p, side="left"):
     """S R S and S p for S = diag(1, 1, -1) (for a left hand; ``side`` as ``_mirror_z``)."""
     R = [[(_mirror_z(R[i][j], side) if (i == 2) != (j == 2) else R[i][j]) for j in range(3)] for i in range(3)]
@@ -171,7 +176,7 @@ def _in_wrist_frame(B, R, p, side):
     mirror ``S`` for a left hand only; ``side`` as ``_mirror_z``). ``R``: 3x3 nested list
     of ``(...,)`` arrays, or None for positions only; ``p``: 3 list. Returns
     ``(R_w or None, p_w)``."""
-    if not (isinstance(side, str) and side == "right"):
+    if _may_mirror(side):
         R, p = _mirror_chain(R, p, side) if R is not None else (None, [p[0], p[1], _mirror_z(p[2], side)])
     p_w = [B[r, 3] + B[r, 0] * p[0] + B[r, 1] * p[1] + B[r, 2] * p[2] for r in range(3)]
     if R is None:

@@ -26,7 +26,6 @@ reproduced (a target the finger cannot reach).
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import jax
@@ -34,7 +33,7 @@ import jax.numpy as jnp
 from jaxtyping import ArrayLike, Real
 
 from ._compile import jit
-from ._fk import _chains_from_columns, _in_wrist_frame, _mirror_chain
+from ._fk import _chains_from_columns, _in_wrist_frame, _may_mirror, _mirror_chain, side_sign
 from ._geometry import HandGeometry, check_geometry
 from ._trig import arccos, atan2, sincos, wrap_angle
 from ._validate import check_last_axes
@@ -148,12 +147,12 @@ def _local_frames(bases, tips, f, side):
     d = [tips[..., f, i, 3] - B[i, 3] for i in range(3)]
     R = [[sum(B[k, i] * Rt[k][j] for k in range(3)) for j in range(3)] for i in range(3)]
     p = [sum(B[k, i] * d[k] for k in range(3)) for i in range(3)]
-    if side == "left":
-        R, p = _mirror_chain(R, p)
+    if _may_mirror(side):
+        R, p = _mirror_chain(R, p, side)
     return R, p
 
 
-@functools.partial(jit, static_argnames=("side",))
+@jit
 def _analytic_columns(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):
     """The 24 joint angles as separate ``(...,)`` arrays, and ``valid (..., 5)``.
 
@@ -220,4 +219,4 @@ def analytic_ik(geometry: HandGeometry, tip_poses: Real[ArrayLike, "*batch 5 4 4
     prior = jnp.zeros(tips.shape[:-3] + (4,), tips.dtype) if cmc_prior is None else jnp.broadcast_to(
         jnp.asarray(cmc_prior, tips.dtype), tips.shape[:-3] + (4,))
     return AnalyticIKResult(*_analytic_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, tips,
-                                            prior, geometry.side))
+                                            prior, side_sign(geometry.side, tips.dtype)))

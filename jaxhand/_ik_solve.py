@@ -28,7 +28,8 @@ from jaxtyping import ArrayLike, Real
 
 from ._compile import jit
 from ._couplings import CouplingTable, coupling_table
-from ._geometry import MIRROR, HandGeometry, check_geometry
+from ._fk import _may_mirror, _mirror_z, side_sign
+from ._geometry import HandGeometry, check_geometry
 from ._limits import JointLimits, joint_limits, resting_prior
 from ._bucket import bucket_size, pad_rows
 from ._lm import INVALID_INPUT, MAX_STEPS, SUCCESS, UNREACHABLE, chol_solve_rows
@@ -89,8 +90,9 @@ def _finger_local(f, L, qf):
 
 def _finger_world(f, L, B, qf, side):
     R, p = _finger_local(f, L, qf)
-    if side == "left":
-        S = jnp.asarray(MIRROR[:3, :3], qf.dtype)
+    if _may_mirror(side):
+        one = jnp.ones((), qf.dtype)
+        S = jnp.diag(jnp.stack([one, one, _mirror_z(one, side)]))
         R, p = S @ R @ S, S @ p
     return B[:3, :3] @ R, B[:3, :3] @ p + B[:3, 3]
 
@@ -274,9 +276,9 @@ def _tip_and_jacobian_group(kind, L, B, rows, side):
         for dx, dy in dplanar:
             dvx, dvy, dvz = c[1] * dx, dy, s[1] * dx
             cols.append([c[0] * dvx - s[0] * dvy, s[0] * dvx + c[0] * dvy, dvz])
-    if side == "left":
-        p = [p[0], p[1], -p[2]]
-        cols = [[col[0], col[1], -col[2]] for col in cols]
+    if _may_mirror(side):
+        p = [p[0], p[1], _mirror_z(p[2], side)]
+        cols = [[col[0], col[1], _mirror_z(col[2], side)] for col in cols]
     R = [[_col(B[:, r, k]) for k in range(3)] for r in range(3)]
     pw = [_col(B[:, r, 3]) + R[r][0] * p[0] + R[r][1] * p[1] + R[r][2] * p[2] for r in range(3)]
     J = [[R[r][0] * col[0] + R[r][1] * col[1] + R[r][2] * col[2] for col in cols] for r in range(3)]
@@ -434,13 +436,13 @@ def _seed_from_positions(geo, targets, prior, lower, upper, side, ratios):
     """
     thumb_l, finger_l, bases = geo
     dtype = targets.dtype
-    S = jnp.asarray(MIRROR[:3, :3], dtype)
+    one = jnp.ones((), dtype)
     q = prior
     for f in range(5):
         B = bases[f]
         p = (targets[:, f] - B[None, :3, 3]) @ B[:3, :3]  # base frame (R^T (t - o))
-        if side == "left":
-            p = p @ S
+        if _may_mirror(side):
+            p = p * jnp.stack([one, one, _mirror_z(one, side)])[None]
         sl = _SL[f]
         ks = (ratios[f],) + _SEED_RATIOS
         if f == 0:
@@ -479,27 +481,26 @@ def _seed_from_positions(geo, targets, prior, lower, upper, side, ratios):
 
 # --- implicit differentiation ---------------------------------------------------------
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
-def _optimum(side, pose_mode, solver, theta, q_start, iterations):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _optimum(pose_mode, solver, theta, q_start, iterations):
     """(q, iterations, stationary) at the optimum; q differentiable by the implicit function
-    theorem. ``iterations``: the traced step count (an argument, not a closure: a custom_jvp
-    function must not close over tracers)."""
+    theorem. ``iterations``: the traced step count, and the side's sign (``theta``'s last
+    entry), are arguments, not closures: a custom_jvp function must not close over tracers."""
     return solver(theta, q_start, iterations)
 
 
 @_optimum.defjvp
-def _optimum_jvp(side, pose_mode, solver, primals, tangents):
+def _optimum_jvp(pose_mode, solver, primals, tangents):
     theta, q_start, iterations = primals
     dtheta = tangents[0]
-    q, iters, stationary = _optimum(side, pose_mode, solver, theta, q_start, iterations)
-    geo, targets, rot_targets, weights, prior, pw, rw, C, c_off, cw, lower, upper = theta
+    q, iters, stationary = _optimum(pose_mode, solver, theta, q_start, iterations)
 
     def grad_q(qh, th):
-        g_, t_, rt_, w_, pr_, pw_, rw_, C_, co_, cw_, _, _ = th
+        g_, t_, rt_, w_, pr_, pw_, rw_, C_, co_, cw_, _, _, side = th
         return jax.grad(_hand_cost)(qh, g_, t_, rt_, w_, pr_, pw_, rw_, C_, co_, cw_, side, pose_mode)
 
     def one(qh, th, dth):
-        H = jax.hessian(lambda x: _hand_cost(x, *th[:10], side, pose_mode))(qh)
+        H = jax.hessian(lambda x: _hand_cost(x, *th[:10], th[12], pose_mode))(qh)
         _, dg = jax.jvp(lambda t: grad_q(qh, t), (th,), (dth,))
         lo, hi = th[10], th[11]
         free = ((qh > lo + 1e-9) & (qh < hi - 1e-9)).astype(qh.dtype)
@@ -507,7 +508,7 @@ def _optimum_jvp(side, pose_mode, solver, primals, tangents):
         return -jnp.linalg.solve(Hf, dg * free) * free
 
     # geometry, prior weight etc. are shared by the batch; per-element entries are mapped
-    in_axes = ((None, None, None), 0, 0, 0, 0, None, None, None, None, None, None, None)
+    in_axes = ((None, None, None), 0, 0, 0, 0, None, None, None, None, None, None, None, None)
     dq = jax.vmap(one, in_axes=(0, in_axes, in_axes))(q, theta, dtheta)
     zero_i = np.zeros(iters.shape, dtype=jax.dtypes.float0)
     zero_b = np.zeros(stationary.shape, dtype=jax.dtypes.float0)
@@ -623,7 +624,7 @@ def solve_ik(geometry: HandGeometry, targets: Real[ArrayLike, "*batch 5 3"] | Re
     cw = jnp.asarray(coupling_weight if couplings is not None else 0.0, dtype)
     geo = (geometry.thumb_lengths.astype(dtype), geometry.finger_lengths.astype(dtype), geometry.bases.astype(dtype))
     theta = (geo, pos, rot, w, pr, jnp.asarray(prior_weight, dtype), jnp.asarray(rotation_weight, dtype), C, c_off, cw,
-             lower, upper)
+             lower, upper, jnp.asarray(side_sign(geometry.side, dtype)))
     if q0 is not None:
         q_start = jnp.clip(per_elem(check_angles(q0, "q0"), (24,), "q0", 0.0), lower[None], upper[None])
         seed_kind = "given"
@@ -631,7 +632,7 @@ def solve_ik(geometry: HandGeometry, targets: Real[ArrayLike, "*batch 5 3"] | Re
         q_start = jnp.zeros((m, 24), dtype)
         seed_kind = "pose" if pose_mode else "position"
     ratios = tuple(_default_ratios(couplings))
-    res = _solve_jit(theta, q_start, geometry.side, pose_mode, seed_kind, ratios, np.asarray(int(iterations), np.int32),
+    res = _solve_jit(theta, q_start, pose_mode, seed_kind, ratios, np.asarray(int(iterations), np.int32),
                      np.asarray(tol_mm, dtype))
     q, converged, code, iters, resid = res
     valid = jnp.any(present, -1)
@@ -645,10 +646,11 @@ def solve_ik(geometry: HandGeometry, targets: Real[ArrayLike, "*batch 5 3"] | Re
     return IKResult(*(jnp.asarray(np.asarray(x)[:n].reshape(batch + tail)) for x, tail in out))
 
 
-@functools.partial(jit, static_argnames=("side", "pose_mode", "seed_kind", "ratios"))
-def _solve_jit(theta, q_start, side, pose_mode, seed_kind, ratios, iterations, tol_mm):
-    """``iterations`` (int32) and ``tol_mm`` are traced: one program per bucket, side and mode."""
-    geo, pos, rot, w, pr, pw, rw, C, c_off, cw, lower, upper = theta
+@functools.partial(jit, static_argnames=("pose_mode", "seed_kind", "ratios"))
+def _solve_jit(theta, q_start, pose_mode, seed_kind, ratios, iterations, tol_mm):
+    """``iterations`` (int32), ``tol_mm`` and the side's sign (``theta``'s last entry,
+    ``side_sign``) are traced: one program per bucket and mode, for both hands."""
+    geo, pos, rot, w, pr, pw, rw, C, c_off, cw, lower, upper, side = theta
     if seed_kind == "position":
         q_start = _seed_from_positions(geo, pos, pr, lower, upper, side, ratios)
     elif seed_kind == "pose":
@@ -660,13 +662,13 @@ def _solve_jit(theta, q_start, side, pose_mode, seed_kind, ratios, iterations, t
         q_start = jnp.clip(jnp.where(jnp.isfinite(qa), qa, pr), lower[None], upper[None])
 
     def solver(th, q0, n_steps):
-        g_, p_, r_, w_, pr_, pw_, rw_, C_, co_, cw_, lo_, hi_ = th
+        g_, p_, r_, w_, pr_, pw_, rw_, C_, co_, cw_, lo_, hi_, side_ = th
         if pose_mode:
             prob = _Problem(p_, r_, w_, pr_, pw_, rw_, C_, co_, cw_)
-            return _lm_solve(g_, prob, q0, lo_, hi_, side, pose_mode, n_steps)
-        return _lm_positions(g_, p_, w_, pr_, pw_, C_, co_, cw_, lo_, hi_, side, n_steps, q0)
+            return _lm_solve(g_, prob, q0, lo_, hi_, side_, pose_mode, n_steps)
+        return _lm_positions(g_, p_, w_, pr_, pw_, C_, co_, cw_, lo_, hi_, side_, n_steps, q0)
 
-    q, iters, stationary = _optimum(side, pose_mode, solver, theta, q_start, iterations)
+    q, iters, stationary = _optimum(pose_mode, solver, theta, q_start, iterations)
     # residuals
     resid = []
     for f in range(5):

@@ -218,6 +218,20 @@ def test_a_stream_of_batch_sizes_compiles_one_solver_per_bucket(geometry, rng):
     r = solve_ik(geometry, t[:6].reshape(2, 3, 5, 3))  # two batch axes, flattened into the same bucket
     np.testing.assert_array_equal(np.asarray(r.q).reshape(6, 24), np.asarray(full.q)[:6])
     assert _solve_jit._cache_size() == programs
+    # the other hand runs the same program (its side is a traced sign): the mirror image
+    # of these targets is that hand in the same postures
+    other = solve_ik(geometry.mirrored(), t * np.array([1.0, 1.0, -1.0]))
+    assert _solve_jit._cache_size() == programs
+    np.testing.assert_allclose(np.asarray(other.q), np.asarray(full.q), atol=1e-9)
+    from jaxhand._ik_analytic import _analytic_columns
+
+    S = np.diag([1.0, 1.0, -1.0, 1.0])
+    poses = np.asarray(fingertip_poses(geometry, np.asarray(full.q)))
+    right = jaxhand.analytic_ik(geometry, poses)
+    programs = _analytic_columns._cache_size()
+    left = jaxhand.analytic_ik(geometry.mirrored(), S @ poses @ S)
+    assert _analytic_columns._cache_size() == programs
+    np.testing.assert_allclose(np.asarray(left.q), np.asarray(right.q), atol=1e-9)
 
 
 @pytest.mark.slow
