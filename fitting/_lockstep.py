@@ -93,6 +93,16 @@ class BlockDEMove:
         return State(coords, log_prob=lp.sum(1), blobs=None, random_state=state.random_state), accepted
 
 
+def convergence(done, tau, min_tau_multiple):
+    """``(converged, message)`` for chains of ``done`` steps with autocorrelation times ``tau``."""
+    converged = bool(np.all(done >= min_tau_multiple * tau))
+    long = done / np.max(tau)
+    msg = (f"converged: every chain is at least {long:.0f} autocorrelation times long" if converged else
+           f"NOT converged: a chain is only {long:.0f} autocorrelation times long "
+           f"(want {min_tau_multiple:.0f}); run longer")
+    return converged, msg
+
+
 def _save_chain(path, chain, meta):
     from jaxhand.io import atomic_output
 
@@ -144,7 +154,7 @@ def run_ensembles(block_log_prob, p0s, seed, steps, max_steps, chunk, chain_path
         tau = sampler.get_autocorr_time(tol=0)
         if done >= steps and (np.all(done >= min_tau_multiple * tau) or done >= max_steps):
             break
-    converged = bool(np.all(done >= min_tau_multiple * tau))
+    converged, msg = convergence(done, tau, min_tau_multiple)
     flats, ess = [], []
     for cols in blocks:
         t = tau[cols]
@@ -152,8 +162,4 @@ def run_ensembles(block_log_prob, p0s, seed, steps, max_steps, chunk, chain_path
         thin = max(1, int(np.min(t) / 2))
         flats.append(sampler.get_chain(discard=burn, thin=thin)[:, :, cols].reshape(-1, len(cols)))
         ess.append((done - burn) * walkers / t)
-    long = done / np.max(tau)
-    msg = (f"converged: every chain is at least {long:.0f} autocorrelation times long" if converged else
-           f"NOT converged: a chain is only {long:.0f} autocorrelation times long "
-           f"(want {min_tau_multiple:.0f}); run longer")
     return sampler, done, tau, converged, flats, np.concatenate(ess), move.acceptance, msg

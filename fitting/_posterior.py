@@ -25,7 +25,7 @@ run in chunks until every chain is ``min_tau_multiple`` autocorrelation times lo
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, Mapping, NamedTuple
 
 from dataclasses import dataclass, field
 
@@ -34,7 +34,7 @@ import numpy as np
 from jaxhand import CouplingTable, coupling_table, jit, joint_index
 
 from ._couplings_fit import CouplingFit, _check_postures, fit_couplings
-from ._lockstep import run_ensembles
+from ._lockstep import convergence, run_ensembles
 
 DEFAULT_STEPS = 500  # about 100 autocorrelation times of a 1-parameter DE ensemble (tau 4-8)
 DEFAULT_MAX_STEPS = 20000
@@ -232,11 +232,49 @@ def _bounds(centre, se, given, what, name):
     return (lo, hi)
 
 
+class _GroupStart(NamedTuple):
+    """One recording's determined relations, ready to sample."""
+
+    rels: list
+    stats: np.ndarray
+    taus: np.ndarray
+    ls: CouplingFit
+    ratio_bounds: np.ndarray  # (K, 2)
+    offset_bounds: np.ndarray  # (K, 2)
+    eiv: list
+    centre: np.ndarray  # (K d,)
+    scale: np.ndarray
+    names: list
+
+
+def _group_start(q, table, offset, method, unmeasured, errors_in_variables, ratio_bounds, offset_bounds):
+    stats, taus, ls = _sufficient_stats(q, table, offset, method, unmeasured)
+    chained = set(table.dependents)
+    rels = [r for r in table if ls.fits[r.pair].determined]
+    names, rb, ob, eivs, centres, scales = [], [], [], [], [], []
+    for rel in rels:
+        fit = ls.fits[rel.pair]
+        name = f"{rel.dependent} = r * {rel.independent}"
+        names.append(name)
+        eivs.append(errors_in_variables is True or (errors_in_variables == "auto" and rel.independent in chained))
+        rb.append(_bounds(fit.ratio, fit.stderr, ratio_bounds, "ratio", name))
+        centre, scale = [fit.ratio], [max(fit.stderr, 1e-6)]
+        ob.append(_bounds(fit.offset, fit.offset_stderr, offset_bounds, "offset", name) if offset else (-1.0, 1.0))
+        if offset:
+            centre.append(fit.offset)
+            scale.append(max(fit.offset_stderr, 1e-6))
+        centres.append(centre)
+        scales.append(scale)
+    K = len(rels)
+    return _GroupStart(rels, stats, taus, ls, np.reshape(rb, (K, 2)), np.reshape(ob, (K, 2)), eivs,
+                       np.ravel(centres), np.ravel(scales), names)
+
+
 def sample_couplings(postures, table: CouplingTable | str = "circular", *, walkers: int = 32,
                      steps: int = DEFAULT_STEPS, max_steps: int | None = DEFAULT_MAX_STEPS, seed: int = 0,
                      offset: bool = False, chain_path=None, progress: bool = False, min_tau_multiple: float = 50.0,
                      chunk: int = 1000, ratio_bounds=None, offset_bounds=None, errors_in_variables: Literal["auto"] | bool = "auto",
-                     unmeasured=()) -> CouplingPosterior:
+                     unmeasured=()) -> CouplingPosterior | dict:
     """emcee posterior of every determinable ratio of ``table`` given ``postures (N, 24)`` radians.
 
     Each relation is its own ensemble of ``walkers`` (differential-evolution moves). Runs
@@ -249,38 +287,40 @@ def sample_couplings(postures, table: CouplingTable | str = "circular", *, walke
     ``"auto"`` uses the orthogonal likelihood for relations whose independent joint is
     itself driven by another relation (noisy), ``True`` for all. ``unmeasured``: joints
     filled by a rule (see ``fit_couplings``).
+
+    ``postures`` may also be a mapping ``{group: (N_g, 24)}`` (sessions, people): each
+    group gets its own posterior (a dict of ``CouplingPosterior``, each converged or not
+    on its own), all sampled in lockstep in one run, which costs about what one
+    recording does. Nothing is pooled across groups (``sample_hierarchical`` does that).
     """
     if isinstance(table, str):
         table = coupling_table(table)
-    q = _check_postures(postures)
+    grouped = isinstance(postures, Mapping)
+    recordings = {g: _check_postures(v) for g, v in postures.items()} if grouped else {None: _check_postures(postures)}
+    if not recordings:
+        raise ValueError("postures is an empty mapping: give at least one group's recording")
     if errors_in_variables not in ("auto", True, False):
         raise ValueError("errors_in_variables must be 'auto', True or False")
     if walkers < 4:
         raise ValueError(f"{walkers} walkers are too few for an ensemble; use at least 4")
     method = {"auto": "auto", True: "deming", False: "ols"}[errors_in_variables]
-    stats, taus, ls = _sufficient_stats(q, table, offset, method, unmeasured)
-    chained = set(table.dependents)
-    rels = [r for r in table if ls.fits[r.pair].determined]
-    rng = np.random.default_rng(seed)
-    names, rb, ob, eivs, centres, scales = [], [], [], [], [], []
-    for rel in rels:
-        fit = ls.fits[rel.pair]
-        name = f"{rel.dependent} = r * {rel.independent}"
-        names.append(name)
-        eivs.append(errors_in_variables is True or (errors_in_variables == "auto" and rel.independent in chained))
-        rb.append(_bounds(fit.ratio, fit.stderr, ratio_bounds, "ratio", name))
-        centre, scale = [fit.ratio], [max(fit.stderr, 1e-6)]
-        if offset:
-            ob.append(_bounds(fit.offset, fit.offset_stderr, offset_bounds, "offset", name))
-            centre.append(fit.offset)
-            scale.append(max(fit.offset_stderr, 1e-6))
-        centres.append(centre)
-        scales.append(scale)
+    starts = {g: _group_start(q, table, offset, method, unmeasured, errors_in_variables, ratio_bounds, offset_bounds)
+              for g, q in recordings.items()}
+    empty = [g for g, st in starts.items() if not st.rels]
+    if empty:
+        where = "" if not grouped else f" of group {empty[0]!r}"
+        raise ValueError(f"the data{where} determine no relation of the table: "
+                         + "; ".join(f"{a} / {b}: {r}" for (a, b), r in starts[empty[0]].ls.undetermined.items())[:400])
     d = 2 if offset else 1
-    K = len(rels)
-    block_log_prob = block_log_posterior(stats, taus, offset, ratio_bounds=np.reshape(rb, (K, 2)),
-                                         offset_bounds=np.reshape(ob, (K, 2)) if offset else (-1.0, 1.0), eiv=eivs)
-    centre, scale = np.ravel(centres), np.ravel(scales)
+    st = list(starts.values())
+    K = sum(len(s.rels) for s in st)
+    block_log_prob = block_log_posterior(np.concatenate([s.stats for s in st]), np.concatenate([s.taus for s in st]),
+                                         offset, ratio_bounds=np.concatenate([s.ratio_bounds for s in st]),
+                                         offset_bounds=np.concatenate([s.offset_bounds for s in st]),
+                                         eiv=sum((s.eiv for s in st), []))
+    names = sum((s.names for s in st), [])
+    centre, scale = np.concatenate([s.centre for s in st]), np.concatenate([s.scale for s in st])
+    rng = np.random.default_rng(seed)
     p0 = centre + scale * rng.standard_normal((walkers, K * d))
     for _ in range(100):  # every walker starts inside the support
         bad = np.repeat(~np.isfinite(block_log_prob(p0)), d, axis=1)  # per walker and parameter
@@ -291,18 +331,27 @@ def sample_couplings(postures, table: CouplingTable | str = "circular", *, walke
     else:  # pragma: no cover - the bounds hold the optimum, so this cannot happen
         stuck = np.flatnonzero(bad.reshape(walkers, K, d).any((0, 2)))
         raise ValueError(f"{names[stuck[0]]}: could not start the walkers inside the prior support")
-    meta = {"pairs": [list(r.pair) for r in rels], "table": table.name, "walkers": walkers, "seed": seed,
+    meta = {"pairs": [list(r.pair) for s in st for r in s.rels], "table": table.name, "walkers": walkers, "seed": seed,
             "layout": "steps x walkers x parameters: per relation its ratio (then its offset, if fitted)"}
-    sampler, done, tau, converged, flats, ess, acceptance, msg = run_ensembles(
+    if grouped:
+        meta["groups"] = [str(g) for g, s in starts.items() for _ in s.rels]
+    sampler, done, tau, _conv, flats, ess, acceptance, _msg = run_ensembles(
         block_log_prob, [p0[:, k * d:(k + 1) * d] for k in range(K)], seed, steps, max_steps, chunk, chain_path,
         meta, progress, min_tau_multiple)
-    m = min(len(fl) for fl in flats)
-    ratios = np.column_stack([fl[:m, 0] for fl in flats])
     chain = sampler.get_chain()
     paper = {r.pair: (float(r.fraction) if r.fraction is not None else None) for r in table}
-    acc = float(np.mean(acceptance))
-    return CouplingPosterior([r.pair for r in rels], ratios, chain, tau, acc, converged, ess, paper, table.name, done,
-                             walkers, msg, dict(ls.undetermined), ls, [r.pair for r in table])
+    out, k0 = {}, 0
+    for g, s in starts.items():
+        k1 = k0 + len(s.rels)
+        cols = slice(k0 * d, k1 * d)
+        m = min(len(fl) for fl in flats[k0:k1])
+        ratios = np.column_stack([fl[:m, 0] for fl in flats[k0:k1]])
+        converged, msg = convergence(done, tau[cols], min_tau_multiple)
+        out[g] = CouplingPosterior([r.pair for r in s.rels], ratios, chain[:, :, cols], tau[cols],
+                                   float(np.mean(acceptance[k0:k1])), converged, ess[cols], paper, table.name, done,
+                                   walkers, msg, dict(s.ls.undetermined), s.ls, [r.pair for r in table])
+        k0 = k1
+    return out if grouped else out[None]
 
 
 # --- pooling across people --------------------------------------------------------------------

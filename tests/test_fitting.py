@@ -241,6 +241,28 @@ def test_emcee_posterior_reports_convergence_and_saves_chains(dip_035, tmp_path)
     assert "data contradict it" in p.summary()
 
 
+def test_groups_get_their_own_posteriors_from_one_run():
+    """A mapping of recordings: one posterior per group, each as the group's own run
+    would give it (to Monte Carlo error), converged or not on its own."""
+    u = ds.sample_users(1, 6)[0]
+    ratios = {"a": 1.5, "b": 2.5, "c": 3.5}
+    groups = {}
+    for k, (g, r) in enumerate(ratios.items()):
+        t = coupling_table("circular").with_ratios({PIP_DIP: r})
+        groups[g] = ds.grasp_recording(u.geometry, "circular", 1500, seed=40 + k, couplings=t, deviation_deg=2.0).q
+    posts = fitting.sample_couplings(groups, "circular", seed=5)
+    assert list(posts) == ["a", "b", "c"]
+    alone = fitting.sample_couplings(groups["b"], "circular", seed=6)
+    for g, p in posts.items():
+        assert p.converged and len(p.pairs) == 15 and p.chain.shape == (p.steps, 32, 15)
+        assert abs(p.mean[PIP_DIP] - ratios[g]) < 4 * p.sd[PIP_DIP]
+    for pair in alone.pairs:  # the same posterior as alone
+        assert abs(posts["b"].mean[pair] - alone.mean[pair]) < 0.2 * alone.sd[pair], pair
+        assert abs(posts["b"].sd[pair] / alone.sd[pair] - 1) < 0.1, pair
+    with pytest.raises(ValueError, match="empty mapping"):
+        fitting.sample_couplings({}, "circular")
+
+
 def test_lockstep_blocks_sample_each_posterior_as_its_own_ensemble():
     """Three independent Gaussians (1-D, a correlated 2-D one, a narrow 1-D one) sampled
     in lockstep: each block's mean, sd and correlation are its own target's."""
@@ -289,13 +311,16 @@ def test_emcee_intervals_cover_the_true_ratio_90_to_99_percent():
     true = 1 / 0.35
     table = coupling_table("circular").with_ratios({("index_pip_flex", "index_dip_flex"): true})
     sub = CouplingTable([Relation("index_pip_flex", "index_dip_flex", true)], "pip")
-    hits = 0
-    for k in range(100):
-        q = ds.grasp_recording(u.geometry, "circular", 1200, seed=1000 + k, couplings=table, deviation_deg=2.0).q
-        p = fitting.sample_couplings(q, sub, walkers=16, steps=600, chunk=600, seed=k)
-        lo, hi = p.interval[("index_pip_flex", "index_dip_flex")]
-        hits += lo <= true <= hi
-    assert 90 <= hits <= 99, hits
+    recordings = {k: ds.grasp_recording(u.geometry, "circular", 1200, seed=1000 + k, couplings=table,
+                                        deviation_deg=2.0).q for k in range(200)}
+    # each recording its own posterior: the first ten one by one, the rest in one lockstep run
+    posts = {k: fitting.sample_couplings(recordings[k], sub, walkers=16, steps=600, chunk=600, seed=k) for k in range(10)}
+    posts.update(fitting.sample_couplings({k: recordings[k] for k in range(10, 200)}, sub, walkers=16, steps=600,
+                                          chunk=600, seed=10))
+    pair = ("index_pip_flex", "index_dip_flex")
+    assert all(p.converged for p in posts.values())
+    hits = sum(p.interval[pair][0] <= true <= p.interval[pair][1] for p in posts.values())
+    assert 180 <= hits <= 198, hits
 
 
 def test_hierarchical_population_ratio():
@@ -499,11 +524,10 @@ def test_least_squares_intervals_cover_under_ar1_deviations():
 @pytest.mark.slow
 def test_posterior_intervals_cover_under_ar1_deviations():
     sub = CouplingTable([Relation(*PIP_DIP, 1 / 0.35)], "pip")
-    hits = 0
-    for k in range(200):
-        p = fitting.sample_couplings(_ar1_relation(10_000 + k), sub, walkers=16, steps=400, max_steps=400, seed=k)
-        lo, hi = p.interval[PIP_DIP]
-        hits += lo <= 1 / 0.35 <= hi
+    # 200 independent recordings, each its own posterior, sampled in lockstep in one run
+    posts = fitting.sample_couplings({k: _ar1_relation(10_000 + k) for k in range(200)}, sub, walkers=16, steps=400,
+                                     max_steps=400, seed=0)
+    hits = sum(p.interval[PIP_DIP][0] <= 1 / 0.35 <= p.interval[PIP_DIP][1] for p in posts.values())
     assert 180 <= hits <= 198, hits
 
 
