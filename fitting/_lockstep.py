@@ -82,8 +82,8 @@ class BlockDEMove:
             diff = c[second[:, b], d] - c[first[:, b], d]
             prop = s + gamma[:, b] * diff
             new_lp = np.asarray(self.block_log_prob(prop), float).reshape(ns, self.n_blocks)
-            with np.errstate(invalid="ignore"):  # -inf - finite is -inf: never accepted
-                take = new_lp - lp[mine] > np.log(rand.rand(ns, self.n_blocks))
+            # a proposal outside the support (-inf) is never taken; the current values are finite
+            take = new_lp - lp[mine] > np.log(rand.rand(ns, self.n_blocks))
             coords[mine] = np.where(take[:, b], prop, s)
             lp[mine] = np.where(take, new_lp, lp[mine])
             accepted[mine] = take.any(1)

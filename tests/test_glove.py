@@ -137,7 +137,10 @@ def test_driver_single_records_and_identity(n, ts, status):
 @pytest.mark.slow
 @pytest.mark.parametrize("n, ts", [(18, False), (22, True)])
 def test_stream_a_minute_at_100hz_byte_for_byte(n, ts):
-    with GloveEmulator(n_sensors=n, speed=12.0, seed=3) as emu, CyberGlove(emu.port, timeout=1.0) as g:
+    # what is checked is the bytes, not the silence detection (test_every_fault_...): a
+    # timeout of 5 s, since on an overloaded 2-core run the emulator's thread went
+    # unscheduled for over 1 s (a fresh-clone run of this session failed so)
+    with GloveEmulator(n_sensors=n, speed=12.0, seed=3) as emu, CyberGlove(emu.port, timeout=5.0) as g:
         g.set_rate(100)
         g.set_timestamp(ts)
         g.set_status_byte(ts)
