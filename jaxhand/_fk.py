@@ -160,6 +160,13 @@ def _mirror_z(v, side):
     return v * side
 
 
+def _mirror_vector(side, dtype):
+    """The diagonal of the mirror ``S``, ``(3,)``: ``[1, 1, -1]`` for a left hand, ones for
+    a right one (``side`` as ``_mirror_z``); ``x * v`` is ``x @ S`` for rows ``x``."""
+    one = jnp.ones((), dtype)
+    return jnp.stack([one, one, _mirror_z(one, side)])
+
+
 def _may_mirror(side) -> bool:
     """False only for a static right hand: nothing to mirror."""
     return not (isinstance(side, str) and side == "right")

@@ -28,7 +28,7 @@ import numpy as np
 from jaxtyping import ArrayLike, Real
 
 from ._compile import jit
-from ._fk import _mirror_z, side_sign
+from ._fk import _mirror_vector, side_sign
 from ._geometry import HandGeometry, check_geometry
 from ._bucket import bucket_size, pad_rows
 from ._keypoints import (
@@ -206,13 +206,13 @@ def _seed(thumb_lengths, finger_lengths, bases, side, y, w, prior, lower, upper)
     R = jnp.where(enough, R_p, R_a)
     t = jnp.where(enough, t_p, t_a)
     p_wrist = (y - t[None]) @ R  # R^T (y - t): the points in the wrist frame
-    one = jnp.ones((), y.dtype)
+    mirror = _mirror_vector(side, y.dtype)
     q = prior
     for k in range(5):
         B = bases[k]
         idx = BLOCK_POINTS[k]
         pb = (p_wrist[idx] - B[None, :3, 3]) @ B[:3, :3]  # base frame
-        pb = pb * jnp.stack([one, one, _mirror_z(one, side)])[None]  # S: the mirror, for a left hand
+        pb = pb * mirror[None]  # S, for a left hand
         if k == 0:
             far = pb[2]
             t1 = jnp.arctan2(far[1], far[0])

@@ -28,7 +28,7 @@ from jaxtyping import ArrayLike, Real
 
 from ._compile import jit
 from ._couplings import CouplingTable, coupling_table
-from ._fk import _may_mirror, _mirror_z, side_sign
+from ._fk import _may_mirror, _mirror_vector, _mirror_z, side_sign
 from ._geometry import HandGeometry, check_geometry
 from ._limits import JointLimits, joint_limits, resting_prior
 from ._bucket import bucket_size, pad_rows
@@ -91,8 +91,7 @@ def _finger_local(f, L, qf):
 def _finger_world(f, L, B, qf, side):
     R, p = _finger_local(f, L, qf)
     if _may_mirror(side):
-        one = jnp.ones((), qf.dtype)
-        S = jnp.diag(jnp.stack([one, one, _mirror_z(one, side)]))
+        S = jnp.diag(_mirror_vector(side, qf.dtype))
         R, p = S @ R @ S, S @ p
     return B[:3, :3] @ R, B[:3, :3] @ p + B[:3, 3]
 
@@ -436,13 +435,13 @@ def _seed_from_positions(geo, targets, prior, lower, upper, side, ratios):
     """
     thumb_l, finger_l, bases = geo
     dtype = targets.dtype
-    one = jnp.ones((), dtype)
+    mirror = _mirror_vector(side, dtype)
     q = prior
     for f in range(5):
         B = bases[f]
         p = (targets[:, f] - B[None, :3, 3]) @ B[:3, :3]  # base frame (R^T (t - o))
         if _may_mirror(side):
-            p = p * jnp.stack([one, one, _mirror_z(one, side)])[None]
+            p = p * mirror[None]
         sl = _SL[f]
         ks = (ratios[f],) + _SEED_RATIOS
         if f == 0:

@@ -23,7 +23,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Real
 
 from ._compile import jit
-from ._fk import _finger_effective, _finger_frames, _in_wrist_frame, _thumb_frames
+from ._fk import _finger_effective, _finger_frames, _in_wrist_frame, _mirror_vector, _thumb_frames
 from ._geometry import HandGeometry, check_geometry
 from ._names import FINGER_SLICES, FINGERS, LINK_NAMES
 from ._trig import sincos
@@ -102,8 +102,7 @@ def _palm_points(offsets, side):
     """Palm markers' offsets ``(..., 3)`` -> wrist-frame points (mirrored for a left hand)."""
     if isinstance(side, str) and side != "left":
         return offsets
-    z = -1.0 if isinstance(side, str) else jnp.asarray(side, offsets.dtype)
-    return offsets * jnp.stack([1.0, 1.0, z]).astype(offsets.dtype).reshape((1,) * (offsets.ndim - 1) + (3,))
+    return offsets * _mirror_vector(side, offsets.dtype).reshape((1,) * (offsets.ndim - 1) + (3,))
 
 
 class _Layout(NamedTuple):
