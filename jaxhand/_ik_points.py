@@ -5,10 +5,13 @@ Per frame, minimise ``sum_i w_i |R m_i(q) + t - y_i|^2 + lambda^2 |q - q_prior|^
 the wrist pose ``(R, t)`` (the rigid transform from the wrist frame to the data's frame)
 and ``q`` within the joint limits; ``m_i(q)`` is point ``i`` of the model: fixed in the
 wrist frame (the wrist and thumb base keypoints, markers on the back of the hand) or fixed
-in one DH frame of a finger (``_markers._finger_points``: a keypoint is a frame's
+in one DH frame of a finger (``_markers._finger_point_columns``: a keypoint is a frame's
 origin, a marker a point at an offset in it). The wrist pose is shared by all points;
 each finger's joints move only its own points, so the problem is an arrow and
-``_lm.solve_arrow`` solves it (6 shared parameters, blocks of 4 and 5 joints).
+``_lm.solve_arrow`` solves it (6 shared parameters, blocks of 4 and 5 joints). Its
+normal equations come from analytic joint velocities and sums over points in the wrist
+frame (``_problem``), with the batch as the last axis (elementwise loops XLA vectorises):
+forward-mode Jacobians through the chains cost 10x more here.
 
 Seeds are closed form. Keypoints: the wrist pose from the palm points (wrist, thumb
 base, the four MCPs) by a weighted Kabsch fit to the model's palm, then each finger's
@@ -28,7 +31,7 @@ import numpy as np
 from jaxtyping import ArrayLike, Real
 
 from ._compile import jit
-from ._fk import _mirror_vector, side_sign
+from ._fk import _mirror_vector, _mirror_z, side_sign
 from ._geometry import HandGeometry, check_geometry
 from ._bucket import bucket_size, pad_rows
 from ._keypoints import (
@@ -49,7 +52,7 @@ from ._lm import (
 )
 from ._markers import (
     MarkerSet,
-    _finger_points,
+    _finger_point_columns,
     _layout_points,
     _marker_layout,
     _palm_points,
@@ -118,58 +121,201 @@ def _bucketed(leaves, y, w, pr, s0, qs, consts, side, layout, seed, warm, steps,
     return tuple(x[:n] for x in res)
 
 
-def _pose(s, ds):
-    return cayley(ds[:3]) @ s[:9].reshape(3, 3), s[9:] + ds[3:]
-
-
-def _apply(R, t, p):
-    """``p (n, 3) -> R p + t``."""
-    return p @ R.T + t[None]
+def _rotation(s):
+    """Batch last: the rotation ``(3, 3, *N)`` of shared parameters ``s (12, *N)`` (its
+    rows, then the translation)."""
+    return s[:9].reshape((3, 3) + s.shape[1:])
 
 
 def _retract(s, ds):
-    R, t = _pose(s, ds)
-    return jnp.concatenate([R.ravel(), t])
+    """The wrist pose moved by ``ds (6, *N)``: a rotation increment in the data's frame
+    (``cayley(ds[:3]) R``), then a translation."""
+    R = jnp.sum(cayley(ds[:3])[:, :, None] * _rotation(s)[None], 1)
+    return jnp.concatenate([R.reshape((9,) + R.shape[2:]), s[9:] + ds[3:]])
+
+
+def _cross(a, b):
+    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _to_wrist_frame(R, t, y):
+    """Data points ``y (k, 3, *N)`` in the wrist frame: ``R^T (y - t)``, as ``[x, y, z]``
+    per point."""
+    d = y - t[None]
+    return [[_dot([R[0, c], R[1, c], R[2, c]], [d[i, 0], d[i, 1], d[i, 2]]) for c in range(3)] for i in range(y.shape[0])]
+
+
+class _Sums(NamedTuple):
+    """Per-element sums over points (wrist frame) that the shared rows of the normal
+    equations need: ``W = sum w``, ``m = sum w P``, ``M = sum w (|P|^2 I - P P^T)``
+    (upper triangle, row-major), ``g_rot = sum w P x e``, ``g_t = sum w e``, ``cost``;
+    ``e = P - y`` the residual of point ``P`` in the wrist frame."""
+
+    W: jax.Array
+    m: list
+    M: list
+    g_rot: list
+    g_t: list
+    cost: jax.Array
+
+
+def _point_sums(P, e, w):
+    """``_Sums`` of points ``P`` and residuals ``e`` (lists of ``[x, y, z]``), weights
+    ``w`` (a list)."""
+    W = sum(w)
+    m = [sum(wi * p[a] for wi, p in zip(w, P)) for a in range(3)]
+    pp = [_dot(p, p) for p in P]
+    M = [sum(wi * ((pp_i if a == b else 0.0) - p[a] * p[b]) for wi, p, pp_i in zip(w, P, pp))
+         for a in range(3) for b in range(a, 3)]
+    g_rot = [sum(x) for x in zip(*[[wi * c for c in _cross(p, ei)] for wi, p, ei in zip(w, P, e)])]
+    g_t = [sum(wi * ei[a] for wi, ei in zip(w, e)) for a in range(3)]
+    cost = 0.5 * sum(wi * _dot(ei, ei) for wi, ei in zip(w, e))
+    return _Sums(W, m, M, g_rot, g_t, cost)
 
 
 def _problem(side, frames):
-    def shared_residual(s, ds, d):
-        R, t = _pose(s, ds)
-        return (d["sqrt_w"][:, None] * (_apply(R, t, d["model"]) - d["points"])).ravel()
+    """The arrow problem of ``_lm.solve_arrow`` (batch last): the wrist pose shared, one
+    block per finger, its normal equations from analytic derivatives.
 
-    def block_residual(group, s, ds, x, d):
-        prior = d["prior_weight"] * (x - d["prior"])
+    A point ``P`` fixed in a finger's DH frame ``f`` moves with joint ``j <= f`` as ``z x
+    (P - o)`` (``z``, ``o`` the axis and origin of joint ``j``: the previous frame's z
+    axis and origin). Its residual in the data's frame is ``sqrt(w) (R P + t - y)``, so
+    the block rows need only wrist-frame quantities (``R`` is orthogonal), and the shared
+    rows (rotation increment ``dw`` in the data's frame: ``dr/dw = -[R P]x``, ``dr/dt =
+    I``) are sums over points rotated by ``R`` once."""
+    def block(group, x, d, R, t, derivatives):
+        """One finger: its contribution to the shared sums, and (``derivatives``) its
+        gradient, ``D`` and the wrist-frame ``B`` parts (``sum w P x dP``, ``sum w dP``)."""
+        pw2 = d["prior_weight"] ** 2
+        dx = x - d["prior"]
+        prior_cost = 0.5 * pw2 * jnp.sum(dx ** 2, 0)
+        n = x.shape[0]
         if not frames[group]:  # a finger without points: only the prior decides it
-            return prior
-        R, t = _pose(s, ds)
-        model = _finger_points(0 if group == 0 else 1, d["lengths"], d["base"], x, side, frames[group], d.get("offsets"))
-        r = d["sqrt_w"][:, None] * (_apply(R, t, model) - d["points"])
-        return jnp.concatenate([r.ravel(), prior])
+            zero = jnp.zeros_like(prior_cost)
+            sums = _Sums(zero, [zero] * 3, [zero] * 6, [zero] * 3, [zero] * 3, prior_cost)
+            if not derivatives:
+                return sums
+            D = jnp.stack([jnp.stack([pw2 if i == j else zero for j in range(n)]) for i in range(n)])
+            z3 = jnp.zeros((n, 3) + zero.shape, zero.dtype)
+            return sums, pw2[None] * dx, D, z3, z3
+        off = d.get("offsets")
+        off = None if off is None else [[off[i, a] for a in range(3)] for i in range(len(frames[group]))]
+        P, local, chain = _finger_point_columns(0 if group == 0 else 1, d["lengths"], d["base"], list(x), side, frames[group],
+                                         off)
+        yw = _to_wrist_frame(R, t, d["points"])
+        e = [[P[i][a] - yw[i][a] for a in range(3)] for i in range(len(P))]
+        w = [d["w"][i] for i in range(len(P))]
+        sums = _point_sums(P, e, w)
+        sums = sums._replace(cost=sums.cost + prior_cost)
+        if not derivatives:
+            return sums
+        zero = jnp.zeros_like(x[0])
+        one = zero + 1
+        # joint j turns about the z axis of frame j - 1 (the base's for j = 0), through its origin
+        axes = [[zero, zero, one]] + [[chain[j][0][r][2] for r in range(3)] for j in range(n - 1)]
+        origins = [[zero, zero, zero]] + [chain[j][1] for j in range(n - 1)]
+        Bs = d["base"][:3, :3]
+        # dP[i][j]: the wrist-frame velocity of point i under joint j (None: not moved)
+        dP = []
+        for fr, p in zip(frames[group], local):
+            row = []
+            for j in range(n):
+                if j > fr:
+                    row.append(None)
+                    continue
+                v = _cross(axes[j], [p[a] - origins[j][a] for a in range(3)])
+                v = [v[0], v[1], _mirror_z(v[2], side)]  # S v for a left hand
+                row.append([Bs[r, 0] * v[0] + Bs[r, 1] * v[1] + Bs[r, 2] * v[2] for r in range(3)])
+            dP.append(row)
 
-    return ArrowProblem(shared_residual, block_residual, _retract, 6, ((1, 4), (4, 5)))
+        def over_points(fun, j):
+            terms = [fun(i, dP[i][j]) for i in range(len(P)) if dP[i][j] is not None]
+            return sum(terms) if terms else zero
+
+        g = jnp.stack([over_points(lambda i, v: w[i] * _dot(v, e[i]), j) for j in range(n)]) + pw2[None] * dx
+        Dm = {}
+        for j in range(n):
+            for k in range(j, n):
+                terms = [w[i] * _dot(dP[i][j], dP[i][k]) for i in range(len(P))
+                         if dP[i][j] is not None and dP[i][k] is not None]
+                Dm[j, k] = Dm[k, j] = (sum(terms) if terms else zero) + (pw2 if j == k else 0.0)
+        D = jnp.stack([jnp.stack([Dm[j, k] for k in range(n)]) for j in range(n)])
+        b_rot = jnp.stack([jnp.stack([over_points(lambda i, v: w[i] * _cross(P[i], v)[a], j) for a in range(3)])
+                           for j in range(n)])
+        b_t = jnp.stack([jnp.stack([over_points(lambda i, v: w[i] * v[a], j) for a in range(3)]) for j in range(n)])
+        return sums, g, D, b_rot, b_t
+
+    def shared_sums(d, R, t):
+        model = d["model"]
+        if model.shape[0] == 0:
+            zero = jnp.zeros_like(t[0])
+            return _Sums(zero, [zero] * 3, [zero] * 6, [zero] * 3, [zero] * 3, zero)
+        P = [[model[i, a] for a in range(3)] for i in range(model.shape[0])]
+        yw = _to_wrist_frame(R, t, d["points"])
+        e = [[P[i][a] - yw[i][a] for a in range(3)] for i in range(len(P))]
+        return _point_sums(P, e, [d["w"][i] for i in range(len(P))])
+
+    def cost(s, blocks, d):
+        R, t = _rotation(s), s[9:]
+        total = shared_sums(d, R, t).cost
+        for g, x in enumerate(blocks):
+            sums = jax.vmap(lambda xm, dm, g=g: block(g, xm, dm, R, t, False))(x, d["blocks"][g])
+            total = total + jnp.sum(sums.cost, 0)
+        return total
+
+    def normal_equations(s, blocks, d):
+        R, t = _rotation(s), s[9:]
+        acc = shared_sums(d, R, t)
+        groups = []
+        for g, x in enumerate(blocks):
+            sums, g_k, D, b_rot, b_t = jax.vmap(lambda xm, dm, g=g: block(g, xm, dm, R, t, True))(x, d["blocks"][g])
+            acc = jax.tree_util.tree_map(lambda a, b: a + jnp.sum(b, 0), acc, sums)
+            # the block's shared rows: R (sum w P x dP) and R (sum w dP), rotation then translation
+            rot = lambda v: jnp.sum(R[None, None] * v[:, :, None], 3)  # noqa: E731  (c, n, 3, N) -> R v
+            Bk = jnp.moveaxis(jnp.concatenate([rot(b_rot), rot(b_t)], 2), 2, 1)  # (c, 6, n, N)
+            groups.append((g_k, Bk, D))
+        Rrow = lambda v: [_dot([R[a, 0], R[a, 1], R[a, 2]], v) for a in range(3)]  # noqa: E731  R v
+        M = acc.M
+        Mf = [[M[0], M[1], M[2]], [M[1], M[3], M[4]], [M[2], M[4], M[5]]]
+        RM = [[_dot([R[a, 0], R[a, 1], R[a, 2]], [Mf[0][b], Mf[1][b], Mf[2][b]]) for b in range(3)] for a in range(3)]
+        A_rr = [[_dot(RM[a], [R[b, 0], R[b, 1], R[b, 2]]) for b in range(3)] for a in range(3)]  # R M R^T
+        c = Rrow(acc.m)
+        A_rt = [[0.0 * c[0], -c[2], c[1]], [c[2], 0.0 * c[0], -c[0]], [-c[1], c[0], 0.0 * c[0]]]  # [R m]x
+        zero = jnp.zeros_like(acc.W)
+        A_tt = [[acc.W if a == b else zero for b in range(3)] for a in range(3)]
+        rows = [A_rr[a] + A_rt[a] for a in range(3)] + [[A_rt[b][a] for b in range(3)] + A_tt[a] for a in range(3)]
+        A = jnp.stack([jnp.stack(r) for r in rows])
+        g_s = jnp.stack(Rrow(acc.g_rot) + Rrow(acc.g_t))
+        return g_s, A, groups
+
+    return ArrowProblem(normal_equations, cost, _retract, 6, ((1, 4), (4, 5)))
 
 
-def _arrow_data(thumb_lengths, finger_lengths, bases, y, sw, prior, prior_weight, layout, shared_model, offsets):
+def _arrow_data(thumb_lengths, finger_lengths, bases, y, w, prior, prior_weight, layout, shared_model, offsets):
     """Per frame, each block's own slice of the data (member axis first), so the core maps
     over members instead of indexing by a traced member. An empty slot reads a zero point
     of zero weight."""
     n, m = y.shape[0], y.shape[1]
     ye = jnp.concatenate([y, jnp.zeros((n, 1, 3), y.dtype)], 1)
-    swe = jnp.concatenate([sw, jnp.zeros((n, 1), sw.dtype)], 1)
+    we = jnp.concatenate([w, jnp.zeros((n, 1), w.dtype)], 1)
     ti = np.asarray(layout.thumb, int).reshape(-1) % (m + 1)
     fi = np.asarray(layout.fingers, int).reshape(4, -1) % (m + 1)
     pw = jnp.broadcast_to(prior_weight, (n,))
     thumb = {"lengths": jnp.broadcast_to(thumb_lengths, (n, 1, 3)), "base": jnp.broadcast_to(bases[:1], (n, 1, 4, 4)),
-             "points": ye[:, None, ti], "sqrt_w": swe[:, None, ti], "prior": prior[:, None, :4], "prior_weight": pw[:, None]}
+             "points": ye[:, None, ti], "w": we[:, None, ti], "prior": prior[:, None, :4], "prior_weight": pw[:, None]}
     fingers = {"lengths": jnp.broadcast_to(finger_lengths, (n, 4, 4)), "base": jnp.broadcast_to(bases[1:], (n, 4, 4, 4)),
-               "points": ye[:, fi], "sqrt_w": swe[:, fi], "prior": prior[:, 4:].reshape(n, 4, 5),
+               "points": ye[:, fi], "w": we[:, fi], "prior": prior[:, 4:].reshape(n, 4, 5),
                "prior_weight": jnp.broadcast_to(pw[:, None], (n, 4))}
     if offsets is not None:
         thumb["offsets"] = jnp.broadcast_to(offsets[0], (n, 1) + offsets[0].shape)
         fingers["offsets"] = jnp.broadcast_to(offsets[1], (n,) + offsets[1].shape)
     si = np.asarray(layout.shared, int).reshape(-1)
     shared = {"model": jnp.broadcast_to(shared_model, (n,) + shared_model.shape), "points": y[:, si],
-              "sqrt_w": sw[:, si]}
+              "w": w[:, si]}
     return dict(shared, blocks=(thumb, fingers))
 
 
@@ -271,7 +417,7 @@ def _solve_jit(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, prior_
         return s, jnp.clip(q, lower[None], upper[None])
 
     s0, q0 = jax.lax.cond(warm, lambda start: start, cold, (s0, q0))
-    data = _arrow_data(*leaves, y0, jnp.sqrt(w0), prior, prior_weight, layout, shared_model, offsets)
+    data = _arrow_data(*leaves, y0, w0, prior, prior_weight, layout, shared_model, offsets)
     prob = _problem(side, layout.frames)
     blocks0 = (q0[:, None, :4], q0[:, 4:].reshape(-1, 4, 5))
     lo = [lower[None, :4], lower[4:].reshape(4, 5)]

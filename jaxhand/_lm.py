@@ -7,7 +7,8 @@ the Schur complement on the shared part, so a step costs a 6x6 and five 4x4/5x5
 factorisations instead of one 30x30. Small systems are factorised unrolled (elementwise
 over the batch: no per-element LAPACK call).
 
-Per element, independently (``jax.vmap`` over the batch; a ``while_loop``, so the
+Per element, independently (the batch is the last axis of every array, so the
+per-element arithmetic runs as vectorised loops over the batch; a ``while_loop``, so the
 program is compiled once whatever the iteration count):
 
 * Marquardt damping ``H + mu diag(H)``, a step accepted if it lowers the cost, ``mu``
@@ -69,52 +70,81 @@ def chol_solve_rows(A, b):
     return cholesky_solve_rows(cholesky_rows(A), b)
 
 
-def _mtm(a, b):
-    """``a^T b`` over the second-to-last axis, ``(..., m, p), (..., m, q) -> (..., p, q)``."""
-    return jnp.einsum("...mp,...mq->...pq", a, b)
+def _gram(a, b=None, *, over=1):
+    """``a^T b`` per element, batch last: ``(*lead, p, m, N), (*lead, q, m, N) ->
+    (*lead[over - 1:], p, q, N)``, summed over the rows and the first ``over - 1`` leading
+    axes (``over=2``: also over a group's members). ``b=None``: ``a^T a``, its upper
+    triangle computed once.
+
+    One product and one reduction per entry: XLA vectorises each over the batch. (A
+    broadcast product ``a[:, None] * b[None]`` reduced over ``m`` is 5x slower here, and
+    XLA 0.10's CPU back end miscompiles it for ``a^T a`` with a unit member axis, in
+    float32 at batch 16: tests/test_keypoints.py keeps a check.)"""
+    sym = b is None
+    b = a if sym else b
+    lead = a.ndim - 3
+    axes = tuple(range(over - 1)) + (lead,)
+    entry = {}
+    for i in range(a.shape[-3]):
+        for j in range(b.shape[-3]):
+            if sym and j < i:
+                entry[i, j] = entry[j, i]
+            else:
+                entry[i, j] = jnp.sum(a[..., i, :, :] * b[..., j, :, :], axes)
+    return jnp.stack([jnp.stack([entry[i, j] for j in range(b.shape[-3])], -2) for i in range(a.shape[-3])], -3)
 
 
-def _mv(a, v):
-    """``a^T v``: ``(..., m, p), (..., m) -> (..., p)``."""
-    return jnp.einsum("...mp,...m->...p", a, v)
+def _gram_vec(a, v, *, over=1):
+    """``a^T v`` per element, batch last: ``(*lead, p, m, N), (*lead, m, N) ->
+    (*lead[over - 1:], p, N)`` (as ``_gram``)."""
+    lead = a.ndim - 3
+    axes = tuple(range(over - 1)) + (lead,)
+    return jnp.stack([jnp.sum(a[..., i, :, :] * v, axes) for i in range(a.shape[-3])], -2)
 
 
-def _matvec(a, v):
-    """``a v``: ``(..., p, q), (..., q) -> (..., p)``."""
-    return jnp.einsum("...pq,...q->...p", a, v)
+def _diag(M):
+    """The diagonal ``(n, *N)`` of ``M (n, n, *N)`` (batch last)."""
+    return jnp.stack([M[i, i] for i in range(M.shape[0])])
 
 
-def _rows(M):
-    return [[M[..., i, j] for j in range(M.shape[-1])] for i in range(M.shape[-2])]
+def _with_diag(M, d):
+    """``M (n, n, *N)`` plus ``diag(d)``, ``d (n, *N)``."""
+    n = M.shape[0]
+    eye = jnp.eye(n, dtype=M.dtype).reshape((n, n) + (1,) * (M.ndim - 2))
+    return M + eye * d[None]
 
 
-def _solve_spd(M, B):
-    """``M (n, n)`` SPD, ``B (n, k)`` -> ``M^-1 B``, unrolled (one factorisation; no
-    per-element LAPACK call)."""
-    L = cholesky_rows(_rows(M))
-    cols = [cholesky_solve_rows(L, [B[i, j] for i in range(B.shape[0])]) for j in range(B.shape[1])]
-    return jnp.stack([jnp.stack(c) for c in cols], -1)
+def _spd_solve_columns(M, B):
+    """``M^-1 B`` per element, unrolled: ``M (n, n, *N)`` SPD, ``B (k, n, *N)`` (k
+    right-hand sides) -> ``(k, n, *N)``. One factorisation; elementwise over the batch."""
+    n = M.shape[0]
+    L = cholesky_rows([[M[i, j] for j in range(n)] for i in range(n)])
+    return jnp.stack([jnp.stack(cholesky_solve_rows(L, [b[i] for i in range(n)])) for b in B])
 
 
 class ArrowProblem(NamedTuple):
-    """A least-squares problem of shared parameters and independent blocks, one element.
+    """A least-squares problem of shared parameters and independent blocks, for a batch.
 
-    Blocks come in groups of identical structure (the four fingers are one group of 4
-    blocks of 5 joints, the thumb a group of 1 block of 4), so each group is traced once
-    and mapped over its members.
+    Every array the callbacks see or return carries the batch as its **last** axis
+    (``N``), so that the problem's code runs as elementwise loops over the batch, which
+    XLA's CPU back end vectorises (a leading batch axis leaves the small per-element axes
+    innermost). Blocks come in groups of identical structure (the four fingers are one
+    group of 4 blocks of 5 joints, the thumb a group of 1 block of 4).
 
-    ``shared_residual(s, ds, data) -> (m0,)``: rows that depend on the shared parameters
-    only (``ds`` the shared increment, evaluated at 0 for the Jacobian; ``m0`` may be 0).
-    ``block_residual(group, s, ds, x, block_data) -> (m_g,)``: rows of one block
-    (``x (n_g,)``; ``block_data`` the block's slice of ``data["blocks"][group]``, whose
-    leaves carry the group's member axis first: mapped, never indexed by a tracer).
-    ``retract(s, ds) -> s``: the shared parameters moved by an increment of size
-    ``n_shared`` (``lambda s, ds: s + ds`` for a vector).
+    ``normal_equations(s, blocks, data) -> (g_s, A, [(g, B, D) per group])``: at the
+    shared parameters ``s (p_s, N)`` and ``blocks[k] (count_k, n_k, N)``, the gradient
+    ``J^T r`` and Gauss-Newton matrix ``J^T J`` of half the sum of squares, as the arrow's
+    parts: ``g_s (n_shared, N)``, ``A (n_shared, n_shared, N)``, per group ``g (count, n,
+    N)``, ``B (count, n_shared, n, N)`` (shared x block), ``D (count, n, n, N)``. The
+    problem assembles them from its own (analytic) derivatives.
+    ``cost(s, blocks, data) -> (N,)``: half the sum of squares.
+    ``retract(s, ds) -> s``: the shared parameters moved by an increment ``ds (n_shared,
+    N)`` (``lambda s, ds: s + ds`` for a vector).
     ``groups``: ``((count, size), ...)`` of the block groups.
     """
 
-    shared_residual: Callable
-    block_residual: Callable
+    normal_equations: Callable
+    cost: Callable
     retract: Callable
     n_shared: int
     groups: tuple
@@ -134,88 +164,52 @@ class LMSolution(NamedTuple):
     gradient_cosine: jax.Array
 
 
-def _group_residuals(prob, g, s, ds, x, data):
-    """Residuals ``(count, m_g)`` of every block of group ``g``."""
-    return jax.vmap(lambda xm, dm: prob.block_residual(g, s, ds, xm, dm))(x, data["blocks"][g])
-
-
-def _terms(prob: ArrowProblem, s, blocks, data):
-    """Residuals and Jacobians at ``(s, blocks)`` for one element."""
-    zero = jnp.zeros((prob.n_shared,), s.dtype)
-    r0 = prob.shared_residual(s, zero, data)
-    J0 = jax.jacfwd(lambda ds: prob.shared_residual(s, ds, data))(zero)
-    out = []
-    for g, x in enumerate(blocks):
-        def one(xm, dm, g=g):
-            fk = lambda ds, xx: prob.block_residual(g, s, ds, xx, dm)  # noqa: E731
-            return (fk(zero, xm),) + tuple(jax.jacfwd(fk, argnums=(0, 1))(zero, xm))
-
-        out.append(jax.vmap(one)(x, data["blocks"][g]))  # (count, m), (count, m, p), (count, m, n)
-    return r0, J0, out
-
-
-def _cost(prob: ArrowProblem, s, blocks, data):
-    zero = jnp.zeros((prob.n_shared,), s.dtype)
-    total = 0.5 * jnp.sum(prob.shared_residual(s, zero, data) ** 2)
-    for g, x in enumerate(blocks):
-        total = total + 0.5 * jnp.sum(_group_residuals(prob, g, s, zero, x, data) ** 2)
-    return total
-
-
 def _normal_equations(prob, s, blocks, data, lower, upper):
-    """Gradient and arrow blocks (per group, leading axis ``count``) with free masks."""
-    r0, J0, terms = _terms(prob, s, blocks, data)
-    g_s = _mv(J0, r0)
-    A = _mtm(J0, J0)
-    col2_s = jnp.sum(J0 ** 2, 0)
-    r2 = jnp.sum(r0 ** 2)
+    """The problem's arrow parts with free masks and column norms: ``(g_s, A, [(g, B, D,
+    free, |J_col|^2)])``; a parameter at a bound whose gradient points outwards is not free."""
+    g_s, A, groups = prob.normal_equations(s, blocks, data)
     parts = []
-    for (rk, Js, Jx), x, lo, hi in zip(terms, blocks, lower, upper):
-        g_s = g_s + jnp.sum(_mv(Js, rk), 0)
-        A = A + jnp.sum(_mtm(Js, Js), 0)
-        g_k = _mv(Jx, rk)
+    for (g_k, B, D), x, lo, hi in zip(groups, blocks, lower, upper):
         active = ((x <= lo) & (g_k > 0)) | ((x >= hi) & (g_k < 0))
-        free = (~active).astype(x.dtype)
-        parts.append((g_k, _mtm(Js, Jx), _mtm(Jx, Jx), free, jnp.sum(Jx ** 2, 1)))
-        col2_s = col2_s + jnp.sum(Js ** 2, (0, 1))
-        r2 = r2 + jnp.sum(rk ** 2)
-    return g_s, A, parts, col2_s, r2
+        parts.append((g_k, B, D, (~active).astype(x.dtype), jnp.stack([D[:, i, i] for i in range(D.shape[1])], 1)))
+    return g_s, A, parts
 
 
-def _gradient_cosine(g_s, parts, col2_s, r2):
-    """Largest |J_i . r| / (|J_i| |r|) over free columns: 0 at a stationary point."""
+def _gradient_cosine(g_s, A, parts, cost):
+    """Largest |J_i . r| / (|J_i| |r|) over free columns, ``(N,)``: 0 at a stationary point
+    (``|J_i|^2`` is the diagonal of ``J^T J``, ``|r|^2`` twice the cost)."""
     tiny = 1e-300 if g_s.dtype == jnp.float64 else 1e-30
-    cos = jnp.max(jnp.abs(g_s) / jnp.sqrt(col2_s * r2 + tiny))
+    r2 = 2.0 * cost
+    cos = jnp.zeros_like(cost)
+    if g_s.shape[0]:
+        cos = jnp.max(jnp.abs(g_s) / jnp.sqrt(_diag(A) * r2[None] + tiny), 0)
     for g_k, _B, _D, free, col2 in parts:
-        cos = jnp.maximum(cos, jnp.max(jnp.abs(g_k) * free / jnp.sqrt(col2 * r2 + tiny)))
+        cos = jnp.maximum(cos, jnp.max(jnp.abs(g_k) * free / jnp.sqrt(col2 * r2[None, None] + tiny), (0, 1)))
     return cos
 
 
 def _step(g_s, A, parts, mu):
-    """The damped Schur-complement step ``(ds, [dx_g])``."""
+    """The damped Schur-complement step ``(ds (p, N), [dx_g (c, n, N)])``; ``mu (N,)``."""
     dtype = g_s.dtype
     p = g_s.shape[0]
     eps = jnp.asarray(1e-12 if dtype == jnp.float64 else 1e-7, dtype)
-    S = A + jnp.diag(mu * (jnp.diagonal(A) + eps))
+    S = _with_diag(A, mu[None] * (_diag(A) + eps))
     rhs = g_s
     ys = []
     for g_k, B, D, free, _c in parts:
-        n = g_k.shape[-1]
-        eye = jnp.eye(n, dtype=dtype)
-        Dd = (D * free[:, :, None] * free[:, None, :]
-              + eye[None] * (free * mu * (jnp.diagonal(D, axis1=-2, axis2=-1) + eps) + (1 - free))[:, None, :])
-        Bf = B * free[:, None, :]
-        rhs_k = jnp.concatenate([jnp.swapaxes(Bf, -1, -2), (g_k * free)[..., None]], -1)  # (count, n, p + 1)
-        sol = jax.vmap(_solve_spd)(Dd, rhs_k)
-        Y, y = sol[..., :p], sol[..., p]
-        S = S - jnp.sum(_mtm(jnp.swapaxes(Bf, -1, -2), Y), 0)
-        rhs = rhs - jnp.sum(_matvec(Bf, y), 0)
+        # per member (axis 0): frozen parameters get a unit row and column
+        Dd = jax.vmap(lambda Dm, fm: _with_diag(Dm * fm[:, None] * fm[None], fm * mu[None] * (_diag(Dm) + eps) + (1 - fm)))(D, free)
+        Bf = B * free[:, None]  # (c, p, n, N)
+        sol = jax.vmap(_spd_solve_columns)(Dd, jnp.concatenate([Bf, (g_k * free)[:, None]], 1))  # (c, p + 1, n, N)
+        Y, y = sol[:, :p], sol[:, p]
+        S = S - _gram(Bf, Y, over=2)  # sum over members and block parameters
+        rhs = rhs - _gram_vec(Bf, y, over=2)
         ys.append((Y, y, free))
     if p:
-        ds = -_solve_spd(0.5 * (S + S.T), rhs[:, None])[:, 0]
+        ds = -_spd_solve_columns(0.5 * (S + jnp.swapaxes(S, 0, 1)), rhs[None])[0]
     else:
-        ds = jnp.zeros((0,), dtype)
-    dx = [-(y + _matvec(Y, ds[None])) * free for Y, y, free in ys]
+        ds = jnp.zeros_like(g_s)
+    dx = [-(y + jnp.sum(Y * ds[None, :, None], 1)) * free for Y, y, free in ys]
     return ds, dx
 
 
@@ -224,54 +218,69 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
     """Solve a batch of arrow problems: ``s0 (N, ...)``, ``blocks0[g] (N, count_g, n_g)``,
     ``data`` a pytree of ``(N, ...)`` leaves; ``lower[g]``, ``upper[g]``
     ``(count_g, n_g)`` bounds shared by the batch (the starts must lie within them).
-    Returns an ``LMSolution``."""
+    Returns an ``LMSolution`` (batch first). The problem's callbacks see the batch last
+    (``ArrowProblem``).
+
+    Every element runs on its own (its damping, acceptance and stopping); the loop runs
+    until every element is done or ``max_steps`` (a traced int is fine) is reached, and an
+    element that is done no longer changes."""
     dtype = jnp.result_type(s0)
     f32 = dtype == jnp.float32
     # a step that lowers the cost by less than ftol of it ends the run (fits of real data
     # creep on by tiny decrements long after the answer is settled); gtol: stationarity
     ftol = (1e-5 if f32 else 1e-9) if ftol is None else ftol
     gtol = (1e-4 if f32 else 1e-7) if gtol is None else gtol
-    lower = [jnp.asarray(x, dtype) for x in lower]
-    upper = [jnp.asarray(x, dtype) for x in upper]
+    last = lambda x: jnp.moveaxis(x, 0, -1)  # noqa: E731
+    lower = [jnp.asarray(x, dtype)[..., None] for x in lower]
+    upper = [jnp.asarray(x, dtype)[..., None] for x in upper]
+    s = last(s0)
+    blocks = tuple(last(b) for b in blocks0)
+    d = jax.tree_util.tree_map(last, data)
+    n = s.shape[-1]
 
-    def one(s, blocks, d):
-        cost0 = _cost(prob, s, blocks, d)
+    def keep(active, new, old):  # per element: the batch is the last axis
+        return jnp.where(active.reshape((1,) * (new.ndim - 1) + active.shape), new, old)
 
-        def cond(st):
-            return (~st[5]) & (st[4] < max_steps)
+    def cond(st):
+        return (st[4] < max_steps) & jnp.any(~st[5])
 
-        def body(st):
-            s, blocks, mu, cost, it, done, n_acc, _cos = st
-            g_s, A, parts, c2, r2 = _normal_equations(prob, s, blocks, d, lower, upper)
-            cosine = _gradient_cosine(g_s, parts, c2, r2)
-            ds, dx = _step(g_s, A, parts, mu)
-            s_try = prob.retract(s, ds)
-            b_try = tuple(jnp.clip(x + dxk, lo, hi) for x, dxk, lo, hi in zip(blocks, dx, lower, upper))
-            cost_try = _cost(prob, s_try, b_try, d)
-            accept = jnp.isfinite(cost_try) & (cost_try < cost)
-            small = accept & (cost - cost_try <= ftol * cost)
-            s = jnp.where(accept, s_try, s)
-            blocks = tuple(jnp.where(accept, a, b) for a, b in zip(b_try, blocks))
-            mu = jnp.where(accept, jnp.maximum(mu / 3.0, 1e-12), mu * 8.0)
-            cost = jnp.where(accept, cost_try, cost)
-            done = small | (cosine <= gtol) | (mu > 1e10)
-            return s, blocks, mu, cost, it + 1, done, n_acc + accept.astype(jnp.int32), cosine
+    def body(st):
+        s, blocks, mu, cost, it, done, n_acc, cos_prev = st
+        active = ~done
+        g_s, A, parts = _normal_equations(prob, s, blocks, d, lower, upper)
+        cosine = _gradient_cosine(g_s, A, parts, cost)
+        ds, dx = _step(g_s, A, parts, mu)
+        s_try = prob.retract(s, ds)
+        b_try = tuple(jnp.clip(x + dxk, lo, hi) for x, dxk, lo, hi in zip(blocks, dx, lower, upper))
+        cost_try = prob.cost(s_try, b_try, d)
+        accept = jnp.isfinite(cost_try) & (cost_try < cost)
+        small = accept & (cost - cost_try <= ftol * cost)
+        take = active & accept
+        s = keep(take, s_try, s)
+        blocks = tuple(keep(take, a, b) for a, b in zip(b_try, blocks))
+        mu = keep(active, jnp.where(accept, jnp.maximum(mu / 3.0, 1e-12), mu * 8.0), mu)
+        cost = keep(take, cost_try, cost)
+        done = done | small | (cosine <= gtol) | (mu > 1e10)
+        return (s, blocks, mu, cost, it + 1, done, n_acc + take.astype(jnp.int32), keep(active, cosine, cos_prev))
 
-        st0 = (s, tuple(blocks), jnp.asarray(1e-3, dtype), cost0, jnp.asarray(0, jnp.int32),
-               jnp.asarray(False), jnp.asarray(0, jnp.int32), jnp.asarray(jnp.inf, dtype))
-        s, blocks, mu, cost, it, done, n_acc, cosine = jax.lax.while_loop(cond, body, st0)
-        # the cosine is the last iterate's before its step: a converged run's is small
-        ok = done & ((cosine <= 1e3 * gtol) | (cost <= 0))
-        return s, blocks, cost, n_acc, jnp.where(ok, SUCCESS, MAX_STEPS).astype(jnp.int32), cosine
-
-    s, blocks, cost, iters, result, cosine = jax.vmap(one)(s0, tuple(blocks0), data)
-    return LMSolution(s, blocks, cost, iters, result, cosine)
+    st0 = (s, blocks, jnp.full((n,), 1e-3, dtype), prob.cost(s, blocks, d), jnp.asarray(0, jnp.int32),
+           jnp.zeros((n,), bool), jnp.zeros((n,), jnp.int32), jnp.full((n,), jnp.inf, dtype))
+    s, blocks, mu, cost, it, done, n_acc, cosine = jax.lax.while_loop(cond, body, st0)
+    # the cosine is the last iterate's before its step: a converged run's is small
+    ok = done & ((cosine <= 1e3 * gtol) | (cost <= 0))
+    first = lambda x: jnp.moveaxis(x, -1, 0)  # noqa: E731
+    return LMSolution(first(s), tuple(first(b) for b in blocks), cost, n_acc,
+                      jnp.where(ok, SUCCESS, MAX_STEPS).astype(jnp.int32), cosine)
 
 
 def cayley(w):
-    """The rotation ``(I - [w/2]x)^-1 (I + [w/2]x)`` of ``w (3,)``: smooth everywhere
-    (no singularity at 0, unlike the exponential's usual formula), first-order equal to
-    ``exp([w]x)``, so a fine retraction for rotation increments."""
+    """The rotation ``(I - [w/2]x)^-1 (I + [w/2]x)`` of ``w (3, *N)`` (batch last), ``(3,
+    3, *N)``: smooth everywhere (no singularity at 0, unlike the exponential's usual
+    formula), first-order equal to ``exp([w]x)``, so a fine retraction for rotation
+    increments."""
     a = 0.5 * w
-    K = jnp.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]], dtype=w.dtype)
-    return jnp.eye(3, dtype=w.dtype) + (2.0 / (1.0 + jnp.sum(a * a))) * (K + K @ K)
+    z = jnp.zeros_like(a[0])
+    K = jnp.stack([jnp.stack([z, -a[2], a[1]]), jnp.stack([a[2], z, -a[0]]), jnp.stack([-a[1], a[0], z])])
+    eye = jnp.eye(3, dtype=w.dtype).reshape((3, 3) + (1,) * (w.ndim - 1))
+    scale = (2.0 / (1.0 + jnp.sum(a * a, 0)))[None, None]
+    return eye + scale * (K + jnp.sum(K[:, :, None] * K[None], 1))

@@ -37,22 +37,36 @@ SEGMENT_FRAME.update({f"{f}_L{i}": (k + 1, j) for k, f in enumerate(FINGERS[1:])
                       for i, j in ((4, 0), (5, 2), (6, 3), (7, 4))})
 
 
-def _finger_points(f, lengths, base, qf, side, frames, offsets=None):
-    """Points fixed in one finger's DH frames, from its own angles ``qf (..., n_f)``:
-    ``(..., len(frames), 3)`` in the wrist frame. ``frames``: the local DH frame index of
-    each point (static); ``offsets``: ``(..., len(frames), 3)`` in those frames, or None
-    for the frames' origins (the keypoints). One small program per finger for solvers."""
-    s, c = sincos(jnp.stack(_finger_effective(f, [qf[..., i] for i in range(qf.shape[-1])]), -1))
-    s, c = [s[..., i] for i in range(s.shape[-1])], [c[..., i] for i in range(c.shape[-1])]
-    chain = (_thumb_frames if f == 0 else _finger_frames)(lengths, s, c)
-    out = []
+def _finger_point_columns(f, lengths, base, qf, side, frames, offsets=None):
+    """Points fixed in one finger's DH frames, as columns: ``qf`` a sequence of its
+    ``n_f`` angle arrays (any equal shapes), ``lengths[i]``, ``base[r, c]`` and
+    ``offsets[i][a]`` scalars or arrays of that shape. ``frames``: the local DH frame
+    index of each point (static); ``offsets``: per point its offset in that frame, or None
+    for the frames' origins (the keypoints). Nothing is stacked, so it serves batch-first
+    and batch-last callers.
+
+    Returns ``(points, local, chain)``: per point ``[x, y, z]`` in the wrist frame, the
+    same in the finger's chain coordinates (before its base and the mirror), and the
+    chain's DH frames in those coordinates (``_finger_frames``: solvers read the joint
+    axes off them)."""
+    sc = [sincos(a) for a in _finger_effective(f, list(qf))]
+    chain = (_thumb_frames if f == 0 else _finger_frames)(lengths, [x[0] for x in sc], [x[1] for x in sc])
+    local = []
     for i, j in enumerate(frames):
         R, p = chain[j]
         if offsets is not None:
-            o = [offsets[..., i, a] for a in range(3)]
+            o = offsets[i]
             p = [p[r] + R[r][0] * o[0] + R[r][1] * o[1] + R[r][2] * o[2] for r in range(3)]
-        out.append(jnp.stack(_in_wrist_frame(base, None, p, side)[1], -1))
-    return jnp.stack(out, -2)
+        local.append(p)
+    return [_in_wrist_frame(base, None, p, side)[1] for p in local], local, chain
+
+
+def _finger_points(f, lengths, base, qf, side, frames, offsets=None):
+    """``_finger_point_columns`` batch first: ``qf (..., n_f)``, ``offsets (...,
+    len(frames), 3)`` or None -> ``(..., len(frames), 3)`` in the wrist frame."""
+    o = None if offsets is None else [[offsets[..., i, a] for a in range(3)] for i in range(len(frames))]
+    cols, _local, _chain = _finger_point_columns(f, lengths, base, [qf[..., i] for i in range(qf.shape[-1])], side, frames, o)
+    return jnp.stack([jnp.stack(p, -1) for p in cols], -2)
 
 
 @jax.tree_util.register_pytree_node_class

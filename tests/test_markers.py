@@ -13,6 +13,7 @@ import data_synth
 import fitting
 import jaxhand
 import oracle
+from jaxhand._compile import jit  # jaxhand's compiler options: half the compile time
 from jaxhand.io import read_qualisys_tsv
 
 NAMES = ["hand_top", "hand_left", "hand_right"] + [f"{f}_{p}" for f in jaxhand.FINGERS for p in ("middle", "tip")]
@@ -139,3 +140,99 @@ def test_qualisys_reader(tmp_path):
     p.write_text("hello\tworld\n")
     with pytest.raises(ValueError, match="header line"):
         read_qualisys_tsv(p)
+
+
+def _dense_normal_equations(g, s, q, y, w, prior, pw, model_points):
+    """Per frame, J^T r, J^T J (30 x 30: rotation increment, translation, 24 angles) and
+    the cost of ``sqrt(w) (R P(q) + t - y)`` and ``pw (q - prior)`` by ``jax.jacfwd``
+    (``model_points(q) -> (M, 3)`` from the public model; the rotation increment to first
+    order, ``(I + [dw]x) R``, which is all a Jacobian at 0 sees)."""
+    import jax
+    import jax.numpy as jnp
+
+    def residual(x, s1, y1, w1, p1):
+        R = s1[:9].reshape(3, 3)
+        dw, dt, qq = x[:3], x[3:6], x[6:]
+        K = jnp.array([[0.0, -dw[2], dw[1]], [dw[2], 0.0, -dw[0]], [-dw[1], dw[0], 0.0]])
+        P = model_points(qq)
+        r = jnp.sqrt(w1)[:, None] * (P @ ((jnp.eye(3) + K) @ R).T + (s1[9:] + dt)[None] - y1)
+        return jnp.concatenate([r.ravel(), pw * (qq - p1)])
+
+    def one(s1, q1, y1, w1, p1):
+        x = jnp.concatenate([jnp.zeros(6), q1])
+        r = residual(x, s1, y1, w1, p1)
+        J = jax.jacfwd(residual)(x, s1, y1, w1, p1)
+        return J.T @ r, J.T @ J, 0.5 * r @ r
+
+    return jit(jax.vmap(one))(s, q, y, w, prior)
+
+
+@pytest.mark.parametrize("kind", ["keypoints", "markers"])
+def test_point_solver_normal_equations_are_the_jacobians(kind):
+    """The point solvers assemble J^T J and J^T r from analytic joint velocities (``z x (P
+    - o)``) and wrist-frame sums; here they are checked against forward-mode Jacobians of
+    the plain residual built on the public model, frame by frame, with missing points,
+    weights, a prior and a unit thumb group (the XLA reduction that miscompiles: _lm._gram)."""
+    programs = {}  # one program for both hands: the side is a traced sign, as in the solvers
+    for side in ("right", "left"):
+        _check_normal_equations(kind, side, programs, also_float32=side == "right")
+
+
+def _check_normal_equations(kind, side, programs, also_float32):
+    import jax
+    import jax.numpy as jnp
+
+    from jaxhand import _ik_points, _keypoints, _markers
+
+    rng = np.random.default_rng(3)
+    n = 16
+    g = jaxhand.HandGeometry.from_hand_size(0.18, 0.08, side=side)
+    lim = jaxhand.joint_limits("active")
+    q = rng.uniform(lim.lower, lim.upper, (n, 24))
+    prior = rng.uniform(lim.lower, lim.upper, (n, 24))
+    R = Rotation.random(n, random_state=1).as_matrix()
+    s = np.concatenate([R.reshape(n, 9), rng.normal(0, 0.2, (n, 3))], 1)
+    if kind == "keypoints":
+        layout, shared, offsets = _keypoints.KEYPOINT_LAYOUT, _keypoints._keypoint_shared_model(jnp.asarray(g.bases)), None
+        model_points = lambda qq: jaxhand.keypoints(g, qq)  # noqa: E731
+    else:
+        ms = _every_segment(rng)
+        layout, palm, offsets = _markers._marker_layout(ms.segments, ms.offsets)
+        shared = _markers._palm_points(jnp.asarray(palm), side)
+        model_points = lambda qq: jaxhand.marker_positions(g, qq, ms)  # noqa: E731
+    m = layout.n_points
+    y = np.asarray(model_points(q)) + rng.normal(0, 0.01, (n, m, 3))
+    w = rng.uniform(0.2, 2.0, (n, m))
+    w[rng.uniform(size=(n, m)) < 0.15] = 0.0  # missing points
+    pw = 0.03
+    leaves = tuple(jnp.asarray(x) for x in (g.thumb_lengths, g.finger_lengths, g.bases))
+    data = _ik_points._arrow_data(*leaves, jnp.asarray(y), jnp.asarray(w), jnp.asarray(prior), jnp.asarray(pw), layout,
+                                  shared, offsets)
+    sign = jnp.asarray(-1.0 if side == "left" else 1.0)
+    if not programs:
+        programs["ne"] = jit(lambda sg, *a: _ik_points._problem(sg, layout.frames).normal_equations(*a))
+        programs["cost"] = jit(lambda sg, *a: _ik_points._problem(sg, layout.frames).cost(*a))
+    ne, cost_of = programs["ne"], programs["cost"]
+    last = lambda x: jnp.moveaxis(jnp.asarray(x), 0, -1)  # noqa: E731
+    blocks = (last(q[:, None, :4]), last(q[:, 4:].reshape(n, 4, 5)))
+    g_s, A, groups = ne(sign, last(s), blocks, jax.tree_util.tree_map(last, data))
+    cost = cost_of(sign, last(s), blocks, jax.tree_util.tree_map(last, data))
+    grad, H, c_ref = _dense_normal_equations(g, jnp.asarray(s), jnp.asarray(q), jnp.asarray(y), jnp.asarray(w),
+                                             jnp.asarray(prior), pw, model_points)
+    first = lambda x: np.moveaxis(np.asarray(x), -1, 0)  # noqa: E731
+    scale = np.abs(H).max()
+    np.testing.assert_allclose(first(cost), c_ref, rtol=1e-10)
+    np.testing.assert_allclose(first(g_s), grad[:, :6], atol=1e-12)
+    np.testing.assert_allclose(first(A), H[:, :6, :6], atol=1e-12 * scale)
+    cols = [np.arange(6, 10)[None], 10 + np.arange(20).reshape(4, 5)]
+    for (g_k, B, D), idx in zip(groups, cols):
+        np.testing.assert_allclose(first(g_k), grad[:, idx], atol=1e-12)
+        np.testing.assert_allclose(first(D), H[:, idx[:, :, None], idx[:, None, :]], atol=1e-12 * scale)
+        np.testing.assert_allclose(first(B), np.moveaxis(H[:, :6][:, :, idx], 2, 1), atol=1e-12 * scale)
+    if not also_float32:
+        return
+    # and in float32, at a batch of 16 (where XLA miscompiled a^T a over a unit group axis)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    g32 = ne(*jax.tree_util.tree_map(f32, (sign, last(s), blocks, jax.tree_util.tree_map(last, data))))
+    for a, b in zip(jax.tree_util.tree_leaves(g32), jax.tree_util.tree_leaves((g_s, A, groups))):
+        np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b), atol=2e-5 * max(1.0, float(np.abs(b).max())))
