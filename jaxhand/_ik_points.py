@@ -98,6 +98,10 @@ class KeypointSolution(NamedTuple):
 
 FIRST_PASS_STEPS = 12
 STRAGGLER_BUCKET = 64  # the second pass's batch (one program for every call of a process)
+# eager batches above CHUNK run in chunks of it, the last padded to it: one program for
+# every large batch, bounded memory, and less padding than the next power of two (1e5
+# frames: 106,496 frames of work instead of 131,072)
+CHUNK = 8192
 
 
 def _bucketed(leaves, y, w, pr, s0, qs, consts, side, layout, seed, warm, steps, at_least=1, xp=np):
@@ -108,6 +112,10 @@ def _bucketed(leaves, y, w, pr, s0, qs, consts, side, layout, seed, warm, steps,
     arguments shared by the batch. ``warm`` (start at ``s0``, ``qs`` instead of the seed)
     and ``steps`` are traced: one program serves cold and warm starts and both passes."""
     n = y.shape[0]
+    if xp is np and n > CHUNK:
+        parts = [_bucketed(leaves, y[i:i + CHUNK], w[i:i + CHUNK], pr[i:i + CHUNK], s0[i:i + CHUNK], qs[i:i + CHUNK],
+                           consts, side, layout, seed, warm, steps, CHUNK, xp) for i in range(0, n, CHUNK)]
+        return tuple(np.concatenate(x) for x in zip(*parts))
     m = bucket_size(max(n, at_least))
 
     def pad(x):

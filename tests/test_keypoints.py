@@ -108,7 +108,7 @@ def test_noise_free_round_trip_is_exact(side):
     np.testing.assert_allclose(np.asarray(other.q), np.asarray(sol.q), atol=1e-6)
 
 
-def test_solver_reports_each_frame():
+def test_solver_reports_each_frame(monkeypatch):
     truth, q, y, _R, _t = _synthetic(64, seed=3)  # 64: the batch size other tests compile
     y = y.copy()
     y[1] = np.nan  # all missing
@@ -120,6 +120,15 @@ def test_solver_reports_each_frame():
     assert np.isnan(np.asarray(sol.q)[[1, 2, 4]]).all() and np.isfinite(np.asarray(sol.q)[[0, 3, 5]]).all()
     assert np.isnan(np.asarray(sol.residual_mm)[3, [2, 7, 11]]).all()
     np.testing.assert_allclose(np.asarray(sol.q)[3], q[3], atol=1e-3)
+    # a large batch runs in chunks, the last padded to a whole chunk (here: chunks of 64)
+    from jaxhand import _ik_points
+
+    more = np.concatenate([y, _synthetic(36, seed=5)[2]])
+    monkeypatch.setattr(_ik_points, "CHUNK", 64)
+    chunked = jaxhand.solve_keypoints(truth, more)
+    for name in ("q", "wrist", "residual_mm", "result", "iterations"):
+        np.testing.assert_array_equal(getattr(chunked, name)[:64], getattr(sol, name))
+    np.testing.assert_array_equal(chunked.q[64:], jaxhand.solve_keypoints(truth, more[64:]).q)
     with pytest.raises(ValueError, match=r"\(\.\.\., 21, 3\)"):
         jaxhand.solve_keypoints(truth, np.zeros((4, 20, 3)))
     with pytest.raises(ValueError, match="weights must be >= 0"):
