@@ -70,28 +70,19 @@ def chol_solve_rows(A, b):
     return cholesky_solve_rows(cholesky_rows(A), b)
 
 
-def _gram(a, b=None, *, over=1):
+def _gram(a, b, *, over=1):
     """``a^T b`` per element, batch last: ``(*lead, p, m, N), (*lead, q, m, N) ->
     (*lead[over - 1:], p, q, N)``, summed over the rows and the first ``over - 1`` leading
-    axes (``over=2``: also over a group's members). ``b=None``: ``a^T a``, its upper
-    triangle computed once.
+    axes (``over=2``: also over a group's members).
 
-    One product and one reduction per entry: XLA vectorises each over the batch. (A
-    broadcast product ``a[:, None] * b[None]`` reduced over ``m`` is 5x slower here, and
-    XLA 0.10's CPU back end miscompiles it for ``a^T a`` with a unit member axis, in
-    float32 at batch 16: tests/test_keypoints.py keeps a check.)"""
-    sym = b is None
-    b = a if sym else b
+    One product and one reduction per entry: XLA vectorises each over the batch. (The
+    broadcast form, ``a[:, None] * b[None]`` reduced over ``m``, measured 5x slower, and
+    XLA 0.10's CPU back end miscompiled it for ``a^T a`` with a unit member axis at batch
+    16 in float32: garbage, different from run to run.)"""
     lead = a.ndim - 3
     axes = tuple(range(over - 1)) + (lead,)
-    entry = {}
-    for i in range(a.shape[-3]):
-        for j in range(b.shape[-3]):
-            if sym and j < i:
-                entry[i, j] = entry[j, i]
-            else:
-                entry[i, j] = jnp.sum(a[..., i, :, :] * b[..., j, :, :], axes)
-    return jnp.stack([jnp.stack([entry[i, j] for j in range(b.shape[-3])], -2) for i in range(a.shape[-3])], -3)
+    return jnp.stack([jnp.stack([jnp.sum(a[..., i, :, :] * b[..., j, :, :], axes) for j in range(b.shape[-3])], -2)
+                      for i in range(a.shape[-3])], -3)
 
 
 def _gram_vec(a, v, *, over=1):

@@ -172,7 +172,8 @@ def test_point_solver_normal_equations_are_the_jacobians(kind):
     """The point solvers assemble J^T J and J^T r from analytic joint velocities (``z x (P
     - o)``) and wrist-frame sums; here they are checked against forward-mode Jacobians of
     the plain residual built on the public model, frame by frame, with missing points,
-    weights, a prior and a unit thumb group (the XLA reduction that miscompiles: _lm._gram)."""
+    weights and a prior, for both hands, and in float32 at a batch of 16 (where XLA 0.10
+    miscompiled an earlier, broadcast form of these sums: _lm._gram)."""
     programs = {}  # one program for both hands: the side is a traced sign, as in the solvers
     for side in ("right", "left"):
         _check_normal_equations(kind, side, programs, also_float32=side == "right")
@@ -231,7 +232,7 @@ def _check_normal_equations(kind, side, programs, also_float32):
         np.testing.assert_allclose(first(B), np.moveaxis(H[:, :6][:, :, idx], 2, 1), atol=1e-12 * scale)
     if not also_float32:
         return
-    # and in float32, at a batch of 16 (where XLA miscompiled a^T a over a unit group axis)
+    # and in float32, at a batch of 16
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     g32 = ne(*jax.tree_util.tree_map(f32, (sign, last(s), blocks, jax.tree_util.tree_map(last, data))))
     for a, b in zip(jax.tree_util.tree_leaves(g32), jax.tree_util.tree_leaves((g_s, A, groups))):
