@@ -124,8 +124,8 @@ def _bucketed(leaves, y, w, pr, s0, qs, consts, side, layout, seed, warm, steps,
     yp = pad_rows(y, m, fill=np.nan, xp=xp)
     res = _solve_jit(*leaves, yp, pad(w), pad(pr), pad(s0), pad(qs), *consts, xp.asarray(warm), xp.asarray(steps, np.int32),
                      xp.asarray(side_sign(side, y.dtype)), layout=layout, seed=seed)
-    if xp is np:
-        return tuple(np.array(x)[:n] for x in res)  # writable copies
+    if xp is np:  # the device's arrays when nothing was padded; else NumPy views, sliced
+        return res if m == n else tuple(np.asarray(x)[:n] for x in res)
     return tuple(x[:n] for x in res)
 
 
@@ -482,7 +482,8 @@ def solve_keypoints(geometry: HandGeometry, points: Real[ArrayLike, "*batch 21 3
     """
     check_geometry(geometry)
     y = _check_points(points, N_KEYPOINTS, "points", "KEYPOINT_NAMES order")
-    shared_model = _keypoint_shared_model(jnp.asarray(geometry.bases, y.dtype))
+    xp = jnp if any_traced(y, geometry.bases) else np
+    shared_model = _keypoint_shared_model(xp.asarray(geometry.bases, y.dtype), xp)
     return _solve_points(geometry, y, KEYPOINT_LAYOUT, shared_model, None, "keypoints", weights, q0, wrist0, prior,
                          prior_weight, limits, max_steps, poor_fit_mm)
 
@@ -577,10 +578,10 @@ def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights
         qs = xp.clip(per_frame(check_angles(q0, "q0"), (24,), "q0", 0.0), lower[None], upper[None])
         W = per_frame(wrist0, (4, 4), "wrist0", 0.0)
         s0 = xp.concatenate([W[:, :3, :3].reshape(n, 9), W[:, :3, 3]], -1)
-    leaves = tuple(jnp.asarray(x, dtype) for x in leaves)
+    # eagerly NumPy: the compiled call transfers them, with nothing dispatched before it
+    leaves = tuple(xp.asarray(x, dtype) for x in leaves)
     y = y.reshape(n, m, 3)
-    consts = (jnp.asarray(prior_weight, dtype), jnp.asarray(lower), jnp.asarray(upper),
-              jnp.asarray(poor_fit_mm, dtype), shared_model, offsets)
+    consts = (xp.asarray(prior_weight, dtype), lower, upper, xp.asarray(poor_fit_mm, dtype), shared_model, offsets)
     # Every frame of a batch runs until the slowest is done, so a first pass stops at
     # FIRST_PASS_STEPS and only the frames still going continue, in batches of one size
     # (eager calls only: under a user's jit all frames run the full count in one pass).
@@ -588,8 +589,9 @@ def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights
     res = _bucketed(leaves, y, w, pr, s0, qs, consts, geometry.side, layout, seed_kind, warm, first, xp=xp)
     q, wrist, resid, code, iters, cost = res
     if not traced and first < max_steps:
-        again = np.flatnonzero(code == MAX_STEPS)
+        again = np.flatnonzero(np.asarray(code) == MAX_STEPS)
         if again.size:
+            q, wrist, resid, code, iters, cost = (np.array(x) for x in res)  # writable copies
             s1 = np.concatenate([wrist[again, :3, :3].reshape(-1, 9), wrist[again, :3, 3]], -1)
             parts = [_bucketed(leaves, y[c], w[c], pr[c], s1[i:i + STRAGGLER_BUCKET], q[c], consts, geometry.side,
                                layout, seed_kind, True, int(max_steps) - first, at_least=STRAGGLER_BUCKET, xp=np)
@@ -600,7 +602,8 @@ def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights
                 a[again] = b
             iters[again] += more[4]
     if not traced:
-        q, wrist, resid, code, iters, cost = (jnp.asarray(x) for x in (q, wrist, resid, code, iters, cost))
+        q, wrist, resid, code, iters, cost = (x if isinstance(x, jax.Array) else jnp.asarray(x)
+                                              for x in (q, wrist, resid, code, iters, cost))
     return KeypointSolution(q.reshape(batch + (24,)), wrist.reshape(batch + (4, 4)),
                             resid.reshape(batch + (m,)), code.reshape(batch), iters.reshape(batch),
                             cost.reshape(batch))

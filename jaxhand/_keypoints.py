@@ -104,10 +104,10 @@ KEYPOINT_LAYOUT = _Layout((0, 1), (2, 3, 4), tuple(tuple(range(5 + 4 * k, 9 + 4 
                           ((1, 2, 3), (0, 2, 3, 4)), N_KEYPOINTS)
 
 
-def _keypoint_shared_model(bases):
+def _keypoint_shared_model(bases, xp=jnp):
     """``(2, 3)`` the keypoints fixed in the wrist frame: the wrist (its origin) and the
-    thumb's base."""
-    return jnp.stack([jnp.zeros(3, bases.dtype), bases[0, :3, 3]])
+    thumb's base. ``xp``: NumPy for an eager solver call (nothing dispatched)."""
+    return xp.stack([xp.zeros(3, bases.dtype), bases[0, :3, 3]])
 
 
 def _keypoints_from_angles(thumb_lengths, finger_lengths, bases, q, side):
