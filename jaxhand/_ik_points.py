@@ -292,8 +292,8 @@ def _problem(side, frames):
         RM = [[_dot([R[a, 0], R[a, 1], R[a, 2]], [Mf[0][b], Mf[1][b], Mf[2][b]]) for b in range(3)] for a in range(3)]
         A_rr = [[_dot(RM[a], [R[b, 0], R[b, 1], R[b, 2]]) for b in range(3)] for a in range(3)]  # R M R^T
         c = Rrow(acc.m)
-        A_rt = [[0.0 * c[0], -c[2], c[1]], [c[2], 0.0 * c[0], -c[0]], [-c[1], c[0], 0.0 * c[0]]]  # [R m]x
         zero = jnp.zeros_like(acc.W)
+        A_rt = [[zero, -c[2], c[1]], [c[2], zero, -c[0]], [-c[1], c[0], zero]]  # [R m]x
         A_tt = [[acc.W if a == b else zero for b in range(3)] for a in range(3)]
         rows = [A_rr[a] + A_rt[a] for a in range(3)] + [[A_rt[b][a] for b in range(3)] + A_tt[a] for a in range(3)]
         A = jnp.stack([jnp.stack(r) for r in rows])

@@ -70,27 +70,20 @@ def chol_solve_rows(A, b):
     return cholesky_solve_rows(cholesky_rows(A), b)
 
 
-def _gram(a, b, *, over=1):
-    """``a^T b`` per element, batch last: ``(*lead, p, m, N), (*lead, q, m, N) ->
-    (*lead[over - 1:], p, q, N)``, summed over the rows and the first ``over - 1`` leading
-    axes (``over=2``: also over a group's members).
+def _member_gram(a, b):
+    """``sum_members a^T b`` per element, batch last: ``(c, p, m, N), (c, q, m, N) -> (p, q,
+    N)``, summed over the members and the rows.
 
     One product and one reduction per entry: XLA vectorises each over the batch. (The
     broadcast form, ``a[:, None] * b[None]`` reduced over ``m``, measured 5x slower, and
     XLA 0.10's CPU back end miscompiled it for ``a^T a`` with a unit member axis at batch
     16 in float32: garbage, different from run to run.)"""
-    lead = a.ndim - 3
-    axes = tuple(range(over - 1)) + (lead,)
-    return jnp.stack([jnp.stack([jnp.sum(a[..., i, :, :] * b[..., j, :, :], axes) for j in range(b.shape[-3])], -2)
-                      for i in range(a.shape[-3])], -3)
+    return jnp.stack([jnp.stack([jnp.sum(a[:, i] * b[:, j], (0, 1)) for j in range(b.shape[1])]) for i in range(a.shape[1])])
 
 
-def _gram_vec(a, v, *, over=1):
-    """``a^T v`` per element, batch last: ``(*lead, p, m, N), (*lead, m, N) ->
-    (*lead[over - 1:], p, N)`` (as ``_gram``)."""
-    lead = a.ndim - 3
-    axes = tuple(range(over - 1)) + (lead,)
-    return jnp.stack([jnp.sum(a[..., i, :, :] * v, axes) for i in range(a.shape[-3])], -2)
+def _member_gram_vec(a, v):
+    """``sum_members a^T v`` per element, batch last: ``(c, p, m, N), (c, m, N) -> (p, N)``."""
+    return jnp.stack([jnp.sum(a[:, i] * v, (0, 1)) for i in range(a.shape[1])])
 
 
 def _diag(M):
@@ -162,7 +155,7 @@ def _normal_equations(prob, s, blocks, data, lower, upper):
     parts = []
     for (g_k, B, D), x, lo, hi in zip(groups, blocks, lower, upper):
         active = ((x <= lo) & (g_k > 0)) | ((x >= hi) & (g_k < 0))
-        parts.append((g_k, B, D, (~active).astype(x.dtype), jnp.stack([D[:, i, i] for i in range(D.shape[1])], 1)))
+        parts.append((g_k, B, D, (~active).astype(x.dtype), jax.vmap(_diag)(D)))
     return g_s, A, parts
 
 
@@ -187,14 +180,15 @@ def _step(g_s, A, parts, mu):
     S = _with_diag(A, mu[None] * (_diag(A) + eps))
     rhs = g_s
     ys = []
-    for g_k, B, D, free, _c in parts:
+    for g_k, B, D, free, diag_D in parts:
         # per member (axis 0): frozen parameters get a unit row and column
-        Dd = jax.vmap(lambda Dm, fm: _with_diag(Dm * fm[:, None] * fm[None], fm * mu[None] * (_diag(Dm) + eps) + (1 - fm)))(D, free)
+        Dd = jax.vmap(lambda Dm, fm, dm: _with_diag(Dm * fm[:, None] * fm[None], fm * mu[None] * (dm + eps) + (1 - fm)))(
+            D, free, diag_D)
         Bf = B * free[:, None]  # (c, p, n, N)
         sol = jax.vmap(_spd_solve_columns)(Dd, jnp.concatenate([Bf, (g_k * free)[:, None]], 1))  # (c, p + 1, n, N)
         Y, y = sol[:, :p], sol[:, p]
-        S = S - _gram(Bf, Y, over=2)  # sum over members and block parameters
-        rhs = rhs - _gram_vec(Bf, y, over=2)
+        S = S - _member_gram(Bf, Y)  # over members and block parameters
+        rhs = rhs - _member_gram_vec(Bf, y)
         ys.append((Y, y, free))
     if p:
         ds = -_spd_solve_columns(0.5 * (S + jnp.swapaxes(S, 0, 1)), rhs[None])[0]
