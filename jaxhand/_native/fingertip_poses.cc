@@ -55,6 +55,7 @@ namespace {
 using Geometry = JaxhandGeometry;
 typedef float V __attribute__((vector_size(kB * sizeof(float))));
 typedef int32_t VI __attribute__((vector_size(kB * sizeof(int32_t))));
+typedef uint32_t VU __attribute__((vector_size(kB * sizeof(uint32_t))));
 
 // sin and cos of 16 angles: one Cody-Waite reduction by pi/2, minimax polynomials on
 // [-pi/4, pi/4]; the constants of jaxhand/_trig.py.
@@ -68,11 +69,15 @@ inline void sincos16(V x, V& sn, V& cn) {
   const V s = r + r * r2 * (-1.6666654611e-1f + r2 * (8.3321608736e-3f + r2 * -1.9515295891e-4f));
   const V c = 1.0f - 0.5f * r2 +
               r2 * r2 * (4.166664568298827e-2f + r2 * (-1.388731625493765e-3f + r2 * 2.443315711809948e-5f));
-  const VI swap = (ki & 1) != 0;
-  const V a = swap ? c : s;
-  const V b = swap ? s : c;
-  sn = ((ki & 2) != 0) ? -a : a;
-  cn = (((ki + 1) & 2) != 0) ? -b : b;
+  // selects and sign flips as bit operations on the lanes: below AVX-512, GCC lowers a
+  // 16-lane vector ``?:`` to a scalar test per lane (5x slower on an AVX2 Zen)
+  const VI swap = -(ki & 1);  // all ones where the quadrant is odd
+  const VI si = (VI)s, ci = (VI)c;
+  const VI a = (ci & swap) | (si & ~swap);
+  const VI b = (si & swap) | (ci & ~swap);
+  const VU k2 = (VU)ki;  // unsigned: shifting a negative k left is well defined
+  sn = (V)(a ^ (VI)((k2 << 30) & 0x80000000u));        // bit 1 of k: the sine changes sign
+  cn = (V)(b ^ (VI)(((k2 + 1u) << 30) & 0x80000000u));  // bit 1 of k + 1: the cosine does
 }
 
 // Store one hand's pose for one finger (16 floats). With ``stream``, non-temporal: the
@@ -101,7 +106,7 @@ inline void store16(float* __restrict out, V v, bool stream) {
 // hands, lanes: entries). Each stage swaps one bit of the row index with the same bit of
 // the lane index, pairing rows i and i + h.
 inline void transpose16(V (&r)[16]) {
-#if defined(__GNUC__) && !defined(__clang__)
+#if defined(__GNUC__) && !defined(__clang__) && defined(__AVX512F__)
   for (int h = 8; h >= 1; h /= 2) {
     VI lo, hi;
     for (int l = 0; l < 16; ++l) {
@@ -115,7 +120,8 @@ inline void transpose16(V (&r)[16]) {
       r[i + h] = __builtin_shuffle(a, b, hi);
     }
   }
-#else  // through memory (clang's shuffles need constant masks)
+#else  // through memory: clang's shuffles need constant masks, and below AVX-512 GCC splits
+       // these 16-lane two-source shuffles into scalar code (10x slower on an AVX2 Zen)
   alignas(64) float t[16][16];
   for (int i = 0; i < 16; ++i)
     for (int l = 0; l < 16; ++l) t[l][i] = r[i][l];
