@@ -1,7 +1,16 @@
-"""Shared by the benchmark scripts (run as ``python benchmarks/NAME.py``)."""
+"""Shared by the benchmark scripts (run as ``python benchmarks/NAME.py``).
+
+Each script prints its own table and, with ``--json PATH``, also writes its figures as a
+list of rows of one schema (``figure``), which ``benchmarks/run.py`` gathers into one
+table beside the issues' targets.
+"""
 
 from __future__ import annotations
 
+import json
+import math
+import os
+import tempfile
 import time
 
 
@@ -13,3 +22,41 @@ def best_of(fn, repeats: int) -> float:
         fn()
         best = min(best, time.perf_counter() - t)
     return best
+
+
+def figure(key: str, what: str, value: float, unit: str, *, batch: int | None = None, dtype: str | None = None,
+           first_s: float | None = None, compile_s: float | None = None, peer: str | None = None,
+           peer_value: float | None = None, success: float | None = None, note: str = "") -> dict:
+    """One measured figure.
+
+    ``key`` names the figure for the runner's targets (for example ``"fk.f32.1e5"``);
+    ``unit`` ends in ``/s`` for a rate (higher is better) or is a time (``"us"``, ``"ms"``,
+    ``"s"``: lower is better). ``ratio`` is how many times better than the peer measured in
+    the same run (above 1: jaxhand ahead), ``None`` without one; ``success`` the share of
+    the batch a solver answered (converged), where that is part of the figure.
+    """
+    ratio = None
+    if peer_value is not None and value and math.isfinite(peer_value) and math.isfinite(value):
+        ratio = value / peer_value if unit.endswith("/s") else peer_value / value
+    clean = lambda x: None if x is None or not math.isfinite(x) else float(x)  # noqa: E731  (JSON has no NaN)
+    return {"key": key, "what": what, "batch": batch, "dtype": dtype, "value": clean(value), "unit": unit,
+            "first_s": clean(first_s), "compile_s": clean(compile_s), "peer": peer, "peer_value": clean(peer_value),
+            "ratio": clean(ratio) if ratio is not None else None,
+            "success": clean(success) if success is not None else None, "note": note}
+
+
+def size_key(n: int) -> str:
+    """A batch size as the figures' keys spell it: 1, 1e3, 1e5 ... (other sizes as digits)."""
+    k = round(math.log10(n)) if n > 1 else 0
+    return f"1e{k}" if n > 1 and 10**k == n else str(n)
+
+
+def write_json(path: str | None, rows) -> None:
+    """Write ``rows`` to ``path`` whole or not at all (a temporary file, then a rename)."""
+    if not path:
+        return
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        json.dump(rows, fh, indent=1)
+    os.replace(tmp, path)

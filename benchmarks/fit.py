@@ -1,13 +1,14 @@
 """Fitting speed: link-length calibration on 10,000 frames of markers, and an emcee run of
 32 walkers x 5,000 steps on a 20-relation table with 10,000 frames.
 
-Run: python benchmarks/fit.py
+Run: python benchmarks/fit.py [--json PATH]
 Baselines in the same run: scipy.optimize.least_squares on the same calibration problem
 (NumPy residuals), and emcee with a plain NumPy log-probability over all frames.
 """
 
 from __future__ import annotations
 
+import argparse
 import time
 import warnings
 
@@ -20,6 +21,7 @@ import numpy as np  # noqa: E402
 import data_synth  # noqa: E402
 import fitting  # noqa: E402
 import jaxhand  # noqa: E402
+from _timing import figure, write_json  # noqa: E402
 from jaxhand import CouplingTable, Relation, coupling_table  # noqa: E402
 
 
@@ -30,7 +32,10 @@ def table20():
     return CouplingTable([*coupling_table("circular"), *extra], "circular+5")
 
 
-def main():
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--json", help="also write the figures here (benchmarks/run.py)")
+    args = ap.parse_args(argv)
     user = data_synth.sample_users(1, 3)[0]
     rec = data_synth.grasp_recording(user.geometry, "free", 10_000, seed=1)
     m, _ = data_synth.marker_positions(user.geometry, rec.q, seed=2)
@@ -86,6 +91,15 @@ def main():
           f"10,000 frames: {t_mc:.1f} s, max tau {p.tau.max():.1f} steps ({p.message}); NumPy per-frame "
           f"log-prob baseline (one 20-parameter ensemble): {t_np:.0f} s for 5,000 steps (extrapolated from 100), "
           f"{t_np / t_mc:.0f}x slower")
+    write_json(args.json, [
+        figure("calibrate_geometry.float64.1e4", "calibrate_geometry, 10,000 frames of markers (again)", again, "s",
+               batch=10_000, dtype="float64", first_s=first, peer="scipy least_squares, NumPy FK", peer_value=t_sp,
+               note=f"residual {f.residual_rms_mm['markers']:.2f} mm"),
+        figure("sample_couplings.20.1e4", "sample_couplings, 20 relations, 10,000 frames (defaults)", t_mc, "s",
+               batch=10_000, dtype="float64", peer="emcee, NumPy log-prob, one 20-parameter ensemble (5,000 steps)",
+               peer_value=t_np, success=float(p.converged),
+               note=f"max tau {p.tau.max():.1f}, {p.steps} steps: {p.message}"),
+    ])
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Fingertip poses per second: jaxhand side by side with a vectorised NumPy DH chain.
 
-Run: python benchmarks/fk.py [--sizes 1 1000 100000 1000000] [--repeats 5]
+Run: python benchmarks/fk.py [--sizes 1 1000 100000 1000000] [--repeats 5] [--json PATH]
 
 Compile time (lowering and compiling for a new shape, ahead of time) is reported apart
 from the steady state; "first call" is the first public call for that shape, compile and
@@ -24,7 +24,7 @@ jax.config.update("jax_enable_x64", True)  # so float64 can be measured too; flo
 import jaxhand  # noqa: E402
 from jaxhand import _native_kernel  # noqa: E402
 from jaxhand._fk import _fingertip_poses_core, _poses_closed_form  # noqa: E402
-from _timing import best_of  # noqa: E402
+from _timing import best_of, figure, size_key, write_json  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from oracle import tip_poses  # noqa: E402  (the vectorised NumPy DH chain)
@@ -34,6 +34,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--sizes", type=int, nargs="+", default=[1, 1000, 100_000, 1_000_000])
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--json", help="also write the figures here (benchmarks/run.py)")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     status = _native_kernel.native_kernel_status()
@@ -71,6 +72,18 @@ def main(argv=None):
     for d, n, c, f, a, b, r, x in rows:
         xs = f"{x:12.3e}" if np.isfinite(x) else f"{'-':>12s}"
         print(f"{d:8s} {n:9d} {c:10.3f} {f:8.3f} {a:11.3e} {b:10.3e} {r:6.1f} {xs}")
+    figures = []
+    kernel = "native kernel" if status.available else "XLA path (no native kernel)"
+    for d, n, c, f, a, b, _r, x in rows:
+        what = f"FK fingertip poses, {kernel if d == 'float32' else 'XLA path'}"
+        peer = "NumPy DH chain"
+        if n == 1:  # one hand: the time of a call is the figure
+            figures.append(figure(f"fk.{d}.1", what, 1e6 / a, "us", batch=1, dtype=d, first_s=f, compile_s=c,
+                                  peer=peer, peer_value=1e6 / b))
+        else:
+            figures.append(figure(f"fk.{d}.{size_key(n)}", what, a, "hands/s", batch=n, dtype=d,
+                                  first_s=f, compile_s=c, peer=peer, peer_value=b))
+    write_json(args.json, figures)
 
 
 if __name__ == "__main__":

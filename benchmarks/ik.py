@@ -1,6 +1,6 @@
 """IK throughput and success: jaxhand's analytic IK and solve_ik beside established solvers.
 
-Run: python benchmarks/ik.py [--sizes 1 1000 100000] [--baseline-solves 300]
+Run: python benchmarks/ik.py [--sizes 1 1000 100000] [--baseline-solves 300] [--json PATH]
 Baselines in the same run, per index-finger position solve: roboticstoolbox's C++
 ``ets().ik_LM``, pinocchio's damped-least-squares CLIK loop on the hand exported by
 ``jaxhand.export.to_urdf`` (both if installed: ``pip install -e ".[bench]"``) and scipy's
@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxhand
-from _timing import best_of
+from _timing import best_of, figure, size_key, write_json
 
 
 def _scipy_index_solves(hand, targets, q0, n):
@@ -109,6 +109,7 @@ def main(argv=None):
     ap.add_argument("--sizes", type=int, nargs="+", default=[1, 1000, 100_000])
     ap.add_argument("--baseline-solves", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--json", help="also write the figures here (benchmarks/run.py)")
     args = ap.parse_args(argv)
     rng = np.random.default_rng(0)
     hand64 = jaxhand.HandGeometry.default()
@@ -150,6 +151,26 @@ def main(argv=None):
     for name, t in (("scipy", sp_t), ("roboticstoolbox", rtb_t), ("pinocchio CLIK", pin_t)):
         if t is not None:
             print(f"solve_ik positions at batch {big[1]}: {t * 1e3 / big[5]:.1f}x faster per finger than {name}")
+    # the peer for position solves: the fastest baseline measured, five fingers a hand
+    peers = [(t, name) for t, name in ((rtb_t, rtb_name), (pin_t, pin_name), (sp_t, "scipy least_squares"))
+             if t is not None]
+    peer_t, peer_name = min(peers)
+    figures = []
+    keys = {"analytic_ik (poses)": "analytic_ik", "solve_ik positions": "solve_ik.positions",
+            "solve_ik poses": "solve_ik.poses"}
+    for label, n, first, rate, ok, _per in rows:
+        peer = dict(peer=f"{peer_name}, 5 fingers one at a time") if label == "solve_ik positions" else {}
+        if n == 1:
+            if peer:
+                peer["peer_value"] = 5 * peer_t * 1e6
+            figures.append(figure(f"{keys[label]}.float32.1", label, 1e6 / rate, "us", batch=1, dtype="float32",
+                                  first_s=first, success=ok, **peer))
+        else:
+            if peer:
+                peer["peer_value"] = 1 / (5 * peer_t)
+            figures.append(figure(f"{keys[label]}.float32.{size_key(n)}", label, rate, "hands/s", batch=n,
+                                  dtype="float32", first_s=first, success=ok, **peer))
+    write_json(args.json, figures)
 
 
 if __name__ == "__main__":

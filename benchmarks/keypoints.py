@@ -1,6 +1,6 @@
 """Keypoints -> joint angles: jaxhand's solve_keypoints beside scipy's least_squares.
 
-Run: python benchmarks/keypoints.py [--sizes 1 1000 10000] [--baseline-frames 50] [--float32]
+Run: python benchmarks/keypoints.py [--sizes 1 1000 10000] [--baseline-frames 30] [--float32] [--json PATH]
 Synthetic frames (random postures within the limits, a random rigid frame, 1 mm noise).
 The baseline in the same run fits the same 30 unknowns per frame (wrist rotation vector,
 translation, 24 bounded angles) with ``scipy.optimize.least_squares`` (trust-region
@@ -20,7 +20,7 @@ import jax
 import numpy as np
 
 import jaxhand
-from _timing import best_of
+from _timing import best_of, figure, size_key, write_json
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import oracle  # noqa: E402
@@ -81,18 +81,20 @@ def _scipy_fit(g, y, n):
     return (time.perf_counter() - t) / n, np.median(errs)
 
 
-def main() -> None:
+def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--sizes", type=int, nargs="+", default=[1, 1000, 10000])
     ap.add_argument("--baseline-frames", type=int, default=30)
     ap.add_argument("--float32", action="store_true")
-    args = ap.parse_args()
+    ap.add_argument("--json", help="also write the figures here (benchmarks/run.py)")
+    args = ap.parse_args(argv)
     if not args.float32:
         jax.config.update("jax_enable_x64", True)
     dtype = np.float32 if args.float32 else np.float64
     print(f"solve_keypoints, {dtype.__name__}, {jax.devices()[0].platform}")
     base_s, base_res = _scipy_fit(*_frames(args.baseline_frames, 1)[::2], args.baseline_frames)
     print(f"scipy least_squares (per frame): {base_s * 1e3:.1f} ms/frame, median residual {base_res:.2f} mm")
+    figures = []
     for n in args.sizes:
         g, q, y = _frames(n)
         g, y = g.astype(dtype), y.astype(dtype)
@@ -105,6 +107,16 @@ def main() -> None:
         print(f"batch {n:6d}: first call {first:6.2f} s; {n / steady:9.0f} frames/s ({steady / n * 1e3:.3f} ms/frame; "
               f"{base_s / (steady / n):.1f}x scipy); angle error {rms:.2f} deg RMS; "
               f"{np.mean(np.asarray(sol.result) == 0) * 100:.1f} % converged")
+        d = np.dtype(dtype).name
+        common = dict(batch=n, dtype=d, first_s=first, peer="scipy least_squares, one frame at a time",
+                      success=float(np.mean(np.asarray(sol.result) == 0)), note=f"angle error {rms:.2f} deg RMS")
+        if n == 1:
+            figures.append(figure(f"keypoints.{d}.1", "solve_keypoints (21 keypoints)", steady * 1e3, "ms",
+                                  peer_value=base_s * 1e3, **common))
+        else:
+            figures.append(figure(f"keypoints.{d}.{size_key(n)}", "solve_keypoints (21 keypoints)", n / steady,
+                                  "frames/s", peer_value=1 / base_s, **common))
+    write_json(args.json, figures)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Reconstruction plus fingertip error, frames per second, beside a NumPy baseline.
 
-Run: python benchmarks/reconstruct.py [--sizes 1000 100000 1000000]
+Run: python benchmarks/reconstruct.py [--sizes 1000 100000 1000000] [--json PATH]
      python benchmarks/reconstruct.py --file-frames 10000000   # streams a 10M-frame CSV
 The in-memory table compares jaxhand.reconstruct (float32, jitted) with the same
 computation in NumPy (expand, then a vectorised DH chain for both postures). The file
@@ -26,18 +26,21 @@ import jaxhand
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from oracle import tip_poses  # noqa: E402
+from _timing import figure, size_key, write_json  # noqa: E402
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 100_000, 1_000_000])
     ap.add_argument("--file-frames", type=int, default=0, help="also stream a CSV with this many frames")
+    ap.add_argument("--json", help="also write the figures here (benchmarks/run.py)")
     args = ap.parse_args(argv)
     hand = jaxhand.HandGeometry.default().astype(jnp.float32)
     d = jaxhand.reduced_description("circular-9")
     arrs = tuple(np.asarray(x, np.float32) for x in (hand.thumb_lengths, hand.finger_lengths, hand.bases))
     rng = np.random.default_rng(0)
     print(f"{'batch':>9s} {'first s':>8s} {'jaxhand frames/s':>17s} {'numpy frames/s':>15s} {'ratio':>6s}")
+    figures = []
     for n in args.sizes:
         q = np.clip(np.asarray(d.expand(rng.uniform(0, 0.5, (n, 9)))) + rng.normal(0, 0.03, (n, 24)),
                     *jaxhand.joint_limits()).astype(np.float32)
@@ -57,6 +60,10 @@ def main(argv=None):
         _err = np.linalg.norm(tip_poses(*arrs, q[:m])[..., :3, 3] - tip_poses(*arrs, q_rec)[..., :3, 3], axis=-1)
         t_np = (time.perf_counter() - t0) / m
         print(f"{n:9d} {first:8.2f} {n / best:17.3e} {1 / t_np:15.3e} {(1 / t_np and (n / best) * t_np):6.1f}")
+        figures.append(figure(f"reconstruct.float32.{size_key(n)}", "reconstruct circular-9 + fingertip errors",
+                              n / best, "frames/s", batch=n, dtype="float32", first_s=first, peer="NumPy",
+                              peer_value=1 / t_np))
+    write_json(args.json, figures)
     if args.file_frames:
         from jaxhand.io import write_postures_csv
 
