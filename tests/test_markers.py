@@ -16,7 +16,10 @@ import oracle
 from jaxhand._compile import jit  # jaxhand's compiler options: half the compile time
 from jaxhand.io import read_qualisys_tsv
 
-NAMES = ["hand_top", "hand_left", "hand_right"] + [f"{f}_{p}" for f in jaxhand.FINGERS for p in ("middle", "tip")]
+# the glove markers in the order of the shared Qualisys recording: the same layout, so the
+# synthetic fit and the real one (tests/test_real_data.py) share their compiled programs
+NAMES = ["hand_top", "hand_left", "hand_right", "thumb_tip", "thumb_middle", "little_tip", "little_middle", "ring_tip",
+         "ring_middle", "middle_middle", "middle_tip", "index_tip", "index_middle"]
 # each link's DH frame in forward_kinematics' 24 frames
 FRAME = {"thumb_L1": 1, "thumb_L2": 2, "thumb_L3": 3}
 FRAME.update({f"{f}_L{i}": 4 + 5 * k + j for k, f in enumerate(jaxhand.FINGERS[1:])
