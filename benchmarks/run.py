@@ -110,16 +110,17 @@ def fmt(x) -> str:
 
 
 def table(rows: list[dict]) -> str:
-    head = (f"{'figure':56s} {'jaxhand':>9s} {'unit':8s} {'peer':>9s} {'ratio':>7s} {'ok %':>6s} {'compile s':>9s} {'first s':>7s} "
+    head = (f"{'figure':64s} {'jaxhand':>9s} {'unit':8s} {'peer':>9s} {'ratio':>7s} {'ok %':>6s} {'compile s':>9s} {'first s':>7s} "
             f"{'target':>18s} {'':7s} peer")
     lines = [head, "-" * len(head)]
     for r in rows:
-        what = f"{r['what']} [{r['batch']}]" if r["batch"] is not None else r["what"]
+        where = ", ".join(str(x) for x in (r["dtype"], r["batch"]) if x is not None)
+        what = f"{r['what']} [{where}]" if where else r["what"]
         ok = "-" if r["success"] is None else f"{r['success'] * 100:.1f}"
         first = r["first_s"]
         compile_s = "-" if r["compile_s"] is None else f"{r['compile_s']:.2f}"
         first_s = "-" if first is None else f"{first:.2f}" + ("" if first < FIRST_CALL_TARGET_S else "*")
-        lines.append(f"{what[:56]:56s} {fmt(r['value']):>9s} {r['unit']:8s} {fmt(r['peer_value']):>9s} "
+        lines.append(f"{what[:64]:64s} {fmt(r['value']):>9s} {r['unit']:8s} {fmt(r['peer_value']):>9s} "
                      f"{fmt(r['ratio']):>7s} {ok:>6s} {compile_s:>9s} {first_s:>7s} {target_text(r['key']):>18s} {verdict(r):7s} "
                      f"{r['peer'] or ''}")
     lines.append(f"* first call over the {FIRST_CALL_TARGET_S:g} s target (compile included, a fresh process)")
