@@ -2,7 +2,7 @@
 //
 // The same closed form as jaxhand/_fk.py (_chain_closed_form and _in_wrist_frame), with
 // the sine/cosine of jaxhand/_trig.py, written on GCC/Clang vector types so that the
-// compiler keeps 16 hands in each SIMD register. XLA's CPU code generator emits the
+// compiler keeps one hand per lane of a SIMD register (16 with AVX-512, 8 below). XLA's CPU code generator emits the
 // (N, 5, 4, 4) output as a scalar interleaving loop and stops at 5-9 million poses/s
 // here; this kernel writes each hand's 80 floats contiguously and splits the batch over
 // XLA's intra-op thread pool (docs/benchmarks.md).
@@ -29,7 +29,7 @@
 
 namespace {
 
-constexpr int kB = 16;          // hands per block: one AVX-512 register of float32
+constexpr int kB = 16;          // hands per block of the dispatcher (a multiple of every variant's kL)
 constexpr int kJ = 24;          // joint angles per hand
 constexpr int kOut = 80;        // 5 fingers x 4 x 4 floats per hand
 constexpr int64_t kChunkBlocks = 64;  // blocks per task handed to a thread
@@ -53,13 +53,21 @@ struct JaxhandGeometry {
 namespace {
 
 using Geometry = JaxhandGeometry;
-typedef float V __attribute__((vector_size(kB * sizeof(float))));
-typedef int32_t VI __attribute__((vector_size(kB * sizeof(int32_t))));
-typedef uint32_t VU __attribute__((vector_size(kB * sizeof(uint32_t))));
+// hands per block in this variant: one register of float32 lanes (16 with AVX-512; 8
+// below it, where a 16-lane vector is two registers and the 48 live angle vectors spill)
+#if defined(__AVX512F__)
+constexpr int kL = 16;
+#else
+constexpr int kL = 8;
+#endif
+static_assert(kB % kL == 0, "the dispatcher's chunks hold whole blocks");
+typedef float V __attribute__((vector_size(kL * sizeof(float))));
+typedef int32_t VI __attribute__((vector_size(kL * sizeof(int32_t))));
+typedef uint32_t VU __attribute__((vector_size(kL * sizeof(uint32_t))));
 
-// sin and cos of 16 angles: one Cody-Waite reduction by pi/2, minimax polynomials on
+// sin and cos of kL angles: one Cody-Waite reduction by pi/2, minimax polynomials on
 // [-pi/4, pi/4]; the constants of jaxhand/_trig.py.
-inline void sincos16(V x, V& sn, V& cn) {
+inline void sincos_lanes(V x, V& sn, V& cn) {
   const V t = x * 0.636619772367581343f + 0.5f;
   VI ki = __builtin_convertvector(t, VI);        // truncates towards zero ...
   ki += (t < __builtin_convertvector(ki, V));    // ... so step down where t < 0 (true is -1)
@@ -83,30 +91,28 @@ inline void sincos16(V x, V& sn, V& cn) {
 // Store one hand's pose for one finger (16 floats). With ``stream``, non-temporal: the
 // 32 MB of a 1e5 batch would otherwise be read into the cache before being overwritten,
 // doubling the memory traffic (small batches stay in the cache for the next op instead).
-inline void store16(float* __restrict out, V v, bool stream) {
+inline void store16(float* __restrict out, const float* __restrict src, bool stream) {
 #if defined(__AVX512F__)
   if (stream) {
-    _mm512_stream_ps(out, (__m512)v);
+    _mm512_stream_ps(out, _mm512_load_ps(src));
     return;
   }
 #elif defined(__AVX__)
   if (stream) {
-    __m256 lo, hi;
-    std::memcpy(&lo, &v, 32);
-    std::memcpy(&hi, reinterpret_cast<const char*>(&v) + 32, 32);
-    _mm256_stream_ps(out, lo);
-    _mm256_stream_ps(out + 8, hi);
+    _mm256_stream_ps(out, _mm256_load_ps(src));
+    _mm256_stream_ps(out + 8, _mm256_load_ps(src + 8));
     return;
   }
 #endif
-  std::memcpy(out, &v, sizeof(V));
+  std::memcpy(out, src, 16 * sizeof(float));
 }
 
 // In-register transpose of a 16 x 16 tile (rows: pose entries, lanes: hands -> rows:
 // hands, lanes: entries). Each stage swaps one bit of the row index with the same bit of
 // the lane index, pairing rows i and i + h.
-inline void transpose16(V (&r)[16]) {
 #if defined(__GNUC__) && !defined(__clang__) && defined(__AVX512F__)
+#define JAXHAND_REGISTER_TRANSPOSE 1
+inline void transpose16(V (&r)[16]) {
   for (int h = 8; h >= 1; h /= 2) {
     VI lo, hi;
     for (int l = 0; l < 16; ++l) {
@@ -120,19 +126,14 @@ inline void transpose16(V (&r)[16]) {
       r[i + h] = __builtin_shuffle(a, b, hi);
     }
   }
-#else  // through memory: clang's shuffles need constant masks, and below AVX-512 GCC splits
-       // these 16-lane two-source shuffles into scalar code (10x slower on an AVX2 Zen)
-  alignas(64) float t[16][16];
-  for (int i = 0; i < 16; ++i)
-    for (int l = 0; l < 16; ++l) t[l][i] = r[i][l];
-  std::memcpy(r, t, sizeof(t));
-#endif
 }
+#endif  // else through memory (poses_block): clang's shuffles need constant masks, and
+        // below AVX-512 GCC turns two-source shuffles into scalar code
 
-// 16 hands: q (16 x 24, row-major) -> out (16 x 80, row-major).
+// kL hands: q (kL x 24, row-major) -> out (kL x 80, row-major).
 void poses_block(const float* __restrict q, float* __restrict out, const Geometry& g, bool stream) {
-  alignas(64) float cols[kJ][kB];
-  for (int i = 0; i < kB; ++i)
+  alignas(64) float cols[kJ][kL];
+  for (int i = 0; i < kL; ++i)
     for (int j = 0; j < kJ; ++j) cols[j][i] = q[i * kJ + j];
   V s[kJ], c[kJ];
   {
@@ -146,7 +147,7 @@ void poses_block(const float* __restrict q, float* __restrict out, const Geometr
       a[o + 3] += a[o + 2];
       a[o + 4] += a[o + 3];
     }
-    for (int j = 0; j < kJ; ++j) sincos16(a[j], s[j], c[j]);
+    for (int j = 0; j < kJ; ++j) sincos_lanes(a[j], s[j], c[j]);
   }
   const V zero = V{} + 0.0f;
   for (int f = 0; f < 5; ++f) {
@@ -182,23 +183,30 @@ void poses_block(const float* __restrict q, float* __restrict out, const Geometr
       p[2] = -p[2];
     }
     const float(*B)[4] = g.bases[f];
-    V E[16];  // the 4 x 4 pose, row-major, each entry over the 16 hands
+    V E[16];  // the 4 x 4 pose, row-major, each entry over the block's kL hands
     for (int r = 0; r < 3; ++r) {
       for (int j = 0; j < 3; ++j) E[r * 4 + j] = B[r][0] * R[0][j] + B[r][1] * R[1][j] + B[r][2] * R[2][j];
       E[r * 4 + 3] = B[r][3] + B[r][0] * p[0] + B[r][1] * p[1] + B[r][2] * p[2];
     }
     E[12] = zero; E[13] = zero; E[14] = zero; E[15] = zero + 1.0f;
+#if defined(JAXHAND_REGISTER_TRANSPOSE)
     transpose16(E);  // E[i]: hand i's pose
-    for (int i = 0; i < kB; ++i) store16(out + i * kOut + f * 16, E[i], stream);
+    for (int i = 0; i < kL; ++i) store16(out + i * kOut + f * 16, reinterpret_cast<const float*>(&E[i]), stream);
+#else
+    alignas(64) float t[kL][16];  // t[i]: hand i's pose
+    for (int e = 0; e < 16; ++e)
+      for (int i = 0; i < kL; ++i) t[i][e] = E[e][i];
+    for (int i = 0; i < kL; ++i) store16(out + i * kOut + f * 16, t[i], stream);
+#endif
   }
 }
 
 void poses_range(const float* q, float* out, int64_t begin, int64_t end, const Geometry& g, bool stream) {
   int64_t i = begin;
-  for (; i + kB <= end; i += kB) poses_block(q + i * kJ, out + i * kOut, g, stream);
+  for (; i + kL <= end; i += kL) poses_block(q + i * kJ, out + i * kOut, g, stream);
   if (i < end) {
-    alignas(64) float qb[kB * kJ] = {0.0f};
-    alignas(64) float ob[kB * kOut];
+    alignas(64) float qb[kL * kJ] = {0.0f};
+    alignas(64) float ob[kL * kOut];
     const int64_t m = end - i;
     std::memcpy(qb, q + i * kJ, sizeof(float) * m * kJ);
     poses_block(qb, ob, g, false);
