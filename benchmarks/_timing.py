@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 import time
+
+from jaxhand.io import atomic_output
 
 
 def best_of(fn, repeats: int) -> float:
@@ -41,8 +41,7 @@ def figure(key: str, what: str, value: float, unit: str, *, batch: int | None = 
     clean = lambda x: None if x is None or not math.isfinite(x) else float(x)  # noqa: E731  (JSON has no NaN)
     return {"key": key, "what": what, "batch": batch, "dtype": dtype, "value": clean(value), "unit": unit,
             "first_s": clean(first_s), "compile_s": clean(compile_s), "peer": peer, "peer_value": clean(peer_value),
-            "ratio": clean(ratio) if ratio is not None else None,
-            "success": clean(success) if success is not None else None, "note": note}
+            "ratio": clean(ratio), "success": clean(success), "note": note}
 
 
 def size_key(n: int) -> str:
@@ -52,11 +51,8 @@ def size_key(n: int) -> str:
 
 
 def write_json(path: str | None, rows) -> None:
-    """Write ``rows`` to ``path`` whole or not at all (a temporary file, then a rename)."""
+    """Write ``rows`` to ``path`` whole or not at all (``jaxhand.io.atomic_output``)."""
     if not path:
         return
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
+    with atomic_output(path) as fh:
         json.dump(rows, fh, indent=1)
-    os.replace(tmp, path)

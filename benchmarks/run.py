@@ -78,6 +78,12 @@ def machine() -> dict:
             "native_kernel": jaxhand.native_kernel_status().available}
 
 
+def header(info: dict) -> str:
+    """The table's first line: when and on what it ran (``machine()``)."""
+    return (f"{info['date']}: {info['cpu']}, {info['cores']} cores; jaxhand {info['jaxhand']}, jax {info['jax']} "
+            f"({info['backend']}; native kernel {'in use' if info['native_kernel'] else 'not in use'})")
+
+
 def verdict(row: dict) -> str:
     """'met', 'NOT met' or '' (no target) for one figure."""
     target = TARGETS.get(row["key"])
@@ -104,8 +110,6 @@ def target_text(key: str) -> str:
 def fmt(x) -> str:
     if x is None:
         return "-"
-    if abs(x) >= 1e4:
-        return f"{x:.3g}"
     return f"{x:.3g}" if abs(x) >= 10 else f"{x:.2f}"
 
 
@@ -154,9 +158,7 @@ def main(argv=None) -> int:
                 continue
             rows += json.loads(out.read_text())
     info = machine()
-    print(f"\n{info['date']}: {info['cpu']}, {info['cores']} cores; jaxhand {info['jaxhand']}, jax {info['jax']} "
-          f"({info['backend']}; native kernel {'in use' if info['native_kernel'] else 'not in use'})"
-          + (" [--quick: sizes too small to quote]" if args.quick else ""))
+    print("\n" + header(info) + (" [--quick: sizes too small to quote]" if args.quick else ""))
     print(table(rows))
     if failed:
         print("FAILED: " + ", ".join(failed))

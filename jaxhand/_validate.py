@@ -86,7 +86,7 @@ def _summary(x, limit):
 def as_float_array(x, name: str):
     """``x`` as a floating JAX array (integers become the default float dtype)."""
     if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.floating):
-        return x  # already one: the conversions below cost a one-hand call ~20 us
+        return x  # already one: the conversions below cost a one-hand call ~30 us
     if not isinstance(x, jax.Array):
         x = np.asarray(x)
         if x.dtype == object or not (np.issubdtype(x.dtype, np.number) or x.dtype == bool):
