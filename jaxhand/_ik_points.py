@@ -585,7 +585,10 @@ def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights
     # Every frame of a batch runs until the slowest is done, so a first pass stops at
     # FIRST_PASS_STEPS and only the frames still going continue, in batches of one size
     # (eager calls only: under a user's jit all frames run the full count in one pass).
-    first = int(max_steps) if traced else min(int(max_steps), FIRST_PASS_STEPS)
+    # A batch smaller than that size runs in one pass too: a second pass would cost it a
+    # second program (compiling takes seconds) and more frames of work than it has.
+    one_pass = traced or bucket_size(n) < STRAGGLER_BUCKET
+    first = int(max_steps) if one_pass else min(int(max_steps), FIRST_PASS_STEPS)
     res = _bucketed(leaves, y, w, pr, s0, qs, consts, geometry.side, layout, seed_kind, warm, first, xp=xp)
     q, wrist, resid, code, iters, cost = res
     if not traced and first < max_steps:
