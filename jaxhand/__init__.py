@@ -84,6 +84,10 @@ from ._ik_solve import RESULT_NAMES, IKResult, solve_ik  # noqa: E402
 
 __all__ += ["AnalyticIKResult", "IKResult", "RESULT_NAMES", "analytic_ik", "solve_ik"]
 
+from ._realtime import RealTimeHand  # noqa: E402
+
+__all__ += ["RealTimeHand"]
+
 from ._bucket import bucket_size  # noqa: E402
 from ._ik_points import KeypointSolution, solve_keypoints, solve_markers  # noqa: E402
 from ._markers import SEGMENTS, MarkerSet, marker_positions  # noqa: E402

@@ -31,6 +31,7 @@ LIBRARY_STEM = "_fingertip_poses"
 TARGET = "jaxhand_fingertip_poses_f32"
 _SYMBOL = "JaxhandFingertipPosesF32"
 _VARIANT_SYMBOL = "JaxhandFingertipPosesVariant"
+_CHECKED_SYMBOL = "JaxhandPosesChecked"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,6 +50,7 @@ class NativeKernelStatus:
 
 _lock = threading.Lock()
 _status: NativeKernelStatus | None = None
+_library: ctypes.CDLL | None = None  # the loaded kernel, when available
 
 
 def library_path() -> Path:
@@ -87,6 +89,8 @@ def _load(library: Path) -> NativeKernelStatus:
         variant_of.restype = ctypes.c_char_p
         variant = variant_of().decode()
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(getattr(lib, _SYMBOL)), platform="cpu")
+        global _library
+        _library = lib
     except (OSError, AttributeError) as e:  # a damaged or foreign file: the XLA path, with the reason
         return NativeKernelStatus(False, f"load failed: {type(e).__name__}: {e}")
     built = f"built at install with {record.get('compiler_version') or record.get('compiler')}"
@@ -111,3 +115,39 @@ def native_kernel_status() -> NativeKernelStatus:
 
 def available() -> bool:
     return native_kernel_status().available
+
+
+class KernelGeometry(ctypes.Structure):
+    """The kernel's ``JaxhandGeometry``: float32 link lengths, the top three rows of the
+    five base transforms, and the side."""
+
+    _fields_ = [("thumb", ctypes.c_float * 3), ("fingers", ctypes.c_float * 16), ("bases", ctypes.c_float * 60),
+                ("left", ctypes.c_bool)]
+
+
+def kernel_geometry(thumb_lengths, finger_lengths, bases, left: bool) -> KernelGeometry:
+    """A ``KernelGeometry`` from ``(3,)``, ``(4, 4)`` and ``(5, 4, 4)`` arrays (metres)."""
+    import numpy as np
+
+    g = KernelGeometry()
+    g.thumb[:] = np.asarray(thumb_lengths, np.float32).ravel().tolist()
+    g.fingers[:] = np.asarray(finger_lengths, np.float32).ravel().tolist()
+    g.bases[:] = np.asarray(bases, np.float32)[:, :3, :].ravel().tolist()
+    g.left = bool(left)
+    return g
+
+
+def poses_checked():
+    """The kernel as a plain C function for callers outside XLA, ``f(q, out, n,
+    geometry, limit) -> int``: ``n`` hands from float32 ``(n, 24)`` to ``(n, 5, 4, 4)``
+    buffers (pointers), a ``KernelGeometry``, on the calling thread; it returns the flat
+    index of the first angle that is NaN or beyond ``limit`` (then computes nothing), else
+    -1; a negative ``limit`` checks nothing. None where the kernel is not in use (``native_kernel_status`` says why)."""
+    if not available() or _library is None:
+        return None
+    fn = getattr(_library, _CHECKED_SYMBOL, None)
+    if fn is None:  # a library built before this entry point: rebuilt by the next install
+        return None
+    fn.restype = ctypes.c_int64
+    fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.POINTER(KernelGeometry), ctypes.c_float]
+    return fn

@@ -29,11 +29,6 @@ PRESETS = ("circular-9", "prismatic-9", "circular-6", "prismatic-6")
 DESCRIPTION_FORMAT = "jaxhand-description"
 
 
-def _lead(x, ndim):
-    """Give a (24,) vector explicit leading axes (rank promotion stays explicit)."""
-    return jnp.reshape(x, (1,) * (ndim - 1) + x.shape)
-
-
 @jax.tree_util.register_pytree_node_class
 class ReducedDescription:
     """A k-DoF description of the 24-DoF hand.
@@ -203,15 +198,21 @@ class ReducedDescription:
         return _project(self, q, method)
 
 
-@jit
-def _expand(desc, z):
-    A = desc.matrix.astype(z.dtype)
-    return z @ A.T + _lead(desc.offset.astype(z.dtype), z.ndim)
+def _expand_affine(desc, z, xp=jnp):
+    """``q = A z + offset`` in the dtype of ``z``; ``xp`` NumPy for NumPy arrays
+    (``RealTimeHand``), ``jax.numpy`` otherwise."""
+    A = xp.asarray(desc.matrix).astype(z.dtype)
+    return z @ A.T + xp.asarray(desc.offset).astype(z.dtype).reshape((1,) * (z.ndim - 1) + (-1,))
 
 
-@jit
-def _project_lstsq(desc, q):
-    return (q - _lead(desc.offset.astype(q.dtype), q.ndim)) @ desc.pinv.astype(q.dtype).T
+def _project_affine(desc, q, xp=jnp):
+    """``z = pinv(A) (q - offset)``, the least-squares inverse of ``_expand_affine``."""
+    offset = xp.asarray(desc.offset).astype(q.dtype).reshape((1,) * (q.ndim - 1) + (-1,))
+    return (q - offset) @ xp.asarray(desc.pinv).astype(q.dtype).T
+
+
+_expand = jit(_expand_affine, static_argnames="xp")
+_project_lstsq = jit(_project_affine, static_argnames="xp")
 
 
 def _project(desc, q, method):
@@ -294,7 +295,7 @@ def _reconstruct_step(thumb_lengths, finger_lengths, bases, desc, lower, upper, 
     lead = q.shape[:-1]
     dtype = q.dtype
     flat = q.reshape(-1, N_JOINTS)
-    z = flat[:, desc.indices] if method == "select" else _project_lstsq.__wrapped__(desc, flat)
+    z = flat[:, desc.indices] if method == "select" else _project_affine(desc, flat)
     A, off = desc.matrix.astype(dtype), desc.offset.astype(dtype)
     q_rec = z @ A.T + off[None, :]
     refT = flat.T

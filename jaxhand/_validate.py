@@ -112,7 +112,14 @@ def check_angles(q, name: str = "q", n: int = N_JOINTS, limit: float = np.pi, al
         raise ValueError(
             f"{name} must have shape (..., {n}) (one angle per joint, radians), got shape {tuple(q.shape)}"
         )
-    deg_msg = f"{name} has angles beyond pi: they look like degrees; the API takes radians (use numpy.radians)"
+    return check_angle_values(q, name, limit, allow_missing)
+
+
+def check_angle_values(q, name: str = "q", limit: float = np.pi, allow_missing: bool = False):
+    """``check_angles``' value checks alone, for a float array (JAX or NumPy: a NumPy
+    array stays one)."""
+    deg_msg = f"{name} has angles beyond {'pi' if limit == np.pi else f'{limit:g}'}: they look like degrees; " \
+              "the API takes radians (use numpy.radians)"
     return _check_values(q, name, limit, allow_missing, "posture", deg_msg, "largest |angle|")
 
 

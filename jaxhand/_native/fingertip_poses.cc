@@ -341,4 +341,17 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandFingertipPosesF32, FingertipPosesF32,
 // Which variant this CPU runs ("avx512f", "avx2" or "generic"), for jaxhand info.
 extern "C" const char* JaxhandFingertipPosesVariant() { return variant().name; }
 
+// n hands on the calling thread, with the variant this CPU runs, for callers outside XLA
+// (jaxhand.RealTimeHand: one hand per call, where a custom call's dispatch costs more
+// than the hand). Every angle is checked first: the index of the first that is NaN or
+// beyond `limit` (degrees passed as radians) is returned and nothing is computed; -1
+// when all are fine. A negative `limit` checks nothing (jaxhand.value_checks(False)).
+extern "C" int64_t JaxhandPosesChecked(const float* q, float* out, int64_t n, const JaxhandGeometry* g, float limit) {
+  if (limit >= 0.0f)
+    for (int64_t i = 0; i < n * kJ; ++i)
+      if (!(std::fabs(q[i]) <= limit)) return i;
+  variant().range(q, out, 0, n, g, 0);
+  return -1;
+}
+
 #endif  // JAXHAND_VARIANT

@@ -1,0 +1,219 @@
+"""One hand at a time, in microseconds: ``RealTimeHand``.
+
+A teleoperation or haptics loop runs at 100 Hz to 1 kHz and asks for one hand per
+frame, from NumPy. Every public function pays its checks, its conversions and JAX's
+dispatch on every call: on the project's 2-core machine 45-115 us for fingertip poses,
+0.4 ms for ``analytic_ik`` and 2.5 ms for ``solve_ik`` at batch 1, most of it around
+the compiled work (docs/benchmarks.md). ``RealTimeHand`` pays them once per hand:
+
+* fingertip poses and positions call the native kernel (``native_kernel_status``) as a
+  plain C function on preallocated float32 buffers, on the calling thread; where the
+  kernel is not in use, an ahead-of-time compiled XLA program of the same closed form;
+* ``analytic_ik`` and ``solve_ik`` are the public functions traced once per input shape
+  and compiled ahead of time (``jax.jit(...).lower(...).compile()``), so a call is the
+  compiled program alone, without re-checking the geometry or JAX's cache lookups;
+* ``project`` and ``expand`` (a reduced description) are its affine maps in NumPy (the
+  same code as the public methods', run on NumPy arrays).
+
+Inputs are NumPy (or anything ``numpy.asarray`` takes), float32, one hand ``(24,)`` or a
+batch ``(n, 24)``; outputs are NumPy float32, fresh arrays. The value checks (NaN,
+degrees) are the public functions' (``value_checks``), read on the host. Results agree
+with the public functions in float32 (tests/test_realtime.py).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import threading
+
+import jax
+import numpy as np
+from jaxtyping import ArrayLike, Real
+
+from ._compile import jit
+from ._fk import fingertip_poses
+from ._geometry import HandGeometry, check_geometry
+from ._ik_analytic import AnalyticIKResult, analytic_ik
+from ._ik_solve import IKResult, solve_ik
+from ._names import N_JOINTS
+from ._reduced import ReducedDescription, _expand_affine, _project_affine
+from ._native_kernel import kernel_geometry, native_kernel_status, poses_checked
+from ._validate import check_angle_values, check_positions, value_checks_enabled
+
+_DTYPE = np.float32
+
+
+class _OneHandBuffers:
+    """One thread's float32 buffers for a single hand, with their addresses as ctypes
+    arguments (reading ``ndarray.ctypes`` costs 2 us a call)."""
+
+    def __init__(self):
+        self.q = np.empty(N_JOINTS, _DTYPE)
+        self.out = np.empty((5, 4, 4), _DTYPE)
+        self.q_ptr = ctypes.c_void_p(self.q.ctypes.data)
+        self.out_ptr = ctypes.c_void_p(self.out.ctypes.data)
+
+
+def _description(d) -> ReducedDescription:
+    if not isinstance(d, ReducedDescription):
+        raise TypeError(f"description must be a ReducedDescription (jaxhand.reduced_description), got {type(d).__name__}")
+    return d
+
+
+def _hands(x, tail: tuple, name: str, what: str) -> np.ndarray:
+    """``x`` as a float32 NumPy array of shape ``tail`` or ``(n, *tail)``."""
+    a = np.asarray(x)
+    if a.dtype.kind not in "fiu":
+        raise TypeError(f"{name} must be real numbers, got dtype {a.dtype}")
+    if a.shape[-len(tail):] != tail or a.ndim not in (len(tail), len(tail) + 1):
+        shape = ", ".join(map(str, tail))
+        raise ValueError(f"{name} must have shape ({shape}) or (n, {shape}) ({what}), got {a.shape}")
+    return a.astype(_DTYPE, copy=False)
+
+
+class RealTimeHand:
+    """One hand, one frame at a time: fingertip poses in microseconds, and IK programs
+    compiled once.
+
+    Args:
+        geometry: the hand.
+        native: False to compute fingertip poses with the compiled XLA program even where
+            the native kernel is in use (for comparison).
+        solve_ik_options: keyword arguments of ``solve_ik`` (``limits``, ``iterations``,
+            ``prior``, ``couplings``...) fixed for this hand's IK calls.
+
+    Attributes:
+        path: ``"native"`` (the kernel, as a C call) or ``"xla"`` (a compiled XLA
+            program): how fingertip poses are computed here, and
+            ``native_kernel_status()`` says why.
+
+    Each method takes one hand (``(24,)``, ``(5, 4, 4)``, ``(5, 3)``) or a batch of them
+    (a leading axis) and returns NumPy float32 arrays of the same leading shape. IK
+    programs are compiled at the first call of each input shape (a few seconds), or
+    ahead of a loop by ``warm_up``. Thread-safe: each call writes its own buffers.
+    """
+
+    def __init__(self, geometry: HandGeometry, *, native: bool = True, **solve_ik_options):
+        check_geometry(geometry)
+        self.geometry = geometry
+        self._ik_options = dict(solve_ik_options)
+        self._compiled: dict = {}
+        self._lock = threading.Lock()
+        self._local = threading.local()
+        self._kernel = poses_checked() if native and jax.default_backend() == "cpu" else None
+        if self._kernel is not None:
+            self._kernel_geometry = kernel_geometry(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases,
+                                                    geometry.side == "left")
+            self._geometry_ref = ctypes.byref(self._kernel_geometry)
+        self.path = "native" if self._kernel is not None else "xla"
+
+    def __repr__(self) -> str:
+        return f"RealTimeHand({self.geometry.side} hand, fingertip poses on the {self.path} path)"
+
+    @staticmethod
+    def status() -> str:
+        """Why fingertip poses take the path they take (``native_kernel_status().reason``)."""
+        return native_kernel_status().reason
+
+    # --- compiled programs ----------------------------------------------------------
+
+    def _program(self, name, fun, *shapes):
+        """``fun`` traced and compiled for float32 inputs of ``shapes``, once per shape."""
+        key = (name,) + shapes
+        prog = self._compiled.get(key)
+        if prog is None:
+            with self._lock:
+                prog = self._compiled.get(key)
+                if prog is None:
+                    specs = [jax.ShapeDtypeStruct(s, _DTYPE) for s in shapes]
+                    prog = jit(fun).lower(*specs).compile()
+                    self._compiled[key] = prog
+        return prog
+
+    def warm_up(self, batch: int | None = None, *, ik: bool = True) -> RealTimeHand:
+        """Compile the programs for one hand (``batch`` None) or batches of ``batch``
+        hands now, instead of at the first call in a loop. Returns ``self``."""
+        lead = () if batch is None else (int(batch),)
+        q = np.zeros(lead + (N_JOINTS,), _DTYPE)
+        poses = self.fingertip_poses(q)
+        if ik:
+            self.analytic_ik(poses)
+            self.solve_ik(poses[..., :3, 3])
+            self.solve_ik(poses[..., :3, 3], q0=q)
+        return self
+
+    # --- forward kinematics ---------------------------------------------------------
+
+    def fingertip_poses(self, q: Real[ArrayLike, "*#batch 24"]) -> np.ndarray:
+        """``q (24,)`` or ``(n, 24)`` radians -> fingertip poses ``(5, 4, 4)`` or ``(n, 5,
+        4, 4)`` in the wrist frame (metres), float32."""
+        q = _hands(q, (N_JOINTS,), "q", "one angle per joint, radians")
+        if self._kernel is None:
+            check_angle_values(q)
+            prog = self._program("poses", lambda x: fingertip_poses(self.geometry, x), q.shape)
+            return np.array(prog(q))
+        limit = np.pi if value_checks_enabled() else -1.0  # negative: the kernel checks nothing
+        if q.ndim == 1:  # one hand: this thread's buffers, their pointers made once
+            bufs = getattr(self._local, "bufs", None)
+            if bufs is None:
+                bufs = self._local.bufs = _OneHandBuffers()
+            np.copyto(bufs.q, q)
+            bad = self._kernel(bufs.q_ptr, bufs.out_ptr, 1, self._geometry_ref, limit)
+            out = bufs.out.copy()
+        else:
+            q = np.ascontiguousarray(q)
+            out = np.empty(q.shape[:-1] + (5, 4, 4), _DTYPE)
+            bad = self._kernel(q.ctypes.data, out.ctypes.data, q.shape[0], self._geometry_ref, limit)
+        if bad >= 0:
+            check_angle_values(q)  # raises the public functions' message
+            raise ValueError(f"q[{np.unravel_index(bad, q.shape)}] is NaN or beyond pi")  # pragma: no cover
+        return out
+
+    def fingertip_positions(self, q: Real[ArrayLike, "*#batch 24"]) -> np.ndarray:
+        """``q (24,)`` or ``(n, 24)`` -> fingertip positions ``(5, 3)`` or ``(n, 5, 3)``,
+        metres, float32 (the poses' translations)."""
+        return np.ascontiguousarray(self.fingertip_poses(q)[..., :3, 3])
+
+    # --- reduced descriptions ------------------------------------------------------
+
+    def project(self, q: Real[ArrayLike, "*#batch 24"], description: ReducedDescription) -> np.ndarray:
+        """``description.project(q)`` (least squares) in NumPy float32: ``q (24,)`` or
+        ``(n, 24)`` -> ``z (k,)`` or ``(n, k)``."""
+        q = check_angle_values(_hands(q, (N_JOINTS,), "q", "one angle per joint, radians"))
+        return _project_affine(_description(description), q, np)
+
+    def expand(self, z: Real[ArrayLike, "*#batch k"], description: ReducedDescription) -> np.ndarray:
+        """``description.expand(z)`` in NumPy float32: ``z (k,)`` or ``(n, k)`` -> ``q (24,)``
+        or ``(n, 24)``."""
+        desc = _description(description)
+        return _expand_affine(desc, _hands(z, (desc.k,), "z", f"the {desc.k} angles of {desc.name}"), np)
+
+    # --- inverse kinematics ---------------------------------------------------------
+
+    def analytic_ik(self, tip_poses: Real[ArrayLike, "*#batch 5 4 4"]) -> AnalyticIKResult:
+        """``analytic_ik`` of fingertip poses ``(5, 4, 4)`` or ``(n, 5, 4, 4)``, compiled
+        once per shape; the result's fields as NumPy arrays."""
+        poses = _hands(tip_poses, (5, 4, 4), "tip_poses", "five 4x4 fingertip poses")
+        prog = self._program("analytic_ik", lambda p: analytic_ik(self.geometry, p), poses.shape)
+        return AnalyticIKResult(*(np.asarray(x) for x in prog(poses)))
+
+    def solve_ik(self, targets: Real[ArrayLike, "*#batch 5 3"],
+                 q0: Real[ArrayLike, "*#batch 24"] | None = None) -> IKResult:
+        """``solve_ik`` of fingertip positions ``(5, 3)`` or ``(n, 5, 3)`` metres (NaN: a
+        finger without a target), from ``q0`` (a warm start, e.g. the previous frame's
+        answer) or the closed-form seed, with this hand's ``solve_ik_options``; compiled
+        once per shape; the result's fields as NumPy arrays."""
+        pos = _hands(targets, (5, 3), "targets", "five fingertip positions, metres")
+        check_positions(pos, "targets")
+        options = self._ik_options
+        if q0 is None:
+            prog = self._program("solve_ik", lambda p: solve_ik(self.geometry, p, **options), pos.shape)
+            out = prog(pos)
+        else:
+            q0 = _hands(q0, (N_JOINTS,), "q0", "one angle per joint, radians")
+            if q0.shape[:-1] != pos.shape[:-2]:
+                raise ValueError(f"q0 must have one posture per hand: {pos.shape[:-2] + (N_JOINTS,)}, got {q0.shape}")
+            prog = self._program("solve_ik_warm", lambda p, x: solve_ik(self.geometry, p, q0=x, **options),
+                                 pos.shape, q0.shape)
+            out = prog(pos, q0)
+        return IKResult(*(np.asarray(x) for x in out))

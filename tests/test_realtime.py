@@ -1,0 +1,149 @@
+"""RealTimeHand: the one-hand path gives the public functions' answers, their errors, and
+holds up under threads (no timings are checked here: benchmarks/realtime.py)."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+import jaxhand
+from jaxhand._realtime import RealTimeHand
+
+LIM = jaxhand.joint_limits("active")
+
+
+def _postures(n, seed):
+    return np.random.default_rng(seed).uniform(LIM.lower, LIM.upper, (n, 24)).astype(np.float32)
+
+
+@pytest.fixture(scope="module", params=["right", "left"])
+def hand(request):
+    g = jaxhand.HandGeometry.from_hand_size(0.185, 0.085, side=request.param)
+    return g, RealTimeHand(g)
+
+
+@pytest.fixture(scope="module")
+def xla_hand():
+    g = jaxhand.HandGeometry.from_hand_size(0.185, 0.085)
+    return g, RealTimeHand(g, native=False)
+
+
+def test_poses_are_the_public_ones(hand):
+    g, rt = hand
+    q = _postures(7, 1)
+    ref = np.asarray(jaxhand.fingertip_poses(g.astype(np.float32), q))
+    assert rt.path == ("native" if jaxhand.native_kernel_status().available else "xla")
+    batch = rt.fingertip_poses(q)
+    assert batch.shape == (7, 5, 4, 4) and batch.dtype == np.float32
+    np.testing.assert_allclose(batch, ref, atol=2e-6)
+    for k in range(7):  # one hand at a time: this thread's buffers, a fresh array each call
+        one = rt.fingertip_poses(q[k].astype(np.float64))
+        assert one.shape == (5, 4, 4)
+        np.testing.assert_allclose(one, ref[k], atol=2e-6)
+    first = rt.fingertip_poses(q[0])
+    rt.fingertip_poses(q[1])
+    np.testing.assert_allclose(first, ref[0], atol=2e-6)  # not overwritten by the next call
+    np.testing.assert_allclose(rt.fingertip_positions(q), ref[..., :3, 3], atol=2e-6)
+    assert rt.fingertip_positions(q[0]).shape == (5, 3)
+
+
+def test_the_xla_path_gives_the_same_poses(xla_hand):
+    g, rt = xla_hand
+    assert rt.path == "xla"
+    q = _postures(3, 2)
+    ref = np.asarray(jaxhand.fingertip_poses(g.astype(np.float32), q))
+    np.testing.assert_allclose(rt.fingertip_poses(q), ref, atol=2e-6)
+    np.testing.assert_allclose(rt.fingertip_poses(q[0]), ref[0], atol=2e-6)
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_bad_angles_raise_the_public_message(native):
+    g = jaxhand.HandGeometry.default()
+    rt = RealTimeHand(g, native=native)
+    q = _postures(2, 3)
+    degrees = q.copy()
+    degrees[1, 5] = 40.0
+    nan = q.copy()
+    nan[0, 2] = np.nan
+    for bad, match in ((degrees, "look like degrees"), (degrees[1], "look like degrees"), (nan, "NaN"),
+                       (nan[0], "NaN")):
+        with pytest.raises(ValueError, match=match):
+            jaxhand.fingertip_poses(g, bad)
+        with pytest.raises(ValueError, match=match):
+            rt.fingertip_poses(bad)
+    with jaxhand.value_checks(False):  # off: NaN in, NaN out, as the public function
+        assert np.isnan(rt.fingertip_poses(nan[0])).any()
+    with pytest.raises(ValueError, match=r"\(24\) or \(n, 24\)"):
+        rt.fingertip_poses(np.zeros(23))
+    with pytest.raises(ValueError, match=r"\(24\) or \(n, 24\)"):
+        rt.fingertip_poses(np.zeros((2, 3, 24)))
+    with pytest.raises(TypeError, match="real numbers"):
+        rt.fingertip_poses(np.array(["a"] * 24))
+    with pytest.raises(TypeError, match="ReducedDescription"):
+        rt.project(q[0], "circular-9")
+
+
+def test_threads_get_their_own_answers():
+    g = jaxhand.HandGeometry.default()
+    rt = RealTimeHand(g)
+    q = _postures(64, 4)
+    ref = np.asarray(jaxhand.fingertip_poses(g.astype(np.float32), q))
+    errors = []
+
+    def run(offset):
+        for rep in range(200):
+            k = (offset + rep) % 64
+            if not np.allclose(rt.fingertip_poses(q[k]), ref[k], atol=2e-6):
+                errors.append(k)
+
+    threads = [threading.Thread(target=run, args=(i * 16,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+
+
+def test_descriptions_are_the_public_ones():
+    rt = RealTimeHand(jaxhand.HandGeometry.default())
+    q = _postures(5, 5)
+    for name in ("circular-9", "prismatic-6"):
+        d = jaxhand.reduced_description(name)
+        z = rt.project(q, d)
+        np.testing.assert_allclose(z, np.asarray(d.project(q)), atol=1e-6)
+        np.testing.assert_allclose(rt.expand(z, d), np.asarray(d.expand(z)), atol=1e-6)
+        assert rt.project(q[0], d).shape == (d.k,) and rt.expand(z[0], d).shape == (24,)
+        with pytest.raises(ValueError, match=rf"\({d.k}\) or \(n, {d.k}\)"):
+            rt.expand(np.zeros(d.k + 1), d)
+
+
+def test_ik_programs_give_the_public_answers(hand):
+    g, rt = hand
+    g32 = g.astype(np.float32)
+    q = _postures(4, 6)
+    poses = np.asarray(jaxhand.fingertip_poses(g32, q))
+    a = rt.analytic_ik(poses)
+    ref = jaxhand.analytic_ik(g32, poses)
+    np.testing.assert_allclose(a.q, np.asarray(ref.q), atol=1e-5)
+    np.testing.assert_array_equal(a.valid, np.asarray(ref.valid))
+    np.testing.assert_array_equal(a.result, np.asarray(ref.result))
+    one = rt.analytic_ik(poses[0])
+    assert one.q.shape == (24,) and one.valid.shape == (5,)
+    pos = poses[..., :3, 3]
+    s = rt.solve_ik(pos)
+    ref = jaxhand.solve_ik(g32, pos)
+    # five positions leave the 24 angles redundant (a weak prior decides), so float32
+    # rounding moves q along the redundant directions: compare what the solve promises
+    np.testing.assert_array_equal(s.result, np.asarray(ref.result))
+    assert (s.result == 0).all() and np.nanmax(s.residual_mm) < 0.1
+    np.testing.assert_allclose(np.asarray(jaxhand.fingertip_positions(g32, s.q)), pos, atol=1e-6 + 1e-4)
+    assert ((s.q >= LIM.lower - 1e-6) & (s.q <= LIM.upper + 1e-6)).all()
+    warm = rt.solve_ik(pos[0], q0=q[0])  # the previous frame's answer: a warm start
+    assert warm.q.shape == (24,) and warm.result == 0 and np.nanmax(warm.residual_mm) < 0.1
+    with pytest.raises(ValueError, match="millimetres"):
+        rt.solve_ik(pos[0] * 1000.0)
+    with pytest.raises(ValueError, match="one posture per hand"):
+        rt.solve_ik(pos, q0=q[0])
+    assert rt.warm_up() is rt
