@@ -24,6 +24,22 @@ def best_of(fn, repeats: int) -> float:
     return best
 
 
+def median_call(fn, args) -> float:
+    """Median seconds of ``fn(a)`` over the sequence ``args`` (one hand or frame per call),
+    its result made ready; the first 50 calls first, untimed (a warm-up)."""
+    import jax
+    import numpy as np
+
+    for a in args[:50]:
+        jax.block_until_ready(fn(a))
+    times = np.empty(len(args))
+    for k, a in enumerate(args):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(a))
+        times[k] = time.perf_counter() - t
+    return float(np.median(times))
+
+
 def figure(key: str, what: str, value: float, unit: str, *, batch: int | None = None, dtype: str | None = None,
            first_s: float | None = None, compile_s: float | None = None, peer: str | None = None,
            peer_value: float | None = None, success: float | None = None, note: str = "") -> dict:

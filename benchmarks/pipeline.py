@@ -4,11 +4,11 @@ Run: python benchmarks/pipeline.py [--frames 2000] [--json PATH]
 
 The real-time loop of a teleoperation or haptics user, timed per frame over a stream of
 22-sensor records (JAX's defaults: float32): parse the record (``RecordParser``), raw
-counts to joint angles (``SensorCalibration.apply``), project onto circular-9
-(``ReducedDescription.project``), expand back to 24 angles, and the fingertip positions
-(``fingertip_positions``), each a public call on one frame. Baseline in the same run: the
-same chain in plain NumPy (the parser shared; matrix products and tests/oracle.py's DH
-chain), the floor a Python loop pays per frame.
+counts to joint angles (``SensorCalibration.apply``), project onto circular-9, expand back
+to 24 angles, and the fingertip positions: through ``RealTimeHand`` (the figure), and
+through the public ``ReducedDescription.project``/``expand`` and ``fingertip_positions``
+on one frame each. Baseline in the same run: the same chain in plain NumPy (the parser
+shared; matrix products and tests/oracle.py's DH chain).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import numpy as np
 
 import jaxhand
 from jaxhand.glove import RecordParser, calibration_from_gains, encode_record
-from _timing import figure, write_json
+from _timing import figure, median_call, write_json
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from oracle import tip_poses  # noqa: E402
@@ -33,18 +33,6 @@ def _stream(n, seed=0):
     rng = np.random.default_rng(seed)
     raw = rng.integers(40, 220, (n, 22))
     return [encode_record(r, head="S") for r in raw]
-
-
-def _per_frame(step, records) -> float:
-    """Median seconds per frame of ``step(record_bytes)`` over the stream (one warm-up pass)."""
-    for rec in records[:50]:
-        step(rec)
-    times = np.empty(len(records))
-    for k, rec in enumerate(records):
-        t = time.perf_counter()
-        step(rec)
-        times[k] = time.perf_counter() - t
-    return float(np.median(times))
 
 
 def main(argv=None):
@@ -58,16 +46,28 @@ def main(argv=None):
     records = _stream(args.frames)
     parser = RecordParser(22, heads="S")
 
+    t0 = time.perf_counter()
+    rt = jaxhand.RealTimeHand(hand)
+
     def jaxhand_step(data):
+        (rec,) = parser.feed(data)
+        q = cal.apply(rec.raw)
+        return rt.fingertip_positions(rt.expand(rt.project(q, desc), desc))
+
+    jaxhand_step(records[0])
+    first = time.perf_counter() - t0
+    t_jax = median_call(jaxhand_step, records)
+
+    def public_step(data):
         (rec,) = parser.feed(data)
         q = cal.apply(rec.raw)
         z = desc.project(q)
         return jax.block_until_ready(jaxhand.fingertip_positions(hand, desc.expand(z)))
 
     t0 = time.perf_counter()
-    jaxhand_step(records[0])
-    first = time.perf_counter() - t0
-    t_jax = _per_frame(jaxhand_step, records)
+    public_step(records[0])
+    first_public = time.perf_counter() - t0
+    t_public = median_call(public_step, records)
 
     arrs = tuple(np.asarray(x) for x in (hand.thumb_lengths, hand.finger_lengths, hand.bases))
     A, pinv, offset = (np.asarray(x) for x in (desc.matrix, desc.pinv, desc.offset))
@@ -78,20 +78,26 @@ def main(argv=None):
         z = (q - offset) @ pinv.T
         return tip_poses(*arrs, (z @ A.T + offset)[None])[0, :, :3, 3]
 
-    t_np = _per_frame(numpy_step, records)
+    t_np = median_call(numpy_step, records)
     np.testing.assert_allclose(jaxhand_step(records[0]), numpy_step(records[0]), atol=1e-5)  # the same answer
-    t_parse = _per_frame(parser.feed, records)
+    np.testing.assert_allclose(public_step(records[0]), numpy_step(records[0]), atol=1e-5)
+    t_parse = median_call(parser.feed, records)
     print(f"jaxhand {jaxhand.__version__}, jax {jax.__version__}, {jax.default_backend()}, "
           f"{np.dtype(hand.bases.dtype).name}")
     print(f"glove record -> angles -> circular-9 -> 24 angles -> fingertips, one frame at a time, "
           f"median of {args.frames} frames:")
-    print(f"  jaxhand {t_jax * 1e6:8.1f} us/frame (first frame {first:.2f} s, compile included)")
-    print(f"  numpy   {t_np * 1e6:8.1f} us/frame  (ratio {t_np / t_jax:.2f})")
+    print(f"  jaxhand RealTimeHand {t_jax * 1e6:8.1f} us/frame (first frame {first:.2f} s, compile included)")
+    print(f"  jaxhand public calls {t_public * 1e6:8.1f} us/frame (first frame {first_public:.2f} s)")
+    print(f"  numpy                {t_np * 1e6:8.1f} us/frame  (ratio {t_np / t_jax:.2f})")
     print(f"  of which parsing the record: {t_parse * 1e6:.1f} us")
-    write_json(args.json, [figure("pipeline.glove.1", "glove record -> angles -> 9-DoF -> fingertips, per frame",
-                                  t_jax * 1e6, "us", batch=1, dtype=np.dtype(hand.bases.dtype).name, first_s=first,
-                                  peer="the same steps in NumPy", peer_value=t_np * 1e6,
-                                  note=f"parsing {t_parse * 1e6:.1f} us of it")])
+    dtype = np.dtype(hand.bases.dtype).name
+    write_json(args.json, [
+        figure("pipeline.glove.1", "glove record -> angles -> 9-DoF -> fingertips, per frame, RealTimeHand",
+               t_jax * 1e6, "us", batch=1, dtype=dtype, first_s=first, peer="the same steps in NumPy",
+               peer_value=t_np * 1e6, note=f"parsing {t_parse * 1e6:.1f} us of it"),
+        figure("pipeline.glove.public.1", "the same, public calls (project, expand, fingertip_positions)",
+               t_public * 1e6, "us", batch=1, dtype=dtype, first_s=first_public, peer="the same steps in NumPy",
+               peer_value=t_np * 1e6)])
 
 
 if __name__ == "__main__":

@@ -38,17 +38,20 @@ SCRIPTS = {
                   ["--float32", "--sizes", "1", "64", "--baseline-frames", "2"]),
     "reconstruct": ("reconstruct.py", ["--sizes", "100000"], ["--sizes", "1000"]),
     "pipeline": ("pipeline.py", ["--frames", "2000"], ["--frames", "100"]),
+    "realtime": ("realtime.py", ["--calls", "3000"], ["--calls", "100"]),
     "fit": ("fit.py", [], []),
 }
 
 # the issues' targets (#15, #16): key -> (comparison, value, what must also hold)
 TARGETS = {
     "fk.float32.1e5": (">=", 50e6),
-    "fk.float32.1": ("<=", 10.0),
+    # one hand at a time: the one-hand path (RealTimeHand); the public calls' batch-1 rows
+    # stay in the table, without a target
+    "fk.realtime.1": ("<=", 10.0),
     "analytic_ik.float32.1e5": (">=", 5e6),
-    "analytic_ik.float32.1": ("<=", 30.0),
+    "analytic_ik.realtime.1": ("<=", 30.0),
     "solve_ik.positions.float32.1e5": (">=", 200e3, 0.999),
-    "solve_ik.positions.float32.1": ("<=", 200.0),
+    "solve_ik.positions.realtime.1": ("<=", 200.0),
     "solve_ik.poses.float32.1e5": (">=", 50e3),
     "reconstruct.float32.1e5": (">=", 12e6),
     "pipeline.glove.1": ("<=", 100.0),

@@ -16,9 +16,10 @@ def test_runner_gathers_the_figures_of_its_scripts_with_targets(tmp_path):
     res = json.loads(out.read_text())
     assert res["quick"] and not res["failed"] and res["machine"]["cores"] >= 1
     keys = {f["key"]: f for f in res["figures"]}
-    assert set(keys) == {"pipeline.glove.1", "reconstruct.float32.1e3"}
+    assert set(keys) == {"pipeline.glove.1", "pipeline.glove.public.1", "reconstruct.float32.1e3"}
     glove = keys["pipeline.glove.1"]
     assert glove["unit"] == "us" and glove["value"] > 0 and glove["peer_value"] > 0
     assert glove["target"] == "<= 100" and glove["met"] in ("met", "NOT met")
     assert keys["reconstruct.float32.1e3"]["met"] is None  # no target at that size
+    assert keys["pipeline.glove.public.1"]["met"] is None and keys["pipeline.glove.public.1"]["value"] > 0
     assert "figure" in proc.stdout and "glove record" in proc.stdout
