@@ -408,14 +408,47 @@ def cmd_report(args) -> int:
     return 0
 
 
+def _live_fingertips(args, calibration):
+    """``record --live``: per frame, the record's angles (the calibration) and its
+    fingertips (``RealTimeHand``), shown as the index and thumb tips in mm and the time
+    the frame took to compute."""
+    from ._realtime import RealTimeHand
+
+    rt = RealTimeHand(_geometry(args))
+    cost = []
+
+    def show(rec):
+        t0 = time.perf_counter()
+        # clipped for the display only: a wrapped sensor's angle past pi would stop it
+        tips = rt.fingertip_positions(np.clip(calibration.apply(rec.raw), -np.pi, np.pi)) * 1000.0
+        cost.append(time.perf_counter() - t0)
+        del cost[:-100]
+        return (f"thumb tip ({tips[0, 0]:.0f}, {tips[0, 1]:.0f}, {tips[0, 2]:.0f}) mm, index tip ({tips[1, 0]:.0f}, "
+                f"{tips[1, 1]:.0f}, {tips[1, 2]:.0f}) mm, {np.median(cost) * 1e6:.0f} us/frame")
+
+    return show
+
+
 def cmd_record(args) -> int:
     from .glove import GloveError, record
+    from .io import SensorCalibration
 
+    live = None
+    if args.live:
+        if args.calibration is None:
+            raise CliError("--live needs --calibration (raw counts -> joint angles)")
+        if args.json:
+            raise CliError("--live shows the fingertips on the status line, which --json turns off")
+        try:
+            calibration = SensorCalibration.load(args.calibration)
+        except ValueError as e:
+            raise CliError(str(e)) from None
+        live = _live_fingertips(args, calibration)
     try:
         summary = record(args.port, args.out, rate=args.rate, minutes=args.minutes, max_frames=args.max_frames,
                          timestamp=not args.no_timestamp, status=not args.no_status, reconnect=not args.no_reconnect,
                          baudrate=args.baud, timeout=args.timeout, status_line=not args.json,
-                         calibration=args.calibration)
+                         calibration=args.calibration, on_frame=live)
     except GloveError as e:
         raise CliError(f"{args.port}: {e}") from None
     except ValueError as e:  # an unreadable calibration file
@@ -890,6 +923,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-reconnect", action="store_true", help="stop at a disconnect instead of reconnecting")
     p.add_argument("--calibration", metavar="JSON", help="glove calibration (raw -> angles) saved into the session "
                    "and applied when it is loaded")
+    p.add_argument("--live", action="store_true", help="show the fingertips on the status line as the glove moves "
+                   "(needs --calibration; the hand from --hand / --hand-length)")
+    _add_hand_options(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON (no live status line)")
     p.set_defaults(func=cmd_record)
 

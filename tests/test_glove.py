@@ -396,3 +396,44 @@ def test_random_bytes_never_yield_a_malformed_record():
                 if isinstance(e, Record):
                     assert e.head == mode and len(e.data) >= 30 and 0 not in e.data[:-1] and e.data[-1] == 0
                     assert all(1 <= v <= 254 for v in e.raw) and e.status & 0x80
+
+
+def test_live_fingertips_follow_the_glove_and_a_failing_display_costs_nothing(tmp_path, capsys):
+    """``record(on_frame=...)`` sees every written record; ``jaxhand record --live`` shows the
+    fingertips of the calibrated angles (a real pseudo-terminal glove); a display that
+    raises is reported once and dropped while the recording goes on."""
+    import jaxhand
+    from jaxhand.cli import main
+
+    model = CyberGloveModel(22, seed=6, noise_counts=0)
+    cal = calibration_from_gains(22, model.gains, model.offsets, model.thumb_cross)
+    cal.save(tmp_path / "cal.json")
+    seen = []
+    with GloveEmulator(n_sensors=22, speed=5.0, seed=6) as emu:
+        s = record(emu.port, tmp_path / "seen", max_frames=30, status_line=False, on_frame=seen.append)
+        sess = load_glove_session(s.path)
+        np.testing.assert_array_equal(np.stack([r.raw for r in seen]), sess.raw)  # each written record, in order
+
+        calls = []
+
+        def broken(rec):
+            calls.append(rec)
+            raise RuntimeError("display gone")
+
+        s = record(emu.port, tmp_path / "broken", max_frames=30, status_line=False, on_frame=broken)
+        assert s.frames == 30 and len(calls) == 1 and load_glove_session(s.path).raw.shape == (30, 22)
+        assert "live display stopped: RuntimeError: display gone" in capsys.readouterr().err
+
+        assert main(["record", "--port", emu.port, "--out", str(tmp_path / "live"), "--max-frames", "80",
+                     "--calibration", str(tmp_path / "cal.json"), "--live", "--hand-length", "190"]) == 0
+    err = capsys.readouterr().err
+    line = [x for x in err.replace("\r", "\n").splitlines() if "index tip" in x][-1]
+    shown = [float(v) for v in line.split("index tip (")[1].split(")")[0].split(",")]
+    live = load_glove_session(next((tmp_path).glob("live*")))
+    tips = np.asarray(jaxhand.fingertip_positions(jaxhand.HandGeometry.from_hand_size(0.19, 0.085),
+                                                  np.clip(live.q, -np.pi, np.pi))) * 1000.0
+    # the status line showed one of the recorded frames' index tip (rounded to 1 mm)
+    assert np.min(np.max(np.abs(tips[:, 1] - np.asarray(shown)), -1)) <= 0.5 + 1e-3
+    assert "us/frame" in line
+    assert main(["record", "--port", "x", "--out", str(tmp_path / "no"), "--live"]) == 2
+    assert "--live needs --calibration" in capsys.readouterr().err

@@ -142,11 +142,16 @@ class _Writer:
 def record(port: str, out, rate: float = 100.0, minutes: float | None = None, max_frames: int | None = None,
            timestamp: bool = True, status: bool = True, reconnect: bool = True, reconnect_timeout: float = 30.0,
            baudrate: int = 115200, timeout: float = 1.0, status_line: bool = True, stop_event=None,
-           calibration=None) -> RecordingSummary:
+           calibration=None, on_frame=None) -> RecordingSummary:
     """Record from the glove on ``port`` into a new session directory under ``out``.
 
     ``calibration`` (a ``SensorCalibration`` or the path of its JSON file) is checked
     against the glove's sensor count and saved into the session as ``calibration.json``.
+
+    ``on_frame(record) -> str | None``, if given, sees each ``Record`` after it is written
+    (a live display: ``jaxhand record --live`` shows the fingertips); what it returns is
+    appended to the status line. Recording never waits for it to fail twice: an exception
+    in it is reported once and the callback is dropped, the recording goes on.
 
     Stops after ``minutes`` or ``max_frames``, on SIGINT/SIGTERM (when called from the
     main thread), when ``stop_event`` is set, or when the glove stays away longer than
@@ -178,7 +183,8 @@ def record(port: str, out, rate: float = 100.0, minutes: float | None = None, ma
     gone_since = t0  # when the glove last went away (reconnect_timeout counts from here)
     segment = 0
     frame = 0
-    last_status = 0.0
+    last_status = -1.0  # the status line's first write is the first frame's
+    live = ""
     try:
         while not stop.is_set():
             try:
@@ -234,10 +240,17 @@ def record(port: str, out, rate: float = 100.0, minutes: float | None = None, ma
                         frame += 1
                         for e in rec.errors:
                             summary.errors[e] = summary.errors.get(e, 0) + 1
+                        if on_frame is not None:
+                            try:
+                                live = on_frame(rec) or ""
+                            except Exception as e:  # a display must never cost the recording
+                                sys.stderr.write(f"\nlive display stopped: {type(e).__name__}: {e}\n")
+                                on_frame, live = None, ""
                         if status_line and t - last_status >= 0.5:
                             last_status = t
                             sys.stderr.write(f"\rrecording: {frame} frames, {frame / max(t, 1e-9):7.1f} Hz, "
-                                             f"{glove.dropped + summary.dropped} dropped, {t:7.1f} s   ")
+                                             f"{glove.dropped + summary.dropped} dropped, {t:7.1f} s"
+                                             + (f"; {live}" if live else "") + "   ")
                             sys.stderr.flush()
                         if stop.is_set() or (minutes is not None and t >= minutes * 60) or (
                                 max_frames is not None and frame >= max_frames):
