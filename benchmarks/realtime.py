@@ -3,11 +3,11 @@
 Run: python benchmarks/realtime.py [--calls 3000] [--json PATH]
 
 A teleoperation or haptics loop asks for one hand at a time, from NumPy. Timed per call
-(the median of ``--calls`` calls, after a warm-up): fingertip poses, analytic IK and
-``solve_ik`` on fingertip positions through ``RealTimeHand`` (float32; its programs
-compiled ahead, the compile time reported apart), each beside the same public call at
-batch 1 in the same run (the peer), and the poses beside tests/oracle.py's NumPy DH
-chain.
+(the median of ``--calls`` calls, after a warm-up): fingertip poses, analytic IK,
+``solve_ik`` on fingertip positions and ``solve_keypoints`` on one frame through
+``RealTimeHand`` (float32; its programs compiled ahead, the compile time reported
+apart), each beside the same public call at batch 1 in the same run (the peer), and the
+poses beside tests/oracle.py's NumPy DH chain.
 """
 
 from __future__ import annotations
@@ -44,9 +44,13 @@ def main(argv=None):
     rt.fingertip_poses(q)
     first_fk = time.perf_counter() - t0
     t0 = time.perf_counter()
-    rt.warm_up()
+    rt.warm_up(keypoints=True)
     compile_s = time.perf_counter() - t0
     poses = rt.fingertip_poses(q)
+    # a keypoint frame as a tracker gives it: another frame of reference, 1 mm of noise
+    rng = np.random.default_rng(1)
+    points = (np.asarray(jaxhand.keypoints(hand, q)) @ np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]).T
+              + [0.1, 0.0, 0.4] + rng.normal(0, 0.001, (21, 3))).astype(np.float32)
     pos = np.ascontiguousarray(poses[:, :3, 3])
     arrs = tuple(np.asarray(x) for x in (hand.thumb_lengths, hand.finger_lengths, hand.bases))
     ik_calls = max(50, args.calls // 10)
@@ -58,10 +62,12 @@ def main(argv=None):
          lambda x: jaxhand.analytic_ik(hand, x), "the public function, batch 1", None, compile_s),
         ("solve_ik.positions.realtime.1", "solve_ik positions, one hand, RealTimeHand", rt.solve_ik, pos, ik_calls,
          lambda x: jaxhand.solve_ik(hand, x), "the public function, batch 1", None, compile_s),
+        ("keypoints.realtime.1", "solve_keypoints, one frame, RealTimeHand", rt.solve_keypoints, points, ik_calls,
+         lambda x: jaxhand.solve_keypoints(hand, x[None]), "the public function, batch 1", None, compile_s),
     ]
     print(f"jaxhand {jaxhand.__version__}, jax {jax.__version__}, {jax.default_backend()}, float32; "
           f"fingertip poses on the {rt.path} path ({rt.status()})")
-    print(f"IK programs compiled ahead in {compile_s:.2f} s (warm_up)")
+    print(f"IK and keypoint programs compiled ahead in {compile_s:.2f} s (warm_up)")
     print(f"{'one hand per call':44s} {'RealTimeHand us':>16s} {'peer us':>9s} {'ratio':>6s}  peer")
     figures = []
     for key, what, fast, arg, calls, peer, peer_name, first, comp in rows:

@@ -56,7 +56,7 @@ TARGETS = {
     "reconstruct.float32.1e5": (">=", 12e6),
     "pipeline.glove.1": ("<=", 100.0),
     "keypoints.float32.1e4": (">=", 20e3),
-    "keypoints.float32.1": ("<=", 1.0),
+    "keypoints.realtime.1": ("<=", 1000.0),  # us: under 1 ms a frame
     "sample_couplings.20.1e4": ("<=", 5.0, 1.0),
 }
 FIRST_CALL_TARGET_S = 2.0

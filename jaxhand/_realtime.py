@@ -8,10 +8,12 @@ the compiled work (docs/benchmarks.md). ``RealTimeHand`` pays them once per hand
 
 * fingertip poses and positions call the native kernel (``native_kernel_status``) as a
   plain C function on preallocated float32 buffers, on the calling thread; where the
-  kernel is not in use, an ahead-of-time compiled XLA program of the same closed form;
+  kernel is not in use (or ``native=False``), an ahead-of-time compiled XLA program of
+  the closed form (``_fk``'s, the kernel's oracle);
 * ``analytic_ik`` and ``solve_ik`` are the public functions traced once per input shape
   and compiled ahead of time (``jax.jit(...).lower(...).compile()``), so a call is the
   compiled program alone, without re-checking the geometry or JAX's cache lookups;
+* ``solve_keypoints`` likewise (one frame of a camera tracker, warm-started from the last);
 * ``project`` and ``expand`` (a reduced description) are its affine maps in NumPy (the
   same code as the public methods', run on NumPy arrays).
 
@@ -31,10 +33,13 @@ import numpy as np
 from jaxtyping import ArrayLike, Real
 
 from ._compile import jit
-from ._fk import fingertip_poses
+from ._fk import _poses_closed_form
 from ._geometry import HandGeometry, check_geometry
 from ._ik_analytic import AnalyticIKResult, analytic_ik
+from ._ik_points import KeypointSolution, solve_keypoints
 from ._ik_solve import IKResult, solve_ik
+from ._keypoints import N_KEYPOINTS
+from ._keypoints import keypoints as keypoints_of
 from ._names import N_JOINTS
 from ._reduced import ReducedDescription, _expand_affine, _project_affine
 from ._native_kernel import kernel_geometry, native_kernel_status, poses_checked
@@ -130,9 +135,11 @@ class RealTimeHand:
                     self._compiled[key] = prog
         return prog
 
-    def warm_up(self, batch: int | None = None, *, ik: bool = True) -> RealTimeHand:
+    def warm_up(self, batch: int | None = None, *, ik: bool = True, keypoints: bool = False) -> RealTimeHand:
         """Compile the programs for one hand (``batch`` None) or batches of ``batch``
-        hands now, instead of at the first call in a loop. Returns ``self``."""
+        hands now, instead of at the first call in a loop: the IK programs (``ik``) and
+        the keypoint solver's, cold and warm (``keypoints``: about 10 s more). Returns
+        ``self``."""
         lead = () if batch is None else (int(batch),)
         q = np.zeros(lead + (N_JOINTS,), _DTYPE)
         poses = self.fingertip_poses(q)
@@ -140,6 +147,10 @@ class RealTimeHand:
             self.analytic_ik(poses)
             self.solve_ik(poses[..., :3, 3])
             self.solve_ik(poses[..., :3, 3], q0=q)
+        if keypoints:
+            points = np.asarray(keypoints_of(self.geometry, q), _DTYPE)
+            sol = self.solve_keypoints(points)
+            self.solve_keypoints(points, q0=sol.q, wrist0=sol.wrist)
         return self
 
     # --- forward kinematics ---------------------------------------------------------
@@ -150,7 +161,9 @@ class RealTimeHand:
         q = _hands(q, (N_JOINTS,), "q", "one angle per joint, radians")
         if self._kernel is None:
             check_angle_values(q)
-            prog = self._program("poses", lambda x: fingertip_poses(self.geometry, x), q.shape)
+            g = self.geometry.astype(_DTYPE)
+            prog = self._program("poses", lambda x: _poses_closed_form(g.thumb_lengths, g.finger_lengths, g.bases, x,
+                                                                       g.side), q.shape)
             return np.array(prog(q))
         limit = np.pi if value_checks_enabled() else -1.0  # negative: the kernel checks nothing
         if q.ndim == 1:  # one hand: this thread's buffers, their pointers made once
@@ -217,3 +230,27 @@ class RealTimeHand:
                                  pos.shape, q0.shape)
             out = prog(pos, q0)
         return IKResult(*(np.asarray(x) for x in out))
+
+    # --- keypoints ------------------------------------------------------------------
+
+    def solve_keypoints(self, points: Real[ArrayLike, "*#batch 21 3"], q0: Real[ArrayLike, "*#batch 24"] | None = None,
+                        wrist0: Real[ArrayLike, "*#batch 4 4"] | None = None) -> KeypointSolution:
+        """``solve_keypoints`` of the 21 keypoints ``(21, 3)`` or ``(n, 21, 3)`` metres (any
+        frame; NaN: a missing point), from a warm start (``q0`` and ``wrist0``, both: e.g.
+        the previous frame's solution) or the closed-form seed; compiled once per shape;
+        the solution's fields as NumPy arrays. The default options of ``solve_keypoints``."""
+        y = _hands(points, (N_KEYPOINTS, 3), "points", "the 21 keypoints, KEYPOINT_NAMES order, metres")
+        if (q0 is None) != (wrist0 is None):
+            raise ValueError("a warm start needs both q0 and wrist0")
+        if q0 is None:
+            prog = self._program("solve_keypoints", lambda p: solve_keypoints(self.geometry, p), y.shape)
+            return KeypointSolution(*(np.asarray(x) for x in prog(y)))
+        q0 = _hands(q0, (N_JOINTS,), "q0", "one angle per joint, radians")
+        wrist0 = _hands(wrist0, (4, 4), "wrist0", "the wrist frame's 4x4 pose")
+        if q0.shape[:-1] != y.shape[:-2] or wrist0.shape[:-2] != y.shape[:-2]:
+            raise ValueError(f"q0 and wrist0 must have one entry per frame: {y.shape[:-2]}, got {q0.shape[:-1]} "
+                             f"and {wrist0.shape[:-2]}")
+        prog = self._program("solve_keypoints_warm",
+                             lambda p, x, w: solve_keypoints(self.geometry, p, q0=x, wrist0=w), y.shape, q0.shape,
+                             wrist0.shape)
+        return KeypointSolution(*(np.asarray(x) for x in prog(y, q0, wrist0)))

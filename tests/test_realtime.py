@@ -147,3 +147,28 @@ def test_ik_programs_give_the_public_answers(hand):
     with pytest.raises(ValueError, match="one posture per hand"):
         rt.solve_ik(pos, q0=q[0])
     assert rt.warm_up() is rt
+
+
+def test_keypoint_program_gives_the_public_answer():
+    """One frame of keypoints (any frame of reference, 1 mm noise), cold and warm: the
+    compiled program is the public solver traced once."""
+    g = jaxhand.HandGeometry.from_hand_size(0.185, 0.085).astype(np.float32)
+    rt = RealTimeHand(g)
+    rng = np.random.default_rng(7)
+    q = _postures(1, 7)
+    c, s = np.cos(0.7), np.sin(0.7)
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    y = (np.asarray(jaxhand.keypoints(g, q))[0] @ R.T + [0.1, -0.2, 0.5] + rng.normal(0, 0.001, (21, 3))).astype(np.float32)
+    ref = jaxhand.solve_keypoints(g, y[None])
+    sol = rt.solve_keypoints(y)
+    assert sol.q.shape == (24,) and sol.wrist.shape == (4, 4) and sol.residual_mm.shape == (21,)
+    assert sol.result == ref.result[0] == 0
+    np.testing.assert_allclose(sol.q, np.asarray(ref.q)[0], atol=1e-4)
+    np.testing.assert_allclose(sol.wrist, np.asarray(ref.wrist)[0], atol=1e-4)  # float32, stopped at ftol
+    warm = rt.solve_keypoints(y, q0=sol.q, wrist0=sol.wrist)  # the next frame starts from this one
+    assert warm.result == 0 and warm.iterations <= 2
+    np.testing.assert_allclose(warm.q, sol.q, atol=1e-3)
+    with pytest.raises(ValueError, match="both q0 and wrist0"):
+        rt.solve_keypoints(y, q0=sol.q)
+    with pytest.raises(ValueError, match=r"\(21, 3\) or \(n, 21, 3\)"):
+        rt.solve_keypoints(y[:20])
