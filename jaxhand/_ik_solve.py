@@ -139,16 +139,16 @@ class _Problem(NamedTuple):
     c_weight: jax.Array     # ()
 
 
-def _coupling_rows(table: CouplingTable | None, dtype):
+def _coupling_rows(table: CouplingTable | None, dtype, xp=jnp):
     if table is None or len(table) == 0:
-        return jnp.zeros((1, 24), dtype), jnp.zeros((1,), dtype)
+        return xp.zeros((1, 24), dtype), xp.zeros((1,), dtype)
     C = np.zeros((len(table), 24))
     off = np.zeros(len(table))
     for i, r in enumerate(table):
         C[i, joint_index(r.dependent)] += 1.0
         C[i, joint_index(r.independent)] -= r.ratio
         off[i] = r.offset
-    return jnp.asarray(C, dtype), jnp.asarray(off, dtype)
+    return xp.asarray(C, dtype), xp.asarray(off, dtype)
 
 
 def _hand_cost(q, geo, targets, rot_targets, weights, prior, prior_weight, rot_weight, C, c_off, c_weight, side, pose_mode):
@@ -580,11 +580,14 @@ def solve_ik(geometry: HandGeometry, targets: Real[ArrayLike, "*batch 5 3"] | Re
                         jnp.zeros(batch + (5,), dtype))
     traced = any_traced(geometry, targets, mask, weights, q0, prior, prior_weight, coupling_weight, rotation_weight,
                         limits)
-    # Eagerly the batch is padded to a bucket size (copies of its first element) and
-    # reshaped in NumPy around the compiled solver: a stream of batch sizes compiles one
-    # program per bucket, not one (and a few small eager ones) per size
+    # Eagerly everything around the compiled solver is NumPy, the batch padded to a
+    # bucket size (copies of its first element): a stream of batch sizes compiles one
+    # program per bucket, not one (and a few small eager ones) per size, and a call pays
+    # no eager JAX dispatches (2 ms of a one-hand call when it did)
     xp = jnp if traced else np
     m = n if traced else bucket_size(n)
+    if not traced:
+        targets = np.asarray(targets)
 
     def per_elem(x, shape, name, default):
         """``x`` of ``shape`` or ``(*batch, *shape)`` (``None``: ``default``) -> ``(m, *shape)``."""
@@ -598,15 +601,15 @@ def solve_ik(geometry: HandGeometry, targets: Real[ArrayLike, "*batch 5 3"] | Re
     flat_t = per_elem(targets, targets.shape[len(batch):], "targets", None)
     # a fingertip with a NaN (occluded, missing) is a finger without a target, per element:
     # the same eagerly and under jit; an element with no finite target is invalid input
-    present = jnp.all(jnp.isfinite(flat_t.reshape(m, 5, -1)), -1)
-    flat_t = jnp.where(present.reshape((m, 5) + (1,) * (flat_t.ndim - 2)), flat_t,
-                       jnp.eye(4, dtype=dtype)[:flat_t.shape[-2], :flat_t.shape[-1]] if pose_mode else 0.0)
+    present = xp.all(xp.isfinite(flat_t.reshape(m, 5, -1)), -1)
+    flat_t = xp.where(present.reshape((m, 5) + (1,) * (flat_t.ndim - 2)), flat_t,
+                      xp.eye(4, dtype=dtype)[:flat_t.shape[-2], :flat_t.shape[-1]] if pose_mode else 0.0).astype(dtype)
     if pose_mode:
         pos, rot = flat_t[:, :, :3, 3], flat_t[:, :, :3, :3]
     else:
-        pos, rot = flat_t, jnp.broadcast_to(jnp.eye(3, dtype=dtype), (m, 5, 3, 3))
+        pos, rot = flat_t, xp.broadcast_to(xp.eye(3, dtype=dtype), (m, 5, 3, 3))
     limits = limits or joint_limits("active")
-    lower, upper = jnp.asarray(limits.lower, dtype), jnp.asarray(limits.upper, dtype)
+    lower, upper = xp.asarray(limits.lower, dtype), xp.asarray(limits.upper, dtype)
 
     w = per_elem(weights, (5,), "weights", 1.0) * present.astype(dtype)
     if mask is not None:
@@ -619,36 +622,33 @@ def solve_ik(geometry: HandGeometry, targets: Real[ArrayLike, "*batch 5 3"] | Re
     pr = per_elem(prior, (24,), "prior", default_prior)
     if isinstance(couplings, str):
         couplings = coupling_table(couplings)
-    C, c_off = _coupling_rows(couplings, dtype)
-    cw = jnp.asarray(coupling_weight if couplings is not None else 0.0, dtype)
-    geo = (geometry.thumb_lengths.astype(dtype), geometry.finger_lengths.astype(dtype), geometry.bases.astype(dtype))
-    theta = (geo, pos, rot, w, pr, jnp.asarray(prior_weight, dtype), jnp.asarray(rotation_weight, dtype), C, c_off, cw,
-             lower, upper, jnp.asarray(side_sign(geometry.side, dtype)))
+    C, c_off = _coupling_rows(couplings, dtype, xp)
+    cw = xp.asarray(coupling_weight if couplings is not None else 0.0, dtype)
+    geo = tuple(xp.asarray(x).astype(dtype) for x in (geometry.thumb_lengths, geometry.finger_lengths, geometry.bases))
+    theta = (geo, pos, rot, w, pr, xp.asarray(prior_weight, dtype), xp.asarray(rotation_weight, dtype), C, c_off, cw,
+             lower, upper, xp.asarray(side_sign(geometry.side, dtype)))
     if q0 is not None:
-        q_start = jnp.clip(per_elem(check_angles(q0, "q0"), (24,), "q0", 0.0), lower[None], upper[None])
+        q0 = check_angles(q0, "q0")
+        q_start = xp.clip(per_elem(q0 if traced else np.asarray(q0), (24,), "q0", 0.0), lower[None], upper[None])
         seed_kind = "given"
     else:
-        q_start = jnp.zeros((m, 24), dtype)
+        q_start = xp.zeros((m, 24), dtype)
         seed_kind = "pose" if pose_mode else "position"
     ratios = tuple(_default_ratios(couplings))
-    res = _solve_jit(theta, q_start, pose_mode, seed_kind, ratios, np.asarray(int(iterations), np.int32),
+    res = _solve_jit(theta, q_start, present, pose_mode, seed_kind, ratios, np.asarray(int(iterations), np.int32),
                      np.asarray(tol_mm, dtype))
-    q, converged, code, iters, resid = res
-    valid = jnp.any(present, -1)
-    q = jnp.where(valid[:, None], q, jnp.nan)
-    converged = converged & valid
-    code = jnp.where(valid, code, INVALID_INPUT).astype(jnp.int32)
-    resid = jnp.where(present, resid, jnp.nan)
-    out = ((q, (24,)), (converged, ()), (code, ()), (iters, ()), (resid, (5,)))
-    if traced:
+    out = zip(res, ((24,), (), (), (), (5,)))
+    if traced or m == n:  # the device's arrays as they are (a NumPy round trip costs 40 us an array)
         return IKResult(*(x.reshape(batch + tail) for x, tail in out))
     return IKResult(*(jnp.asarray(np.asarray(x)[:n].reshape(batch + tail)) for x, tail in out))
 
 
 @functools.partial(jit, static_argnames=("pose_mode", "seed_kind", "ratios"))
-def _solve_jit(theta, q_start, pose_mode, seed_kind, ratios, iterations, tol_mm):
+def _solve_jit(theta, q_start, present, pose_mode, seed_kind, ratios, iterations, tol_mm):
     """``iterations`` (int32), ``tol_mm`` and the side's sign (``theta``'s last entry,
-    ``side_sign``) are traced: one program per bucket and mode, for both hands."""
+    ``side_sign``) are traced: one program per bucket and mode, for both hands.
+    ``present (N, 5)``: which fingers have a finite target (an element without any is
+    invalid input: NaN angles)."""
     geo, pos, rot, w, pr, pw, rw, C, c_off, cw, lower, upper, side = theta
     if seed_kind == "position":
         q_start = _seed_from_positions(geo, pos, pr, lower, upper, side, ratios)
@@ -686,4 +686,7 @@ def _solve_jit(theta, q_start, pose_mode, seed_kind, ratios, iterations, tol_mm)
     beyond = targeted & (dist > reach[None] + tol_mm / 1000.0)
     unreachable = jnp.any(beyond & ~finger_ok, -1) | jnp.all(finger_ok | stationary, -1)
     code = jnp.where(ok, SUCCESS, jnp.where(unreachable, UNREACHABLE, MAX_STEPS))
-    return q, ok, code.astype(jnp.int32), iters, resid
+    valid = jnp.any(present, -1)
+    q = jnp.where(valid[:, None], q, jnp.nan)
+    code = jnp.where(valid, code, INVALID_INPUT).astype(jnp.int32)
+    return q, ok & valid, code, iters, jnp.where(present, resid, jnp.nan)
