@@ -271,7 +271,7 @@ def fingertip_poses(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) -> 
     and its derivatives are the closed form's.
     """
     check_geometry(geometry)
-    q = check_angles(q)
+    q = check_angles(q, host=True)  # NumPy stays NumPy up to the compiled call
     return _fingertip_poses_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, q, geometry.side)
 
 
@@ -313,7 +313,7 @@ def forward_kinematics(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) 
         form as ``fingertip_poses`` (tests check it against a plain DH product).
     """
     check_geometry(geometry)
-    q = check_angles(q)
+    q = check_angles(q, host=True)  # NumPy stays NumPy up to the compiled call
     return _frames_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, q, geometry.side)
 
 
@@ -351,7 +351,7 @@ def fingertip_jacobian(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) 
     only in its own joints' columns.
     """
     check_geometry(geometry)
-    q = check_angles(q)
+    q = check_angles(q, host=True)  # NumPy stays NumPy up to the compiled call
     return _positions_jacobian_core(
         geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, q, geometry.side
     )
@@ -373,5 +373,5 @@ _positions_core = jit(_positions_closed_form, static_argnames=("side",))
 def fingertip_positions(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) -> Float[Array, "*batch 5 3"]:
     """``(*, 5, 3)`` fingertip positions in the wrist frame, metres (cheaper than poses)."""
     check_geometry(geometry)
-    q = check_angles(q)
+    q = check_angles(q, host=True)  # NumPy stays NumPy up to the compiled call
     return _positions_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, q, geometry.side)

@@ -30,13 +30,14 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import ArrayLike, Real
 
 from ._compile import jit
 from ._fk import _chains_from_columns, _in_wrist_frame, _may_mirror, _mirror_chain, side_sign
 from ._geometry import HandGeometry, check_geometry
 from ._trig import arccos, atan2, sincos, wrap_angle
-from ._validate import check_last_axes
+from ._validate import any_traced, check_last_axes
 from ._lm import INVALID_INPUT, SUCCESS, UNREACHABLE
 
 
@@ -214,9 +215,11 @@ def analytic_ik(geometry: HandGeometry, tip_poses: Real[ArrayLike, "*batch 5 4 4
         others are solved; ``.result`` the per-element codes of ``RESULT_NAMES``.
     """
     check_geometry(geometry)
-    tips = check_last_axes(tip_poses, (5, 4, 4), "tip_poses", "five 4x4 fingertip poses")
+    # NumPy stays NumPy up to the compiled call (no eager JAX operations around it)
+    tips = check_last_axes(tip_poses, (5, 4, 4), "tip_poses", "five 4x4 fingertip poses", host=True)
+    xp = np if isinstance(tips, np.ndarray) and not any_traced(cmc_prior) else jnp
     # a NaN pose (a missing fingertip) gives that finger NaN angles and valid False, per element
-    prior = jnp.zeros(tips.shape[:-3] + (4,), tips.dtype) if cmc_prior is None else jnp.broadcast_to(
-        jnp.asarray(cmc_prior, tips.dtype), tips.shape[:-3] + (4,))
+    prior = xp.zeros(tips.shape[:-3] + (4,), tips.dtype) if cmc_prior is None else xp.broadcast_to(
+        xp.asarray(cmc_prior, tips.dtype), tips.shape[:-3] + (4,))
     return AnalyticIKResult(*_analytic_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, tips,
                                             prior, side_sign(geometry.side, tips.dtype)))

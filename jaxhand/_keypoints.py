@@ -131,7 +131,7 @@ def keypoints(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) -> Float[
         16, 20], :]`` are ``fingertip_positions(g, q)``.
     """
     check_geometry(geometry)
-    q = check_angles(q)
+    q = check_angles(q, host=True)  # NumPy stays NumPy up to the compiled call
     return _keypoints_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, q, geometry.side)
 
 

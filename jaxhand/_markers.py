@@ -218,7 +218,7 @@ def marker_positions(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"],
         ``(*, M, 3)`` metres, in the dtype of ``q``, in ``markers.names`` order.
     """
     check_geometry(geometry)
-    q = check_angles(q)
+    q = check_angles(q, host=True)  # NumPy stays NumPy up to the compiled call
     if not isinstance(markers, MarkerSet):
         raise TypeError(f"markers must be a MarkerSet, got {type(markers).__name__}")
     return _marker_positions_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, markers.offsets, q,

@@ -83,14 +83,20 @@ def _summary(x, limit):
     return bool(finite.all()), bool(np.isinf(a).any()), bool(np.any(np.abs(a, where=finite, out=np.zeros(a.shape)) > limit))
 
 
-def as_float_array(x, name: str):
-    """``x`` as a floating JAX array (integers become the default float dtype)."""
+def as_float_array(x, name: str, host: bool = False):
+    """``x`` as a floating JAX array (integers become the default float dtype). ``host``:
+    an input that is not a JAX array stays a NumPy array, in the dtype JAX would give it
+    (for callers that only pass it on to a compiled function: converting it here costs a
+    one-hand call 40 us)."""
     if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.floating):
         return x  # already one: the conversions below cost a one-hand call ~30 us
     if not isinstance(x, jax.Array):
         x = np.asarray(x)
         if x.dtype == object or not (np.issubdtype(x.dtype, np.number) or x.dtype == bool):
             raise TypeError(f"{name} must be numeric, got dtype {x.dtype}")
+        if host and not np.iscomplexobj(x):
+            floating = x.dtype if np.issubdtype(x.dtype, np.floating) else np.dtype(jnp.result_type(float))
+            return x.astype(jax.dtypes.canonicalize_dtype(floating), copy=False)
     if jnp.iscomplexobj(x):
         raise TypeError(f"{name} must be real, got complex values (dtype {x.dtype})")
     x = jnp.asarray(x)
@@ -99,15 +105,16 @@ def as_float_array(x, name: str):
     return x
 
 
-def check_angles(q, name: str = "q", n: int = N_JOINTS, limit: float = np.pi, allow_missing: bool = False):
+def check_angles(q, name: str = "q", n: int = N_JOINTS, limit: float = np.pi, allow_missing: bool = False,
+                 host: bool = False):
     """Validate joint angles ``(..., n)`` in radians and return them as a float array.
 
     Raises ``ValueError`` for a wrong last axis, NaN or inf, or values beyond
     ``limit`` (default pi), which for a hand means degrees were passed. With
     ``allow_missing``, NaN marks a missing posture (per-element results) and only the
-    finite values are checked.
+    finite values are checked. ``host``: as ``as_float_array``'s.
     """
-    q = as_float_array(q, name)
+    q = as_float_array(q, name, host)
     if q.ndim == 0 or q.shape[-1] != n:
         raise ValueError(
             f"{name} must have shape (..., {n}) (one angle per joint, radians), got shape {tuple(q.shape)}"
@@ -157,8 +164,8 @@ def _check_values(x, name, limit, allow_missing, missing_what, beyond_msg, large
     return x
 
 
-def check_last_axes(x, shape: tuple, name: str, what: str):
-    x = as_float_array(x, name)
+def check_last_axes(x, shape: tuple, name: str, what: str, host: bool = False):
+    x = as_float_array(x, name, host)
     k = len(shape)
     if x.ndim < k or tuple(x.shape[-k:]) != tuple(shape):
         raise ValueError(f"{name} must have shape (..., {', '.join(map(str, shape))}) ({what}), got {tuple(x.shape)}")
