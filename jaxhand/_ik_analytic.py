@@ -215,9 +215,10 @@ def analytic_ik(geometry: HandGeometry, tip_poses: Real[ArrayLike, "*batch 5 4 4
         others are solved; ``.result`` the per-element codes of ``RESULT_NAMES``.
     """
     check_geometry(geometry)
-    # NumPy stays NumPy up to the compiled call (no eager JAX operations around it)
+    # NumPy stays NumPy up to the compiled call, and the prior is made in NumPy: no eager
+    # JAX operations around it (each costs a one-hand call tens of microseconds)
     tips = check_last_axes(tip_poses, (5, 4, 4), "tip_poses", "five 4x4 fingertip poses", host=True)
-    xp = np if isinstance(tips, np.ndarray) and not any_traced(cmc_prior) else jnp
+    xp = jnp if any_traced(tips, cmc_prior) else np
     # a NaN pose (a missing fingertip) gives that finger NaN angles and valid False, per element
     prior = xp.zeros(tips.shape[:-3] + (4,), tips.dtype) if cmc_prior is None else xp.broadcast_to(
         xp.asarray(cmc_prior, tips.dtype), tips.shape[:-3] + (4,))
