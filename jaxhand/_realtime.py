@@ -95,7 +95,10 @@ class RealTimeHand:
     Each method takes one hand (``(24,)``, ``(5, 4, 4)``, ``(5, 3)``) or a batch of them
     (a leading axis) and returns NumPy float32 arrays of the same leading shape. IK
     programs are compiled at the first call of each input shape (a few seconds), or
-    ahead of a loop by ``warm_up``. Thread-safe: each call writes its own buffers.
+    ahead of a loop by ``warm_up``; they keep the ``value_checks`` setting in force when
+    they were compiled, and a bad value found inside one is raised when it runs, wrapped
+    in JAX's runtime error (as under a user's ``jax.jit``). Thread-safe: each call writes
+    its own buffers.
     """
 
     def __init__(self, geometry: HandGeometry, *, native: bool = True, **solve_ik_options):
