@@ -158,15 +158,18 @@ class RealTimeHand:
 
     # --- forward kinematics ---------------------------------------------------------
 
+    def _closed_form_poses(self, q):
+        """The XLA closed form in float32 (traced once per shape, by ``_program``)."""
+        g = self.geometry.astype(_DTYPE)
+        return _poses_closed_form(g.thumb_lengths, g.finger_lengths, g.bases, q, g.side)
+
     def fingertip_poses(self, q: Real[ArrayLike, "*#batch 24"]) -> np.ndarray:
         """``q (24,)`` or ``(n, 24)`` radians -> fingertip poses ``(5, 4, 4)`` or ``(n, 5,
         4, 4)`` in the wrist frame (metres), float32."""
         q = _hands(q, (N_JOINTS,), "q", "one angle per joint, radians")
         if self._kernel is None:
             check_angle_values(q)
-            g = self.geometry.astype(_DTYPE)
-            prog = self._program("poses", lambda x: _poses_closed_form(g.thumb_lengths, g.finger_lengths, g.bases, x,
-                                                                       g.side), q.shape)
+            prog = self._program("poses", self._closed_form_poses, q.shape)
             return np.array(prog(q))
         limit = np.pi if value_checks_enabled() else -1.0  # negative: the kernel checks nothing
         if q.ndim == 1:  # one hand: this thread's buffers, their pointers made once

@@ -433,13 +433,13 @@ def cmd_record(args) -> int:
     from .glove import GloveError, record
     from .io import SensorCalibration
 
-    live = None
+    live, calibration = None, args.calibration
     if args.live:
         if args.calibration is None:
             raise CliError("--live needs --calibration (raw counts -> joint angles)")
         if args.json:
             raise CliError("--live shows the fingertips on the status line, which --json turns off")
-        try:
+        try:  # loaded once: the recorder takes the object as it is
             calibration = SensorCalibration.load(args.calibration)
         except ValueError as e:
             raise CliError(str(e)) from None
@@ -448,7 +448,7 @@ def cmd_record(args) -> int:
         summary = record(args.port, args.out, rate=args.rate, minutes=args.minutes, max_frames=args.max_frames,
                          timestamp=not args.no_timestamp, status=not args.no_status, reconnect=not args.no_reconnect,
                          baudrate=args.baud, timeout=args.timeout, status_line=not args.json,
-                         calibration=args.calibration, on_frame=live)
+                         calibration=calibration, on_frame=live)
     except GloveError as e:
         raise CliError(f"{args.port}: {e}") from None
     except ValueError as e:  # an unreadable calibration file
