@@ -5,12 +5,17 @@ Per hand, minimise
  + lambda^2 |q - q_prior|^2 + mu^2 |C q - o|^2``
 over the active joint ranges. Structure used for speed: the five fingers are separate
 problems (4 or 5 unknowns each) tied only by the inter-finger coupling terms, which are
-handled block-Jacobi (other fingers held at the current iterate). Each iteration is a
-Levenberg-Marquardt step per finger with an unrolled Cholesky solve, an active set for
-joints at a limit (projected Newton: limits hold by construction, never by clamping
-afterwards), and accept/reject per finger; a fixed number of iterations, all elementwise
-over the batch, so one slow element never holds up the others. A closed-form seed
-(the planar chain under the coupling ratio) starts it close.
+handled block-Jacobi (other fingers held at the current iterate). Both modes are problems
+of jaxhand's one Levenberg-Marquardt core (``_lm.solve_arrow``, block-Jacobi: the same
+damping, active set for joints at a limit, unrolled Cholesky step and stationarity
+measure as the keypoint and marker solvers): each iteration is a damped step per finger,
+accepted or rejected per finger, limits held by construction (projection, never clamping
+afterwards); a fixed number of iterations, all elementwise over the batch, so one slow
+element never holds up the others. Positions bring analytic Jacobians, batch last;
+poses forward-mode ones per finger. A finger off target whose gradient is orthogonal to
+its residual (``STATIONARY_COSINE``) is stationary: the element is then unreachable, in
+both modes alike. A closed-form seed (the planar chain under the coupling ratio, or
+analytic IK for poses) starts it close.
 
 Derivatives of the solution with respect to targets, geometry, prior and weights come
 from the implicit function theorem at the optimum (``jax.custom_jvp``), free joints only.
@@ -32,7 +37,7 @@ from ._fk import _may_mirror, _mirror_vector, _mirror_z, side_sign
 from ._geometry import HandGeometry, check_geometry
 from ._limits import JointLimits, joint_limits, resting_prior
 from ._bucket import bucket_size, pad_rows
-from ._lm import INVALID_INPUT, MAX_STEPS, SUCCESS, UNREACHABLE, chol_solve_rows
+from ._lm import INVALID_INPUT, MAX_STEPS, SUCCESS, UNREACHABLE, ArrowProblem, Damping, solve_arrow
 from ._names import FINGER_SLICES, FINGERS, joint_index
 from ._trig import sincos, wrap_angle
 from ._validate import any_traced, as_float_array, check_angles, check_positions
@@ -116,28 +121,7 @@ def _finger_residual(f, geo, qf, target, rot_target, side, w, w_rot, pose_mode):
     return r
 
 
-# --- small dense algebra, unrolled (elementwise over the batch) -----------------------
-
-def _chol_solve(A, b):
-    """Solve SPD ``A (..., n, n) x = b (..., n)`` by an unrolled Cholesky (n <= 6)."""
-    n = A.shape[-1]
-    x = chol_solve_rows([[A[..., i, j] for j in range(n)] for i in range(n)], [b[..., i] for i in range(n)])
-    return jnp.stack(x, -1)
-
-
 # --- the solver ---------------------------------------------------------------------
-
-class _Problem(NamedTuple):
-    targets: jax.Array      # (N, 5, 3)
-    rot_targets: jax.Array  # (N, 5, 3, 3)
-    weights: jax.Array      # (N, 5)  metres^-1 scale (0 for masked fingers)
-    prior: jax.Array        # (N, 24)
-    prior_weight: jax.Array  # ()
-    rot_weight: jax.Array   # ()
-    C: jax.Array            # (m, 24) coupling rows
-    c_off: jax.Array        # (m,)
-    c_weight: jax.Array     # ()
-
 
 def _coupling_rows(table: CouplingTable | None, dtype, xp=jnp):
     if table is None or len(table) == 0:
@@ -162,82 +146,11 @@ def _hand_cost(q, geo, targets, rot_targets, weights, prior, prior_weight, rot_w
     return 0.5 * total
 
 
-def _lm_solve(geo, prob: _Problem, q_init, lower, upper, side, pose_mode, iterations):
-    """Batched projected LM. q_init (N, 24) inside the box. Returns q, iterations, stationary."""
-    dtype = q_init.dtype
-    N = q_init.shape[0]
-    C, c_off = prob.C, prob.c_off
-    cw2, pw2 = prob.c_weight**2, prob.prior_weight**2
-
-    def finger_res(f, qf, n_targets, n_rot, n_w):
-        return _finger_residual(f, geo, qf, n_targets, n_rot, side, n_w, prob.rot_weight * n_w, pose_mode)
-
-    def finger_terms(f, q):
-        """Per-element finger residual r (N, m), Jacobian J (N, m, n_f)."""
-        qf = q[:, _SL[f]]
-        fn = lambda x, t, rt, w: finger_res(f, x, t, rt, w)  # noqa: E731
-        r = jax.vmap(fn)(qf, prob.targets[:, f], prob.rot_targets[:, f], prob.weights[:, f])
-        J = jax.vmap(jax.jacfwd(fn))(qf, prob.targets[:, f], prob.rot_targets[:, f], prob.weights[:, f])
-        return r, J
-
-    def finger_cost(f, q_full, r):
-        sl = _SL[f]
-        cpl = (q_full @ C.T - c_off[None]) * (jnp.abs(C[:, sl]).sum(-1) > 0)[None].astype(dtype)
-        return (jnp.sum(r**2, -1) + pw2 * jnp.sum((q_full[:, sl] - prob.prior[:, sl]) ** 2, -1)
-                + cw2 * jnp.sum(cpl**2, -1))
-
-    def step(carry):
-        q, mu, n_iter = carry
-        new_q = q
-        new_mu = []
-        moved = []
-        for f in range(5):
-            sl, nf = _SL[f], _N[f]
-            r, J = finger_terms(f, q)
-            Cf = C[:, sl]  # (m, nf)
-            cres = q @ C.T - c_off[None]  # (N, m) full coupling residuals
-            g = (jnp.einsum("nmi,nm->ni", J, r) + pw2 * (q[:, sl] - prob.prior[:, sl])
-                 + cw2 * cres @ Cf)
-            H = jnp.einsum("nmi,nmj->nij", J, J) + pw2 * jnp.eye(nf, dtype=dtype)[None] + cw2 * (Cf.T @ Cf)[None]
-            lo, hi = lower[sl][None], upper[sl][None]
-            qf = q[:, sl]
-            active = ((qf <= lo + 1e-12) & (g > 0)) | ((qf >= hi - 1e-12) & (g < 0))
-            free = (~active).astype(dtype)
-            Hd = jnp.diagonal(H, axis1=-2, axis2=-1)
-            A = H * free[:, :, None] * free[:, None, :] + jnp.eye(nf, dtype=dtype)[None] * (
-                (mu[:, f][:, None] * (Hd + 1e-12))[:, :, None] * free[:, :, None] + (1 - free)[:, :, None])
-            dq = -_chol_solve(A, g * free) * free
-            q_try_f = jnp.clip(qf + dq, lo, hi)
-            q_try = q.at[:, sl].set(q_try_f)
-            r_try, _ = jax.vmap(lambda x, t, rt, w: finger_res(f, x, t, rt, w))(
-                q_try_f, prob.targets[:, f], prob.rot_targets[:, f], prob.weights[:, f]), None
-            c_old = finger_cost(f, q, r)
-            c_new = finger_cost(f, q_try, r_try)
-            accept = c_new < c_old
-            new_q = new_q.at[:, sl].set(jnp.where(accept[:, None], q_try_f, qf))
-            new_mu.append(jnp.where(accept, jnp.maximum(mu[:, f] / 3.0, 1e-9), jnp.minimum(mu[:, f] * 8.0, 1e8)))
-            moved.append(accept & (jnp.max(jnp.abs(q_try_f - qf), -1) > 1e-12))
-        moved = jnp.stack(moved, -1)
-        return new_q, jnp.stack(new_mu, -1), n_iter + jnp.any(moved, -1)
-
-    mu0 = jnp.full((N, 5), 1e-3, dtype)
-    # a traced step count (fori_loop): one program serves every ``iterations``
-    q, mu, n_iter = jax.lax.fori_loop(0, iterations, lambda _i, c: step(c), (q_init, mu0, jnp.zeros(N, jnp.int32)))
-    stationary = jnp.all(mu > 1e3, -1)  # every finger's damping saturated: no descent left
-    return q, n_iter, stationary
-
-
-# --- position mode, batch-last ("structure of arrays") --------------------------------
+# --- position mode's kinematics, batch last ("structure of arrays") -------------------
 # Two groups of identical chains: the thumb (1 chain, 4 joints) and index..little (4 chains,
 # 5 joints). Every quantity is an (F, N) array, F the chains of the group, N the batch.
 
 _GROUPS = ((0, (0,), 4), (1, (1, 2, 3, 4), 5))  # (kind, fingers, joints per chain)
-
-
-def _group_rows(qT, fingers, nj):
-    """(24, N) -> list of nj arrays (F, N)."""
-    starts = np.array([_SL[f].start for f in fingers])
-    return [qT[starts + i] for i in range(nj)]
 
 
 def _col(x):
@@ -290,106 +203,152 @@ def _group_geometry(geo, kind, fingers):
     return L, bases[np.asarray(fingers)]
 
 
-def _lm_positions(geo, pos, w, prior, pw, C, c_off, cw, lower, upper, side, iterations, q_init):
-    """Projected LM for position targets.
+# --- the two modes as problems of the one LM core --------------------------------------
+# ``_lm.solve_arrow`` without shared parameters, block-Jacobi: the thumb (a group of one
+# chain of 4 joints) and index..little (4 chains of 5), each finger damped and accepted on
+# its own with the others held (they meet only in the coupling rows). Batch last.
 
-    Returns q (N, 24), iterations (N,), and per finger whether the final point is
-    stationary (first-order optimal within the box), (N, 5).
-    """
-    dtype = pos.dtype
+# the prior keeps every diagonal positive, so the damping needs no regulariser of its own
+IK_DAMPING = Damping(eps=1e-12)
+# a finger is stationary (no descent left: the nearest reachable posture) when no free
+# column of its Jacobian is within this cosine of its residual
+STATIONARY_COSINE = 1e-3
+
+
+def _q_rows(blocks):
+    """Blocks ``(1, 4, N)``, ``(4, 5, N)`` -> ``q (24, N)`` (the thumb's joints, then the fingers')."""
+    return jnp.concatenate([blocks[0].reshape((4,) + blocks[0].shape[2:]),
+                            blocks[1].reshape((20,) + blocks[1].shape[2:])], 0)
+
+
+def _half_squares(r, prior_term, coupling_term, pw2, cw2):
+    """Half the sum of squares of a block's rows: its residual, prior and coupling terms."""
+    return 0.5 * (r + pw2 * prior_term + cw2 * coupling_term)
+
+
+def _positions_problem(geo, pw, C, c_off, cw, side):
+    """Fingertip positions, ``w_f (p_f(q) - t_f)``, with analytic Jacobians. Data (batch
+    last): targets ``(5, 3, N)``, weights ``(5, N)``, prior ``(24, N)``."""
     pw2, cw2 = pw * pw, cw * cw
     CtC = C.T @ C
-    posT = jnp.transpose(pos, (1, 2, 0))  # (5, 3, N)
-    wT = w.T  # (5, N)
-    priorT = prior.T  # (24, N)
     off = c_off[:, None]
-    N = pos.shape[0]
-
     groups = []
     for kind, fingers, nj in _GROUPS:
-        fi = np.asarray(fingers)
         idx = np.array([[_SL[f].start + i for i in range(nj)] for f in fingers])  # (F, nj)
         L, B = _group_geometry(geo, kind, fingers)
-        touch = (jnp.abs(C[:, idx.ravel()]).reshape(C.shape[0], len(fingers), nj).sum(-1) > 0).astype(dtype).T  # (F, m)
-        Cg = C[:, idx]  # (m, F, nj)
-        groups.append((kind, fi, nj, idx, L, B, touch, Cg))
+        # which coupling rows each chain's cost carries: those that touch its joints
+        touch = (jnp.abs(C[:, idx.ravel()]).reshape(C.shape[0], len(fingers), nj).sum(-1) > 0).astype(C.dtype).T  # (F, m)
+        groups.append((kind, np.asarray(fingers), nj, idx, L, B, touch, C[:, idx]))
 
-    def evaluate(g, rows):
+    def evaluate(g, rows, d):
         kind, fi, nj, idx, L, B, touch, Cg = g
+        pos, w, _prior = d
         p, J = _tip_and_jacobian_group(kind, L, B, rows, side)
-        wf = wT[fi]
-        r = [wf * (p[m] - posT[fi, m]) for m in range(3)]
-        J = [[wf * J[m][i] for i in range(nj)] for m in range(3)]
-        return r, J
+        wf = w[fi]
+        return [wf * (p[m] - pos[fi, m]) for m in range(3)], [[wf * J[m][i] for i in range(nj)] for m in range(3)]
 
-    def gradient(g, rows, r, J, cres):
+    def block_cost(g, r, rows, cres, d):  # (F, N); cres (F, m, N): the coupling rows seen by each chain
         kind, fi, nj, idx, L, B, touch, Cg = g
+        prior = d[2]
+        return _half_squares(sum(x * x for x in r), sum((rows[i] - prior[idx[:, i]]) ** 2 for i in range(nj)),
+                             jnp.einsum("fm,fmn->fn", touch, cres * cres), pw2, cw2)
+
+    def normal_equations(s, blocks, d):
+        prior = d[2]
+        cres = C @ _q_rows(blocks) - off  # (m, N)
         ctg = C.T @ cres  # (24, N)
-        return [sum(J[m][i] * r[m] for m in range(3)) + pw2 * (rows[i] - priorT[idx[:, i]]) + cw2 * ctg[idx[:, i]]
-                for i in range(nj)]
-
-    def free_mask(g, rows, grad):
-        kind, fi, nj, idx, L, B, touch, Cg = g
         out = []
-        for i in range(nj):
-            lo, hi = _col(lower[idx[:, i]]), _col(upper[idx[:, i]])
-            act = ((rows[i] <= lo + 1e-12) & (grad[i] > 0)) | ((rows[i] >= hi - 1e-12) & (grad[i] < 0))
-            out.append(1.0 - act.astype(dtype))
-        return out
-
-    def step(carry):
-        qT, mu, n_iter = carry
-        cres = C @ qT - off  # (m, N)
-        newT = qT
-        new_mu, moved = [], []
-        for g in groups:
+        for g, x in zip(groups, blocks):
             kind, fi, nj, idx, L, B, touch, Cg = g
-            rows = _group_rows(qT, fi, nj)
-            r, J = evaluate(g, rows)
-            grad = gradient(g, rows, r, J, cres)
+            rows = [x[:, i] for i in range(nj)]
+            r, J = evaluate(g, rows, d)
+            grad = [sum(J[m][i] * r[m] for m in range(3)) + pw2 * (rows[i] - prior[idx[:, i]]) + cw2 * ctg[idx[:, i]]
+                    for i in range(nj)]
             H = [[sum(J[m][i] * J[m][j] for m in range(3)) + cw2 * _col(CtC[idx[:, i], idx[:, j]])
                   + (pw2 if i == j else 0.0) for j in range(nj)] for i in range(nj)]
-            free = free_mask(g, rows, grad)
-            mu_g = mu[fi]
-            A = [[H[i][j] * free[i] * free[j] if i != j else
-                  H[i][i] * free[i] + mu_g * (H[i][i] + 1e-12) * free[i] + (1.0 - free[i]) for j in range(nj)]
-                 for i in range(nj)]
-            dq = chol_solve_rows(A, [grad[i] * free[i] for i in range(nj)])
-            trial = [jnp.clip(rows[i] - dq[i] * free[i], _col(lower[idx[:, i]]), _col(upper[idx[:, i]]))
-                     for i in range(nj)]
-            r_try, _ = evaluate(g, trial)
-            delta = jnp.stack([trial[i] - rows[i] for i in range(nj)], 1)  # (F, nj, N)
-            cres_try = cres[None] + jnp.einsum("mfi,fin->fmn", Cg, delta)  # (F, m, N)
+            cost = block_cost(g, r, rows, jnp.broadcast_to(cres[None], (len(fi),) + cres.shape), d)
+            out.append((jnp.stack(grad, 1), jnp.zeros(x.shape[:1] + (0,) + x.shape[1:], x.dtype),
+                        jnp.stack([jnp.stack(h, 1) for h in H], 1), cost))
+        n = blocks[0].shape[-1]
+        return jnp.zeros((0, n), C.dtype), jnp.zeros((0, 0, n), C.dtype), out
 
-            def cost(rr, rws, cr):
-                prior_term = sum((rws[i] - priorT[idx[:, i]]) ** 2 for i in range(nj))
-                return sum(x * x for x in rr) + pw2 * prior_term + cw2 * jnp.einsum("fm,fmn->fn", touch, cr * cr)
+    def trial_costs(s, blocks, trials, d):
+        cres = C @ _q_rows(blocks) - off
+        out = []
+        for g, x, xt in zip(groups, blocks, trials):
+            kind, fi, nj, idx, L, B, touch, Cg = g
+            rows = [xt[:, i] for i in range(nj)]
+            r, _J = evaluate(g, rows, d)
+            out.append(block_cost(g, r, rows, cres[None] + jnp.einsum("mfi,fin->fmn", Cg, xt - x), d))
+        return out
 
-            accept = cost(r_try, trial, cres_try) < cost(r, rows, jnp.broadcast_to(cres[None], cres_try.shape))
-            chosen = jnp.where(accept[:, None, :], delta, 0.0) + jnp.stack(rows, 1)
-            newT = newT.at[idx.ravel()].set(chosen.reshape(-1, N))
-            new_mu.append(jnp.where(accept, jnp.maximum(mu_g / 3.0, 1e-9), jnp.minimum(mu_g * 8.0, 1e8)))
-            moved.append(accept & (jnp.max(jnp.abs(delta), 1) > 1e-12))
-        mu_new = jnp.concatenate(new_mu, 0)
-        moved = jnp.concatenate(moved, 0)
-        return newT, mu_new, n_iter + jnp.any(moved, 0)
+    return ArrowProblem(normal_equations, None, None, 0, ((1, 4), (4, 5)), trial_costs)
 
-    carry0 = (q_init.T, jnp.full((5, N), 1e-3, dtype), jnp.zeros(N, jnp.int32))
-    qT, mu, n_iter = jax.lax.fori_loop(0, iterations, lambda _i, c: step(c), carry0)
-    # first-order stationarity per finger (position terms): is the residual orthogonal to
-    # the free columns of the Jacobian? Then q is the nearest reachable posture.
-    stat = []
-    for g in groups:
-        kind, fi, nj, idx, L, B, touch, Cg = g
-        rows = _group_rows(qT, fi, nj)
-        r, J = evaluate(g, rows)
-        gpos = [sum(J[m][i] * r[m] for m in range(3)) for i in range(nj)]
-        free = free_mask(g, rows, gpos)
-        gnorm = jnp.sqrt(sum((gpos[i] * free[i]) ** 2 for i in range(nj)))
-        jnorm = jnp.sqrt(sum(J[m][i] ** 2 for m in range(3) for i in range(nj)))
-        rnorm = jnp.sqrt(sum(x * x for x in r))
-        stat.append(gnorm <= 1e-3 * jnorm * rnorm + 1e-15)
-    return qT.T, n_iter, jnp.concatenate(stat, 0).T
+
+def _poses_problem(geo, pw, rw, C, c_off, cw, side):
+    """Fingertip poses, ``w_f (p_f - t_f)`` and ``w_f rw vee(R_t^T R_f - R_f^T R_t) / 2``,
+    Jacobians by forward-mode autodiff per finger. Data (batch last): targets ``(5, 3,
+    N)``, target rotations ``(5, 3, 3, N)``, weights ``(5, N)``, prior ``(24, N)``."""
+    pw2, cw2 = pw * pw, cw * cw
+    first = lambda x: jnp.moveaxis(x, -1, 0)  # noqa: E731
+
+    def unpack(blocks, d):
+        return (first(_q_rows(blocks)),) + tuple(first(x) for x in d)
+
+    def residual(f, qf, t, rt, w):
+        return _finger_residual(f, geo, qf, t, rt, side, w, rw * w, True)
+
+    def finger_cost(f, q, r, prior):  # (N,)
+        sl = _SL[f]
+        cpl = (q @ C.T - c_off[None]) * (jnp.abs(C[:, sl]).sum(-1) > 0)[None].astype(q.dtype)
+        return _half_squares(jnp.sum(r ** 2, -1), jnp.sum((q[:, sl] - prior[:, sl]) ** 2, -1), jnp.sum(cpl ** 2, -1),
+                             pw2, cw2)
+
+    def to_groups(per_finger):  # five (N, ...) -> the thumb's (1, ..., N), the fingers' (4, ..., N)
+        last = [jnp.moveaxis(x, 0, -1) for x in per_finger]
+        return [last[0][None], jnp.stack(last[1:])]
+
+    def normal_equations(s, blocks, d):
+        q, pos, rot, w, prior = unpack(blocks, d)
+        cres = q @ C.T - c_off[None]
+        gs, Hs, costs = [], [], []
+        for f in range(5):
+            sl, nf = _SL[f], _N[f]
+            fn = lambda x, t, rt, ww, f=f: residual(f, x, t, rt, ww)  # noqa: E731
+            args = (q[:, sl], pos[:, f], rot[:, f], w[:, f])
+            r, J = jax.vmap(fn)(*args), jax.vmap(jax.jacfwd(fn))(*args)
+            Cf = C[:, sl]
+            gs.append(jnp.einsum("nmi,nm->ni", J, r) + pw2 * (q[:, sl] - prior[:, sl]) + cw2 * cres @ Cf)
+            Hs.append(jnp.einsum("nmi,nmj->nij", J, J) + pw2 * jnp.eye(nf, dtype=q.dtype)[None] + cw2 * (Cf.T @ Cf)[None])
+            costs.append(finger_cost(f, q, r, prior))
+        out = [(g, jnp.zeros(g.shape[:1] + (0,) + g.shape[1:], q.dtype), H, c)
+               for g, H, c in zip(to_groups(gs), to_groups(Hs), to_groups(costs))]
+        return jnp.zeros((0, q.shape[0]), q.dtype), jnp.zeros((0, 0, q.shape[0]), q.dtype), out
+
+    def trial_costs(s, blocks, trials, d):
+        q, pos, rot, w, prior = unpack(blocks, d)
+        q_trial = first(_q_rows(trials))
+        costs = []
+        for f in range(5):
+            sl = _SL[f]
+            r = jax.vmap(lambda x, t, rt, ww, f=f: residual(f, x, t, rt, ww))(q_trial[:, sl], pos[:, f], rot[:, f], w[:, f])
+            costs.append(finger_cost(f, q.at[:, sl].set(q_trial[:, sl]), r, prior))
+        return to_groups(costs)
+
+    return ArrowProblem(normal_equations, None, None, 0, ((1, 4), (4, 5)), trial_costs)
+
+
+def _lm(prob, data, q_init, lower, upper, iterations):
+    """``iterations`` block-Jacobi LM steps from ``q_init (N, 24)``: ``(q (N, 24),
+    iterations that changed it (N,), stationary fingers (N, 5))``."""
+    n = q_init.shape[0]
+    blocks0 = (q_init[:, None, :4], q_init[:, 4:].reshape(n, 4, 5))
+    lo = [lower[None, :4], lower[4:].reshape(4, 5)]
+    hi = [upper[None, :4], upper[4:].reshape(4, 5)]
+    sol = solve_arrow(prob, jnp.zeros((n, 0), q_init.dtype), blocks0, data, lo, hi, max_steps=iterations,
+                      damping=IK_DAMPING)
+    q = jnp.concatenate([sol.blocks[0][:, 0], sol.blocks[1].reshape(n, 20)], -1)
+    return q, sol.iterations, jnp.concatenate(sol.block_cosine, -1) <= STATIONARY_COSINE
 
 
 # --- the closed-form seed ------------------------------------------------------------
@@ -663,9 +622,8 @@ def _solve_jit(theta, q_start, present, pose_mode, seed_kind, ratios, iterations
     def solver(th, q0, n_steps):
         g_, p_, r_, w_, pr_, pw_, rw_, C_, co_, cw_, lo_, hi_, side_ = th
         if pose_mode:
-            prob = _Problem(p_, r_, w_, pr_, pw_, rw_, C_, co_, cw_)
-            return _lm_solve(g_, prob, q0, lo_, hi_, side_, pose_mode, n_steps)
-        return _lm_positions(g_, p_, w_, pr_, pw_, C_, co_, cw_, lo_, hi_, side_, n_steps, q0)
+            return _lm(_poses_problem(g_, pw_, rw_, C_, co_, cw_, side_), (p_, r_, w_, pr_), q0, lo_, hi_, n_steps)
+        return _lm(_positions_problem(g_, pw_, C_, co_, cw_, side_), (p_, w_, pr_), q0, lo_, hi_, n_steps)
 
     q, iters, stationary = _optimum(pose_mode, solver, theta, q_start, iterations)
     # residuals

@@ -12,7 +12,7 @@ per-element arithmetic runs as vectorised loops over the batch; a ``while_loop``
 program is compiled once whatever the iteration count):
 
 * Marquardt damping ``H + mu diag(H)``, a step accepted if it lowers the cost, ``mu``
-  divided by 3 on success, multiplied by 8 on failure;
+  divided by 3 on success, multiplied by 8 on failure (``DAMPING``);
 * bounds on the block parameters by projection with an active set (a parameter at a
   bound whose gradient points outwards is frozen for the step): limits hold by
   construction;
@@ -20,6 +20,13 @@ program is compiled once whatever the iteration count):
 * it stops when converged (a step lowered the cost by less than ``ftol`` of it, or the
   free gradient is orthogonal to the residual to ``gtol``), or after ``max_steps``; the
   result code says which.
+
+A problem without shared parameters whose blocks meet only through soft terms (inverse
+kinematics: five fingers tied by optional coupling rows) may instead be solved
+block-Jacobi (``ArrowProblem.trial_costs``): every block takes its own damped step,
+accepted or rejected on its own cost with the other blocks held, for a fixed number of
+steps, so one finger that needs damping never holds back the others. The damping, the
+active set, the step and the stationarity measure are the same code in both modes.
 """
 
 from __future__ import annotations
@@ -31,6 +38,23 @@ import jax.numpy as jnp
 
 # result codes of every jaxhand solver (as optimistix: an integer per element)
 SUCCESS, MAX_STEPS, UNREACHABLE, INVALID_INPUT = 0, 1, 2, 3
+
+
+class Damping(NamedTuple):
+    """Marquardt damping: ``mu`` starts at ``initial``, is divided by ``decrease`` after an
+    accepted step and multiplied by ``increase`` after a rejected one, within ``[floor,
+    ceiling]``; an element whose damping reaches the ceiling has no descent left (done).
+    ``eps`` (``None``: 1e-12 in float64, 1e-7 in float32) keeps a zero diagonal damped."""
+
+    initial: float = 1e-3
+    decrease: float = 3.0
+    increase: float = 8.0
+    floor: float = 1e-12
+    ceiling: float = 1e10
+    eps: float | None = None
+
+
+DAMPING = Damping()
 
 
 def cholesky_rows(A):
@@ -125,20 +149,28 @@ class ArrowProblem(NamedTuple):
     ``retract(s, ds) -> s``: the shared parameters moved by an increment ``ds (n_shared,
     N)`` (``lambda s, ds: s + ds`` for a vector).
     ``groups``: ``((count, size), ...)`` of the block groups.
+    ``trial_costs`` (optional, block-Jacobi; ``n_shared`` 0): ``(s, blocks, trials, data) ->
+    [(count, N) per group]``, each block's cost with that block alone at its trial value;
+    given, ``normal_equations``' groups carry each block's current cost as a fourth part
+    ``(g, B, D, cost)``, and ``cost`` is not called.
     """
 
     normal_equations: Callable
-    cost: Callable
+    cost: Callable | None
     retract: Callable
     n_shared: int
     groups: tuple
+    trial_costs: Callable | None = None
 
 
 class LMSolution(NamedTuple):
     """Per element: ``shared``, ``blocks`` (a tuple, per group ``(N, count, size)``),
-    ``cost`` (half the sum of squares), ``iterations`` (accepted steps), ``result`` (0
-    converged, 1 max steps), ``gradient_cosine`` (largest cosine between the residual and
-    a free Jacobian column: 0 at a stationary point)."""
+    ``cost`` (half the sum of squares; block-Jacobi: the sum of the blocks' costs),
+    ``iterations`` (steps that changed the solution), ``result`` (0 converged, 1 max
+    steps), ``gradient_cosine`` (largest cosine between the residual and a free Jacobian
+    column: 0 at a stationary point; the last iterate's before its step), and
+    block-Jacobi only, ``block_cosine`` (per group ``(N, count)``, each block's cosine at
+    the final iterate; ``None`` otherwise)."""
 
     shared: jax.Array
     blocks: tuple
@@ -146,60 +178,76 @@ class LMSolution(NamedTuple):
     iterations: jax.Array
     result: jax.Array
     gradient_cosine: jax.Array
+    block_cosine: tuple | None = None
 
 
 def _normal_equations(prob, s, blocks, data, lower, upper):
     """The problem's arrow parts with free masks and column norms: ``(g_s, A, [(g, B, D,
-    free, |J_col|^2)])``; a parameter at a bound whose gradient points outwards is not free."""
+    free, |J_col|^2)], block costs or None)``; a parameter at a bound whose gradient points
+    outwards is not free."""
     g_s, A, groups = prob.normal_equations(s, blocks, data)
-    parts = []
-    for (g_k, B, D), x, lo, hi in zip(groups, blocks, lower, upper):
+    parts, costs = [], []
+    for group, x, lo, hi in zip(groups, blocks, lower, upper):
+        g_k, B, D = group[:3]
+        costs.append(group[3] if len(group) > 3 else None)
         active = ((x <= lo) & (g_k > 0)) | ((x >= hi) & (g_k < 0))
         parts.append((g_k, B, D, (~active).astype(x.dtype), jax.vmap(_diag)(D)))
-    return g_s, A, parts
+    return g_s, A, parts, (costs if prob.trial_costs is not None else None)
+
+
+def _tiny(dtype):
+    return 1e-300 if dtype == jnp.float64 else 1e-30
+
+
+def _block_cosines(parts, block_costs):
+    """Per group ``(count, N)``: each block's largest |J_i . r| / (|J_i| |r|) over its free
+    columns, ``r`` the block's own residual (``block_costs``: half its square)."""
+    return [jnp.max(jnp.abs(g_k) * free / jnp.sqrt(col2 * (2.0 * c)[:, None] + _tiny(g_k.dtype)), 1)
+            for (g_k, _B, _D, free, col2), c in zip(parts, block_costs)]
 
 
 def _gradient_cosine(g_s, A, parts, cost):
     """Largest |J_i . r| / (|J_i| |r|) over free columns, ``(N,)``: 0 at a stationary point
     (``|J_i|^2`` is the diagonal of ``J^T J``, ``|r|^2`` twice the cost)."""
-    tiny = 1e-300 if g_s.dtype == jnp.float64 else 1e-30
     r2 = 2.0 * cost
     cos = jnp.zeros_like(cost)
     if g_s.shape[0]:
-        cos = jnp.max(jnp.abs(g_s) / jnp.sqrt(_diag(A) * r2[None] + tiny), 0)
-    for g_k, _B, _D, free, col2 in parts:
-        cos = jnp.maximum(cos, jnp.max(jnp.abs(g_k) * free / jnp.sqrt(col2 * r2[None, None] + tiny), (0, 1)))
+        cos = jnp.max(jnp.abs(g_s) / jnp.sqrt(_diag(A) * r2[None] + _tiny(g_s.dtype)), 0)
+    for c in _block_cosines(parts, [jnp.broadcast_to(cost, p[0].shape[:1] + cost.shape) for p in parts]):
+        cos = jnp.maximum(cos, jnp.max(c, 0))
     return cos
 
 
-def _step(g_s, A, parts, mu):
-    """The damped Schur-complement step ``(ds (p, N), [dx_g (c, n, N)])``; ``mu (N,)``."""
+def _step(g_s, A, parts, mu, mu_blocks, eps):
+    """The damped Schur-complement step ``(ds (p, N), [dx_g (c, n, N)])``; ``mu (N,)`` the
+    shared parameters' damping, ``mu_blocks[g] (c, N)`` each block's."""
     dtype = g_s.dtype
     p = g_s.shape[0]
-    eps = jnp.asarray(1e-12 if dtype == jnp.float64 else 1e-7, dtype)
-    S = _with_diag(A, mu[None] * (_diag(A) + eps))
+    eps = jnp.asarray((1e-12 if dtype == jnp.float64 else 1e-7) if eps is None else eps, dtype)
+    S = _with_diag(A, mu[None] * (_diag(A) + eps)) if p else A
     rhs = g_s
     ys = []
-    for g_k, B, D, free, diag_D in parts:
+    for (g_k, B, D, free, diag_D), mu_k in zip(parts, mu_blocks):
         # per member (axis 0): frozen parameters get a unit row and column
-        Dd = jax.vmap(lambda Dm, fm, dm: _with_diag(Dm * fm[:, None] * fm[None], fm * mu[None] * (dm + eps) + (1 - fm)))(
-            D, free, diag_D)
+        Dd = jax.vmap(lambda Dm, fm, dm, mm: _with_diag(Dm * fm[:, None] * fm[None], fm * mm[None] * (dm + eps) + (1 - fm)))(
+            D, free, diag_D, mu_k)
         Bf = B * free[:, None]  # (c, p, n, N)
         sol = jax.vmap(_spd_solve_columns)(Dd, jnp.concatenate([Bf, (g_k * free)[:, None]], 1))  # (c, p + 1, n, N)
         Y, y = sol[:, :p], sol[:, p]
-        S = S - _member_gram(Bf, Y)  # over members and block parameters
-        rhs = rhs - _member_gram_vec(Bf, y)
+        if p:
+            S = S - _member_gram(Bf, Y)  # over members and block parameters
+            rhs = rhs - _member_gram_vec(Bf, y)
         ys.append((Y, y, free))
-    if p:
-        ds = -_spd_solve_columns(0.5 * (S + jnp.swapaxes(S, 0, 1)), rhs[None])[0]
-    else:
-        ds = jnp.zeros_like(g_s)
+    if not p:  # independent blocks
+        return g_s, [-y * free for _Y, y, free in ys]
+    ds = -_spd_solve_columns(0.5 * (S + jnp.swapaxes(S, 0, 1)), rhs[None])[0]
     dx = [-(y + jnp.sum(Y * ds[None, :, None], 1)) * free for Y, y, free in ys]
     return ds, dx
 
 
 def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence, upper: Sequence, *,
-                max_steps: int = 30, ftol: float | None = None, gtol: float | None = None) -> LMSolution:
+                max_steps: int = 30, ftol: float | None = None, gtol: float | None = None,
+                damping: Damping = DAMPING) -> LMSolution:
     """Solve a batch of arrow problems: ``s0 (N, ...)``, ``blocks0[g] (N, count_g, n_g)``,
     ``data`` a pytree of ``(N, ...)`` leaves; ``lower[g]``, ``upper[g]``
     ``(count_g, n_g)`` bounds shared by the batch (the starts must lie within them).
@@ -208,7 +256,13 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
 
     Every element runs on its own (its damping, acceptance and stopping); the loop runs
     until every element is done or ``max_steps`` (a traced int is fine) is reached, and an
-    element that is done no longer changes."""
+    element that is done no longer changes. Block-Jacobi (``prob.trial_costs``): every
+    block of every element is damped and accepted on its own, for exactly ``max_steps``
+    steps (``ftol``, ``gtol`` unused), and the solution carries each block's final
+    ``block_cosine``."""
+    per_block = prob.trial_costs is not None
+    if per_block and prob.n_shared:
+        raise ValueError("block-Jacobi steps need a problem without shared parameters")
     dtype = jnp.result_type(s0)
     f32 = dtype == jnp.float32
     # a step that lowers the cost by less than ftol of it ends the run (fits of real data
@@ -226,15 +280,32 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
     def keep(active, new, old):  # per element: the batch is the last axis
         return jnp.where(active.reshape((1,) * (new.ndim - 1) + active.shape), new, old)
 
+    def damped(accept, mu):
+        return jnp.where(accept, jnp.maximum(mu / damping.decrease, damping.floor),
+                         jnp.minimum(mu * damping.increase, damping.ceiling))
+
     def cond(st):
         return (st[4] < max_steps) & jnp.any(~st[5])
 
     def body(st):
         s, blocks, mu, cost, it, done, n_acc, cos_prev = st
         active = ~done
-        g_s, A, parts = _normal_equations(prob, s, blocks, d, lower, upper)
+        g_s, A, parts, block_costs = _normal_equations(prob, s, blocks, d, lower, upper)
+        if per_block:  # mu: per group (count, N)
+            ds, dx = _step(g_s, A, parts, jnp.zeros_like(cost), mu, damping.eps)
+            b_try = tuple(jnp.clip(x + dxk, lo, hi) for x, dxk, lo, hi in zip(blocks, dx, lower, upper))
+            accept = [jnp.isfinite(c_try) & (c_try < c_now)
+                      for c_try, c_now in zip(prob.trial_costs(s, blocks, b_try, d), block_costs)]
+            moved = jnp.zeros(cost.shape, bool)
+            new_blocks = []
+            for a, x, x_try in zip(accept, blocks, b_try):
+                new_blocks.append(jnp.where(a[:, None], x_try, x))
+                moved = moved | jnp.any(a & jnp.any(x_try != x, 1), 0)
+            mu = tuple(damped(a, m) for a, m in zip(accept, mu))
+            cost = sum(jnp.sum(c, 0) for c in block_costs)
+            return (s, tuple(new_blocks), mu, cost, it + 1, done, n_acc + moved.astype(jnp.int32), cos_prev)
         cosine = _gradient_cosine(g_s, A, parts, cost)
-        ds, dx = _step(g_s, A, parts, mu)
+        ds, dx = _step(g_s, A, parts, mu, [jnp.broadcast_to(mu, x.shape[:1] + mu.shape) for x in blocks], damping.eps)
         s_try = prob.retract(s, ds)
         b_try = tuple(jnp.clip(x + dxk, lo, hi) for x, dxk, lo, hi in zip(blocks, dx, lower, upper))
         cost_try = prob.cost(s_try, b_try, d)
@@ -243,17 +314,30 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
         take = active & accept
         s = keep(take, s_try, s)
         blocks = tuple(keep(take, a, b) for a, b in zip(b_try, blocks))
-        mu = keep(active, jnp.where(accept, jnp.maximum(mu / 3.0, 1e-12), mu * 8.0), mu)
+        mu = keep(active, damped(accept, mu), mu)
         cost = keep(take, cost_try, cost)
-        done = done | small | (cosine <= gtol) | (mu > 1e10)
+        done = done | small | (cosine <= gtol) | (mu >= damping.ceiling)
         return (s, blocks, mu, cost, it + 1, done, n_acc + take.astype(jnp.int32), keep(active, cosine, cos_prev))
 
-    st0 = (s, blocks, jnp.full((n,), 1e-3, dtype), prob.cost(s, blocks, d), jnp.asarray(0, jnp.int32),
-           jnp.zeros((n,), bool), jnp.zeros((n,), jnp.int32), jnp.full((n,), jnp.inf, dtype))
+    mu0 = jnp.full((n,), damping.initial, dtype)
+    if per_block:
+        mu0 = tuple(jnp.full((count, n), damping.initial, dtype) for count, _size in prob.groups)
+        cost0 = jnp.zeros((n,), dtype)  # each step evaluates the blocks' costs afresh
+    else:
+        cost0 = prob.cost(s, blocks, d)
+    st0 = (s, blocks, mu0, cost0, jnp.asarray(0, jnp.int32), jnp.zeros((n,), bool), jnp.zeros((n,), jnp.int32),
+           jnp.full((n,), jnp.inf, dtype))
     s, blocks, mu, cost, it, done, n_acc, cosine = jax.lax.while_loop(cond, body, st0)
+    first = lambda x: jnp.moveaxis(x, -1, 0)  # noqa: E731
+    if per_block:  # where the steps ended: each block's cost and stationarity
+        g_s, A, parts, block_costs = _normal_equations(prob, s, blocks, d, lower, upper)
+        block_cos = _block_cosines(parts, block_costs)
+        cost = sum(jnp.sum(c, 0) for c in block_costs)
+        cosine = jnp.max(jnp.concatenate(block_cos, 0), 0)
+        return LMSolution(first(s), tuple(first(b) for b in blocks), cost, n_acc,
+                          jnp.full((n,), MAX_STEPS, jnp.int32), cosine, tuple(first(c) for c in block_cos))
     # the cosine is the last iterate's before its step: a converged run's is small
     ok = done & ((cosine <= 1e3 * gtol) | (cost <= 0))
-    first = lambda x: jnp.moveaxis(x, -1, 0)  # noqa: E731
     return LMSolution(first(s), tuple(first(b) for b in blocks), cost, n_acc,
                       jnp.where(ok, SUCCESS, MAX_STEPS).astype(jnp.int32), cosine)
 

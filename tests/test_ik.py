@@ -235,33 +235,41 @@ def test_a_stream_of_batch_sizes_compiles_one_solver_per_bucket(geometry, rng):
 
 
 @pytest.mark.slow
-def test_implicit_derivative_matches_finite_differences(geometry, rng):
+@pytest.mark.parametrize("mode", ["positions", "poses"])
+def test_implicit_derivative_matches_finite_differences(geometry, rng, mode):
+    """Both modes' implicit derivatives (targets and link lengths) against central
+    differences of the solver itself. One compiled program per mode: the forward-mode
+    derivative along a direction, whose primal part gives the differences too."""
     q = _postures(rng, 2, margin=0.25)
-    t = jnp.asarray(np.asarray(fingertip_positions(geometry, q)))
-    solve = lambda tt: solve_ik(geometry, tt, iterations=200, prior_weight=1e-2).q  # noqa: E731
-    J = np.asarray(jax.jacfwd(solve)(t))
-    q_star = np.asarray(solve(t))
+    t0 = np.asarray((fingertip_positions if mode == "positions" else fingertip_poses)(geometry, q))
+    L0 = np.asarray(geometry.finger_lengths)
+
+    def solve(t, L):
+        g = HandGeometry.tree_unflatten("right", (geometry.thumb_lengths, L, geometry.bases))
+        return solve_ik(g, t, iterations=200, prior_weight=1e-2).q
+
+    along = jax.jit(lambda t, L, dt, dL: jax.jvp(solve, (t, L), (dt, dL)))
+    zt, zL = np.zeros_like(t0), np.zeros_like(L0)
+    q_star = np.asarray(along(t0, L0, zt, zL)[0])
     # at a joint limit the derivative is one-sided (the joint stays put): compare free joints
     free = (q_star > LO + 1e-3) & (q_star < HI - 1e-3)
     # the solver's answer moves by ~1e-9 rad with how XLA rounds (CPU, emitter): a step
     # of 1e-6 m turns that into 1e-3 of difference-quotient noise, 1e-5 m into 1e-4
     eps = 1e-5
-    for (i, f, a) in [(0, 1, 2), (1, 4, 0), (0, 0, 1)]:
-        e = np.zeros(t.shape)
-        e[i, f, a] = eps
-        fd = (np.asarray(solve(t + e)) - np.asarray(solve(t - e))) / (2 * eps)
-        np.testing.assert_allclose(J[:, :, i, f, a][free], fd[free], rtol=2e-3, atol=1e-3)
-
-    def by_lengths(L):
-        g = HandGeometry.tree_unflatten("right", (geometry.thumb_lengths, L, geometry.bases))
-        return solve_ik(g, t, iterations=200, prior_weight=1e-2).q
-
-    L0 = np.asarray(geometry.finger_lengths)
-    Jg = np.asarray(jax.jacfwd(by_lengths)(jnp.asarray(L0)))
-    e = np.zeros_like(L0)
-    e[0, 2] = eps
-    fd = (np.asarray(by_lengths(jnp.asarray(L0 + e))) - np.asarray(by_lengths(jnp.asarray(L0 - e)))) / (2 * eps)
-    np.testing.assert_allclose(Jg[:, :, 0, 2][free], fd[free], rtol=2e-3, atol=1e-2)
+    # target directions: fingertip coordinates (positions), or a pose's translation and
+    # one rotation entry (poses); then a link length
+    where = [(0, 1, 2), (1, 4, 0), (0, 0, 1)] if mode == "positions" else [(0, 1, 2, 3), (1, 4, 0, 3), (0, 2, 1, 0)]
+    for i in where + [None]:
+        dt, dL = zt.copy(), zL.copy()
+        if i is None:
+            dL[0, 2] = 1.0
+        else:
+            dt[i] = 1.0
+        dq = np.asarray(along(t0, L0, dt, dL)[1])
+        fd = (np.asarray(along(t0 + eps * dt, L0 + eps * dL, zt, zL)[0])
+              - np.asarray(along(t0 - eps * dt, L0 - eps * dL, zt, zL)[0])) / (2 * eps)
+        assert np.abs(dq[free]).max() > 1e-2, i  # the direction moves the solution
+        np.testing.assert_allclose(dq[free], fd[free], rtol=2e-3, atol=1e-3 if i is not None else 1e-2, err_msg=str(i))
 
 
 @pytest.mark.parametrize(
@@ -302,3 +310,19 @@ def test_solve_per_element_status(geometry):
     empty = solve_ik(geometry, np.zeros((0, 5, 3)))
     assert empty.q.shape == (0, 24) and empty.result.shape == (0,) and empty.residual_mm.shape == (0, 5)
     assert jaxhand.RESULT_NAMES[3] == "invalid_input"
+
+
+@pytest.mark.parametrize("mode", ["positions", "poses"])
+def test_a_target_inside_the_reach_but_past_a_limit_is_unreachable_in_both_modes(geometry, mode):
+    """The index fingertip where the finger would be with its MCP bent back 40 degrees past
+    its limit: within the finger's reach, so only stationarity tells (the LM core's
+    gradient cosine, the same test in both modes). The nearest posture holds the limit."""
+    lim = joint_limits()
+    mcp = jaxhand.joint_index("index_mcp_flex")
+    q = np.zeros((2, 24))
+    q[:, mcp] = lim.lower[mcp] - np.radians(40.0)
+    fk = fingertip_positions if mode == "positions" else fingertip_poses
+    r = solve_ik(geometry, np.asarray(fk(geometry, q)), iterations=30)
+    assert np.all(np.asarray(r.result) == jaxhand._ik_solve.UNREACHABLE), np.asarray(r.result)
+    np.testing.assert_allclose(np.asarray(r.q)[:, mcp], lim.lower[mcp], atol=1e-9)
+    assert np.all(np.asarray(r.residual_mm)[:, 1] > 10.0)
