@@ -285,15 +285,16 @@ def _positions_problem(geo, pw, C, c_off, cw, side):
     return ArrowProblem(normal_equations, None, None, 0, ((1, 4), (4, 5)), trial_costs)
 
 
-def _poses_problem(geo, pw, rw, C, c_off, cw, side):
+def _poses_problem(geo, pw, rw, C, c_off, cw, side, pos, rot, w, prior):
     """Fingertip poses, ``w_f (p_f - t_f)`` and ``w_f rw vee(R_t^T R_f - R_f^T R_t) / 2``,
-    Jacobians by forward-mode autodiff per finger. Data (batch last): targets ``(5, 3,
-    N)``, target rotations ``(5, 3, 3, N)``, weights ``(5, N)``, prior ``(24, N)``."""
+    Jacobians by forward-mode autodiff per finger (vmapped over a leading batch: the
+    problem holds its data batch first, targets ``(N, 5, 3)``, target rotations ``(N, 5,
+    3, 3)``, weights ``(N, 5)``, prior ``(N, 24)``, and takes none from the core)."""
     pw2, cw2 = pw * pw, cw * cw
     first = lambda x: jnp.moveaxis(x, -1, 0)  # noqa: E731
 
     def unpack(blocks, d):
-        return (first(_q_rows(blocks)),) + tuple(first(x) for x in d)
+        return first(_q_rows(blocks)), pos, rot, w, prior
 
     def residual(f, qf, t, rt, w):
         return _finger_residual(f, geo, qf, t, rt, side, w, rw * w, True)
@@ -622,7 +623,7 @@ def _solve_jit(theta, q_start, present, pose_mode, seed_kind, ratios, iterations
     def solver(th, q0, n_steps):
         g_, p_, r_, w_, pr_, pw_, rw_, C_, co_, cw_, lo_, hi_, side_ = th
         if pose_mode:
-            return _lm(_poses_problem(g_, pw_, rw_, C_, co_, cw_, side_), (p_, r_, w_, pr_), q0, lo_, hi_, n_steps)
+            return _lm(_poses_problem(g_, pw_, rw_, C_, co_, cw_, side_, p_, r_, w_, pr_), (), q0, lo_, hi_, n_steps)
         return _lm(_positions_problem(g_, pw_, C_, co_, cw_, side_), (p_, w_, pr_), q0, lo_, hi_, n_steps)
 
     q, iters, stationary = _optimum(pose_mode, solver, theta, q_start, iterations)
