@@ -1,3 +1,5 @@
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -146,14 +148,23 @@ def _fd_jacobian(f, x, h=1e-6):
     return np.stack(cols, -1)
 
 
+@functools.lru_cache
+def _jitted_jacobians(side):
+    """jacfwd and jacrev of the fingertip positions, jitted: one program each, shared by
+    the postures (eagerly, jacrev compiles dozens of small programs: 7 s of its 8)."""
+    f = _positions_fn(HandGeometry.default(side))
+    return jax.jit(jax.jacfwd(f)), jax.jit(jax.jacrev(f))
+
+
 @pytest.mark.parametrize("where", ["zero", "random"])
 @pytest.mark.parametrize("side", ["right", "left"])
 def test_gradient_wrt_q_three_ways(where, side, rng):
     g = HandGeometry.default(side)
     q = np.zeros(24) if where == "zero" else _random_q(rng, 1, 1.5)[0]
     f = _positions_fn(g)
-    Jf = np.asarray(jax.jacfwd(f)(jnp.asarray(q)))
-    Jr = np.asarray(jax.jacrev(f)(jnp.asarray(q)))
+    jac_fwd, jac_rev = _jitted_jacobians(side)
+    Jf = np.asarray(jac_fwd(jnp.asarray(q)))
+    Jr = np.asarray(jac_rev(jnp.asarray(q)))
     Jd = _fd_jacobian(f, q)
     assert np.all(np.isfinite(Jf))
     np.testing.assert_allclose(Jf, Jr, atol=1e-14)

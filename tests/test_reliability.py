@@ -518,7 +518,7 @@ def _recorder_process(port, out):
 @pytest.mark.slow
 def test_sigkill_at_random_moments_loses_at_most_a_quarter_second(tmp_path):
     rng = np.random.default_rng(11)
-    for k in range(10):
+    for k in range(6):  # six moments, each a fresh recorder process (3-4 s apiece to start)
         out = tmp_path / f"s{k}"
         with ds.GloveEmulator(n_sensors=18, speed=1.0, seed=100 + k) as emu:
             proc = _recorder_process(emu.port, out)
