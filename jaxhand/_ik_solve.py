@@ -33,7 +33,8 @@ from jaxtyping import ArrayLike, Real
 
 from ._compile import jit
 from ._couplings import CouplingTable, coupling_table
-from ._fk import _may_mirror, _mirror_vector, _mirror_z, side_sign
+from ._fk import (_finger_effective, _finger_frames, _in_wrist_frame, _may_mirror, _mirror_vector, _mirror_z,
+                  _thumb_frames, side_sign)
 from ._geometry import HandGeometry, check_geometry
 from ._limits import JointLimits, joint_limits, resting_prior
 from ._bucket import bucket_size, pad_rows
@@ -71,34 +72,15 @@ class IKResult(NamedTuple):
 
 # --- per-finger kinematics (single hand; vmapped) -------------------------------------
 
-def _finger_local(f, L, qf):
-    """Tip pose of finger f in its (right-hand) base frame: (R (3,3), p (3,))."""
-    if f == 0:
-        t1 = qf[0]
-        ang = jnp.stack([t1, qf[1], qf[1] + qf[2], qf[1] + qf[2] + qf[3]])
-        s, c = sincos(ang)
-        px = L[0] * c[1] + L[1] * c[2] + L[2] * c[3]
-        py = L[0] * s[1] + L[1] * s[2] + L[2] * s[3]
-        R = jnp.array([[c[0] * c[3], -c[0] * s[3], s[0]], [s[0] * c[3], -s[0] * s[3], -c[0]], [s[3], c[3], 0.0]], dtype=qf.dtype)
-        return R, jnp.stack([c[0] * px, s[0] * px, py])
-    a3 = qf[2]
-    a4 = a3 + qf[3]
-    ang = jnp.stack([qf[0], qf[1], a3, a4, a4 + qf[4]])
-    s, c = sincos(ang)
-    px = L[1] * c[2] + L[2] * c[3] + L[3] * c[4]
-    py = L[1] * s[2] + L[2] * s[3] + L[3] * s[4]
-    M = jnp.array([[c[1] * c[4], -c[1] * s[4], -s[1]], [s[4], c[4], 0.0], [s[1] * c[4], -s[1] * s[4], c[1]]], dtype=qf.dtype)
-    Rz = jnp.array([[c[0], -s[0], 0.0], [s[0], c[0], 0.0], [0.0, 0.0, 1.0]], dtype=qf.dtype)
-    pm = jnp.stack([L[0] + c[1] * px, py, s[1] * px])
-    return Rz @ M, Rz @ pm
-
-
 def _finger_world(f, L, B, qf, side):
-    R, p = _finger_local(f, L, qf)
-    if _may_mirror(side):
-        S = jnp.diag(_mirror_vector(side, qf.dtype))
-        R, p = S @ R @ S, S @ p
-    return B[:3, :3] @ R, B[:3, :3] @ p + B[:3, 3]
+    """Tip pose of finger ``f`` in the wrist frame, ``(R (3, 3), p (3,))``, from the joint
+    angles ``qf`` of that finger alone: the one closed form of the chains
+    (``_fk._thumb_frames`` / ``_finger_frames``, then the base and mirror)."""
+    s, c = sincos(jnp.stack(_finger_effective(f, [qf[i] for i in range(qf.shape[-1])])))
+    frames = (_thumb_frames if f == 0 else _finger_frames)(L, [s[i] for i in range(s.shape[0])],
+                                                            [c[i] for i in range(c.shape[0])])
+    R, p = _in_wrist_frame(B, *frames[-1], side)
+    return jnp.stack([jnp.stack(row) for row in R]), jnp.stack(p)
 
 
 def _lengths(geo, f):
