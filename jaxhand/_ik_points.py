@@ -31,7 +31,7 @@ import numpy as np
 from jaxtyping import ArrayLike, Real
 
 from ._compile import jit
-from ._fk import _mirror_vector, _mirror_z, side_sign
+from ._fk import _mirror_vector, side_sign
 from ._geometry import HandGeometry, check_geometry
 from ._bucket import bucket_size, pad_rows
 from ._keypoints import (
@@ -52,7 +52,9 @@ from ._lm import (
 )
 from ._markers import (
     MarkerSet,
+    _cross,
     _finger_point_columns,
+    _joint_velocities,
     _layout_points,
     _marker_layout,
     _palm_points,
@@ -142,10 +144,6 @@ def _retract(s, ds):
     return jnp.concatenate([R.reshape((9,) + R.shape[2:]), s[9:] + ds[3:]])
 
 
-def _cross(a, b):
-    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-
-
 def _dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
@@ -222,23 +220,9 @@ def _problem(side, frames):
         if not derivatives:
             return sums
         zero = jnp.zeros_like(x[0])
-        one = zero + 1
-        # joint j turns about the z axis of frame j - 1 (the base's for j = 0), through its origin
-        axes = [[zero, zero, one]] + [[chain[j][0][r][2] for r in range(3)] for j in range(n - 1)]
-        origins = [[zero, zero, zero]] + [chain[j][1] for j in range(n - 1)]
-        Bs = d["base"][:3, :3]
         # dP[i][j]: the wrist-frame velocity of point i under joint j (None: not moved)
-        dP = []
-        for fr, p in zip(frames[group], local):
-            row = []
-            for j in range(n):
-                if j > fr:
-                    row.append(None)
-                    continue
-                v = _cross(axes[j], [p[a] - origins[j][a] for a in range(3)])
-                v = [v[0], v[1], _mirror_z(v[2], side)]  # S v for a left hand
-                row.append([Bs[r, 0] * v[0] + Bs[r, 1] * v[1] + Bs[r, 2] * v[2] for r in range(3)])
-            dP.append(row)
+        dP = [_joint_velocities(chain, p, fr, d["base"], side) + [None] * (n - 1 - fr)
+              for fr, p in zip(frames[group], local)]
 
         def over_points(fun, j):
             terms = [fun(i, dP[i][j]) for i in range(len(P)) if dP[i][j] is not None]

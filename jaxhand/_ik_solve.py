@@ -33,10 +33,11 @@ from jaxtyping import ArrayLike, Real
 
 from ._compile import jit
 from ._couplings import CouplingTable, coupling_table
-from ._fk import (_finger_effective, _finger_frames, _in_wrist_frame, _may_mirror, _mirror_vector, _mirror_z,
-                  _thumb_frames, side_sign)
+from ._fk import (_finger_effective, _finger_frames, _in_wrist_frame, _may_mirror, _mirror_vector, _thumb_frames,
+                  side_sign)
 from ._geometry import HandGeometry, check_geometry
 from ._limits import JointLimits, joint_limits, resting_prior
+from ._markers import _finger_point_columns, _joint_velocities
 from ._bucket import bucket_size, pad_rows
 from ._lm import INVALID_INPUT, MAX_STEPS, SUCCESS, UNREACHABLE, ArrowProblem, Damping, solve_arrow
 from ._names import FINGER_SLICES, FINGERS, joint_index
@@ -140,43 +141,18 @@ def _col(x):
 
 
 def _tip_and_jacobian_group(kind, L, B, rows, side):
-    """Fingertip positions (3 x (F, N)) and Jacobian (3 x nj x (F, N)) in the wrist frame.
+    """Fingertip positions (3 x (F, N)) and Jacobian (3 x nj x (F, N)) in the wrist frame,
+    from the one closed form of the chains and its joint axes (``_markers``: the tip is
+    the point at the origin of the last DH frame).
 
     L: (F, n_links); B: (F, 4, 4); rows: joint angles, nj arrays (F, N).
     """
-    if kind == 0:
-        t1, t2, t3, t4 = rows
-        s, c = sincos(jnp.stack([t1, t2, t2 + t3, t2 + t3 + t4]))
-        l1, l2, l3 = _col(L[:, 0]), _col(L[:, 1]), _col(L[:, 2])
-        px = l1 * c[1] + l2 * c[2] + l3 * c[3]
-        py = l1 * s[1] + l2 * s[2] + l3 * s[3]
-        p = [c[0] * px, s[0] * px, py]
-        dplanar = [(-py, px), (-(l2 * s[2] + l3 * s[3]), l2 * c[2] + l3 * c[3]), (-l3 * s[3], l3 * c[3])]
-        cols = [[-s[0] * px, c[0] * px, jnp.zeros_like(px)]]
-        for dx, dy in dplanar:
-            cols.append([c[0] * dx, s[0] * dx, dy])
-    else:
-        t1, t2, t3, t4, t5 = rows
-        a4 = t3 + t4
-        s, c = sincos(jnp.stack([t1, t2, t3, a4, a4 + t5]))
-        l4, l5, l6, l7 = _col(L[:, 0]), _col(L[:, 1]), _col(L[:, 2]), _col(L[:, 3])
-        px = l5 * c[2] + l6 * c[3] + l7 * c[4]
-        py = l5 * s[2] + l6 * s[3] + l7 * s[4]
-        vx, vy, vz = l4 + c[1] * px, py, s[1] * px
-        p = [c[0] * vx - s[0] * vy, s[0] * vx + c[0] * vy, vz]
-        cols = [[-s[0] * vx - c[0] * vy, c[0] * vx - s[0] * vy, jnp.zeros_like(px)],
-                [c[0] * (-s[1] * px), s[0] * (-s[1] * px), c[1] * px]]
-        dplanar = [(-py, px), (-(l6 * s[3] + l7 * s[4]), l6 * c[3] + l7 * c[4]), (-l7 * s[4], l7 * c[4])]
-        for dx, dy in dplanar:
-            dvx, dvy, dvz = c[1] * dx, dy, s[1] * dx
-            cols.append([c[0] * dvx - s[0] * dvy, s[0] * dvx + c[0] * dvy, dvz])
-    if _may_mirror(side):
-        p = [p[0], p[1], _mirror_z(p[2], side)]
-        cols = [[col[0], col[1], _mirror_z(col[2], side)] for col in cols]
-    R = [[_col(B[:, r, k]) for k in range(3)] for r in range(3)]
-    pw = [_col(B[:, r, 3]) + R[r][0] * p[0] + R[r][1] * p[1] + R[r][2] * p[2] for r in range(3)]
-    J = [[R[r][0] * col[0] + R[r][1] * col[1] + R[r][2] * col[2] for col in cols] for r in range(3)]
-    return pw, J
+    nj = len(rows)
+    lengths = [_col(L[:, k]) for k in range(L.shape[1])]
+    base = jnp.moveaxis(B, 0, -1)[..., None]  # (4, 4, F, 1): base[r, c] broadcasts over the batch
+    tips, local, chain = _finger_point_columns(kind, lengths, base, rows, side, (nj - 1,))
+    cols = _joint_velocities(chain, local[0], nj - 1, base, side)
+    return tips[0], [[cols[j][m] for j in range(nj)] for m in range(3)]
 
 
 def _group_geometry(geo, kind, fingers):

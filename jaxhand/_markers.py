@@ -23,7 +23,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Real
 
 from ._compile import jit
-from ._fk import _finger_effective, _finger_frames, _in_wrist_frame, _mirror_vector, _thumb_frames
+from ._fk import _finger_effective, _finger_frames, _in_wrist_frame, _mirror_vector, _mirror_z, _thumb_frames
 from ._geometry import HandGeometry, check_geometry
 from ._names import FINGER_SLICES, FINGERS, LINK_NAMES
 from ._trig import sincos
@@ -59,6 +59,30 @@ def _finger_point_columns(f, lengths, base, qf, side, frames, offsets=None):
             p = [p[r] + R[r][0] * o[0] + R[r][1] * o[1] + R[r][2] * o[2] for r in range(3)]
         local.append(p)
     return [_in_wrist_frame(base, None, p, side)[1] for p in local], local, chain
+
+
+def _cross(a, b):
+    """``a x b`` of two 3-lists of arrays."""
+    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+
+
+def _joint_velocities(chain, point, upto, base, side):
+    """Per joint ``j <= upto``, the wrist-frame velocity ``[x, y, z]`` of a point fixed in
+    DH frame ``upto`` of a finger (``point``: its chain coordinates, ``chain``: the
+    finger's frames, as ``_finger_point_columns`` returns them) per unit rate of that
+    joint: joint ``j`` turns about the z axis of frame ``j - 1`` (the base's for ``j = 0``)
+    through its origin, so ``z x (P - o)``, then the mirror and the base's rotation
+    (``base[r, c]``). The Jacobian columns of every jaxhand solver."""
+    zero = jnp.zeros_like(point[0])
+    one = zero + 1
+    out = []
+    for j in range(upto + 1):
+        axis, origin = ([zero, zero, one], [zero, zero, zero]) if j == 0 else \
+            ([chain[j - 1][0][r][2] for r in range(3)], chain[j - 1][1])
+        v = _cross(axis, [point[a] - origin[a] for a in range(3)])
+        v = [v[0], v[1], _mirror_z(v[2], side)]  # S v for a left hand
+        out.append([base[r, 0] * v[0] + base[r, 1] * v[1] + base[r, 2] * v[2] for r in range(3)])
+    return out
 
 
 def _finger_points(f, lengths, base, qf, side, frames, offsets=None):
