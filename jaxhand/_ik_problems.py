@@ -1,0 +1,258 @@
+"""``solve_ik``'s two modes as problems of jaxhand's one LM core (``_lm.solve_arrow``,
+block-Jacobi), and the cost of one hand that the implicit derivative differentiates.
+
+Both read the one closed form of the chains (``_fk``'s frames; the position mode's
+Jacobian columns by ``_markers._joint_velocities``)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._couplings import CouplingTable
+from ._fk import _finger_effective, _finger_frames, _in_wrist_frame, _thumb_frames
+from ._lm import ArrowProblem, Damping, solve_arrow
+from ._markers import _finger_point_columns, _joint_velocities
+from ._names import FINGER_SLICES, FINGERS, joint_index
+from ._trig import sincos
+
+_SL = [FINGER_SLICES[f] for f in FINGERS]
+_N = [s.stop - s.start for s in _SL]
+
+
+def _finger_world(f, L, B, qf, side):
+    """Tip pose of finger ``f`` in the wrist frame, ``(R (3, 3), p (3,))``, from the joint
+    angles ``qf`` of that finger alone: the one closed form of the chains
+    (``_fk._thumb_frames`` / ``_finger_frames``, then the base and mirror)."""
+    s, c = sincos(jnp.stack(_finger_effective(f, [qf[i] for i in range(qf.shape[-1])])))
+    frames = (_thumb_frames if f == 0 else _finger_frames)(L, [s[i] for i in range(s.shape[0])],
+                                                            [c[i] for i in range(c.shape[0])])
+    R, p = _in_wrist_frame(B, *frames[-1], side)
+    return jnp.stack([jnp.stack(row) for row in R]), jnp.stack(p)
+
+
+def _lengths(geo, f):
+    thumb_l, finger_l, _ = geo
+    return thumb_l if f == 0 else finger_l[f - 1]
+
+
+def _rot_residual(R, Rt):
+    """Rotation error as a 3-vector (radians for small errors): vee(Rt^T R - R^T Rt) / 2."""
+    E = Rt.T @ R
+    return 0.5 * jnp.stack([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
+
+
+def _finger_residual(f, geo, qf, target, rot_target, side, w, w_rot, pose_mode):
+    B = geo[2][f]
+    R, p = _finger_world(f, _lengths(geo, f), B, qf, side)
+    r = w * (p - target)
+    if pose_mode:
+        r = jnp.concatenate([r, w_rot * _rot_residual(R, rot_target)])
+    return r
+
+
+# --- the solver ---------------------------------------------------------------------
+
+def _coupling_rows(table: CouplingTable | None, dtype, xp=jnp):
+    if table is None or len(table) == 0:
+        return xp.zeros((1, 24), dtype), xp.zeros((1,), dtype)
+    C = np.zeros((len(table), 24))
+    off = np.zeros(len(table))
+    for i, r in enumerate(table):
+        C[i, joint_index(r.dependent)] += 1.0
+        C[i, joint_index(r.independent)] -= r.ratio
+        off[i] = r.offset
+    return xp.asarray(C, dtype), xp.asarray(off, dtype)
+
+
+def _hand_cost(q, geo, targets, rot_targets, weights, prior, prior_weight, rot_weight, C, c_off, c_weight, side, pose_mode):
+    """Total cost of one hand (used for the implicit derivative)."""
+    total = prior_weight**2 * jnp.sum((q - prior) ** 2)
+    res_c = C @ q - c_off
+    total = total + c_weight**2 * jnp.sum(res_c**2)
+    for f in range(5):
+        r = _finger_residual(f, geo, q[_SL[f]], targets[f], rot_targets[f], side, weights[f], rot_weight * weights[f], pose_mode)
+        total = total + jnp.sum(r**2)
+    return 0.5 * total
+
+
+# --- position mode's kinematics, batch last ("structure of arrays") -------------------
+# Two groups of identical chains: the thumb (1 chain, 4 joints) and index..little (4 chains,
+# 5 joints). Every quantity is an (F, N) array, F the chains of the group, N the batch.
+
+_GROUPS = ((0, (0,), 4), (1, (1, 2, 3, 4), 5))  # (kind, fingers, joints per chain)
+
+
+def _col(x):
+    return x[:, None]
+
+
+def _tip_and_jacobian_group(kind, L, B, rows, side):
+    """Fingertip positions (3 x (F, N)) and Jacobian (3 x nj x (F, N)) in the wrist frame,
+    from the one closed form of the chains and its joint axes (``_markers``: the tip is
+    the point at the origin of the last DH frame).
+
+    L: (F, n_links); B: (F, 4, 4); rows: joint angles, nj arrays (F, N).
+    """
+    nj = len(rows)
+    lengths = [_col(L[:, k]) for k in range(L.shape[1])]
+    base = jnp.moveaxis(B, 0, -1)[..., None]  # (4, 4, F, 1): base[r, c] broadcasts over the batch
+    tips, local, chain = _finger_point_columns(kind, lengths, base, rows, side, (nj - 1,))
+    cols = _joint_velocities(chain, local[0], nj - 1, base, side)
+    return tips[0], [[cols[j][m] for j in range(nj)] for m in range(3)]
+
+
+def _group_geometry(geo, kind, fingers):
+    thumb_l, finger_l, bases = geo
+    L = thumb_l[None] if kind == 0 else finger_l
+    return L, bases[np.asarray(fingers)]
+
+
+# --- the two modes as problems of the one LM core --------------------------------------
+# ``_lm.solve_arrow`` without shared parameters, block-Jacobi: the thumb (a group of one
+# chain of 4 joints) and index..little (4 chains of 5), each finger damped and accepted on
+# its own with the others held (they meet only in the coupling rows). Batch last.
+
+# the prior keeps every diagonal positive, so the damping needs no regulariser of its own
+IK_DAMPING = Damping(eps=1e-12)
+# a finger is stationary (no descent left: the nearest reachable posture) when no free
+# column of its Jacobian is within this cosine of its residual
+STATIONARY_COSINE = 1e-3
+
+
+def _q_rows(blocks):
+    """Blocks ``(1, 4, N)``, ``(4, 5, N)`` -> ``q (24, N)`` (the thumb's joints, then the fingers')."""
+    return jnp.concatenate([blocks[0].reshape((4,) + blocks[0].shape[2:]),
+                            blocks[1].reshape((20,) + blocks[1].shape[2:])], 0)
+
+
+def _half_squares(r, prior_term, coupling_term, pw2, cw2):
+    """Half the sum of squares of a block's rows: its residual, prior and coupling terms."""
+    return 0.5 * (r + pw2 * prior_term + cw2 * coupling_term)
+
+
+def _positions_problem(geo, pw, C, c_off, cw, side):
+    """Fingertip positions, ``w_f (p_f(q) - t_f)``, with analytic Jacobians. Data (batch
+    last): targets ``(5, 3, N)``, weights ``(5, N)``, prior ``(24, N)``."""
+    pw2, cw2 = pw * pw, cw * cw
+    CtC = C.T @ C
+    off = c_off[:, None]
+    groups = []
+    for kind, fingers, nj in _GROUPS:
+        idx = np.array([[_SL[f].start + i for i in range(nj)] for f in fingers])  # (F, nj)
+        L, B = _group_geometry(geo, kind, fingers)
+        # which coupling rows each chain's cost carries: those that touch its joints
+        touch = (jnp.abs(C[:, idx.ravel()]).reshape(C.shape[0], len(fingers), nj).sum(-1) > 0).astype(C.dtype).T  # (F, m)
+        groups.append((kind, np.asarray(fingers), nj, idx, L, B, touch, C[:, idx]))
+
+    def evaluate(g, rows, d):
+        kind, fi, nj, idx, L, B, touch, Cg = g
+        pos, w, _prior = d
+        p, J = _tip_and_jacobian_group(kind, L, B, rows, side)
+        wf = w[fi]
+        return [wf * (p[m] - pos[fi, m]) for m in range(3)], [[wf * J[m][i] for i in range(nj)] for m in range(3)]
+
+    def block_cost(g, r, rows, cres, d):  # (F, N); cres (F, m, N): the coupling rows seen by each chain
+        kind, fi, nj, idx, L, B, touch, Cg = g
+        prior = d[2]
+        return _half_squares(sum(x * x for x in r), sum((rows[i] - prior[idx[:, i]]) ** 2 for i in range(nj)),
+                             jnp.einsum("fm,fmn->fn", touch, cres * cres), pw2, cw2)
+
+    def normal_equations(s, blocks, d):
+        prior = d[2]
+        cres = C @ _q_rows(blocks) - off  # (m, N)
+        ctg = C.T @ cres  # (24, N)
+        out = []
+        for g, x in zip(groups, blocks):
+            kind, fi, nj, idx, L, B, touch, Cg = g
+            rows = [x[:, i] for i in range(nj)]
+            r, J = evaluate(g, rows, d)
+            grad = [sum(J[m][i] * r[m] for m in range(3)) + pw2 * (rows[i] - prior[idx[:, i]]) + cw2 * ctg[idx[:, i]]
+                    for i in range(nj)]
+            H = [[sum(J[m][i] * J[m][j] for m in range(3)) + cw2 * _col(CtC[idx[:, i], idx[:, j]])
+                  + (pw2 if i == j else 0.0) for j in range(nj)] for i in range(nj)]
+            cost = block_cost(g, r, rows, jnp.broadcast_to(cres[None], (len(fi),) + cres.shape), d)
+            out.append((jnp.stack(grad, 1), jnp.zeros(x.shape[:1] + (0,) + x.shape[1:], x.dtype),
+                        jnp.stack([jnp.stack(h, 1) for h in H], 1), cost))
+        n = blocks[0].shape[-1]
+        return jnp.zeros((0, n), C.dtype), jnp.zeros((0, 0, n), C.dtype), out
+
+    def trial_costs(s, blocks, trials, d):
+        cres = C @ _q_rows(blocks) - off
+        out = []
+        for g, x, xt in zip(groups, blocks, trials):
+            kind, fi, nj, idx, L, B, touch, Cg = g
+            rows = [xt[:, i] for i in range(nj)]
+            r, _J = evaluate(g, rows, d)
+            out.append(block_cost(g, r, rows, cres[None] + jnp.einsum("mfi,fin->fmn", Cg, xt - x), d))
+        return out
+
+    return ArrowProblem(normal_equations, None, None, 0, ((1, 4), (4, 5)), trial_costs)
+
+
+def _poses_problem(geo, pw, rw, C, c_off, cw, side, pos, rot, w, prior):
+    """Fingertip poses, ``w_f (p_f - t_f)`` and ``w_f rw vee(R_t^T R_f - R_f^T R_t) / 2``,
+    Jacobians by forward-mode autodiff per finger (vmapped over a leading batch: the
+    problem holds its data batch first, targets ``(N, 5, 3)``, target rotations ``(N, 5,
+    3, 3)``, weights ``(N, 5)``, prior ``(N, 24)``, and takes none from the core)."""
+    pw2, cw2 = pw * pw, cw * cw
+    first = lambda x: jnp.moveaxis(x, -1, 0)  # noqa: E731
+
+    def unpack(blocks, d):
+        return first(_q_rows(blocks)), pos, rot, w, prior
+
+    def residual(f, qf, t, rt, w):
+        return _finger_residual(f, geo, qf, t, rt, side, w, rw * w, True)
+
+    def finger_cost(f, q, r, prior):  # (N,)
+        sl = _SL[f]
+        cpl = (q @ C.T - c_off[None]) * (jnp.abs(C[:, sl]).sum(-1) > 0)[None].astype(q.dtype)
+        return _half_squares(jnp.sum(r ** 2, -1), jnp.sum((q[:, sl] - prior[:, sl]) ** 2, -1), jnp.sum(cpl ** 2, -1),
+                             pw2, cw2)
+
+    def to_groups(per_finger):  # five (N, ...) -> the thumb's (1, ..., N), the fingers' (4, ..., N)
+        last = [jnp.moveaxis(x, 0, -1) for x in per_finger]
+        return [last[0][None], jnp.stack(last[1:])]
+
+    def normal_equations(s, blocks, d):
+        q, pos, rot, w, prior = unpack(blocks, d)
+        cres = q @ C.T - c_off[None]
+        gs, Hs, costs = [], [], []
+        for f in range(5):
+            sl, nf = _SL[f], _N[f]
+            fn = lambda x, t, rt, ww, f=f: residual(f, x, t, rt, ww)  # noqa: E731
+            args = (q[:, sl], pos[:, f], rot[:, f], w[:, f])
+            r, J = jax.vmap(fn)(*args), jax.vmap(jax.jacfwd(fn))(*args)
+            Cf = C[:, sl]
+            gs.append(jnp.einsum("nmi,nm->ni", J, r) + pw2 * (q[:, sl] - prior[:, sl]) + cw2 * cres @ Cf)
+            Hs.append(jnp.einsum("nmi,nmj->nij", J, J) + pw2 * jnp.eye(nf, dtype=q.dtype)[None] + cw2 * (Cf.T @ Cf)[None])
+            costs.append(finger_cost(f, q, r, prior))
+        out = [(g, jnp.zeros(g.shape[:1] + (0,) + g.shape[1:], q.dtype), H, c)
+               for g, H, c in zip(to_groups(gs), to_groups(Hs), to_groups(costs))]
+        return jnp.zeros((0, q.shape[0]), q.dtype), jnp.zeros((0, 0, q.shape[0]), q.dtype), out
+
+    def trial_costs(s, blocks, trials, d):
+        q, pos, rot, w, prior = unpack(blocks, d)
+        q_trial = first(_q_rows(trials))
+        costs = []
+        for f in range(5):
+            sl = _SL[f]
+            r = jax.vmap(lambda x, t, rt, ww, f=f: residual(f, x, t, rt, ww))(q_trial[:, sl], pos[:, f], rot[:, f], w[:, f])
+            costs.append(finger_cost(f, q.at[:, sl].set(q_trial[:, sl]), r, prior))
+        return to_groups(costs)
+
+    return ArrowProblem(normal_equations, None, None, 0, ((1, 4), (4, 5)), trial_costs)
+
+
+def _lm(prob, data, q_init, lower, upper, iterations):
+    """``iterations`` block-Jacobi LM steps from ``q_init (N, 24)``: ``(q (N, 24),
+    iterations that changed it (N,), stationary fingers (N, 5))``."""
+    n = q_init.shape[0]
+    blocks0 = (q_init[:, None, :4], q_init[:, 4:].reshape(n, 4, 5))
+    lo = [lower[None, :4], lower[4:].reshape(4, 5)]
+    hi = [upper[None, :4], upper[4:].reshape(4, 5)]
+    sol = solve_arrow(prob, jnp.zeros((n, 0), q_init.dtype), blocks0, data, lo, hi, max_steps=iterations,
+                      damping=IK_DAMPING)
+    q = jnp.concatenate([sol.blocks[0][:, 0], sol.blocks[1].reshape(n, 20)], -1)
+    return q, sol.iterations, jnp.concatenate(sol.block_cosine, -1) <= STATIONARY_COSINE
