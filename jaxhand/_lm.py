@@ -167,7 +167,8 @@ class LMSolution(NamedTuple):
     """Per element: ``shared``, ``blocks`` (a tuple, per group ``(N, count, size)``),
     ``cost`` (half the sum of squares; block-Jacobi: the sum of the blocks' costs),
     ``iterations`` (steps that changed the solution), ``result`` (0 converged, 1 max
-    steps), ``gradient_cosine`` (largest cosine between the residual and a free Jacobian
+    steps; block-Jacobi runs its fixed step count, so 1, and the caller judges the answer
+    by its own tolerance), ``gradient_cosine`` (largest cosine between the residual and a free Jacobian
     column: 0 at a stationary point; the last iterate's before its step), and
     block-Jacobi only, ``block_cosine`` (per group ``(N, count)``, each block's cosine at
     the final iterate; ``None`` otherwise)."""
