@@ -52,7 +52,7 @@ def _finger_residual(f, geo, qf, target, rot_target, side, w, w_rot, pose_mode):
     return r
 
 
-# --- the solver ---------------------------------------------------------------------
+# --- soft terms and the hand's cost ----------------------------------------------------
 
 def _coupling_rows(table: CouplingTable | None, dtype, xp=jnp):
     if table is None or len(table) == 0:
