@@ -43,11 +43,14 @@ from ._keypoints import (
 )
 from ._limits import JointLimits, joint_limits, resting_prior
 from ._lm import (
+    HAND_GROUPS,
     INVALID_INPUT,
     MAX_STEPS,
     UNREACHABLE,
     ArrowProblem,
     cayley,
+    hand_angles,
+    hand_blocks,
     solve_arrow,
 )
 from ._markers import (
@@ -284,7 +287,7 @@ def _problem(side, frames):
         g_s = jnp.stack(Rrow(acc.g_rot) + Rrow(acc.g_t))
         return g_s, A, groups
 
-    return ArrowProblem(normal_equations, cost, _retract, 6, ((1, 4), (4, 5)))
+    return ArrowProblem(normal_equations, cost, _retract, 6, HAND_GROUPS)
 
 
 def _arrow_data(thumb_lengths, finger_lengths, bases, y, w, prior, prior_weight, layout, shared_model, offsets):
@@ -411,11 +414,8 @@ def _solve_jit(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, prior_
     s0, q0 = jax.lax.cond(warm, lambda start: start, cold, (s0, q0))
     data = _arrow_data(*leaves, y0, w0, prior, prior_weight, layout, shared_model, offsets)
     prob = _problem(side, layout.frames)
-    blocks0 = (q0[:, None, :4], q0[:, 4:].reshape(-1, 4, 5))
-    lo = [lower[None, :4], lower[4:].reshape(4, 5)]
-    hi = [upper[None, :4], upper[4:].reshape(4, 5)]
-    sol = solve_arrow(prob, s0, blocks0, data, lo, hi, max_steps=max_steps)
-    q = jnp.concatenate([sol.blocks[0][:, 0], sol.blocks[1].reshape(-1, 20)], -1)
+    sol = solve_arrow(prob, s0, hand_blocks(q0), data, hand_blocks(lower), hand_blocks(upper), max_steps=max_steps)
+    q = hand_angles(sol.blocks)
     R = sol.shared[:, :9].reshape(-1, 3, 3)
     t = sol.shared[:, 9:]
     model = jnp.einsum("nij,nkj->nki", R, _layout_points(*leaves, q, side, layout, shared_model, offsets)) + t[:, None]

@@ -12,7 +12,7 @@ import numpy as np
 
 from ._couplings import CouplingTable
 from ._fk import _finger_effective, _finger_frames, _in_wrist_frame, _thumb_frames
-from ._lm import ArrowProblem, Damping, solve_arrow
+from ._lm import HAND_GROUPS, ArrowProblem, Damping, hand_angles, hand_blocks, solve_arrow
 from ._markers import _finger_point_columns, _joint_velocities
 from ._names import FINGER_SLICES, FINGERS, joint_index
 from ._trig import sincos
@@ -188,7 +188,7 @@ def _positions_problem(geo, pw, C, c_off, cw, side):
             out.append(block_cost(g, r, rows, cres[None] + jnp.einsum("mfi,fin->fmn", Cg, xt - x), d))
         return out
 
-    return ArrowProblem(normal_equations, None, None, 0, ((1, 4), (4, 5)), trial_costs)
+    return ArrowProblem(normal_equations, None, None, 0, HAND_GROUPS, trial_costs)
 
 
 def _poses_problem(geo, pw, rw, C, c_off, cw, side, pos, rot, w, prior):
@@ -242,17 +242,12 @@ def _poses_problem(geo, pw, rw, C, c_off, cw, side, pos, rot, w, prior):
             costs.append(finger_cost(f, q.at[:, sl].set(q_trial[:, sl]), r, prior))
         return to_groups(costs)
 
-    return ArrowProblem(normal_equations, None, None, 0, ((1, 4), (4, 5)), trial_costs)
+    return ArrowProblem(normal_equations, None, None, 0, HAND_GROUPS, trial_costs)
 
 
 def _lm(prob, data, q_init, lower, upper, iterations):
     """``iterations`` block-Jacobi LM steps from ``q_init (N, 24)``: ``(q (N, 24),
     iterations that changed it (N,), stationary fingers (N, 5))``."""
-    n = q_init.shape[0]
-    blocks0 = (q_init[:, None, :4], q_init[:, 4:].reshape(n, 4, 5))
-    lo = [lower[None, :4], lower[4:].reshape(4, 5)]
-    hi = [upper[None, :4], upper[4:].reshape(4, 5)]
-    sol = solve_arrow(prob, jnp.zeros((n, 0), q_init.dtype), blocks0, data, lo, hi, max_steps=iterations,
-                      damping=IK_DAMPING)
-    q = jnp.concatenate([sol.blocks[0][:, 0], sol.blocks[1].reshape(n, 20)], -1)
-    return q, sol.iterations, jnp.concatenate(sol.block_cosine, -1) <= STATIONARY_COSINE
+    sol = solve_arrow(prob, jnp.zeros((q_init.shape[0], 0), q_init.dtype), hand_blocks(q_init), data,
+                      hand_blocks(lower), hand_blocks(upper), max_steps=iterations, damping=IK_DAMPING)
+    return hand_angles(sol.blocks), sol.iterations, jnp.concatenate(sol.block_cosine, -1) <= STATIONARY_COSINE

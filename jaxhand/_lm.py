@@ -56,6 +56,22 @@ class Damping(NamedTuple):
 
 DAMPING = Damping()
 
+# a hand's joints as the core's blocks: the thumb (a group of one chain of 4 joints) and
+# index..little (a group of 4 chains of 5), in JOINT_NAMES order
+HAND_GROUPS = ((1, 4), (4, 5))
+
+
+def hand_blocks(x):
+    """Angles ``(..., 24)`` (or bounds ``(24,)``) -> the hand's blocks ``(..., 1, 4)``,
+    ``(..., 4, 5)`` (``HAND_GROUPS``)."""
+    return x[..., None, :4], x[..., 4:].reshape(x.shape[:-1] + (4, 5))
+
+
+def hand_angles(blocks):
+    """The inverse of ``hand_blocks``: ``(..., 1, 4)``, ``(..., 4, 5)`` -> ``(..., 24)``."""
+    thumb, fingers = blocks
+    return jnp.concatenate([thumb[..., 0, :], fingers.reshape(fingers.shape[:-2] + (20,))], -1)
+
 
 def cholesky_rows(A):
     """Unrolled Cholesky factor of an SPD matrix given as nested lists ``A[i][j]`` of
@@ -303,7 +319,6 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
                 new_blocks.append(jnp.where(a[:, None], x_try, x))
                 moved = moved | jnp.any(a & jnp.any(x_try != x, 1), 0)
             mu = tuple(damped(a, m) for a, m in zip(accept, mu))
-            cost = sum(jnp.sum(c, 0) for c in block_costs)
             return (s, tuple(new_blocks), mu, cost, it + 1, done, n_acc + moved.astype(jnp.int32), cos_prev)
         cosine = _gradient_cosine(g_s, A, parts, cost)
         ds, dx = _step(g_s, A, parts, mu, [jnp.broadcast_to(mu, x.shape[:1] + mu.shape) for x in blocks], damping.eps)
@@ -323,7 +338,7 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
     mu0 = jnp.full((n,), damping.initial, dtype)
     if per_block:
         mu0 = tuple(jnp.full((count, n), damping.initial, dtype) for count, _size in prob.groups)
-        cost0 = jnp.zeros((n,), dtype)  # each step evaluates the blocks' costs afresh
+        cost0 = jnp.zeros((n,), dtype)  # unused: each step evaluates the blocks' costs afresh
     else:
         cost0 = prob.cost(s, blocks, d)
     st0 = (s, blocks, mu0, cost0, jnp.asarray(0, jnp.int32), jnp.zeros((n,), bool), jnp.zeros((n,), jnp.int32),
