@@ -104,3 +104,7 @@ from ._keypoints import (  # noqa: E402
 __all__ += ["MarkerSet", "SEGMENTS", "marker_positions", "solve_markers"]
 __all__ += ["BONES", "bucket_size", "KEYPOINT_NAMES", "KEYPOINT_ORDERS", "KeypointSolution", "bone_lengths", "convert_keypoints",
             "estimate_hand_length", "keypoints", "solve_keypoints"]
+
+from ._batch import IKFileSummary, ReconstructionSummary, reconstruct_file, solve_ik_file  # noqa: E402
+
+__all__ += ["IKFileSummary", "ReconstructionSummary", "reconstruct_file", "solve_ik_file"]

@@ -1,4 +1,4 @@
-"""Batch reconstruction of recordings of any length, in chunks, over every JAX device.
+"""Files of any length, in chunks: reconstruction over every JAX device, and IK.
 
 Chunks have one fixed size (padded), so the computation compiles once; when JAX sees
 several devices (GPUs, hosts joined with ``jax.distributed``, or CPU devices from
@@ -20,6 +20,8 @@ from ._names import FINGERS, JOINT_NAMES
 from .io import BadLine, atomic_output, iter_posture_chunks
 from .io._postures import posture_source
 from ._reduced import ReducedDescription, _reconstruct_jit, reduced_description
+from ._ik_solve import RESULT_NAMES, solve_ik
+from ._lm import INVALID_INPUT, SUCCESS
 from ._typing import OnBadRow, Projection
 
 
@@ -107,6 +109,20 @@ class ChunkReconstructor:
                 np.asarray(r.within_limits)[:n])
 
 
+def _stream(run, dst, bar) -> None:
+    """``run(out)`` into ``dst`` written atomically (``run(None)`` without one), closing
+    the progress bar however it ends."""
+    try:
+        if dst is None:
+            run(None)
+        else:
+            with atomic_output(dst) as out:
+                run(out)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
 def reconstruct_file(geometry: HandGeometry, description, src, dst=None, chunk_rows: int = 65536,
                      method: Projection = "select", on_error: OnBadRow = "skip", progress: bool = False,
                      limits: JointLimits | None = None) -> ReconstructionSummary:
@@ -159,13 +175,127 @@ def reconstruct_file(geometry: HandGeometry, description, src, dst=None, chunk_r
                 data = np.column_stack([where, np.degrees(q_rec), mm, pct.mean(1), within.astype(int)])
                 np.savetxt(out, data, delimiter=",", fmt=["%d"] + ["%.6f"] * 24 + ["%.4f"] * 6 + ["%d"])
 
-    try:
-        if dst is None:
-            run(None)
-        else:
-            with atomic_output(dst) as out:
-                run(out)
-    finally:
-        if bar is not None:
-            bar.close()
+    _stream(run, dst, bar)
+    return summary
+
+
+@dataclass
+class IKFileSummary:
+    """What ``solve_ik_file`` did: frames, status counts, and the warm-start retries."""
+
+    source: str
+    output: str | None
+    frames: int = 0
+    status_counts: dict = field(default_factory=lambda: {name: 0 for name in RESULT_NAMES.values()})
+    retried: int = 0
+    rescued: int = 0
+
+    @property
+    def all_converged(self) -> bool:
+        return self.status_counts["converged"] == self.frames
+
+    def to_dict(self) -> dict:
+        return {"frames": self.frames, "source": self.source, "output": self.output,
+                "status_counts": dict(self.status_counts),
+                "status_codes": {str(k): v for k, v in RESULT_NAMES.items()},
+                "retried_from_previous_frame": self.retried, "rescued_by_previous_frame": self.rescued}
+
+    def line(self) -> str:
+        counts = ", ".join(f"{k}: {v}" for k, v in self.status_counts.items())
+        retry = (f"; {self.retried} retried from the previous frame's answer, {self.rescued} better for it"
+                 if self.retried else "")
+        return f"solved {self.frames} frames" + (f" -> {self.output} (degrees)" if self.output else "") + \
+            f"; {counts}{retry}"
+
+
+RETRY_ROWS = 256  # the batch of warm-start retries
+TIP_COLUMNS = tuple(f"{f}_{a}_mm" for f in FINGERS for a in "xyz")
+
+
+def _retry_from_previous(geometry, tips, q, codes, resid, carried, iterations, dtype):
+    """Re-solve the frames of one chunk that did not converge, each from the answer of
+    the nearest earlier frame that did (``carried``: the last one of the chunks before).
+    A retry replaces a frame's answer only where it converged or left a smaller worst
+    residual. Returns (q, codes, resid, retried, rescued)."""
+    ok = codes == SUCCESS
+    retry = np.flatnonzero((codes != SUCCESS) & (codes != INVALID_INPUT))
+    # the index of the last converged frame at or before each frame (-1: none in this chunk)
+    last_ok = np.maximum.accumulate(np.where(ok, np.arange(len(q)), -1))
+    before = np.where(retry > 0, last_ok[np.maximum(retry - 1, 0)], -1)
+    have = (before >= 0) | (carried is not None)
+    retry, before = retry[have], before[have]
+    if not len(retry):
+        return q, codes, resid, 0, 0
+    start = np.where((before >= 0)[:, None], q[np.maximum(before, 0)],
+                     carried if carried is not None else 0.0)
+    # in pieces of one size, padded with copies of a row: one compiled program for every file
+    pad = -len(retry) % RETRY_ROWS
+    targets = np.concatenate([tips[retry], np.repeat(tips[retry[-1:]], pad, 0)]).astype(dtype)
+    start = np.concatenate([start, np.repeat(start[-1:], pad, 0)]).astype(dtype)
+    pieces = [solve_ik(geometry, targets[k:k + RETRY_ROWS], q0=start[k:k + RETRY_ROWS], iterations=iterations)
+              for k in range(0, len(targets), RETRY_ROWS)]
+    q2, codes2, resid2 = (np.concatenate([np.asarray(getattr(r, f)) for r in pieces])[:len(retry)]
+                          for f in ("q", "result", "residual_mm"))
+    better = (codes2 == SUCCESS) | (np.nanmax(resid2, 1) < np.nanmax(resid[retry], 1))
+    q, codes, resid = q.copy(), codes.copy(), resid.copy()
+    q[retry[better]], codes[retry[better]], resid[retry[better]] = q2[better], codes2[better], resid2[better]
+    return q, codes, resid, len(retry), int(np.count_nonzero(better))
+
+
+def solve_ik_file(geometry: HandGeometry, src, dst=None, *, chunk_rows: int = 4096, iterations: int = 8,
+                  warm_start: bool = True, progress: bool = False, dtype=np.float32) -> IKFileSummary:
+    """Joint angles from a fingertip file, streamed in chunks; write a CSV if ``dst``.
+
+    ``src`` is a CSV with columns ``<finger>_{x,y,z}_mm`` (the wrist frame, millimetres;
+    an empty cell is an occluded fingertip, which then has no target in that row; any
+    other malformed row stops with a ``RecordingError`` naming its line). Each chunk is
+    one batched ``solve_ik`` call (padded to its bucket, so a file compiles one program).
+    With ``warm_start``, frames that did not converge from the closed-form seed are solved
+    again from the answer of the nearest earlier frame that did (consecutive frames of a
+    recording are close); the retry is kept only where it is better. The output (written
+    to a temporary file, renamed at the end) has one row per input row: the 24 angles
+    (``JOINT_NAMES`` columns, degrees), the ``status`` code (``RESULT_NAMES``) and the
+    frame's worst fingertip residual ``max_residual_mm`` (empty where no finger had a
+    target).
+    """
+    if chunk_rows < 1 or iterations < 1:
+        raise ValueError(f"chunk_rows and iterations must be >= 1, got {chunk_rows} and {iterations}")
+    src = posture_source(src)
+    summary = IKFileSummary(str(src), None if dst is None else str(dst))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=src.stat().st_size, unit="B", unit_scale=True, desc="ik", leave=False)
+    carried = None  # the last converged answer so far: the first retries of a chunk start from it
+
+    def run(out):
+        nonlocal carried
+        if out is not None:
+            out.write(",".join([*JOINT_NAMES, "status", "max_residual_mm"]) + "\n")
+        for rows, _ in iter_posture_chunks(src, chunk_rows, "stop", columns=TIP_COLUMNS, nan_ok=TIP_COLUMNS,
+                                           progress=bar.update if bar is not None else None):
+            if not len(rows):
+                continue
+            tips = rows.reshape(-1, 5, 3) / 1000.0
+            r = solve_ik(geometry, tips.astype(dtype), iterations=iterations)
+            q, codes, resid = np.asarray(r.q), np.asarray(r.result), np.asarray(r.residual_mm)
+            if warm_start:
+                q, codes, resid, retried, rescued = _retry_from_previous(geometry, tips, q, codes, resid, carried,
+                                                                         iterations, dtype)
+                summary.retried += retried
+                summary.rescued += rescued
+                ok = np.flatnonzero(codes == SUCCESS)
+                if len(ok):
+                    carried = q[ok[-1]]
+            summary.frames += len(q)
+            for code, count in zip(*np.unique(codes, return_counts=True)):
+                summary.status_counts[RESULT_NAMES[int(code)]] += int(count)
+            if out is not None:
+                finite = np.isfinite(resid)
+                worst = np.where(finite.any(1), np.max(np.where(finite, resid, -np.inf), 1), np.nan)
+                np.savetxt(out, np.column_stack([np.degrees(q), codes, worst]), delimiter=",",
+                           fmt=["%.6f"] * 24 + ["%d", "%.4f"])
+
+    _stream(run, dst, bar)
     return summary

@@ -281,68 +281,16 @@ def cmd_synth(args) -> int:
     return 0
 
 
-def _read_tip_csv(path):
-    from ._names import FINGERS
-
-    cols = [f"{f}_{a}_mm" for f in FINGERS for a in "xyz"]
-    from .io import RecordingError, iter_posture_chunks
-
-    try:
-        blocks, bad = [], []
-        # an empty cell (or NaN) is an occluded fingertip: that finger has no target in that row
-        for rows, b in iter_posture_chunks(path, columns=cols, on_error="stop", nan_ok=cols):
-            blocks.append(rows)
-            bad += b
-    except RecordingError as e:
-        raise CliError(str(e)) from None
-    tips = np.concatenate(blocks) if blocks else np.zeros((0, 15))
-    return tips.reshape(-1, 5, 3) / 1000.0
-
-
 def cmd_ik(args) -> int:
-    from ._ik_solve import RESULT_NAMES, solve_ik
-    from ._names import JOINT_NAMES
-    from .io import atomic_output
+    from ._batch import solve_ik_file
 
     _claim(args, args.output, inputs=[args.input])
-    geometry = _geometry(args)
-    tips = _read_tip_csv(args.input)
-    n = len(tips)
-    chunk = args.chunk
-    bar = None
-    if _progress_enabled(args) and n > chunk:
-        from tqdm import tqdm
-
-        bar = tqdm(total=n, unit="frame", desc="ik", leave=False)
-    q_prev = None
-    counts = {v: 0 for v in RESULT_NAMES.values()}
-    with atomic_output(args.output) as fh:
-        fh.write(",".join([*JOINT_NAMES, "status", "max_residual_mm"]) + "\n")
-        for start in range(0, n, chunk):
-            block = tips[start:start + chunk]  # solve_ik pads a short last block to its bucket
-            r = solve_ik(geometry, block, q0=None if q_prev is None else q_prev[:len(block)], iterations=args.iterations)
-            q = np.asarray(r.q)
-            codes = np.asarray(r.result)
-            resid = np.asarray(r.residual_mm)
-            res = np.where(np.isfinite(resid).any(1), np.nanmax(np.where(np.isfinite(resid), resid, -np.inf), 1),
-                           np.nan)
-            if args.warm_start:  # an invalid (all-occluded) row starts the next from the zero posture
-                q_prev = np.where(np.isfinite(np.asarray(r.q)), np.asarray(r.q), 0.0)
-            for c in codes:
-                counts[RESULT_NAMES[int(c)]] += 1
-            data = np.column_stack([np.degrees(q), codes, res])
-            np.savetxt(fh, data, delimiter=",", fmt=["%.6f"] * 24 + ["%d", "%.4f"])
-            if bar is not None:
-                bar.update(len(q))
-    if bar is not None:
-        bar.close()
-    summary = {"frames": n, "output": str(args.output), "status_counts": counts,
-               "status_codes": {str(k): v for k, v in RESULT_NAMES.items()}}
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        print(f"solved {n} frames -> {args.output} (degrees); " + ", ".join(f"{k}: {v}" for k, v in counts.items()))
-    return 0 if counts["converged"] == n else 1
+    # a RecordingError (a malformed row, missing columns) is a ValueError: main() prints it as one line
+    summary = solve_ik_file(_geometry(args), args.input, args.output, chunk_rows=args.chunk,
+                            iterations=args.iterations, warm_start=not args.no_warm_start,
+                            progress=_progress_enabled(args))
+    print(json.dumps(summary.to_dict()) if args.json else summary.line())
+    return 0 if summary.all_converged else 1
 
 
 def cmd_reconstruct(args) -> int:
@@ -874,7 +822,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=COUNT, default=8, help="LM iterations per frame (default 8)")
     p.add_argument("--chunk", type=COUNT, default=4096, help="frames solved together (default 4096)")
     force(p)
-    p.add_argument("--warm-start", action="store_true", help="start each chunk from the previous solution (tracking)")
+    p.add_argument("--no-warm-start", action="store_true",
+                   help="do not retry the frames that did not converge from the previous frame's answer")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     _add_hand_options(p)

@@ -8,7 +8,7 @@ import pytest
 
 import jaxhand
 from jaxhand import JOINT_NAMES, reduced_description
-from jaxhand._batch import reconstruct_file
+from jaxhand import reconstruct_file, solve_ik_file
 from jaxhand.io import write_postures_csv
 
 
@@ -103,7 +103,7 @@ def test_sharded_over_two_cpu_devices_matches_one(tmp_path, postures):
     script = textwrap.dedent("""
         import sys, json, jax
         import jaxhand
-        from jaxhand._batch import reconstruct_file
+        from jaxhand import reconstruct_file
         s = reconstruct_file(jaxhand.HandGeometry.default(), "circular-9", sys.argv[1], sys.argv[2], chunk_rows=256)
         print(json.dumps({"devices": jax.device_count(), "mm": s.mean_mm.tolist()}))
     """)
@@ -119,3 +119,50 @@ def test_sharded_over_two_cpu_devices_matches_one(tmp_path, postures):
     b = np.loadtxt(tmp_path / "o2.csv", delimiter=",", skiprows=1)
     np.testing.assert_allclose(a, b, atol=1e-6)
     assert a.shape[0] == 1000 and JOINT_NAMES
+
+
+def _random_walk_tips(path, geometry, frames, seed):
+    """Fingertips (mm, a CSV) of a slow random walk over the whole active range: a
+    recording whose consecutive frames are close, some of them hard for a cold start."""
+    lo, hi = (np.asarray(a) for a in jaxhand.joint_limits("active"))
+    rng = np.random.default_rng(seed)
+    q = np.empty((frames, 24))
+    q[0] = rng.uniform(lo, hi)
+    for t in range(1, frames):  # reflected at the limits
+        x = q[t - 1] + 0.03 * rng.standard_normal(24)
+        q[t] = np.where(x < lo, 2 * lo - x, np.where(x > hi, 2 * hi - x, x))
+    tips = np.asarray(jaxhand.fingertip_positions(geometry, q)).reshape(-1, 15) * 1000.0
+    cols = [f"{f}_{a}_mm" for f in jaxhand.FINGERS for a in "xyz"]
+    np.savetxt(path, tips, delimiter=",", header=",".join(cols), comments="", fmt="%.6f")
+    return tips.reshape(-1, 5, 3)
+
+
+def test_ik_file_answers_every_row_and_retries_stragglers_from_the_previous_frame(tmp_path, geometry):
+    tips = _random_walk_tips(tmp_path / "tips.csv", geometry, 3000, seed=1)
+    # two LM steps: a cold start leaves some frames unconverged, which a neighbour's answer rescues
+    cold = solve_ik_file(geometry, tmp_path / "tips.csv", tmp_path / "cold.csv", chunk_rows=1024, iterations=2,
+                         warm_start=False)
+    warm = solve_ik_file(geometry, tmp_path / "tips.csv", tmp_path / "warm.csv", chunk_rows=1024, iterations=2)
+    assert cold.frames == warm.frames == 3000 and cold.retried == 0
+    stragglers = cold.frames - cold.status_counts["converged"]
+    assert stragglers > 0 and warm.retried == stragglers  # every straggler had an earlier converged frame
+    assert 0 < warm.rescued <= warm.retried
+    assert warm.status_counts["converged"] > cold.status_counts["converged"]
+    for name, summary in (("cold", cold), ("warm", warm)):
+        table = np.loadtxt(tmp_path / f"{name}.csv", delimiter=",", skiprows=1)
+        assert table.shape == (3000, 26)
+        status = table[:, 24].astype(int)
+        for code, label in jaxhand.RESULT_NAMES.items():
+            assert np.count_nonzero(status == code) == summary.status_counts[label]
+        # the converged rows' angles (degrees) put the fingertips on the targets, as their residual says
+        ok = status == 0
+        reached = np.asarray(jaxhand.fingertip_positions(geometry, np.radians(table[ok, :24]))) * 1000.0
+        error = np.linalg.norm(reached - tips[ok], axis=-1).max(-1)
+        assert error.max() < 0.1 + 1e-3
+        np.testing.assert_allclose(error, table[ok, 25], atol=2e-3)
+    # a retry replaces an answer only where it is better: the converged frames of the cold pass stay as they were
+    a = np.loadtxt(tmp_path / "cold.csv", delimiter=",", skiprows=1)
+    b = np.loadtxt(tmp_path / "warm.csv", delimiter=",", skiprows=1)
+    kept = a[:, 24] == 0
+    np.testing.assert_array_equal(a[kept], b[kept])
+    assert ((b[~kept, 24] == 0) | (b[~kept, 25] <= a[~kept, 25])).all()  # and the others only got better

@@ -411,7 +411,7 @@ def test_plot_reports_the_file_it_wrote(tmp_path, capsys):
 
 def test_reconstruct_npy_with_the_progress_bar(tmp_path, capsys):
     """A documented input that crashed the progress bar (a total of None)."""
-    from jaxhand._batch import reconstruct_file
+    from jaxhand import reconstruct_file
 
     np.save(tmp_path / "q.npy", np.zeros((50, 24)))
     np.savez(tmp_path / "q.npz", q_deg=np.zeros((50, 24)))
