@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxhand import FINGERS, LINK_NAMES, HandGeometry, fingertip_positions, jit, value_checks
+from jaxhand import FINGERS, LINK_NAMES, HandGeometry, Side, fingertip_positions, jit, value_checks
 from jaxhand.glove import sensor_to_joint_matrix, with_gains
 
 from ._sensor_fit import postures_from_counts, refined_sensor_maps
@@ -141,6 +141,49 @@ class GeometryFit:
         return out
 
 
+def sized_to_markers(postures, markers, side: Side = "right", *, rigid: bool = False,
+                     max_frames: int = 1000) -> HandGeometry:
+    """The anthropometric hand (``HandGeometry.from_hand_size``) whose length and breadth
+    put the fingertips of ``postures (N, 24)`` (radians) nearest the ``markers (N, 5, 3)``
+    (metres, NaN where occluded): the start of a calibration when the person's hand was
+    not measured.
+
+    A calibration keeps the bases (the knuckles' positions in the palm, set by the hand's
+    length and breadth) of the hand it starts from; started from the average hand, another
+    person's lengths take up the bases' error (up to 14 mm on synthetic hands) while their
+    standard errors cannot show it. Lengths 120-260 mm and breadths 60-115 mm are searched
+    on a 5 mm grid, then in 1 mm steps around the best, on up to ``max_frames`` frames
+    spread over the recording; with ``rigid``, the markers are first aligned with the
+    fingertips by the best rotation and translation (markers in a mocap frame).
+    """
+    q = np.asarray(postures, float)
+    m = np.asarray(markers, float)
+    pick = np.unique(np.linspace(0, len(q) - 1, min(len(q), max_frames)).astype(int))
+    q, m = q[pick], m[pick]
+    ok = np.all(np.isfinite(m), -1)
+    target = m[ok]
+
+    def cost(sizes):
+        g = [HandGeometry.from_hand_size(L, B, side) for L, B in sizes]
+        leaves = [jnp.asarray(np.stack([np.asarray(getattr(x, f)) for x in g]))
+                  for f in ("thumb_lengths", "finger_lengths", "bases")]
+        tips = np.asarray(jax.vmap(_positions, (0, 0, 0, None, None))(*leaves, jnp.asarray(q), side))[:, ok]
+        x = target
+        if rigid:  # Kabsch per candidate: the markers' best rigid map onto the fingertips
+            tc, mc = tips.mean(1, keepdims=True), target.mean(0)
+            U, _, Vt = np.linalg.svd(np.einsum("pi,cpj->cij", target - mc, tips - tc))
+            D = np.ones((len(g), 3))
+            D[:, 2] = np.sign(np.linalg.det(U @ Vt))
+            R = np.swapaxes(Vt, 1, 2) @ (D[:, :, None] * np.swapaxes(U, 1, 2))
+            x = np.einsum("cij,pj->cpi", R, target - mc) + tc
+        return np.sum((tips - x) ** 2, axis=(-1, -2))
+
+    grid = [(L, B) for L in np.arange(0.120, 0.2601, 0.005) for B in np.arange(0.060, 0.1151, 0.005)]
+    L0, B0 = grid[int(np.argmin(cost(grid)))]
+    fine = [(L0 + i, B0 + j) for i in np.arange(-0.004, 0.0041, 0.001) for j in np.arange(-0.004, 0.0041, 0.001)]
+    return HandGeometry.from_hand_size(*fine[int(np.argmin(cost(fine)))], side)
+
+
 def _positions(thumb, fingers, bases, q, side):
     """Fingertip positions ``(..., 5, 3)`` of (possibly traced) link lengths and bases."""
     with value_checks(False):  # traced inside the fit's solvers: no run-time checks in their programs
@@ -231,7 +274,10 @@ def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None
     Args:
         postures: ``(N, 24)`` joint angles, radians (or give ``raw`` and ``sensors``).
         markers: ``(N, 5, 3)`` fingertip markers, metres (NaN where occluded).
-        initial: starting geometry (default: the average hand, or ``from_hand_size``).
+        initial: starting geometry, whose bases (knuckle positions) are kept unless
+            ``fit_bases``; default: ``from_hand_size`` of the measured ``hand_length``, else
+            the hand size that fits the markers best (``sized_to_markers``; not with
+            ``fit_sensors``, whose joint fit is steadier from the average hand), else the average hand.
         pinches: ``(N,)`` finger index (1..4) each frame's thumb tip touches, -1 for none.
         hand_length: measured hand length in metres, with ``hand_length_sd``.
         anthropometric_prior: add priors from hand length and breadth.
@@ -289,9 +335,6 @@ def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None
     if len(q) < 10:
         raise ValueError(f"{len(q)} frames are too few to calibrate link lengths (need at least 10)")
     side = initial.side if initial is not None else "right"
-    if initial is None:
-        initial = (HandGeometry.from_hand_size(hand_length, hand_breadth or 0.085, side) if hand_length
-                   else HandGeometry.default(side))
     N = len(q)
     terms = []
     if markers is not None:
@@ -320,6 +363,12 @@ def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None
     if anthropometric_prior and hand_length is None:
         raise ValueError("anthropometric priors need hand_length (and optionally hand_breadth)")
 
+    if initial is None and hand_length:
+        initial = HandGeometry.from_hand_size(hand_length, hand_breadth or 0.085, side)
+    elif initial is None and markers is not None and not fit_sensors:  # the size the markers say (bases kept)
+        initial = sized_to_markers(q, markers, side, rigid=fit_marker_frame)
+    elif initial is None:
+        initial = HandGeometry.default(side)
     L0 = np.array(list(initial.link_lengths_mm().values()))
     names = list(LENGTH_NAMES)
     p0 = [L0]
@@ -485,6 +534,19 @@ def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None
         rms["pinch_contact"] = float(np.sqrt(np.mean((dd - contact_mm) ** 2)))
         if rms["pinch_contact"] > 5 * max(contact_sd_mm, 1.0):
             notes.append(f"pinches contradict the model (contact RMS {rms['pinch_contact']:.1f} mm): check the pinch labels")
+            warnings.warn(notes[-1], IdentifiabilityWarning, stacklevel=2)
+    if markers is not None:
+        # the residuals are standardised: far more scatter than stated means the model does not fit
+        # (bases taken from the starting hand, markers in another frame, angle errors), a bias the
+        # standard errors, scaled up by the same factor, cannot show
+        n_obs = 3 * int(valid.sum())
+        if chi2_red > 1.0 + max(0.25, 6.0 * np.sqrt(2.0 / max(n_obs, 1))):
+            notes.append(f"the markers scatter {np.sqrt(chi2_red):.2f} times the stated marker noise "
+                         f"({marker_sd_mm:g} mm) about the fitted hand: the model does not fit these data (the "
+                         "bases of the starting hand, the marker frame, or angle errors); the lengths may be biased "
+                         "by more than their standard errors (scaled up by that factor) say. Start from the "
+                         "person's hand size (or sized_to_markers), fit_marker_frame, or state a larger "
+                         "marker_sd_mm if the markers are that noisy")
             warnings.warn(notes[-1], IdentifiabilityWarning, stacklevel=2)
     if undetermined:
         warnings.warn("not determined by the data: " + ", ".join(undetermined), IdentifiabilityWarning, stacklevel=2)

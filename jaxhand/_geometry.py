@@ -182,6 +182,12 @@ class HandGeometry:
         return cls.from_hand_size(DEFAULT_HAND_LENGTH, DEFAULT_HAND_BREADTH, side)
 
     @classmethod
+    def from_hand_length(cls, length: float, side: Side = "right") -> "HandGeometry":
+        """The average hand's proportions at hand ``length`` (metres): ``from_hand_size``
+        with the breadth scaled by the same factor."""
+        return cls.from_hand_size(length, float(length) * DEFAULT_HAND_BREADTH / DEFAULT_HAND_LENGTH, side)
+
+    @classmethod
     def from_lengths(cls, lengths: Mapping, bases: Mapping | None = None, side: Side = "right") -> "HandGeometry":
         """Geometry from ``{finger: lengths}`` (3 for the thumb, 4 otherwise), metres.
 

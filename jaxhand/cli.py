@@ -74,13 +74,6 @@ HAND_LENGTH = _hand_mm("hand length", 80, 300)
 HAND_BREADTH = _hand_mm("hand breadth", 40, 160)
 
 
-def _beside(output: Path):
-    """``suffix -> path`` of the files a command writes beside its main output (``c.json``
-    -> ``c.tables.md``...), named in one place for the output check and the writing."""
-    base = output.with_suffix("")
-    return lambda suffix: base.with_name(base.name + suffix)
-
-
 def _claim(args, *paths, inputs=()):
     """The output policy for this command's outputs, checked before any work: never an
     input, a directory or a device; an existing file only with ``--force``."""
@@ -158,13 +151,8 @@ def _tips_mm(geometry, q_deg: np.ndarray) -> np.ndarray:
         raise CliError(str(e)) from None
 
 
-def _tip_columns():
-    from ._names import FINGERS
-
-    return [f"{f}_{a}_mm" for f in FINGERS for a in "xyz"]
-
-
 def cmd_fk(args) -> int:
+    from ._batch import TIP_COLUMNS
     from ._names import FINGERS
 
     from .io import atomic_output
@@ -176,7 +164,7 @@ def cmd_fk(args) -> int:
     if args.output:
         with atomic_output(args.output) as fh:
             w = csv.writer(fh)
-            w.writerow(_tip_columns())
+            w.writerow(TIP_COLUMNS)
             w.writerows(np.round(tips.reshape(len(tips), -1), 6).tolist())
         print(f"wrote {len(tips)} rows of fingertip positions (mm) to {args.output}")
     elif args.json:
@@ -252,6 +240,7 @@ def cmd_demo(args) -> int:
     print(rep["text"])
     print(f"done in {time.perf_counter() - t0:.1f} s; report: {Path(args.out) / 'report.txt'}")
     return 0
+
 
 def _progress_enabled(args) -> bool:
     """A progress bar on a terminal only (never in a pipe, a log or with --json)."""
@@ -432,16 +421,6 @@ def cmd_emulate_glove(args) -> int:
     return 0
 
 
-def _load_session_recordings(path):
-    """A recording directory, or a session directory holding one per grasp (or per group)."""
-    from .io import RecordingError, load_session
-
-    try:
-        return load_session(path)
-    except RecordingError as e:
-        raise CliError(str(e)) from None
-
-
 def cmd_import(args) -> int:
     from .io import import_angles
 
@@ -458,228 +437,53 @@ def cmd_import(args) -> int:
 
 
 def cmd_calibrate(args) -> int:
-    import warnings
-
     import fitting
 
-    from ._geometry import HandGeometry
-    from .io import atomic_output
-    from .glove import SensorCalibration
-
-    out_path = Path(args.output)
-    _claim(args, out_path, out_path.with_name(out_path.stem + ".glove.json") if args.fit_sensors else None,
-           out_path.with_name(out_path.stem + ".chain.npz") if args.posterior_steps else None,
-           inputs=[args.glove_calibration])
-    recs = _load_session_recordings(args.session)
-    glove_cal = None
-    if args.glove_calibration:
-        try:
-            glove_cal = SensorCalibration.load(args.glove_calibration)
-        except ValueError as e:
-            raise CliError(str(e)) from None
-    elif args.fit_sensors:
+    if args.fit_sensors and not args.glove_calibration:
         raise CliError("--fit-sensors refines a glove calibration: give the starting one with --glove-calibration")
-    if glove_cal is not None:
-        # angles from the raw counts through the glove calibration, not from the angle columns
-        use = [r for r in recs.values() if r.raw is not None and r.markers is not None]
-        if not use:
-            raise CliError(f"{args.session}: no recording with raw glove counts and fingertip markers")
-        data, m = np.concatenate([r.raw for r in use]).astype(float), np.concatenate([r.markers for r in use])
-    else:
-        use = [r for r in recs.values() if r.q is not None and r.markers is not None]
-        if not use:
-            raise CliError(f"{args.session}: no recording with joint angles and fingertip markers")
-        data, m = np.concatenate([r.q for r in use]), np.concatenate([r.markers for r in use])
-    if args.side is None:  # the side the recordings store (a left-handed user is calibrated as one)
-        sides = {r.meta.get("side") or (r.meta.get("ground_truth") or {}).get("user", {}).get("side") for r in use}
-        sides.discard(None)
-        if len(sides) > 1:
-            raise CliError(f"{args.session}: recordings of both hands ({', '.join(sorted(sides))}); give --side")
-        args.side = sides.pop() if sides else "right"
-    n_hold = max(int(len(data) * args.holdout), 1)
-    init = (HandGeometry.from_hand_size(args.hand_length / 1000, args.hand_breadth / 1000, args.side)
-            if args.hand_length is not None else HandGeometry.default(args.side))
-    kw = dict(markers=m[:-n_hold], initial=init, marker_sd_mm=args.marker_sd, fit_marker_frame=args.fit_marker_frame)
-    if glove_cal is not None:
-        kw.update(raw=data[:-n_hold], sensors=glove_cal, fit_sensors=args.fit_sensors)
-    else:
-        kw.update(postures=data[:-n_hold])
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        try:
-            fit = fitting.calibrate_geometry(**kw)
-        except ValueError as e:
-            raise CliError(f"{args.session}: {e}") from None
-    if glove_cal is not None:
-        ev = fit.evaluate(None, m[-n_hold:], init, raw=data[-n_hold:], baseline_sensors=glove_cal)
-    else:
-        ev = fit.evaluate(data[-n_hold:], m[-n_hold:], init)
-    out = {"geometry": fit.geometry.to_dict(), "fit": {"values_mm": fit.values_mm, "stderr_mm": fit.stderr_mm,
-                                                       "undetermined": fit.undetermined, "residual_rms_mm": fit.residual_rms_mm,
-                                                       "converged": fit.converged, "held_out": ev, "notes": fit.notes},
-           "source": str(args.session)}
-    out_path = Path(args.output)
-    written = [out_path]
-    if args.fit_sensors:
-        glove_path = out_path.with_name(out_path.stem + ".glove.json")
-        fit.sensors.save(glove_path)
-        out["fit"]["sensors"] = {"gains_deg_per_count": fit.sensor_gains_deg, "gains_se": fit.sensor_gains_se_deg,
-                                 "offsets_counts": fit.sensor_offsets, "offsets_se": fit.sensor_offsets_se,
-                                 "calibration_file": glove_path.name}
-        written.append(glove_path)
-    post = None
-    if args.posterior_steps:
-        chain = out_path.with_name(out_path.stem + ".chain.npz")
-        post = fitting.sample_geometry(fit, steps=args.posterior_steps, seed=args.seed, chain_path=chain,
-                                       progress=not args.json)
-        out["posterior"] = post.to_dict()
-        written.append(chain)
-    with atomic_output(out_path) as fh:
-        json.dump(out, fh, indent=2, default=float)
+    # library errors (a session without markers, both hands, a bad calibration file) are ValueErrors: one line
+    result = fitting.calibrate_session(
+        args.session, args.output, glove_calibration=args.glove_calibration, fit_sensors=args.fit_sensors,
+        side=args.side, hand_length=None if args.hand_length is None else args.hand_length / 1000.0,
+        hand_breadth=args.hand_breadth / 1000.0, holdout=args.holdout, marker_sd_mm=args.marker_sd,
+        fit_marker_frame=args.fit_marker_frame, posterior_steps=args.posterior_steps, seed=args.seed,
+        progress=not args.json, force=args.force)
     if args.json:
-        print(json.dumps(out["fit"], default=float))
+        print(json.dumps(result.to_dict()["fit"], default=float))
         return 0
-    print(fit.report())
-    for w in caught:
-        print(f"warning: {w.message}")
-    if post is not None:
-        print(post.summary())
-    base = "the anthropometric default" + (" read through the starting glove calibration" if glove_cal else "")
-    print(f"held-out frames: fingertip error {ev['fitted']:.2f} mm with the fitted hand, {ev['baseline']:.2f} mm with "
-          f"{base} ({ev['improvement_percent']:.0f} % better)")
-    for path in written:
+    print(result.report())
+    for path in result.written:
         print(f"wrote {path}")
     return 0
 
 
-def _postures_for(args, grasp: str | None):
-    """Joint angles of every recording in ``args.sessions`` (of ``grasp`` where a recording
-    declares one), with per-frame group labels (``args.by`` / ``args.cross_validate``) and
-    the joints the recordings' layouts did not measure."""
-    label = getattr(args, "by", None) or getattr(args, "cross_validate", None)
-    qs, groups, unmeasured, used, skipped = [], [], {}, [], []
-    for s in args.sessions:
-        for name, r in _load_session_recordings(s).items():
-            declared = r.meta.get("grasp")
-            if r.q is None or (grasp and declared and declared != grasp):
-                skipped.append(name)
-                continue
-            if label:
-                labels = r.meta.get("labels") or {}
-                if label == "recording":
-                    value = f"{Path(s).name}/{name}"
-                elif label in labels:
-                    value = labels[label]
-                else:
-                    raise CliError(f"{r.path}: has no label {label!r} (its labels: "
-                                   f"{', '.join(labels) or 'none'}; 'recording' groups by recording)")
-                groups += [value] * len(r.q)
-            qs.append(r.q)
-            used.append(name)
-            unmeasured.update(r.meta.get("filled_joints") or {})
-    if not qs:
-        raise CliError(f"no recording{' of the ' + grasp + ' grasp' if grasp else ''} with joint angles in "
-                       f"{', '.join(args.sessions)}")
-    return np.concatenate(qs), (np.array(groups) if label else None), unmeasured, used, skipped
-
-
 def cmd_fit_couplings(args) -> int:
     import fitting
-    from fitting import report as freport
 
-    from .io import atomic_output
-
-    out_path = Path(args.output)
-    beside = _beside(out_path)
-    tables = beside(".tables.md")
-    relations = None if args.no_plots else beside(".relations.png")
-    corner = None if args.no_plots or args.by else beside(".corner.png")
-    chain = None if args.by else beside(".chain.npz")
-    _claim(args, out_path, tables, relations, corner, chain)
-    q, groups, unmeasured, used, skipped = _postures_for(args, args.grasp)
-    table = args.grasp
-    try:
-        if args.by:
-            ls = fitting.fit_couplings(q, table, offset=args.offset, unmeasured=unmeasured)  # all frames pooled
-            by_group = {g: q[groups == g] for g in dict.fromkeys(groups.tolist())}
-            post = fitting.sample_hierarchical(by_group, table, walkers=args.walkers, steps=args.steps,
-                                               max_steps=args.max_steps, seed=args.seed, offset=args.offset,
-                                               unmeasured=unmeasured)
-        else:
-            post = fitting.sample_couplings(q, table, walkers=args.walkers, steps=args.steps,
-                                            max_steps=args.max_steps, seed=args.seed, offset=args.offset,
-                                            progress=not args.json, unmeasured=unmeasured, chain_path=chain)
-            ls = post.least_squares  # the fit the walkers started from: not computed twice
-    except ValueError as e:
-        raise CliError(str(e)) from None
-    posterior = post.to_dict()
-    out = {**posterior,
-           "least_squares": {f"{d}/{i}": {"ratio": f.ratio if f.determined else None,
-                                          "interval95": list(f.interval) if f.determined else None,
-                                          "n_eff": f.n_eff, "paper": f.paper, "determined": f.determined,
-                                          "reason": f.reason} for (d, i), f in ls.fits.items()},
-           "table": post.table().to_dict(), "frames": int(len(q)),
-           "recordings": used, "sessions": list(args.sessions), "by": args.by,
-           "unmeasured_joints": unmeasured, "out_of_range_frames": ls.out_of_range}
-    written = [out_path]
-    text = freport.coupling_tables(post, ls, table, by=args.by)
-    figs = []
-    if not args.no_plots:
-        from fitting import plots
-
-        if corner is not None:
-            figs.append(plots.corner_plot(post, corner))
-        figs.append(plots.relation_scatter(q, ls, relations, groups=groups, population=post if args.by else None))
-    with atomic_output(tables) as fh:
-        fh.write(text)
-    with atomic_output(out_path) as fh:
-        json.dump(out, fh, indent=2, default=float)
-    written += [tables, *figs]
+    result = fitting.fit_session_couplings(
+        args.sessions, args.output, grasp=args.grasp, by=args.by, walkers=args.walkers, steps=args.steps,
+        max_steps=args.max_steps, seed=args.seed, offset=args.offset, plots=not args.no_plots,
+        progress=not args.json, force=args.force)
     if args.json:
-        print(json.dumps(posterior, default=float))
+        print(json.dumps(result.posterior.to_dict(), default=float))
         return 0
-    print(f"{len(q)} frames from {len(used)} recording(s) in {len(args.sessions)} session(s), {table} table"
-          + (f", pooled across {args.by} (hierarchical)" if args.by else ""))
-    print(post.summary())
-    if ls.out_of_range:
-        print(f"frames outside the active Table III range (of {len(q)}): "
-              + ", ".join(f"{j} {n}" for j, n in ls.out_of_range.items()))
-    for path in written:
+    print(result.report())
+    for path in result.written:
         print(f"wrote {path}")
     return 0
 
 
 def cmd_fit_description(args) -> int:
     import fitting
-    from fitting import plots
 
-    from .io import atomic_output
-
-    out_path = Path(args.output)
-    beside = _beside(out_path)
-    table, figure = beside(".table-vi.txt"), None if args.no_plots else beside(".error-vs-k.png")
-    _claim(args, out_path, table, figure)
-    geometry = _geometry(args)
-    q, groups, unmeasured, used, skipped = _postures_for(args, None)
-    try:
-        fit = fitting.fit_description(q, args.k, groups, geometry=geometry, grasp=args.grasp,
-                                      by=args.cross_validate, k_max=max(args.k_max, args.k))
-    except ValueError as e:
-        raise CliError(str(e)) from None
-    report = fit.to_dict()
-    report.update({"recordings": used, "sessions": list(args.sessions), "unmeasured_joints": unmeasured})
-    fit.description.save(out_path, {"fit": report})
-    with atomic_output(table) as fh:
-        fh.write(fit.report() + "\n")
-    written = [out_path, table]
-    if figure is not None:
-        written.append(plots.error_versus_k_plot(fit, figure))
+    result = fitting.fit_session_description(
+        args.sessions, args.k, args.output, geometry=_geometry(args), grasp=args.grasp,
+        cross_validate=args.cross_validate, k_max=args.k_max, plots=not args.no_plots, force=args.force)
     if args.json:
-        print(json.dumps(report, default=float))
+        print(json.dumps(result.to_dict(), default=float))
         return 0
-    print(f"{len(q)} frames from {len(used)} recording(s)")
-    print(fit.report())
-    for path in written:
+    print(result.report())
+    for path in result.written:
         print(f"wrote {path}")
     return 0
 
@@ -690,8 +494,7 @@ def cmd_fit_keypoints(args) -> int:
     out = Path(args.output)
     if out.suffix.lower() != ".csv":
         raise CliError(f"{args.output}: the output is a CSV table (OUT.csv; OUT.json and OUT.png go beside it)")
-    beside = _beside(out)
-    figure = None if args.no_plots else beside(".png")
+    figure = None if args.no_plots else out.with_suffix(".png")
     wanted = args.hand or (args.hand_length is not None and not args.rescale)
     geometry = _geometry(argparse.Namespace(**{**vars(args), "side": args.side or "right"})) if wanted else None
     summary = fitting.fit_keypoint_file(

@@ -621,3 +621,39 @@ def test_fit_description_chooses_joints_that_beat_a_wrong_paper_map():
     assert blocks.cross_validated_by.startswith("5 contiguous") and blocks.paper_description == "circular-6"
     with pytest.raises(ValueError, match="k must be"):
         fitting.fit_description(qs[0], 0)
+
+
+def test_a_session_calibration_checks_its_outputs_first_and_recovers_the_user(tmp_path):
+    """``calibrate_session`` (what ``jaxhand calibrate`` runs) on a synthetic session: the
+    recordings' side is used, the start is sized to the markers, the fitted lengths hold
+    the truth, the held-out frames are better with them, and an output that exists stops
+    it before any fitting."""
+    import json
+
+    import data_synth as ds
+
+    sess = ds.synthesize_session(tmp_path / "s", user_seed=5, grasps=("free",), frames=600)
+    user = json.loads((sess / "session.json").read_text())["ground_truth"]["user"]
+    r = fitting.calibrate_session(sess)  # no output: nothing written
+    assert r.written == [] and r.fit.geometry.side == user["side"]
+    truth = jaxhand.HandGeometry.from_dict(user["geometry"])
+    fitted = np.asarray(r.fit.geometry.finger_lengths)[:, 1:] * 1000  # L5-L7 of the four fingers, mm
+    se = np.array([[r.fit.stderr_mm[f"{f}_L{k}"] for k in (5, 6, 7)] for f in jaxhand.FINGERS[1:]])
+    z = (fitted - np.asarray(truth.finger_lengths)[:, 1:] * 1000) / se
+    assert np.abs(z).max() < 5, z
+    assert r.held_out["fitted"] < r.held_out["baseline"]
+    assert "held-out frames" in r.report() and r.to_dict()["fit"]["held_out"] == r.held_out
+    # from the average hand instead, the kept bases misfit the markers: said, not hidden in the errors
+    rec = jaxhand.load_recording(sess / "free")
+    with pytest.warns(fitting.IdentifiabilityWarning, match="scatter 1.[3-9]. times the stated marker noise"):
+        fitting.calibrate_geometry(rec.q, markers=rec.markers, initial=HandGeometry.default(user["side"]))
+    # the start's size is found in a mocap frame too (markers rotated and moved)
+    c, s_ = np.cos(0.4), np.sin(0.4)
+    moved = rec.markers @ np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1.0]]).T + np.array([0.3, -0.1, 0.8])
+    a = fitting.sized_to_markers(rec.q, rec.markers, user["side"])
+    b = fitting.sized_to_markers(rec.q, moved, user["side"], rigid=True)
+    np.testing.assert_allclose(np.asarray(a.finger_lengths), np.asarray(b.finger_lengths), atol=1e-3)
+    assert abs(np.asarray(a.finger_lengths).sum() - np.asarray(truth.finger_lengths).sum()) < 0.01
+    (tmp_path / "hand.json").write_text("{}")
+    with pytest.raises(jaxhand.io.OutputError, match="exists"):
+        fitting.calibrate_session(tmp_path / "nowhere", tmp_path / "hand.json")  # before reading the session

@@ -136,7 +136,8 @@ def test_the_packages_are_marked_typed():
 MODE_PARAMETERS = {"side", "kind", "grasp", "method", "on_error", "format", "loss", "model", "population",
                    "errors_in_variables", "source", "target"}
 NOT_MODES = {("jaxhand.io.KeypointSequence", "source"), ("jaxhand.io.MarkerSequence", "source"),
-             ("jaxhand.io.ImportSummary", "source"), ("fitting.KeypointFileSummary", "source"), ("jaxhand.IKFileSummary", "source"),
+             ("jaxhand.io.ImportSummary", "source"), ("fitting.KeypointFileSummary", "source"), ("jaxhand.IKFileSummary", "source"), ("fitting.SessionCalibration", "source"),
+             ("jaxhand.io.session_postures", "grasp"),
              ("jaxhand.io.read_angles", "source"), ("jaxhand.io.import_angles", "source"),
              ("jaxhand.io.read_cells", "source"), ("fitting.fit_keypoint_file", "source"),
              ("fitting.CouplingFit", "method"), ("fitting.DescriptionFit", "grasp"),

@@ -190,3 +190,53 @@ def load_session(path, calibration=None) -> dict:
     if not subs:
         raise RecordingError(f"{path}: neither a recording nor a session of recordings")
     return {p.name: load_recording(p, calibration) for p in subs}
+
+
+@dataclass(frozen=True)
+class SessionPostures:
+    """The joint angles of several sessions, pooled (``session_postures``).
+
+    ``q`` is ``(N, 24)`` radians; ``groups`` ``(N,)`` holds each frame's value of the
+    label asked for (``None`` without one); ``unmeasured`` maps each joint a layout did
+    not measure to how it was filled; ``used`` and ``skipped`` name the recordings.
+    """
+
+    q: np.ndarray
+    groups: np.ndarray | None
+    unmeasured: dict
+    used: list
+    skipped: list
+
+
+def session_postures(sessions, grasp: str | None = None, label: str | None = None) -> SessionPostures:
+    """The joint angles of every recording in ``sessions`` (recording or session
+    directories), pooled in order; recordings without angles, or that declare a grasp
+    other than ``grasp``, are skipped. ``label`` groups the frames by a label the
+    recordings carry in their metadata (``meta["labels"]``, e.g. ``"subject"``), or by
+    recording with ``"recording"``; a recording without that label is an error."""
+    if isinstance(sessions, (str, Path)):
+        sessions = [sessions]
+    qs, groups, unmeasured, used, skipped = [], [], {}, [], []
+    for s in sessions:
+        for name, r in load_session(s).items():
+            declared = r.meta.get("grasp")
+            if r.q is None or (grasp and declared and declared != grasp):
+                skipped.append(name)
+                continue
+            if label:
+                labels = r.meta.get("labels") or {}
+                if label == "recording":
+                    value = f"{Path(s).name}/{name}"
+                elif label in labels:
+                    value = labels[label]
+                else:
+                    raise RecordingError(f"{r.path}: has no label {label!r} (its labels: "
+                                         f"{', '.join(labels) or 'none'}; 'recording' groups by recording)")
+                groups += [value] * len(r.q)
+            qs.append(r.q)
+            used.append(name)
+            unmeasured.update(r.meta.get("filled_joints") or {})
+    if not qs:
+        raise RecordingError(f"no recording{' of the ' + grasp + ' grasp' if grasp else ''} with joint angles in "
+                             f"{', '.join(str(s) for s in sessions)}")
+    return SessionPostures(np.concatenate(qs), np.array(groups) if label else None, unmeasured, used, skipped)
