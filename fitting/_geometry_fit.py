@@ -418,8 +418,8 @@ def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None
     if method == "lm":
         import optimistix as optx
 
-        tol = 1e-10 if theta0.dtype == jnp.float64 else 1e-6  # mm; float32 cannot do better
-        solver = optx.LevenbergMarquardt(rtol=tol, atol=tol)
+        lm_tol = 1e-10 if theta0.dtype == jnp.float64 else 1e-6  # mm; float32 cannot do better
+        solver = optx.LevenbergMarquardt(rtol=lm_tol, atol=lm_tol)
         sol = optx.least_squares(residuals, solver, theta0, args=args, max_steps=max_steps, throw=False)
         theta = sol.value
         converged = bool(sol.result == optx.RESULTS.successful)
@@ -476,6 +476,29 @@ def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None
         if prior_only:
             notes.append("set by the anthropometric prior alone (the data do not inform them): " + ", ".join(prior_only))
     undetermined = [n for n in names if n in und]
+    held = np.array([n in und for n in names])
+    if method == "lm" and held.any() and not held.all():
+        # the undetermined parameters go back to their start; the others are refitted with them
+        # held there, so the hand and sensors reported are one optimum, not a fitted set mixed
+        # with reset values (on a synthetic glove session: 3.1 mm marker RMS, not 10.4). The
+        # standard errors stay those of the full problem, which count the held ones' freedom.
+        import optimistix as optx
+
+        base, free = theta0, np.flatnonzero(~held)  # a fresh fit from the start, the held ones fixed
+
+        def held_residuals(phi, a):
+            return residuals(base.at[free].set(phi), a)
+
+        sol = optx.least_squares(held_residuals, optx.LevenbergMarquardt(rtol=lm_tol, atol=lm_tol), base[free], args=args,
+                                 max_steps=max_steps, throw=False)
+        refit = np.asarray(base.at[free].set(sol.value))
+        ratio = refit[:19] / L0
+        if sol.result == optx.RESULTS.successful and np.all(np.isfinite(ratio)) and np.all((ratio > 0.25) & (ratio < 4)):
+            theta = jnp.asarray(refit)
+            steps += int(sol.stats["num_steps"])
+        else:  # e.g. bases held along the finger with L4: the held start is far from the free optimum
+            notes.append("the refit with the undetermined parameters held at their start failed; the values "
+                         "reported are the full fit's, with the undetermined ones reset to their start")
     d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
     corr = cov / np.outer(d, d)
     th = np.asarray(theta)

@@ -161,6 +161,9 @@ def test_calibrate_with_glove_sensors_and_posterior(tmp_path, capsys):
     assert "gain (deg/count)" in text and "u.glove.json" in text
     out = json.loads((tmp_path / "u.json").read_text())
     assert out["fit"]["sensors"]["calibration_file"] == "u.glove.json"
+    # the hand and sensors reported are one optimum (the undetermined sensor parameters held at
+    # their start while the rest is refitted), not fitted values mixed with reset ones (10 mm)
+    assert out["fit"]["residual_rms_mm"]["markers"] < 5.0
     from jaxhand.glove import SensorCalibration
 
     fitted = SensorCalibration.load(tmp_path / "u.glove.json")
