@@ -158,6 +158,10 @@ def sized_to_markers(postures, markers, side: Side = "right", *, rigid: bool = F
     """
     q = np.asarray(postures, float)
     m = np.asarray(markers, float)
+    if q.ndim != 2 or q.shape[1] != 24 or m.shape != (len(q), 5, 3):
+        raise ValueError(f"postures must be (N, 24) radians and markers (N, 5, 3) metres, got {q.shape} and {m.shape}")
+    if np.count_nonzero(np.all(np.isfinite(m), -1)) < 10:
+        raise ValueError("fewer than 10 fingertip marker observations: too few to size a hand")
     pick = np.unique(np.linspace(0, len(q) - 1, min(len(q), max_frames)).astype(int))
     q, m = q[pick], m[pick]
     ok = np.all(np.isfinite(m), -1)

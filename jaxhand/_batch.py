@@ -256,7 +256,8 @@ def solve_ik_file(geometry: HandGeometry, src, dst=None, *, chunk_rows: int = 40
     to a temporary file, renamed at the end) has one row per input row: the 24 angles
     (``JOINT_NAMES`` columns, degrees), the ``status`` code (``RESULT_NAMES``) and the
     frame's worst fingertip residual ``max_residual_mm`` (empty where no finger had a
-    target).
+    target). The solves run in ``dtype`` (float32 by default: the throughput; pass
+    ``np.float64`` with ``jax_enable_x64`` for the last digits).
     """
     if chunk_rows < 1 or iterations < 1:
         raise ValueError(f"chunk_rows and iterations must be >= 1, got {chunk_rows} and {iterations}")
