@@ -18,7 +18,13 @@ from ._keypoint_file import KeypointFileSummary, fit_keypoint_file
 from ._marker_fit import MarkerFit, fit_markers, glove_markers
 from ._keypoint_fit import CALIBRATED_LINKS, KeypointFit, bone_length_table, fit_keypoints
 from ._geometry_posterior import GeometryPosterior, sample_geometry
-from ._posterior import CouplingPosterior, HierarchicalPosterior, sample_couplings, sample_hierarchical
+from ._posterior import (
+    CouplingPosterior,
+    HierarchicalPosterior,
+    sample_couplings,
+    sample_grouped_couplings,
+    sample_hierarchical,
+)
 from ._sensor_fit import SensorFit, fit_sensor_calibration
 from ._session_fits import (
     SessionCalibration,
@@ -33,5 +39,5 @@ from ._warnings import IdentifiabilityWarning
 __all__ = [
     "BoundedResult", "CALIBRATED_LINKS", "bone_length_table", "CouplingFit", "CouplingPosterior", "DescriptionFit", "HierarchicalPosterior", "GeometryFit", "GeometryPosterior", "IdentifiabilityWarning", "KeypointFileSummary", "KeypointFit", "MarkerFit", "fit_markers", "glove_markers", "RelationFit",
     "SensorFit", "SessionCalibration", "SessionCouplings", "SessionDescription", "calibrate_session", "fit_session_couplings", "fit_session_description", "calibrate_geometry", "sized_to_markers", "fit_couplings", "fit_grouped_couplings", "fit_description", "fit_keypoint_file", "fit_keypoints", "fit_sensor_calibration", "integrated_autocorr_time",
-    "minimize_bounded", "sample_couplings", "sample_geometry", "sample_hierarchical", "score_autocorr_time", "table_vi_index",
+    "minimize_bounded", "sample_couplings", "sample_grouped_couplings", "sample_geometry", "sample_hierarchical", "score_autocorr_time", "table_vi_index",
 ]

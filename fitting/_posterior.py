@@ -25,7 +25,7 @@ run in chunks until every chain is ``min_tau_multiple`` autocorrelation times lo
 
 from __future__ import annotations
 
-from typing import Literal, Mapping, NamedTuple
+from typing import Hashable, Literal, Mapping, NamedTuple
 
 from dataclasses import dataclass, field
 
@@ -274,7 +274,7 @@ def sample_couplings(postures, table: CouplingTable | str = "circular", *, walke
                      steps: int = DEFAULT_STEPS, max_steps: int | None = DEFAULT_MAX_STEPS, seed: int = 0,
                      offset: bool = False, chain_path=None, progress: bool = False, min_tau_multiple: float = 50.0,
                      chunk: int = 1000, ratio_bounds=None, offset_bounds=None, errors_in_variables: Literal["auto"] | bool = "auto",
-                     unmeasured=()) -> CouplingPosterior | dict:
+                     unmeasured=()) -> CouplingPosterior:
     """emcee posterior of every determinable ratio of ``table`` given ``postures (N, 24)`` radians.
 
     Each relation is its own ensemble of ``walkers`` (differential-evolution moves). Runs
@@ -288,14 +288,38 @@ def sample_couplings(postures, table: CouplingTable | str = "circular", *, walke
     itself driven by another relation (noisy), ``True`` for all. ``unmeasured``: joints
     filled by a rule (see ``fit_couplings``).
 
-    ``postures`` may also be a mapping ``{group: (N_g, 24)}`` (sessions, people): each
-    group gets its own posterior (a dict of ``CouplingPosterior``, each converged or not
-    on its own), all sampled in lockstep in one run, which costs about what one
-    recording does. Nothing is pooled across groups (``sample_hierarchical`` does that).
+    Several recordings, each with its own posterior: ``sample_grouped_couplings``.
     """
+    if isinstance(postures, Mapping):
+        raise TypeError("sample_couplings takes one (N, 24) array; for {group: postures} (one posterior per group) "
+                        "use sample_grouped_couplings")
+    return _sample(postures, False, table, walkers, steps, max_steps, seed, offset, chain_path, progress,
+                   min_tau_multiple, chunk, ratio_bounds, offset_bounds, errors_in_variables, unmeasured)[None]
+
+
+def sample_grouped_couplings(postures_by_group: Mapping, table: CouplingTable | str = "circular", *, walkers: int = 32,
+                             steps: int = DEFAULT_STEPS, max_steps: int | None = DEFAULT_MAX_STEPS, seed: int = 0,
+                             offset: bool = False, chain_path=None, progress: bool = False,
+                             min_tau_multiple: float = 50.0, chunk: int = 1000, ratio_bounds=None, offset_bounds=None,
+                             errors_in_variables: Literal["auto"] | bool = "auto",
+                             unmeasured=()) -> dict[Hashable, CouplingPosterior]:
+    """``sample_couplings`` for each group of ``postures_by_group`` (``{group: (N_g, 24)}``
+    radians: sessions, people): ``{group: CouplingPosterior}``, each converged or not on
+    its own, all sampled in lockstep in one run, which costs about what one recording
+    does. Nothing is pooled across groups (``sample_hierarchical`` does that)."""
+    if not isinstance(postures_by_group, Mapping):
+        raise TypeError("sample_grouped_couplings takes {group: (N_g, 24) postures}; for one array use "
+                        "sample_couplings")
+    return _sample(postures_by_group, True, table, walkers, steps, max_steps, seed, offset, chain_path, progress,
+                   min_tau_multiple, chunk, ratio_bounds, offset_bounds, errors_in_variables, unmeasured)
+
+
+def _sample(postures, grouped, table, walkers, steps, max_steps, seed, offset, chain_path, progress, min_tau_multiple,
+            chunk, ratio_bounds, offset_bounds, errors_in_variables, unmeasured) -> dict:
+    """The lockstep run of every relation of every group: ``{group: CouplingPosterior}``
+    (the one group ``None`` when not ``grouped``)."""
     if isinstance(table, str):
         table = coupling_table(table)
-    grouped = isinstance(postures, Mapping)
     recordings = {g: _check_postures(v) for g, v in postures.items()} if grouped else {None: _check_postures(postures)}
     if not recordings:
         raise ValueError("postures is an empty mapping: give at least one group's recording")
@@ -351,7 +375,7 @@ def sample_couplings(postures, table: CouplingTable | str = "circular", *, walke
                                    float(np.mean(acceptance[k0:k1])), converged, ess[cols], paper, table.name, done,
                                    walkers, msg, dict(s.ls.undetermined), s.ls, [r.pair for r in table])
         k0 = k1
-    return out if grouped else out[None]
+    return out
 
 
 # --- pooling across people --------------------------------------------------------------------

@@ -250,7 +250,7 @@ def test_groups_get_their_own_posteriors_from_one_run():
     for k, (g, r) in enumerate(ratios.items()):
         t = coupling_table("circular").with_ratios({PIP_DIP: r})
         groups[g] = ds.grasp_recording(u.geometry, "circular", 1500, seed=40 + k, couplings=t, deviation_deg=2.0).q
-    posts = fitting.sample_couplings(groups, "circular", seed=5)
+    posts = fitting.sample_grouped_couplings(groups, "circular", seed=5)
     assert list(posts) == ["a", "b", "c"]
     alone = fitting.sample_couplings(groups["b"], "circular", seed=6)
     for g, p in posts.items():
@@ -260,7 +260,9 @@ def test_groups_get_their_own_posteriors_from_one_run():
         assert abs(posts["b"].mean[pair] - alone.mean[pair]) < 0.2 * alone.sd[pair], pair
         assert abs(posts["b"].sd[pair] / alone.sd[pair] - 1) < 0.1, pair
     with pytest.raises(ValueError, match="empty mapping"):
-        fitting.sample_couplings({}, "circular")
+        fitting.sample_grouped_couplings({}, "circular")
+    with pytest.raises(TypeError, match="sample_grouped_couplings"):  # one return type per function
+        fitting.sample_couplings(groups, "circular")
 
 
 def test_lockstep_blocks_sample_each_posterior_as_its_own_ensemble():
@@ -315,8 +317,8 @@ def test_emcee_intervals_cover_the_true_ratio_90_to_99_percent():
                                         deviation_deg=2.0).q for k in range(200)}
     # each recording its own posterior: the first ten one by one, the rest in one lockstep run
     posts = {k: fitting.sample_couplings(recordings[k], sub, walkers=16, steps=600, chunk=600, seed=k) for k in range(10)}
-    posts.update(fitting.sample_couplings({k: recordings[k] for k in range(10, 200)}, sub, walkers=16, steps=600,
-                                          chunk=600, seed=10))
+    posts.update(fitting.sample_grouped_couplings({k: recordings[k] for k in range(10, 200)}, sub, walkers=16,
+                                                  steps=600, chunk=600, seed=10))
     pair = ("index_pip_flex", "index_dip_flex")
     assert all(p.converged for p in posts.values())
     hits = sum(p.interval[pair][0] <= true <= p.interval[pair][1] for p in posts.values())
@@ -525,8 +527,8 @@ def test_least_squares_intervals_cover_under_ar1_deviations():
 def test_posterior_intervals_cover_under_ar1_deviations():
     sub = CouplingTable([Relation(*PIP_DIP, 1 / 0.35)], "pip")
     # 200 independent recordings, each its own posterior, sampled in lockstep in one run
-    posts = fitting.sample_couplings({k: _ar1_relation(10_000 + k) for k in range(200)}, sub, walkers=16, steps=400,
-                                     max_steps=400, seed=0)
+    posts = fitting.sample_grouped_couplings({k: _ar1_relation(10_000 + k) for k in range(200)}, sub, walkers=16,
+                                             steps=400, max_steps=400, seed=0)
     hits = sum(p.interval[PIP_DIP][0] <= 1 / 0.35 <= p.interval[PIP_DIP][1] for p in posts.values())
     assert 180 <= hits <= 198, hits
 
