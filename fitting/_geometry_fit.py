@@ -297,6 +297,62 @@ def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None
 
     Returns a ``GeometryFit``; raises ``ValueError`` for degenerate input.
     """
+    q, raw_arr, sensors, m, valid, pin, pin_idx, side = _check_inputs(
+        postures, markers, initial, pinches, hand_length, anthropometric_prior, raw, sensors, fit_sensors,
+        sensor_prior_pct, sensor_prior_counts)
+    problem = _build_problem(
+        q, raw_arr, sensors, m, valid, pin, pin_idx, side, markers=markers, initial=initial, hand_length=hand_length,
+        hand_length_sd=hand_length_sd, hand_breadth=hand_breadth, anthropometric_prior=anthropometric_prior,
+        prior_sd=prior_sd, marker_sd_mm=marker_sd_mm, contact_mm=contact_mm, contact_sd_mm=contact_sd_mm,
+        fit_bases=fit_bases, fit_marker_frame=fit_marker_frame, fit_sensors=fit_sensors,
+        sensor_prior_pct=sensor_prior_pct, sensor_prior_counts=sensor_prior_counts)
+    theta, converged, steps, notes, lm_tol = _solve(problem, method, bounds, max_steps)
+    cov, se, chi2_red, und, undetermined = _uncertainty(problem, theta, notes)
+    theta, steps = _refit_held(problem, theta, und, steps, notes, lm_tol, method, max_steps)
+    return _fit_result(problem, theta, cov, se, chi2_red, und, undetermined, converged, steps, notes)
+
+
+# --- the parts of a calibration: check the data, build the problem, solve, judge, report ---
+
+@dataclass
+class _GeometryProblem:
+    """A calibration built from the data: the parameters (``names``, start ``theta0``,
+    millimetres; ``n_geo`` geometric ones first), the standardised residuals and their
+    arguments, and what the report needs to evaluate the fitted hand again."""
+
+    names: list
+    n_geo: int
+    theta0: jnp.ndarray
+    L0: np.ndarray
+    residuals: object
+    args: dict
+    unpack: object
+    side: str
+    qj: jnp.ndarray
+    raw_arr: np.ndarray | None
+    sensors: object
+    sensor_idx: np.ndarray
+    m: np.ndarray
+    valid: np.ndarray
+    pin_idx: np.ndarray
+    pin_f: np.ndarray
+    pin_q: jnp.ndarray | None
+    prior_L: jnp.ndarray | None
+    has_markers: bool
+    fit_sensors: bool
+    fit_marker_frame: bool
+    marker_sd_mm: float
+    contact_mm: float
+    contact_sd_mm: float
+    prior_sd: float
+    sensor_prior_pct: float
+    sensor_prior_counts: float
+
+
+def _check_inputs(postures, markers, initial, pinches, hand_length, anthropometric_prior, raw, sensors, fit_sensors,
+                  sensor_prior_pct, sensor_prior_counts):
+    """The data as arrays, or a ``ValueError`` naming what is wrong with them. Returns
+    ``(q, raw, sensors, markers, valid, pinches, pinch frames, side)``."""
     raw_arr = None
     if raw is not None:
         from jaxhand.glove import SensorCalibration
@@ -366,7 +422,13 @@ def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None
                              "length with its uncertainty) or markers")
     if anthropometric_prior and hand_length is None:
         raise ValueError("anthropometric priors need hand_length (and optionally hand_breadth)")
+    return q, raw_arr, sensors, m, valid, pin, pin_idx, side
 
+
+def _build_problem(q, raw_arr, sensors, m, valid, pin, pin_idx, side, *, markers, initial, hand_length, hand_length_sd,
+                   hand_breadth, anthropometric_prior, prior_sd, marker_sd_mm, contact_mm, contact_sd_mm, fit_bases,
+                   fit_marker_frame, fit_sensors, sensor_prior_pct, sensor_prior_counts) -> _GeometryProblem:
+    """The starting hand, the parameters and the residual function of one calibration."""
     if initial is None and hand_length:
         initial = HandGeometry.from_hand_size(hand_length, hand_breadth or 0.085, side)
     elif initial is None and markers is not None and not fit_sensors:  # the size the markers say (bases kept)
@@ -416,8 +478,16 @@ def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None
                      "sensor_prior_pct": float(sensor_prior_pct), "sensor_prior_counts": float(sensor_prior_counts)})
     args = jax.tree_util.tree_map(jnp.asarray, args)
     unpack = functools.partial(_unpack, bases0=bases0, fit_bases=fit_bases, fit_marker_frame=fit_marker_frame)
+    return _GeometryProblem(names, n_geo, theta0, L0, residuals, args, unpack, side, qj, raw_arr, sensors, sensor_idx,
+                            m, valid, pin_idx, pin_f, pin_q, prior_L, markers is not None, bool(fit_sensors),
+                            fit_marker_frame, marker_sd_mm, contact_mm, contact_sd_mm, prior_sd, sensor_prior_pct,
+                            sensor_prior_counts)
 
-    steps = 0
+
+def _solve(problem: _GeometryProblem, method, bounds, max_steps):
+    """Least squares from the start: ``(theta, converged, steps, notes, LM tolerance)``."""
+    names, theta0, L0, residuals, args = problem.names, problem.theta0, problem.L0, problem.residuals, problem.args
+    steps, lm_tol = 0, None
     notes = []
     if method == "lm":
         import optimistix as optx
@@ -441,7 +511,16 @@ def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None
                          + ", ".join(n for n, a in zip(names, res.at_bound) if a))
     else:
         raise ValueError(f"method must be 'lm' or 'lbfgsb', got {method!r}")
+    return theta, converged, steps, notes, lm_tol
 
+
+def _uncertainty(problem: _GeometryProblem, theta, notes):
+    """Covariance from the Jacobian at the optimum and the parameters the data do not
+    determine: ``(cov, se, reduced chi-square, undetermined set, undetermined in order)``."""
+    names, n_geo, residuals, args = problem.names, problem.n_geo, problem.residuals, problem.args
+    fit_sensors, sensor_idx, prior_L = problem.fit_sensors, problem.sensor_idx, problem.prior_L
+    sensor_prior_pct, sensor_prior_counts, prior_sd = (problem.sensor_prior_pct, problem.sensor_prior_counts,
+                                                        problem.prior_sd)
     # uncertainty from the Jacobian at the optimum
     J = np.asarray(_jacobian(residuals)(theta, args))
     r = np.asarray(jit(residuals)(theta, args))
@@ -480,6 +559,12 @@ def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None
         if prior_only:
             notes.append("set by the anthropometric prior alone (the data do not inform them): " + ", ".join(prior_only))
     undetermined = [n for n in names if n in und]
+    return cov, se, chi2_red, und, undetermined
+
+
+def _refit_held(problem: _GeometryProblem, theta, und, steps, notes, lm_tol, method, max_steps):
+    """The fit again with the undetermined parameters held at their start: ``(theta, steps)``."""
+    names, theta0, L0, residuals, args = problem.names, problem.theta0, problem.L0, problem.residuals, problem.args
     held = np.array([n in und for n in names])
     if method == "lm" and held.any() and not held.all():
         # the undetermined parameters go back to their start; the others are refitted with them
@@ -503,6 +588,19 @@ def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None
         else:  # e.g. bases held along the finger with L4: the held start is far from the free optimum
             notes.append("the refit with the undetermined parameters held at their start failed; the values "
                          "reported are the full fit's, with the undetermined ones reset to their start")
+    return theta, steps
+
+
+def _fit_result(problem: _GeometryProblem, theta, cov, se, chi2_red, und, undetermined, converged, steps, notes):
+    """The report: the fitted hand and sensors (start values where undetermined), values
+    and standard errors, residuals, and the warnings the fit deserves."""
+    names, n_geo, theta0, L0, residuals, args = (problem.names, problem.n_geo, problem.theta0, problem.L0,
+                                                 problem.residuals, problem.args)
+    unpack, side, qj, raw_arr, sensors, sensor_idx = (problem.unpack, problem.side, problem.qj, problem.raw_arr,
+                                                      problem.sensors, problem.sensor_idx)
+    m, valid, pin_idx, pin_f, pin_q = problem.m, problem.valid, problem.pin_idx, problem.pin_f, problem.pin_q
+    has_markers, fit_sensors, fit_marker_frame = problem.has_markers, problem.fit_sensors, problem.fit_marker_frame
+    marker_sd_mm, contact_mm, contact_sd_mm = problem.marker_sd_mm, problem.contact_mm, problem.contact_sd_mm
     d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
     corr = cov / np.outer(d, d)
     th = np.asarray(theta)
@@ -551,7 +649,7 @@ def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None
                              "postures that move it further)")
         pin_q_fit = q_fit[pin_idx] if len(pin_idx) else None
     rms = {}
-    if markers is not None:
+    if has_markers:
         p = np.asarray(_positions(thumb, fingers, bases, q_fit, side)) @ np.asarray(R).T + np.asarray(t)
         dd = np.linalg.norm(p - m, axis=-1) * 1000
         rms["markers"] = float(np.sqrt(np.nanmean(dd**2)))
@@ -561,8 +659,8 @@ def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None
         rms["pinch_contact"] = float(np.sqrt(np.mean((dd - contact_mm) ** 2)))
         if rms["pinch_contact"] > 5 * max(contact_sd_mm, 1.0):
             notes.append(f"pinches contradict the model (contact RMS {rms['pinch_contact']:.1f} mm): check the pinch labels")
-            warnings.warn(notes[-1], IdentifiabilityWarning, stacklevel=2)
-    if markers is not None:
+            warnings.warn(notes[-1], IdentifiabilityWarning, stacklevel=3)
+    if has_markers:
         # the residuals are standardised: far more scatter than stated means the model does not fit
         # (bases taken from the starting hand, markers in another frame, angle errors), a bias the
         # standard errors, scaled up by the same factor, cannot show
@@ -574,11 +672,11 @@ def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None
                          "by more than their standard errors (scaled up by that factor) say. Start from the "
                          "person's hand size (or sized_to_markers), fit_marker_frame, or state a larger "
                          "marker_sd_mm if the markers are that noisy")
-            warnings.warn(notes[-1], IdentifiabilityWarning, stacklevel=2)
+            warnings.warn(notes[-1], IdentifiabilityWarning, stacklevel=3)
     if undetermined:
-        warnings.warn("not determined by the data: " + ", ".join(undetermined), IdentifiabilityWarning, stacklevel=2)
+        warnings.warn("not determined by the data: " + ", ".join(undetermined), IdentifiabilityWarning, stacklevel=3)
     frame = (np.asarray(R), np.asarray(t)) if fit_marker_frame else None
-    problem = {"residuals": residuals, "args": args, "theta": np.asarray(theta), "theta0": np.asarray(theta0),
-               "names": names, "cov": cov, "n_lengths": 19, "initial_sensors": sensors, "chi2_red": chi2_red}
+    saved = {"residuals": residuals, "args": args, "theta": np.asarray(theta), "theta0": np.asarray(theta0),
+             "names": names, "cov": cov, "n_lengths": 19, "initial_sensors": sensors, "chi2_red": chi2_red}
     return GeometryFit(geometry, names, vals, ses, corr, undetermined, rms, converged, steps, frame, notes,
-                       fitted_cal, sg, sgs, so, sos, problem)
+                       fitted_cal, sg, sgs, so, sos, saved)
