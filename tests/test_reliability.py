@@ -440,12 +440,14 @@ def test_sigterm_stops_reconstruct_without_leaving_a_part_file(tmp_path):
     jaxhand.io.write_postures_csv(tmp_path / "big.csv", q)
     code = ("from jaxhand.cli import console; "  # what the jaxhand command runs
             f"console(['reconstruct', {str(tmp_path / 'big.csv')!r}, {str(tmp_path / 'o.csv')!r}, "
-            "'--chunk', '1024', '--no-progress'])")
+            "'--chunk', '256', '--no-progress'])")
     proc = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 60
     while not list(tmp_path.glob("o.csv.*.part")) and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.05)
-    time.sleep(0.3)
+        time.sleep(0.02)
+    # at once: the handler is installed before the command starts writing, and on a loaded
+    # machine a pause here let the whole run finish first (a CI run returned 0, not 130)
+    assert proc.poll() is None, "the run ended before its part file was seen"
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and "interrupted" in err
