@@ -306,9 +306,9 @@ def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None
         prior_sd=prior_sd, marker_sd_mm=marker_sd_mm, contact_mm=contact_mm, contact_sd_mm=contact_sd_mm,
         fit_bases=fit_bases, fit_marker_frame=fit_marker_frame, fit_sensors=fit_sensors,
         sensor_prior_pct=sensor_prior_pct, sensor_prior_counts=sensor_prior_counts)
-    theta, converged, steps, notes, lm_tol = _solve(problem, method, bounds, max_steps)
+    theta, converged, steps, notes = _solve(problem, method, bounds, max_steps)
     cov, se, chi2_red, und, undetermined = _uncertainty(problem, theta, notes)
-    theta, steps = _refit_held(problem, theta, und, steps, notes, lm_tol, method, max_steps)
+    theta, steps = _refit_held(problem, theta, und, steps, notes, method, max_steps)
     return _fit_result(problem, theta, cov, se, chi2_red, und, undetermined, converged, steps, notes)
 
 
@@ -484,20 +484,29 @@ def _build_problem(q, raw_arr, sensors, m, valid, pin, pin_idx, side, *, markers
                             sensor_prior_counts)
 
 
+def _lm_fit(residuals, start, args, max_steps):
+    """optimistix's Levenberg-Marquardt from ``start``: ``(value, converged, steps)``."""
+    import optimistix as optx
+
+    tol = 1e-10 if start.dtype == jnp.float64 else 1e-6  # mm; float32 cannot do better
+    sol = optx.least_squares(residuals, optx.LevenbergMarquardt(rtol=tol, atol=tol), start, args=args,
+                             max_steps=max_steps, throw=False)
+    return sol.value, bool(sol.result == optx.RESULTS.successful), int(sol.stats["num_steps"])
+
+
+def _in_human_range(lengths_mm, L0) -> bool:
+    """Every length within 0.25-4 times its start (a fit outside has left the human hand)."""
+    ratio = np.asarray(lengths_mm) / L0
+    return bool(np.all(np.isfinite(ratio)) and np.all((ratio >= 0.25) & (ratio <= 4.0)))
+
+
 def _solve(problem: _GeometryProblem, method, bounds, max_steps):
-    """Least squares from the start: ``(theta, converged, steps, notes, LM tolerance)``."""
+    """Least squares from the start: ``(theta, converged, steps, notes)``."""
     names, theta0, L0, residuals, args = problem.names, problem.theta0, problem.L0, problem.residuals, problem.args
-    steps, lm_tol = 0, None
+    steps = 0
     notes = []
     if method == "lm":
-        import optimistix as optx
-
-        lm_tol = 1e-10 if theta0.dtype == jnp.float64 else 1e-6  # mm; float32 cannot do better
-        solver = optx.LevenbergMarquardt(rtol=lm_tol, atol=lm_tol)
-        sol = optx.least_squares(residuals, solver, theta0, args=args, max_steps=max_steps, throw=False)
-        theta = sol.value
-        converged = bool(sol.result == optx.RESULTS.successful)
-        steps = int(sol.stats["num_steps"])
+        theta, converged, steps = _lm_fit(residuals, theta0, args, max_steps)
     elif method == "lbfgsb":
         from ._bounded import minimize_bounded
 
@@ -511,7 +520,7 @@ def _solve(problem: _GeometryProblem, method, bounds, max_steps):
                          + ", ".join(n for n, a in zip(names, res.at_bound) if a))
     else:
         raise ValueError(f"method must be 'lm' or 'lbfgsb', got {method!r}")
-    return theta, converged, steps, notes, lm_tol
+    return theta, converged, steps, notes
 
 
 def _uncertainty(problem: _GeometryProblem, theta, notes):
@@ -562,7 +571,7 @@ def _uncertainty(problem: _GeometryProblem, theta, notes):
     return cov, se, chi2_red, und, undetermined
 
 
-def _refit_held(problem: _GeometryProblem, theta, und, steps, notes, lm_tol, method, max_steps):
+def _refit_held(problem: _GeometryProblem, theta, und, steps, notes, method, max_steps):
     """The fit again with the undetermined parameters held at their start: ``(theta, steps)``."""
     names, theta0, L0, residuals, args = problem.names, problem.theta0, problem.L0, problem.residuals, problem.args
     held = np.array([n in und for n in names])
@@ -571,20 +580,16 @@ def _refit_held(problem: _GeometryProblem, theta, und, steps, notes, lm_tol, met
         # held there, so the hand and sensors reported are one optimum, not a fitted set mixed
         # with reset values (on a synthetic glove session: 3.1 mm marker RMS, not 10.4). The
         # standard errors stay those of the full problem, which count the held ones' freedom.
-        import optimistix as optx
-
         base, free = theta0, np.flatnonzero(~held)  # a fresh fit from the start, the held ones fixed
 
         def held_residuals(phi, a):
             return residuals(base.at[free].set(phi), a)
 
-        sol = optx.least_squares(held_residuals, optx.LevenbergMarquardt(rtol=lm_tol, atol=lm_tol), base[free], args=args,
-                                 max_steps=max_steps, throw=False)
-        refit = np.asarray(base.at[free].set(sol.value))
-        ratio = refit[:19] / L0
-        if sol.result == optx.RESULTS.successful and np.all(np.isfinite(ratio)) and np.all((ratio > 0.25) & (ratio < 4)):
-            theta = jnp.asarray(refit)
-            steps += int(sol.stats["num_steps"])
+        value, ok, n_steps = _lm_fit(held_residuals, base[free], args, max_steps)
+        refit = base.at[free].set(value)
+        if ok and _in_human_range(refit[:19], L0):
+            theta = refit
+            steps += n_steps
         else:  # e.g. bases held along the finger with L4: the held start is far from the free optimum
             notes.append("the refit with the undetermined parameters held at their start failed; the values "
                          "reported are the full fit's, with the undetermined ones reset to their start")
@@ -608,9 +613,9 @@ def _fit_result(problem: _GeometryProblem, theta, cov, se, chi2_red, und, undete
     ses = {n: (float("inf") if n in und else float(s)) for n, s in zip(names[:n_geo], se)}
     # geometry: fitted values, initial values where undetermined
     th_safe = np.where([n in und for n in names], np.asarray(theta0), th)
-    ratio = th_safe[:19] / L0
-    if not np.all(np.isfinite(ratio)) or np.any(ratio < 0.25) or np.any(ratio > 4.0):
-        bad = [f"{n} {v:.1f} mm" for n, v, r in zip(LENGTH_NAMES, th_safe[:19], ratio) if not 0.25 <= r <= 4.0]
+    if not _in_human_range(th_safe[:19], L0):
+        bad = [f"{n} {v:.1f} mm" for n, v, r in zip(LENGTH_NAMES, th_safe[:19], th_safe[:19] / L0)
+               if not 0.25 <= r <= 4.0]
         raise ValueError("the fit left the range of human link lengths (" + ", ".join(bad) + "): the data "
                          "contradict the model (wrong glove calibration, markers in another frame, or "
                          "mislabelled pinches); method='lbfgsb' keeps lengths within bounds")

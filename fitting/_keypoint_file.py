@@ -28,6 +28,7 @@ from jaxhand import JOINT_NAMES, KEYPOINT_NAMES, RESULT_NAMES, HandGeometry, Key
 from jaxhand.io import atomic_output, read_keypoints
 
 from ._keypoint_fit import CALIBRATED_LINKS, KeypointFit, average_hand, fit_keypoints
+from ._outputs import check_outputs
 
 CHUNK_FRAMES = 8192
 
@@ -132,12 +133,9 @@ def fit_keypoint_file(source, output, *, format: KeypointFormat | None = None, c
     without either, right. ``hand_length`` (metres) rescales points of arbitrary scale.
     ``options`` go to ``fit_keypoints`` (``loss``, ``temporal_weight``...).
     """
-    from jaxhand.io import check_output
-
     source, output = Path(source), Path(output)
     meta = output.with_suffix(".json")
-    for p in (output, meta) + ((Path(figure),) if figure else ()):
-        check_output(p, force=force, inputs=[source])
+    check_outputs([output, meta, figure], force, inputs=[source])
     seqs = read_keypoints(source, format)
     bar = None
     if progress:

@@ -18,26 +18,15 @@ from pathlib import Path
 import numpy as np
 
 from jaxhand import Grasp, HandGeometry, Side
-from jaxhand.io import RecordingError, SensorCalibration, atomic_output, check_output, load_session, session_postures
+from jaxhand.io import RecordingError, SensorCalibration, atomic_output, load_session, session_postures
 
 from ._couplings_fit import CouplingFit, fit_couplings
 from ._description_fit import DescriptionFit, fit_description
 from ._geometry_fit import GeometryFit, calibrate_geometry, sized_to_markers
 from ._geometry_posterior import GeometryPosterior, sample_geometry
+from ._outputs import beside, check_outputs
 from ._posterior import DEFAULT_MAX_STEPS, DEFAULT_STEPS, CouplingPosterior, HierarchicalPosterior, sample_couplings
 from ._posterior import sample_hierarchical
-
-
-def beside(output, suffix: str) -> Path:
-    """The file written beside ``output`` with ``suffix`` (``c.json`` -> ``c.tables.md``)."""
-    base = Path(output).with_suffix("")
-    return base.with_name(base.name + suffix)
-
-
-def _check_outputs(paths, force: bool, inputs=()) -> None:
-    for p in paths:
-        if p is not None:
-            check_output(p, force=force, inputs=[i for i in inputs if i is not None])
 
 
 # --- a hand from a session with fingertip markers -----------------------------------------
@@ -114,7 +103,7 @@ def calibrate_session(session, output=None, *, glove_calibration=None, fit_senso
     glove_path = beside(output, ".glove.json") if output is not None and fit_sensors else None
     chain_path = beside(output, ".chain.npz") if output is not None and posterior_steps else None
     calibration_file = glove_calibration if isinstance(glove_calibration, (str, Path)) else None
-    _check_outputs([output, glove_path, chain_path], force, inputs=[calibration_file])
+    check_outputs([output, glove_path, chain_path], force, inputs=[calibration_file])
     recordings = load_session(session)
     if isinstance(glove_calibration, (str, Path)):
         glove_calibration = SensorCalibration.load(glove_calibration)
@@ -248,7 +237,7 @@ def fit_session_couplings(sessions, output=None, *, grasp: Grasp = "circular", b
                  "relations": beside(output, ".relations.png") if plots else None,
                  "corner": beside(output, ".corner.png") if plots and not by else None,
                  "chain": beside(output, ".chain.npz") if not by else None}
-    _check_outputs([output, *paths.values()], force)
+    check_outputs([output, *paths.values()], force)
     data = session_postures(sessions, grasp, by)
     q = data.q
     if by:
@@ -317,7 +306,7 @@ def fit_session_description(sessions, k: int, output=None, *, geometry: HandGeom
     sessions = [sessions] if isinstance(sessions, (str, Path)) else list(sessions)
     table = beside(output, ".table-vi.txt") if output is not None else None
     figure = beside(output, ".error-vs-k.png") if output is not None and plots else None
-    _check_outputs([output, table, figure], force)
+    check_outputs([output, table, figure], force)
     data = session_postures(sessions, None, cross_validate)
     fit = fit_description(data.q, k, data.groups, geometry=geometry, grasp=grasp, by=cross_validate,
                           k_max=max(k_max, k))
