@@ -148,24 +148,13 @@ class CouplingFit:
     out_of_range: dict = field(default_factory=dict)
     frames: int = 0
 
-    def _determined(self):
-        return {k: v for k, v in self.fits.items() if v.determined}
+    def _of_determined(self, field_name: str) -> dict:
+        return {k: getattr(v, field_name) for k, v in self.fits.items() if v.determined}
 
-    @property
-    def ratio(self) -> dict:
-        return {k: v.ratio for k, v in self._determined().items()}
-
-    @property
-    def offset(self) -> dict:
-        return {k: v.offset for k, v in self._determined().items()}
-
-    @property
-    def stderr(self) -> dict:
-        return {k: v.stderr for k, v in self._determined().items()}
-
-    @property
-    def interval(self) -> dict:
-        return {k: v.interval for k, v in self._determined().items()}
+    ratio = property(lambda self: self._of_determined("ratio"), doc="Fitted ratio of each determined relation.")
+    offset = property(lambda self: self._of_determined("offset"), doc="Fitted offset (rad) of each determined relation.")
+    stderr = property(lambda self: self._of_determined("stderr"), doc="Standard error of each determined ratio.")
+    interval = property(lambda self: self._of_determined("interval"), doc="95 % interval of each determined ratio.")
 
     @property
     def undetermined(self) -> dict:

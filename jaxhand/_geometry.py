@@ -63,16 +63,25 @@ _THUMB_SPLAY_DEG = 45.0
 _THUMB_PALMAR_DEG = 35.0
 
 
+def _across_palm_normal(x):
+    """The unit component of the palm normal (the wrist frame's ``y``) perpendicular to
+    the unit vector ``x``: the second axis of a base frame whose ``x`` is ``x``."""
+    palm = np.array([0.0, 1.0, 0.0])
+    h = palm - x * (x @ palm)
+    return h / np.linalg.norm(h)
+
+
+def _frame(x, y, z, origin):
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, origin
+    return T
+
+
 def _finger_base(origin, direction):
     d = np.asarray(direction, float)
     d /= np.linalg.norm(d)
-    y = np.array([0.0, 1.0, 0.0])
-    y = y - d * (d @ y)
-    y /= np.linalg.norm(y)
-    z = np.cross(d, y)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = d, y, z, origin
-    return T
+    y = _across_palm_normal(d)
+    return _frame(d, y, np.cross(d, y), origin)
 
 
 def _thumb_base(origin):
@@ -80,13 +89,8 @@ def _thumb_base(origin):
     x = np.array([np.cos(a) * np.cos(b), np.sin(b), np.sin(a) * np.cos(b)])
     # z is palmar-ish (perpendicular to x, in the plane of x and the palm normal), so
     # that positive TMC flexion moves the thumb towards the palm.
-    palm = np.array([0.0, 1.0, 0.0])
-    z = palm - x * (x @ palm)
-    z /= np.linalg.norm(z)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, origin
-    return T
+    z = _across_palm_normal(x)
+    return _frame(x, np.cross(z, x), z, origin)
 
 
 def _check_rigid(T, what: str) -> None:

@@ -436,6 +436,18 @@ def cmd_import(args) -> int:
     return 0
 
 
+def _print_session_result(args, result, as_json) -> int:
+    """A fit's output (a session fit's, ``fit-keypoints``'): its JSON (``as_json()``) with
+    ``--json``, else its report and the files it wrote."""
+    if args.json:
+        print(json.dumps(as_json(), default=float))
+        return 0
+    print(result.report())
+    for path in result.written:
+        print(f"wrote {path}")
+    return 0
+
+
 def cmd_calibrate(args) -> int:
     import fitting
 
@@ -448,13 +460,7 @@ def cmd_calibrate(args) -> int:
         hand_breadth=args.hand_breadth / 1000.0, holdout=args.holdout, marker_sd_mm=args.marker_sd,
         fit_marker_frame=args.fit_marker_frame, posterior_steps=args.posterior_steps, seed=args.seed,
         progress=not args.json, force=args.force)
-    if args.json:
-        print(json.dumps(result.to_dict()["fit"], default=float))
-        return 0
-    print(result.report())
-    for path in result.written:
-        print(f"wrote {path}")
-    return 0
+    return _print_session_result(args, result, lambda: result.to_dict()["fit"])
 
 
 def cmd_fit_couplings(args) -> int:
@@ -464,13 +470,7 @@ def cmd_fit_couplings(args) -> int:
         args.sessions, args.output, grasp=args.grasp, by=args.by, walkers=args.walkers, steps=args.steps,
         max_steps=args.max_steps, seed=args.seed, offset=args.offset, plots=not args.no_plots,
         progress=not args.json, force=args.force)
-    if args.json:
-        print(json.dumps(result.posterior.to_dict(), default=float))
-        return 0
-    print(result.report())
-    for path in result.written:
-        print(f"wrote {path}")
-    return 0
+    return _print_session_result(args, result, lambda: result.posterior.to_dict())
 
 
 def cmd_fit_description(args) -> int:
@@ -479,13 +479,7 @@ def cmd_fit_description(args) -> int:
     result = fitting.fit_session_description(
         args.sessions, args.k, args.output, geometry=_geometry(args), grasp=args.grasp,
         cross_validate=args.cross_validate, k_max=args.k_max, plots=not args.no_plots, force=args.force)
-    if args.json:
-        print(json.dumps(result.to_dict(), default=float))
-        return 0
-    print(result.report())
-    for path in result.written:
-        print(f"wrote {path}")
-    return 0
+    return _print_session_result(args, result, lambda: result.to_dict())
 
 
 def cmd_fit_keypoints(args) -> int:
@@ -501,13 +495,7 @@ def cmd_fit_keypoints(args) -> int:
         args.input, out, format=args.format, calibrate=args.calibrate, side=args.side, geometry=geometry,
         hand_length=args.hand_length / 1000.0 if args.rescale and args.hand_length is not None else None,
         figure=figure, force=args.force, progress=_progress_enabled(args), temporal_weight=args.temporal_weight)
-    if args.json:
-        print(json.dumps(summary.to_dict(), default=float))
-        return 0
-    print(summary.report())
-    for p in summary.written:
-        print(f"wrote {p}")
-    return 0
+    return _print_session_result(args, summary, lambda: summary.to_dict())
 
 
 def cmd_export(args) -> int:
