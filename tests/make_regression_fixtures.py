@@ -58,6 +58,31 @@ def _point_solvers(name, g, q):
             for field in ("q", "wrist", "result")}
 
 
+def _fits(g, q) -> dict:
+    """The fitting package's answers on seeded synthetic data: a marker calibration
+    (fingertips of another hand, 1 mm noise), coupling ratios and a 9-DoF description
+    (600 postures that follow circular-9, 1 degree noise)."""
+    import fitting
+
+    rng = np.random.default_rng(20261218)
+    user = jaxhand.HandGeometry.from_hand_size(0.192, 0.087)
+    tips = np.asarray(jaxhand.fingertip_positions(user, q)) + rng.normal(0.0, 0.001, (len(q), 5, 3))
+    cal = fitting.calibrate_geometry(q, tips, initial=g)
+    lim = jaxhand.joint_limits("active")
+    many = rng.uniform(lim.lower, lim.upper, size=(600, 24))
+    coupled = np.asarray(jaxhand.reconstruct(g, jaxhand.reduced_description("circular-9"), many).q)
+    coupled = coupled + rng.normal(0.0, np.radians(1.0), coupled.shape)
+    cf = fitting.fit_couplings(coupled, "circular")
+    desc = fitting.fit_description(coupled, 9).description
+    pairs = sorted(cf.fits)
+    return {"fit_calibrate_lengths": np.concatenate([np.asarray(cal.geometry.thumb_lengths),
+                                                     np.ravel(cal.geometry.finger_lengths)]),
+            "fit_calibrate_stderr_mm": np.array([cal.stderr_mm[k] for k in cal.names]),
+            "fit_couplings_ratio": np.array([cf.fits[k].ratio for k in pairs]),
+            "fit_couplings_stderr": np.array([cf.fits[k].stderr for k in pairs]),
+            "fit_description_9": np.concatenate([np.asarray(desc.matrix), np.asarray(desc.offset)[:, None]], 1)}
+
+
 def outputs() -> dict:
     q, right, left = inputs()
     out = {}
@@ -74,10 +99,17 @@ def outputs() -> dict:
     d = jaxhand.reduced_description("circular-9")
     out["reconstruct_9"] = np.asarray(jaxhand.reconstruct(right, d, q).q)
     out["project_9"] = np.asarray(d.project(q))
+    out.update(_fits(right, q))
     return out
 
 
 if __name__ == "__main__":
+    # --add: write only the outputs the file lacks (a new check), keeping the values of the
+    # version that wrote the others
     OUT.parent.mkdir(exist_ok=True)
-    np.savez_compressed(OUT, **outputs())
+    new = outputs()
+    if "--add" in sys.argv[1:] and OUT.exists():
+        with np.load(OUT) as old:
+            new.update({k: old[k] for k in old.files})
+    np.savez_compressed(OUT, **new)
     print(f"wrote {OUT}", file=sys.stderr)

@@ -21,7 +21,8 @@ REFERENCE = np.load(HERE / "data" / "regression.npz")
 def test_outputs_match_the_reference():
     """One test, so the outputs are computed once (not on each xdist worker); every
     mismatching output is named. Closed forms (kinematics, Jacobians, analytic IK,
-    reconstruction) to 1e-12. Iterative solutions to 1e-8 rad: the same code on an AVX2
+    reconstruction, coupling and description fits) to 1e-12. Iterative solutions
+    (and the geometry calibration's lengths and errors) to 1e-8: the same code on an AVX2
     machine ends the pose-mode LM 2.5e-9 to 3.8e-9 rad from the fixtures, which AVX-512
     machines reproduce exactly (XLA's vector width changes the rounding of its sums, and a
     solver that stops at a tolerance carries such differences to its answer)."""
@@ -30,7 +31,8 @@ def test_outputs_match_the_reference():
     bad = []
     for name in sorted(REFERENCE.files):
         err = float(np.max(np.abs(current[name] - REFERENCE[name]), initial=0.0))
-        iterative = name.endswith(("_ik_positions", "_ik_poses")) or "_keypoints_" in name or "_markers_" in name
+        iterative = name.endswith(("_ik_positions", "_ik_poses")) or "_keypoints_" in name or "_markers_" in name \
+            or name.startswith("fit_calibrate_")
         tol = 1e-8 if iterative else 1e-12
         if not err <= tol:  # NaN counts as a mismatch
             bad.append(f"{name}: max |difference| {err:.3g}")
