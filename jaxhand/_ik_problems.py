@@ -25,10 +25,8 @@ def _finger_world(f, L, B, qf, side):
     """Tip pose of finger ``f`` in the wrist frame, ``(R (3, 3), p (3,))``, from the joint
     angles ``qf`` of that finger alone: the one closed form of the chains
     (``_fk._thumb_frames`` / ``_finger_frames``, then the base and mirror)."""
-    s, c = sincos(jnp.stack(_finger_effective(f, [qf[i] for i in range(qf.shape[-1])])))
-    frames = (_thumb_frames if f == 0 else _finger_frames)(L, [s[i] for i in range(s.shape[0])],
-                                                            [c[i] for i in range(c.shape[0])])
-    R, p = _in_wrist_frame(B, *frames[-1], side)
+    _points, _local, chain = _finger_point_columns(f, L, B, [qf[i] for i in range(qf.shape[-1])], side, ())
+    R, p = _in_wrist_frame(B, *chain[-1], side)
     return jnp.stack([jnp.stack(row) for row in R]), jnp.stack(p)
 
 

@@ -49,8 +49,8 @@ def _finger_point_columns(f, lengths, base, qf, side, frames, offsets=None):
     same in the finger's chain coordinates (before its base and the mirror), and the
     chain's DH frames in those coordinates (``_finger_frames``: solvers read the joint
     axes off them)."""
-    sc = [sincos(a) for a in _finger_effective(f, list(qf))]
-    chain = (_thumb_frames if f == 0 else _finger_frames)(lengths, [x[0] for x in sc], [x[1] for x in sc])
+    s, c = sincos(jnp.stack(_finger_effective(f, list(qf))))  # one sin/cos of the finger's angles
+    chain = (_thumb_frames if f == 0 else _finger_frames)(lengths, list(s), list(c))
     local = []
     for i, j in enumerate(frames):
         R, p = chain[j]
