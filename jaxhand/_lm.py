@@ -302,6 +302,8 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
                          jnp.minimum(mu * damping.increase, damping.ceiling))
 
     def cond(st):
+        if per_block:  # max_steps steps, then a pass that only evaluates where they ended
+            return st[4] <= max_steps
         return (st[4] < max_steps) & jnp.any(~st[5])
 
     def body(st):
@@ -309,17 +311,29 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
         active = ~done
         g_s, A, parts, block_costs = _normal_equations(prob, s, blocks, d, lower, upper)
         if per_block:  # mu: per group (count, N)
-            ds, dx = _step(g_s, A, parts, jnp.zeros_like(cost), mu, damping.eps)
-            b_try = tuple(jnp.clip(x + dxk, lo, hi) for x, dxk, lo, hi in zip(blocks, dx, lower, upper))
-            accept = [jnp.isfinite(c_try) & (c_try < c_now)
-                      for c_try, c_now in zip(prob.trial_costs(s, blocks, b_try, d), block_costs)]
+            # each block's cost and stationarity here: after the last step, the answer's
+            # (evaluated in the loop, not again after it: one copy of the normal equations
+            # in the program, which compiles faster)
+            cost = sum(jnp.sum(c, 0) for c in block_costs)
+            block_cos = tuple(_block_cosines(parts, block_costs))
+
+            def try_step(_):
+                ds, dx = _step(g_s, A, parts, jnp.zeros_like(cost), mu, damping.eps)
+                b_try = tuple(jnp.clip(x + dxk, lo, hi) for x, dxk, lo, hi in zip(blocks, dx, lower, upper))
+                return b_try, tuple(jnp.isfinite(c_try) & (c_try < c_now)
+                                    for c_try, c_now in zip(prob.trial_costs(s, blocks, b_try, d), block_costs))
+
+            def evaluate_only(_):
+                return blocks, tuple(jnp.zeros(c.shape, bool) for c in block_costs)
+
+            b_try, accept = jax.lax.cond(it < max_steps, try_step, evaluate_only, None)
             moved = jnp.zeros(cost.shape, bool)
             new_blocks = []
             for a, x, x_try in zip(accept, blocks, b_try):
                 new_blocks.append(jnp.where(a[:, None], x_try, x))
                 moved = moved | jnp.any(a & jnp.any(x_try != x, 1), 0)
             mu = tuple(damped(a, m) for a, m in zip(accept, mu))
-            return (s, tuple(new_blocks), mu, cost, it + 1, done, n_acc + moved.astype(jnp.int32), cos_prev)
+            return (s, tuple(new_blocks), mu, cost, it + 1, done, n_acc + moved.astype(jnp.int32), block_cos)
         cosine = _gradient_cosine(g_s, A, parts, cost)
         ds, dx = _step(g_s, A, parts, mu, [jnp.broadcast_to(mu, x.shape[:1] + mu.shape) for x in blocks], damping.eps)
         s_try = prob.retract(s, ds)
@@ -336,22 +350,21 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
         return (s, blocks, mu, cost, it + 1, done, n_acc + take.astype(jnp.int32), keep(active, cosine, cos_prev))
 
     mu0 = jnp.full((n,), damping.initial, dtype)
-    if per_block:
+    cos0 = jnp.full((n,), jnp.inf, dtype)
+    if per_block:  # the cost and cosines are the loop's last evaluation (its final pass)
         mu0 = tuple(jnp.full((count, n), damping.initial, dtype) for count, _size in prob.groups)
-        cost0 = jnp.zeros((n,), dtype)  # unused: each step evaluates the blocks' costs afresh
+        cost0 = jnp.zeros((n,), dtype)
+        cos0 = tuple(jnp.full((count, n), jnp.inf, dtype) for count, _size in prob.groups)
     else:
         cost0 = prob.cost(s, blocks, d)
-    st0 = (s, blocks, mu0, cost0, jnp.asarray(0, jnp.int32), jnp.zeros((n,), bool), jnp.zeros((n,), jnp.int32),
-           jnp.full((n,), jnp.inf, dtype))
+    st0 = (s, blocks, mu0, cost0, jnp.asarray(0, jnp.int32), jnp.zeros((n,), bool), jnp.zeros((n,), jnp.int32), cos0)
     s, blocks, mu, cost, it, done, n_acc, cosine = jax.lax.while_loop(cond, body, st0)
     first = lambda x: jnp.moveaxis(x, -1, 0)  # noqa: E731
-    if per_block:  # where the steps ended: each block's cost and stationarity
-        g_s, A, parts, block_costs = _normal_equations(prob, s, blocks, d, lower, upper)
-        block_cos = _block_cosines(parts, block_costs)
-        cost = sum(jnp.sum(c, 0) for c in block_costs)
-        cosine = jnp.max(jnp.concatenate(block_cos, 0), 0)
+    if per_block:
+        block_cos = cosine
         return LMSolution(first(s), tuple(first(b) for b in blocks), cost, n_acc,
-                          jnp.full((n,), MAX_STEPS, jnp.int32), cosine, tuple(first(c) for c in block_cos))
+                          jnp.full((n,), MAX_STEPS, jnp.int32), jnp.max(jnp.concatenate(block_cos, 0), 0),
+                          tuple(first(c) for c in block_cos))
     # the cosine is the last iterate's before its step: a converged run's is small
     ok = done & ((cosine <= 1e3 * gtol) | (cost <= 0))
     return LMSolution(first(s), tuple(first(b) for b in blocks), cost, n_acc,
