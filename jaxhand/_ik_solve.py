@@ -37,20 +37,18 @@ from jaxtyping import ArrayLike, Real
 
 from ._compile import jit
 from ._couplings import CouplingTable, coupling_table
-from ._fk import side_sign
+from ._fk import _positions_closed_form, side_sign
 from ._geometry import HandGeometry, check_geometry
 from ._ik_implicit import _optimum
-from ._ik_problems import _coupling_rows, _finger_world, _lengths, _lm, _poses_problem, _positions_problem
+from ._ik_problems import _coupling_rows, _lm, _poses_problem, _positions_problem
 from ._ik_seed import _default_ratios, _seed_from_positions
 from ._limits import JointLimits, joint_limits, resting_prior
 from ._bucket import bucket_size, pad_rows
 from ._lm import INVALID_INPUT, MAX_STEPS, SUCCESS, UNREACHABLE
-from ._names import FINGER_SLICES, FINGERS
 from ._validate import any_traced, as_float_array, check_angles, check_positions
 
 RESULT_NAMES = {SUCCESS: "converged", MAX_STEPS: "max_steps_reached", UNREACHABLE: "unreachable",
                 INVALID_INPUT: "invalid_input"}
-_SL = [FINGER_SLICES[f] for f in FINGERS]
 
 
 class IKResult(NamedTuple):
@@ -213,13 +211,9 @@ def _solve_jit(theta, q_start, present, pose_mode, seed_kind, ratios, iterations
         return _lm(_positions_problem(g_, pw_, C_, co_, cw_, side_), (p_, w_, pr_), q0, lo_, hi_, n_steps)
 
     q, iters, stationary = _optimum(pose_mode, solver, theta, q_start, iterations)
-    # residuals
-    resid = []
-    for f in range(5):
-        fn = lambda x, L=_lengths(geo, f), B=geo[2][f], f=f: _finger_world(f, L, B, x, side)[1]  # noqa: E731
-        p = jax.vmap(fn)(jax.lax.stop_gradient(q)[:, _SL[f]])
-        resid.append(jnp.linalg.norm(p - pos[:, f], axis=-1) * 1000.0)
-    resid = jnp.stack(resid, -1)
+    # each fingertip's distance from its target, mm (positions only: the closed form's cheap half)
+    tips = _positions_closed_form(geo[0], geo[1], geo[2], jax.lax.stop_gradient(q), side)
+    resid = jnp.linalg.norm(tips - pos, axis=-1) * 1000.0
     targeted = w > 0
     finger_ok = (resid <= tol_mm) | ~targeted
     ok = jnp.all(finger_ok, -1)
