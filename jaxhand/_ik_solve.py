@@ -103,6 +103,16 @@ def solve_ik(geometry: HandGeometry, targets: Real[ArrayLike, "*batch 5 3"] | Re
         ``IKResult`` with ``q (*, 24)`` and per-element status; never raises for an
         element that failed.
     """
+    return _solve_ik(geometry, targets, None, mask=mask, weights=weights, q0=q0, prior=prior, prior_weight=prior_weight,
+                     couplings=couplings, coupling_weight=coupling_weight, rotation_weight=rotation_weight,
+                     limits=limits, iterations=iterations, tol_mm=tol_mm)
+
+
+def _solve_ik(geometry, targets, start_given, *, mask, weights, q0, prior, prior_weight, couplings, coupling_weight,
+              rotation_weight, limits, iterations, tol_mm) -> IKResult:
+    """``solve_ik``; ``start_given`` None (start at ``q0`` where given, else the seed) or
+    a (traced) bool with ``q0`` given: ``RealTimeHand`` runs its cold and warm calls
+    through one compiled program."""
     check_geometry(geometry)
     targets = as_float_array(targets, "targets")
     if targets.ndim >= 3 and targets.shape[-3:] == (5, 4, 4):
@@ -171,38 +181,43 @@ def solve_ik(geometry: HandGeometry, targets: Real[ArrayLike, "*batch 5 3"] | Re
     geo = tuple(xp.asarray(x).astype(dtype) for x in (geometry.thumb_lengths, geometry.finger_lengths, geometry.bases))
     theta = (geo, pos, rot, w, pr, xp.asarray(prior_weight, dtype), xp.asarray(rotation_weight, dtype), C, c_off, cw,
              lower, upper, xp.asarray(side_sign(geometry.side, dtype)))
+    # a start given or the closed-form seed: a traced flag, so that cold and warm calls
+    # (a tracker's first frame and the rest) run one program
     if q0 is not None:
         q0 = check_angles(q0, "q0")
         q_start = xp.clip(per_elem(q0 if traced else np.asarray(q0), (24,), "q0", 0.0), lower[None], upper[None])
-        seed_kind = "given"
     else:
         q_start = xp.zeros((m, 24), dtype)
-        seed_kind = "pose" if pose_mode else "position"
     ratios = tuple(_default_ratios(couplings))
-    res = _solve_jit(theta, q_start, present, pose_mode, seed_kind, ratios, np.asarray(int(iterations), np.int32),
-                     np.asarray(tol_mm, dtype))
+    given = np.asarray(q0 is not None) if start_given is None else start_given
+    res = _solve_jit(theta, q_start, given, present, pose_mode, ratios,
+                     np.asarray(int(iterations), np.int32), np.asarray(tol_mm, dtype))
     out = zip(res, ((24,), (), (), (), (5,)))
     if traced or m == n:  # the device's arrays as they are (a NumPy round trip costs 40 us an array)
         return IKResult(*(x.reshape(batch + tail) for x, tail in out))
     return IKResult(*(jnp.asarray(np.asarray(x)[:n].reshape(batch + tail)) for x, tail in out))
 
 
-@functools.partial(jit, static_argnames=("pose_mode", "seed_kind", "ratios"))
-def _solve_jit(theta, q_start, present, pose_mode, seed_kind, ratios, iterations, tol_mm):
-    """``iterations`` (int32), ``tol_mm`` and the side's sign (``theta``'s last entry,
-    ``side_sign``) are traced: one program per bucket and mode, for both hands.
-    ``present (N, 5)``: which fingers have a finite target (an element without any is
-    invalid input: NaN angles)."""
+@functools.partial(jit, static_argnames=("pose_mode", "ratios"))
+def _solve_jit(theta, q_given, given, present, pose_mode, ratios, iterations, tol_mm):
+    """``given`` (a traced bool: start at ``q_given``, else at the closed-form seed),
+    ``iterations`` (int32), ``tol_mm`` and the side's sign (``theta``'s last entry,
+    ``side_sign``) are traced: one program per bucket and mode, for both hands, cold or
+    warm. ``present (N, 5)``: which fingers have a finite target (an element without any
+    is invalid input: NaN angles)."""
     geo, pos, rot, w, pr, pw, rw, C, c_off, cw, lower, upper, side = theta
-    if seed_kind == "position":
-        q_start = _seed_from_positions(geo, pos, pr, lower, upper, side, ratios)
-    elif seed_kind == "pose":
+
+    def seed(_):
+        if not pose_mode:
+            return _seed_from_positions(geo, pos, pr, lower, upper, side, ratios)
         from ._ik_analytic import _analytic_core
 
         poses = jnp.concatenate([jnp.concatenate([rot, pos[..., None]], -1),
                                  jnp.broadcast_to(jnp.asarray([0, 0, 0, 1], pos.dtype), pos.shape[:-1] + (1, 4))], -2)
         qa, _ = _analytic_core(geo[0], geo[1], geo[2], poses, pr[:, [4, 9, 14, 19]], side)
-        q_start = jnp.clip(jnp.where(jnp.isfinite(qa), qa, pr), lower[None], upper[None])
+        return jnp.clip(jnp.where(jnp.isfinite(qa), qa, pr), lower[None], upper[None])
+
+    q_start = jax.lax.cond(given, lambda _: q_given, seed, None)
 
     def solver(th, q0, n_steps):
         g_, p_, r_, w_, pr_, pw_, rw_, C_, co_, cw_, lo_, hi_, side_ = th

@@ -12,7 +12,9 @@ the compiled work (docs/benchmarks.md). ``RealTimeHand`` pays them once per hand
   the closed form (``_fk``'s, the kernel's oracle);
 * ``analytic_ik`` and ``solve_ik`` are the public functions traced once per input shape
   and compiled ahead of time (``jax.jit(...).lower(...).compile()``), so a call is the
-  compiled program alone, without re-checking the geometry or JAX's cache lookups;
+  compiled program alone, without re-checking the geometry or JAX's cache lookups
+  (``solve_ik``'s program takes whether ``q0`` is the start as an argument: a loop's
+  cold first frame and its warm-started rest run one program);
 * ``solve_keypoints`` likewise (one frame of a camera tracker, warm-started from the last);
 * ``project`` and ``expand`` (a reduced description) are its affine maps in NumPy (the
   same code as the public methods', run on NumPy arrays).
@@ -26,6 +28,7 @@ with the public functions in float32 (tests/test_realtime.py).
 from __future__ import annotations
 
 import ctypes
+import inspect
 import threading
 
 import jax
@@ -37,7 +40,7 @@ from ._fk import _poses_closed_form
 from ._geometry import HandGeometry, check_geometry
 from ._ik_analytic import AnalyticIKResult, analytic_ik
 from ._ik_points import KeypointSolution, solve_keypoints
-from ._ik_solve import IKResult, solve_ik
+from ._ik_solve import IKResult, _solve_ik, solve_ik
 from ._keypoints import N_KEYPOINTS
 from ._keypoints import keypoints as keypoints_of
 from ._names import N_JOINTS
@@ -46,6 +49,9 @@ from ._native_kernel import kernel_geometry, native_kernel_status, poses_checked
 from ._validate import check_angle_values, check_positions, value_checks_enabled
 
 _DTYPE = np.float32
+# solve_ik's options and their defaults (q0 is a call's argument)
+_SOLVE_IK_DEFAULTS = {name: p.default for name, p in inspect.signature(solve_ik).parameters.items()
+                      if p.kind is inspect.Parameter.KEYWORD_ONLY and name != "q0"}
 
 
 class _OneHandBuffers:
@@ -104,7 +110,10 @@ class RealTimeHand:
     def __init__(self, geometry: HandGeometry, *, native: bool = True, **solve_ik_options):
         check_geometry(geometry)
         self.geometry = geometry
-        self._ik_options = dict(solve_ik_options)
+        unknown = sorted(set(solve_ik_options) - set(_SOLVE_IK_DEFAULTS) | {"q0"} & set(solve_ik_options))
+        if unknown:
+            raise TypeError(f"RealTimeHand: {unknown} are not options of solve_ik (q0 is solve_ik's call argument here)")
+        self._ik_options = {**_SOLVE_IK_DEFAULTS, **solve_ik_options}
         self._compiled: dict = {}
         self._lock = threading.Lock()
         self._local = threading.local()
@@ -126,14 +135,16 @@ class RealTimeHand:
     # --- compiled programs ----------------------------------------------------------
 
     def _program(self, name, fun, *shapes):
-        """``fun`` traced and compiled for float32 inputs of ``shapes``, once per shape."""
+        """``fun`` traced and compiled for inputs of ``shapes`` (float32, or ``(shape,
+        dtype)``), once per shape."""
         key = (name,) + shapes
         prog = self._compiled.get(key)
         if prog is None:
             with self._lock:
                 prog = self._compiled.get(key)
                 if prog is None:
-                    specs = [jax.ShapeDtypeStruct(s, _DTYPE) for s in shapes]
+                    specs = [jax.ShapeDtypeStruct(*s) if isinstance(s[0], tuple) else jax.ShapeDtypeStruct(s, _DTYPE)
+                             for s in shapes]
                     prog = jit(fun).lower(*specs).compile()
                     self._compiled[key] = prog
         return prog
@@ -148,8 +159,7 @@ class RealTimeHand:
         poses = self.fingertip_poses(q)
         if ik:
             self.analytic_ik(poses)
-            self.solve_ik(poses[..., :3, 3])
-            self.solve_ik(poses[..., :3, 3], q0=q)
+            self.solve_ik(poses[..., :3, 3])  # its one program serves warm starts too
         if keypoints:
             points = np.asarray(keypoints_of(self.geometry, q), _DTYPE)
             sol = self.solve_keypoints(points)
@@ -224,18 +234,19 @@ class RealTimeHand:
         once per shape; the result's fields as NumPy arrays."""
         pos = _hands(targets, (5, 3), "targets", "five fingertip positions, metres")
         check_positions(pos, "targets")
-        options = self._ik_options
-        if q0 is None:
-            prog = self._program("solve_ik", lambda p: solve_ik(self.geometry, p, **options), pos.shape)
-            out = prog(pos)
-        else:
+        given = q0 is not None
+        if given:
             q0 = _hands(q0, (N_JOINTS,), "q0", "one angle per joint, radians")
             if q0.shape[:-1] != pos.shape[:-2]:
                 raise ValueError(f"q0 must have one posture per hand: {pos.shape[:-2] + (N_JOINTS,)}, got {q0.shape}")
-            prog = self._program("solve_ik_warm", lambda p, x: solve_ik(self.geometry, p, q0=x, **options),
-                                 pos.shape, q0.shape)
-            out = prog(pos, q0)
-        return IKResult(*(np.asarray(x) for x in out))
+        else:
+            q0 = np.zeros(pos.shape[:-2] + (N_JOINTS,), _DTYPE)
+        # one program for cold and warm calls: whether q0 is the start is traced
+        prog = self._program("solve_ik", self._solve_ik_program, pos.shape, q0.shape, ((), np.bool_))
+        return IKResult(*(np.asarray(x) for x in prog(pos, q0, np.asarray(given))))
+
+    def _solve_ik_program(self, targets, q0, given):
+        return _solve_ik(self.geometry, targets, given, **self._ik_options, q0=q0)
 
     # --- keypoints ------------------------------------------------------------------
 

@@ -142,6 +142,12 @@ def test_ik_programs_give_the_public_answers():
     assert ((s.q >= LIM.lower - 1e-6) & (s.q <= LIM.upper + 1e-6)).all()
     warm = rt.solve_ik(pos, q0=q[0])  # the previous frame's answer: a warm start
     assert warm.q.shape == (24,) and warm.result == 0 and np.nanmax(warm.residual_mm) < 0.1
+    # cold and warm calls run one compiled program (whether q0 is the start is traced)
+    assert [k for k in rt._compiled if k[0] == "solve_ik"] == [("solve_ik", (5, 3), (24,), ((), np.bool_))]
+    cold_again = rt.solve_ik(pos)
+    np.testing.assert_array_equal(cold_again.q, s.q)
+    with pytest.raises(TypeError, match="not options of solve_ik"):
+        RealTimeHand(g32, itrations=4)
     with pytest.raises(ValueError, match="millimetres"):
         rt.solve_ik(pos * 1000.0)
     with pytest.raises(ValueError, match="one posture per hand"):
