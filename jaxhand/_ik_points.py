@@ -33,7 +33,7 @@ from jaxtyping import ArrayLike, Real
 from ._compile import jit
 from ._fk import _mirror_vector, side_sign
 from ._geometry import HandGeometry, check_geometry
-from ._bucket import bucket_size, pad_rows
+from ._bucket import bucket_size, pad_rows, shaped_outputs
 from ._keypoints import (
     KEYPOINT_INDEX,
     KEYPOINT_LAYOUT,
@@ -508,7 +508,7 @@ solve_markers.__doc__ = solve_markers.__doc__.replace("{common}", _COMMON_ARGS)
 
 
 def _check_points(points, m, name, order):
-    y = as_float_array(points, name)
+    y = as_float_array(points, name, host=True)  # NumPy stays NumPy up to the compiled call
     if y.ndim < 2 or y.shape[-2:] != (m, 3):
         raise ValueError(f"{name} must have shape (..., {m}, 3) ({order}, metres), got {tuple(y.shape)}")
     return y
@@ -588,9 +588,7 @@ def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights
             for a, b in zip((q, wrist, resid, code, cost), (more[0], more[1], more[2], more[3], more[5])):
                 a[again] = b
             iters[again] += more[4]
-    if not traced:
-        q, wrist, resid, code, iters, cost = (x if isinstance(x, jax.Array) else jnp.asarray(x)
-                                              for x in (q, wrist, resid, code, iters, cost))
-    return KeypointSolution(q.reshape(batch + (24,)), wrist.reshape(batch + (4, 4)),
-                            resid.reshape(batch + (m,)), code.reshape(batch), iters.reshape(batch),
-                            cost.reshape(batch))
+    tails = ((24,), (4, 4), (m,), (), (), ())
+    if traced:
+        return KeypointSolution(*(x.reshape(batch + tail) for x, tail in zip((q, wrist, resid, code, iters, cost), tails)))
+    return KeypointSolution(*shaped_outputs((q, wrist, resid, code, iters, cost), n, batch, tails))

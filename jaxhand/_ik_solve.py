@@ -43,7 +43,7 @@ from ._ik_implicit import _optimum
 from ._ik_problems import _coupling_rows, _lm, _poses_problem, _positions_problem
 from ._ik_seed import _default_ratios, _seed_from_positions
 from ._limits import JointLimits, joint_limits, resting_prior
-from ._bucket import bucket_size, pad_rows
+from ._bucket import bucket_size, pad_rows, shaped_outputs
 from ._lm import INVALID_INPUT, MAX_STEPS, SUCCESS, UNREACHABLE
 from ._validate import any_traced, as_float_array, check_angles, check_positions
 
@@ -192,10 +192,10 @@ def _solve_ik(geometry, targets, start_given, *, mask, weights, q0, prior, prior
     given = np.asarray(q0 is not None) if start_given is None else start_given
     res = _solve_jit(theta, q_start, given, present, pose_mode, ratios,
                      np.asarray(int(iterations), np.int32), np.asarray(tol_mm, dtype))
-    out = zip(res, ((24,), (), (), (), (5,)))
-    if traced or m == n:  # the device's arrays as they are (a NumPy round trip costs 40 us an array)
-        return IKResult(*(x.reshape(batch + tail) for x, tail in out))
-    return IKResult(*(jnp.asarray(np.asarray(x)[:n].reshape(batch + tail)) for x, tail in out))
+    tails = ((24,), (), (), (), (5,))
+    if traced:
+        return IKResult(*(x.reshape(batch + tail) for x, tail in zip(res, tails)))
+    return IKResult(*shaped_outputs(res, n, batch, tails))
 
 
 @functools.partial(jit, static_argnames=("pose_mode", "ratios"))

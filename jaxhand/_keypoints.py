@@ -120,15 +120,10 @@ _keypoints_core = jit(_keypoints_from_angles, static_argnames=("side",))
 
 
 def keypoints(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) -> Float[Array, "*batch 21 3"]:
-    """The 21 keypoints of ``KEYPOINT_NAMES`` in the wrist frame.
-
-    Args:
-        geometry: a ``HandGeometry``.
-        q: ``(*, 24)`` joint angles, radians.
-
-    Returns:
-        ``(*, 21, 3)`` metres, in the dtype of ``q``. ``keypoints(g, q)[..., [4, 8, 12,
-        16, 20], :]`` are ``fingertip_positions(g, q)``.
+    """The 21 keypoints of ``KEYPOINT_NAMES`` in the wrist frame: ``q (*, 24)`` joint
+    angles (radians) of the hand ``geometry`` -> ``(*, 21, 3)`` metres, in the dtype of
+    ``q``. ``keypoints(g, q)[..., [4, 8, 12, 16, 20], :]`` are ``fingertip_positions(g,
+    q)``.
     """
     check_geometry(geometry)
     q = check_angles(q, host=True)  # NumPy stays NumPy up to the compiled call

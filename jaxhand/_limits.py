@@ -93,10 +93,19 @@ def joint_limits(kind: LimitKind = "active") -> JointLimits:
     """
     if kind not in KINDS:
         raise ValueError(f"kind must be 'active' or 'passive', got {kind!r}")
+    lo, hi = _TABLE_III_RAD[kind]
+    return JointLimits(lo.copy(), hi.copy())  # fresh arrays: a caller may change them
+
+
+def _table_iii_radians(kind):
     col = 0 if kind == "active" else 2
     lo = np.radians([_TABLE_III_DEG[n][col] for n in JOINT_NAMES])
     hi = np.radians([_TABLE_III_DEG[n][col + 1] for n in JOINT_NAMES])
-    return JointLimits.from_arrays(lo, hi)
+    return JointLimits.from_arrays(lo, hi)  # validated once
+
+
+# every solver call without limits of its own reads these (a one-hand call: 20 us saved)
+_TABLE_III_RAD = {kind: _table_iii_radians(kind) for kind in KINDS}
 
 
 def limits_table_deg() -> dict[str, tuple[float, float, float, float]]:
