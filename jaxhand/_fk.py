@@ -30,11 +30,12 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Real
 
 from . import _native_kernel
+from ._bucket import call_bucketed
 from ._compile import jit
 from ._geometry import HandGeometry, check_geometry
 from ._names import N_JOINTS
 from ._trig import sincos
-from ._validate import check_angles
+from ._validate import any_traced, check_angles
 
 
 def _effective_angles(q):
@@ -255,6 +256,14 @@ def _fingertip_poses_core(thumb_lengths, finger_lengths, bases, q, side):
     return _poses_closed_form(*args, side)
 
 
+def _per_posture(core, geometry, q):
+    """``core(thumb_lengths, finger_lengths, bases, q, side)`` of angles ``q (*, 24)``, the
+    batch padded to a bucket eagerly (one program per bucket in a stream of sizes)."""
+    leaves = (geometry.thumb_lengths, geometry.finger_lengths, geometry.bases)
+    return call_bucketed(lambda flat: core(*leaves, flat, geometry.side), (q,), ((N_JOINTS,),),
+                         any_traced(q, *leaves))
+
+
 def fingertip_poses(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) -> Float[Array, "*batch 5 4 4"]:
     """Pose of each fingertip in the wrist frame.
 
@@ -272,7 +281,7 @@ def fingertip_poses(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) -> 
     """
     check_geometry(geometry)
     q = check_angles(q, host=True)  # NumPy stays NumPy up to the compiled call
-    return _fingertip_poses_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, q, geometry.side)
+    return _per_posture(_fingertip_poses_core, geometry, q)
 
 
 def _frames_closed_form(thumb_lengths, finger_lengths, bases, q, side):
@@ -314,7 +323,7 @@ def forward_kinematics(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) 
     """
     check_geometry(geometry)
     q = check_angles(q, host=True)  # NumPy stays NumPy up to the compiled call
-    return _frames_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, q, geometry.side)
+    return _per_posture(_frames_core, geometry, q)
 
 
 def skeleton_points(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) -> Float[Array, "*batch 5 6 3"]:
@@ -323,8 +332,15 @@ def skeleton_points(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) -> 
     Thumb rows hold base, TMC (=base), MCP, IP, tip, tip; other fingers base, MCP, MCP,
     PIP, DIP, tip (repeated points draw as zero-length segments).
     """
-    frames = forward_kinematics(geometry, q)[..., :3, 3]
-    bases = jnp.broadcast_to(geometry.bases[:, :3, 3].astype(frames.dtype), q.shape[:-1] + (5, 3))
+    check_geometry(geometry)
+    q = check_angles(q, host=True)
+    return _per_posture(_skeleton_core, geometry, q)
+
+
+@functools.partial(jit, static_argnames=("side",))
+def _skeleton_core(thumb_lengths, finger_lengths, bases, q, side):
+    frames = _frames_closed_form(thumb_lengths, finger_lengths, bases, q, side)[..., :3, 3]
+    bases = jnp.broadcast_to(bases[:, :3, 3].astype(frames.dtype), q.shape[:-1] + (5, 3))
     rows = []
     thumb = jnp.concatenate([bases[..., 0:1, :], frames[..., 0:4, :], frames[..., 3:4, :]], -2)
     rows.append(thumb)
@@ -352,9 +368,7 @@ def fingertip_jacobian(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) 
     """
     check_geometry(geometry)
     q = check_angles(q, host=True)  # NumPy stays NumPy up to the compiled call
-    return _positions_jacobian_core(
-        geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, q, geometry.side
-    )
+    return _per_posture(_positions_jacobian_core, geometry, q)
 
 
 def _positions_closed_form(thumb_lengths, finger_lengths, bases, q, side):
@@ -374,4 +388,4 @@ def fingertip_positions(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"])
     """``(*, 5, 3)`` fingertip positions in the wrist frame, metres (cheaper than poses)."""
     check_geometry(geometry)
     q = check_angles(q, host=True)  # NumPy stays NumPy up to the compiled call
-    return _positions_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, q, geometry.side)
+    return _per_posture(_positions_core, geometry, q)

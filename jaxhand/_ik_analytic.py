@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Real
 
+from ._bucket import call_bucketed
 from ._compile import jit
 from ._fk import _chains_from_columns, _in_wrist_frame, _may_mirror, _mirror_chain, side_sign
 from ._geometry import HandGeometry, check_geometry
@@ -222,5 +223,7 @@ def analytic_ik(geometry: HandGeometry, tip_poses: Real[ArrayLike, "*batch 5 4 4
     # a NaN pose (a missing fingertip) gives that finger NaN angles and valid False, per element
     prior = xp.zeros(tips.shape[:-3] + (4,), tips.dtype) if cmc_prior is None else xp.broadcast_to(
         xp.asarray(cmc_prior, tips.dtype), tips.shape[:-3] + (4,))
-    return AnalyticIKResult(*_analytic_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, tips,
-                                            prior, side_sign(geometry.side, tips.dtype)))
+    leaves = (geometry.thumb_lengths, geometry.finger_lengths, geometry.bases)
+    sign = side_sign(geometry.side, tips.dtype)
+    return AnalyticIKResult(*call_bucketed(lambda t, p: _analytic_core(*leaves, t, p, sign), (tips, prior),
+                                           ((5, 4, 4), (4,)), xp is jnp or any_traced(*leaves)))

@@ -33,7 +33,7 @@ from jaxtyping import ArrayLike, Real
 from ._compile import jit
 from ._fk import _mirror_vector, side_sign
 from ._geometry import HandGeometry, check_geometry
-from ._bucket import bucket_size, pad_rows, shaped_outputs
+from ._bucket import CHUNK_ROWS, bucket_size, pad_rows, shaped_outputs
 from ._keypoints import (
     KEYPOINT_INDEX,
     KEYPOINT_LAYOUT,
@@ -103,10 +103,7 @@ class KeypointSolution(NamedTuple):
 
 FIRST_PASS_STEPS = 12
 STRAGGLER_BUCKET = 64  # the second pass's batch (one program for every call of a process)
-# eager batches above CHUNK run in chunks of it, the last padded to it: one program for
-# every large batch, bounded memory, and less padding than the next power of two (1e5
-# frames: 106,496 frames of work instead of 131,072)
-CHUNK = 8192
+CHUNK = CHUNK_ROWS  # eager batches above it run in chunks of it (_bucket)
 
 
 def _bucketed(leaves, y, w, pr, s0, qs, consts, side, layout, seed, warm, steps, at_least=1, xp=np):

@@ -43,12 +43,17 @@ from ._ik_implicit import _optimum
 from ._ik_problems import _coupling_rows, _lm, _poses_problem, _positions_problem
 from ._ik_seed import _default_ratios, _seed_from_positions
 from ._limits import JointLimits, joint_limits, resting_prior
-from ._bucket import bucket_size, pad_rows, shaped_outputs
+from ._bucket import CHUNK_ROWS, pad_rows, padded_size, shaped_outputs
 from ._lm import INVALID_INPUT, MAX_STEPS, SUCCESS, UNREACHABLE
 from ._validate import any_traced, as_float_array, check_angles, check_positions
 
 RESULT_NAMES = {SUCCESS: "converged", MAX_STEPS: "max_steps_reached", UNREACHABLE: "unreachable",
                 INVALID_INPUT: "invalid_input"}
+
+
+# the entries of _solve_jit's theta that hold one row per element (targets, rotations,
+# weights, prior); the rest are shared by the batch
+_PER_ELEMENT = (1, 2, 3, 4)
 
 
 class IKResult(NamedTuple):
@@ -139,7 +144,7 @@ def _solve_ik(geometry, targets, start_given, *, mask, weights, q0, prior, prior
     # program per bucket, not one (and a few small eager ones) per size, and a call pays
     # no eager JAX dispatches (2 ms of a one-hand call when it did)
     xp = jnp if traced else np
-    m = n if traced else bucket_size(n)
+    m = n if traced else padded_size(n)
     if not traced:
         targets = np.asarray(targets)
 
@@ -190,8 +195,17 @@ def _solve_ik(geometry, targets, start_given, *, mask, weights, q0, prior, prior
         q_start = xp.zeros((m, 24), dtype)
     ratios = tuple(_default_ratios(couplings))
     given = np.asarray(q0 is not None) if start_given is None else start_given
-    res = _solve_jit(theta, q_start, given, present, pose_mode, ratios,
-                     np.asarray(int(iterations), np.int32), np.asarray(tol_mm, dtype))
+    scalars = (np.asarray(int(iterations), np.int32), np.asarray(tol_mm, dtype))
+    if m <= CHUNK_ROWS:
+        res = _solve_jit(theta, q_start, given, present, pose_mode, ratios, *scalars)
+    else:  # eagerly, chunks of CHUNK_ROWS through one program (the elements are independent)
+        def rows(x, i):
+            return x[i:i + CHUNK_ROWS]
+
+        parts = [_solve_jit(tuple(rows(x, i) if k in _PER_ELEMENT else x for k, x in enumerate(theta)),
+                            rows(q_start, i), given, rows(present, i), pose_mode, ratios, *scalars)
+                 for i in range(0, m, CHUNK_ROWS)]
+        res = tuple(np.concatenate([np.asarray(p[k]) for p in parts]) for k in range(len(parts[0])))
     tails = ((24,), (), (), (), (5,))
     if traced:
         return IKResult(*(x.reshape(batch + tail) for x, tail in zip(res, tails)))

@@ -24,6 +24,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Real
 
 from ._compile import jit
+from ._fk import _per_posture
 from ._geometry import HandGeometry, check_geometry
 from ._markers import _Layout, _layout_points
 from ._names import FINGERS
@@ -127,7 +128,7 @@ def keypoints(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) -> Float[
     """
     check_geometry(geometry)
     q = check_angles(q, host=True)  # NumPy stays NumPy up to the compiled call
-    return _keypoints_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, q, geometry.side)
+    return _per_posture(_keypoints_core, geometry, q)
 
 
 # consecutive keypoints joined by a link of the model: (parent, child, link name)

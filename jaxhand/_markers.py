@@ -22,12 +22,13 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Real
 
+from ._bucket import call_bucketed
 from ._compile import jit
 from ._fk import _finger_effective, _finger_frames, _in_wrist_frame, _mirror_vector, _mirror_z, _thumb_frames
 from ._geometry import HandGeometry, check_geometry
-from ._names import FINGER_SLICES, FINGERS, LINK_NAMES
+from ._names import FINGER_SLICES, FINGERS, LINK_NAMES, N_JOINTS
 from ._trig import sincos
-from ._validate import check_angles
+from ._validate import any_traced, check_angles
 
 PALM = "palm"
 SEGMENTS: tuple[str, ...] = (PALM,) + LINK_NAMES
@@ -245,5 +246,6 @@ def marker_positions(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"],
     q = check_angles(q, host=True)  # NumPy stays NumPy up to the compiled call
     if not isinstance(markers, MarkerSet):
         raise TypeError(f"markers must be a MarkerSet, got {type(markers).__name__}")
-    return _marker_positions_core(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, markers.offsets, q,
-                                  geometry.side, markers.segments)
+    leaves = (geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, markers.offsets)
+    return call_bucketed(lambda flat: _marker_positions_core(*leaves, flat, geometry.side, markers.segments), (q,),
+                         ((N_JOINTS,),), any_traced(q, *leaves))

@@ -16,13 +16,14 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Real
 
+from ._bucket import call_bucketed
 from ._compile import jit
 from ._couplings import NINE_DOF_NAMES, SIX_DOF_NAMES, SIX_DOF_RELATIONS, CouplingTable, coupling_table
 from ._error import FingertipError, _error_assemble, _error_columns
 from ._geometry import HandGeometry, check_geometry
 from ._limits import JointLimits, joint_limits
 from ._names import JOINT_NAMES, N_JOINTS, joint_index
-from ._validate import as_float_array, check_angles
+from ._validate import any_traced, as_float_array, check_angles
 from ._typing import Projection
 
 PRESETS = ("circular-9", "prismatic-9", "circular-6", "prismatic-6")
@@ -311,6 +312,13 @@ def _reconstruct_step(thumb_lengths, finger_lengths, bases, desc, lower, upper, 
 def _reconstruct_jit(thumb_lengths, finger_lengths, bases, desc, lower, upper, q, side, method):
     q_rec, mm, pct, within = _reconstruct_step(thumb_lengths, finger_lengths, bases, desc, lower, upper, q, side,
                                                method)
+    return _reconstruct_finish(q, q_rec, mm, pct, within)
+
+
+@jit
+def _reconstruct_finish(q, q_rec, mm, pct, within):
+    """The second compiled step (the errors stacked, ``_error_assemble``), with the
+    validity flags: nothing runs eagerly (an eager op compiles a program per shape)."""
     valid = jnp.all(jnp.isfinite(q), -1)
     return Reconstruction(q_rec, _error_assemble(mm, pct), within & valid, valid)
 
@@ -331,7 +339,8 @@ def reconstruct(geometry: HandGeometry, description: ReducedDescription | str, q
         description = reduced_description(description)
     if method not in ("lstsq", "select"):
         raise ValueError(f"method must be 'lstsq' or 'select', got {method!r}")
-    q = check_angles(q, allow_missing=True)
+    q = check_angles(q, allow_missing=True, host=True)
     limits = limits or joint_limits("active")
-    return _reconstruct_jit(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, description,
-                            jnp.asarray(limits.lower), jnp.asarray(limits.upper), q, geometry.side, method)
+    args = (geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, description, limits.lower, limits.upper)
+    return call_bucketed(lambda flat: _reconstruct_jit(*args, flat, geometry.side, method), (q,), ((N_JOINTS,),),
+                         any_traced(q, geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, description.matrix))

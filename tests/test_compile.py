@@ -1,9 +1,11 @@
 """``jaxhand.jit``: compiler options on the programs jaxhand runs at top level, plain
-``jax.jit`` inside a user's trace (JAX refuses options on a nested jit), same values."""
+``jax.jit`` inside a user's trace (JAX refuses options on a nested jit), same values;
+and a stream of batch sizes compiles one program per bucket."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import jaxhand
 from jaxhand._compile import COMPILER_OPTIONS, _Jitted
@@ -26,3 +28,68 @@ def test_library_solvers_run_inside_a_user_jit():
     tips = jaxhand.fingertip_positions(g, q)
     inside = jax.jit(lambda qq: jaxhand.fingertip_positions(g, jaxhand.analytic_ik(g, jaxhand.fingertip_poses(g, qq)).q))(q)
     np.testing.assert_allclose(inside, tips, atol=1e-9)
+
+
+class _CompileCounter:
+    """Backend compilations, from JAX's monitoring events (one listener for the module,
+    counting only inside ``with``)."""
+
+    def __init__(self):
+        self.count, self.active = 0, False
+        jax.monitoring.register_event_duration_secs_listener(self._event)
+
+    def _event(self, name, _duration, **_kwargs):
+        if self.active and name == "/jax/core/compile/backend_compile_duration":
+            self.count += 1
+
+    def __enter__(self):
+        self.count, self.active = 0, True
+        return self
+
+    def __exit__(self, *exc):
+        self.active = False
+
+
+COMPILES = _CompileCounter()
+
+
+@pytest.mark.slow
+def test_a_stream_of_200_batch_sizes_compiles_one_program_per_bucket():
+    """A stream (a glove, a chunked file, a tracker) sends every batch size: the closed
+    forms pad an eager batch to its bucket up to 8,192 (above it, where padding and
+    copying out cost more than the computation, a batch runs at its own shape), so 200
+    sizes drawn log-uniformly from 1 to 8,192 (every bucket hit) compile one program per
+    bucket and entry point, not one per size (each costs 0.15-0.3 s; and eager slices,
+    reshapes or ``jnp.asarray`` of new shapes would each compile one too). Outputs keep
+    the caller's batch shape."""
+    rng = np.random.default_rng(16)
+    g = jaxhand.HandGeometry.from_hand_size(0.19, 0.087)
+    lim = jaxhand.joint_limits()
+    desc = jaxhand.reduced_description("circular-9")
+    markers = jaxhand.MarkerSet(["a", "b"], ["palm", "index_L6"], np.array([[0.03, 0.0, -0.01], [0.0, -0.008, 0.0]]))
+    sizes = np.unique(np.exp(rng.uniform(0.0, np.log(8192), 200)).astype(int))
+    entries = {  # name: (function of q, programs per bucket, the output's shape after the batch)
+        "fingertip_poses": (lambda q: jaxhand.fingertip_poses(g, q), 1, (5, 4, 4)),
+        "fingertip_positions": (lambda q: jaxhand.fingertip_positions(g, q), 1, (5, 3)),
+        "keypoints": (lambda q: jaxhand.keypoints(g, q), 1, (21, 3)),
+        "marker_positions": (lambda q: jaxhand.marker_positions(g, q, markers), 1, (2, 3)),
+        "reconstruct": (lambda q: jaxhand.reconstruct(g, desc, q).q, 2, (24,)),
+    }
+    for name, (fun, per_bucket, tail) in entries.items():
+        fun(rng.uniform(lim.lower, lim.upper, (3, 24)))  # the one-off programs of a first call
+        with COMPILES as counted:
+            for n in sizes:
+                out = fun(rng.uniform(lim.lower, lim.upper, (n, 24)))
+                assert out.shape == (n,) + tail, name
+        buckets = {jaxhand.bucket_size(n) for n in sizes} - {jaxhand.bucket_size(3)}
+        assert counted.count <= per_bucket * len(buckets), f"{name}: {counted.count} compilations for {len(sizes)} sizes"
+    # the solvers' closed-form relative, on a stream of small sizes (each program takes
+    # seconds to compile): analytic IK, and the batch shape kept
+    sizes = rng.integers(1, 17, 20)
+    poses = [np.asarray(jaxhand.fingertip_poses(g, rng.uniform(lim.lower, lim.upper, (n, 24)))) for n in sizes]
+    with COMPILES as counted:
+        for p in poses:
+            assert jaxhand.analytic_ik(g, p).q.shape == (len(p), 24)
+    assert counted.count <= 2 * len({jaxhand.bucket_size(n) for n in sizes})
+    q = rng.uniform(lim.lower, lim.upper, (2, 3, 24))
+    np.testing.assert_allclose(jaxhand.fingertip_positions(g, q), jaxhand.fingertip_poses(g, q)[..., :3, 3], atol=1e-15)
