@@ -37,6 +37,24 @@ def pad_rows(x, m: int, fill=None, xp=np):
     return xp.concatenate([x, extra])
 
 
+def in_chunks(call, m: int, size: int = CHUNK_ROWS):
+    """``call(rows)`` for each ``slice`` of ``size`` rows of an eager batch of ``m`` (the
+    last one shorter where ``m`` is not a multiple), its outputs (a tuple) concatenated
+    in NumPy: one compiled program for every large batch."""
+    parts = [call(slice(i, i + size)) for i in range(0, m, size)]
+    return tuple(np.concatenate([np.asarray(p[k]) for p in parts]) for k in range(len(parts[0])))
+
+
+def _trimmed(o, n: int, shape: tuple):
+    """An eager output ``(m, *tail)`` as a JAX array of ``shape`` (its first ``n`` rows):
+    as it is where it already has that shape, else through NumPy and ``device_put`` (an
+    eager slice or reshape of a device array, or ``jnp.asarray`` of a NumPy one, compiles
+    a small program per shape)."""
+    if isinstance(o, jax.Array) and o.shape == shape:
+        return o
+    return jax.device_put(np.asarray(o)[:n].reshape(shape))
+
+
 @jax.jit
 def _first_rows(xs):
     return tuple(x[0] for x in xs)
@@ -48,17 +66,9 @@ def shaped_outputs(outputs, n: int, batch: tuple, tails):
     of a device array is a dispatch (about 35 us): an output already of its shape is
     returned as it is, and one unbatched element's outputs (``batch == ()``) are taken in
     one small compiled call (one program per output signature)."""
-    outputs = [o if isinstance(o, jax.Array) else np.asarray(o) for o in outputs]
     if batch == () and all(isinstance(o, jax.Array) and o.shape[0] == 1 for o in outputs):
         return _first_rows(tuple(outputs))
-    out = []
-    for o, tail in zip(outputs, tails):
-        shape = batch + tuple(tail)
-        if isinstance(o, jax.Array) and o.shape == shape:
-            out.append(o)
-        else:  # through NumPy and device_put (call_bucketed says why)
-            out.append(jax.device_put(np.asarray(o)[:n].reshape(shape)))
-    return tuple(out)
+    return tuple(_trimmed(o, n, batch + tuple(tail)) for o, tail in zip(outputs, tails))
 
 
 def call_bucketed(fn, rows, tails, traced: bool):
@@ -81,14 +91,4 @@ def call_bucketed(fn, rows, tails, traced: bool):
     flat = [r.reshape((n,) + tuple(t)) for r, t in zip(rows, tails)]
     if m != n:
         flat = [pad_rows(np.asarray(r), m) for r in flat]
-    out = fn(*flat)
-
-    def restore(o):
-        shape = batch + tuple(o.shape[1:])
-        if o.shape == shape:
-            return o
-        # through NumPy and device_put: an eager slice or reshape of a device array, or
-        # jnp.asarray of a NumPy one, compiles a small program per shape
-        return jax.device_put(np.asarray(o)[:n].reshape(shape))
-
-    return jax.tree_util.tree_map(restore, out)
+    return jax.tree_util.tree_map(lambda o: _trimmed(o, n, batch + tuple(o.shape[1:])), fn(*flat))

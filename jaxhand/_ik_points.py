@@ -33,7 +33,7 @@ from jaxtyping import ArrayLike, Real
 from ._compile import jit
 from ._fk import _mirror_vector, side_sign
 from ._geometry import HandGeometry, check_geometry
-from ._bucket import CHUNK_ROWS, bucket_size, pad_rows, shaped_outputs
+from ._bucket import CHUNK_ROWS, bucket_size, in_chunks, pad_rows, shaped_outputs
 from ._keypoints import (
     KEYPOINT_INDEX,
     KEYPOINT_LAYOUT,
@@ -115,9 +115,8 @@ def _bucketed(leaves, y, w, pr, s0, qs, consts, side, layout, seed, warm, steps,
     and ``steps`` are traced: one program serves cold and warm starts and both passes."""
     n = y.shape[0]
     if xp is np and n > CHUNK:
-        parts = [_bucketed(leaves, y[i:i + CHUNK], w[i:i + CHUNK], pr[i:i + CHUNK], s0[i:i + CHUNK], qs[i:i + CHUNK],
-                           consts, side, layout, seed, warm, steps, CHUNK, xp) for i in range(0, n, CHUNK)]
-        return tuple(np.concatenate(x) for x in zip(*parts))
+        return in_chunks(lambda r: _bucketed(leaves, y[r], w[r], pr[r], s0[r], qs[r], consts, side, layout, seed, warm,
+                                             steps, CHUNK, xp), n, CHUNK)
     m = bucket_size(max(n, at_least))
 
     def pad(x):

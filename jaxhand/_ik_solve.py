@@ -43,7 +43,7 @@ from ._ik_implicit import _optimum
 from ._ik_problems import _coupling_rows, _lm, _poses_problem, _positions_problem
 from ._ik_seed import _default_ratios, _seed_from_positions
 from ._limits import JointLimits, joint_limits, resting_prior
-from ._bucket import CHUNK_ROWS, pad_rows, padded_size, shaped_outputs
+from ._bucket import CHUNK_ROWS, in_chunks, pad_rows, padded_size, shaped_outputs
 from ._lm import INVALID_INPUT, MAX_STEPS, SUCCESS, UNREACHABLE
 from ._validate import any_traced, as_float_array, check_angles, check_positions
 
@@ -199,13 +199,8 @@ def _solve_ik(geometry, targets, start_given, *, mask, weights, q0, prior, prior
     if m <= CHUNK_ROWS:
         res = _solve_jit(theta, q_start, given, present, pose_mode, ratios, *scalars)
     else:  # eagerly, chunks of CHUNK_ROWS through one program (the elements are independent)
-        def rows(x, i):
-            return x[i:i + CHUNK_ROWS]
-
-        parts = [_solve_jit(tuple(rows(x, i) if k in _PER_ELEMENT else x for k, x in enumerate(theta)),
-                            rows(q_start, i), given, rows(present, i), pose_mode, ratios, *scalars)
-                 for i in range(0, m, CHUNK_ROWS)]
-        res = tuple(np.concatenate([np.asarray(p[k]) for p in parts]) for k in range(len(parts[0])))
+        res = in_chunks(lambda rows: _solve_jit(tuple(x[rows] if k in _PER_ELEMENT else x for k, x in enumerate(theta)),
+                                                q_start[rows], given, present[rows], pose_mode, ratios, *scalars), m)
     tails = ((24,), (), (), (), (5,))
     if traced:
         return IKResult(*(x.reshape(batch + tail) for x, tail in zip(res, tails)))

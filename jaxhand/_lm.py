@@ -360,11 +360,10 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
     st0 = (s, blocks, mu0, cost0, jnp.asarray(0, jnp.int32), jnp.zeros((n,), bool), jnp.zeros((n,), jnp.int32), cos0)
     s, blocks, mu, cost, it, done, n_acc, cosine = jax.lax.while_loop(cond, body, st0)
     first = lambda x: jnp.moveaxis(x, -1, 0)  # noqa: E731
-    if per_block:
-        block_cos = cosine
+    if per_block:  # cosine: each group's block cosines at the final iterate
         return LMSolution(first(s), tuple(first(b) for b in blocks), cost, n_acc,
-                          jnp.full((n,), MAX_STEPS, jnp.int32), jnp.max(jnp.concatenate(block_cos, 0), 0),
-                          tuple(first(c) for c in block_cos))
+                          jnp.full((n,), MAX_STEPS, jnp.int32), jnp.max(jnp.concatenate(cosine, 0), 0),
+                          tuple(first(c) for c in cosine))
     # the cosine is the last iterate's before its step: a converged run's is small
     ok = done & ((cosine <= 1e3 * gtol) | (cost <= 0))
     return LMSolution(first(s), tuple(first(b) for b in blocks), cost, n_acc,
