@@ -50,7 +50,9 @@ from ._lm import (
     ArrowProblem,
     cayley,
     hand_angles,
+    computed_once,
     hand_blocks,
+    small_sum,
     solve_arrow,
 )
 from ._markers import (
@@ -139,7 +141,7 @@ def _rotation(s):
 def _retract(s, ds):
     """The wrist pose moved by ``ds (6, *N)``: a rotation increment in the data's frame
     (``cayley(ds[:3]) R``), then a translation."""
-    R = jnp.sum(cayley(ds[:3])[:, :, None] * _rotation(s)[None], 1)
+    R = small_sum(cayley(ds[:3])[:, :, None] * _rotation(s)[None], 1)
     return jnp.concatenate([R.reshape((9,) + R.shape[2:]), s[9:] + ds[3:]])
 
 
@@ -182,7 +184,7 @@ def _point_sums(P, e, w):
     return _Sums(W, m, M, g_rot, g_t, cost)
 
 
-def _problem(side, frames):
+def _problem(side, frames, live):
     """The arrow problem of ``_lm.solve_arrow`` (batch last): the wrist pose shared, one
     block per finger, its normal equations from analytic derivatives.
 
@@ -191,13 +193,15 @@ def _problem(side, frames):
     axis and origin). Its residual in the data's frame is ``sqrt(w) (R P + t - y)``, so
     the block rows need only wrist-frame quantities (``R`` is orthogonal), and the shared
     rows (rotation increment ``dw`` in the data's frame: ``dr/dw = -[R P]x``, ``dr/dt =
-    I``) are sums over points rotated by ``R`` once."""
+    I``) are sums over points rotated by ``R`` once. ``live``: a traced true bool
+    (``_lm.computed_once``: the points, residuals and velocities are computed once,
+    not once per normal-equation entry that reads them)."""
     def block(group, x, d, R, t, derivatives):
         """One finger: its contribution to the shared sums, and (``derivatives``) its
         gradient, ``D`` and the wrist-frame ``B`` parts (``sum w P x dP``, ``sum w dP``)."""
         pw2 = d["prior_weight"] ** 2
         dx = x - d["prior"]
-        prior_cost = 0.5 * pw2 * jnp.sum(dx ** 2, 0)
+        prior_cost = 0.5 * pw2 * small_sum(dx ** 2, 0)
         n = x.shape[0]
         if not frames[group]:  # a finger without points: only the prior decides it
             zero = jnp.zeros_like(prior_cost)
@@ -207,21 +211,28 @@ def _problem(side, frames):
             D = jnp.stack([jnp.stack([pw2 if i == j else zero for j in range(n)]) for i in range(n)])
             z3 = jnp.zeros((n, 3) + zero.shape, zero.dtype)
             return sums, pw2[None] * dx, D, z3, z3
-        off = d.get("offsets")
-        off = None if off is None else [[off[i, a] for a in range(3)] for i in range(len(frames[group]))]
-        P, local, chain = _finger_point_columns(0 if group == 0 else 1, d["lengths"], d["base"], list(x), side, frames[group],
-                                         off)
-        yw = _to_wrist_frame(R, t, d["points"])
-        e = [[P[i][a] - yw[i][a] for a in range(3)] for i in range(len(P))]
+
+        def points(x, d, R, t):
+            """The block's points ``P``, residuals ``e`` (wrist frame) and (``derivatives``)
+            velocities ``dP[i][j]`` of point i under joint j (None: not moved)."""
+            off = d.get("offsets")
+            off = None if off is None else [[off[i, a] for a in range(3)] for i in range(len(frames[group]))]
+            P, local, chain = _finger_point_columns(0 if group == 0 else 1, d["lengths"], d["base"], list(x), side,
+                                                    frames[group], off)
+            yw = _to_wrist_frame(R, t, d["points"])
+            e = [[P[i][a] - yw[i][a] for a in range(3)] for i in range(len(P))]
+            if not derivatives:
+                return P, e, None
+            return P, e, [_joint_velocities(chain, p, fr, d["base"], side) + [None] * (n - 1 - fr)
+                          for fr, p in zip(frames[group], local)]
+
+        P, e, dP = computed_once(live, points, x, d, R, t) if derivatives else points(x, d, R, t)
         w = [d["w"][i] for i in range(len(P))]
         sums = _point_sums(P, e, w)
         sums = sums._replace(cost=sums.cost + prior_cost)
         if not derivatives:
             return sums
         zero = jnp.zeros_like(x[0])
-        # dP[i][j]: the wrist-frame velocity of point i under joint j (None: not moved)
-        dP = [_joint_velocities(chain, p, fr, d["base"], side) + [None] * (n - 1 - fr)
-              for fr, p in zip(frames[group], local)]
 
         def over_points(fun, j):
             terms = [fun(i, dP[i][j]) for i in range(len(P)) if dP[i][j] is not None]
@@ -255,7 +266,7 @@ def _problem(side, frames):
         total = shared_sums(d, R, t).cost
         for g, x in enumerate(blocks):
             sums = jax.vmap(lambda xm, dm, g=g: block(g, xm, dm, R, t, False))(x, d["blocks"][g])
-            total = total + jnp.sum(sums.cost, 0)
+            total = total + small_sum(sums.cost, 0)
         return total
 
     def normal_equations(s, blocks, d):
@@ -264,9 +275,9 @@ def _problem(side, frames):
         groups = []
         for g, x in enumerate(blocks):
             sums, g_k, D, b_rot, b_t = jax.vmap(lambda xm, dm, g=g: block(g, xm, dm, R, t, True))(x, d["blocks"][g])
-            acc = jax.tree_util.tree_map(lambda a, b: a + jnp.sum(b, 0), acc, sums)
+            acc = jax.tree_util.tree_map(lambda a, b: a + small_sum(b, 0), acc, sums)
             # the block's shared rows: R (sum w P x dP) and R (sum w dP), rotation then translation
-            rot = lambda v: jnp.sum(R[None, None] * v[:, :, None], 3)  # noqa: E731  (c, n, 3, N) -> R v
+            rot = lambda v: small_sum(R[None, None] * v[:, :, None], 3)  # noqa: E731  (c, n, 3, N) -> R v
             Bk = jnp.moveaxis(jnp.concatenate([rot(b_rot), rot(b_t)], 2), 2, 1)  # (c, 6, n, N)
             groups.append((g_k, Bk, D))
         Rrow = lambda v: [_dot([R[a, 0], R[a, 1], R[a, 2]], v) for a in range(3)]  # noqa: E731  R v
@@ -409,7 +420,7 @@ def _solve_jit(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, prior_
 
     s0, q0 = jax.lax.cond(warm, lambda start: start, cold, (s0, q0))
     data = _arrow_data(*leaves, y0, w0, prior, prior_weight, layout, shared_model, offsets)
-    prob = _problem(side, layout.frames)
+    prob = _problem(side, layout.frames, max_steps >= 0)
     sol = solve_arrow(prob, s0, hand_blocks(q0), data, hand_blocks(lower), hand_blocks(upper), max_steps=max_steps)
     q = hand_angles(sol.blocks)
     R = sol.shared[:, :9].reshape(-1, 3, 3)

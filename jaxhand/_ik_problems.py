@@ -11,11 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._couplings import CouplingTable
-from ._fk import _finger_effective, _finger_frames, _in_wrist_frame, _thumb_frames
+from ._fk import _in_wrist_frame, _mirror_z
 from ._lm import HAND_GROUPS, ArrowProblem, Damping, hand_angles, hand_blocks, solve_arrow
-from ._markers import _finger_point_columns, _joint_velocities
+from ._markers import _cross, _finger_point_columns, _joint_velocities
 from ._names import FINGER_SLICES, FINGERS, joint_index
-from ._trig import sincos
 
 _SL = [FINGER_SLICES[f] for f in FINGERS]
 _N = [s.stop - s.start for s in _SL]
@@ -37,8 +36,12 @@ def _lengths(geo, f):
 
 def _rot_residual(R, Rt):
     """Rotation error as a 3-vector (radians for small errors): vee(Rt^T R - R^T Rt) / 2."""
-    E = Rt.T @ R
-    return 0.5 * jnp.stack([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
+    # E[a, b] = sum_k Rt[k, a] R[k, b], written out: a 3 x 3 matmul under vmap is a batched
+    # dot (with layout copies) on the CPU, and these are three entries of it
+    def E(a, b):
+        return Rt[0, a] * R[0, b] + Rt[1, a] * R[1, b] + Rt[2, a] * R[2, b]
+
+    return 0.5 * jnp.stack([E(2, 1) - E(1, 2), E(0, 2) - E(2, 0), E(1, 0) - E(0, 1)])
 
 
 def _finger_residual(f, geo, qf, target, rot_target, side, w, w_rot, pose_mode):
@@ -86,10 +89,15 @@ def _col(x):
     return x[:, None]
 
 
-def _tip_and_jacobian_group(kind, L, B, rows, side):
+def _tip_and_jacobian_group(kind, L, B, rows, side, rotations=False):
     """Fingertip positions (3 x (F, N)) and Jacobian (3 x nj x (F, N)) in the wrist frame,
     from the one closed form of the chains and its joint axes (``_markers``: the tip is
-    the point at the origin of the last DH frame).
+    the point at the origin of the last DH frame); with ``rotations``, also the tip's
+    rotation (3 x 3 nested lists of (F, N)) and each joint's angular velocity (nj x 3).
+
+    Joint ``j`` turns the chain about its axis ``a_j`` (chain coordinates), so ``dR_w/dq_j
+    = [w_j]x R_w`` with ``w_j = side B S a_j`` in the wrist frame (``R_w = B S R S``, and
+    ``S [a]x S = det(S) [S a]x`` for the mirror ``S``).
 
     L: (F, n_links); B: (F, 4, 4); rows: joint angles, nj arrays (F, N).
     """
@@ -98,7 +106,17 @@ def _tip_and_jacobian_group(kind, L, B, rows, side):
     base = jnp.moveaxis(B, 0, -1)[..., None]  # (4, 4, F, 1): base[r, c] broadcasts over the batch
     tips, local, chain = _finger_point_columns(kind, lengths, base, rows, side, (nj - 1,))
     cols = _joint_velocities(chain, local[0], nj - 1, base, side)
-    return tips[0], [[cols[j][m] for j in range(nj)] for m in range(3)]
+    J = [[cols[j][m] for j in range(nj)] for m in range(3)]
+    if not rotations:
+        return tips[0], J
+    R, _p = _in_wrist_frame(base, chain[nj - 1][0], chain[nj - 1][1], side)
+    zero = jnp.zeros_like(rows[0])
+    omega = []
+    for j in range(nj):
+        a = [zero, zero, zero + 1] if j == 0 else [chain[j - 1][0][r][2] for r in range(3)]
+        a = [_mirror_z(a[0], side), _mirror_z(a[1], side), a[2]]  # side S a (S flips z)
+        omega.append([base[r, 0] * a[0] + base[r, 1] * a[1] + base[r, 2] * a[2] for r in range(3)])
+    return tips[0], J, R, omega
 
 
 def _group_geometry(geo, kind, fingers):
@@ -130,9 +148,16 @@ def _half_squares(r, prior_term, coupling_term, pw2, cw2):
     return 0.5 * (r + pw2 * prior_term + cw2 * coupling_term)
 
 
-def _positions_problem(geo, pw, C, c_off, cw, side):
-    """Fingertip positions, ``w_f (p_f(q) - t_f)``, with analytic Jacobians. Data (batch
-    last): targets ``(5, 3, N)``, weights ``(5, N)``, prior ``(24, N)``."""
+def _fingertip_problem(geo, pw, C, c_off, cw, side, rw=None):
+    """Fingertip positions, ``w_f (p_f(q) - t_f)``, and with a rotation weight ``rw``
+    (poses) ``w_f rw vee(R_t^T R_f - R_f^T R_t) / 2``, with analytic Jacobians. Data (batch
+    last): targets ``(5, 3, N)``, weights ``(5, N)``, prior ``(24, N)``, and for poses the
+    target rotations ``(5, 3, 3, N)``.
+
+    The rotation rows' derivative: ``dE/dq_j = R_t^T [w_j]x R`` (``E = R_t^T R``, ``w_j``
+    the joint's angular velocity), whose entry ``(a, b)`` is ``w_j . (R_b x T_a)``
+    (columns of ``R`` and ``R_t``): three vectors per finger, dotted with each ``w_j``."""
+    pose_mode = rw is not None
     pw2, cw2 = pw * pw, cw * cw
     CtC = C.T @ C
     off = c_off[:, None]
@@ -146,10 +171,30 @@ def _positions_problem(geo, pw, C, c_off, cw, side):
 
     def evaluate(g, rows, d):
         kind, fi, nj, idx, L, B, touch, Cg = g
-        pos, w, _prior = d
-        p, J = _tip_and_jacobian_group(kind, L, B, rows, side)
+        pos, w = d[0], d[1]
         wf = w[fi]
-        return [wf * (p[m] - pos[fi, m]) for m in range(3)], [[wf * J[m][i] for i in range(nj)] for m in range(3)]
+        if not pose_mode:
+            p, J = _tip_and_jacobian_group(kind, L, B, rows, side)
+            return [wf * (p[m] - pos[fi, m]) for m in range(3)], [[wf * J[m][i] for i in range(nj)] for m in range(3)]
+        p, J, R, omega = _tip_and_jacobian_group(kind, L, B, rows, side, rotations=True)
+        T = d[3][fi]  # (F, 3, 3, N)
+        half = 0.5 * rw * wf
+        Rc = [[R[k][b] for k in range(3)] for b in range(3)]  # columns
+        Tc = [[T[:, k, a] for k in range(3)] for a in range(3)]
+
+        def E(a, b):  # (R_t^T R)[a, b]
+            return Tc[a][0] * Rc[b][0] + Tc[a][1] * Rc[b][1] + Tc[a][2] * Rc[b][2]
+
+        def V(a, b):  # d(E[a, b] - E[b, a]) / dq_j = w_j . V(a, b)
+            u, v = _cross(Rc[b], Tc[a]), _cross(Rc[a], Tc[b])
+            return [half * (u[k] - v[k]) for k in range(3)]
+
+        pairs = ((2, 1), (0, 2), (1, 0))  # vee(E - E^T) / 2
+        r = [wf * (p[m] - pos[fi, m]) for m in range(3)] + [half * (E(a, b) - E(b, a)) for a, b in pairs]
+        Vs = [V(a, b) for a, b in pairs]
+        Jr = [[wf * J[m][i] for i in range(nj)] for m in range(3)] + \
+             [[v[0] * om[0] + v[1] * om[1] + v[2] * om[2] for om in omega] for v in Vs]
+        return r, Jr
 
     def block_cost(g, r, rows, cres, d):  # (F, N); cres (F, m, N): the coupling rows seen by each chain
         kind, fi, nj, idx, L, B, touch, Cg = g
@@ -166,9 +211,9 @@ def _positions_problem(geo, pw, C, c_off, cw, side):
             kind, fi, nj, idx, L, B, touch, Cg = g
             rows = [x[:, i] for i in range(nj)]
             r, J = evaluate(g, rows, d)
-            grad = [sum(J[m][i] * r[m] for m in range(3)) + pw2 * (rows[i] - prior[idx[:, i]]) + cw2 * ctg[idx[:, i]]
+            grad = [sum(J[m][i] * r[m] for m in range(len(r))) + pw2 * (rows[i] - prior[idx[:, i]]) + cw2 * ctg[idx[:, i]]
                     for i in range(nj)]
-            H = [[sum(J[m][i] * J[m][j] for m in range(3)) + cw2 * _col(CtC[idx[:, i], idx[:, j]])
+            H = [[sum(J[m][i] * J[m][j] for m in range(len(r))) + cw2 * _col(CtC[idx[:, i], idx[:, j]])
                   + (pw2 if i == j else 0.0) for j in range(nj)] for i in range(nj)]
             cost = block_cost(g, r, rows, jnp.broadcast_to(cres[None], (len(fi),) + cres.shape), d)
             out.append((jnp.stack(grad, 1), jnp.zeros(x.shape[:1] + (0,) + x.shape[1:], x.dtype),
@@ -185,60 +230,6 @@ def _positions_problem(geo, pw, C, c_off, cw, side):
             r, _J = evaluate(g, rows, d)
             out.append(block_cost(g, r, rows, cres[None] + jnp.einsum("mfi,fin->fmn", Cg, xt - x), d))
         return out
-
-    return ArrowProblem(normal_equations, None, None, 0, HAND_GROUPS, trial_costs)
-
-
-def _poses_problem(geo, pw, rw, C, c_off, cw, side, pos, rot, w, prior):
-    """Fingertip poses, ``w_f (p_f - t_f)`` and ``w_f rw vee(R_t^T R_f - R_f^T R_t) / 2``,
-    Jacobians by forward-mode autodiff per finger (vmapped over a leading batch: the
-    problem holds its data batch first, targets ``(N, 5, 3)``, target rotations ``(N, 5,
-    3, 3)``, weights ``(N, 5)``, prior ``(N, 24)``, and takes none from the core)."""
-    pw2, cw2 = pw * pw, cw * cw
-    first = lambda x: jnp.moveaxis(x, -1, 0)  # noqa: E731
-
-    def unpack(blocks, d):
-        return first(_q_rows(blocks)), pos, rot, w, prior
-
-    def residual(f, qf, t, rt, w):
-        return _finger_residual(f, geo, qf, t, rt, side, w, rw * w, True)
-
-    def finger_cost(f, q, r, prior):  # (N,)
-        sl = _SL[f]
-        cpl = (q @ C.T - c_off[None]) * (jnp.abs(C[:, sl]).sum(-1) > 0)[None].astype(q.dtype)
-        return _half_squares(jnp.sum(r ** 2, -1), jnp.sum((q[:, sl] - prior[:, sl]) ** 2, -1), jnp.sum(cpl ** 2, -1),
-                             pw2, cw2)
-
-    def to_groups(per_finger):  # five (N, ...) -> the thumb's (1, ..., N), the fingers' (4, ..., N)
-        last = [jnp.moveaxis(x, 0, -1) for x in per_finger]
-        return [last[0][None], jnp.stack(last[1:])]
-
-    def normal_equations(s, blocks, d):
-        q, pos, rot, w, prior = unpack(blocks, d)
-        cres = q @ C.T - c_off[None]
-        gs, Hs, costs = [], [], []
-        for f in range(5):
-            sl, nf = _SL[f], _N[f]
-            fn = lambda x, t, rt, ww, f=f: residual(f, x, t, rt, ww)  # noqa: E731
-            args = (q[:, sl], pos[:, f], rot[:, f], w[:, f])
-            r, J = jax.vmap(fn)(*args), jax.vmap(jax.jacfwd(fn))(*args)
-            Cf = C[:, sl]
-            gs.append(jnp.einsum("nmi,nm->ni", J, r) + pw2 * (q[:, sl] - prior[:, sl]) + cw2 * cres @ Cf)
-            Hs.append(jnp.einsum("nmi,nmj->nij", J, J) + pw2 * jnp.eye(nf, dtype=q.dtype)[None] + cw2 * (Cf.T @ Cf)[None])
-            costs.append(finger_cost(f, q, r, prior))
-        out = [(g, jnp.zeros(g.shape[:1] + (0,) + g.shape[1:], q.dtype), H, c)
-               for g, H, c in zip(to_groups(gs), to_groups(Hs), to_groups(costs))]
-        return jnp.zeros((0, q.shape[0]), q.dtype), jnp.zeros((0, 0, q.shape[0]), q.dtype), out
-
-    def trial_costs(s, blocks, trials, d):
-        q, pos, rot, w, prior = unpack(blocks, d)
-        q_trial = first(_q_rows(trials))
-        costs = []
-        for f in range(5):
-            sl = _SL[f]
-            r = jax.vmap(lambda x, t, rt, ww, f=f: residual(f, x, t, rt, ww))(q_trial[:, sl], pos[:, f], rot[:, f], w[:, f])
-            costs.append(finger_cost(f, q.at[:, sl].set(q_trial[:, sl]), r, prior))
-        return to_groups(costs)
 
     return ArrowProblem(normal_equations, None, None, 0, HAND_GROUPS, trial_costs)
 

@@ -40,7 +40,7 @@ from ._couplings import CouplingTable, coupling_table
 from ._fk import _positions_closed_form, side_sign
 from ._geometry import HandGeometry, check_geometry
 from ._ik_implicit import _optimum
-from ._ik_problems import _coupling_rows, _lm, _poses_problem, _positions_problem
+from ._ik_problems import _coupling_rows, _fingertip_problem, _lm
 from ._ik_seed import _default_ratios, _seed_from_positions
 from ._limits import JointLimits, joint_limits, resting_prior
 from ._bucket import CHUNK_ROWS, in_chunks, pad_rows, padded_size, shaped_outputs
@@ -230,9 +230,8 @@ def _solve_jit(theta, q_given, given, present, pose_mode, ratios, iterations, to
 
     def solver(th, q0, n_steps):
         g_, p_, r_, w_, pr_, pw_, rw_, C_, co_, cw_, lo_, hi_, side_ = th
-        if pose_mode:
-            return _lm(_poses_problem(g_, pw_, rw_, C_, co_, cw_, side_, p_, r_, w_, pr_), (), q0, lo_, hi_, n_steps)
-        return _lm(_positions_problem(g_, pw_, C_, co_, cw_, side_), (p_, w_, pr_), q0, lo_, hi_, n_steps)
+        problem = _fingertip_problem(g_, pw_, C_, co_, cw_, side_, rw_ if pose_mode else None)
+        return _lm(problem, (p_, w_, pr_, r_) if pose_mode else (p_, w_, pr_), q0, lo_, hi_, n_steps)
 
     q, iters, stationary = _optimum(pose_mode, solver, theta, q_start, iterations)
     # each fingertip's distance from its target, mm (positions only: the closed form's cheap half)

@@ -35,6 +35,7 @@ from typing import Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
+from jax.extend.core import jaxpr_as_fun
 
 # result codes of every jaxhand solver (as optimistix: an integer per element)
 SUCCESS, MAX_STEPS, UNREACHABLE, INVALID_INPUT = 0, 1, 2, 3
@@ -71,6 +72,37 @@ def hand_angles(blocks):
     """The inverse of ``hand_blocks``: ``(..., 1, 4)``, ``(..., 4, 5)`` -> ``(..., 24)``."""
     thumb, fingers = blocks
     return jnp.concatenate([thumb[..., 0, :], fingers.reshape(fingers.shape[:-2] + (20,))], -1)
+
+
+def small_sum(x, axis):
+    """``jnp.sum(x, axis)`` over short axes (an int or a tuple), as unrolled adds of
+    slices. XLA 0.10's CPU back end hands a reduction over a short, non-minor axis to
+    YNNPACK, which runs it 10-50x slower than the elementwise loop these adds fuse into
+    (measured in the keypoint solver: a third of its step time)."""
+    axes = sorted((axis,) if isinstance(axis, int) else tuple(axis), reverse=True)
+    for a in axes:
+        a = a % x.ndim
+        parts = [jax.lax.index_in_dim(x, i, a, keepdims=False) for i in range(x.shape[a])]
+        x = parts[0]
+        for p in parts[1:]:
+            x = x + p
+    return x
+
+
+def computed_once(live, fn, *args):
+    """``fn(*args)`` (a pytree of arrays) computed once, into memory; ``live`` is a traced
+    bool that is true. XLA's CPU fusion copies cheap elementwise producers into every
+    consumer, so an unrolled solve whose entries feed many outputs ran once per output
+    element (the Schur step 36 times per element, the trial cost once per parameter); a
+    conditional's branch is a computation of its own, whose results are buffers that
+    every consumer reads. (``optimization_barrier`` does not stop this fusion on the CPU:
+    measured.) ``fn`` is traced once (tracing the hand's chains under vmap and jvp takes
+    a good part of a first call): its jaxpr is the branch."""
+    closed, shapes = jax.make_jaxpr(fn, return_shape=True)(*args)
+    leaves = jax.tree_util.tree_leaves(shapes)
+    outs = jax.lax.cond(live, jaxpr_as_fun(closed), lambda *a: [jnp.zeros(x.shape, x.dtype) for x in leaves],
+                        *jax.tree_util.tree_leaves(args))
+    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(shapes), outs)
 
 
 def cholesky_rows(A):
@@ -118,12 +150,12 @@ def _member_gram(a, b):
     broadcast form, ``a[:, None] * b[None]`` reduced over ``m``, measured 5x slower, and
     XLA 0.10's CPU back end miscompiled it for ``a^T a`` with a unit member axis at batch
     16 in float32: garbage, different from run to run.)"""
-    return jnp.stack([jnp.stack([jnp.sum(a[:, i] * b[:, j], (0, 1)) for j in range(b.shape[1])]) for i in range(a.shape[1])])
+    return jnp.stack([jnp.stack([small_sum(a[:, i] * b[:, j], (0, 1)) for j in range(b.shape[1])]) for i in range(a.shape[1])])
 
 
 def _member_gram_vec(a, v):
     """``sum_members a^T v`` per element, batch last: ``(c, p, m, N), (c, m, N) -> (p, N)``."""
-    return jnp.stack([jnp.sum(a[:, i] * v, (0, 1)) for i in range(a.shape[1])])
+    return jnp.stack([small_sum(a[:, i] * v, (0, 1)) for i in range(a.shape[1])])
 
 
 def _diag(M):
@@ -235,7 +267,7 @@ def _gradient_cosine(g_s, A, parts, cost):
     return cos
 
 
-def _step(g_s, A, parts, mu, mu_blocks, eps):
+def _step(g_s, A, parts, mu, mu_blocks, eps, live):
     """The damped Schur-complement step ``(ds (p, N), [dx_g (c, n, N)])``; ``mu (N,)`` the
     shared parameters' damping, ``mu_blocks[g] (c, N)`` each block's."""
     dtype = g_s.dtype
@@ -249,7 +281,7 @@ def _step(g_s, A, parts, mu, mu_blocks, eps):
         Dd = jax.vmap(lambda Dm, fm, dm, mm: _with_diag(Dm * fm[:, None] * fm[None], fm * mm[None] * (dm + eps) + (1 - fm)))(
             D, free, diag_D, mu_k)
         Bf = B * free[:, None]  # (c, p, n, N)
-        sol = jax.vmap(_spd_solve_columns)(Dd, jnp.concatenate([Bf, (g_k * free)[:, None]], 1))  # (c, p + 1, n, N)
+        sol = computed_once(live, jax.vmap(_spd_solve_columns), Dd, jnp.concatenate([Bf, (g_k * free)[:, None]], 1))  # (c, p + 1, n, N)
         Y, y = sol[:, :p], sol[:, p]
         if p:
             S = S - _member_gram(Bf, Y)  # over members and block parameters
@@ -257,8 +289,8 @@ def _step(g_s, A, parts, mu, mu_blocks, eps):
         ys.append((Y, y, free))
     if not p:  # independent blocks
         return g_s, [-y * free for _Y, y, free in ys]
-    ds = -_spd_solve_columns(0.5 * (S + jnp.swapaxes(S, 0, 1)), rhs[None])[0]
-    dx = [-(y + jnp.sum(Y * ds[None, :, None], 1)) * free for Y, y, free in ys]
+    ds = computed_once(live, lambda S, rhs: -_spd_solve_columns(0.5 * (S + jnp.swapaxes(S, 0, 1)), rhs[None])[0], S, rhs)
+    dx = [-(y + small_sum(Y * ds[None, :, None], 1)) * free for Y, y, free in ys]
     return ds, dx
 
 
@@ -318,7 +350,7 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
             block_cos = tuple(_block_cosines(parts, block_costs))
 
             def try_step(_):
-                ds, dx = _step(g_s, A, parts, jnp.zeros_like(cost), mu, damping.eps)
+                ds, dx = _step(g_s, A, parts, jnp.zeros_like(cost), mu, damping.eps, it >= 0)
                 b_try = tuple(jnp.clip(x + dxk, lo, hi) for x, dxk, lo, hi in zip(blocks, dx, lower, upper))
                 return b_try, tuple(jnp.isfinite(c_try) & (c_try < c_now)
                                     for c_try, c_now in zip(prob.trial_costs(s, blocks, b_try, d), block_costs))
@@ -335,10 +367,11 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
             mu = tuple(damped(a, m) for a, m in zip(accept, mu))
             return (s, tuple(new_blocks), mu, cost, it + 1, done, n_acc + moved.astype(jnp.int32), block_cos)
         cosine = _gradient_cosine(g_s, A, parts, cost)
-        ds, dx = _step(g_s, A, parts, mu, [jnp.broadcast_to(mu, x.shape[:1] + mu.shape) for x in blocks], damping.eps)
+        ds, dx = _step(g_s, A, parts, mu, [jnp.broadcast_to(mu, x.shape[:1] + mu.shape) for x in blocks], damping.eps,
+                       it >= 0)
         s_try = prob.retract(s, ds)
         b_try = tuple(jnp.clip(x + dxk, lo, hi) for x, dxk, lo, hi in zip(blocks, dx, lower, upper))
-        cost_try = prob.cost(s_try, b_try, d)
+        cost_try = computed_once(it >= 0, prob.cost, s_try, b_try, d)
         accept = jnp.isfinite(cost_try) & (cost_try < cost)
         small = accept & (cost - cost_try <= ftol * cost)
         take = active & accept
@@ -379,5 +412,5 @@ def cayley(w):
     z = jnp.zeros_like(a[0])
     K = jnp.stack([jnp.stack([z, -a[2], a[1]]), jnp.stack([a[2], z, -a[0]]), jnp.stack([-a[1], a[0], z])])
     eye = jnp.eye(3, dtype=w.dtype).reshape((3, 3) + (1,) * (w.ndim - 1))
-    scale = (2.0 / (1.0 + jnp.sum(a * a, 0)))[None, None]
-    return eye + scale * (K + jnp.sum(K[:, :, None] * K[None], 1))
+    scale = (2.0 / (1.0 + small_sum(a * a, 0)))[None, None]
+    return eye + scale * (K + small_sum(K[:, :, None] * K[None], 1))

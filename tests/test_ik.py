@@ -272,6 +272,48 @@ def test_implicit_derivative_matches_finite_differences(geometry, rng, mode):
         np.testing.assert_allclose(dq[free], fd[free], rtol=2e-3, atol=1e-3 if i is not None else 1e-2, err_msg=str(i))
 
 
+@pytest.mark.parametrize("mode", ["positions", "poses"])
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_the_solver_normal_equations_match_autodiff_of_the_reference_cost(rng, mode, side):
+    """The LM core's analytic gradient and Gauss-Newton blocks (``_fingertip_problem``:
+    tip velocities, and the rotation rows from the joints' angular velocities) against
+    ``jax.grad`` / ``jax.jacfwd`` of the autodiff cost the implicit derivative uses
+    (``_hand_cost``, ``_finger_residual``), with couplings, per-finger weights, a prior."""
+    from jaxhand._fk import side_sign
+    from jaxhand._ik_problems import _SL, _coupling_rows, _finger_residual, _fingertip_problem, _hand_cost
+    from jaxhand._lm import hand_blocks
+
+    g = HandGeometry.from_hand_size(0.19, 0.085, side=side)
+    n = 3
+    q = _postures(rng, n, margin=0.1)
+    poses = np.asarray(fingertip_poses(g, _postures(rng, n, margin=0.1)))
+    pos, rot = poses[..., :3, 3], poses[..., :3, :3]
+    w, prior = rng.uniform(0.5, 2.0, (n, 5)), _postures(rng, n, margin=0.2)
+    C, c_off = _coupling_rows(jaxhand.coupling_table("circular"), jnp.float64)
+    pw, cw, rw = 0.03, 0.2, (0.05 if mode == "poses" else None)
+    sign = side_sign(side, np.float64)
+    geo = (jnp.asarray(g.thumb_lengths), jnp.asarray(g.finger_lengths), jnp.asarray(g.bases))
+    prob = _fingertip_problem(geo, pw, C, c_off, cw, sign, rw)
+    last = lambda x: jnp.moveaxis(jnp.asarray(x), 0, -1)  # noqa: E731
+    data = tuple(last(x) for x in ((pos, w, prior, rot) if rw else (pos, w, prior)))
+    blocks = tuple(last(b) for b in hand_blocks(jnp.asarray(q)))
+    _gs, _A, groups = prob.normal_equations(None, blocks, data)
+    grad = np.concatenate([np.moveaxis(np.asarray(groups[0][0]), -1, 0)[:, 0],
+                           np.moveaxis(np.asarray(groups[1][0]), -1, 0).reshape(n, 20)], -1)
+    pose_mode = rw is not None
+    for k in range(n):
+        ref = jax.grad(_hand_cost)(jnp.asarray(q[k]), geo, pos[k], rot[k], w[k], prior[k], pw, rw or 0.0, C, c_off, cw,
+                                   sign, pose_mode)
+        np.testing.assert_allclose(grad[k], ref, rtol=1e-10, atol=1e-13)
+        for f in range(5):
+            J = jax.jacfwd(lambda x: _finger_residual(f, geo, x, pos[k, f], rot[k, f], sign, w[k, f],
+                                                      (rw or 0.0) * w[k, f], pose_mode))(jnp.asarray(q[k, _SL[f]]))
+            D = np.asarray(groups[0 if f == 0 else 1][2])[0 if f == 0 else f - 1][..., k]
+            Cf = np.asarray(C)[:, _SL[f]]
+            expected = np.asarray(J.T @ J) + pw ** 2 * np.eye(J.shape[1]) + cw ** 2 * Cf.T @ Cf
+            np.testing.assert_allclose(D, expected, rtol=1e-10, atol=1e-13)
+
+
 @pytest.mark.parametrize(
     "targets, kwargs, match",
     [

@@ -214,8 +214,8 @@ def _check_normal_equations(kind, side, programs, also_float32):
                                   shared, offsets)
     sign = jnp.asarray(-1.0 if side == "left" else 1.0)
     if not programs:
-        programs["ne"] = jit(lambda sg, *a: _ik_points._problem(sg, layout.frames).normal_equations(*a))
-        programs["cost"] = jit(lambda sg, *a: _ik_points._problem(sg, layout.frames).cost(*a))
+        programs["ne"] = jit(lambda sg, *a: _ik_points._problem(sg, layout.frames, True).normal_equations(*a))
+        programs["cost"] = jit(lambda sg, *a: _ik_points._problem(sg, layout.frames, True).cost(*a))
     ne, cost_of = programs["ne"], programs["cost"]
     last = lambda x: jnp.moveaxis(jnp.asarray(x), 0, -1)  # noqa: E731
     blocks = (last(q[:, None, :4]), last(q[:, 4:].reshape(n, 4, 5)))
