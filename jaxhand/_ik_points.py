@@ -234,22 +234,32 @@ def _problem(side, frames, live):
             return sums
         zero = jnp.zeros_like(x[0])
 
-        def over_points(fun, j):
-            terms = [fun(i, dP[i][j]) for i in range(len(P)) if dP[i][j] is not None]
-            return sum(terms) if terms else zero
+        def entries(P, e, w, dP):
+            """The block's rows of J^T r, J^T J (upper triangle) and the wrist-frame B parts,
+            as lists of arrays."""
+            def over_points(fun, j):
+                terms = [fun(i, dP[i][j]) for i in range(len(P)) if dP[i][j] is not None]
+                return sum(terms) if terms else zero
 
-        g = jnp.stack([over_points(lambda i, v: w[i] * _dot(v, e[i]), j) for j in range(n)]) + pw2[None] * dx
-        Dm = {}
-        for j in range(n):
-            for k in range(j, n):
-                terms = [w[i] * _dot(dP[i][j], dP[i][k]) for i in range(len(P))
-                         if dP[i][j] is not None and dP[i][k] is not None]
-                Dm[j, k] = Dm[k, j] = (sum(terms) if terms else zero) + (pw2 if j == k else 0.0)
-        D = jnp.stack([jnp.stack([Dm[j, k] for k in range(n)]) for j in range(n)])
-        b_rot = jnp.stack([jnp.stack([over_points(lambda i, v: w[i] * _cross(P[i], v)[a], j) for a in range(3)])
-                           for j in range(n)])
-        b_t = jnp.stack([jnp.stack([over_points(lambda i, v: w[i] * v[a], j) for a in range(3)]) for j in range(n)])
-        return sums, g, D, b_rot, b_t
+            g = [over_points(lambda i, v: w[i] * _dot(v, e[i]), j) for j in range(n)]
+            D = {}
+            for j in range(n):
+                for k in range(j, n):
+                    terms = [w[i] * _dot(dP[i][j], dP[i][k]) for i in range(len(P))
+                             if dP[i][j] is not None and dP[i][k] is not None]
+                    D[j, k] = sum(terms) if terms else zero
+            b_rot = [[over_points(lambda i, v: w[i] * _cross(P[i], v)[a], j) for a in range(3)] for j in range(n)]
+            b_t = [[over_points(lambda i, v: w[i] * v[a], j) for a in range(3)] for j in range(n)]
+            return g, D, b_rot, b_t
+
+        # the entries into buffers first, then stacked: a stack of entries computed in it
+        # is a concatenating fusion that XLA's CPU back end emits as scalar code (measured:
+        # D alone was a fifth of a keypoint step)
+        g, Dm, b_rot, b_t = computed_once(live, entries, P, e, w, dP)
+        g = jnp.stack(g) + pw2[None] * dx
+        D = jnp.stack([jnp.stack([Dm[min(j, k), max(j, k)] + (pw2 if j == k else 0.0) for k in range(n)])
+                       for j in range(n)])
+        return sums, g, D, jnp.stack([jnp.stack(b) for b in b_rot]), jnp.stack([jnp.stack(b) for b in b_t])
 
     def shared_sums(d, R, t):
         model = d["model"]

@@ -12,7 +12,7 @@ import numpy as np
 
 from ._couplings import CouplingTable
 from ._fk import _in_wrist_frame, _mirror_z
-from ._lm import HAND_GROUPS, ArrowProblem, Damping, hand_angles, hand_blocks, solve_arrow
+from ._lm import HAND_GROUPS, ArrowProblem, Damping, computed_once, hand_angles, hand_blocks, solve_arrow
 from ._markers import _cross, _finger_point_columns, _joint_velocities
 from ._names import FINGER_SLICES, FINGERS, joint_index
 
@@ -148,7 +148,7 @@ def _half_squares(r, prior_term, coupling_term, pw2, cw2):
     return 0.5 * (r + pw2 * prior_term + cw2 * coupling_term)
 
 
-def _fingertip_problem(geo, pw, C, c_off, cw, side, rw=None):
+def _fingertip_problem(geo, pw, C, c_off, cw, side, rw=None, live=True):
     """Fingertip positions, ``w_f (p_f(q) - t_f)``, and with a rotation weight ``rw``
     (poses) ``w_f rw vee(R_t^T R_f - R_f^T R_t) / 2``, with analytic Jacobians. Data (batch
     last): targets ``(5, 3, N)``, weights ``(5, N)``, prior ``(24, N)``, and for poses the
@@ -156,7 +156,9 @@ def _fingertip_problem(geo, pw, C, c_off, cw, side, rw=None):
 
     The rotation rows' derivative: ``dE/dq_j = R_t^T [w_j]x R`` (``E = R_t^T R``, ``w_j``
     the joint's angular velocity), whose entry ``(a, b)`` is ``w_j . (R_b x T_a)``
-    (columns of ``R`` and ``R_t``): three vectors per finger, dotted with each ``w_j``."""
+    (columns of ``R`` and ``R_t``): three vectors per finger, dotted with each ``w_j``.
+    ``live``: a traced true bool (``_lm.computed_once``: each group's entries are computed
+    into buffers, then stacked)."""
     pose_mode = rw is not None
     pw2, cw2 = pw * pw, cw * cw
     CtC = C.T @ C
@@ -207,15 +209,23 @@ def _fingertip_problem(geo, pw, C, c_off, cw, side, rw=None):
         cres = C @ _q_rows(blocks) - off  # (m, N)
         ctg = C.T @ cres  # (24, N)
         out = []
-        for g, x in zip(groups, blocks):
+
+        def entries(g, x, d, cres, ctg):  # J^T r, the upper triangle of J^T J, the cost: lists
             kind, fi, nj, idx, L, B, touch, Cg = g
             rows = [x[:, i] for i in range(nj)]
             r, J = evaluate(g, rows, d)
             grad = [sum(J[m][i] * r[m] for m in range(len(r))) + pw2 * (rows[i] - prior[idx[:, i]]) + cw2 * ctg[idx[:, i]]
                     for i in range(nj)]
-            H = [[sum(J[m][i] * J[m][j] for m in range(len(r))) + cw2 * _col(CtC[idx[:, i], idx[:, j]])
-                  + (pw2 if i == j else 0.0) for j in range(nj)] for i in range(nj)]
-            cost = block_cost(g, r, rows, jnp.broadcast_to(cres[None], (len(fi),) + cres.shape), d)
+            H = {(i, j): sum(J[m][i] * J[m][j] for m in range(len(r))) for i in range(nj) for j in range(i, nj)}
+            return grad, H, block_cost(g, r, rows, jnp.broadcast_to(cres[None], (len(fi),) + cres.shape), d)
+
+        for g, x in zip(groups, blocks):
+            idx, nj = g[3], g[2]
+            # computed into buffers, then stacked: a stack of entries computed in it is a
+            # concatenating fusion that XLA's CPU back end emits as scalar code
+            grad, H, cost = computed_once(live, lambda x, d, cres, ctg, g=g: entries(g, x, d, cres, ctg), x, d, cres, ctg)
+            H = [[H[min(i, j), max(i, j)] + cw2 * _col(CtC[idx[:, i], idx[:, j]]) + (pw2 if i == j else 0.0)
+                  for j in range(nj)] for i in range(nj)]
             out.append((jnp.stack(grad, 1), jnp.zeros(x.shape[:1] + (0,) + x.shape[1:], x.dtype),
                         jnp.stack([jnp.stack(h, 1) for h in H], 1), cost))
         n = blocks[0].shape[-1]

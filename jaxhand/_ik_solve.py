@@ -230,7 +230,7 @@ def _solve_jit(theta, q_given, given, present, pose_mode, ratios, iterations, to
 
     def solver(th, q0, n_steps):
         g_, p_, r_, w_, pr_, pw_, rw_, C_, co_, cw_, lo_, hi_, side_ = th
-        problem = _fingertip_problem(g_, pw_, C_, co_, cw_, side_, rw_ if pose_mode else None)
+        problem = _fingertip_problem(g_, pw_, C_, co_, cw_, side_, rw_ if pose_mode else None, n_steps >= 0)
         return _lm(problem, (p_, w_, pr_, r_) if pose_mode else (p_, w_, pr_), q0, lo_, hi_, n_steps)
 
     q, iters, stationary = _optimum(pose_mode, solver, theta, q_start, iterations)

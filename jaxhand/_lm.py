@@ -138,24 +138,29 @@ def cholesky_solve_rows(L, b):
 
 
 def chol_solve_rows(A, b):
-    """Unrolled Cholesky solve on nested lists of equal-shape arrays: ``A[i][j]``, ``b[i]``."""
+    """Unrolled Cholesky solve on nested lists of equal-shape arrays: ``A[i][j]`` (only its
+    lower triangle, ``j <= i``, is read: it may be given alone), ``b[i]``."""
     return cholesky_solve_rows(cholesky_rows(A), b)
 
 
-def _member_gram(a, b):
-    """``sum_members a^T b`` per element, batch last: ``(c, p, m, N), (c, q, m, N) -> (p, q,
-    N)``, summed over the members and the rows.
+def _member_gram_lower(a, b):
+    """The lower triangle of ``sum_members a^T b`` per element, batch last: ``(c, p, m,
+    N), (c, p, m, N) ->`` nested lists ``[i][j <= i]`` of ``(N,)``, summed over the
+    members and the rows (for a symmetric product such as ``B^T D^-1 B``).
 
-    One product and one reduction per entry: XLA vectorises each over the batch. (The
-    broadcast form, ``a[:, None] * b[None]`` reduced over ``m``, measured 5x slower, and
-    XLA 0.10's CPU back end miscompiled it for ``a^T a`` with a unit member axis at batch
-    16 in float32: garbage, different from run to run.)"""
-    return jnp.stack([jnp.stack([small_sum(a[:, i] * b[:, j], (0, 1)) for j in range(b.shape[1])]) for i in range(a.shape[1])])
+    One product and one unrolled sum per entry, kept as lists: XLA vectorises each over the
+    batch, where a stacked ``(p, p, N)`` is a concatenating fusion that it emits as scalar
+    code (measured: a tenth of a keypoint step). (The broadcast form, ``a[:, None] *
+    b[None]`` reduced over ``m``, measured 5x slower, and XLA 0.10's CPU back end
+    miscompiled it for ``a^T a`` with a unit member axis at batch 16 in float32: garbage,
+    different from run to run.)"""
+    return [[small_sum(a[:, i] * b[:, j], (0, 1)) for j in range(i + 1)] for i in range(a.shape[1])]
 
 
 def _member_gram_vec(a, v):
-    """``sum_members a^T v`` per element, batch last: ``(c, p, m, N), (c, m, N) -> (p, N)``."""
-    return jnp.stack([small_sum(a[:, i] * v, (0, 1)) for i in range(a.shape[1])])
+    """``sum_members a^T v`` per element, batch last: ``(c, p, m, N), (c, m, N) ->`` ``p``
+    arrays ``(N,)``."""
+    return [small_sum(a[:, i] * v, (0, 1)) for i in range(a.shape[1])]
 
 
 def _diag(M):
@@ -274,7 +279,8 @@ def _step(g_s, A, parts, mu, mu_blocks, eps, live):
     p = g_s.shape[0]
     eps = jnp.asarray((1e-12 if dtype == jnp.float64 else 1e-7) if eps is None else eps, dtype)
     S = _with_diag(A, mu[None] * (_diag(A) + eps)) if p else A
-    rhs = g_s
+    S = [[S[i, j] for j in range(i + 1)] for i in range(p)]  # lower triangle, as lists
+    rhs = [g_s[i] for i in range(p)]
     ys = []
     for (g_k, B, D, free, diag_D), mu_k in zip(parts, mu_blocks):
         # per member (axis 0): frozen parameters get a unit row and column
@@ -284,12 +290,13 @@ def _step(g_s, A, parts, mu, mu_blocks, eps, live):
         sol = computed_once(live, jax.vmap(_spd_solve_columns), Dd, jnp.concatenate([Bf, (g_k * free)[:, None]], 1))  # (c, p + 1, n, N)
         Y, y = sol[:, :p], sol[:, p]
         if p:
-            S = S - _member_gram(Bf, Y)  # over members and block parameters
-            rhs = rhs - _member_gram_vec(Bf, y)
+            gram, gv = _member_gram_lower(Bf, Y), _member_gram_vec(Bf, y)  # over members and block parameters
+            S = [[S[i][j] - gram[i][j] for j in range(i + 1)] for i in range(p)]
+            rhs = [rhs[i] - gv[i] for i in range(p)]
         ys.append((Y, y, free))
     if not p:  # independent blocks
         return g_s, [-y * free for _Y, y, free in ys]
-    ds = computed_once(live, lambda S, rhs: -_spd_solve_columns(0.5 * (S + jnp.swapaxes(S, 0, 1)), rhs[None])[0], S, rhs)
+    ds = computed_once(live, lambda S, rhs: -jnp.stack(chol_solve_rows(S, rhs)), S, rhs)
     dx = [-(y + small_sum(Y * ds[None, :, None], 1)) * free for Y, y, free in ys]
     return ds, dx
 
