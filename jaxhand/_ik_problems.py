@@ -1,8 +1,10 @@
-"""``solve_ik``'s two modes as problems of jaxhand's one LM core (``_lm.solve_arrow``,
-block-Jacobi), and the cost of one hand that the implicit derivative differentiates.
+"""``solve_ik``'s two modes as one problem of jaxhand's one LM core (``_lm.solve_arrow``,
+block-Jacobi: ``_fingertip_problem``), and the cost of one hand that the implicit
+derivative differentiates by autodiff (``_hand_cost``, also the tests' oracle for the
+problem's analytic normal equations).
 
-Both read the one closed form of the chains (``_fk``'s frames; the position mode's
-Jacobian columns by ``_markers._joint_velocities``)."""
+Both read the one closed form of the chains (``_fk``'s frames; the Jacobian columns by
+``_markers._joint_velocities``, the rotation rows from the same joint axes)."""
 
 from __future__ import annotations
 

@@ -11,8 +11,10 @@ damping, active set for joints at a limit, unrolled Cholesky step and stationari
 measure as the keypoint and marker solvers): each iteration is a damped step per finger,
 accepted or rejected per finger, limits held by construction (projection, never clamping
 afterwards); a fixed number of iterations, all elementwise over the batch, so one slow
-element never holds up the others. Positions bring analytic Jacobians (the chain's joint axes), batch last;
-poses forward-mode ones per finger. A finger off target whose gradient is orthogonal to
+element never holds up the others. Both modes are one problem with analytic Jacobians,
+batch last: the tip's velocity under each joint (the chain's joint axes) and, for poses,
+the rotation rows from the joints' angular velocities (``_ik_problems._fingertip_problem``).
+A finger off target whose gradient is orthogonal to
 its residual (``STATIONARY_COSINE``) is stationary: the element is then unreachable, in
 both modes alike. A closed-form seed (the planar chain under the coupling ratio, or
 analytic IK for poses) starts it close.
