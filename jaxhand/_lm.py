@@ -82,6 +82,9 @@ def small_sum(x, axis):
     axes = sorted((axis,) if isinstance(axis, int) else tuple(axis), reverse=True)
     for a in axes:
         a = a % x.ndim
+        if x.shape[a] == 0:
+            x = jnp.sum(x, a)
+            continue
         parts = [jax.lax.index_in_dim(x, i, a, keepdims=False) for i in range(x.shape[a])]
         x = parts[0]
         for p in parts[1:]:

@@ -272,6 +272,35 @@ def test_implicit_derivative_matches_finite_differences(geometry, rng, mode):
         np.testing.assert_allclose(dq[free], fd[free], rtol=2e-3, atol=1e-3 if i is not None else 1e-2, err_msg=str(i))
 
 
+@given(st.lists(st.integers(0, 4), min_size=1, max_size=4), st.data())
+def test_the_core_short_sums_are_plain_sums(shape, data):
+    """``_lm.small_sum`` (unrolled adds) equals ``jnp.sum`` over any axes, empty ones too."""
+    from jaxhand._lm import small_sum
+
+    x = np.random.default_rng(len(shape)).normal(size=shape)
+    axes = tuple(sorted(data.draw(st.sets(st.integers(0, len(shape) - 1), min_size=1))))
+    np.testing.assert_allclose(small_sum(jnp.asarray(x), axes), np.sum(x, axes), rtol=1e-12, atol=1e-12)
+
+
+def test_computed_once_is_the_function_jitted_and_differentiated():
+    """``_lm.computed_once`` (the function as a cond branch on a traced flag) gives the
+    function's values and derivatives, pytrees with None leaves included."""
+    from jaxhand._lm import computed_once
+
+    x = np.random.default_rng(0).normal(size=(3, 5))
+
+    def fn(a, d):
+        return {"s": jnp.sin(a) * d["k"], "t": [a * a, None]}
+
+    def once(a):
+        out = computed_once(jnp.max(jnp.abs(a), initial=0.0) >= 0, fn, a, {"k": 2.0})  # traced: a real cond
+        return jnp.sum(out["s"]) + jnp.sum(out["t"][0])
+
+    a = jnp.asarray(x)
+    np.testing.assert_allclose(jax.jit(once)(a), np.sum(2 * np.sin(x)) + np.sum(x * x), rtol=1e-12)
+    np.testing.assert_allclose(jax.jit(jax.grad(once))(a), 2 * np.cos(x) + 2 * x, rtol=1e-12)
+
+
 @pytest.mark.parametrize("mode", ["positions", "poses"])
 @pytest.mark.parametrize("side", ["right", "left"])
 def test_the_solver_normal_equations_match_autodiff_of_the_reference_cost(rng, mode, side):

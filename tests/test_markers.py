@@ -176,7 +176,7 @@ def test_point_solver_normal_equations_are_the_jacobians(kind):
     - o)``) and wrist-frame sums; here they are checked against forward-mode Jacobians of
     the plain residual built on the public model, frame by frame, with missing points,
     weights and a prior, for both hands, and in float32 at a batch of 16 (where XLA 0.10
-    miscompiled an earlier, broadcast form of these sums: _lm._member_gram)."""
+    miscompiled an earlier, broadcast form of these sums: _lm._member_gram_lower)."""
     programs = {}  # one program for both hands: the side is a traced sign, as in the solvers
     for side in ("right", "left"):
         _check_normal_equations(kind, side, programs, also_float32=side == "right")
