@@ -356,13 +356,12 @@ def _seed(thumb_lengths, finger_lengths, bases, side, y, w, prior, lower, upper)
     """One frame: closed-form wrist pose and angles (see the module docstring)."""
     rest = _keypoints_from_angles(thumb_lengths, finger_lengths, bases, prior, side)
     present = w > 0
-    wp = w[PALM_POINTS]
-    # fewer than 3 palm points: all points against the resting hand (a rough start)
-    enough = jnp.sum(wp > 0) >= 3
-    R_p, t_p = _kabsch(rest[PALM_POINTS], y[PALM_POINTS], wp)
-    R_a, t_a = _kabsch(rest, y, w)
-    R = jnp.where(enough, R_p, R_a)
-    t = jnp.where(enough, t_p, t_a)
+    # the palm points against the resting hand's; fewer than 3 of them: all points (a
+    # rough start). One weighted fit either way (one 3x3 SVD per frame, not two)
+    palm = np.zeros(N_KEYPOINTS, bool)
+    palm[PALM_POINTS] = True
+    enough = jnp.sum(w[PALM_POINTS] > 0) >= 3
+    R, t = _kabsch(rest, y, jnp.where(enough & ~palm, 0.0, w))
     p_wrist = (y - t[None]) @ R  # R^T (y - t): the points in the wrist frame
     mirror = _mirror_vector(side, y.dtype)
     q = prior
