@@ -358,10 +358,8 @@ def _seed(thumb_lengths, finger_lengths, bases, side, y, w, prior, lower, upper)
     present = w > 0
     # the palm points against the resting hand's; fewer than 3 of them: all points (a
     # rough start). One weighted fit either way (one 3x3 SVD per frame, not two)
-    palm = np.zeros(N_KEYPOINTS, bool)
-    palm[PALM_POINTS] = True
     enough = jnp.sum(w[PALM_POINTS] > 0) >= 3
-    R, t = _kabsch(rest, y, jnp.where(enough & ~palm, 0.0, w))
+    R, t = _kabsch(rest, y, jnp.where(enough & ~np.isin(np.arange(N_KEYPOINTS), PALM_POINTS), 0.0, w))
     p_wrist = (y - t[None]) @ R  # R^T (y - t): the points in the wrist frame
     mirror = _mirror_vector(side, y.dtype)
     q = prior

@@ -15,7 +15,7 @@ import numpy as np
 from ._couplings import CouplingTable
 from ._fk import _in_wrist_frame, _mirror_z
 from ._lm import HAND_GROUPS, ArrowProblem, Damping, computed_once, hand_angles, hand_blocks, solve_arrow
-from ._markers import _cross, _finger_point_columns, _joint_velocities
+from ._markers import _base_rotated, _cross, _finger_point_columns, _joint_axis, _joint_velocities
 from ._names import FINGER_SLICES, FINGERS, joint_index
 
 _SL = [FINGER_SLICES[f] for f in FINGERS]
@@ -112,12 +112,10 @@ def _tip_and_jacobian_group(kind, L, B, rows, side, rotations=False):
     if not rotations:
         return tips[0], J
     R, _p = _in_wrist_frame(base, chain[nj - 1][0], chain[nj - 1][1], side)
-    zero = jnp.zeros_like(rows[0])
     omega = []
     for j in range(nj):
-        a = [zero, zero, zero + 1] if j == 0 else [chain[j - 1][0][r][2] for r in range(3)]
-        a = [_mirror_z(a[0], side), _mirror_z(a[1], side), a[2]]  # side S a (S flips z)
-        omega.append([base[r, 0] * a[0] + base[r, 1] * a[1] + base[r, 2] * a[2] for r in range(3)])
+        a, _origin = _joint_axis(chain, j, jnp.zeros_like(rows[0]))
+        omega.append(_base_rotated(base, [_mirror_z(a[0], side), _mirror_z(a[1], side), a[2]]))  # B (side S a)
     return tips[0], J, R, omega
 
 
@@ -177,10 +175,12 @@ def _fingertip_problem(geo, pw, C, c_off, cw, side, rw=None, live=True):
         kind, fi, nj, idx, L, B, touch, Cg = g
         pos, w = d[0], d[1]
         wf = w[fi]
+        p, J, *rotation = _tip_and_jacobian_group(kind, L, B, rows, side, rotations=pose_mode)
+        r = [wf * (p[m] - pos[fi, m]) for m in range(3)]
+        Jr = [[wf * J[m][i] for i in range(nj)] for m in range(3)]
         if not pose_mode:
-            p, J = _tip_and_jacobian_group(kind, L, B, rows, side)
-            return [wf * (p[m] - pos[fi, m]) for m in range(3)], [[wf * J[m][i] for i in range(nj)] for m in range(3)]
-        p, J, R, omega = _tip_and_jacobian_group(kind, L, B, rows, side, rotations=True)
+            return r, Jr
+        R, omega = rotation
         T = d[3][fi]  # (F, 3, 3, N)
         half = 0.5 * rw * wf
         Rc = [[R[k][b] for k in range(3)] for b in range(3)]  # columns
@@ -194,10 +194,8 @@ def _fingertip_problem(geo, pw, C, c_off, cw, side, rw=None, live=True):
             return [half * (u[k] - v[k]) for k in range(3)]
 
         pairs = ((2, 1), (0, 2), (1, 0))  # vee(E - E^T) / 2
-        r = [wf * (p[m] - pos[fi, m]) for m in range(3)] + [half * (E(a, b) - E(b, a)) for a, b in pairs]
-        Vs = [V(a, b) for a, b in pairs]
-        Jr = [[wf * J[m][i] for i in range(nj)] for m in range(3)] + \
-             [[v[0] * om[0] + v[1] * om[1] + v[2] * om[2] for om in omega] for v in Vs]
+        r += [half * (E(a, b) - E(b, a)) for a, b in pairs]
+        Jr += [[v[0] * om[0] + v[1] * om[1] + v[2] * om[2] for om in omega] for v in (V(a, b) for a, b in pairs)]
         return r, Jr
 
     def block_cost(g, r, rows, cres, d):  # (F, N); cres (F, m, N): the coupling rows seen by each chain
@@ -207,13 +205,13 @@ def _fingertip_problem(geo, pw, C, c_off, cw, side, rw=None, live=True):
                              jnp.einsum("fm,fmn->fn", touch, cres * cres), pw2, cw2)
 
     def normal_equations(s, blocks, d):
-        prior = d[2]
         cres = C @ _q_rows(blocks) - off  # (m, N)
         ctg = C.T @ cres  # (24, N)
         out = []
 
         def entries(g, x, d, cres, ctg):  # J^T r, the upper triangle of J^T J, the cost: lists
             kind, fi, nj, idx, L, B, touch, Cg = g
+            prior = d[2]
             rows = [x[:, i] for i in range(nj)]
             r, J = evaluate(g, rows, d)
             grad = [sum(J[m][i] * r[m] for m in range(len(r))) + pw2 * (rows[i] - prior[idx[:, i]]) + cw2 * ctg[idx[:, i]]

@@ -74,16 +74,25 @@ def _joint_velocities(chain, point, upto, base, side):
     joint: joint ``j`` turns about the z axis of frame ``j - 1`` (the base's for ``j = 0``)
     through its origin, so ``z x (P - o)``, then the mirror and the base's rotation
     (``base[r, c]``). The Jacobian columns of every jaxhand solver."""
-    zero = jnp.zeros_like(point[0])
-    one = zero + 1
     out = []
     for j in range(upto + 1):
-        axis, origin = ([zero, zero, one], [zero, zero, zero]) if j == 0 else \
-            ([chain[j - 1][0][r][2] for r in range(3)], chain[j - 1][1])
+        axis, origin = _joint_axis(chain, j, jnp.zeros_like(point[0]))
         v = _cross(axis, [point[a] - origin[a] for a in range(3)])
-        v = [v[0], v[1], _mirror_z(v[2], side)]  # S v for a left hand
-        out.append([base[r, 0] * v[0] + base[r, 1] * v[1] + base[r, 2] * v[2] for r in range(3)])
+        out.append(_base_rotated(base, [v[0], v[1], _mirror_z(v[2], side)]))  # B S v
     return out
+
+
+def _joint_axis(chain, j, zero):
+    """Joint ``j``'s axis and a point on it in chain coordinates: the z axis and origin of
+    DH frame ``j - 1`` (the base's for ``j = 0``), as 3-lists."""
+    if j == 0:
+        return [zero, zero, zero + 1], [zero, zero, zero]
+    return [chain[j - 1][0][r][2] for r in range(3)], chain[j - 1][1]
+
+
+def _base_rotated(base, v):
+    """``v`` (a 3-list) rotated by the base's rotation ``base[r, c]``."""
+    return [base[r, 0] * v[0] + base[r, 1] * v[1] + base[r, 2] * v[2] for r in range(3)]
 
 
 def _finger_points(f, lengths, base, qf, side, frames, offsets=None):
