@@ -7,11 +7,13 @@ import jax
 import numpy as np
 
 
-# eager batches above CHUNK_ROWS run in chunks of it, the last padded to it: one program
-# for every large batch, bounded memory, a working set that stays in the CPU's caches
-# (solve_ik positions: 117 k hands/s at 8,192, 73 k/s at 131,072), and less padding than
-# the next power of two (1e5 elements: 106,496 of work instead of 131,072)
+# eager batches above CHUNK_ROWS run in chunks of it: bounded memory, a working set that
+# stays in the CPU's caches (solve_ik positions: 117 k hands/s at 8,192, 73 k/s at
+# 131,072); the last chunk is padded to its own bucket, at least TAIL_ROWS (padding it to
+# a whole chunk made 1e4 keypoint frames 16,384 frames of work), so a large batch runs
+# one program and at most one of the small buckets, which serve small batches too
 CHUNK_ROWS = 8192
+TAIL_ROWS = CHUNK_ROWS // 8
 
 
 def bucket_size(n: int) -> int:
@@ -19,10 +21,20 @@ def bucket_size(n: int) -> int:
     return 1 << max(int(n) - 1, 0).bit_length()
 
 
+def tail_size(n: int, chunk: int = CHUNK_ROWS) -> int:
+    """The padded size of the last of an eager batch's chunks (``n % chunk`` rows of
+    ``n > chunk``): its bucket, at least ``chunk // 8``; 0 where chunks divide ``n``."""
+    tail = int(n) % chunk
+    return max(bucket_size(tail), chunk // 8) if tail else 0
+
+
 def padded_size(n: int) -> int:
     """The padded size of an eager batch of ``n``: ``bucket_size(n)`` up to
-    ``CHUNK_ROWS``, a multiple of ``CHUNK_ROWS`` above it (run in chunks of it)."""
-    return bucket_size(n) if n <= CHUNK_ROWS else -(-int(n) // CHUNK_ROWS) * CHUNK_ROWS
+    ``CHUNK_ROWS``; above it whole chunks of ``CHUNK_ROWS`` and the rest padded to
+    ``tail_size`` (1e4 elements: 8,192 + 2,048; 1e5: 12 x 8,192 + 2,048)."""
+    if n <= CHUNK_ROWS:
+        return bucket_size(n)
+    return int(n) // CHUNK_ROWS * CHUNK_ROWS + tail_size(n)
 
 
 def pad_rows(x, m: int, fill=None, xp=np):
@@ -39,8 +51,8 @@ def pad_rows(x, m: int, fill=None, xp=np):
 
 def in_chunks(call, m: int, size: int = CHUNK_ROWS):
     """``call(rows)`` for each ``slice`` of ``size`` rows of an eager batch of ``m`` (the
-    last one shorter where ``m`` is not a multiple), its outputs (a tuple) concatenated
-    in NumPy: one compiled program for every large batch."""
+    last one shorter where ``m`` is not a multiple: ``padded_size`` makes it a bucket),
+    its outputs (a tuple) concatenated in NumPy."""
     parts = [call(slice(i, i + size)) for i in range(0, m, size)]
     return tuple(np.concatenate([np.asarray(p[k]) for p in parts]) for k in range(len(parts[0])))
 

@@ -116,9 +116,9 @@ def _bucketed(leaves, y, w, pr, s0, qs, consts, side, layout, seed, warm, steps,
     arguments shared by the batch. ``warm`` (start at ``s0``, ``qs`` instead of the seed)
     and ``steps`` are traced: one program serves cold and warm starts and both passes."""
     n = y.shape[0]
-    if xp is np and n > CHUNK:
+    if xp is np and n > CHUNK:  # whole chunks, the last one padded to its bucket (tail_size)
         return in_chunks(lambda r: _bucketed(leaves, y[r], w[r], pr[r], s0[r], qs[r], consts, side, layout, seed, warm,
-                                             steps, CHUNK, xp), n, CHUNK)
+                                             steps, max(at_least, CHUNK // 8), xp), n, CHUNK)
     m = bucket_size(max(n, at_least))
 
     def pad(x):

@@ -200,7 +200,7 @@ def _solve_ik(geometry, targets, start_given, *, mask, weights, q0, prior, prior
     scalars = (np.asarray(int(iterations), np.int32), np.asarray(tol_mm, dtype))
     if m <= CHUNK_ROWS:
         res = _solve_jit(theta, q_start, given, present, pose_mode, ratios, *scalars)
-    else:  # eagerly, chunks of CHUNK_ROWS through one program (the elements are independent)
+    else:  # eagerly, chunks of CHUNK_ROWS, the last one a bucket (the elements are independent)
         res = in_chunks(lambda rows: _solve_jit(tuple(x[rows] if k in _PER_ELEMENT else x for k, x in enumerate(theta)),
                                                 q_start[rows], given, present[rows], pose_mode, ratios, *scalars), m)
     tails = ((24,), (), (), (), (5,))
