@@ -279,17 +279,11 @@ def _problem(side, frames, live):
             total = total + small_sum(sums.cost, 0)
         return total
 
-    def normal_equations(s, blocks, d):
-        R, t = _rotation(s), s[9:]
-        acc = shared_sums(d, R, t)
-        groups = []
-        for g, x in enumerate(blocks):
-            sums, g_k, D, b_rot, b_t = jax.vmap(lambda xm, dm, g=g: block(g, xm, dm, R, t, True))(x, d["blocks"][g])
+    def shared_rows(acc, group_sums, R):
+        """The wrist pose's rows ``(g_s, A)`` as lists of ``(N,)`` entries, from the sums
+        over the palm's points (``acc``) and each group's members."""
+        for sums in group_sums:
             acc = jax.tree_util.tree_map(lambda a, b: a + small_sum(b, 0), acc, sums)
-            # the block's shared rows: R (sum w P x dP) and R (sum w dP), rotation then translation
-            rot = lambda v: small_sum(R[None, None] * v[:, :, None], 3)  # noqa: E731  (c, n, 3, N) -> R v
-            Bk = jnp.moveaxis(jnp.concatenate([rot(b_rot), rot(b_t)], 2), 2, 1)  # (c, 6, n, N)
-            groups.append((g_k, Bk, D))
         Rrow = lambda v: [_dot([R[a, 0], R[a, 1], R[a, 2]], v) for a in range(3)]  # noqa: E731  R v
         M = acc.M
         Mf = [[M[0], M[1], M[2]], [M[1], M[3], M[4]], [M[2], M[4], M[5]]]
@@ -300,9 +294,22 @@ def _problem(side, frames, live):
         A_rt = [[zero, -c[2], c[1]], [c[2], zero, -c[0]], [-c[1], c[0], zero]]  # [R m]x
         A_tt = [[acc.W if a == b else zero for b in range(3)] for a in range(3)]
         rows = [A_rr[a] + A_rt[a] for a in range(3)] + [[A_rt[b][a] for b in range(3)] + A_tt[a] for a in range(3)]
-        A = jnp.stack([jnp.stack(r) for r in rows])
-        g_s = jnp.stack(Rrow(acc.g_rot) + Rrow(acc.g_t))
-        return g_s, A, groups
+        return Rrow(acc.g_rot) + Rrow(acc.g_t), rows
+
+    def normal_equations(s, blocks, d):
+        R, t = _rotation(s), s[9:]
+        group_sums, groups = [], []
+        for g, x in enumerate(blocks):
+            sums, g_k, D, b_rot, b_t = jax.vmap(lambda xm, dm, g=g: block(g, xm, dm, R, t, True))(x, d["blocks"][g])
+            group_sums.append(sums)
+            # the block's shared rows: R (sum w P x dP) and R (sum w dP), rotation then translation
+            rot = lambda v: small_sum(R[None, None] * v[:, :, None], 3)  # noqa: E731  (c, n, 3, N) -> R v
+            Bk = jnp.moveaxis(jnp.concatenate([rot(b_rot), rot(b_t)], 2), 2, 1)  # (c, 6, n, N)
+            groups.append((g_k, Bk, D))
+        # the entries into buffers, then stacked (else each of the Schur complement's
+        # entries recomputes the sums and R M R^T it reads, in scalar concatenating fusions)
+        g_s, rows = computed_once(live, shared_rows, shared_sums(d, R, t), group_sums, R)
+        return jnp.stack(g_s), jnp.stack([jnp.stack(r) for r in rows]), groups
 
     return ArrowProblem(normal_equations, cost, _retract, 6, HAND_GROUPS)
 
@@ -405,6 +412,33 @@ def _palm_seed(y, w, prior, shared_model, layout, model_at_prior):
     return jnp.concatenate([jnp.where(enough, R_p, R_a).ravel(), jnp.where(enough, t_p, t_a)]), prior
 
 
+def _norm3(v):
+    """``|v|`` over the last axis (3): a reduction over it goes to YNNPACK, slower."""
+    return jnp.sqrt(small_sum(v * v, -1))
+
+
+def _median_present(x, present):
+    """``np.nanmedian`` of each row of ``x (N, m)`` over its ``present`` entries (NaN
+    for a row without any), exactly, from each entry's rank among them: ``jnp.nanmedian``
+    sorts the rows (12 ms of a 350 ms keypoint solve of 8,192 frames, measured)."""
+    v = jnp.where(present, x, jnp.inf).T  # (m, N): absent entries rank last
+    m = v.shape[0]
+    # rank_i: how many entries come before i (smaller, or equal and earlier)
+    rank = [sum([(v[j] <= v[i]).astype(jnp.int32) for j in range(i)]
+                + [(v[j] < v[i]).astype(jnp.int32) for j in range(i + 1, m)], jnp.zeros(v.shape[1:], jnp.int32))
+            for i in range(m)]
+    count = jnp.sum(present, -1)
+
+    def at_rank(r):
+        out = v[0]
+        for i in range(1, m):
+            out = jnp.where(rank[i] == r, v[i], out)
+        return out
+
+    middle = 0.5 * (at_rank((count - 1) // 2) + at_rank(count // 2))
+    return jnp.where(count > 0, middle, jnp.nan)
+
+
 @functools.partial(jit, static_argnames=("layout", "seed"))
 def _solve_jit(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, prior_weight, lower, upper, poor_fit_mm,
                shared_model, offsets, warm, max_steps, side, *, layout, seed):
@@ -433,13 +467,13 @@ def _solve_jit(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, prior_
     R = sol.shared[:, :9].reshape(-1, 3, 3)
     t = sol.shared[:, 9:]
     model = jnp.einsum("nij,nkj->nki", R, _layout_points(*leaves, q, side, layout, shared_model, offsets)) + t[:, None]
-    resid = jnp.where(present, jnp.linalg.norm(model - y0, axis=-1) * 1000.0, jnp.nan)
-    median = jnp.nanmedian(resid, axis=-1)
+    resid = jnp.where(present, _norm3(model - y0) * 1000.0, jnp.nan)
+    median = _median_present(resid, present)
     # a frame that cannot be a hand in metres: too few points, or bones of implausible size
     n_present = jnp.sum(present, -1)
     # its extent: the largest distance of a point from the points' centroid (a hand: 5-25 cm)
     centroid = jnp.sum(y0, 1) / jnp.maximum(n_present, 1)[:, None].astype(dtype)
-    extent = jnp.max(jnp.where(present, jnp.linalg.norm(y0 - centroid[:, None], axis=-1), 0.0), -1)
+    extent = jnp.max(jnp.where(present, _norm3(y0 - centroid[:, None]), 0.0), -1)
     sane = (n_present >= MIN_POINTS) & (extent < 0.5) & (extent > 0.01)
     code = jnp.where(~sane, INVALID_INPUT,
                      jnp.where(median > poor_fit_mm, UNREACHABLE, sol.result))
