@@ -220,7 +220,7 @@ def _solve_jit(theta, q_given, given, present, pose_mode, ratios, iterations, to
 
     def seed(_):
         if not pose_mode:
-            return _seed_from_positions(geo, pos, pr, lower, upper, side, ratios)
+            return _seed_from_positions(geo, pos, lower, upper, side, ratios, iterations >= 0)
         from ._ik_analytic import _analytic_core
 
         poses = jnp.concatenate([jnp.concatenate([rot, pos[..., None]], -1),
