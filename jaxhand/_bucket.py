@@ -9,11 +9,9 @@ import numpy as np
 
 # eager batches above CHUNK_ROWS run in chunks of it: bounded memory, a working set that
 # stays in the CPU's caches (solve_ik positions: 117 k hands/s at 8,192, 73 k/s at
-# 131,072); the last chunk is padded to its own bucket, at least TAIL_ROWS (padding it to
-# a whole chunk made 1e4 keypoint frames 16,384 frames of work), so a large batch runs
-# one program and at most one of the small buckets, which serve small batches too
+# 131,072); the last chunk is padded to a whole chunk or, where that would pad the batch
+# by more than a quarter, to its own bucket (tail_size), one that small batches use too
 CHUNK_ROWS = 8192
-TAIL_ROWS = CHUNK_ROWS // 8
 
 
 def bucket_size(n: int) -> int:
@@ -23,15 +21,20 @@ def bucket_size(n: int) -> int:
 
 def tail_size(n: int, chunk: int = CHUNK_ROWS) -> int:
     """The padded size of the last of an eager batch's chunks (``n % chunk`` rows of
-    ``n > chunk``): its bucket, at least ``chunk // 8``; 0 where chunks divide ``n``."""
+    ``n > chunk``; 0 where chunks divide ``n``): a whole chunk where that pads the batch
+    by less than a quarter (one program for the batch: 1e5 elements are 106,496 of
+    work), else its own bucket, at least ``chunk // 8`` (1e4: 8,192 + 2,048 instead of
+    16,384, at the price of a second program to compile)."""
     tail = int(n) % chunk
-    return max(bucket_size(tail), chunk // 8) if tail else 0
+    if not tail:
+        return 0
+    return chunk if 4 * (chunk - tail) <= n else max(bucket_size(tail), chunk // 8)
 
 
 def padded_size(n: int) -> int:
     """The padded size of an eager batch of ``n``: ``bucket_size(n)`` up to
     ``CHUNK_ROWS``; above it whole chunks of ``CHUNK_ROWS`` and the rest padded to
-    ``tail_size`` (1e4 elements: 8,192 + 2,048; 1e5: 12 x 8,192 + 2,048)."""
+    ``tail_size`` (1e4 elements: 8,192 + 2,048; 1e5: 13 x 8,192)."""
     if n <= CHUNK_ROWS:
         return bucket_size(n)
     return int(n) // CHUNK_ROWS * CHUNK_ROWS + tail_size(n)

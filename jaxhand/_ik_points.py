@@ -33,7 +33,7 @@ from jaxtyping import ArrayLike, Real
 from ._compile import jit
 from ._fk import _mirror_vector, side_sign
 from ._geometry import HandGeometry, check_geometry
-from ._bucket import CHUNK_ROWS, bucket_size, in_chunks, pad_rows, shaped_outputs
+from ._bucket import CHUNK_ROWS, bucket_size, in_chunks, pad_rows, shaped_outputs, tail_size
 from ._keypoints import (
     KEYPOINT_INDEX,
     KEYPOINT_LAYOUT,
@@ -116,9 +116,10 @@ def _bucketed(leaves, y, w, pr, s0, qs, consts, side, layout, seed, warm, steps,
     arguments shared by the batch. ``warm`` (start at ``s0``, ``qs`` instead of the seed)
     and ``steps`` are traced: one program serves cold and warm starts and both passes."""
     n = y.shape[0]
-    if xp is np and n > CHUNK:  # whole chunks, the last one padded to its bucket (tail_size)
+    if xp is np and n > CHUNK:  # whole chunks, the last one padded to tail_size
+        last = tail_size(n, CHUNK)
         return in_chunks(lambda r: _bucketed(leaves, y[r], w[r], pr[r], s0[r], qs[r], consts, side, layout, seed, warm,
-                                             steps, max(at_least, CHUNK // 8), xp), n, CHUNK)
+                                             steps, max(at_least, last if r.stop > n else CHUNK), xp), n, CHUNK)
     m = bucket_size(max(n, at_least))
 
     def pad(x):
