@@ -419,9 +419,11 @@ def _norm3(v):
 
 
 def _median_present(x, present):
-    """``np.nanmedian`` of each row of ``x (N, m)`` over its ``present`` entries (NaN
-    for a row without any), exactly, from each entry's rank among them: ``jnp.nanmedian``
-    sorts the rows (12 ms of a 350 ms keypoint solve of 8,192 frames, measured)."""
+    """``np.nanmedian`` of each row of ``x (N, m)`` over its ``present`` entries that are
+    not NaN (NaN for a row without any), exactly, from each entry's rank among them:
+    ``jnp.nanmedian`` sorts the rows (12 ms of a 350 ms keypoint solve of 8,192 frames,
+    measured)."""
+    present = present & ~jnp.isnan(x)
     v = jnp.where(present, x, jnp.inf).T  # (m, N): absent entries rank last
     m = v.shape[0]
     # rank_i: how many entries come before i (smaller, or equal and earlier)

@@ -291,3 +291,22 @@ def test_fit_keypoints_command(tmp_path, capsys):
     assert main(["fit-keypoints", str(tmp_path / "k.npy"), str(out)]) == 2  # exists: needs --force
     assert "--force" in capsys.readouterr().err
     assert main(["fit-keypoints", str(tmp_path / "k.npy"), str(tmp_path / "fit.txt")]) == 2
+
+
+@given(hnp.arrays(np.float64, st.tuples(st.integers(1, 6), st.integers(1, 23)),
+                  elements=st.one_of(st.sampled_from([0.0, 1.0, 1.0, np.nan, np.inf]), st.floats(-5, 5))),
+       st.data())
+def test_the_residual_median_is_nanmedian(x, data):
+    """The solvers' per-frame median residual (exact rank selection instead of a sort)
+    equals ``np.nanmedian`` over the present entries, ties, NaN and inf included."""
+    import warnings
+
+    import jax.numpy as jnp
+
+    from jaxhand._ik_points import _median_present
+
+    present = data.draw(hnp.arrays(bool, x.shape))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # rows without any: NaN
+        expected = np.nanmedian(np.where(present, x, np.nan), axis=-1)
+    np.testing.assert_array_equal(np.asarray(_median_present(jnp.asarray(x), jnp.asarray(present))), expected)
