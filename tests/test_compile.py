@@ -6,6 +6,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 import jaxhand
 from jaxhand._compile import COMPILER_OPTIONS, _Jitted
@@ -20,6 +22,27 @@ def test_jit_uses_its_options_at_top_level_and_nests_inside_user_traces():
     np.testing.assert_allclose(jax.grad(lambda x: f(x, k=2).sum())(x), 2 * np.cos(x), rtol=1e-12)
     if COMPILER_OPTIONS:  # the top-level call compiled the program with the options
         assert isinstance(f, _Jitted) and f._fast._cache_size() == 1 and f._plain._cache_size() == 0
+
+
+@given(st.one_of(st.integers(1, 10 ** 6), st.integers(8193, 3 * 8192)))
+def test_large_batches_pad_their_last_chunk_to_a_bucket_or_a_whole_chunk(n):
+    """The eager solvers' padded batch: a bucket up to a chunk; above it whole chunks and
+    a last one padded to a whole chunk, or to its own bucket (at least 1/8 chunk) where
+    that would pad the batch by more than a quarter. So at most one chunk-sized program
+    and one smaller bucket per batch, and bounded padding."""
+    from jaxhand._bucket import CHUNK_ROWS, padded_size, tail_size
+
+    m = padded_size(n)
+    if n <= CHUNK_ROWS:
+        assert m == jaxhand.bucket_size(n)
+        return
+    last = m - n // CHUNK_ROWS * CHUNK_ROWS
+    assert last == tail_size(n) and (last == 0) == (n % CHUNK_ROWS == 0)
+    if last:
+        assert last in {jaxhand.bucket_size(k) for k in range(CHUNK_ROWS // 8, CHUNK_ROWS + 1, CHUNK_ROWS // 8)}
+        own = max(jaxhand.bucket_size(n % CHUNK_ROWS), CHUNK_ROWS // 8)
+        assert last == (CHUNK_ROWS if CHUNK_ROWS - n % CHUNK_ROWS <= n / 4 else own) >= n % CHUNK_ROWS
+    assert padded_size(10_000) == 8192 + 2048 and padded_size(100_000) == 13 * 8192
 
 
 def test_library_solvers_run_inside_a_user_jit():

@@ -120,7 +120,7 @@ def test_solver_reports_each_frame(monkeypatch):
     assert np.isnan(np.asarray(sol.q)[[1, 2, 4]]).all() and np.isfinite(np.asarray(sol.q)[[0, 3, 5]]).all()
     assert np.isnan(np.asarray(sol.residual_mm)[3, [2, 7, 11]]).all()
     np.testing.assert_allclose(np.asarray(sol.q)[3], q[3], atol=1e-3)
-    # a large batch runs in chunks, the last padded to a whole chunk (here: chunks of 64)
+    # a large batch runs in chunks, the last padded to a bucket (here: chunks of 64, 64 + 36)
     from jaxhand import _ik_points
 
     more = np.concatenate([y, _synthetic(36, seed=5)[2]])
