@@ -52,6 +52,7 @@ from ._lm import (
     hand_angles,
     computed_once,
     hand_blocks,
+    small_norm,
     small_sum,
     solve_arrow,
 )
@@ -352,6 +353,16 @@ def _kabsch(model, y, w):
     return R, yc - R @ mc
 
 
+def _wrist_fit(model, y, w, fixed):
+    """The wrist pose ``(R, t)`` of one frame: a ``_kabsch`` fit of the points ``fixed``
+    in the wrist frame (indices into ``model``, ``y (n, 3)``), or of all points where
+    fewer than 3 of those are present (a rough start). One weighted fit either way: the
+    other points weigh 0 (one 3x3 SVD per frame, not two)."""
+    fixed = np.asarray(fixed, int).reshape(-1)
+    enough = jnp.sum(w[fixed] > 0) >= 3
+    return _kabsch(model, y, jnp.where(enough & ~np.isin(np.arange(y.shape[0]), fixed), 0.0, w))
+
+
 def _segment_joint_angles(u, v):
     """Joint angles of a planar chain from its link ends ``(u, v)`` (from its origin): the
     first segment's absolute angle, then each segment's angle relative to the previous."""
@@ -364,10 +375,7 @@ def _seed(thumb_lengths, finger_lengths, bases, side, y, w, prior, lower, upper)
     """One frame: closed-form wrist pose and angles (see the module docstring)."""
     rest = _keypoints_from_angles(thumb_lengths, finger_lengths, bases, prior, side)
     present = w > 0
-    # the palm points against the resting hand's; fewer than 3 of them: all points (a
-    # rough start). One weighted fit either way (one 3x3 SVD per frame, not two)
-    enough = jnp.sum(w[PALM_POINTS] > 0) >= 3
-    R, t = _kabsch(rest, y, jnp.where(enough & ~np.isin(np.arange(N_KEYPOINTS), PALM_POINTS), 0.0, w))
+    R, t = _wrist_fit(rest, y, w, PALM_POINTS)  # the palm points against the resting hand's
     p_wrist = (y - t[None]) @ R  # R^T (y - t): the points in the wrist frame
     mirror = _mirror_vector(side, y.dtype)
     q = prior
@@ -398,24 +406,12 @@ def _seed(thumb_lengths, finger_lengths, bases, side, y, w, prior, lower, upper)
     return jnp.concatenate([R.ravel(), t]), q
 
 
-def _palm_seed(y, w, prior, shared_model, layout, model_at_prior):
+def _palm_seed(y, w, prior, layout, model_at_prior):
     """One frame: the wrist pose by a Kabsch fit of the points fixed in the wrist frame
     (all points against the model at the prior when fewer than 3 are present); the
-    angles at the prior."""
-    si = np.asarray(layout.shared, int).reshape(-1)
-    ws = w[si]
-    enough = jnp.sum(ws > 0) >= 3
-    if si.size >= 3:
-        R_p, t_p = _kabsch(shared_model, y[si], ws)
-    else:
-        R_p, t_p = jnp.eye(3, dtype=y.dtype), jnp.zeros(3, y.dtype)
-    R_a, t_a = _kabsch(model_at_prior, y, w)
-    return jnp.concatenate([jnp.where(enough, R_p, R_a).ravel(), jnp.where(enough, t_p, t_a)]), prior
-
-
-def _norm3(v):
-    """``|v|`` over the last axis (3): a reduction over it goes to YNNPACK, slower."""
-    return jnp.sqrt(small_sum(v * v, -1))
+    angles at the prior. ``model_at_prior``: the layout's points at the prior."""
+    R, t = _wrist_fit(model_at_prior, y, w, layout.shared)
+    return jnp.concatenate([R.ravel(), t]), prior
 
 
 def _median_present(x, present):
@@ -459,7 +455,7 @@ def _solve_jit(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, prior_
         if seed == "keypoints":
             return jax.vmap(lambda a, b, c: _seed(*leaves, side, a, b, c, lower, upper))(y0, w0, prior)
         at_prior = _layout_points(*leaves, prior, side, layout, shared_model, offsets)
-        s, q = jax.vmap(lambda a, b, c, d: _palm_seed(a, b, c, shared_model, layout, d))(y0, w0, prior, at_prior)
+        s, q = jax.vmap(lambda a, b, c, d: _palm_seed(a, b, c, layout, d))(y0, w0, prior, at_prior)
         return s, jnp.clip(q, lower[None], upper[None])
 
     s0, q0 = jax.lax.cond(warm, lambda start: start, cold, (s0, q0))
@@ -470,13 +466,13 @@ def _solve_jit(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, prior_
     R = sol.shared[:, :9].reshape(-1, 3, 3)
     t = sol.shared[:, 9:]
     model = jnp.einsum("nij,nkj->nki", R, _layout_points(*leaves, q, side, layout, shared_model, offsets)) + t[:, None]
-    resid = jnp.where(present, _norm3(model - y0) * 1000.0, jnp.nan)
+    resid = jnp.where(present, small_norm(model - y0) * 1000.0, jnp.nan)
     median = _median_present(resid, present)
     # a frame that cannot be a hand in metres: too few points, or bones of implausible size
     n_present = jnp.sum(present, -1)
     # its extent: the largest distance of a point from the points' centroid (a hand: 5-25 cm)
     centroid = jnp.sum(y0, 1) / jnp.maximum(n_present, 1)[:, None].astype(dtype)
-    extent = jnp.max(jnp.where(present, _norm3(y0 - centroid[:, None]), 0.0), -1)
+    extent = jnp.max(jnp.where(present, small_norm(y0 - centroid[:, None]), 0.0), -1)
     sane = (n_present >= MIN_POINTS) & (extent < 0.5) & (extent > 0.01)
     code = jnp.where(~sane, INVALID_INPUT,
                      jnp.where(median > poor_fit_mm, UNREACHABLE, sol.result))

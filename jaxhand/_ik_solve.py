@@ -46,7 +46,7 @@ from ._ik_problems import _coupling_rows, _fingertip_problem, _lm
 from ._ik_seed import _default_ratios, _seed_from_positions
 from ._limits import JointLimits, joint_limits, resting_prior
 from ._bucket import CHUNK_ROWS, in_chunks, pad_rows, padded_size, shaped_outputs
-from ._lm import INVALID_INPUT, MAX_STEPS, SUCCESS, UNREACHABLE
+from ._lm import INVALID_INPUT, MAX_STEPS, SUCCESS, UNREACHABLE, small_norm
 from ._validate import any_traced, as_float_array, check_angles, check_positions
 
 RESULT_NAMES = {SUCCESS: "converged", MAX_STEPS: "max_steps_reached", UNREACHABLE: "unreachable",
@@ -238,7 +238,7 @@ def _solve_jit(theta, q_given, given, present, pose_mode, ratios, iterations, to
     q, iters, stationary = _optimum(pose_mode, solver, theta, q_start, iterations)
     # each fingertip's distance from its target, mm (positions only: the closed form's cheap half)
     tips = _positions_closed_form(geo[0], geo[1], geo[2], jax.lax.stop_gradient(q), side)
-    resid = jnp.linalg.norm(tips - pos, axis=-1) * 1000.0
+    resid = small_norm(tips - pos) * 1000.0
     targeted = w > 0
     finger_ok = (resid <= tol_mm) | ~targeted
     ok = jnp.all(finger_ok, -1)
@@ -246,7 +246,7 @@ def _solve_jit(theta, q_given, given, present, pose_mode, ratios, iterations, to
     # unreachable, decided from the target: beyond the finger's reach (the sum of its links
     # from its base), whatever the step count; or every finger off target stationary
     reach = jnp.stack([jnp.sum(geo[0])] + [jnp.sum(geo[1][k]) for k in range(4)])
-    dist = jnp.linalg.norm(pos - geo[2][None, :, :3, 3], axis=-1)
+    dist = small_norm(pos - geo[2][None, :, :3, 3])
     beyond = targeted & (dist > reach[None] + tol_mm / 1000.0)
     unreachable = jnp.any(beyond & ~finger_ok, -1) | jnp.all(finger_ok | stationary, -1)
     code = jnp.where(ok, SUCCESS, jnp.where(unreachable, UNREACHABLE, MAX_STEPS))

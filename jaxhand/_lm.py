@@ -92,6 +92,12 @@ def small_sum(x, axis):
     return x
 
 
+def small_norm(x):
+    """``|x|`` over a short last axis (a point's 3 coordinates): ``small_sum`` of the
+    squares (``jnp.linalg.norm`` reduces it through YNNPACK, slower)."""
+    return jnp.sqrt(small_sum(x * x, -1))
+
+
 def computed_once(live, fn, *args):
     """``fn(*args)`` (a pytree of arrays) computed once, into memory; ``live`` is a traced
     bool that is true. XLA's CPU fusion copies cheap elementwise producers into every
