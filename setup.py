@@ -1,4 +1,4 @@
-"""Builds jaxhand's native float32 FK kernel at install time (everything else is in
+"""Builds jaxhand's native float32 FK (and closed-form IK) kernel at install time (everything else is in
 pyproject.toml). The kernel is optional: without a compiler, or when the build fails,
 the install succeeds, the build record says why, and jaxhand runs its XLA path."""
 

@@ -33,11 +33,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Real
 
+from . import _native_kernel
 from ._bucket import call_bucketed
 from ._compile import jit
 from ._fk import _chains_from_columns, _in_wrist_frame, _may_mirror, _mirror_chain, side_sign
 from ._geometry import HandGeometry, check_geometry
-from ._trig import arccos, atan2, sincos, wrap_angle
+from ._trig import arccos, atan2, safe_sqrt, sincos, wrap_angle
 from ._validate import any_traced, check_last_axes
 from ._lm import INVALID_INPUT, SUCCESS, UNREACHABLE
 
@@ -69,9 +70,12 @@ def _two_link(jx, jy, La, Lb):
     """Planar two-link IK with the second angle >= 0. Returns (first, second, reach_ok)."""
     r2 = jx * jx + jy * jy
     c = (r2 - La * La - Lb * Lb) / (2 * La * Lb)
-    ok = jnp.abs(c) <= 1 + 1e-6  # the forward-kinematics check below is the real test
+    # the forward-kinematics check is the real test. float32 relies on it alone: a pose
+    # at the reach boundary (the redundancy rule's straight PIP) gives |c| up to 1.03,
+    # and answers 0.06 mm from the pose (c is a difference of squares)
+    ok = jnp.abs(c) <= 1 + 1e-6 if c.dtype == jnp.float64 else ~jnp.isnan(c)
     c = jnp.clip(c, -1.0, 1.0)
-    s = jnp.sqrt(jnp.maximum((1 - c) * (1 + c), 0.0))  # sin(second) >= 0
+    s = safe_sqrt((1 - c) * (1 + c))  # sin(second) >= 0
     second = atan2(s, c)  # arccos(c), sharing the square root
     first = atan2(jy, jx) - atan2(Lb * s, La + Lb * c)
     return first, second, ok
@@ -81,7 +85,7 @@ def _finger_ik(R, p, L, cmc_prior):
     """Tip pose in the finger's base frame as ``R`` (3x3 nested list) and ``p`` (3 list) of
     ``(...,)`` arrays; L (4,). Returns the 5 joint angles (a list) and reach_ok (...)."""
     ax, ay, az = R[0][2], R[1][2], R[2][2]
-    sab = jnp.sqrt(ax * ax + ay * ay)  # = |sin(t2)|
+    sab = safe_sqrt(ax * ax + ay * ay)  # = |sin(t2)|
     redundant = sab < REDUNDANCY_EPS
     # Eq. 3 with the quadrant kept in (-pi/2, pi/2]: sign of a_x folds into the sine of t2
     sgn = jnp.where(ax < 0, -1.0, 1.0).astype(ax.dtype)
@@ -90,10 +94,10 @@ def _finger_ik(R, p, L, cmc_prior):
     # redundant case: nearest CMC to the prior for which the DIP joint is reachable
     L4, L5, L6, L7 = L[0], L[1], L[2], L[3]
     # t1 + flexions when t2 = 0: its cosine and sine are R[0, 0] and R[1, 0]
-    nrm = jnp.sqrt(R[0][0] ** 2 + R[1][0] ** 2)
+    nrm = safe_sqrt(R[0][0] ** 2 + R[1][0] ** 2)
     nrm = jnp.where(nrm > 0, nrm, 1.0)
     jx, jy = p[0] - L7 * R[0][0] / nrm, p[1] - L7 * R[1][0] / nrm
-    rho = jnp.sqrt(jx * jx + jy * jy)
+    rho = safe_sqrt(jx * jx + jy * jy)
     psi = atan2(jy, jx)
     denom = jnp.maximum(2 * rho * L4, 1e-30)
     c_far = (rho * rho + L4 * L4 - (L5 + L6) ** 2) / denom  # cos(psi - t1) >= c_far
@@ -166,13 +170,13 @@ def _analytic_columns(thumb_lengths, finger_lengths, bases, tips, cmc_prior, sid
     bases = bases.astype(dtype)
     L_t, L_f = thumb_lengths.astype(dtype), finger_lengths.astype(dtype)
     cols, oks = [], []
-    qt, ok = _thumb_ik(*_local_frames(bases, tips, 0, side), L_t)
-    cols += qt
-    oks.append(ok)
-    for k in range(4):
-        qf, ok = _finger_ik(*_local_frames(bases, tips, k + 1, side), L_f[k], cmc_prior[..., k].astype(dtype))
-        cols += qf
-        oks.append(ok)
+    finite = []  # a finger whose pose (its top three rows) holds NaN or inf: NaN angles, invalid
+    for f in range(5):
+        qf, ok = (_thumb_ik(*_local_frames(bases, tips, 0, side), L_t) if f == 0 else
+                  _finger_ik(*_local_frames(bases, tips, f, side), L_f[f - 1], cmc_prior[..., f - 1].astype(dtype)))
+        finite.append(jnp.all(jnp.isfinite(tips[..., f, :3, :]), (-2, -1)))
+        cols += [jnp.where(finite[f], a, jnp.nan) for a in qf]
+        oks.append(ok & finite[f])
     # verify by forward kinematics: a pose the chain cannot produce is flagged invalid
     chains = _chains_from_columns(L_t, L_f, cols)
     tol = 1e-6 if dtype == jnp.float64 else 2e-3  # relative to finger length; radians
@@ -194,9 +198,69 @@ def _stack_last(cols, valid):
     return jnp.stack(cols, -1), jnp.stack(valid, -1)
 
 
-def _analytic_core(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):
-    """``(q (..., 24), valid (..., 5))``; two compiled steps (see ``_analytic_columns``)."""
+def _closed_form(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):
+    """The XLA closed form: ``(q (..., 24), valid (..., 5))``, two compiled steps (see
+    ``_analytic_columns``); the native kernel's oracle and derivatives."""
     return _stack_last(*_analytic_columns(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side))
+
+
+def _native_analytic():
+    """float32 analytic IK through the native kernel (``_native/fingertip_poses.cc``, the
+    same operations as ``_analytic_columns`` on SIMD lanes; XLA's CPU code for them is
+    ~300 small loops that read the (N, 5, 4, 4) poses with an 80-float stride).
+
+    Batching: a ``vmap`` over the poses and priors folds into the kernel's batch; one
+    over the geometry or the side falls back to the XLA closed form. Derivatives: the
+    kernel gives the primal, the XLA closed form the tangents.
+    """
+
+    @jax.custom_batching.custom_vmap
+    def call(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):
+        lead = tips.shape[:-3]
+        out = (jax.ShapeDtypeStruct(lead + (24,), tips.dtype), jax.ShapeDtypeStruct(lead + (5,), jnp.bool_))
+        return jax.ffi.ffi_call(_native_kernel.ANALYTIC_TARGET, out)(thumb_lengths, finger_lengths, bases, side,
+                                                                      tips, cmc_prior)
+
+    @call.def_vmap
+    def _call_vmap(axis_size, in_batched, thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):
+        geometry_batched = in_batched[:3] + in_batched[5:]
+        if not any(geometry_batched):  # the batch axis in front of the poses and priors: one kernel call
+            tips, cmc_prior = (x if b else jnp.broadcast_to(x, (axis_size,) + x.shape)
+                               for x, b in zip((tips, cmc_prior), in_batched[3:5]))
+            return call(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side), (True, True)
+        args = (thumb_lengths, finger_lengths, bases, tips, cmc_prior, side)
+        axes = tuple(0 if b else None for b in in_batched)
+        return jax.vmap(_closed_form, in_axes=axes)(*args), (True, True)
+
+    @jax.custom_jvp
+    def analytic(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):
+        return call(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side)
+
+    @analytic.defjvp
+    def _analytic_jvp(primals, tangents):
+        return analytic(*primals), jax.jvp(_closed_form, primals, tangents)[1]
+
+    return analytic
+
+
+_NATIVE_ANALYTIC = _native_analytic()
+
+
+@jit
+def _native_core(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):
+    args = (thumb_lengths.astype(tips.dtype), finger_lengths.astype(tips.dtype), bases.astype(tips.dtype), tips,
+            cmc_prior.astype(tips.dtype), jnp.asarray(side, tips.dtype))
+    # the kernel is registered for CPU; other platforms lower the closed form
+    return jax.lax.platform_dependent(*args, cpu=_NATIVE_ANALYTIC, default=_closed_form)
+
+
+def _analytic_core(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):
+    """``(q (..., 24), valid (..., 5))`` of tip poses ``(..., 5, 4, 4)`` and CMC priors
+    ``(..., 4)`` (the same leading shape), ``side`` the side's sign (``side_sign``).
+    float32 on CPU runs the native kernel where it is in use; else the XLA closed form."""
+    if tips.dtype == jnp.float32 and _native_kernel.available():
+        return _native_core(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side)
+    return _closed_form(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side)
 
 
 def analytic_ik(geometry: HandGeometry, tip_poses: Real[ArrayLike, "*batch 5 4 4"],
@@ -211,9 +275,14 @@ def analytic_ik(geometry: HandGeometry, tip_poses: Real[ArrayLike, "*batch 5 4 4
 
     Returns:
         ``AnalyticIKResult(q, valid)``: ``q (*, 24)`` radians, ``valid (*, 5)`` per finger:
-        True where the angles reproduce the pose (1e-6 of the finger length in float64); a
-        finger whose pose holds NaN (missing) gets NaN angles and ``valid`` False, the
-        others are solved; ``.result`` the per-element codes of ``RESULT_NAMES``.
+        True where the angles reproduce the pose (1e-6 of the finger length and radians in
+        float64, 2e-3 in float32); a finger whose pose holds NaN (missing) or inf in its
+        top three rows gets NaN angles and ``valid`` False, the others are solved;
+        ``.result`` the per-element codes of ``RESULT_NAMES``.
+
+    float32 on CPU runs the native kernel (``native_kernel_status``: the same operations
+    in C++ on SIMD lanes, the XLA closed form's values to float32 rounding); its
+    derivatives are the closed form's.
     """
     check_geometry(geometry)
     # NumPy stays NumPy up to the compiled call, and the prior is made in NumPy: no eager

@@ -1,8 +1,10 @@
-"""The native float32 fingertip-poses kernel: built when jaxhand is installed, loaded and
-registered with XLA at the first float32 ``fingertip_poses`` on a CPU backend.
+"""The native float32 kernels (fingertip poses, closed-form IK): built when jaxhand is
+installed, loaded and registered with XLA at the first float32 ``fingertip_poses`` or
+``analytic_ik`` on a CPU backend.
 
-``jaxhand/_native/fingertip_poses.cc`` is the closed form of ``_fk.py`` written on SIMD
-vector types, as an XLA FFI custom call on CPU (why: docs/benchmarks.md). ``setup.py``
+``jaxhand/_native/fingertip_poses.cc`` is the closed form of ``_fk.py`` and that of
+``_ik_analytic.py`` written on SIMD vector types, as XLA FFI custom calls on CPU (why:
+docs/benchmarks.md). ``setup.py``
 compiles it at install (``jaxhand/_native/build.py``), with one variant per instruction
 set that the library chooses between on the running CPU. Nothing is compiled at run time:
 where the install could not build it (no compiler, a failed build, another jaxlib than
@@ -30,6 +32,9 @@ NATIVE_DIR = Path(__file__).parent / "_native"
 LIBRARY_STEM = "_fingertip_poses"
 TARGET = "jaxhand_fingertip_poses_f32"
 _SYMBOL = "JaxhandFingertipPosesF32"
+ANALYTIC_TARGET = "jaxhand_analytic_ik_f32"
+_ANALYTIC_SYMBOL = "JaxhandAnalyticIKF32"
+_ANALYTIC_CHECKED_SYMBOL = "JaxhandAnalyticIK"
 _VARIANT_SYMBOL = "JaxhandFingertipPosesVariant"
 _CHECKED_SYMBOL = "JaxhandPosesChecked"
 
@@ -88,7 +93,9 @@ def _load(library: Path) -> NativeKernelStatus:
         variant_of = getattr(lib, _VARIANT_SYMBOL)
         variant_of.restype = ctypes.c_char_p
         variant = variant_of().decode()
-        jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(getattr(lib, _SYMBOL)), platform="cpu")
+        handlers = {TARGET: getattr(lib, _SYMBOL), ANALYTIC_TARGET: getattr(lib, _ANALYTIC_SYMBOL)}
+        for target, handler in handlers.items():
+            jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(handler), platform="cpu")
         global _library
         _library = lib
     except (OSError, AttributeError) as e:  # a damaged or foreign file: the XLA path, with the reason
@@ -108,7 +115,7 @@ def native_kernel_status() -> NativeKernelStatus:
             _status = _load(library_path())
             quiet = _status.reason.startswith(("turned off", "the default backend"))
             if not _status.available and not quiet:
-                warnings.warn(f"jaxhand: float32 fingertip poses use the XLA path (slower): {_status.reason}",
+                warnings.warn(f"jaxhand: float32 fingertip poses use the XLA path (slower; analytic_ik too): {_status.reason}",
                               RuntimeWarning, stacklevel=2)
         return _status
 
@@ -150,4 +157,20 @@ def poses_checked():
         return None
     fn.restype = ctypes.c_int64
     fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.POINTER(KernelGeometry), ctypes.c_float]
+    return fn
+
+
+def analytic_ik_native():
+    """The kernel's closed-form IK as a plain C function for callers outside XLA, ``f(tips,
+    prior, q, valid, n, geometry)``: ``n`` hands from float32 ``(n, 5, 4, 4)`` poses and
+    ``(n, 4)`` CMC priors to ``(n, 24)`` float32 and ``(n, 5)`` bool buffers (pointers), a
+    ``KernelGeometry`` (its ``left`` the side), on the calling thread. None where the
+    kernel is not in use."""
+    if not available() or _library is None:
+        return None
+    fn = getattr(_library, _ANALYTIC_CHECKED_SYMBOL, None)
+    if fn is None:  # pragma: no cover - a library built before this entry point
+        return None
+    fn.restype = None
+    fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int64, ctypes.POINTER(KernelGeometry)]
     return fn

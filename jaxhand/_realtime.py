@@ -3,15 +3,15 @@
 A teleoperation or haptics loop runs at 100 Hz to 1 kHz and asks for one hand per
 frame, from NumPy. Every public function pays its checks, its conversions and JAX's
 dispatch on every call: on the project's 2-core machine 45-115 us for fingertip poses,
-0.4 ms for ``analytic_ik`` and 2.5 ms for ``solve_ik`` at batch 1, most of it around
+0.1 ms for ``analytic_ik`` and 0.7 ms for ``solve_ik`` at batch 1, most of it around
 the compiled work (docs/benchmarks.md). ``RealTimeHand`` pays them once per hand:
 
-* fingertip poses and positions call the native kernel (``native_kernel_status``) as a
-  plain C function on preallocated float32 buffers, on the calling thread; where the
-  kernel is not in use (or ``native=False``), an ahead-of-time compiled XLA program of
-  the closed form (``_fk``'s, the kernel's oracle);
-* ``analytic_ik`` and ``solve_ik`` are the public functions traced once per input shape
-  and compiled ahead of time (``jax.jit(...).lower(...).compile()``), so a call is the
+* fingertip poses and positions, and ``analytic_ik`` (with the CMC prior 0), call the
+  native kernel (``native_kernel_status``) as plain C functions on preallocated float32
+  buffers, on the calling thread; where the kernel is not in use (or ``native=False``),
+  ahead-of-time compiled XLA programs of the closed forms (the kernel's oracles);
+* ``solve_ik`` is the public function traced once per input shape and compiled ahead of
+  time (``jax.jit(...).lower(...).compile()``), so a call is the
   compiled program alone, without re-checking the geometry or JAX's cache lookups
   (``solve_ik``'s program takes whether ``q0`` is the start as an argument: a loop's
   cold first frame and its warm-started rest run one program);
@@ -45,7 +45,7 @@ from ._keypoints import N_KEYPOINTS
 from ._keypoints import keypoints as keypoints_of
 from ._names import N_JOINTS
 from ._reduced import ReducedDescription, _expand_affine, _project_affine
-from ._native_kernel import kernel_geometry, native_kernel_status, poses_checked
+from ._native_kernel import analytic_ik_native, kernel_geometry, native_kernel_status, poses_checked
 from ._validate import check_angle_values, check_positions, value_checks_enabled
 
 _DTYPE = np.float32
@@ -63,6 +63,12 @@ class _OneHandBuffers:
         self.out = np.empty((5, 4, 4), _DTYPE)
         self.q_ptr = ctypes.c_void_p(self.q.ctypes.data)
         self.out_ptr = ctypes.c_void_p(self.out.ctypes.data)
+        # analytic IK: poses in, a zero CMC prior, angles and flags out
+        self.tips = np.empty((5, 4, 4), _DTYPE)
+        self.prior = np.zeros(4, _DTYPE)
+        self.angles = np.empty(N_JOINTS, _DTYPE)
+        self.valid = np.empty(5, np.bool_)
+        self.ik_ptrs = tuple(ctypes.c_void_p(a.ctypes.data) for a in (self.tips, self.prior, self.angles, self.valid))
 
 
 def _description(d) -> ReducedDescription:
@@ -118,6 +124,7 @@ class RealTimeHand:
         self._lock = threading.Lock()
         self._local = threading.local()
         self._kernel = poses_checked() if native and jax.default_backend() == "cpu" else None
+        self._analytic_kernel = analytic_ik_native() if self._kernel is not None else None
         if self._kernel is not None:
             self._kernel_geometry = kernel_geometry(geometry.thumb_lengths, geometry.finger_lengths, geometry.bases,
                                                     geometry.side == "left")
@@ -183,9 +190,7 @@ class RealTimeHand:
             return np.array(prog(q))
         limit = np.pi if value_checks_enabled() else -1.0  # negative: the kernel checks nothing
         if q.ndim == 1:  # one hand: this thread's buffers, their pointers made once
-            bufs = getattr(self._local, "bufs", None)
-            if bufs is None:
-                bufs = self._local.bufs = _OneHandBuffers()
+            bufs = self._buffers()
             np.copyto(bufs.q, q)
             bad = self._kernel(bufs.q_ptr, bufs.out_ptr, 1, self._geometry_ref, limit)
             out = bufs.out.copy()
@@ -197,6 +202,12 @@ class RealTimeHand:
             check_angle_values(q)  # raises the public functions' message
             raise ValueError(f"q[{np.unravel_index(bad, q.shape)}] is NaN or beyond pi")  # pragma: no cover
         return out
+
+    def _buffers(self) -> _OneHandBuffers:
+        bufs = getattr(self._local, "bufs", None)
+        if bufs is None:
+            bufs = self._local.bufs = _OneHandBuffers()
+        return bufs
 
     def fingertip_positions(self, q: Real[ArrayLike, "*#batch 24"]) -> np.ndarray:
         """``q (24,)`` or ``(n, 24)`` -> fingertip positions ``(5, 3)`` or ``(n, 5, 3)``,
@@ -220,11 +231,25 @@ class RealTimeHand:
     # --- inverse kinematics ---------------------------------------------------------
 
     def analytic_ik(self, tip_poses: Real[ArrayLike, "*#batch 5 4 4"]) -> AnalyticIKResult:
-        """``analytic_ik`` of fingertip poses ``(5, 4, 4)`` or ``(n, 5, 4, 4)``, compiled
-        once per shape; the result's fields as NumPy arrays."""
+        """``analytic_ik`` of fingertip poses ``(5, 4, 4)`` or ``(n, 5, 4, 4)`` (the CMC prior
+        0): the native kernel as a C call, or a program compiled once per shape; the
+        result's fields as NumPy arrays."""
         poses = _hands(tip_poses, (5, 4, 4), "tip_poses", "five 4x4 fingertip poses")
-        prog = self._program("analytic_ik", lambda p: analytic_ik(self.geometry, p), poses.shape)
-        return AnalyticIKResult(*(np.asarray(x) for x in prog(poses)))
+        if self._analytic_kernel is None:
+            prog = self._program("analytic_ik", lambda p: analytic_ik(self.geometry, p), poses.shape)
+            return AnalyticIKResult(*(np.asarray(x) for x in prog(poses)))
+        if poses.ndim == 3:
+            bufs = self._buffers()
+            np.copyto(bufs.tips, poses)
+            self._analytic_kernel(*bufs.ik_ptrs, 1, self._geometry_ref)
+            return AnalyticIKResult(bufs.angles.copy(), bufs.valid.copy())
+        poses = np.ascontiguousarray(poses)
+        n = poses.shape[0]
+        prior = np.zeros((n, 4), _DTYPE)
+        q, valid = np.empty((n, N_JOINTS), _DTYPE), np.empty((n, 5), np.bool_)
+        self._analytic_kernel(poses.ctypes.data, prior.ctypes.data, q.ctypes.data, valid.ctypes.data, n,
+                              self._geometry_ref)
+        return AnalyticIKResult(q, valid)
 
     def solve_ik(self, targets: Real[ArrayLike, "*#batch 5 3"],
                  q0: Real[ArrayLike, "*#batch 24"] | None = None) -> IKResult:

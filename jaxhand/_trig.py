@@ -89,9 +89,16 @@ def _atan2_jvp(primals, tangents):
     return atan2(y, x), jnp.where(r2 > 0, (x * dy - y * dx) / safe, 0.0)
 
 
+def safe_sqrt(x):
+    """``sqrt(max(x, 0))`` whose derivative at ``x <= 0`` is 0, not ``inf`` (which a
+    ``jnp.where`` or a clip downstream turns into NaN gradients: ``0 * inf``)."""
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
 def arccos(c):
     """``arccos(c)`` for ``c`` in [-1, 1], through ``atan2`` (float32: the fast path)."""
-    return atan2(jnp.sqrt(jnp.maximum((1 - c) * (1 + c), 0.0)), c)
+    return atan2(safe_sqrt((1 - c) * (1 + c)), c)
 
 
 def wrap_angle(a):

@@ -107,6 +107,21 @@ def test_analytic_flags_unreachable(geometry):
     assert int(r.result) == 2 and np.isfinite(np.asarray(r.q)).all()  # unreachable: finite nearest angles
 
 
+def test_analytic_derivatives_are_finite_differences_and_finite_at_the_redundancy(geometry, rng):
+    q = _postures(rng, 6, margin=0.3)
+    q[:, [2, 7, 12, 17, 22]] = np.maximum(q[:, [2, 7, 12, 17, 22]], 0.3)  # no straight two-link joint
+    poses = np.asarray(fingertip_poses(geometry, q))
+    dp, w = rng.normal(size=poses.shape) * 1e-2, rng.normal(size=(6, 24))
+    grad = jax.jit(jax.grad(lambda p: jnp.sum(analytic_ik(geometry, p).q * w)))
+    h = 1e-6
+    f = lambda t: np.sum(np.asarray(analytic_ik(geometry, poses + t * dp).q) * w)  # noqa: E731
+    assert np.sum(np.asarray(grad(poses)) * dp) == pytest.approx((f(h) - f(-h)) / (2 * h), rel=1e-6)
+    # MCP abduction exactly 0 (the CMC rule) and targets beyond the redundancy's clip
+    # ranges: the unselected branches' square roots at 0 must not turn gradients into NaN
+    q[:, [5, 10, 15, 20]] = 0.0
+    assert np.all(np.isfinite(np.asarray(grad(np.asarray(fingertip_poses(geometry, q))))))
+
+
 def test_analytic_bad_input(geometry):
     with pytest.raises(ValueError, match=r"\(\.\.\., 5, 4, 4\)"):
         analytic_ik(geometry, np.zeros((5, 3)))

@@ -1,4 +1,4 @@
-"""Build the native float32 fingertip-poses kernel: run by ``setup.py`` when jaxhand is
+"""Build the native float32 kernels (fingertip poses, closed-form IK): run by ``setup.py`` when jaxhand is
 installed, never at run time (it imports neither jax nor jaxhand).
 
 ``fingertip_poses.cc`` is compiled once per instruction set (on x86-64: generic SSE2,

@@ -1,6 +1,7 @@
-// Fingertip poses of the 24-DoF hand, float32, as an XLA FFI custom call on CPU.
+// Fingertip poses of the 24-DoF hand and its closed-form IK, float32, as XLA FFI custom
+// calls on CPU.
 //
-// The same closed form as jaxhand/_fk.py (_chain_closed_form and _in_wrist_frame), with
+// Poses: the same closed form as jaxhand/_fk.py (_chain_closed_form and _in_wrist_frame), with
 // the sine/cosine of jaxhand/_trig.py, written on GCC/Clang vector types so that the
 // compiler keeps one hand per lane of a SIMD register (16 with AVX-512, 8 below). XLA's CPU code generator emits the
 // (N, 5, 4, 4) output as a scalar interleaving loop and stops at 5-9 million poses/s
@@ -9,10 +10,10 @@
 //
 // Built when jaxhand is installed (setup.py runs jaxhand/_native/build.py; checked with
 // GCC 12 and Clang 14). The file compiles in two roles:
-// - with JAXHAND_VARIANT=<name>, the block kernel alone, once per instruction set
+// - with JAXHAND_VARIANT=<name>, the block kernels alone, once per instruction set
 //   (on x86-64: generic SSE2, avx2 with FMA, avx512f), exported as
-//   jaxhand_poses_range_<name>;
-// - without it, the XLA FFI handler, which picks the widest variant this CPU runs
+//   jaxhand_poses_range_<name> and jaxhand_analytic_range_<name>;
+// - without it, the XLA FFI handlers, which pick the widest variant this CPU runs
 //   (__builtin_cpu_supports, once) instead of a -march=native build for the build machine.
 
 #include <algorithm>
@@ -88,6 +89,66 @@ inline void sincos_lanes(V x, V& sn, V& cn) {
   cn = (V)(b ^ (VI)(((k2 + 1u) << 30) & 0x80000000u));  // bit 1 of k + 1: the cosine does
 }
 
+// Lane helpers for the inverse kinematics, each the jnp operation of jaxhand/_trig.py and
+// jaxhand/_ik_analytic.py that it replaces. Selects are bit operations (see sincos_lanes).
+inline V splat(float x) { return V{} + x; }
+inline V vsel(VI m, V a, V b) { return (V)(((VI)a & m) | ((VI)b & ~m)); }  // m all ones: a
+inline V vabs(V x) { return (V)((VI)x & 0x7fffffff); }
+inline V vneg_where(VI m, V x) { return (V)((VI)x ^ (m & (VI{} + INT32_MIN))); }  // -x where m
+// jnp.maximum / jnp.minimum: NaN in either operand gives NaN
+inline V vmax(V a, V b) { return vsel(a != a, a, vsel((b > a) | (b != b), b, a)); }
+inline V vmin(V a, V b) { return vsel(a != a, a, vsel((b < a) | (b != b), b, a)); }
+inline V vclip(V x, float lo, float hi) { return vmin(vmax(x, V{} + lo), V{} + hi); }
+inline V vclip(V x, V lo, V hi) { return vmin(vmax(x, lo), hi); }
+
+inline V vsqrt(V x) {
+#if defined(__AVX512F__)
+  return (V)_mm512_sqrt_ps((__m512)x);
+#elif defined(__AVX__)
+  return (V)_mm256_sqrt_ps((__m256)x);
+#elif defined(__SSE2__)
+  union { V v; __m128 m[2]; } u{x};
+  u.m[0] = _mm_sqrt_ps(u.m[0]);
+  u.m[1] = _mm_sqrt_ps(u.m[1]);
+  return u.v;
+#else
+  for (int i = 0; i < kL; ++i) x[i] = std::sqrt(x[i]);
+  return x;
+#endif
+}
+
+// ceil of |x| < 2**31, through the truncating conversion (SSE2 has no rounding)
+inline V vceil(V x) {
+  VI k = __builtin_convertvector(x, VI);
+  k -= (x > __builtin_convertvector(k, V));  // true is -1: step up where x > trunc(x)
+  return __builtin_convertvector(k, V);
+}
+
+// _trig.atan2 (Cephes atanf coefficients, one octant, then the quadrant)
+inline V atan2_lanes(V y, V x) {
+  const V one = V{} + 1.0f;
+  const V ax = vabs(x), ay = vabs(y);
+  const V mx = vmax(ax, ay), mn = vmin(ax, ay);
+  const V t = mn / vsel(mx > splat(0.0f), mx, one);  // atan2(0, 0) = 0
+  const VI big = t > splat(0.41421356237f);
+  const V z = vsel(big, (t - 1.0f) / (t + 1.0f), t);
+  const V z2 = z * z;
+  V r = (((8.05374449538e-2f * z2 + -1.38776856032e-1f) * z2 + 1.99777106478e-1f) * z2 + -3.33329491539e-1f) * z2 * z + z;
+  r = vsel(big, r + 0.785398163397448310f, r);
+  r = vsel(ay > ax, 1.57079632679489662f - r, r);
+  r = vsel(x < splat(0.0f), 3.14159265358979324f - r, r);
+  return vneg_where(y < splat(0.0f), r);
+}
+
+// _trig.arccos, for c in [-1, 1]
+inline V arccos_lanes(V c) { return atan2_lanes(vsqrt(vmax((1.0f - c) * (1.0f + c), V{} + 0.0f)), c); }
+
+// _trig.wrap_angle: a wrapped to (-pi, pi]
+inline V wrap_lanes(V a) {
+  const float pi = 3.14159265358979324f, two_pi = 6.28318530717958648f;
+  return a - two_pi * vceil((a - pi) / two_pi);
+}
+
 // Store one hand's pose for one finger (16 floats). With ``stream``, non-temporal: the
 // 32 MB of a 1e5 batch would otherwise be read into the cache before being overwritten,
 // doubling the memory traffic (small batches stay in the cache for the next op instead).
@@ -130,6 +191,60 @@ inline void transpose16(V (&r)[16]) {
 #endif  // else through memory (poses_block): clang's shuffles need constant masks, and
         // below AVX-512 GCC turns two-source shuffles into scalar code
 
+// Effective angles of the planar links (running sums of their flexions), in place.
+inline void effective_angles(V (&a)[kJ]) {
+  a[2] += a[1];
+  a[3] += a[2];
+  for (int k = 0; k < 4; ++k) {
+    const int o = 4 + 5 * k;
+    a[o + 3] += a[o + 2];
+    a[o + 4] += a[o + 3];
+  }
+}
+
+// Finger f's tip pose in the wrist frame, from the sines and cosines of the effective
+// angles: E (12 entries, the top three rows of the 4 x 4, row-major), each over kL hands.
+__attribute__((always_inline)) inline void finger_pose(int f, const V (&s)[kJ], const V (&c)[kJ], const Geometry& g,
+                                                       V (&E)[12]) {
+  const V zero = V{} + 0.0f;
+  V R[3][3], p[3];
+  if (f == 0) {
+    // thumb: Rz(t1) Rx(pi/2) [Rz(phi), (px, py, 0)]
+    const float* L = g.thumb;
+    const V c1 = c[0], s1 = s[0], cp = c[3], sp = s[3];
+    const V px = L[0] * c[1] + L[1] * c[2] + L[2] * cp;
+    const V py = L[0] * s[1] + L[1] * s[2] + L[2] * sp;
+    R[0][0] = c1 * cp; R[0][1] = -c1 * sp; R[0][2] = s1;
+    R[1][0] = s1 * cp; R[1][1] = -s1 * sp; R[1][2] = -c1;
+    R[2][0] = sp;      R[2][1] = cp;       R[2][2] = zero;
+    p[0] = c1 * px; p[1] = s1 * px; p[2] = py;
+  } else {
+    // Rz(t1) Tx(L4) Ry(-t2) [Rz(phi), (px, py, 0)]
+    const int o = 4 + 5 * (f - 1);
+    const float* L = g.fingers[f - 1];
+    const V c1 = c[o], s1 = s[o], c2 = c[o + 1], s2 = s[o + 1], c5 = c[o + 4], s5 = s[o + 4];
+    const V px = L[1] * c[o + 2] + L[2] * c[o + 3] + L[3] * c5;
+    const V py = L[1] * s[o + 2] + L[2] * s[o + 3] + L[3] * s5;
+    const V M[3][3] = {{c2 * c5, -c2 * s5, -s2}, {s5, c5, zero}, {s2 * c5, -s2 * s5, c2}};
+    const V pm0 = L[0] + c2 * px, pm1 = py, pm2 = s2 * px;
+    for (int j = 0; j < 3; ++j) {
+      R[0][j] = c1 * M[0][j] - s1 * M[1][j];
+      R[1][j] = s1 * M[0][j] + c1 * M[1][j];
+      R[2][j] = M[2][j];
+    }
+    p[0] = c1 * pm0 - s1 * pm1; p[1] = s1 * pm0 + c1 * pm1; p[2] = pm2;
+  }
+  if (g.left) {  // S R S and S p, S = diag(1, 1, -1)
+    R[0][2] = -R[0][2]; R[1][2] = -R[1][2]; R[2][0] = -R[2][0]; R[2][1] = -R[2][1];
+    p[2] = -p[2];
+  }
+  const float(*B)[4] = g.bases[f];
+  for (int r = 0; r < 3; ++r) {
+    for (int j = 0; j < 3; ++j) E[r * 4 + j] = B[r][0] * R[0][j] + B[r][1] * R[1][j] + B[r][2] * R[2][j];
+    E[r * 4 + 3] = B[r][3] + B[r][0] * p[0] + B[r][1] * p[1] + B[r][2] * p[2];
+  }
+}
+
 // kL hands: q (kL x 24, row-major) -> out (kL x 80, row-major).
 void poses_block(const float* __restrict q, float* __restrict out, const Geometry& g, bool stream) {
   alignas(64) float cols[kJ][kL];
@@ -139,55 +254,13 @@ void poses_block(const float* __restrict q, float* __restrict out, const Geometr
   {
     V a[kJ];
     for (int j = 0; j < kJ; ++j) std::memcpy(&a[j], cols[j], sizeof(V));
-    // effective angles: the planar links turn by the running sums of their flexions
-    a[2] += a[1];
-    a[3] += a[2];
-    for (int k = 0; k < 4; ++k) {
-      const int o = 4 + 5 * k;
-      a[o + 3] += a[o + 2];
-      a[o + 4] += a[o + 3];
-    }
+    effective_angles(a);
     for (int j = 0; j < kJ; ++j) sincos_lanes(a[j], s[j], c[j]);
   }
   const V zero = V{} + 0.0f;
   for (int f = 0; f < 5; ++f) {
-    V R[3][3], p[3];
-    if (f == 0) {
-      // thumb: Rz(t1) Rx(pi/2) [Rz(phi), (px, py, 0)]
-      const float* L = g.thumb;
-      const V c1 = c[0], s1 = s[0], cp = c[3], sp = s[3];
-      const V px = L[0] * c[1] + L[1] * c[2] + L[2] * cp;
-      const V py = L[0] * s[1] + L[1] * s[2] + L[2] * sp;
-      R[0][0] = c1 * cp; R[0][1] = -c1 * sp; R[0][2] = s1;
-      R[1][0] = s1 * cp; R[1][1] = -s1 * sp; R[1][2] = -c1;
-      R[2][0] = sp;      R[2][1] = cp;       R[2][2] = zero;
-      p[0] = c1 * px; p[1] = s1 * px; p[2] = py;
-    } else {
-      // Rz(t1) Tx(L4) Ry(-t2) [Rz(phi), (px, py, 0)]
-      const int o = 4 + 5 * (f - 1);
-      const float* L = g.fingers[f - 1];
-      const V c1 = c[o], s1 = s[o], c2 = c[o + 1], s2 = s[o + 1], c5 = c[o + 4], s5 = s[o + 4];
-      const V px = L[1] * c[o + 2] + L[2] * c[o + 3] + L[3] * c5;
-      const V py = L[1] * s[o + 2] + L[2] * s[o + 3] + L[3] * s5;
-      const V M[3][3] = {{c2 * c5, -c2 * s5, -s2}, {s5, c5, zero}, {s2 * c5, -s2 * s5, c2}};
-      const V pm0 = L[0] + c2 * px, pm1 = py, pm2 = s2 * px;
-      for (int j = 0; j < 3; ++j) {
-        R[0][j] = c1 * M[0][j] - s1 * M[1][j];
-        R[1][j] = s1 * M[0][j] + c1 * M[1][j];
-        R[2][j] = M[2][j];
-      }
-      p[0] = c1 * pm0 - s1 * pm1; p[1] = s1 * pm0 + c1 * pm1; p[2] = pm2;
-    }
-    if (g.left) {  // S R S and S p, S = diag(1, 1, -1)
-      R[0][2] = -R[0][2]; R[1][2] = -R[1][2]; R[2][0] = -R[2][0]; R[2][1] = -R[2][1];
-      p[2] = -p[2];
-    }
-    const float(*B)[4] = g.bases[f];
     V E[16];  // the 4 x 4 pose, row-major, each entry over the block's kL hands
-    for (int r = 0; r < 3; ++r) {
-      for (int j = 0; j < 3; ++j) E[r * 4 + j] = B[r][0] * R[0][j] + B[r][1] * R[1][j] + B[r][2] * R[2][j];
-      E[r * 4 + 3] = B[r][3] + B[r][0] * p[0] + B[r][1] * p[1] + B[r][2] * p[2];
-    }
+    finger_pose(f, s, c, g, reinterpret_cast<V(&)[12]>(E));
     E[12] = zero; E[13] = zero; E[14] = zero; E[15] = zero + 1.0f;
 #if defined(JAXHAND_REGISTER_TRANSPOSE)
     transpose16(E);  // E[i]: hand i's pose
@@ -214,6 +287,177 @@ void poses_range(const float* q, float* out, int64_t begin, int64_t end, const G
   }
 }
 
+// --- closed-form inverse kinematics (jaxhand/_ik_analytic.py, operation for operation) ---
+
+// _two_link: planar two-link IK with the second angle >= 0
+inline void two_link_lanes(V jx, V jy, float La, float Lb, V& first, V& second, VI& ok) {
+  const V r2 = jx * jx + jy * jy;
+  V c = (r2 - La * La - Lb * Lb) / (2.0f * La * Lb);
+  ok = c == c;  // float32 (_two_link): the forward-kinematics check alone is the test
+  c = vclip(c, -1.0f, 1.0f);
+  const V s = vsqrt(vmax((1.0f - c) * (1.0f + c), V{} + 0.0f));
+  second = atan2_lanes(s, c);
+  first = atan2_lanes(jy, jx) - atan2_lanes(Lb * s, La + Lb * c);
+}
+
+// _finger_ik: tip pose (R, p) in the base frame -> t1..t5, with the redundancy rule
+inline void finger_ik_lanes(const V (&R)[3][3], const V (&p)[3], const float* L, V prior, V* t, VI& ok) {
+  const V zero = V{} + 0.0f, one = V{} + 1.0f;
+  const V ax = R[0][2], ay = R[1][2], az = R[2][2];
+  const V sab = vsqrt(ax * ax + ay * ay);  // |sin t2|
+  const VI redundant = sab < splat(1e-6f);
+  const V sgn = vsel(ax < splat(0.0f), zero - 1.0f, one);
+  const VI exact_zero = sab == splat(0.0f);
+  const V t1_orient = atan2_lanes(sgn * vsel(exact_zero, zero, ay), sgn * vsel(exact_zero, one, ax));
+  const float L4 = L[0], L5 = L[1], L6 = L[2], L7 = L[3];
+  V nrm = vsqrt(R[0][0] * R[0][0] + R[1][0] * R[1][0]);
+  nrm = vsel(nrm > splat(0.0f), nrm, one);
+  const V jx = p[0] - L7 * R[0][0] / nrm, jy = p[1] - L7 * R[1][0] / nrm;
+  const V rho = vsqrt(jx * jx + jy * jy);
+  const V psi = atan2_lanes(jy, jx);
+  const V denom = vmax(2.0f * rho * L4, V{} + 1e-30f);
+  const V c_far = (rho * rho + L4 * L4 - (L5 + L6) * (L5 + L6)) / denom;
+  const V c_near = (rho * rho + L4 * L4 - (L5 - L6) * (L5 - L6)) / denom;
+  const V d_min = arccos_lanes(vclip(c_near, -1.0f, 1.0f));
+  const V d_max = arccos_lanes(vclip(c_far, -1.0f, 1.0f));
+  const V delta = wrap_lanes(prior - psi);
+  const V mag = vclip(vabs(delta), d_min, d_max);
+  const V t1_red = psi + vneg_where(delta < splat(0.0f), mag);
+  V wgt = vclip(sab / 1e-6f, 0.0f, 1.0f);
+  wgt = wgt * wgt;
+  const V t1 = vsel(redundant, t1_orient + (1.0f - wgt) * wrap_lanes(t1_red - t1_orient), t1_orient);
+  V s1, c1, s2, c2, sp, cp;
+  sincos_lanes(t1, s1, c1);
+  const V t2 = atan2_lanes(-(c1 * ax + s1 * ay), az);
+  sincos_lanes(t2, s2, c2);
+  const V x0 = c1 * p[0] + s1 * p[1] - L4, y0 = -s1 * p[0] + c1 * p[1], z0 = p[2];
+  const V px = c2 * x0 + s2 * z0, py = y0;
+  const V n0x = c1 * R[0][0] + s1 * R[1][0];
+  const V n0y = -s1 * R[0][0] + c1 * R[1][0];
+  const V n0z = R[2][0];
+  const V phi = atan2_lanes(n0y, c2 * n0x + s2 * n0z);
+  sincos_lanes(phi, sp, cp);
+  V t3, t4;
+  two_link_lanes(px - L7 * cp, py - L7 * sp, L5, L6, t3, t4, ok);
+  t[0] = t1; t[1] = t2; t[2] = wrap_lanes(t3); t[3] = t4; t[4] = wrap_lanes(phi - t3 - t4);
+}
+
+// _thumb_ik
+inline void thumb_ik_lanes(const V (&R)[3][3], const V (&p)[3], const float* L, V* t, VI& ok) {
+  const V t1 = atan2_lanes(R[0][2], -R[1][2]);
+  V s1, c1, sp, cp;
+  sincos_lanes(t1, s1, c1);
+  const V px = c1 * p[0] + s1 * p[1], py = p[2];
+  const V nx = c1 * R[0][0] + s1 * R[1][0], ny = R[2][0];
+  const V phi = atan2_lanes(ny, nx);
+  sincos_lanes(phi, sp, cp);
+  V t2, t3;
+  two_link_lanes(px - L[2] * cp, py - L[2] * sp, L[0], L[1], t2, t3, ok);
+  t[0] = t1; t[1] = wrap_lanes(t2); t[2] = t3; t[3] = wrap_lanes(phi - t2 - t3);
+}
+
+// _local_frames: the tip pose T (top three rows) in the finger's base frame, B^-1 T,
+// mirrored for a left hand (S R S, S p)
+inline void local_frame(const V (&T)[12], const float (*B)[4], bool left, V (&R)[3][3], V (&p)[3]) {
+  V d[3];
+  for (int i = 0; i < 3; ++i) d[i] = T[i * 4 + 3] - B[i][3];
+  for (int i = 0; i < 3; ++i) {
+    for (int j = 0; j < 3; ++j) R[i][j] = B[0][i] * T[j] + B[1][i] * T[4 + j] + B[2][i] * T[8 + j];
+    p[i] = B[0][i] * d[0] + B[1][i] * d[1] + B[2][i] * d[2];
+  }
+  if (left) {
+    R[0][2] = -R[0][2]; R[1][2] = -R[1][2]; R[2][0] = -R[2][0]; R[2][1] = -R[2][1];
+    p[2] = -p[2];
+  }
+}
+
+// kL hands: tips (kL x 80), prior (kL x 4) -> q (kL x 24), valid (kL x 5). Each answer is
+// checked by the forward kinematics of finger_pose (1e-6 ... float32: 2e-3 of the finger
+// length and radians, as _analytic_columns); a finger whose pose holds NaN or inf gets
+// NaN angles and valid false.
+void analytic_block(const float* __restrict tips, const float* __restrict prior, float* __restrict q,
+                    bool* __restrict valid, const Geometry& g) {
+  alignas(64) float in[5 * 12][kL];
+  alignas(64) float pr[4][kL];
+  for (int i = 0; i < kL; ++i) {
+    for (int f = 0; f < 5; ++f)
+      for (int e = 0; e < 12; ++e) in[f * 12 + e][i] = tips[i * kOut + f * 16 + e];
+    for (int k = 0; k < 4; ++k) pr[k][i] = prior[i * 4 + k];
+  }
+  V a[kJ];
+  VI ok[5], bad[5];
+  for (int f = 0; f < 5; ++f) {
+    V T[12];
+    VI b = VI{};
+    for (int e = 0; e < 12; ++e) {
+      std::memcpy(&T[e], in[f * 12 + e], sizeof(V));
+      b |= (T[e] - T[e]) != splat(0.0f);  // NaN or inf
+    }
+    bad[f] = b;
+    V R[3][3], p[3];
+    local_frame(T, g.bases[f], g.left, R, p);
+    if (f == 0) {
+      thumb_ik_lanes(R, p, g.thumb, a, ok[0]);
+    } else {
+      V prior_f;
+      std::memcpy(&prior_f, pr[f - 1], sizeof(V));
+      finger_ik_lanes(R, p, g.fingers[f - 1], prior_f, a + 4 + 5 * (f - 1), ok[f]);
+    }
+  }
+  V s[kJ], c[kJ];
+  {
+    V e[kJ];
+    for (int j = 0; j < kJ; ++j) e[j] = a[j];
+    effective_angles(e);
+    for (int j = 0; j < kJ; ++j) sincos_lanes(e[j], s[j], c[j]);
+  }
+  const V nan = V{} + __builtin_nanf("");
+  alignas(64) int32_t ok_out[5][kL];
+  for (int f = 0; f < 5; ++f) {
+    V E[12];
+    finger_pose(f, s, c, g, E);
+    V pos2 = V{} + 0.0f, rot = V{} + 0.0f;
+    for (int r = 0; r < 3; ++r) {
+      V T[4];
+      for (int j = 0; j < 4; ++j) std::memcpy(&T[j], in[f * 12 + r * 4 + j], sizeof(V));
+      const V dp = E[r * 4 + 3] - T[3];
+      pos2 = pos2 + dp * dp;
+      for (int j = 0; j < 3; ++j) rot = vmax(rot, vabs(E[r * 4 + j] - T[j]));
+    }
+    float scale = 0.0f;
+    const float* L = f == 0 ? g.thumb : g.fingers[f - 1];
+    for (int k = 0; k < (f == 0 ? 3 : 4); ++k) scale += L[k];
+    const VI v = (vsqrt(pos2) <= splat(2e-3f * scale)) & (rot <= splat(2e-3f)) & ok[f] & ~bad[f];
+    std::memcpy(ok_out[f], &v, sizeof(V));
+    const int first = f == 0 ? 0 : 4 + 5 * (f - 1), count = f == 0 ? 4 : 5;
+    for (int j = first; j < first + count; ++j) a[j] = vsel(bad[f], nan, a[j]);
+  }
+  alignas(64) float cols[kJ][kL];
+  for (int j = 0; j < kJ; ++j) std::memcpy(cols[j], &a[j], sizeof(V));
+  for (int i = 0; i < kL; ++i) {
+    for (int j = 0; j < kJ; ++j) q[i * kJ + j] = cols[j][i];
+    for (int f = 0; f < 5; ++f) valid[i * 5 + f] = ok_out[f][i] != 0;
+  }
+}
+
+void analytic_range(const float* tips, const float* prior, float* q, bool* valid, int64_t begin, int64_t end,
+                    const Geometry& g) {
+  int64_t i = begin;
+  for (; i + kL <= end; i += kL) analytic_block(tips + i * kOut, prior + i * 4, q + i * kJ, valid + i * 5, g);
+  if (i < end) {
+    alignas(64) float tb[kL * kOut] = {0.0f};
+    alignas(64) float pb[kL * 4] = {0.0f};
+    alignas(64) float qb[kL * kJ];
+    bool vb[kL * 5];
+    const int64_t m = end - i;
+    std::memcpy(tb, tips + i * kOut, sizeof(float) * m * kOut);
+    std::memcpy(pb, prior + i * 4, sizeof(float) * m * 4);
+    analytic_block(tb, pb, qb, vb, g);
+    std::memcpy(q + i * kJ, qb, sizeof(float) * m * kJ);
+    std::memcpy(valid + i * 5, vb, sizeof(bool) * m * 5);
+  }
+}
+
 }  // namespace
 
 extern "C" void JAXHAND_CAT(jaxhand_poses_range_, JAXHAND_VARIANT)(const float* q, float* out, int64_t begin,
@@ -222,19 +466,32 @@ extern "C" void JAXHAND_CAT(jaxhand_poses_range_, JAXHAND_VARIANT)(const float* 
   poses_range(q, out, begin, end, *g, stream != 0);
 }
 
+extern "C" void JAXHAND_CAT(jaxhand_analytic_range_, JAXHAND_VARIANT)(const float* tips, const float* prior, float* q,
+                                                                      bool* valid, int64_t begin, int64_t end,
+                                                                      const JaxhandGeometry* g) {
+  analytic_range(tips, prior, q, valid, begin, end, *g);
+}
+
 #else  // the FFI handler and the dispatch
+
+#include <functional>
 
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
 
 using RangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);
+using AnalyticRangeFn = void (*)(const float*, const float*, float*, bool*, int64_t, int64_t, const JaxhandGeometry*);
 
+#define JAXHAND_DECLARE_VARIANT(name)                                                                        \
+  void jaxhand_poses_range_##name(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);      \
+  void jaxhand_analytic_range_##name(const float*, const float*, float*, bool*, int64_t, int64_t,            \
+                                     const JaxhandGeometry*);
 extern "C" {
-void jaxhand_poses_range_generic(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);
+JAXHAND_DECLARE_VARIANT(generic)
 #if defined(JAXHAND_X86_VARIANTS)
-void jaxhand_poses_range_avx2(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);
-void jaxhand_poses_range_avx512f(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);
+JAXHAND_DECLARE_VARIANT(avx2)
+JAXHAND_DECLARE_VARIANT(avx512f)
 #endif
 }
 
@@ -242,18 +499,21 @@ namespace {
 
 struct Variant {
   RangeFn range;
+  AnalyticRangeFn analytic;
   const char* name;
 };
+
+#define JAXHAND_VARIANT_ENTRY(name) {jaxhand_poses_range_##name, jaxhand_analytic_range_##name, #name}
 
 Variant pick_variant() {
 #if defined(JAXHAND_X86_VARIANTS)
   __builtin_cpu_init();
   // __builtin_cpu_supports also asks whether the OS saves the wide registers
   if (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma"))
-    return {jaxhand_poses_range_avx512f, "avx512f"};
-  if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) return {jaxhand_poses_range_avx2, "avx2"};
+    return JAXHAND_VARIANT_ENTRY(avx512f);
+  if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) return JAXHAND_VARIANT_ENTRY(avx2);
 #endif
-  return {jaxhand_poses_range_generic, "generic"};
+  return JAXHAND_VARIANT_ENTRY(generic);
 }
 
 const Variant& variant() {
@@ -269,33 +529,57 @@ inline void store_fence() {
 
 using Geometry = JaxhandGeometry;
 
-
-// Shared by the calling thread and the pool tasks. Chunks are claimed from a counter, so
-// the caller never waits for a task that has not started (the pool may be busy, or be
-// the caller's own thread); a late task finds nothing left and returns. Held by
-// shared_ptr because such a task may run after this call has returned.
+// One call's hands in chunks of kChunkBlocks * kB, shared by the calling thread and the
+// pool tasks. Chunks are claimed from a counter, so the caller never waits for a task
+// that has not started (the pool may be busy, or be the caller's own thread); a late
+// task finds nothing left and returns. Held by shared_ptr because such a task may run
+// after this call has returned.
 struct Work {
-  const float* q;
-  float* out;
+  std::function<void(int64_t, int64_t)> range;  // hands [begin, end)
   int64_t n, chunks;
-  bool stream;
-  Geometry g;
   std::atomic<int64_t> next{0}, done{0};
 };
 
 void run_chunks(Work& w) {
   const int64_t per = kChunkBlocks * kB;
   for (int64_t k; (k = w.next.fetch_add(1, std::memory_order_relaxed)) < w.chunks;) {
-    variant().range(w.q, w.out, k * per, std::min(w.n, (k + 1) * per), &w.g, w.stream ? 1 : 0);
+    w.range(k * per, std::min(w.n, (k + 1) * per));
     store_fence();
     w.done.fetch_add(1, std::memory_order_release);
   }
 }
 
+// range(begin, end) over n hands, split over XLA's intra-op pool and the calling thread
+void run_parallel(ffi::ThreadPool& pool, int64_t n, std::function<void(int64_t, int64_t)> range) {
+  auto w = std::make_shared<Work>();
+  w->range = std::move(range);
+  w->n = n;
+  w->chunks = (n + kChunkBlocks * kB - 1) / (kChunkBlocks * kB);
+  const int64_t helpers = std::min<int64_t>(pool.num_threads(), w->chunks) - 1;
+  for (int64_t t = 0; t < helpers; ++t) pool.Schedule([w] { run_chunks(*w); });
+  run_chunks(*w);
+  while (w->done.load(std::memory_order_acquire) < w->chunks) std::this_thread::yield();
+}
+
+// The geometry buffers ((3,), (4, 4), (5, 4, 4)) as the kernels' struct; false on other sizes.
+bool read_geometry(const ffi::Buffer<ffi::F32>& thumb, const ffi::Buffer<ffi::F32>& fingers,
+                   const ffi::Buffer<ffi::F32>& bases, bool left, Geometry& g) {
+  if (thumb.element_count() != 3 || fingers.element_count() != 16 || bases.element_count() != 80) return false;
+  std::memcpy(g.thumb, thumb.typed_data(), sizeof(g.thumb));
+  std::memcpy(g.fingers, fingers.typed_data(), sizeof(g.fingers));
+  const float* b = bases.typed_data();
+  for (int f = 0; f < 5; ++f)
+    for (int r = 0; r < 3; ++r)
+      for (int k = 0; k < 4; ++k) g.bases[f][r][k] = b[f * 16 + r * 4 + k];
+  g.left = left;
+  return true;
+}
+
 ffi::Error FingertipPosesF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<ffi::F32> fingers,
                              ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> q, int32_t left,
                              ffi::ResultBuffer<ffi::F32> out) {
-  if (thumb.element_count() != 3 || fingers.element_count() != 16 || bases.element_count() != 80)
+  Geometry g;
+  if (!read_geometry(thumb, fingers, bases, left != 0, g))
     return ffi::Error::InvalidArgument("jaxhand fingertip poses: geometry must be (3,), (4, 4), (5, 4, 4)");
   const auto qd = q.dimensions();
   if (qd.size() < 1 || qd.back() != kJ)
@@ -303,40 +587,57 @@ ffi::Error FingertipPosesF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, 
   const int64_t n = q.element_count() / kJ;
   if (out->element_count() != n * kOut)
     return ffi::Error::InvalidArgument("jaxhand fingertip poses: output must have shape (..., 5, 4, 4)");
-
-  auto w = std::make_shared<Work>();
-  w->q = q.typed_data();
-  w->out = out->typed_data();
-  w->n = n;
+  const float* qp = q.typed_data();
+  float* op = out->typed_data();
   // stream outputs too large to stay in the cache, where the stores can be aligned
-  w->stream = n >= kStreamHands && reinterpret_cast<uintptr_t>(w->out) % 64 == 0;
-  w->chunks = (n + kChunkBlocks * kB - 1) / (kChunkBlocks * kB);
-  std::memcpy(w->g.thumb, thumb.typed_data(), sizeof(w->g.thumb));
-  std::memcpy(w->g.fingers, fingers.typed_data(), sizeof(w->g.fingers));
-  const float* b = bases.typed_data();
-  for (int f = 0; f < 5; ++f)
-    for (int r = 0; r < 3; ++r)
-      for (int k = 0; k < 4; ++k) w->g.bases[f][r][k] = b[f * 16 + r * 4 + k];
-  w->g.left = left != 0;
-
-  const int64_t helpers = std::min<int64_t>(pool.num_threads(), w->chunks) - 1;
-  for (int64_t t = 0; t < helpers; ++t) pool.Schedule([w] { run_chunks(*w); });
-  run_chunks(*w);
-  while (w->done.load(std::memory_order_acquire) < w->chunks) std::this_thread::yield();
+  const int stream = n >= kStreamHands && reinterpret_cast<uintptr_t>(op) % 64 == 0;
+  run_parallel(pool, n, [qp, op, g, stream](int64_t b, int64_t e) { variant().range(qp, op, b, e, &g, stream); });
   return ffi::Error::Success();
+}
+
+// Closed-form IK: geometry, the side's sign ((), -1 for a left hand), tip poses
+// (..., 5, 4, 4) and CMC priors (..., 4) -> q (..., 24) and valid (..., 5).
+ffi::Error AnalyticIKF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<ffi::F32> fingers,
+                         ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> side, ffi::Buffer<ffi::F32> tips,
+                         ffi::Buffer<ffi::F32> prior, ffi::ResultBuffer<ffi::F32> q,
+                         ffi::ResultBuffer<ffi::PRED> valid) {
+  if (side.element_count() != 1) return ffi::Error::InvalidArgument("jaxhand analytic IK: side must be a scalar");
+  Geometry g;
+  if (!read_geometry(thumb, fingers, bases, side.typed_data()[0] < 0.0f, g))
+    return ffi::Error::InvalidArgument("jaxhand analytic IK: geometry must be (3,), (4, 4), (5, 4, 4)");
+  const int64_t n = tips.element_count() / kOut;
+  if (tips.element_count() != n * kOut || prior.element_count() != n * 4 || q->element_count() != n * kJ ||
+      valid->element_count() != n * 5)
+    return ffi::Error::InvalidArgument("jaxhand analytic IK: shapes must be (n, 5, 4, 4), (n, 4) -> (n, 24), (n, 5)");
+  const float* tp = tips.typed_data();
+  const float* pp = prior.typed_data();
+  float* qp = q->typed_data();
+  bool* vp = valid->typed_data();
+  run_parallel(pool, n, [tp, pp, qp, vp, g](int64_t b, int64_t e) { variant().analytic(tp, pp, qp, vp, b, e, &g); });
+  return ffi::Error::Success();
+}
+
+// Both handlers' first arguments: the pool, then the geometry (thumb, fingers, bases).
+auto bind_with_geometry() {
+  using F32 = ffi::Buffer<ffi::F32>;
+  return ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<F32>().Arg<F32>().Arg<F32>();
 }
 
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandFingertipPosesF32, FingertipPosesF32,
-                              ffi::Ffi::Bind()
-                                  .Ctx<ffi::ThreadPool>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
+                              bind_with_geometry()
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // q
                                   .Attr<int32_t>("left")
                                   .Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandAnalyticIKF32, AnalyticIKF32,
+                              bind_with_geometry()
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // the side's sign
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // tip poses
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // CMC priors
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::PRED>>());
 
 // Which variant this CPU runs ("avx512f", "avx2" or "generic"), for jaxhand info.
 extern "C" const char* JaxhandFingertipPosesVariant() { return variant().name; }
@@ -352,6 +653,13 @@ extern "C" int64_t JaxhandPosesChecked(const float* q, float* out, int64_t n, co
       if (!(std::fabs(q[i]) <= limit)) return i;
   variant().range(q, out, 0, n, g, 0);
   return -1;
+}
+
+// Closed-form IK of n hands on the calling thread (jaxhand.RealTimeHand): tip poses
+// (n, 5, 4, 4) and CMC priors (n, 4) -> q (n, 24), valid (n, 5); the side is g->left.
+extern "C" void JaxhandAnalyticIK(const float* tips, const float* prior, float* q, bool* valid, int64_t n,
+                                  const JaxhandGeometry* g) {
+  variant().analytic(tips, prior, q, valid, 0, n, g);
 }
 
 #endif  // JAXHAND_VARIANT
