@@ -12,8 +12,10 @@ so each hand needs 24 sin/cos pairs and ~300 multiply-adds. A left hand is the c
 conjugated by the mirror ``S = diag(1, 1, -1)``: ``B S chain(q) S``.
 
 In float32 on CPU the same closed form runs as a native kernel (``_native_kernel``,
-``_native/fingertip_poses.cc``) when it could be built: XLA's CPU back end writes the
-``(..., 5, 4, 4)`` output through a scalar interleaving loop. Its derivatives are those
+``_native/fingertip_poses.cc``) when it could be built, for fingertip poses and for
+fingertip positions: XLA's CPU back end writes the ``(..., 5, 4, 4)`` and ``(..., 5, 3)``
+outputs through scalar interleaving loops (positions of 1e5 hands: 16 ms in XLA, 4 ms in
+the kernel, on the project's 2-core machine). Its derivatives are those
 of the XLA closed form (a custom JVP), so gradients do not depend on which ran.
 
 ``forward_kinematics`` returns every joint frame from the same closed form (plots,
@@ -206,20 +208,25 @@ def _poses_closed_form(thumb_lengths, finger_lengths, bases, q, side):
     return jnp.stack(mats, -3)
 
 
-def _native_poses(side):
-    """float32 poses through the native kernel (``_native_kernel``), for one side.
+def _native_fk(side, positions):
+    """float32 fingertip poses (``positions``: their positions) through the native kernel
+    (``_native_kernel``), for one side.
 
     Batching: a ``vmap`` over ``q`` alone folds into the kernel's batch; one over the
     geometry falls back to the XLA closed form. Derivatives: the kernel gives the primal,
     the XLA closed form the tangents (so gradients are those of the same formulas).
     """
-    left = np.int32(side == "left")
-    closed_form = functools.partial(_poses_closed_form, side=side)
+    attrs = {"left": np.int32(side == "left"), "positions": np.int32(positions)}
+    def closed_form(thumb_lengths, finger_lengths, bases, q):  # defined below in this module
+        return (_positions_closed_form if positions else _poses_closed_form)(thumb_lengths, finger_lengths, bases,
+                                                                             q, side)
+
+    tail = (5, 3) if positions else (5, 4, 4)
 
     @jax.custom_batching.custom_vmap
     def call(thumb_lengths, finger_lengths, bases, q):
-        out = jax.ShapeDtypeStruct(q.shape[:-1] + (5, 4, 4), q.dtype)
-        return jax.ffi.ffi_call(_native_kernel.TARGET, out)(thumb_lengths, finger_lengths, bases, q, left=left)
+        out = jax.ShapeDtypeStruct(q.shape[:-1] + tail, q.dtype)
+        return jax.ffi.ffi_call(_native_kernel.TARGET, out)(thumb_lengths, finger_lengths, bases, q, **attrs)
 
     @call.def_vmap
     def _call_vmap(axis_size, in_batched, thumb_lengths, finger_lengths, bases, q):
@@ -232,28 +239,34 @@ def _native_poses(side):
         return jax.vmap(closed_form, in_axes=axes)(thumb_lengths, finger_lengths, bases, q), True
 
     @jax.custom_jvp
-    def poses(thumb_lengths, finger_lengths, bases, q):
+    def fk(thumb_lengths, finger_lengths, bases, q):
         return call(thumb_lengths, finger_lengths, bases, q)
 
-    @poses.defjvp
-    def _poses_jvp(primals, tangents):
-        return poses(*primals), jax.jvp(closed_form, primals, tangents)[1]
+    @fk.defjvp
+    def _fk_jvp(primals, tangents):
+        return fk(*primals), jax.jvp(closed_form, primals, tangents)[1]
 
-    return poses
+    return fk
 
 
-_NATIVE_POSES = {side: _native_poses(side) for side in ("right", "left")}
+_NATIVE_FK = {(side, positions): _native_fk(side, positions) for side in ("right", "left") for positions in (False, True)}
+
+
+def _native_or_closed_form(thumb_lengths, finger_lengths, bases, q, side, positions):
+    """Poses (or positions) of ``q``: the native kernel for float32 where it is in use,
+    else (float64, other platforms) the XLA closed form."""
+    dtype = q.dtype
+    args = (thumb_lengths.astype(dtype), finger_lengths.astype(dtype), bases.astype(dtype), q)
+    closed_form = functools.partial(_positions_closed_form if positions else _poses_closed_form, side=side)
+    if dtype == jnp.float32 and _native_kernel.available():
+        # the kernel is registered for CPU; other platforms lower the closed form
+        return jax.lax.platform_dependent(*args, cpu=_NATIVE_FK[side, positions], default=closed_form)
+    return closed_form(*args)
 
 
 @functools.partial(jit, static_argnames=("side",))
 def _fingertip_poses_core(thumb_lengths, finger_lengths, bases, q, side):
-    dtype = q.dtype
-    args = (thumb_lengths.astype(dtype), finger_lengths.astype(dtype), bases.astype(dtype), q)
-    if dtype == jnp.float32 and _native_kernel.available():
-        # the kernel is registered for CPU; other platforms lower the closed form
-        return jax.lax.platform_dependent(*args, cpu=_NATIVE_POSES[side],
-                                          default=functools.partial(_poses_closed_form, side=side))
-    return _poses_closed_form(*args, side)
+    return _native_or_closed_form(thumb_lengths, finger_lengths, bases, q, side, positions=False)
 
 
 def _per_posture(core, geometry, q):
@@ -381,11 +394,15 @@ def _positions_closed_form(thumb_lengths, finger_lengths, bases, q, side):
                      -2)
 
 
-_positions_core = jit(_positions_closed_form, static_argnames=("side",))
+@functools.partial(jit, static_argnames=("side",))
+def _positions_core(thumb_lengths, finger_lengths, bases, q, side):
+    return _native_or_closed_form(thumb_lengths, finger_lengths, bases, q, side, positions=True)
 
 
 def fingertip_positions(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) -> Float[Array, "*batch 5 3"]:
-    """``(*, 5, 3)`` fingertip positions in the wrist frame, metres (cheaper than poses)."""
+    """``(*, 5, 3)`` fingertip positions in the wrist frame, metres, from ``q (*, 24)``
+    radians (the poses' translations; float32 on CPU: the native kernel, as
+    ``fingertip_poses``)."""
     check_geometry(geometry)
     q = check_angles(q, host=True)  # NumPy stays NumPy up to the compiled call
     return _per_posture(_positions_core, geometry, q)

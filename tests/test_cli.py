@@ -181,7 +181,9 @@ def test_the_command_keeps_compiled_programs_between_processes(tmp_path):
     """`jaxhand` (an application) uses JAX's persistent compilation cache; the library and
     in-process `main()` calls do not touch global flags."""
     env = {**__import__("os").environ, "JAXHAND_XLA_CACHE": str(tmp_path / "xla")}
-    code = "from jaxhand.cli import console; console(['fk', 'index_mcp_flex=30', '--json'])"
+    # a command whose programs take over the cache's 0.1 s to compile (fk's native kernel call does not)
+    np.save(tmp_path / "q.npy", np.zeros((3, 24)))
+    code = f"from jaxhand.cli import console; console(['reconstruct', {str(tmp_path / 'q.npy')!r}, '--json'])"
     for _ in range(2):
         r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
         assert r.returncode == 0, r.stderr

@@ -127,6 +127,31 @@ def test_kernel_gradients_are_those_of_the_closed_form(closed_form, rng):
     np.testing.assert_allclose(np.asarray(J32, float), np.asarray(J64), atol=2e-6)
 
 
+@needs_kernel
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_positions_kernel_matches_the_closed_form_batched_and_differentiated(rng, side):
+    from jaxhand._fk import _positions_closed_form, _positions_core
+
+    g = _f32(HandGeometry(*random_geometry_arrays(rng), side))
+    assert "jaxhand_fingertip_poses_f32" in _positions_core.lower(*_args(g), jnp.zeros((8, 24), jnp.float32),
+                                                                  side).as_text()
+    q = rng.uniform(-np.pi, np.pi, (N_THREADED, 24)).astype(np.float32)
+    got = np.asarray(jaxhand.fingertip_positions(g, q))
+    assert got.shape == (N_THREADED, 5, 3)
+    closed = jax.jit(_positions_closed_form, static_argnames=("side",))
+    np.testing.assert_allclose(got, np.asarray(closed(*_args(g), jnp.asarray(q), side=side)), atol=1e-6)
+    want = tip_poses(*(np.asarray(x, float) for x in _args(g)), q.astype(float), side)[..., :3, 3]
+    np.testing.assert_allclose(got, want, atol=3e-6)
+    # a vmap over postures folds into the kernel; derivatives are the closed form's
+    qb = jnp.asarray(q[: 3 * N_SMALL].reshape(3, N_SMALL, 24))
+    v = jax.vmap(lambda x: _positions_core(*_args(g), x, side))(qb)
+    np.testing.assert_array_equal(np.asarray(v), np.asarray(_positions_core(*_args(g), qb, side)))
+    w = jnp.asarray(rng.normal(size=(N_SMALL, 5, 3)).astype(np.float32))
+    native = jax.jit(jax.grad(lambda x: jnp.sum(_positions_core(*_args(g), x, side) * w)))(qb[0])
+    xla = jax.jit(jax.grad(lambda x: jnp.sum(_positions_closed_form(*_args(g), x, side) * w)))(qb[0])
+    np.testing.assert_allclose(np.asarray(native), np.asarray(xla), rtol=1e-5, atol=1e-6)
+
+
 def _run_python(code, env_extra=None):
     env = {k: v for k, v in os.environ.items() if k not in ("CXX", "JAXHAND_NATIVE")}
     env.update(env_extra or {})

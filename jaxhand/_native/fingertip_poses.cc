@@ -245,18 +245,49 @@ __attribute__((always_inline)) inline void finger_pose(int f, const V (&s)[kJ], 
   }
 }
 
-// kL hands: q (kL x 24, row-major) -> out (kL x 80, row-major).
-void poses_block(const float* __restrict q, float* __restrict out, const Geometry& g, bool stream) {
+// kL hands' angles (kL x 24, row-major) -> the sines and cosines of their effective angles
+__attribute__((always_inline)) inline void load_sincos(const float* __restrict q, V (&s)[kJ], V (&c)[kJ]) {
   alignas(64) float cols[kJ][kL];
   for (int i = 0; i < kL; ++i)
     for (int j = 0; j < kJ; ++j) cols[j][i] = q[i * kJ + j];
+  V a[kJ];
+  for (int j = 0; j < kJ; ++j) std::memcpy(&a[j], cols[j], sizeof(V));
+  effective_angles(a);
+  for (int j = 0; j < kJ; ++j) sincos_lanes(a[j], s[j], c[j]);
+}
+
+// kL hands: q (kL x 24) -> fingertip positions (kL x 15, row-major): the poses' last
+// columns, without the rotations (the compiler drops what finger_pose computes for them).
+void positions_block(const float* __restrict q, float* __restrict out, const Geometry& g) {
   V s[kJ], c[kJ];
-  {
-    V a[kJ];
-    for (int j = 0; j < kJ; ++j) std::memcpy(&a[j], cols[j], sizeof(V));
-    effective_angles(a);
-    for (int j = 0; j < kJ; ++j) sincos_lanes(a[j], s[j], c[j]);
+  load_sincos(q, s, c);
+  alignas(64) float t[kL][15];
+  for (int f = 0; f < 5; ++f) {
+    V E[12];
+    finger_pose(f, s, c, g, E);
+    for (int r = 0; r < 3; ++r)
+      for (int i = 0; i < kL; ++i) t[i][f * 3 + r] = E[r * 4 + 3][i];
   }
+  std::memcpy(out, t, sizeof(t));
+}
+
+void positions_range(const float* q, float* out, int64_t begin, int64_t end, const Geometry& g) {
+  int64_t i = begin;
+  for (; i + kL <= end; i += kL) positions_block(q + i * kJ, out + i * 15, g);
+  if (i < end) {
+    alignas(64) float qb[kL * kJ] = {0.0f};
+    alignas(64) float ob[kL * 15];
+    const int64_t m = end - i;
+    std::memcpy(qb, q + i * kJ, sizeof(float) * m * kJ);
+    positions_block(qb, ob, g);
+    std::memcpy(out + i * 15, ob, sizeof(float) * m * 15);
+  }
+}
+
+// kL hands: q (kL x 24, row-major) -> out (kL x 80, row-major).
+void poses_block(const float* __restrict q, float* __restrict out, const Geometry& g, bool stream) {
+  V s[kJ], c[kJ];
+  load_sincos(q, s, c);
   const V zero = V{} + 0.0f;
   for (int f = 0; f < 5; ++f) {
     V E[16];  // the 4 x 4 pose, row-major, each entry over the block's kL hands
@@ -466,6 +497,11 @@ extern "C" void JAXHAND_CAT(jaxhand_poses_range_, JAXHAND_VARIANT)(const float* 
   poses_range(q, out, begin, end, *g, stream != 0);
 }
 
+extern "C" void JAXHAND_CAT(jaxhand_positions_range_, JAXHAND_VARIANT)(const float* q, float* out, int64_t begin,
+                                                                       int64_t end, const JaxhandGeometry* g) {
+  positions_range(q, out, begin, end, *g);
+}
+
 extern "C" void JAXHAND_CAT(jaxhand_analytic_range_, JAXHAND_VARIANT)(const float* tips, const float* prior, float* q,
                                                                       bool* valid, int64_t begin, int64_t end,
                                                                       const JaxhandGeometry* g) {
@@ -482,9 +518,11 @@ namespace ffi = xla::ffi;
 
 using RangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);
 using AnalyticRangeFn = void (*)(const float*, const float*, float*, bool*, int64_t, int64_t, const JaxhandGeometry*);
+using PositionsRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*);
 
 #define JAXHAND_DECLARE_VARIANT(name)                                                                        \
   void jaxhand_poses_range_##name(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);      \
+  void jaxhand_positions_range_##name(const float*, float*, int64_t, int64_t, const JaxhandGeometry*);       \
   void jaxhand_analytic_range_##name(const float*, const float*, float*, bool*, int64_t, int64_t,            \
                                      const JaxhandGeometry*);
 extern "C" {
@@ -499,11 +537,13 @@ namespace {
 
 struct Variant {
   RangeFn range;
+  PositionsRangeFn positions;
   AnalyticRangeFn analytic;
   const char* name;
 };
 
-#define JAXHAND_VARIANT_ENTRY(name) {jaxhand_poses_range_##name, jaxhand_analytic_range_##name, #name}
+#define JAXHAND_VARIANT_ENTRY(name) \
+  {jaxhand_poses_range_##name, jaxhand_positions_range_##name, jaxhand_analytic_range_##name, #name}
 
 Variant pick_variant() {
 #if defined(JAXHAND_X86_VARIANTS)
@@ -575,8 +615,9 @@ bool read_geometry(const ffi::Buffer<ffi::F32>& thumb, const ffi::Buffer<ffi::F3
   return true;
 }
 
+// Fingertip poses (..., 5, 4, 4), or with `positions` their positions (..., 5, 3), of q (..., 24).
 ffi::Error FingertipPosesF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<ffi::F32> fingers,
-                             ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> q, int32_t left,
+                             ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> q, int32_t left, int32_t positions,
                              ffi::ResultBuffer<ffi::F32> out) {
   Geometry g;
   if (!read_geometry(thumb, fingers, bases, left != 0, g))
@@ -585,10 +626,14 @@ ffi::Error FingertipPosesF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, 
   if (qd.size() < 1 || qd.back() != kJ)
     return ffi::Error::InvalidArgument("jaxhand fingertip poses: q must have shape (..., 24)");
   const int64_t n = q.element_count() / kJ;
-  if (out->element_count() != n * kOut)
-    return ffi::Error::InvalidArgument("jaxhand fingertip poses: output must have shape (..., 5, 4, 4)");
+  if (out->element_count() != n * (positions ? 15 : kOut))
+    return ffi::Error::InvalidArgument("jaxhand fingertip poses: output must have shape (..., 5, 4, 4) or (..., 5, 3)");
   const float* qp = q.typed_data();
   float* op = out->typed_data();
+  if (positions) {
+    run_parallel(pool, n, [qp, op, g](int64_t b, int64_t e) { variant().positions(qp, op, b, e, &g); });
+    return ffi::Error::Success();
+  }
   // stream outputs too large to stay in the cache, where the stores can be aligned
   const int stream = n >= kStreamHands && reinterpret_cast<uintptr_t>(op) % 64 == 0;
   run_parallel(pool, n, [qp, op, g, stream](int64_t b, int64_t e) { variant().range(qp, op, b, e, &g, stream); });
@@ -629,6 +674,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandFingertipPosesF32, FingertipPosesF32,
                               bind_with_geometry()
                                   .Arg<ffi::Buffer<ffi::F32>>()  // q
                                   .Attr<int32_t>("left")
+                                  .Attr<int32_t>("positions")
                                   .Ret<ffi::Buffer<ffi::F32>>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandAnalyticIKF32, AnalyticIKF32,
