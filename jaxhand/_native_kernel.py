@@ -93,6 +93,10 @@ def _load(library: Path) -> NativeKernelStatus:
         variant_of = getattr(lib, _VARIANT_SYMBOL)
         variant_of.restype = ctypes.c_char_p
         variant = variant_of().decode()
+        missing = [name for name in (_SYMBOL, _ANALYTIC_SYMBOL) if not hasattr(lib, name)]
+        if missing:  # e.g. an editable install whose source moved on since it was built
+            return NativeKernelStatus(False, f"the library predates this jaxhand (it lacks {', '.join(missing)}): "
+                                             "reinstall jaxhand to rebuild it")
         handlers = {TARGET: getattr(lib, _SYMBOL), ANALYTIC_TARGET: getattr(lib, _ANALYTIC_SYMBOL)}
         for target, handler in handlers.items():
             jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(handler), platform="cpu")

@@ -36,9 +36,10 @@ import numpy as np
 from jaxtyping import ArrayLike, Real
 
 from ._compile import jit
-from ._fk import _poses_closed_form
+from ._fk import _poses_closed_form, side_sign
 from ._geometry import HandGeometry, check_geometry
-from ._ik_analytic import AnalyticIKResult, analytic_ik
+from ._ik_analytic import AnalyticIKResult
+from ._ik_analytic import _closed_form as _ik_closed_form
 from ._ik_points import KeypointSolution, solve_keypoints
 from ._ik_solve import IKResult, _solve_ik, solve_ik
 from ._keypoints import N_KEYPOINTS
@@ -94,8 +95,9 @@ class RealTimeHand:
 
     Args:
         geometry: the hand.
-        native: False to compute fingertip poses with the compiled XLA program even where
-            the native kernel is in use (for comparison).
+        native: False to compute fingertip poses and ``analytic_ik`` with compiled XLA
+            programs of their closed forms even where the native kernel is in use (for
+            comparison).
         solve_ik_options: keyword arguments of ``solve_ik`` (``limits``, ``iterations``,
             ``prior``, ``couplings``...) fixed for this hand's IK calls.
 
@@ -180,6 +182,13 @@ class RealTimeHand:
         g = self.geometry.astype(_DTYPE)
         return _poses_closed_form(g.thumb_lengths, g.finger_lengths, g.bases, q, g.side)
 
+    def _closed_form_ik(self, poses):
+        """The XLA closed form of ``analytic_ik`` in float32, the CMC prior 0 (traced once
+        per shape, by ``_program``): without the kernel, as ``_closed_form_poses``."""
+        g = self.geometry.astype(_DTYPE)
+        return _ik_closed_form(g.thumb_lengths, g.finger_lengths, g.bases, poses,
+                               np.zeros(poses.shape[:-3] + (4,), _DTYPE), side_sign(g.side, _DTYPE))
+
     def fingertip_poses(self, q: Real[ArrayLike, "*#batch 24"]) -> np.ndarray:
         """``q (24,)`` or ``(n, 24)`` radians -> fingertip poses ``(5, 4, 4)`` or ``(n, 5,
         4, 4)`` in the wrist frame (metres), float32."""
@@ -236,7 +245,7 @@ class RealTimeHand:
         result's fields as NumPy arrays."""
         poses = _hands(tip_poses, (5, 4, 4), "tip_poses", "five 4x4 fingertip poses")
         if self._analytic_kernel is None:
-            prog = self._program("analytic_ik", lambda p: analytic_ik(self.geometry, p), poses.shape)
+            prog = self._program("analytic_ik", self._closed_form_ik, poses.shape)
             return AnalyticIKResult(*(np.asarray(x) for x in prog(poses)))
         if poses.ndim == 3:
             bufs = self._buffers()

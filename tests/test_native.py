@@ -244,6 +244,15 @@ def test_a_fresh_build_loads_runs_the_widest_variant_and_a_damaged_one_falls_bac
     r, err = _run_python(_PROBE.format(library=str(library)))
     assert not r["available"] and r["reason"].startswith("load failed"), r
     assert r["err"] < 2e-6 and "XLA path" in err
+    # a library built from an older source (an editable install not rebuilt): says so
+    old_source = tmp_path / "old.cc"
+    old_source.write_text('extern "C" const char* JaxhandFingertipPosesVariant() { return "generic"; }\n'
+                          'extern "C" int JaxhandFingertipPosesF32() { return 0; }\n')
+    subprocess.run([build.find_compiler(), "-shared", "-fPIC", str(old_source), "-o", str(library)], check=True,
+                   timeout=120)
+    r, err = _run_python(_PROBE.format(library=str(library)))
+    assert not r["available"] and "predates this jaxhand" in r["reason"] and "JaxhandAnalyticIKF32" in r["reason"], r
+    assert r["err"] < 2e-6 and "XLA path" in err
 
 
 def test_setup_build_ext_without_a_working_compiler_still_succeeds_and_records_why(tmp_path):

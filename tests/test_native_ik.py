@@ -173,3 +173,16 @@ def test_realtime_hand_analytic_ik_is_the_kernel_one_hand_and_a_batch(rng):
     again = rt.analytic_ik(poses[1])
     assert not np.array_equal(one.q, again.q)
     np.testing.assert_array_equal(one.q, np.asarray(public.q[0]))
+
+
+def test_realtime_hand_without_the_kernel_runs_the_closed_form(rng):
+    g = HandGeometry.default()
+    rt = jaxhand.RealTimeHand(g, native=False)
+    assert rt.path == "xla" and rt._analytic_kernel is None
+    poses = np.asarray(fingertip_poses(g, _postures(rng, 5))).astype(np.float32)
+    got = rt.analytic_ik(poses)
+    want = _xla32(g, poses, np.zeros((5, 4)))
+    assert _wrapped(got.q, want[0]).max() < 1e-4  # the same program but for constant folding
+    np.testing.assert_array_equal(got.valid, np.asarray(want[1]))
+    hlo = jax.jit(rt._closed_form_ik).lower(jnp.zeros((5, 5, 4, 4), jnp.float32)).as_text()
+    assert "jaxhand_analytic_ik_f32" not in hlo
