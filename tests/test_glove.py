@@ -410,7 +410,9 @@ def test_live_fingertips_follow_the_glove_and_a_failing_display_costs_nothing(tm
     cal.save(tmp_path / "cal.json")
     seen = []
     with GloveEmulator(n_sensors=22, speed=5.0, seed=6) as emu:
-        s = record(emu.port, tmp_path / "seen", max_frames=30, status_line=False, on_frame=seen.append)
+        # 5 s of silence before the glove counts as gone: a loaded 2-core CI run starved the
+        # emulator's thread for over the default second at a connection (fresh clone, session 19)
+        s = record(emu.port, tmp_path / "seen", max_frames=30, status_line=False, on_frame=seen.append, timeout=5.0)
         sess = load_glove_session(s.path)
         np.testing.assert_array_equal(np.stack([r.raw for r in seen]), sess.raw)  # each written record, in order
 
@@ -420,12 +422,13 @@ def test_live_fingertips_follow_the_glove_and_a_failing_display_costs_nothing(tm
             calls.append(rec)
             raise RuntimeError("display gone")
 
-        s = record(emu.port, tmp_path / "broken", max_frames=30, status_line=False, on_frame=broken)
+        s = record(emu.port, tmp_path / "broken", max_frames=30, status_line=False, on_frame=broken, timeout=5.0)
         assert s.frames == 30 and len(calls) == 1 and load_glove_session(s.path).raw.shape == (30, 22)
         assert "live display stopped: RuntimeError: display gone" in capsys.readouterr().err
 
         assert main(["record", "--port", emu.port, "--out", str(tmp_path / "live"), "--max-frames", "80",
-                     "--calibration", str(tmp_path / "cal.json"), "--live", "--hand-length", "190"]) == 0
+                     "--calibration", str(tmp_path / "cal.json"), "--live", "--hand-length", "190",
+                     "--timeout", "5"]) == 0
     err = capsys.readouterr().err
     line = [x for x in err.replace("\r", "\n").splitlines() if "index tip" in x][-1]
     shown = [float(v) for v in line.split("index tip (")[1].split(")")[0].split(",")]

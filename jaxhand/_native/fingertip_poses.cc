@@ -8,8 +8,8 @@
 // here; this kernel writes each hand's 80 floats contiguously and splits the batch over
 // XLA's intra-op thread pool (docs/benchmarks.md).
 //
-// Built when jaxhand is installed (setup.py runs jaxhand/_native/build.py; checked with
-// GCC 12 and Clang 14). The file compiles in two roles:
+// Built when jaxhand is installed (setup.py runs jaxhand/_native/build.py; the poses
+// checked with GCC 12 and Clang 14, the IK with GCC 12). The file compiles in two roles:
 // - with JAXHAND_VARIANT=<name>, the block kernels alone, once per instruction set
 //   (on x86-64: generic SSE2, avx2 with FMA, avx512f), exported as
 //   jaxhand_poses_range_<name> and jaxhand_analytic_range_<name>;
