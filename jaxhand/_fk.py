@@ -217,10 +217,7 @@ def _native_fk(side, positions):
     the XLA closed form the tangents (so gradients are those of the same formulas).
     """
     attrs = {"left": np.int32(side == "left"), "positions": np.int32(positions)}
-    def closed_form(thumb_lengths, finger_lengths, bases, q):  # defined below in this module
-        return (_positions_closed_form if positions else _poses_closed_form)(thumb_lengths, finger_lengths, bases,
-                                                                             q, side)
-
+    closed_form = _closed_form_of(side, positions)
     tail = (5, 3) if positions else (5, 4, 4)
 
     @jax.custom_batching.custom_vmap
@@ -249,7 +246,10 @@ def _native_fk(side, positions):
     return fk
 
 
-_NATIVE_FK = {(side, positions): _native_fk(side, positions) for side in ("right", "left") for positions in (False, True)}
+def _closed_form_of(side, positions):
+    """The XLA closed form of poses (or positions), ``f(thumb_lengths, finger_lengths,
+    bases, q)``, for one side: the kernel's oracle and derivatives."""
+    return functools.partial(_positions_closed_form if positions else _poses_closed_form, side=side)
 
 
 def _native_or_closed_form(thumb_lengths, finger_lengths, bases, q, side, positions):
@@ -257,7 +257,7 @@ def _native_or_closed_form(thumb_lengths, finger_lengths, bases, q, side, positi
     else (float64, other platforms) the XLA closed form."""
     dtype = q.dtype
     args = (thumb_lengths.astype(dtype), finger_lengths.astype(dtype), bases.astype(dtype), q)
-    closed_form = functools.partial(_positions_closed_form if positions else _poses_closed_form, side=side)
+    closed_form = _closed_form_of(side, positions)
     if dtype == jnp.float32 and _native_kernel.available():
         # the kernel is registered for CPU; other platforms lower the closed form
         return jax.lax.platform_dependent(*args, cpu=_NATIVE_FK[side, positions], default=closed_form)
@@ -392,6 +392,10 @@ def _positions_closed_form(thumb_lengths, finger_lengths, bases, q, side):
     # the rotations are never used, so XLA drops them: only the positions are computed
     return jnp.stack([jnp.stack(_in_wrist_frame(bases[f], None, p, side)[1], -1) for f, (_R, p) in enumerate(chains)],
                      -2)
+
+
+# built once both closed forms are defined above
+_NATIVE_FK = {(side, positions): _native_fk(side, positions) for side in ("right", "left") for positions in (False, True)}
 
 
 @functools.partial(jit, static_argnames=("side",))

@@ -4,9 +4,8 @@ installed, loaded and registered with XLA at the first float32 ``fingertip_poses
 
 ``jaxhand/_native/fingertip_poses.cc`` is the closed form of ``_fk.py`` and that of
 ``_ik_analytic.py`` written on SIMD vector types, as XLA FFI custom calls on CPU (why:
-docs/benchmarks.md). ``setup.py``
-compiles it at install (``jaxhand/_native/build.py``), with one variant per instruction
-set that the library chooses between on the running CPU. Nothing is compiled at run time:
+docs/benchmarks.md). ``setup.py`` compiles it at install (``jaxhand/_native/build.py``),
+with one variant per instruction set that the library chooses between on the running CPU. Nothing is compiled at run time:
 where the install could not build it (no compiler, a failed build, another jaxlib than
 it was built against), jaxhand uses the XLA closed form (same results to float32
 rounding, slower), warns once, and ``native_kernel_status()`` says why. Reinstalling
@@ -93,7 +92,8 @@ def _load(library: Path) -> NativeKernelStatus:
         variant_of = getattr(lib, _VARIANT_SYMBOL)
         variant_of.restype = ctypes.c_char_p
         variant = variant_of().decode()
-        missing = [name for name in (_SYMBOL, _ANALYTIC_SYMBOL) if not hasattr(lib, name)]
+        missing = [name for name in (_SYMBOL, _ANALYTIC_SYMBOL, _CHECKED_SYMBOL, _ANALYTIC_CHECKED_SYMBOL)
+                   if not hasattr(lib, name)]
         if missing:  # e.g. an editable install whose source moved on since it was built
             return NativeKernelStatus(False, f"the library predates this jaxhand (it lacks {', '.join(missing)}): "
                                              "reinstall jaxhand to rebuild it")
@@ -156,9 +156,7 @@ def poses_checked():
     -1; a negative ``limit`` checks nothing. None where the kernel is not in use (``native_kernel_status`` says why)."""
     if not available() or _library is None:
         return None
-    fn = getattr(_library, _CHECKED_SYMBOL, None)
-    if fn is None:  # a library built before this entry point: rebuilt by the next install
-        return None
+    fn = getattr(_library, _CHECKED_SYMBOL)  # present: _load checks every entry point
     fn.restype = ctypes.c_int64
     fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.POINTER(KernelGeometry), ctypes.c_float]
     return fn
@@ -172,9 +170,7 @@ def analytic_ik_native():
     kernel is not in use."""
     if not available() or _library is None:
         return None
-    fn = getattr(_library, _ANALYTIC_CHECKED_SYMBOL, None)
-    if fn is None:  # pragma: no cover - a library built before this entry point
-        return None
+    fn = getattr(_library, _ANALYTIC_CHECKED_SYMBOL)  # present: _load checks every entry point
     fn.restype = None
     fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int64, ctypes.POINTER(KernelGeometry)]
     return fn
