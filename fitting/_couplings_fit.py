@@ -240,12 +240,13 @@ def slope_fit(x, y, offset: bool, method: str, delta: float = 1.0):
         tau = max(var * sxx / s2, 1.0)  # the effective autocorrelation time this variance implies
     else:
         # the orthogonal (Deming) profile likelihood, tempered by tau_u: its curvature at the
-        # optimum gives the variance, so intervals agree with sample_couplings' posterior
-        def g(v):
-            return np.log((syy - 2 * v * sxy + v * v * sxx) / (delta + v * v))
-
-        h = 1e-4 * max(abs(r), 1.0)
-        curv = (g(r + h) - 2 * g(r) + g(r - h)) / h**2
+        # optimum gives the variance, so intervals agree with sample_couplings' posterior.
+        # g(v) = log A(v) - log B(v), A = syy - 2 v sxy + v^2 sxx, B = delta + v^2; g'' in
+        # closed form (a central difference of g lost half the digits: 1e-8 of the
+        # curvature, rounding that changed with the machine's vector width)
+        A, dA = syy - 2 * r * sxy + r * r * sxx, 2 * (r * sxx - sxy)
+        B, dB = delta + r * r, 2 * r
+        curv = (2 * sxx * A - dA * dA) / (A * A) - (2 * B - dB * dB) / (B * B)
         tau = tau_u
         var = 2 * tau / (n * curv) if curv > 0 else np.inf
         if not np.isfinite(var):
