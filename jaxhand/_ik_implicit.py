@@ -15,8 +15,8 @@ from ._ik_problems import _hand_cost
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
 def _optimum(pose_mode, solver, theta, q_start, iterations):
-    """(q, iterations, stationary) at the optimum; q differentiable by the implicit function
-    theorem. ``iterations``: the traced step count, and the side's sign (``theta``'s last
+    """(q, iterations, stationary, fingertips at q) at the optimum; q differentiable by the
+    implicit function theorem (the fingertips, for the status, are not differentiated). ``iterations``: the traced step count, and the side's sign (``theta``'s last
     entry), are arguments, not closures: a custom_jvp function must not close over tracers."""
     return solver(theta, q_start, iterations)
 
@@ -25,7 +25,7 @@ def _optimum(pose_mode, solver, theta, q_start, iterations):
 def _optimum_jvp(pose_mode, solver, primals, tangents):
     theta, q_start, iterations = primals
     dtheta = tangents[0]
-    q, iters, stationary = _optimum(pose_mode, solver, theta, q_start, iterations)
+    q, iters, stationary, tips = _optimum(pose_mode, solver, theta, q_start, iterations)
 
     def grad_q(qh, th):
         g_, t_, rt_, w_, pr_, pw_, rw_, C_, co_, cw_, _, _, side = th
@@ -44,4 +44,4 @@ def _optimum_jvp(pose_mode, solver, primals, tangents):
     dq = jax.vmap(one, in_axes=(0, in_axes, in_axes))(q, theta, dtheta)
     zero_i = np.zeros(iters.shape, dtype=jax.dtypes.float0)
     zero_b = np.zeros(stationary.shape, dtype=jax.dtypes.float0)
-    return (q, iters, stationary), (dq, zero_i, zero_b)
+    return (q, iters, stationary, tips), (dq, zero_i, zero_b, jnp.zeros_like(tips))

@@ -24,7 +24,9 @@ from the implicit function theorem at the optimum (``jax.custom_jvp``), free joi
 
 By concern: the seed (``_ik_seed``), the two modes' problems for the LM core
 (``_ik_problems``), the implicit derivative (``_ik_implicit``); here the public call,
-its checks and the per-element status.
+its checks, the per-element status, and the positions mode's native path (float32 on
+CPU: the seed and the steps as two custom calls of ``_native/fingertip_poses.cc``, whose
+oracles are ``_seed_from_positions`` and ``_positions_lm``).
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Real
 
+from . import _native_kernel
 from ._compile import jit
 from ._couplings import CouplingTable, coupling_table
 from ._fk import _positions_closed_form, side_sign
@@ -109,6 +112,11 @@ def solve_ik(geometry: HandGeometry, targets: Real[ArrayLike, "*batch 5 3"] | Re
     Returns:
         ``IKResult`` with ``q (*, 24)`` and per-element status; never raises for an
         element that failed.
+
+    float32 positions on CPU run the seed and the LM steps in the native kernel
+    (``native_kernel_status``: the same operations in C++ on SIMD lanes, as accurate as
+    the XLA steps in float32; coupling tables up to 64 rows); poses, float64 and other
+    platforms run them in XLA. Derivatives are the implicit ones either way.
     """
     return _solve_ik(geometry, targets, None, mask=mask, weights=weights, q0=q0, prior=prior, prior_weight=prior_weight,
                      couplings=couplings, coupling_weight=coupling_weight, rotation_weight=rotation_weight,
@@ -116,10 +124,11 @@ def solve_ik(geometry: HandGeometry, targets: Real[ArrayLike, "*batch 5 3"] | Re
 
 
 def _solve_ik(geometry, targets, start_given, *, mask, weights, q0, prior, prior_weight, couplings, coupling_weight,
-              rotation_weight, limits, iterations, tol_mm) -> IKResult:
+              rotation_weight, limits, iterations, tol_mm, native=True) -> IKResult:
     """``solve_ik``; ``start_given`` None (start at ``q0`` where given, else the seed) or
     a (traced) bool with ``q0`` given: ``RealTimeHand`` runs its cold and warm calls
-    through one compiled program."""
+    through one compiled program. ``native`` False: the XLA steps even where the native
+    kernel would run them (``RealTimeHand(native=False)``)."""
     check_geometry(geometry)
     targets = as_float_array(targets, "targets")
     if targets.ndim >= 3 and targets.shape[-3:] == (5, 4, 4):
@@ -199,18 +208,107 @@ def _solve_ik(geometry, targets, start_given, *, mask, weights, q0, prior, prior
     given = np.asarray(q0 is not None) if start_given is None else start_given
     scalars = (np.asarray(int(iterations), np.int32), np.asarray(tol_mm, dtype))
     if m <= CHUNK_ROWS:
-        res = _solve_jit(theta, q_start, given, present, pose_mode, ratios, *scalars)
+        res = _solve_jit(theta, q_start, given, present, pose_mode, ratios, *scalars, native=native)
     else:  # eagerly, chunks of CHUNK_ROWS, the last one a bucket (the elements are independent)
         res = in_chunks(lambda rows: _solve_jit(tuple(x[rows] if k in _PER_ELEMENT else x for k, x in enumerate(theta)),
-                                                q_start[rows], given, present[rows], pose_mode, ratios, *scalars), m)
+                                                q_start[rows], given, present[rows], pose_mode, ratios, *scalars,
+                                                native=native), m)
     tails = ((24,), (), (), (), (5,))
     if traced:
         return IKResult(*(x.reshape(batch + tail) for x, tail in zip(res, tails)))
     return IKResult(*shaped_outputs(res, n, batch, tails))
 
 
-@functools.partial(jit, static_argnames=("pose_mode", "ratios"))
-def _solve_jit(theta, q_given, given, present, pose_mode, ratios, iterations, tol_mm):
+def _positions_lm(thumb_lengths, finger_lengths, bases, side, pos, w, prior, q_start, lower, upper, C, c_off,
+                  term_weights, steps):
+    """The positions mode's LM steps in XLA: ``(q (N, 24), iterations (N,), stationary
+    (N, 5), fingertips at q (N, 5, 3))`` from targets ``(N, 5, 3)``, weights ``(N, 5)``,
+    priors and starts ``(N, 24)``; ``term_weights`` ``(2,)`` the prior's and the coupling
+    rows' weights, ``steps`` the (traced) step count. The native kernel's oracle."""
+    problem = _fingertip_problem((thumb_lengths, finger_lengths, bases), term_weights[0], C, c_off, term_weights[1],
+                                 side, None, steps >= 0)
+    q, iters, stationary = _lm(problem, (pos, w, prior), q_start, lower, upper, steps)
+    return q, iters, stationary, _positions_closed_form(thumb_lengths, finger_lengths, bases, q, side)
+
+
+def _native_positions_lm():
+    """``_positions_lm`` through the native kernel (``_native/fingertip_poses.cc``: the
+    same block-Jacobi steps on SIMD lanes, float32, CPU; in XLA a step is some twenty
+    loops over the batch, one per entry of the normal equations, each reading the
+    iterate again).
+
+    Batching: a ``vmap`` over the per-hand inputs (targets, weights, priors, starts)
+    folds into the kernel's batch; one over anything the batch shares falls back to the
+    XLA steps. Derivatives are ``_ik_implicit``'s, at the answer, whichever path made it.
+    """
+    per_hand = slice(4, 8)
+
+    @jax.custom_batching.custom_vmap
+    def call(*args):
+        _native_kernel.available()  # loaded and registered before a program names it
+        n = args[7].shape[0]
+        out = (jax.ShapeDtypeStruct((n, 24), jnp.float32), jax.ShapeDtypeStruct((n,), jnp.int32),
+               jax.ShapeDtypeStruct((n, 5), jnp.bool_), jax.ShapeDtypeStruct((n, 5, 3), jnp.float32))
+        return jax.ffi.ffi_call(_native_kernel.LM_POSITIONS_TARGET, out)(*args[:-1], args[-1].astype(jnp.int32))
+
+    @call.def_vmap
+    def _call_vmap(axis_size, in_batched, *args):
+        if any(in_batched[:per_hand.start] + in_batched[per_hand.stop:]):
+            axes = tuple(0 if b else None for b in in_batched)
+            return jax.vmap(_positions_lm, in_axes=axes)(*args), (True,) * 4
+        args = list(args)
+        for k in range(per_hand.start, per_hand.stop):  # the vmapped axis in front of the hands: one call
+            x = args[k] if in_batched[k] else jnp.broadcast_to(args[k], (axis_size,) + args[k].shape)
+            args[k] = x.reshape((-1,) + x.shape[2:])
+        out = call(*args)
+        return tuple(x.reshape((axis_size, -1) + x.shape[1:]) for x in out), (True,) * 4
+
+    return call
+
+
+_NATIVE_POSITIONS_LM = _native_positions_lm()
+
+
+def _native_positions_seed(ratios):
+    """``_seed_from_positions`` of targets ``(N, 5, 3)`` through the native kernel (the
+    same candidates and scores on SIMD lanes; in XLA a hundred small loops over the
+    candidates, and 2-3 s of a first call's compilation), for the seed's static
+    ``ratios``. Batching as ``_native_positions_lm`` (the targets alone fold into the
+    kernel's batch). Not differentiated: the start of the LM has no derivative."""
+    ratio_array = np.asarray(ratios, np.float32)
+
+    def xla(thumb_lengths, finger_lengths, bases, side, pos, lower, upper):
+        return _seed_from_positions((thumb_lengths, finger_lengths, bases), pos, lower, upper, side, ratios,
+                                    jnp.asarray(True))
+
+    @jax.custom_batching.custom_vmap
+    def call(thumb_lengths, finger_lengths, bases, side, pos, lower, upper):
+        _native_kernel.available()
+        out = jax.ShapeDtypeStruct(pos.shape[:-2] + (24,), jnp.float32)
+        return jax.ffi.ffi_call(_native_kernel.SEED_POSITIONS_TARGET, out)(
+            thumb_lengths, finger_lengths, bases, side, pos, lower, upper, ratio_array)
+
+    @call.def_vmap
+    def _call_vmap(axis_size, in_batched, *args):
+        if any(in_batched[:4] + in_batched[5:]):
+            return jax.vmap(xla, in_axes=tuple(0 if b else None for b in in_batched))(*args), True
+        pos = args[4]
+        return call(*args[:4], pos.reshape((-1,) + pos.shape[2:]), *args[5:]).reshape(pos.shape[:2] + (24,)), True
+
+    def seed(*args):
+        args = jax.lax.stop_gradient(args)
+        return jax.lax.platform_dependent(*args, cpu=call, default=xla)
+
+    return seed
+
+
+def _native_lm_usable(dtype, coupling_rows: int) -> bool:
+    return (dtype == jnp.float32 and coupling_rows <= _native_kernel.LM_MAX_COUPLING_ROWS
+            and _native_kernel.available())
+
+
+@functools.partial(jit, static_argnames=("pose_mode", "ratios", "native"))
+def _solve_jit(theta, q_given, given, present, pose_mode, ratios, iterations, tol_mm, native=True):
     """``given`` (a traced bool: start at ``q_given``, else at the closed-form seed),
     ``iterations`` (int32), ``tol_mm`` and the side's sign (``theta``'s last entry,
     ``side_sign``) are traced: one program per bucket and mode, for both hands, cold or
@@ -220,6 +318,8 @@ def _solve_jit(theta, q_given, given, present, pose_mode, ratios, iterations, to
 
     def seed(_):
         if not pose_mode:
+            if native and _native_lm_usable(pos.dtype, 0):
+                return _native_positions_seed(ratios)(*geo, side, pos, lower, upper)
             return _seed_from_positions(geo, pos, lower, upper, side, ratios, iterations >= 0)
         from ._ik_analytic import _analytic_core
 
@@ -232,13 +332,18 @@ def _solve_jit(theta, q_given, given, present, pose_mode, ratios, iterations, to
 
     def solver(th, q0, n_steps):
         g_, p_, r_, w_, pr_, pw_, rw_, C_, co_, cw_, lo_, hi_, side_ = th
-        problem = _fingertip_problem(g_, pw_, C_, co_, cw_, side_, rw_ if pose_mode else None, n_steps >= 0)
-        return _lm(problem, (p_, w_, pr_, r_) if pose_mode else (p_, w_, pr_), q0, lo_, hi_, n_steps)
+        if not pose_mode:
+            args = (*g_, side_, p_, w_, pr_, q0, lo_, hi_, C_, co_, jnp.stack([pw_, cw_]), n_steps)
+            if native and _native_lm_usable(q0.dtype, C_.shape[0]):
+                return jax.lax.platform_dependent(*args, cpu=_NATIVE_POSITIONS_LM, default=_positions_lm)
+            return _positions_lm(*args)
+        problem = _fingertip_problem(g_, pw_, C_, co_, cw_, side_, rw_, n_steps >= 0)
+        q, iters, stationary = _lm(problem, (p_, w_, pr_, r_), q0, lo_, hi_, n_steps)
+        return q, iters, stationary, _positions_closed_form(*g_, q, side_)
 
-    q, iters, stationary = _optimum(pose_mode, solver, theta, q_start, iterations)
-    # each fingertip's distance from its target, mm (positions only: the closed form's cheap half)
-    tips = _positions_closed_form(geo[0], geo[1], geo[2], jax.lax.stop_gradient(q), side)
-    resid = small_norm(tips - pos) * 1000.0
+    # tips: the fingertips at q, from the solver's last evaluation (the kernel's; not differentiated)
+    q, iters, stationary, tips = _optimum(pose_mode, solver, theta, q_start, iterations)
+    resid = small_norm(tips - pos) * 1000.0  # each fingertip's distance from its target, mm
     targeted = w > 0
     finger_ok = (resid <= tol_mm) | ~targeted
     ok = jnp.all(finger_ok, -1)

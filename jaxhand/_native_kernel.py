@@ -1,9 +1,10 @@
-"""The native float32 kernels (fingertip poses, closed-form IK): built when jaxhand is
-installed, loaded and registered with XLA at the first float32 ``fingertip_poses`` or
-``analytic_ik`` on a CPU backend.
+"""The native float32 kernels (fingertip poses, closed-form IK, ``solve_ik``'s
+positions LM): built when jaxhand is installed, loaded and registered with XLA at the
+first float32 ``fingertip_poses``, ``analytic_ik`` or ``solve_ik`` on a CPU backend.
 
-``jaxhand/_native/fingertip_poses.cc`` is the closed form of ``_fk.py`` and that of
-``_ik_analytic.py`` written on SIMD vector types, as XLA FFI custom calls on CPU (why:
+``jaxhand/_native/fingertip_poses.cc`` is the closed form of ``_fk.py``, that of
+``_ik_analytic.py`` and the block-Jacobi LM steps of ``_lm.py`` on ``_ik_problems.py``'s
+positions problem written on SIMD vector types, as XLA FFI custom calls on CPU (why:
 docs/benchmarks.md). ``setup.py`` compiles it at install (``jaxhand/_native/build.py``),
 with one variant per instruction set that the library chooses between on the running CPU. Nothing is compiled at run time:
 where the install could not build it (no compiler, a failed build, another jaxlib than
@@ -34,6 +35,12 @@ _SYMBOL = "JaxhandFingertipPosesF32"
 ANALYTIC_TARGET = "jaxhand_analytic_ik_f32"
 _ANALYTIC_SYMBOL = "JaxhandAnalyticIKF32"
 _ANALYTIC_CHECKED_SYMBOL = "JaxhandAnalyticIK"
+LM_POSITIONS_TARGET = "jaxhand_lm_positions_f32"
+_LM_POSITIONS_SYMBOL = "JaxhandLMPositionsF32"
+SEED_POSITIONS_TARGET = "jaxhand_seed_positions_f32"
+_SEED_POSITIONS_SYMBOL = "JaxhandSeedPositionsF32"
+# coupling rows the LM kernel takes (kMaxCouplingRows): a larger table runs the XLA path
+LM_MAX_COUPLING_ROWS = 64
 _VARIANT_SYMBOL = "JaxhandFingertipPosesVariant"
 _CHECKED_SYMBOL = "JaxhandPosesChecked"
 
@@ -92,12 +99,14 @@ def _load(library: Path) -> NativeKernelStatus:
         variant_of = getattr(lib, _VARIANT_SYMBOL)
         variant_of.restype = ctypes.c_char_p
         variant = variant_of().decode()
-        missing = [name for name in (_SYMBOL, _ANALYTIC_SYMBOL, _CHECKED_SYMBOL, _ANALYTIC_CHECKED_SYMBOL)
-                   if not hasattr(lib, name)]
+        missing = [name for name in (_SYMBOL, _ANALYTIC_SYMBOL, _LM_POSITIONS_SYMBOL, _SEED_POSITIONS_SYMBOL,
+                                     _CHECKED_SYMBOL, _ANALYTIC_CHECKED_SYMBOL) if not hasattr(lib, name)]
         if missing:  # e.g. an editable install whose source moved on since it was built
             return NativeKernelStatus(False, f"the library predates this jaxhand (it lacks {', '.join(missing)}): "
                                              "reinstall jaxhand to rebuild it")
-        handlers = {TARGET: getattr(lib, _SYMBOL), ANALYTIC_TARGET: getattr(lib, _ANALYTIC_SYMBOL)}
+        handlers = {TARGET: getattr(lib, _SYMBOL), ANALYTIC_TARGET: getattr(lib, _ANALYTIC_SYMBOL),
+                    LM_POSITIONS_TARGET: getattr(lib, _LM_POSITIONS_SYMBOL),
+                    SEED_POSITIONS_TARGET: getattr(lib, _SEED_POSITIONS_SYMBOL)}
         for target, handler in handlers.items():
             jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(handler), platform="cpu")
         global _library
@@ -119,7 +128,7 @@ def native_kernel_status() -> NativeKernelStatus:
             _status = _load(library_path())
             quiet = _status.reason.startswith(("turned off", "the default backend"))
             if not _status.available and not quiet:
-                warnings.warn(f"jaxhand: float32 fingertip poses use the XLA path (slower; analytic_ik too): {_status.reason}",
+                warnings.warn(f"jaxhand: float32 fingertip poses use the XLA path (slower; analytic_ik and solve_ik too): {_status.reason}",
                               RuntimeWarning, stacklevel=2)
         return _status
 

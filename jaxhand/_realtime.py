@@ -47,7 +47,7 @@ from ._keypoints import keypoints as keypoints_of
 from ._names import N_JOINTS
 from ._reduced import ReducedDescription, _expand_affine, _project_affine
 from ._native_kernel import analytic_ik_native, kernel_geometry, native_kernel_status, poses_checked
-from ._validate import check_angle_values, check_positions, value_checks_enabled
+from ._validate import check_angle_values, check_positions, value_checks, value_checks_enabled
 
 _DTYPE = np.float32
 # solve_ik's options and their defaults (q0 is a call's argument)
@@ -109,10 +109,10 @@ class RealTimeHand:
     Each method takes one hand (``(24,)``, ``(5, 4, 4)``, ``(5, 3)``) or a batch of them
     (a leading axis) and returns NumPy float32 arrays of the same leading shape. IK
     programs are compiled at the first call of each input shape (a few seconds), or
-    ahead of a loop by ``warm_up``; they keep the ``value_checks`` setting in force when
-    they were compiled, and a bad value found inside one is raised when it runs, wrapped
-    in JAX's runtime error (as under a user's ``jax.jit``). Thread-safe: each call writes
-    its own buffers.
+    ahead of a loop by ``warm_up``. Inputs are value-checked on the host before a program
+    runs (NumPy, the ``value_checks`` setting in force at the call; inside a program a
+    check is a conditional that cost a one-hand ``solve_ik`` 140 us), with the public
+    functions' messages. Thread-safe: each call writes its own buffers.
     """
 
     def __init__(self, geometry: HandGeometry, *, native: bool = True, **solve_ik_options):
@@ -125,6 +125,7 @@ class RealTimeHand:
         self._compiled: dict = {}
         self._lock = threading.Lock()
         self._local = threading.local()
+        self._native = native
         self._kernel = poses_checked() if native and jax.default_backend() == "cpu" else None
         self._analytic_kernel = analytic_ik_native() if self._kernel is not None else None
         if self._kernel is not None:
@@ -271,6 +272,7 @@ class RealTimeHand:
         given = q0 is not None
         if given:
             q0 = _hands(q0, (N_JOINTS,), "q0", "one angle per joint, radians")
+            check_angle_values(q0, "q0")
             if q0.shape[:-1] != pos.shape[:-2]:
                 raise ValueError(f"q0 must have one posture per hand: {pos.shape[:-2] + (N_JOINTS,)}, got {q0.shape}")
         else:
@@ -280,7 +282,10 @@ class RealTimeHand:
         return IKResult(*(np.asarray(x) for x in prog(pos, q0, np.asarray(given))))
 
     def _solve_ik_program(self, targets, q0, given):
-        return _solve_ik(self.geometry, targets, given, **self._ik_options, q0=q0)
+        # the value checks ran on the host (NumPy: microseconds); in the program they are
+        # conditionals that cost a one-hand call 140 us (measured)
+        with value_checks(False):
+            return _solve_ik(self.geometry, targets, given, **self._ik_options, q0=q0, native=self._native)
 
     # --- keypoints ------------------------------------------------------------------
 
@@ -296,12 +301,14 @@ class RealTimeHand:
         if q0 is None:
             prog = self._program("solve_keypoints", lambda p: solve_keypoints(self.geometry, p), y.shape)
             return KeypointSolution(*(np.asarray(x) for x in prog(y)))
-        q0 = _hands(q0, (N_JOINTS,), "q0", "one angle per joint, radians")
+        q0 = check_angle_values(_hands(q0, (N_JOINTS,), "q0", "one angle per joint, radians"), "q0")
         wrist0 = _hands(wrist0, (4, 4), "wrist0", "the wrist frame's 4x4 pose")
         if q0.shape[:-1] != y.shape[:-2] or wrist0.shape[:-2] != y.shape[:-2]:
             raise ValueError(f"q0 and wrist0 must have one entry per frame: {y.shape[:-2]}, got {q0.shape[:-1]} "
                              f"and {wrist0.shape[:-2]}")
-        prog = self._program("solve_keypoints_warm",
-                             lambda p, x, w: solve_keypoints(self.geometry, p, q0=x, wrist0=w), y.shape, q0.shape,
-                             wrist0.shape)
+        prog = self._program("solve_keypoints_warm", self._warm_keypoints_program, y.shape, q0.shape, wrist0.shape)
         return KeypointSolution(*(np.asarray(x) for x in prog(y, q0, wrist0)))
+
+    def _warm_keypoints_program(self, points, q0, wrist0):
+        with value_checks(False):  # checked on the host, as solve_ik's
+            return solve_keypoints(self.geometry, points, q0=q0, wrist0=wrist0)

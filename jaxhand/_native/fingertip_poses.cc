@@ -46,6 +46,25 @@ struct JaxhandGeometry {
   bool left;
 };
 
+// solve_ik's positions mode: what the batch shares (jaxhand/_ik_solve.py's theta), as the
+// dispatcher prepares it for the variants.
+constexpr int kMaxCouplingRows = 64;
+struct JaxhandLMSettings {
+  float lower[24], upper[24];
+  float pw2, cw2;             // the prior's and the coupling rows' weights, squared
+  int32_t steps, rows;        // LM steps; coupling rows in use
+  float C[kMaxCouplingRows][24];
+  float off[kMaxCouplingRows];
+  float CtC[24][24];
+  uint8_t touch[kMaxCouplingRows][5];  // row k has a nonzero entry at finger f's joints
+};
+
+// its closed-form seed's: the bounds and each finger's coupling ratio (_ik_seed._default_ratios)
+struct JaxhandSeedSettings {
+  float lower[24], upper[24];
+  float ratios[5];
+};
+
 #define JAXHAND_CAT2(a, b) a##b
 #define JAXHAND_CAT(a, b) JAXHAND_CAT2(a, b)
 
@@ -489,6 +508,418 @@ void analytic_range(const float* tips, const float* prior, float* q, bool* valid
   }
 }
 
+// --- solve_ik's positions mode (jaxhand/_lm.py's block-Jacobi steps on
+// jaxhand/_ik_problems.py's _fingertip_problem, operation for operation) ---
+
+using LMSettings = JaxhandLMSettings;
+constexpr int kFirst[5] = {0, 4, 9, 14, 19};  // each finger's first joint (JOINT_NAMES order)
+constexpr int kCount[5] = {4, 5, 5, 5, 5};
+
+// Finger F's tip position p and the Jacobian columns J (3 x its joints, the wrist frame)
+// from the sines and cosines of its effective angles (its slots of s and c): finger_pose's
+// translation and its derivatives. A planar joint k turns every link from k on, so its
+// column is the tail of the planar sums (the effective angles are running sums).
+template <int F>
+__attribute__((always_inline)) inline void tip_jacobian(const V (&s)[kJ], const V (&c)[kJ], const Geometry& g,
+                                                        V (&p)[3], V (&J)[3][5]) {
+  constexpr int o = kFirst[F], n = kCount[F];
+  const V zero = V{} + 0.0f;
+  V pl[3], Jl[3][5];
+  if constexpr (F == 0) {
+    // thumb: p = (c1 px, s1 px, py), px = sum L_k cos(e_k), py = sum L_k sin(e_k)
+    const float* L = g.thumb;
+    V tc[3], ts[3];  // tails of the planar sums: links k.. of the 3
+    tc[2] = L[2] * c[3]; ts[2] = L[2] * s[3];
+    tc[1] = L[1] * c[2] + tc[2]; ts[1] = L[1] * s[2] + ts[2];
+    tc[0] = L[0] * c[1] + tc[1]; ts[0] = L[0] * s[1] + ts[1];
+    const V c1 = c[0], s1 = s[0], px = tc[0], py = ts[0];
+    pl[0] = c1 * px; pl[1] = s1 * px; pl[2] = py;
+    Jl[0][0] = zero - s1 * px; Jl[1][0] = c1 * px; Jl[2][0] = zero;
+    for (int k = 1; k < 4; ++k) {
+      const V dpx = zero - ts[k - 1], dpy = tc[k - 1];
+      Jl[0][k] = c1 * dpx; Jl[1][k] = s1 * dpx; Jl[2][k] = dpy;
+    }
+  } else {
+    // p = Rz(t1) (L4 + c2 px, py, s2 px)
+    const float* L = g.fingers[F - 1];
+    V tc[3], ts[3];
+    tc[2] = L[3] * c[o + 4]; ts[2] = L[3] * s[o + 4];
+    tc[1] = L[2] * c[o + 3] + tc[2]; ts[1] = L[2] * s[o + 3] + ts[2];
+    tc[0] = L[1] * c[o + 2] + tc[1]; ts[0] = L[1] * s[o + 2] + ts[1];
+    const V c1 = c[o], s1 = s[o], c2 = c[o + 1], s2 = s[o + 1], px = tc[0], py = ts[0];
+    const V m0 = L[0] + c2 * px, m1 = py, m2 = s2 * px;
+    pl[0] = c1 * m0 - s1 * m1; pl[1] = s1 * m0 + c1 * m1; pl[2] = m2;
+    Jl[0][0] = zero - pl[1]; Jl[1][0] = pl[0]; Jl[2][0] = zero;
+    const V d = zero - s2 * px;
+    Jl[0][1] = c1 * d; Jl[1][1] = s1 * d; Jl[2][1] = c2 * px;
+    for (int k = 2; k < 5; ++k) {
+      const V dpx = zero - ts[k - 2], dpy = tc[k - 2];
+      const V d0 = c2 * dpx, d1 = dpy;
+      Jl[0][k] = c1 * d0 - s1 * d1; Jl[1][k] = s1 * d0 + c1 * d1; Jl[2][k] = s2 * dpx;
+    }
+  }
+  if (g.left) {  // S p, S = diag(1, 1, -1)
+    pl[2] = zero - pl[2];
+    for (int j = 0; j < n; ++j) Jl[2][j] = zero - Jl[2][j];
+  }
+  const float(*B)[4] = g.bases[F];
+  for (int r = 0; r < 3; ++r) {
+    p[r] = B[r][3] + B[r][0] * pl[0] + B[r][1] * pl[1] + B[r][2] * pl[2];
+    for (int j = 0; j < n; ++j) J[r][j] = B[r][0] * Jl[0][j] + B[r][1] * Jl[1][j] + B[r][2] * Jl[2][j];
+  }
+}
+
+// The sines and cosines of finger F's effective angles (effective_angles, its slots
+// only) from its joint angles x.
+template <int F>
+__attribute__((always_inline)) inline void finger_sincos(const V (&x)[5], V (&s)[kJ], V (&c)[kJ]) {
+  constexpr int o = kFirst[F], n = kCount[F];
+  V e[5];
+  for (int i = 0; i < n; ++i) e[i] = x[i];
+  // thumb: the running sum from joint 1; fingers: from joint 2
+  for (int i = (F == 0 ? 2 : 3); i < n; ++i) e[i] = e[i - 1] + e[i];
+  for (int i = 0; i < n; ++i) sincos_lanes(e[i], s[o + i], c[o + i]);
+}
+
+// _lm.cholesky_rows and cholesky_solve_rows: A x = b for SPD A (its lower triangle read)
+template <int n>
+__attribute__((always_inline)) inline void chol_solve_lanes(const V (&A)[5][5], const V (&b)[5], V (&x)[5]) {
+  V L[5][5], y[5];
+  for (int i = 0; i < n; ++i)
+    for (int j = 0; j <= i; ++j) {
+      V acc = A[i][j];
+      for (int k = 0; k < j; ++k) acc = acc - L[i][k] * L[j][k];
+      L[i][j] = i == j ? vsqrt(vmax(acc, V{} + 1e-30f)) : acc / L[j][j];
+    }
+  for (int i = 0; i < n; ++i) {
+    V acc = b[i];
+    for (int k = 0; k < i; ++k) acc = acc - L[i][k] * y[k];
+    y[i] = acc / L[i][i];
+  }
+  for (int i = n - 1; i >= 0; --i) {
+    V acc = y[i];
+    for (int k = i + 1; k < n; ++k) acc = acc - L[k][i] * x[k];
+    x[i] = acc / L[i][i];
+  }
+}
+
+// One block's state over kL hands.
+struct LMLanes {
+  V q[kJ];         // the current iterate
+  V tgt[15];       // targets, finger-major
+  V w[5];          // per-finger weights
+  V prior[kJ];
+  V mu[5];         // each finger's damping
+  V cres[kMaxCouplingRows];  // coupling residuals C q - off at the current iterate
+  V ctg[kJ];       // C^T cres
+  V s[kJ], c[kJ];  // sines and cosines of q's effective angles
+};
+
+// Finger F's cost (half its sum of squares: tip, prior, the coupling rows that touch it)
+// with its joints at x (the others and cres at the current iterate: block-Jacobi),
+// where sx, cx hold x's effective sines and cosines and dx = x - the current angles.
+template <int F>
+__attribute__((always_inline)) inline V finger_cost(const LMLanes& st, const V (&x)[5], const V (&sx)[kJ],
+                                                    const V (&cx)[kJ], const V (&dx)[5], bool moved,
+                                                    const Geometry& g, const LMSettings& S, V (&p)[3],
+                                                    V (&J)[3][5]) {
+  constexpr int o = kFirst[F], n = kCount[F];
+  tip_jacobian<F>(sx, cx, g, p, J);
+  V rr = V{} + 0.0f, pp = V{} + 0.0f, cc = V{} + 0.0f;
+  for (int m = 0; m < 3; ++m) {
+    const V r = st.w[F] * (p[m] - st.tgt[F * 3 + m]);
+    rr = rr + r * r;
+  }
+  for (int i = 0; i < n; ++i) {
+    const V d = x[i] - st.prior[o + i];
+    pp = pp + d * d;
+  }
+  for (int k = 0; k < S.rows; ++k) {
+    if (!S.touch[k][F]) continue;
+    V r = st.cres[k];
+    if (moved)
+      for (int i = 0; i < n; ++i)
+        if (S.C[k][o + i] != 0.0f) r = r + S.C[k][o + i] * dx[i];
+    cc = cc + r * r;
+  }
+  return 0.5f * (rr + S.pw2 * pp + S.cw2 * cc);
+}
+
+// Finger F's pass: its normal equations at the current iterate, its stationarity cosine
+// (_lm._block_cosines), and unless `last`, its damped step (_lm._step, no shared
+// parameters), accepted where it lowers the finger's cost; the new angles go to q_next.
+// The `last` pass stores the fingertip at the answer in tip.
+template <int F>
+__attribute__((always_inline)) inline void finger_pass(LMLanes& st, V (&q_next)[kJ], VI& moved, V& cosine, bool last,
+                                                       V (&tip)[15], const Geometry& g, const LMSettings& S) {
+  constexpr int o = kFirst[F], n = kCount[F];
+  const V zero = V{} + 0.0f, one = V{} + 1.0f;
+  V x[5], none[5], p[3], J[3][5];
+  for (int i = 0; i < n; ++i) { x[i] = st.q[o + i]; none[i] = zero; }
+  const V cost = finger_cost<F>(st, x, st.s, st.c, none, false, g, S, p, J);
+  V r[3], Jr[3][5];
+  for (int m = 0; m < 3; ++m) {
+    r[m] = st.w[F] * (p[m] - st.tgt[F * 3 + m]);
+    for (int i = 0; i < n; ++i) Jr[m][i] = st.w[F] * J[m][i];
+  }
+  V grad[5], H[5][5], free_[5];
+  for (int i = 0; i < n; ++i) {
+    grad[i] = (Jr[0][i] * r[0] + Jr[1][i] * r[1] + Jr[2][i] * r[2]) + S.pw2 * (x[i] - st.prior[o + i]) +
+              S.cw2 * st.ctg[o + i];
+    for (int j = 0; j <= i; ++j)
+      H[i][j] = (Jr[0][j] * Jr[0][i] + Jr[1][j] * Jr[1][i] + Jr[2][j] * Jr[2][i]) + S.cw2 * S.CtC[o + i][o + j] +
+                (i == j ? S.pw2 : 0.0f);
+  }
+  // free: not at a bound with the gradient pointing outwards
+  V cmax = zero;
+  for (int i = 0; i < n; ++i) {
+    const VI active = ((x[i] <= splat(S.lower[o + i])) & (grad[i] > zero)) |
+                      ((x[i] >= splat(S.upper[o + i])) & (grad[i] < zero));
+    free_[i] = vsel(active, zero, one);
+    cmax = vmax(cmax, vabs(grad[i]) * free_[i] / vsqrt(H[i][i] * (2.0f * cost) + 1e-30f));
+  }
+  cosine = cmax;
+  if (last) {  // the answer's fingertip, for the caller's residuals
+    for (int m = 0; m < 3; ++m) tip[F * 3 + m] = p[m];
+    return;
+  }
+  V A[5][5], b[5], y[5], xt[5], dx[5];
+  for (int i = 0; i < n; ++i) {
+    for (int j = 0; j < i; ++j) A[i][j] = H[i][j] * free_[i] * free_[j];
+    A[i][i] = H[i][i] * free_[i] * free_[i] + (free_[i] * st.mu[F] * (H[i][i] + 1e-12f) + (one - free_[i]));
+    b[i] = grad[i] * free_[i];
+  }
+  chol_solve_lanes<n>(A, b, y);
+  VI changed = VI{};
+  for (int i = 0; i < n; ++i) {
+    xt[i] = vclip(x[i] + (zero - y[i]) * free_[i], splat(S.lower[o + i]), splat(S.upper[o + i]));
+    dx[i] = xt[i] - x[i];
+    changed |= xt[i] != x[i];
+  }
+  V st_s[kJ], st_c[kJ];
+  finger_sincos<F>(xt, st_s, st_c);
+  const V trial = finger_cost<F>(st, xt, st_s, st_c, dx, true, g, S, p, J);
+  const VI accept = ((trial - trial) == zero) & (trial < cost);
+  for (int i = 0; i < n; ++i) q_next[o + i] = vsel(accept, xt[i], x[i]);
+  moved |= accept & changed;
+  st.mu[F] = vsel(accept, vmax(st.mu[F] / 3.0f, V{} + 1e-12f), vmin(st.mu[F] * 8.0f, V{} + 1e10f));
+}
+
+// kL hands: targets (kL x 15), weights (kL x 5), prior and start (kL x 24) -> q (kL x
+// 24), the steps that changed it (kL), stationary fingers (kL x 5), the fingertips at q
+// (kL x 15): S.steps steps, then a pass that evaluates where they ended.
+void lm_positions_block(const float* __restrict tgt, const float* __restrict w, const float* __restrict prior,
+                        const float* __restrict q0, float* __restrict q, int32_t* __restrict iters,
+                        bool* __restrict stationary, float* __restrict tips, const Geometry& g,
+                        const LMSettings& S) {
+  LMLanes st;
+  {
+    alignas(64) float t[kJ][kL];
+    for (int i = 0; i < kL; ++i)
+      for (int j = 0; j < 15; ++j) t[j][i] = tgt[i * 15 + j];
+    for (int j = 0; j < 15; ++j) std::memcpy(&st.tgt[j], t[j], sizeof(V));
+    for (int i = 0; i < kL; ++i)
+      for (int j = 0; j < 5; ++j) t[j][i] = w[i * 5 + j];
+    for (int j = 0; j < 5; ++j) std::memcpy(&st.w[j], t[j], sizeof(V));
+    for (int i = 0; i < kL; ++i)
+      for (int j = 0; j < kJ; ++j) t[j][i] = prior[i * kJ + j];
+    for (int j = 0; j < kJ; ++j) std::memcpy(&st.prior[j], t[j], sizeof(V));
+    for (int i = 0; i < kL; ++i)
+      for (int j = 0; j < kJ; ++j) t[j][i] = q0[i * kJ + j];
+    for (int j = 0; j < kJ; ++j) std::memcpy(&st.q[j], t[j], sizeof(V));
+  }
+  for (int f = 0; f < 5; ++f) st.mu[f] = V{} + 1e-3f;
+  VI n_acc = VI{};
+  V cosine[5], tip[15];
+  for (int it = 0; it <= S.steps; ++it) {
+    const bool last = it == S.steps;
+    for (int k = 0; k < S.rows; ++k) {
+      V acc = V{} + 0.0f;
+      for (int j = 0; j < kJ; ++j)
+        if (S.C[k][j] != 0.0f) acc = acc + S.C[k][j] * st.q[j];
+      st.cres[k] = acc - S.off[k];
+    }
+    for (int j = 0; j < kJ; ++j) {
+      V acc = V{} + 0.0f;
+      for (int k = 0; k < S.rows; ++k)
+        if (S.C[k][j] != 0.0f) acc = acc + S.C[k][j] * st.cres[k];
+      st.ctg[j] = acc;
+    }
+    {
+      V e[kJ];
+      for (int j = 0; j < kJ; ++j) e[j] = st.q[j];
+      effective_angles(e);
+      for (int j = 0; j < kJ; ++j) sincos_lanes(e[j], st.s[j], st.c[j]);
+    }
+    V q_next[kJ];
+    for (int j = 0; j < kJ; ++j) q_next[j] = st.q[j];
+    VI moved = VI{};
+    finger_pass<0>(st, q_next, moved, cosine[0], last, tip, g, S);
+    finger_pass<1>(st, q_next, moved, cosine[1], last, tip, g, S);
+    finger_pass<2>(st, q_next, moved, cosine[2], last, tip, g, S);
+    finger_pass<3>(st, q_next, moved, cosine[3], last, tip, g, S);
+    finger_pass<4>(st, q_next, moved, cosine[4], last, tip, g, S);
+    for (int j = 0; j < kJ; ++j) st.q[j] = q_next[j];
+    n_acc -= moved;  // true is -1
+  }
+  alignas(64) float cols[kJ][kL];
+  alignas(64) int32_t counts[kL];
+  alignas(64) int32_t stat[5][kL];
+  for (int j = 0; j < kJ; ++j) std::memcpy(cols[j], &st.q[j], sizeof(V));
+  std::memcpy(counts, &n_acc, sizeof(VI));
+  for (int f = 0; f < 5; ++f) {
+    const VI s = cosine[f] <= splat(1e-3f);  // _ik_problems.STATIONARY_COSINE
+    std::memcpy(stat[f], &s, sizeof(VI));
+  }
+  alignas(64) float tip_cols[15][kL];
+  for (int j = 0; j < 15; ++j) std::memcpy(tip_cols[j], &tip[j], sizeof(V));
+  for (int i = 0; i < kL; ++i) {
+    for (int j = 0; j < kJ; ++j) q[i * kJ + j] = cols[j][i];
+    iters[i] = counts[i];
+    for (int f = 0; f < 5; ++f) stationary[i * 5 + f] = stat[f][i] != 0;
+    for (int j = 0; j < 15; ++j) tips[i * 15 + j] = tip_cols[j][i];
+  }
+}
+
+void lm_positions_range(const float* tgt, const float* w, const float* prior, const float* q0, float* q,
+                        int32_t* iters, bool* stationary, float* tips, int64_t begin, int64_t end,
+                        const Geometry& g, const LMSettings& S) {
+  int64_t i = begin;
+  for (; i + kL <= end; i += kL)
+    lm_positions_block(tgt + i * 15, w + i * 5, prior + i * kJ, q0 + i * kJ, q + i * kJ, iters + i,
+                       stationary + i * 5, tips + i * 15, g, S);
+  if (i < end) {  // the tail, padded with zeros (finite throughout: a zero weight and target)
+    alignas(64) float tb[kL * 15] = {0.0f}, wb[kL * 5] = {0.0f}, pb[kL * kJ] = {0.0f}, sb[kL * kJ] = {0.0f};
+    alignas(64) float qb[kL * kJ], ob[kL * 15];
+    int32_t ib[kL];
+    bool vb[kL * 5];
+    const int64_t m = end - i;
+    std::memcpy(tb, tgt + i * 15, sizeof(float) * m * 15);
+    std::memcpy(wb, w + i * 5, sizeof(float) * m * 5);
+    std::memcpy(pb, prior + i * kJ, sizeof(float) * m * kJ);
+    std::memcpy(sb, q0 + i * kJ, sizeof(float) * m * kJ);
+    lm_positions_block(tb, wb, pb, sb, qb, ib, vb, ob, g, S);
+    std::memcpy(q + i * kJ, qb, sizeof(float) * m * kJ);
+    std::memcpy(iters + i, ib, sizeof(int32_t) * m);
+    std::memcpy(stationary + i * 5, vb, sizeof(bool) * m * 5);
+    std::memcpy(tips + i * 15, ob, sizeof(float) * m * 15);
+  }
+}
+
+// --- solve_ik's closed-form seed for positions (jaxhand/_ik_seed.py, operation for
+// operation): each finger a planar chain whose last joint follows the one before by a
+// ratio, for several ratios and CMC values; the best-scoring candidate per finger ---
+
+// _planar_coupled: a planar 3-link chain with its third angle k times its second, reaching
+// (px, py): bisection on the (monotone) reach over [0, amax], 14 steps
+inline void planar_coupled_lanes(V px, V py, float La, float Lb, float Lc, float k, float amax, V& first,
+                                 V& second, V& gap) {
+  const V r2 = px * px + py * py;
+  const float k1 = 1.0f + k;
+  V lo = V{} + 0.0f, hi = V{} + amax, s1, c1, s2, c2;
+  for (int i = 0; i < 14; ++i) {
+    const V mid = 0.5f * (lo + hi);
+    sincos_lanes(mid, s1, c1);
+    sincos_lanes(k1 * mid, s2, c2);
+    const V x = La + Lb * c1 + Lc * c2, y = Lb * s1 + Lc * s2;
+    const VI far = x * x + y * y > r2;
+    lo = vsel(far, mid, lo);
+    hi = vsel(far, hi, mid);
+  }
+  second = 0.5f * (lo + hi);
+  sincos_lanes(second, s1, c1);
+  sincos_lanes(k1 * second, s2, c2);
+  const V x = La + Lb * c1 + Lc * c2, y = Lb * s1 + Lc * s2;
+  first = atan2_lanes(py, px) - atan2_lanes(y, x);
+  gap = vabs(vsqrt(x * x + y * y) - vsqrt(r2));
+}
+
+// _finger_candidates' score: radians outside the limits plus the reach mismatch (as
+// radians of a 5 cm link)
+inline V seed_score(const V* cand, int n, const float* lower, const float* upper, V gap) {
+  const V zero = V{} + 0.0f;
+  V score = zero;
+  for (int j = 0; j < n; ++j) score = score + (vmax(lower[j] - cand[j], zero) + vmax(cand[j] - upper[j], zero));
+  return score + gap / 0.05f;
+}
+
+// kL hands: targets (kL x 15) -> seed postures (kL x 24), inside the bounds
+void seed_block(const float* __restrict tgt, float* __restrict q, const Geometry& g, const JaxhandSeedSettings& S) {
+  alignas(64) float t[15][kL];
+  for (int i = 0; i < kL; ++i)
+    for (int j = 0; j < 15; ++j) t[j][i] = tgt[i * 15 + j];
+  const V zero = V{} + 0.0f, one = V{} + 1.0f;
+  V out[kJ];
+  for (int f = 0; f < 5; ++f) {
+    // the target in the finger's base frame, R^T (t - o), mirrored for a left hand
+    const float(*B)[4] = g.bases[f];
+    V d[3], p[3];
+    for (int r = 0; r < 3; ++r) {
+      std::memcpy(&d[r], t[f * 3 + r], sizeof(V));
+      d[r] = d[r] - B[r][3];
+    }
+    for (int a = 0; a < 3; ++a) p[a] = d[0] * B[0][a] + d[1] * B[1][a] + d[2] * B[2][a];
+    if (g.left) p[2] = zero - p[2];
+    const int o = f == 0 ? 0 : 4 + 5 * (f - 1), n = f == 0 ? 4 : 5;
+    const float ks[3] = {S.ratios[f], 0.2f, 1.2f};  // _SEED_RATIOS after the table's
+    V best = zero, chosen[5] = {}, cand[5];
+    if (f == 0) {
+      const float* L = g.thumb;
+      const V sg = vsel(p[0] < zero, zero - 1.0f, one);  // a thumb curled back: negative planar reach
+      const V t1 = atan2_lanes(sg * p[1], sg * p[0]);
+      const V px = sg * vsqrt(p[0] * p[0] + p[1] * p[1]);
+      for (int c = 0; c < 3; ++c) {
+        V a, b, gap;
+        planar_coupled_lanes(px, p[2], L[0], L[1], L[2], ks[c], S.upper[2], a, b, gap);
+        cand[0] = t1; cand[1] = wrap_lanes(a); cand[2] = b; cand[3] = ks[c] * b;
+        const V score = seed_score(cand, n, S.lower + o, S.upper + o, gap);
+        const VI better = c == 0 ? (VI{} - 1) : (score < best);  // the first of the lowest scores
+        best = vsel(better, score, best);
+        for (int j = 0; j < n; ++j) chosen[j] = vsel(better, cand[j], chosen[j]);
+      }
+    } else {
+      const float* L = g.fingers[f - 1];
+      for (int c = 0; c < 9; ++c) {  // ratios x CMC fractions (0, 0.5, 1 of its range)
+        const float k = ks[c / 3], u = 0.5f * static_cast<float>(c % 3);
+        const float lo = S.lower[o], t1 = lo + u * (S.upper[o] - lo);
+        const float c1 = std::cos(t1), s1 = std::sin(t1);
+        const V x0 = c1 * p[0] + s1 * p[1] - L[0];
+        const V y0 = -s1 * p[0] + c1 * p[1];
+        const V z0 = p[2];
+        const V sg = vsel(x0 < zero, zero - 1.0f, one);  // a finger curled past its MCP
+        const V t2 = atan2_lanes(sg * z0, sg * x0);
+        const V px = sg * vsqrt(x0 * x0 + z0 * z0);
+        V a, b, gap;
+        planar_coupled_lanes(px, y0, L[1], L[2], L[3], k, S.upper[o + 3], a, b, gap);
+        cand[0] = V{} + t1; cand[1] = t2; cand[2] = wrap_lanes(a); cand[3] = b; cand[4] = k * b;
+        const V score = seed_score(cand, n, S.lower + o, S.upper + o, gap);
+        const VI better = c == 0 ? (VI{} - 1) : (score < best);
+        best = vsel(better, score, best);
+        for (int j = 0; j < n; ++j) chosen[j] = vsel(better, cand[j], chosen[j]);
+      }
+    }
+    for (int j = 0; j < n; ++j) out[o + j] = vclip(chosen[j], splat(S.lower[o + j]), splat(S.upper[o + j]));
+  }
+  alignas(64) float cols[kJ][kL];
+  for (int j = 0; j < kJ; ++j) std::memcpy(cols[j], &out[j], sizeof(V));
+  for (int i = 0; i < kL; ++i)
+    for (int j = 0; j < kJ; ++j) q[i * kJ + j] = cols[j][i];
+}
+
+void seed_range(const float* tgt, float* q, int64_t begin, int64_t end, const Geometry& g,
+                const JaxhandSeedSettings& S) {
+  int64_t i = begin;
+  for (; i + kL <= end; i += kL) seed_block(tgt + i * 15, q + i * kJ, g, S);
+  if (i < end) {
+    alignas(64) float tb[kL * 15] = {0.0f};
+    alignas(64) float qb[kL * kJ];
+    const int64_t m = end - i;
+    std::memcpy(tb, tgt + i * 15, sizeof(float) * m * 15);
+    seed_block(tb, qb, g, S);
+    std::memcpy(q + i * kJ, qb, sizeof(float) * m * kJ);
+  }
+}
+
 }  // namespace
 
 extern "C" void JAXHAND_CAT(jaxhand_poses_range_, JAXHAND_VARIANT)(const float* q, float* out, int64_t begin,
@@ -508,9 +939,23 @@ extern "C" void JAXHAND_CAT(jaxhand_analytic_range_, JAXHAND_VARIANT)(const floa
   analytic_range(tips, prior, q, valid, begin, end, *g);
 }
 
+extern "C" void JAXHAND_CAT(jaxhand_lm_positions_range_, JAXHAND_VARIANT)(
+    const float* targets, const float* weights, const float* prior, const float* q0, float* q, int32_t* iters,
+    bool* stationary, float* tips, int64_t begin, int64_t end, const JaxhandGeometry* g,
+    const JaxhandLMSettings* settings) {
+  lm_positions_range(targets, weights, prior, q0, q, iters, stationary, tips, begin, end, *g, *settings);
+}
+
+extern "C" void JAXHAND_CAT(jaxhand_seed_range_, JAXHAND_VARIANT)(const float* targets, float* q, int64_t begin,
+                                                                  int64_t end, const JaxhandGeometry* g,
+                                                                  const JaxhandSeedSettings* settings) {
+  seed_range(targets, q, begin, end, *g, *settings);
+}
+
 #else  // the FFI handler and the dispatch
 
 #include <functional>
+#include <string>
 
 #include "xla/ffi/api/ffi.h"
 
@@ -519,12 +964,21 @@ namespace ffi = xla::ffi;
 using RangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);
 using AnalyticRangeFn = void (*)(const float*, const float*, float*, bool*, int64_t, int64_t, const JaxhandGeometry*);
 using PositionsRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*);
+using LMRangeFn = void (*)(const float*, const float*, const float*, const float*, float*, int32_t*, bool*, float*,
+                          int64_t, int64_t, const JaxhandGeometry*, const JaxhandLMSettings*);
+using SeedRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*,
+                            const JaxhandSeedSettings*);
 
 #define JAXHAND_DECLARE_VARIANT(name)                                                                        \
   void jaxhand_poses_range_##name(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);      \
   void jaxhand_positions_range_##name(const float*, float*, int64_t, int64_t, const JaxhandGeometry*);       \
   void jaxhand_analytic_range_##name(const float*, const float*, float*, bool*, int64_t, int64_t,            \
-                                     const JaxhandGeometry*);
+                                     const JaxhandGeometry*);                                                \
+  void jaxhand_lm_positions_range_##name(const float*, const float*, const float*, const float*, float*, int32_t*,  \
+                                         bool*, float*, int64_t, int64_t, const JaxhandGeometry*,                  \
+                                         const JaxhandLMSettings*);                                                 \
+  void jaxhand_seed_range_##name(const float*, float*, int64_t, int64_t, const JaxhandGeometry*,                 \
+                                 const JaxhandSeedSettings*);
 extern "C" {
 JAXHAND_DECLARE_VARIANT(generic)
 #if defined(JAXHAND_X86_VARIANTS)
@@ -539,11 +993,14 @@ struct Variant {
   RangeFn range;
   PositionsRangeFn positions;
   AnalyticRangeFn analytic;
+  LMRangeFn lm_positions;
+  SeedRangeFn seed;
   const char* name;
 };
 
 #define JAXHAND_VARIANT_ENTRY(name) \
-  {jaxhand_poses_range_##name, jaxhand_positions_range_##name, jaxhand_analytic_range_##name, #name}
+  {jaxhand_poses_range_##name, jaxhand_positions_range_##name, jaxhand_analytic_range_##name, \
+   jaxhand_lm_positions_range_##name, jaxhand_seed_range_##name, #name}
 
 Variant pick_variant() {
 #if defined(JAXHAND_X86_VARIANTS)
@@ -662,6 +1119,104 @@ ffi::Error AnalyticIKF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi:
   return ffi::Error::Success();
 }
 
+// The settings of solve_ik's positions mode from its buffers; an error message, or null.
+const char* read_lm_settings(const ffi::Buffer<ffi::F32>& lower, const ffi::Buffer<ffi::F32>& upper,
+                             const ffi::Buffer<ffi::F32>& C, const ffi::Buffer<ffi::F32>& off,
+                             const ffi::Buffer<ffi::F32>& term_weights, const ffi::Buffer<ffi::S32>& steps,
+                             JaxhandLMSettings& S) {
+  if (lower.element_count() != kJ || upper.element_count() != kJ) return "the bounds must be (24,)";
+  const int64_t rows = off.element_count();
+  if (rows > kMaxCouplingRows || C.element_count() != rows * kJ) return "the coupling rows must be (m, 24), m <= 64";
+  if (term_weights.element_count() != 2 || steps.element_count() != 1) return "the weights must be (2,), steps ()";
+  std::memcpy(S.lower, lower.typed_data(), sizeof(S.lower));
+  std::memcpy(S.upper, upper.typed_data(), sizeof(S.upper));
+  const float pw = term_weights.typed_data()[0], cw = term_weights.typed_data()[1];
+  S.pw2 = pw * pw;
+  S.cw2 = cw * cw;
+  S.steps = std::max<int32_t>(steps.typed_data()[0], 0);
+  S.rows = static_cast<int32_t>(rows);
+  const float* c = C.typed_data();
+  for (int64_t k = 0; k < rows; ++k) {
+    for (int j = 0; j < kJ; ++j) S.C[k][j] = c[k * kJ + j];
+    S.off[k] = off.typed_data()[k];
+    const int first[5] = {0, 4, 9, 14, 19}, count[5] = {4, 5, 5, 5, 5};
+    for (int f = 0; f < 5; ++f) {
+      bool t = false;
+      for (int i = 0; i < count[f]; ++i) t = t || S.C[k][first[f] + i] != 0.0f;
+      S.touch[k][f] = t;
+    }
+  }
+  for (int i = 0; i < kJ; ++i)
+    for (int j = 0; j < kJ; ++j) {
+      float acc = 0.0f;
+      for (int64_t k = 0; k < rows; ++k) acc += S.C[k][i] * S.C[k][j];
+      S.CtC[i][j] = acc;
+    }
+  return nullptr;
+}
+
+// solve_ik's positions mode, block-Jacobi LM: geometry, the side's sign (()), targets
+// (n, 5, 3), weights (n, 5), priors and starts (n, 24), the joint bounds (24,), coupling
+// rows (m, 24) and offsets (m,), the prior's and the rows' weights (2,), the step count
+// (() int32) -> q (n, 24), the steps that changed it (n,), stationary fingers (n, 5), the
+// fingertips at q (n, 5, 3).
+ffi::Error LMPositionsF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<ffi::F32> fingers,
+                          ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> side, ffi::Buffer<ffi::F32> targets,
+                          ffi::Buffer<ffi::F32> weights, ffi::Buffer<ffi::F32> prior, ffi::Buffer<ffi::F32> q0,
+                          ffi::Buffer<ffi::F32> lower, ffi::Buffer<ffi::F32> upper, ffi::Buffer<ffi::F32> C,
+                          ffi::Buffer<ffi::F32> off, ffi::Buffer<ffi::F32> term_weights, ffi::Buffer<ffi::S32> steps,
+                          ffi::ResultBuffer<ffi::F32> q, ffi::ResultBuffer<ffi::S32> iters,
+                          ffi::ResultBuffer<ffi::PRED> stationary, ffi::ResultBuffer<ffi::F32> tips) {
+  if (side.element_count() != 1) return ffi::Error::InvalidArgument("jaxhand LM: side must be a scalar");
+  Geometry g;
+  if (!read_geometry(thumb, fingers, bases, side.typed_data()[0] < 0.0f, g))
+    return ffi::Error::InvalidArgument("jaxhand LM: geometry must be (3,), (4, 4), (5, 4, 4)");
+  const int64_t n = q0.element_count() / kJ;
+  if (q0.element_count() != n * kJ || targets.element_count() != n * 15 || weights.element_count() != n * 5 ||
+      prior.element_count() != n * kJ || q->element_count() != n * kJ || iters->element_count() != n ||
+      stationary->element_count() != n * 5 || tips->element_count() != n * 15)
+    return ffi::Error::InvalidArgument("jaxhand LM: shapes must be (n, 5, 3), (n, 5), (n, 24), (n, 24) -> "
+                                       "(n, 24), (n,), (n, 5), (n, 5, 3)");
+  // shared with pool tasks that may outlive this call (run_parallel)
+  auto S = std::make_shared<JaxhandLMSettings>();
+  if (const char* bad = read_lm_settings(lower, upper, C, off, term_weights, steps, *S))
+    return ffi::Error::InvalidArgument(std::string("jaxhand LM: ") + bad);
+  const float *tp = targets.typed_data(), *wp = weights.typed_data(), *pp = prior.typed_data(),
+              *sp = q0.typed_data();
+  float* qp = q->typed_data();
+  int32_t* ip = iters->typed_data();
+  bool* vp = stationary->typed_data();
+  float* op = tips->typed_data();
+  run_parallel(pool, n, [=](int64_t b, int64_t e) {
+    variant().lm_positions(tp, wp, pp, sp, qp, ip, vp, op, b, e, &g, S.get());
+  });
+  return ffi::Error::Success();
+}
+
+// solve_ik's closed-form seed for positions: geometry, the side's sign (()), targets
+// (n, 5, 3), the joint bounds (24,), each finger's coupling ratio (5,) -> q (n, 24).
+ffi::Error SeedPositionsF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<ffi::F32> fingers,
+                            ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> side, ffi::Buffer<ffi::F32> targets,
+                            ffi::Buffer<ffi::F32> lower, ffi::Buffer<ffi::F32> upper, ffi::Buffer<ffi::F32> ratios,
+                            ffi::ResultBuffer<ffi::F32> q) {
+  if (side.element_count() != 1) return ffi::Error::InvalidArgument("jaxhand seed: side must be a scalar");
+  Geometry g;
+  if (!read_geometry(thumb, fingers, bases, side.typed_data()[0] < 0.0f, g))
+    return ffi::Error::InvalidArgument("jaxhand seed: geometry must be (3,), (4, 4), (5, 4, 4)");
+  const int64_t n = q->element_count() / kJ;
+  if (q->element_count() != n * kJ || targets.element_count() != n * 15 || lower.element_count() != kJ ||
+      upper.element_count() != kJ || ratios.element_count() != 5)
+    return ffi::Error::InvalidArgument("jaxhand seed: shapes must be (n, 5, 3), (24,), (24,), (5,) -> (n, 24)");
+  JaxhandSeedSettings S;
+  std::memcpy(S.lower, lower.typed_data(), sizeof(S.lower));
+  std::memcpy(S.upper, upper.typed_data(), sizeof(S.upper));
+  std::memcpy(S.ratios, ratios.typed_data(), sizeof(S.ratios));
+  const float* tp = targets.typed_data();
+  float* qp = q->typed_data();
+  run_parallel(pool, n, [=](int64_t b, int64_t e) { variant().seed(tp, qp, b, e, &g, &S); });
+  return ffi::Error::Success();
+}
+
 // Both handlers' first arguments: the pool, then the geometry (thumb, fingers, bases).
 auto bind_with_geometry() {
   using F32 = ffi::Buffer<ffi::F32>;
@@ -684,6 +1239,33 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandAnalyticIKF32, AnalyticIKF32,
                                   .Arg<ffi::Buffer<ffi::F32>>()  // CMC priors
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::PRED>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandLMPositionsF32, LMPositionsF32,
+                              bind_with_geometry()
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // the side's sign
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // targets
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // weights
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // priors
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // starts
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // lower bounds
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // upper bounds
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // coupling rows
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // their offsets
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // prior and coupling weights
+                                  .Arg<ffi::Buffer<ffi::S32>>()  // steps
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::S32>>()
+                                  .Ret<ffi::Buffer<ffi::PRED>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandSeedPositionsF32, SeedPositionsF32,
+                              bind_with_geometry()
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // the side's sign
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // targets
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // lower bounds
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // upper bounds
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // coupling ratios
+                                  .Ret<ffi::Buffer<ffi::F32>>());
 
 // Which variant this CPU runs ("avx512f", "avx2" or "generic"), for jaxhand info.
 extern "C" const char* JaxhandFingertipPosesVariant() { return variant().name; }

@@ -1,0 +1,201 @@
+"""The native float32 kernels of ``solve_ik``'s positions mode (its closed-form seed and its
+block-Jacobi LM steps, on CPU) against the XLA code they transcribe: values, status,
+couplings, masks, a left hand, batching, derivatives, and which path runs."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxhand import HandGeometry, RealTimeHand, coupling_table, fingertip_positions, joint_limits, solve_ik
+from jaxhand._fk import side_sign
+from jaxhand._ik_problems import _coupling_rows
+from jaxhand._ik_seed import _default_ratios, _finger_candidates, _seed_from_positions
+from jaxhand._ik_solve import _NATIVE_POSITIONS_LM, _native_positions_seed, _positions_lm, _solve_ik
+from jaxhand._limits import resting_prior
+
+from oracle import random_geometry_arrays
+from test_native import N_SMALL, N_THREADED, needs_kernel
+
+pytestmark = needs_kernel
+
+F32 = np.float32
+LIMITS = joint_limits("active")
+LOWER, UPPER = np.asarray(LIMITS.lower, F32), np.asarray(LIMITS.upper, F32)
+_OPTIONS = dict(mask=None, weights=None, q0=None, prior=None, prior_weight=1e-4, couplings=None, coupling_weight=1e-3,
+                rotation_weight=0.02, limits=None, iterations=8, tol_mm=0.1)
+
+
+def _geometry(rng, side):
+    return HandGeometry(*random_geometry_arrays(rng), side)
+
+
+def _reachable_targets(rng, g, n):
+    q = rng.uniform(np.asarray(LIMITS.lower), np.asarray(LIMITS.upper), (n, 24))
+    return np.asarray(fingertip_positions(g, q)).astype(F32)
+
+
+def _leaves(g):
+    return tuple(np.asarray(x, F32) for x in (g.thumb_lengths, g.finger_lengths, g.bases)) + (side_sign(g.side, F32),)
+
+
+_XLA_LM = jax.jit(_positions_lm)
+_NATIVE_LM = jax.jit(_NATIVE_POSITIONS_LM)
+
+
+def _lm_arguments(rng, g, n, couplings, prior_weight, coupling_weight=1e-2):
+    """The kernel's arguments for ``n`` reachable targets (some fingers masked, some
+    weighted), started at the XLA seed."""
+    pos = _reachable_targets(rng, g, n)
+    w = rng.uniform(0.5, 2.0, (n, 5)).astype(F32)
+    w[rng.uniform(size=(n, 5)) < 0.1] = 0.0  # fingers without a target
+    prior = np.broadcast_to(np.asarray(resting_prior(LIMITS), F32), (n, 24)).copy()
+    C, off = _coupling_rows(couplings, F32, np)
+    leaves = _leaves(g)
+    start = np.asarray(jax.jit(_seed_from_positions, static_argnums=(5,))(
+        leaves[:3], pos, LOWER, UPPER, leaves[3], tuple(_default_ratios(couplings)), jnp.asarray(True)))
+    cw = coupling_weight if couplings is not None else 0.0
+    return (*leaves, pos, w, prior, start, LOWER, UPPER, C, off, np.asarray([prior_weight, cw], F32), np.int32(8))
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+@pytest.mark.parametrize("grasp", [None, "circular"])
+def test_lm_kernel_takes_the_xla_steps(rng, side, grasp):
+    """Well conditioned (a prior weight of 1e-2 m/rad, the coupling rows 1e-2), the two
+    paths take the same steps: angles as close to the same steps in float64 as the XLA
+    steps in float32 are (eight damped steps in float32 drift by up to 5e-4 rad from
+    float64 on these random hands, in both paths alike), the same counts and stationary
+    fingers."""
+    g = _geometry(rng, side)
+    args = _lm_arguments(rng, g, N_THREADED, coupling_table(grasp) if grasp else None, prior_weight=1e-2)
+    q_x, it_x, st_x, tip_x = (np.asarray(x) for x in _XLA_LM(*args))
+    q_n, it_n, st_n, tip_n = (np.asarray(x) for x in _NATIVE_LM(*args))
+    args64 = tuple(x.astype(np.float64) if isinstance(x, np.ndarray) and x.dtype == F32 else x for x in args)
+    q_64, it_64, st_64, _ = (np.asarray(x) for x in _XLA_LM(*args64))
+    assert q_n.dtype == np.float32 and q_n.shape == (N_THREADED, 24)
+    assert np.all((q_n >= LOWER) & (q_n <= UPPER))
+    err_n, err_x = np.abs(q_n - q_64).max(1), np.abs(q_x - q_64).max(1)
+    for level in (0.5, 0.99):
+        assert np.quantile(err_n, level) <= 1.3 * np.quantile(err_x, level) + 1e-5, (level, np.quantile(err_n, level),
+                                                                                   np.quantile(err_x, level))
+    assert np.quantile(err_n, 0.99) < 2e-3
+    # the kernel's fingertips are those of its answer
+    np.testing.assert_allclose(tip_n, np.asarray(fingertip_positions(g, q_n.astype(np.float64))), atol=2e-6)
+    # a last tiny step is accepted or not by rounding: as often against float64 as the XLA steps
+    assert np.mean(it_n == it_64) >= np.mean(it_x == it_64) - 0.03, (np.mean(it_n == it_64), np.mean(it_x == it_64))
+    assert np.mean(st_n == st_64) >= np.mean(st_x == st_64) - 0.01
+    # the kernel moved where it should: from the seed towards the targets
+    assert np.mean(it_n) > 1
+
+
+def test_lm_kernel_with_default_weights_solves_as_the_xla_steps(rng):
+    """At the defaults (a prior of 1e-4 m/rad) the redundant directions are float32
+    rounding in both paths; the fingertips and the status agree."""
+    g = HandGeometry.default()
+    pos = _reachable_targets(rng, g, N_THREADED)
+    pos[:5, 2] = np.nan  # a missing middle finger
+    pos[5] = np.nan  # no target at all: invalid input
+    pos[6, 1] += 0.5  # far out of reach
+    native = _solve_ik(g, pos, None, **_OPTIONS)
+    xla = _solve_ik(g, pos, None, **_OPTIONS, native=False)
+    assert np.mean(np.asarray(native.result) == np.asarray(xla.result)) > 0.998
+    assert np.mean(native.converged) > 0.998 and np.mean(xla.converged) > 0.998
+    r_n, r_x = np.asarray(native.residual_mm), np.asarray(xla.residual_mm)
+    assert np.array_equal(np.isnan(r_n), np.isnan(r_x))
+    both = np.asarray(native.converged & xla.converged)
+    assert np.nanmax(np.abs(r_n - r_x)[both]) < 0.1
+    assert int(native.result[5]) == 3 and np.all(np.isnan(native.q[5]))
+    assert int(native.result[6]) == 2
+
+
+def test_seed_kernel_picks_a_best_scoring_candidate(rng):
+    """The seed's candidates are ties to float32 rounding in places (two ratios both
+    reach the target); wherever the paths disagree, the kernel's pick scores within
+    rounding of the XLA pick."""
+    g = _geometry(rng, "left")
+    pos = _reachable_targets(rng, g, N_THREADED)
+    ratios = tuple(_default_ratios(None))
+    leaves = _leaves(g)
+    native = np.asarray(jax.jit(lambda p: _native_positions_seed(ratios)(*leaves, p, LOWER, UPPER))(pos))
+    xla = np.asarray(jax.jit(lambda p: _seed_from_positions(leaves[:3], p, LOWER, UPPER, leaves[3], ratios,
+                                                            jnp.asarray(True)))(pos))
+    assert native.shape == (N_THREADED, 24) and np.all((native >= LOWER) & (native <= UPPER))
+    same = np.abs(native - xla).max(1) < 1e-4
+    assert np.mean(same) > 0.95
+    for f, sl in enumerate([slice(0, 4), slice(4, 9), slice(9, 14), slice(14, 19), slice(19, 24)]):
+        rows = np.where(np.abs(native[:, sl] - xla[:, sl]).max(1) >= 1e-4)[0]
+        if not len(rows):
+            continue
+        B = leaves[2][f]
+        p = (pos[rows, f] - B[:3, 3]) @ B[:3, :3] * np.asarray([1, 1, -1], F32)  # the base frame, mirrored
+        cand, score = jax.jit(_finger_candidates, static_argnums=(0, 1))(
+            f, ratios[f], [jnp.asarray(p[:, a])[None] for a in range(3)], leaves[0], leaves[1], LOWER, UPPER)
+        cand = np.clip(np.stack([np.asarray(c) for c in cand], -1), LOWER[sl], UPPER[sl])  # (C, rows, joints)
+        score = np.asarray(score)
+        pick = np.argmin(np.abs(cand - native[None, rows, sl]).max(-1), 0)
+        assert np.abs(cand[pick, np.arange(len(rows))] - native[rows, sl]).max() < 1e-3
+        assert np.all(score[pick, np.arange(len(rows))] <= score.min(0) + 1e-5)
+
+
+def test_native_positions_under_jit_and_vmap(rng):
+    g = HandGeometry.default()
+    pos = _reachable_targets(rng, g, 3 * N_SMALL).reshape(3, N_SMALL, 5, 3)
+    opts = {"prior_weight": 1e-2}
+    eager = np.asarray(solve_ik(g, pos, **opts).q)
+    jitted = np.asarray(jax.jit(lambda p: solve_ik(g, p, **opts).q)(pos))
+    np.testing.assert_allclose(jitted, eager, atol=1e-5)
+    mapped = np.asarray(jax.vmap(lambda p: solve_ik(g, p, **opts).q)(jnp.asarray(pos)))  # folded into one call
+    np.testing.assert_allclose(mapped, eager, atol=1e-5)
+    # a vmap over what the batch shares (here the bounds) runs the XLA steps under vmap
+    args = list(_lm_arguments(rng, g, N_SMALL, None, prior_weight=1e-2))
+    lower = np.stack([LOWER, LOWER - 0.1])
+    mapped = jax.jit(jax.vmap(_NATIVE_POSITIONS_LM, in_axes=(None,) * 8 + (0,) + (None,) * 5))(
+        *args[:8], lower, *args[9:])
+    for k in range(2):
+        args[8] = lower[k]
+        for x, y in zip(mapped, _XLA_LM(*args)):
+            np.testing.assert_array_equal(np.asarray(x)[k], np.asarray(y))
+
+
+def test_native_positions_implicit_derivative(rng):
+    """The implicit derivative at the kernel's answer, against central differences of
+    warm-started native solves (well conditioned: a prior weight of 1e-2 m/rad)."""
+    g = HandGeometry.default()
+    opts = {**_OPTIONS, "prior_weight": 1e-2}
+    t = _reachable_targets(rng, g, 4)
+    v = rng.normal(size=t.shape).astype(F32)
+    v /= np.linalg.norm(v)
+    select = np.zeros(24, F32)
+    select[[2, 7, 11, 20]] = 1.0  # a few flexions
+
+    def value(p, q0=None):
+        return _solve_ik(g, p, None, **{**opts, "q0": q0}, native=True).q @ select
+
+    grad = np.asarray(jax.grad(lambda p: jnp.sum(value(p)))(jnp.asarray(t)))
+    assert np.all(np.isfinite(grad)) and np.abs(grad).max() > 1.0
+    q_mid = np.asarray(_solve_ik(g, t, None, **{**opts, "iterations": 30}, native=True).q)
+    h = 2e-3
+    up = np.asarray(_solve_ik(g, t + h * v, None, **{**opts, "q0": q_mid, "iterations": 30}, native=True).q) @ select
+    down = np.asarray(_solve_ik(g, t - h * v, None, **{**opts, "q0": q_mid, "iterations": 30}, native=True).q) @ select
+    np.testing.assert_allclose(np.sum(grad * v), np.sum(up - down) / (2 * h), rtol=0.05)
+
+
+def test_which_path_runs():
+    g = HandGeometry.default()
+    pos = np.zeros((4, 5, 3), F32)
+    text = lambda native, p: jax.jit(lambda p: _solve_ik(g, p, None, **_OPTIONS, native=native).q).lower(p).as_text()  # noqa: E731
+    assert "jaxhand_lm_positions_f32" in text(True, pos) and "jaxhand_seed_positions_f32" in text(True, pos)
+    assert "jaxhand_lm_positions_f32" not in text(False, pos)
+    assert "jaxhand_lm_positions_f32" not in text(True, pos.astype(np.float64))
+    assert "jaxhand_lm_positions_f32" not in text(True, np.zeros((4, 5, 4, 4), F32))  # poses: the XLA steps
+
+
+def test_realtime_hand_solve_ik_native_and_not(rng):
+    g = HandGeometry.default()
+    pos = _reachable_targets(rng, g, 1)[0]
+    native, xla = RealTimeHand(g), RealTimeHand(g, native=False)
+    a, b = native.solve_ik(pos), xla.solve_ik(pos)
+    assert bool(a.converged) and bool(b.converged)
+    np.testing.assert_allclose(np.asarray(fingertip_positions(g, a.q.astype(np.float64))), pos, atol=2e-4)
+    warm = native.solve_ik(pos, q0=a.q)
+    assert bool(warm.converged) and int(warm.iterations) <= int(a.iterations)
