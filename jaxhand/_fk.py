@@ -260,7 +260,7 @@ def _native_or_closed_form(thumb_lengths, finger_lengths, bases, q, side, positi
     closed_form = _closed_form_of(side, positions)
     if dtype == jnp.float32 and _native_kernel.available():
         # the kernel is registered for CPU; other platforms lower the closed form
-        return jax.lax.platform_dependent(*args, cpu=_NATIVE_FK[side, positions], default=closed_form)
+        return _native_kernel.on_cpu(_NATIVE_FK[side, positions], closed_form, *args)
     return closed_form(*args)
 
 

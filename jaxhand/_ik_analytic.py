@@ -251,7 +251,7 @@ def _native_core(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):
     args = (thumb_lengths.astype(tips.dtype), finger_lengths.astype(tips.dtype), bases.astype(tips.dtype), tips,
             cmc_prior.astype(tips.dtype), jnp.asarray(side, tips.dtype))
     # the kernel is registered for CPU; other platforms lower the closed form
-    return jax.lax.platform_dependent(*args, cpu=_NATIVE_ANALYTIC, default=_closed_form)
+    return _native_kernel.on_cpu(_NATIVE_ANALYTIC, _closed_form, *args)
 
 
 def _analytic_core(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):

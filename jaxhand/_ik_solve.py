@@ -26,7 +26,7 @@ By concern: the seed (``_ik_seed``), the two modes' problems for the LM core
 (``_ik_problems``), the implicit derivative (``_ik_implicit``); here the public call,
 its checks, the per-element status, and the positions mode's native path (float32 on
 CPU: the seed and the steps as two custom calls of ``_native/fingertip_poses.cc``, whose
-oracles are ``_seed_from_positions`` and ``_positions_lm``).
+oracles are ``_seed_from_positions`` and ``_lm_steps``).
 """
 
 from __future__ import annotations
@@ -219,61 +219,65 @@ def _solve_ik(geometry, targets, start_given, *, mask, weights, q0, prior, prior
     return IKResult(*shaped_outputs(res, n, batch, tails))
 
 
-def _positions_lm(thumb_lengths, finger_lengths, bases, side, pos, w, prior, q_start, lower, upper, C, c_off,
-                  term_weights, steps):
-    """The positions mode's LM steps in XLA: ``(q (N, 24), iterations (N,), stationary
-    (N, 5), fingertips at q (N, 5, 3))`` from targets ``(N, 5, 3)``, weights ``(N, 5)``,
-    priors and starts ``(N, 24)``; ``term_weights`` ``(2,)`` the prior's and the coupling
-    rows' weights, ``steps`` the (traced) step count. The native kernel's oracle."""
+def _lm_steps(thumb_lengths, finger_lengths, bases, side, pos, rot, w, prior, q_start, lower, upper, C, c_off,
+              term_weights, steps):
+    """Both modes' LM steps in XLA: ``(q (N, 24), iterations (N,), stationary (N, 5),
+    fingertips at q (N, 5, 3))`` from target positions ``(N, 5, 3)``, their rotations
+    ``(N, 5, 3, 3)`` (poses) or ``(N, 0)`` (positions), weights ``(N, 5)``, priors and
+    starts ``(N, 24)``; ``term_weights`` ``(3,)`` the prior's, the coupling rows' and the
+    rotations' weights, ``steps`` the (traced) step count. The native kernel's oracle."""
+    pose_mode = rot.ndim == 4
     problem = _fingertip_problem((thumb_lengths, finger_lengths, bases), term_weights[0], C, c_off, term_weights[1],
-                                 side, None, steps >= 0)
-    q, iters, stationary = _lm(problem, (pos, w, prior), q_start, lower, upper, steps)
+                                 side, term_weights[2] if pose_mode else None, steps >= 0)
+    data = (pos, w, prior, rot) if pose_mode else (pos, w, prior)
+    q, iters, stationary = _lm(problem, data, q_start, lower, upper, steps)
     return q, iters, stationary, _positions_closed_form(thumb_lengths, finger_lengths, bases, q, side)
 
 
-def _native_positions_lm():
-    """``_positions_lm`` through the native kernel (``_native/fingertip_poses.cc``: the
-    same block-Jacobi steps on SIMD lanes, float32, CPU; in XLA a step is some twenty
-    loops over the batch, one per entry of the normal equations, each reading the
-    iterate again).
+def _native_lm():
+    """``_lm_steps`` through the native kernel (``_native/fingertip_poses.cc``: the same
+    block-Jacobi steps on SIMD lanes, float32, CPU; in XLA a step is some twenty loops
+    over the batch, one per entry of the normal equations, each reading the iterate
+    again).
 
-    Batching: a ``vmap`` over the per-hand inputs (targets, weights, priors, starts)
-    folds into the kernel's batch; one over anything the batch shares falls back to the
-    XLA steps. Derivatives are ``_ik_implicit``'s, at the answer, whichever path made it.
+    Batching: a ``vmap`` over the per-hand inputs (targets, rotations, weights, priors,
+    starts) folds into the kernel's batch; one over anything the batch shares falls back
+    to the XLA steps. Derivatives are ``_ik_implicit``'s, at the answer, whichever path
+    made it.
     """
-    per_hand = slice(4, 8)
+    per_hand = slice(4, 9)
 
     @jax.custom_batching.custom_vmap
     def call(*args):
         _native_kernel.available()  # loaded and registered before a program names it
-        n = args[7].shape[0]
+        n = args[8].shape[0]
         out = (jax.ShapeDtypeStruct((n, 24), jnp.float32), jax.ShapeDtypeStruct((n,), jnp.int32),
                jax.ShapeDtypeStruct((n, 5), jnp.bool_), jax.ShapeDtypeStruct((n, 5, 3), jnp.float32))
-        return jax.ffi.ffi_call(_native_kernel.LM_POSITIONS_TARGET, out)(*args[:-1], args[-1].astype(jnp.int32))
+        return jax.ffi.ffi_call(_native_kernel.LM_TARGET, out)(*args[:-1], args[-1].astype(jnp.int32))
 
     @call.def_vmap
     def _call_vmap(axis_size, in_batched, *args):
         if any(in_batched[:per_hand.start] + in_batched[per_hand.stop:]):
             axes = tuple(0 if b else None for b in in_batched)
-            return jax.vmap(_positions_lm, in_axes=axes)(*args), (True,) * 4
+            return jax.vmap(_lm_steps, in_axes=axes)(*args), (True,) * 4
         args = list(args)
         for k in range(per_hand.start, per_hand.stop):  # the vmapped axis in front of the hands: one call
             x = args[k] if in_batched[k] else jnp.broadcast_to(args[k], (axis_size,) + args[k].shape)
-            args[k] = x.reshape((-1,) + x.shape[2:])
+            args[k] = x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:])  # (no -1: rot may be empty)
         out = call(*args)
         return tuple(x.reshape((axis_size, -1) + x.shape[1:]) for x in out), (True,) * 4
 
     return call
 
 
-_NATIVE_POSITIONS_LM = _native_positions_lm()
+_NATIVE_LM = _native_lm()
 
 
 def _native_positions_seed(ratios):
     """``_seed_from_positions`` of targets ``(N, 5, 3)`` through the native kernel (the
     same candidates and scores on SIMD lanes; in XLA a hundred small loops over the
     candidates, and 2-3 s of a first call's compilation), for the seed's static
-    ``ratios``. Batching as ``_native_positions_lm`` (the targets alone fold into the
+    ``ratios``. Batching as ``_native_lm`` (the targets alone fold into the
     kernel's batch). Not differentiated: the start of the LM has no derivative."""
     ratio_array = np.asarray(ratios, np.float32)
 
@@ -297,7 +301,7 @@ def _native_positions_seed(ratios):
 
     def seed(*args):
         args = jax.lax.stop_gradient(args)
-        return jax.lax.platform_dependent(*args, cpu=call, default=xla)
+        return _native_kernel.on_cpu(call, xla, *args)
 
     return seed
 
@@ -332,14 +336,11 @@ def _solve_jit(theta, q_given, given, present, pose_mode, ratios, iterations, to
 
     def solver(th, q0, n_steps):
         g_, p_, r_, w_, pr_, pw_, rw_, C_, co_, cw_, lo_, hi_, side_ = th
-        if not pose_mode:
-            args = (*g_, side_, p_, w_, pr_, q0, lo_, hi_, C_, co_, jnp.stack([pw_, cw_]), n_steps)
-            if native and _native_lm_usable(q0.dtype, C_.shape[0]):
-                return jax.lax.platform_dependent(*args, cpu=_NATIVE_POSITIONS_LM, default=_positions_lm)
-            return _positions_lm(*args)
-        problem = _fingertip_problem(g_, pw_, C_, co_, cw_, side_, rw_, n_steps >= 0)
-        q, iters, stationary = _lm(problem, (p_, w_, pr_, r_), q0, lo_, hi_, n_steps)
-        return q, iters, stationary, _positions_closed_form(*g_, q, side_)
+        rot = r_ if pose_mode else jnp.zeros((p_.shape[0], 0), p_.dtype)  # positions: no rotations
+        args = (*g_, side_, p_, rot, w_, pr_, q0, lo_, hi_, C_, co_, jnp.stack([pw_, cw_, rw_]), n_steps)
+        if native and _native_lm_usable(q0.dtype, C_.shape[0]):
+            return _native_kernel.on_cpu(_NATIVE_LM, _lm_steps, *args)
+        return _lm_steps(*args)
 
     # tips: the fingertips at q, from the solver's last evaluation (the kernel's; not differentiated)
     q, iters, stationary, tips = _optimum(pose_mode, solver, theta, q_start, iterations)

@@ -1,10 +1,11 @@
 """The native float32 kernels (fingertip poses, closed-form IK, ``solve_ik``'s
-positions LM): built when jaxhand is installed, loaded and registered with XLA at the
+LM): built when jaxhand is installed, loaded and registered with XLA at the
 first float32 ``fingertip_poses``, ``analytic_ik`` or ``solve_ik`` on a CPU backend.
 
 ``jaxhand/_native/fingertip_poses.cc`` is the closed form of ``_fk.py``, that of
-``_ik_analytic.py`` and the block-Jacobi LM steps of ``_lm.py`` on ``_ik_problems.py``'s
-positions problem written on SIMD vector types, as XLA FFI custom calls on CPU (why:
+``_ik_analytic.py``, ``solve_ik``'s seed for positions (``_ik_seed.py``) and its
+block-Jacobi LM steps (``_lm.py`` on ``_ik_problems.py``'s problem) written on SIMD vector
+types, as XLA FFI custom calls on CPU (why:
 docs/benchmarks.md). ``setup.py`` compiles it at install (``jaxhand/_native/build.py``),
 with one variant per instruction set that the library chooses between on the running CPU. Nothing is compiled at run time:
 where the install could not build it (no compiler, a failed build, another jaxlib than
@@ -12,7 +13,9 @@ it was built against), jaxhand uses the XLA closed form (same results to float32
 rounding, slower), warns once, and ``native_kernel_status()`` says why. Reinstalling
 (``pip install -e .``) builds it again.
 
-Environment: ``JAXHAND_NATIVE=0`` turns the kernel off.
+Environment: ``JAXHAND_NATIVE=0`` turns the kernel off; ``JAXHAND_NATIVE_VARIANT=generic``
+(or ``avx2``) runs a narrower instruction set than the widest this CPU has (for
+comparisons and tests).
 """
 
 from __future__ import annotations
@@ -35,8 +38,8 @@ _SYMBOL = "JaxhandFingertipPosesF32"
 ANALYTIC_TARGET = "jaxhand_analytic_ik_f32"
 _ANALYTIC_SYMBOL = "JaxhandAnalyticIKF32"
 _ANALYTIC_CHECKED_SYMBOL = "JaxhandAnalyticIK"
-LM_POSITIONS_TARGET = "jaxhand_lm_positions_f32"
-_LM_POSITIONS_SYMBOL = "JaxhandLMPositionsF32"
+LM_TARGET = "jaxhand_lm_f32"
+_LM_SYMBOL = "JaxhandLMF32"
 SEED_POSITIONS_TARGET = "jaxhand_seed_positions_f32"
 _SEED_POSITIONS_SYMBOL = "JaxhandSeedPositionsF32"
 # coupling rows the LM kernel takes (kMaxCouplingRows): a larger table runs the XLA path
@@ -99,13 +102,13 @@ def _load(library: Path) -> NativeKernelStatus:
         variant_of = getattr(lib, _VARIANT_SYMBOL)
         variant_of.restype = ctypes.c_char_p
         variant = variant_of().decode()
-        missing = [name for name in (_SYMBOL, _ANALYTIC_SYMBOL, _LM_POSITIONS_SYMBOL, _SEED_POSITIONS_SYMBOL,
+        missing = [name for name in (_SYMBOL, _ANALYTIC_SYMBOL, _LM_SYMBOL, _SEED_POSITIONS_SYMBOL,
                                      _CHECKED_SYMBOL, _ANALYTIC_CHECKED_SYMBOL) if not hasattr(lib, name)]
         if missing:  # e.g. an editable install whose source moved on since it was built
             return NativeKernelStatus(False, f"the library predates this jaxhand (it lacks {', '.join(missing)}): "
                                              "reinstall jaxhand to rebuild it")
         handlers = {TARGET: getattr(lib, _SYMBOL), ANALYTIC_TARGET: getattr(lib, _ANALYTIC_SYMBOL),
-                    LM_POSITIONS_TARGET: getattr(lib, _LM_POSITIONS_SYMBOL),
+                    LM_TARGET: getattr(lib, _LM_SYMBOL),
                     SEED_POSITIONS_TARGET: getattr(lib, _SEED_POSITIONS_SYMBOL)}
         for target, handler in handlers.items():
             jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(handler), platform="cpu")
@@ -135,6 +138,18 @@ def native_kernel_status() -> NativeKernelStatus:
 
 def available() -> bool:
     return native_kernel_status().available
+
+
+def on_cpu(kernel, other, *args):
+    """``kernel(*args)`` where the program runs on a CPU, ``other(*args)`` on other
+    platforms (the kernel is registered for CPU only). In a process whose only backend is
+    the CPU (the usual case) ``other`` is not traced at all: ``lax.platform_dependent``
+    traces every branch, and tracing the XLA LM steps took a first ``solve_ik`` 4.5 s."""
+    import jax.extend.backend
+
+    if set(jax.extend.backend.backends()) <= {"cpu"}:
+        return kernel(*args)
+    return jax.lax.platform_dependent(*args, cpu=kernel, default=other)
 
 
 class KernelGeometry(ctypes.Structure):

@@ -7,11 +7,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxhand import HandGeometry, RealTimeHand, coupling_table, fingertip_positions, joint_limits, solve_ik
+from jaxhand import HandGeometry, RealTimeHand, coupling_table, fingertip_poses, fingertip_positions, joint_limits, solve_ik
 from jaxhand._fk import side_sign
 from jaxhand._ik_problems import _coupling_rows
 from jaxhand._ik_seed import _default_ratios, _finger_candidates, _seed_from_positions
-from jaxhand._ik_solve import _NATIVE_POSITIONS_LM, _native_positions_seed, _positions_lm, _solve_ik
+from jaxhand._ik_solve import _NATIVE_LM, _lm_steps, _native_positions_seed, _solve_ik
 from jaxhand._limits import resting_prior
 
 from oracle import random_geometry_arrays
@@ -39,39 +39,46 @@ def _leaves(g):
     return tuple(np.asarray(x, F32) for x in (g.thumb_lengths, g.finger_lengths, g.bases)) + (side_sign(g.side, F32),)
 
 
-_XLA_LM = jax.jit(_positions_lm)
-_NATIVE_LM = jax.jit(_NATIVE_POSITIONS_LM)
+_XLA_STEPS = jax.jit(_lm_steps)
+_NATIVE_STEPS = jax.jit(_NATIVE_LM)
 
 
-def _lm_arguments(rng, g, n, couplings, prior_weight, coupling_weight=1e-2):
-    """The kernel's arguments for ``n`` reachable targets (some fingers masked, some
-    weighted), started at the XLA seed."""
-    pos = _reachable_targets(rng, g, n)
+def _lm_arguments(rng, g, n, couplings, prior_weight, coupling_weight=1e-2, poses=False):
+    """The kernel's arguments for ``n`` reachable targets, positions or ``poses`` (some
+    fingers masked, some weighted), started at the XLA seed for positions."""
+    q = rng.uniform(np.asarray(LIMITS.lower), np.asarray(LIMITS.upper), (n, 24))
+    tip_poses = np.asarray(fingertip_poses(g, q)).astype(F32)
+    pos = np.ascontiguousarray(tip_poses[..., :3, 3])
+    rot = np.ascontiguousarray(tip_poses[..., :3, :3]) if poses else np.zeros((n, 0), F32)
     w = rng.uniform(0.5, 2.0, (n, 5)).astype(F32)
     w[rng.uniform(size=(n, 5)) < 0.1] = 0.0  # fingers without a target
     prior = np.broadcast_to(np.asarray(resting_prior(LIMITS), F32), (n, 24)).copy()
     C, off = _coupling_rows(couplings, F32, np)
+    # padded with zero rows (that touch no finger) to one shape: one program per mode for all tests
+    C, off = np.concatenate([C, np.zeros((24 - len(C), 24), F32)]), np.concatenate([off, np.zeros(24 - len(off), F32)])
     leaves = _leaves(g)
     start = np.asarray(jax.jit(_seed_from_positions, static_argnums=(5,))(
         leaves[:3], pos, LOWER, UPPER, leaves[3], tuple(_default_ratios(couplings)), jnp.asarray(True)))
     cw = coupling_weight if couplings is not None else 0.0
-    return (*leaves, pos, w, prior, start, LOWER, UPPER, C, off, np.asarray([prior_weight, cw], F32), np.int32(8))
+    return (*leaves, pos, rot, w, prior, start, LOWER, UPPER, C, off, np.asarray([prior_weight, cw, 0.02], F32),
+            np.int32(8))
 
 
-@pytest.mark.parametrize("side", ["right", "left"])
-@pytest.mark.parametrize("grasp", [None, "circular"])
-def test_lm_kernel_takes_the_xla_steps(rng, side, grasp):
+@pytest.mark.parametrize("side, grasp, poses", [("right", None, False), ("left", "circular", False),
+                                                ("right", "circular", True), ("left", None, True)])
+def test_lm_kernel_takes_the_xla_steps(rng, side, grasp, poses):
     """Well conditioned (a prior weight of 1e-2 m/rad, the coupling rows 1e-2), the two
     paths take the same steps: angles as close to the same steps in float64 as the XLA
     steps in float32 are (eight damped steps in float32 drift by up to 5e-4 rad from
     float64 on these random hands, in both paths alike), the same counts and stationary
     fingers."""
     g = _geometry(rng, side)
-    args = _lm_arguments(rng, g, N_THREADED, coupling_table(grasp) if grasp else None, prior_weight=1e-2)
-    q_x, it_x, st_x, tip_x = (np.asarray(x) for x in _XLA_LM(*args))
-    q_n, it_n, st_n, tip_n = (np.asarray(x) for x in _NATIVE_LM(*args))
+    args = _lm_arguments(rng, g, N_THREADED, coupling_table(grasp) if grasp else None, prior_weight=1e-2,
+                         poses=poses)
+    q_x, it_x, st_x, tip_x = (np.asarray(x) for x in _XLA_STEPS(*args))
+    q_n, it_n, st_n, tip_n = (np.asarray(x) for x in _NATIVE_STEPS(*args))
     args64 = tuple(x.astype(np.float64) if isinstance(x, np.ndarray) and x.dtype == F32 else x for x in args)
-    q_64, it_64, st_64, _ = (np.asarray(x) for x in _XLA_LM(*args64))
+    q_64, it_64, st_64, _ = (np.asarray(x) for x in _XLA_STEPS(*args64))
     assert q_n.dtype == np.float32 and q_n.shape == (N_THREADED, 24)
     assert np.all((q_n >= LOWER) & (q_n <= UPPER))
     err_n, err_x = np.abs(q_n - q_64).max(1), np.abs(q_x - q_64).max(1)
@@ -148,13 +155,13 @@ def test_native_positions_under_jit_and_vmap(rng):
     np.testing.assert_allclose(mapped, eager, atol=1e-5)
     # a vmap over what the batch shares (here the bounds) runs the XLA steps under vmap
     args = list(_lm_arguments(rng, g, N_SMALL, None, prior_weight=1e-2))
+    axes = (None,) * 9 + (0,) + (None,) * 5
     lower = np.stack([LOWER, LOWER - 0.1])
-    mapped = jax.jit(jax.vmap(_NATIVE_POSITIONS_LM, in_axes=(None,) * 8 + (0,) + (None,) * 5))(
-        *args[:8], lower, *args[9:])
-    for k in range(2):
-        args[8] = lower[k]
-        for x, y in zip(mapped, _XLA_LM(*args)):
-            np.testing.assert_array_equal(np.asarray(x)[k], np.asarray(y))
+    over_bounds = str(jax.make_jaxpr(jax.vmap(_NATIVE_LM, in_axes=axes))(*args[:9], lower, *args[10:]))
+    assert "jaxhand_lm_f32" not in over_bounds and "while" in over_bounds
+    over_hands = str(jax.make_jaxpr(jax.vmap(_NATIVE_LM, in_axes=(None,) * 4 + (0,) * 5 + (None,) * 6))(
+        *args[:4], *(np.stack([x, x]) for x in args[4:9]), *args[9:]))
+    assert over_hands.count("jaxhand_lm_f32") == 1 and "while" not in over_hands
 
 
 def test_native_positions_implicit_derivative(rng):
@@ -184,18 +191,55 @@ def test_which_path_runs():
     g = HandGeometry.default()
     pos = np.zeros((4, 5, 3), F32)
     text = lambda native, p: jax.jit(lambda p: _solve_ik(g, p, None, **_OPTIONS, native=native).q).lower(p).as_text()  # noqa: E731
-    assert "jaxhand_lm_positions_f32" in text(True, pos) and "jaxhand_seed_positions_f32" in text(True, pos)
-    assert "jaxhand_lm_positions_f32" not in text(False, pos)
-    assert "jaxhand_lm_positions_f32" not in text(True, pos.astype(np.float64))
-    assert "jaxhand_lm_positions_f32" not in text(True, np.zeros((4, 5, 4, 4), F32))  # poses: the XLA steps
+    assert "jaxhand_lm_f32" in text(True, pos) and "jaxhand_seed_positions_f32" in text(True, pos)
+    # a CPU-only process does not trace the XLA steps beside the kernel (their while loop)
+    assert " while" not in jax.make_jaxpr(lambda p: _solve_ik(g, p, None, **_OPTIONS).q)(pos).pretty_print()
+    poses = np.broadcast_to(np.eye(4, dtype=F32), (4, 5, 4, 4))
+    assert "jaxhand_lm_f32" in text(True, poses) and "jaxhand_seed_positions_f32" not in text(True, poses)
+    assert "jaxhand_lm_f32" not in text(False, pos)
+    assert "jaxhand_lm_f32" not in text(True, pos.astype(np.float64))
 
 
-def test_realtime_hand_solve_ik_native_and_not(rng):
+def test_realtime_hand_solve_ik_runs_the_kernel(rng):
     g = HandGeometry.default()
     pos = _reachable_targets(rng, g, 1)[0]
-    native, xla = RealTimeHand(g), RealTimeHand(g, native=False)
-    a, b = native.solve_ik(pos), xla.solve_ik(pos)
-    assert bool(a.converged) and bool(b.converged)
+    native = RealTimeHand(g)
+    a = native.solve_ik(pos)
+    assert bool(a.converged)
     np.testing.assert_allclose(np.asarray(fingertip_positions(g, a.q.astype(np.float64))), pos, atol=2e-4)
     warm = native.solve_ik(pos, q0=a.q)
     assert bool(warm.converged) and int(warm.iterations) <= int(a.iterations)
+
+
+_VARIANT_PROBE = """
+import json, jax, numpy as np
+jax.config.update("jax_enable_x64", True)  # the float64 references; float32 inputs run the kernel
+import jaxhand
+g = jaxhand.HandGeometry.default()
+rng = np.random.default_rng(3)
+lim = jaxhand.joint_limits("active")
+q = rng.uniform(lim.lower, lim.upper, (61, 24))  # not a multiple of any block: the tails too
+poses = np.asarray(jaxhand.fingertip_poses(g, q)).astype(np.float32)
+fk = np.asarray(jaxhand.fingertip_poses(g.astype(np.float32), q.astype(np.float32)))
+out = {"variant": jaxhand.native_kernel_status().variant, "fk_err": float(np.abs(fk - poses).max())}
+a = jaxhand.analytic_ik(g, poses)
+out["analytic_err"] = float(np.nanmax(np.abs(np.asarray(jaxhand.fingertip_poses(g, np.asarray(a.q, float))) - poses)))
+for mode, t in (("positions", poses[..., :3, 3]), ("poses", poses)):
+    r = jaxhand.solve_ik(g, t)
+    out[mode] = [bool(np.all(r.converged)), float(np.nanmax(r.residual_mm))]
+print(json.dumps(out))
+"""
+
+
+def test_the_generic_variant_solves_as_the_widest():
+    """Every variant this CPU runs is one source on lanes of another width (4 with SSE2
+    or NEON): the generic one, forced, answers as the one in use here."""
+    from test_native import _run_python
+
+    generic, _ = _run_python(_VARIANT_PROBE, {"JAXHAND_NATIVE_VARIANT": "generic"})
+    widest, _ = _run_python(_VARIANT_PROBE)
+    assert generic["variant"] == "generic"
+    for r in (generic, widest):
+        assert r["fk_err"] < 2e-6 and r["analytic_err"] < 1e-3, r
+        for mode in ("positions", "poses"):
+            assert r[mode][0] and r[mode][1] < 0.1, r

@@ -46,12 +46,13 @@ struct JaxhandGeometry {
   bool left;
 };
 
-// solve_ik's positions mode: what the batch shares (jaxhand/_ik_solve.py's theta), as the
-// dispatcher prepares it for the variants.
+// solve_ik's LM: what the batch shares (jaxhand/_ik_solve.py's theta), as the dispatcher
+// prepares it for the variants.
 constexpr int kMaxCouplingRows = 64;
 struct JaxhandLMSettings {
   float lower[24], upper[24];
   float pw2, cw2;             // the prior's and the coupling rows' weights, squared
+  float rw;                   // poses: metres per radian of orientation error
   int32_t steps, rows;        // LM steps; coupling rows in use
   float C[kMaxCouplingRows][24];
   float off[kMaxCouplingRows];
@@ -73,12 +74,15 @@ struct JaxhandSeedSettings {
 namespace {
 
 using Geometry = JaxhandGeometry;
-// hands per block in this variant: one register of float32 lanes (16 with AVX-512; 8
-// below it, where a 16-lane vector is two registers and the 48 live angle vectors spill)
+// hands per block in this variant: one register of float32 lanes (16 with AVX-512, 8 with
+// AVX, 4 with SSE2 or NEON). A vector of two registers spills (the 48 live angle vectors)
+// and GCC compiled this file's LM for one in 62 s instead of 12.
 #if defined(__AVX512F__)
 constexpr int kL = 16;
-#else
+#elif defined(__AVX__)
 constexpr int kL = 8;
+#else
+constexpr int kL = 4;
 #endif
 static_assert(kB % kL == 0, "the dispatcher's chunks hold whole blocks");
 typedef float V __attribute__((vector_size(kL * sizeof(float))));
@@ -126,10 +130,7 @@ inline V vsqrt(V x) {
 #elif defined(__AVX__)
   return (V)_mm256_sqrt_ps((__m256)x);
 #elif defined(__SSE2__)
-  union { V v; __m128 m[2]; } u{x};
-  u.m[0] = _mm_sqrt_ps(u.m[0]);
-  u.m[1] = _mm_sqrt_ps(u.m[1]);
-  return u.v;
+  return (V)_mm_sqrt_ps((__m128)x);
 #else
   for (int i = 0; i < kL; ++i) x[i] = std::sqrt(x[i]);
   return x;
@@ -508,8 +509,8 @@ void analytic_range(const float* tips, const float* prior, float* q, bool* valid
   }
 }
 
-// --- solve_ik's positions mode (jaxhand/_lm.py's block-Jacobi steps on
-// jaxhand/_ik_problems.py's _fingertip_problem, operation for operation) ---
+// --- solve_ik's LM (jaxhand/_lm.py's block-Jacobi steps on jaxhand/_ik_problems.py's
+// _fingertip_problem, positions or poses, operation for operation) ---
 
 using LMSettings = JaxhandLMSettings;
 constexpr int kFirst[5] = {0, 4, 9, 14, 19};  // each finger's first joint (JOINT_NAMES order)
@@ -607,6 +608,7 @@ __attribute__((always_inline)) inline void chol_solve_lanes(const V (&A)[5][5], 
 struct LMLanes {
   V q[kJ];         // the current iterate
   V tgt[15];       // targets, finger-major
+  V rot[45];       // poses: target rotations, finger-major, row-major
   V w[5];          // per-finger weights
   V prior[kJ];
   V mu[5];         // each finger's damping
@@ -615,21 +617,90 @@ struct LMLanes {
   V s[kJ], c[kJ];  // sines and cosines of q's effective angles
 };
 
-// Finger F's cost (half its sum of squares: tip, prior, the coupling rows that touch it)
-// with its joints at x (the others and cres at the current iterate: block-Jacobi),
-// where sx, cx hold x's effective sines and cosines and dx = x - the current angles.
+// Finger F's tip rotation R and its joints' angular velocities om (3 x its joints), in
+// the wrist frame: dR/dq_j = [om_j]x R (_ik_problems._tip_and_jacobian_group's omega: the
+// base rotation of the mirrored joint axis, side S a_j).
 template <int F>
+__attribute__((always_inline)) inline void tip_rotation(const V (&s)[kJ], const V (&c)[kJ], const Geometry& g,
+                                                        V (&R)[3][3], V (&om)[3][5]) {
+  constexpr int o = kFirst[F], n = kCount[F];
+  const V zero = V{} + 0.0f, one = V{} + 1.0f;
+  V E[12];
+  finger_pose(F, s, c, g, E);
+  for (int r = 0; r < 3; ++r)
+    for (int j = 0; j < 3; ++j) R[r][j] = E[r * 4 + j];
+  V a[3][5];  // joint axes in the finger's base frame
+  a[0][0] = zero; a[1][0] = zero; a[2][0] = one;  // t1: z
+  if constexpr (F == 0) {
+    for (int j = 1; j < n; ++j) { a[0][j] = s[0]; a[1][j] = zero - c[0]; a[2][j] = zero; }  // Rz(t1) Rx(pi/2) z
+  } else {
+    a[0][1] = s[o]; a[1][1] = zero - c[o]; a[2][1] = zero;  // Rz(t1) (-y)
+    for (int j = 2; j < n; ++j) {  // Rz(t1) Ry(-t2) z
+      a[0][j] = zero - c[o] * s[o + 1]; a[1][j] = zero - s[o] * s[o + 1]; a[2][j] = c[o + 1];
+    }
+  }
+  if (g.left)  // side S a: (-a0, -a1, a2)
+    for (int j = 0; j < n; ++j) { a[0][j] = zero - a[0][j]; a[1][j] = zero - a[1][j]; }
+  const float(*B)[4] = g.bases[F];
+  for (int r = 0; r < 3; ++r)
+    for (int j = 0; j < n; ++j) om[r][j] = B[r][0] * a[0][j] + B[r][1] * a[1][j] + B[r][2] * a[2][j];
+}
+
+// Finger F's weighted residual rows r and their Jacobian J at the effective sines and
+// cosines sx, cx (_fingertip_problem's evaluate): w_f (p - t), and for poses the
+// rotation rows w_f rw vee(E - E^T) / 2, E = T^T R, whose derivative under joint j is
+// om_j . (R_b x T_a - R_a x T_b) w_f rw / 2. p: the fingertip.
+template <int F, bool Poses>
+__attribute__((always_inline)) inline void finger_rows(const LMLanes& st, const V (&sx)[kJ], const V (&cx)[kJ],
+                                                       const Geometry& g, const LMSettings& S, V (&p)[3],
+                                                       V (&r)[6], V (&J)[6][5]) {
+  constexpr int n = kCount[F];
+  V Jp[3][5];
+  tip_jacobian<F>(sx, cx, g, p, Jp);
+  const V w = st.w[F];
+  for (int m = 0; m < 3; ++m) {
+    r[m] = w * (p[m] - st.tgt[F * 3 + m]);
+    for (int i = 0; i < n; ++i) J[m][i] = w * Jp[m][i];
+  }
+  if constexpr (Poses) {
+    V R[3][3], om[3][5], Rc[3][3], Tc[3][3];
+    tip_rotation<F>(sx, cx, g, R, om);
+    const V half = (0.5f * S.rw) * w;
+    for (int b = 0; b < 3; ++b)
+      for (int k = 0; k < 3; ++k) {
+        Rc[b][k] = R[k][b];                        // columns of R
+        Tc[b][k] = st.rot[F * 9 + k * 3 + b];      // columns of the target's
+      }
+    auto E = [&](int a, int b) { return Tc[a][0] * Rc[b][0] + Tc[a][1] * Rc[b][1] + Tc[a][2] * Rc[b][2]; };
+    auto cross = [](const V (&u)[3], const V (&v)[3], V (&out)[3]) {
+      out[0] = u[1] * v[2] - u[2] * v[1]; out[1] = u[2] * v[0] - u[0] * v[2]; out[2] = u[0] * v[1] - u[1] * v[0];
+    };
+    constexpr int pairs[3][2] = {{2, 1}, {0, 2}, {1, 0}};
+    for (int k = 0; k < 3; ++k) {
+      const int a = pairs[k][0], b = pairs[k][1];
+      r[3 + k] = half * (E(a, b) - E(b, a));
+      V u[3], v[3], d[3];
+      cross(Rc[b], Tc[a], u);
+      cross(Rc[a], Tc[b], v);
+      for (int m = 0; m < 3; ++m) d[m] = half * (u[m] - v[m]);
+      for (int j = 0; j < n; ++j) J[3 + k][j] = d[0] * om[0][j] + d[1] * om[1][j] + d[2] * om[2][j];
+    }
+  }
+}
+
+// Finger F's cost (half its sum of squares: tip (and rotation) rows, prior, the coupling
+// rows that touch it) with its joints at x (the others and cres at the current iterate:
+// block-Jacobi), where sx, cx hold x's effective sines and cosines and dx = x - the
+// current angles; with its rows r, their Jacobian J and the fingertip p.
+template <int F, bool Poses>
 __attribute__((always_inline)) inline V finger_cost(const LMLanes& st, const V (&x)[5], const V (&sx)[kJ],
                                                     const V (&cx)[kJ], const V (&dx)[5], bool moved,
                                                     const Geometry& g, const LMSettings& S, V (&p)[3],
-                                                    V (&J)[3][5]) {
-  constexpr int o = kFirst[F], n = kCount[F];
-  tip_jacobian<F>(sx, cx, g, p, J);
+                                                    V (&r)[6], V (&J)[6][5]) {
+  constexpr int o = kFirst[F], n = kCount[F], rows = Poses ? 6 : 3;
+  finger_rows<F, Poses>(st, sx, cx, g, S, p, r, J);
   V rr = V{} + 0.0f, pp = V{} + 0.0f, cc = V{} + 0.0f;
-  for (int m = 0; m < 3; ++m) {
-    const V r = st.w[F] * (p[m] - st.tgt[F * 3 + m]);
-    rr = rr + r * r;
-  }
+  for (int m = 0; m < rows; ++m) rr = rr + r[m] * r[m];
   for (int i = 0; i < n; ++i) {
     const V d = x[i] - st.prior[o + i];
     pp = pp + d * d;
@@ -649,26 +720,24 @@ __attribute__((always_inline)) inline V finger_cost(const LMLanes& st, const V (
 // (_lm._block_cosines), and unless `last`, its damped step (_lm._step, no shared
 // parameters), accepted where it lowers the finger's cost; the new angles go to q_next.
 // The `last` pass stores the fingertip at the answer in tip.
-template <int F>
+template <int F, bool Poses>
 __attribute__((always_inline)) inline void finger_pass(LMLanes& st, V (&q_next)[kJ], VI& moved, V& cosine, bool last,
                                                        V (&tip)[15], const Geometry& g, const LMSettings& S) {
-  constexpr int o = kFirst[F], n = kCount[F];
+  constexpr int o = kFirst[F], n = kCount[F], rows = Poses ? 6 : 3;
   const V zero = V{} + 0.0f, one = V{} + 1.0f;
-  V x[5], none[5], p[3], J[3][5];
+  V x[5], none[5], p[3], r[6], Jr[6][5];
   for (int i = 0; i < n; ++i) { x[i] = st.q[o + i]; none[i] = zero; }
-  const V cost = finger_cost<F>(st, x, st.s, st.c, none, false, g, S, p, J);
-  V r[3], Jr[3][5];
-  for (int m = 0; m < 3; ++m) {
-    r[m] = st.w[F] * (p[m] - st.tgt[F * 3 + m]);
-    for (int i = 0; i < n; ++i) Jr[m][i] = st.w[F] * J[m][i];
-  }
+  const V cost = finger_cost<F, Poses>(st, x, st.s, st.c, none, false, g, S, p, r, Jr);
   V grad[5], H[5][5], free_[5];
   for (int i = 0; i < n; ++i) {
-    grad[i] = (Jr[0][i] * r[0] + Jr[1][i] * r[1] + Jr[2][i] * r[2]) + S.pw2 * (x[i] - st.prior[o + i]) +
-              S.cw2 * st.ctg[o + i];
-    for (int j = 0; j <= i; ++j)
-      H[i][j] = (Jr[0][j] * Jr[0][i] + Jr[1][j] * Jr[1][i] + Jr[2][j] * Jr[2][i]) + S.cw2 * S.CtC[o + i][o + j] +
-                (i == j ? S.pw2 : 0.0f);
+    V jr = Jr[0][i] * r[0];
+    for (int m = 1; m < rows; ++m) jr = jr + Jr[m][i] * r[m];
+    grad[i] = jr + S.pw2 * (x[i] - st.prior[o + i]) + S.cw2 * st.ctg[o + i];
+    for (int j = 0; j <= i; ++j) {
+      V jj = Jr[0][i] * Jr[0][j];
+      for (int m = 1; m < rows; ++m) jj = jj + Jr[m][i] * Jr[m][j];
+      H[i][j] = jj + S.cw2 * S.CtC[o + i][o + j] + (i == j ? S.pw2 : 0.0f);
+    }
   }
   // free: not at a bound with the gradient pointing outwards
   V cmax = zero;
@@ -698,26 +767,34 @@ __attribute__((always_inline)) inline void finger_pass(LMLanes& st, V (&q_next)[
   }
   V st_s[kJ], st_c[kJ];
   finger_sincos<F>(xt, st_s, st_c);
-  const V trial = finger_cost<F>(st, xt, st_s, st_c, dx, true, g, S, p, J);
+  V r_trial[6], J_trial[6][5];  // (the trial's Jacobian is not used: the compiler drops it)
+  const V trial = finger_cost<F, Poses>(st, xt, st_s, st_c, dx, true, g, S, p, r_trial, J_trial);
   const VI accept = ((trial - trial) == zero) & (trial < cost);
   for (int i = 0; i < n; ++i) q_next[o + i] = vsel(accept, xt[i], x[i]);
   moved |= accept & changed;
   st.mu[F] = vsel(accept, vmax(st.mu[F] / 3.0f, V{} + 1e-12f), vmin(st.mu[F] * 8.0f, V{} + 1e10f));
 }
 
-// kL hands: targets (kL x 15), weights (kL x 5), prior and start (kL x 24) -> q (kL x
-// 24), the steps that changed it (kL), stationary fingers (kL x 5), the fingertips at q
-// (kL x 15): S.steps steps, then a pass that evaluates where they ended.
-void lm_positions_block(const float* __restrict tgt, const float* __restrict w, const float* __restrict prior,
-                        const float* __restrict q0, float* __restrict q, int32_t* __restrict iters,
-                        bool* __restrict stationary, float* __restrict tips, const Geometry& g,
-                        const LMSettings& S) {
+// kL hands: targets (kL x 15), for poses their rotations (kL x 45), weights (kL x 5),
+// prior and start (kL x 24) -> q (kL x 24), the steps that changed it (kL), stationary
+// fingers (kL x 5), the fingertips at q (kL x 15): S.steps steps, then a pass that
+// evaluates where they ended.
+template <bool Poses>
+void lm_block(const float* __restrict tgt, const float* __restrict rot, const float* __restrict w,
+              const float* __restrict prior, const float* __restrict q0, float* __restrict q,
+              int32_t* __restrict iters, bool* __restrict stationary, float* __restrict tips, const Geometry& g,
+              const LMSettings& S) {
   LMLanes st;
   {
-    alignas(64) float t[kJ][kL];
+    alignas(64) float t[45][kL];
     for (int i = 0; i < kL; ++i)
       for (int j = 0; j < 15; ++j) t[j][i] = tgt[i * 15 + j];
     for (int j = 0; j < 15; ++j) std::memcpy(&st.tgt[j], t[j], sizeof(V));
+    if constexpr (Poses) {
+      for (int i = 0; i < kL; ++i)
+        for (int j = 0; j < 45; ++j) t[j][i] = rot[i * 45 + j];
+      for (int j = 0; j < 45; ++j) std::memcpy(&st.rot[j], t[j], sizeof(V));
+    }
     for (int i = 0; i < kL; ++i)
       for (int j = 0; j < 5; ++j) t[j][i] = w[i * 5 + j];
     for (int j = 0; j < 5; ++j) std::memcpy(&st.w[j], t[j], sizeof(V));
@@ -754,11 +831,11 @@ void lm_positions_block(const float* __restrict tgt, const float* __restrict w, 
     V q_next[kJ];
     for (int j = 0; j < kJ; ++j) q_next[j] = st.q[j];
     VI moved = VI{};
-    finger_pass<0>(st, q_next, moved, cosine[0], last, tip, g, S);
-    finger_pass<1>(st, q_next, moved, cosine[1], last, tip, g, S);
-    finger_pass<2>(st, q_next, moved, cosine[2], last, tip, g, S);
-    finger_pass<3>(st, q_next, moved, cosine[3], last, tip, g, S);
-    finger_pass<4>(st, q_next, moved, cosine[4], last, tip, g, S);
+    finger_pass<0, Poses>(st, q_next, moved, cosine[0], last, tip, g, S);
+    finger_pass<1, Poses>(st, q_next, moved, cosine[1], last, tip, g, S);
+    finger_pass<2, Poses>(st, q_next, moved, cosine[2], last, tip, g, S);
+    finger_pass<3, Poses>(st, q_next, moved, cosine[3], last, tip, g, S);
+    finger_pass<4, Poses>(st, q_next, moved, cosine[4], last, tip, g, S);
     for (int j = 0; j < kJ; ++j) st.q[j] = q_next[j];
     n_acc -= moved;  // true is -1
   }
@@ -781,24 +858,28 @@ void lm_positions_block(const float* __restrict tgt, const float* __restrict w, 
   }
 }
 
-void lm_positions_range(const float* tgt, const float* w, const float* prior, const float* q0, float* q,
-                        int32_t* iters, bool* stationary, float* tips, int64_t begin, int64_t end,
-                        const Geometry& g, const LMSettings& S) {
+// rot null: positions
+void lm_range(const float* tgt, const float* rot, const float* w, const float* prior, const float* q0, float* q,
+              int32_t* iters, bool* stationary, float* tips, int64_t begin, int64_t end, const Geometry& g,
+              const LMSettings& S) {
+  auto block = rot ? lm_block<true> : lm_block<false>;
   int64_t i = begin;
   for (; i + kL <= end; i += kL)
-    lm_positions_block(tgt + i * 15, w + i * 5, prior + i * kJ, q0 + i * kJ, q + i * kJ, iters + i,
-                       stationary + i * 5, tips + i * 15, g, S);
+    block(tgt + i * 15, rot ? rot + i * 45 : nullptr, w + i * 5, prior + i * kJ, q0 + i * kJ, q + i * kJ, iters + i,
+          stationary + i * 5, tips + i * 15, g, S);
   if (i < end) {  // the tail, padded with zeros (finite throughout: a zero weight and target)
-    alignas(64) float tb[kL * 15] = {0.0f}, wb[kL * 5] = {0.0f}, pb[kL * kJ] = {0.0f}, sb[kL * kJ] = {0.0f};
+    alignas(64) float tb[kL * 15] = {0.0f}, rb[kL * 45] = {0.0f}, wb[kL * 5] = {0.0f}, pb[kL * kJ] = {0.0f},
+                      sb[kL * kJ] = {0.0f};
     alignas(64) float qb[kL * kJ], ob[kL * 15];
     int32_t ib[kL];
     bool vb[kL * 5];
     const int64_t m = end - i;
     std::memcpy(tb, tgt + i * 15, sizeof(float) * m * 15);
+    if (rot) std::memcpy(rb, rot + i * 45, sizeof(float) * m * 45);
     std::memcpy(wb, w + i * 5, sizeof(float) * m * 5);
     std::memcpy(pb, prior + i * kJ, sizeof(float) * m * kJ);
     std::memcpy(sb, q0 + i * kJ, sizeof(float) * m * kJ);
-    lm_positions_block(tb, wb, pb, sb, qb, ib, vb, ob, g, S);
+    block(tb, rb, wb, pb, sb, qb, ib, vb, ob, g, S);
     std::memcpy(q + i * kJ, qb, sizeof(float) * m * kJ);
     std::memcpy(iters + i, ib, sizeof(int32_t) * m);
     std::memcpy(stationary + i * 5, vb, sizeof(bool) * m * 5);
@@ -939,11 +1020,11 @@ extern "C" void JAXHAND_CAT(jaxhand_analytic_range_, JAXHAND_VARIANT)(const floa
   analytic_range(tips, prior, q, valid, begin, end, *g);
 }
 
-extern "C" void JAXHAND_CAT(jaxhand_lm_positions_range_, JAXHAND_VARIANT)(
-    const float* targets, const float* weights, const float* prior, const float* q0, float* q, int32_t* iters,
-    bool* stationary, float* tips, int64_t begin, int64_t end, const JaxhandGeometry* g,
+extern "C" void JAXHAND_CAT(jaxhand_lm_range_, JAXHAND_VARIANT)(
+    const float* targets, const float* rotations, const float* weights, const float* prior, const float* q0,
+    float* q, int32_t* iters, bool* stationary, float* tips, int64_t begin, int64_t end, const JaxhandGeometry* g,
     const JaxhandLMSettings* settings) {
-  lm_positions_range(targets, weights, prior, q0, q, iters, stationary, tips, begin, end, *g, *settings);
+  lm_range(targets, rotations, weights, prior, q0, q, iters, stationary, tips, begin, end, *g, *settings);
 }
 
 extern "C" void JAXHAND_CAT(jaxhand_seed_range_, JAXHAND_VARIANT)(const float* targets, float* q, int64_t begin,
@@ -954,6 +1035,7 @@ extern "C" void JAXHAND_CAT(jaxhand_seed_range_, JAXHAND_VARIANT)(const float* t
 
 #else  // the FFI handler and the dispatch
 
+#include <cstdlib>
 #include <functional>
 #include <string>
 
@@ -964,8 +1046,8 @@ namespace ffi = xla::ffi;
 using RangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);
 using AnalyticRangeFn = void (*)(const float*, const float*, float*, bool*, int64_t, int64_t, const JaxhandGeometry*);
 using PositionsRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*);
-using LMRangeFn = void (*)(const float*, const float*, const float*, const float*, float*, int32_t*, bool*, float*,
-                          int64_t, int64_t, const JaxhandGeometry*, const JaxhandLMSettings*);
+using LMRangeFn = void (*)(const float*, const float*, const float*, const float*, const float*, float*, int32_t*,
+                          bool*, float*, int64_t, int64_t, const JaxhandGeometry*, const JaxhandLMSettings*);
 using SeedRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*,
                             const JaxhandSeedSettings*);
 
@@ -974,9 +1056,9 @@ using SeedRangeFn = void (*)(const float*, float*, int64_t, int64_t, const Jaxha
   void jaxhand_positions_range_##name(const float*, float*, int64_t, int64_t, const JaxhandGeometry*);       \
   void jaxhand_analytic_range_##name(const float*, const float*, float*, bool*, int64_t, int64_t,            \
                                      const JaxhandGeometry*);                                                \
-  void jaxhand_lm_positions_range_##name(const float*, const float*, const float*, const float*, float*, int32_t*,  \
-                                         bool*, float*, int64_t, int64_t, const JaxhandGeometry*,                  \
-                                         const JaxhandLMSettings*);                                                 \
+  void jaxhand_lm_range_##name(const float*, const float*, const float*, const float*, const float*, float*,       \
+                                int32_t*, bool*, float*, int64_t, int64_t, const JaxhandGeometry*,                  \
+                                const JaxhandLMSettings*);                                                          \
   void jaxhand_seed_range_##name(const float*, float*, int64_t, int64_t, const JaxhandGeometry*,                 \
                                  const JaxhandSeedSettings*);
 extern "C" {
@@ -993,22 +1075,28 @@ struct Variant {
   RangeFn range;
   PositionsRangeFn positions;
   AnalyticRangeFn analytic;
-  LMRangeFn lm_positions;
+  LMRangeFn lm;
   SeedRangeFn seed;
   const char* name;
 };
 
 #define JAXHAND_VARIANT_ENTRY(name) \
   {jaxhand_poses_range_##name, jaxhand_positions_range_##name, jaxhand_analytic_range_##name, \
-   jaxhand_lm_positions_range_##name, jaxhand_seed_range_##name, #name}
+   jaxhand_lm_range_##name, jaxhand_seed_range_##name, #name}
 
+// The widest variant this CPU runs, or a narrower one that JAXHAND_NATIVE_VARIANT names
+// (for tests and comparisons; a name this CPU cannot run is ignored).
 Variant pick_variant() {
+  const char* asked = std::getenv("JAXHAND_NATIVE_VARIANT");
+  const std::string want = asked ? asked : "";
+  if (want == "generic") return JAXHAND_VARIANT_ENTRY(generic);
 #if defined(JAXHAND_X86_VARIANTS)
   __builtin_cpu_init();
   // __builtin_cpu_supports also asks whether the OS saves the wide registers
-  if (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma"))
-    return JAXHAND_VARIANT_ENTRY(avx512f);
-  if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) return JAXHAND_VARIANT_ENTRY(avx2);
+  const bool avx2 = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+  if (want == "avx2" && avx2) return JAXHAND_VARIANT_ENTRY(avx2);
+  if (__builtin_cpu_supports("avx512f") && avx2) return JAXHAND_VARIANT_ENTRY(avx512f);
+  if (avx2) return JAXHAND_VARIANT_ENTRY(avx2);
 #endif
   return JAXHAND_VARIANT_ENTRY(generic);
 }
@@ -1119,7 +1207,7 @@ ffi::Error AnalyticIKF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi:
   return ffi::Error::Success();
 }
 
-// The settings of solve_ik's positions mode from its buffers; an error message, or null.
+// The settings of solve_ik's LM from its buffers; an error message, or null.
 const char* read_lm_settings(const ffi::Buffer<ffi::F32>& lower, const ffi::Buffer<ffi::F32>& upper,
                              const ffi::Buffer<ffi::F32>& C, const ffi::Buffer<ffi::F32>& off,
                              const ffi::Buffer<ffi::F32>& term_weights, const ffi::Buffer<ffi::S32>& steps,
@@ -1127,12 +1215,13 @@ const char* read_lm_settings(const ffi::Buffer<ffi::F32>& lower, const ffi::Buff
   if (lower.element_count() != kJ || upper.element_count() != kJ) return "the bounds must be (24,)";
   const int64_t rows = off.element_count();
   if (rows > kMaxCouplingRows || C.element_count() != rows * kJ) return "the coupling rows must be (m, 24), m <= 64";
-  if (term_weights.element_count() != 2 || steps.element_count() != 1) return "the weights must be (2,), steps ()";
+  if (term_weights.element_count() != 3 || steps.element_count() != 1) return "the weights must be (3,), steps ()";
   std::memcpy(S.lower, lower.typed_data(), sizeof(S.lower));
   std::memcpy(S.upper, upper.typed_data(), sizeof(S.upper));
   const float pw = term_weights.typed_data()[0], cw = term_weights.typed_data()[1];
   S.pw2 = pw * pw;
   S.cw2 = cw * cw;
+  S.rw = term_weights.typed_data()[2];
   S.steps = std::max<int32_t>(steps.typed_data()[0], 0);
   S.rows = static_cast<int32_t>(rows);
   const float* c = C.typed_data();
@@ -1155,18 +1244,19 @@ const char* read_lm_settings(const ffi::Buffer<ffi::F32>& lower, const ffi::Buff
   return nullptr;
 }
 
-// solve_ik's positions mode, block-Jacobi LM: geometry, the side's sign (()), targets
-// (n, 5, 3), weights (n, 5), priors and starts (n, 24), the joint bounds (24,), coupling
-// rows (m, 24) and offsets (m,), the prior's and the rows' weights (2,), the step count
-// (() int32) -> q (n, 24), the steps that changed it (n,), stationary fingers (n, 5), the
-// fingertips at q (n, 5, 3).
-ffi::Error LMPositionsF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<ffi::F32> fingers,
-                          ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> side, ffi::Buffer<ffi::F32> targets,
-                          ffi::Buffer<ffi::F32> weights, ffi::Buffer<ffi::F32> prior, ffi::Buffer<ffi::F32> q0,
-                          ffi::Buffer<ffi::F32> lower, ffi::Buffer<ffi::F32> upper, ffi::Buffer<ffi::F32> C,
-                          ffi::Buffer<ffi::F32> off, ffi::Buffer<ffi::F32> term_weights, ffi::Buffer<ffi::S32> steps,
-                          ffi::ResultBuffer<ffi::F32> q, ffi::ResultBuffer<ffi::S32> iters,
-                          ffi::ResultBuffer<ffi::PRED> stationary, ffi::ResultBuffer<ffi::F32> tips) {
+// solve_ik's block-Jacobi LM: geometry, the side's sign (()), target positions (n, 5, 3),
+// their rotations (n, 5, 3, 3) for poses or (n, 0) for positions, weights (n, 5), priors
+// and starts (n, 24), the joint bounds (24,), coupling rows (m, 24) and offsets (m,), the
+// prior's, the rows' and the rotations' weights (3,), the step count (() int32) -> q (n,
+// 24), the steps that changed it (n,), stationary fingers (n, 5), the fingertips at q
+// (n, 5, 3).
+ffi::Error LMF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<ffi::F32> fingers,
+                 ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> side, ffi::Buffer<ffi::F32> targets,
+                 ffi::Buffer<ffi::F32> rotations, ffi::Buffer<ffi::F32> weights, ffi::Buffer<ffi::F32> prior,
+                 ffi::Buffer<ffi::F32> q0, ffi::Buffer<ffi::F32> lower, ffi::Buffer<ffi::F32> upper,
+                 ffi::Buffer<ffi::F32> C, ffi::Buffer<ffi::F32> off, ffi::Buffer<ffi::F32> term_weights,
+                 ffi::Buffer<ffi::S32> steps, ffi::ResultBuffer<ffi::F32> q, ffi::ResultBuffer<ffi::S32> iters,
+                 ffi::ResultBuffer<ffi::PRED> stationary, ffi::ResultBuffer<ffi::F32> tips) {
   if (side.element_count() != 1) return ffi::Error::InvalidArgument("jaxhand LM: side must be a scalar");
   Geometry g;
   if (!read_geometry(thumb, fingers, bases, side.typed_data()[0] < 0.0f, g))
@@ -1174,21 +1264,23 @@ ffi::Error LMPositionsF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi
   const int64_t n = q0.element_count() / kJ;
   if (q0.element_count() != n * kJ || targets.element_count() != n * 15 || weights.element_count() != n * 5 ||
       prior.element_count() != n * kJ || q->element_count() != n * kJ || iters->element_count() != n ||
-      stationary->element_count() != n * 5 || tips->element_count() != n * 15)
-    return ffi::Error::InvalidArgument("jaxhand LM: shapes must be (n, 5, 3), (n, 5), (n, 24), (n, 24) -> "
-                                       "(n, 24), (n,), (n, 5), (n, 5, 3)");
+      stationary->element_count() != n * 5 || tips->element_count() != n * 15 ||
+      (rotations.element_count() != 0 && rotations.element_count() != n * 45))
+    return ffi::Error::InvalidArgument("jaxhand LM: shapes must be (n, 5, 3), (n, 5, 3, 3) or (n, 0), (n, 5), "
+                                       "(n, 24), (n, 24) -> (n, 24), (n,), (n, 5), (n, 5, 3)");
   // shared with pool tasks that may outlive this call (run_parallel)
   auto S = std::make_shared<JaxhandLMSettings>();
   if (const char* bad = read_lm_settings(lower, upper, C, off, term_weights, steps, *S))
     return ffi::Error::InvalidArgument(std::string("jaxhand LM: ") + bad);
   const float *tp = targets.typed_data(), *wp = weights.typed_data(), *pp = prior.typed_data(),
               *sp = q0.typed_data();
+  const float* rp = rotations.element_count() ? rotations.typed_data() : nullptr;  // null: positions
   float* qp = q->typed_data();
   int32_t* ip = iters->typed_data();
   bool* vp = stationary->typed_data();
   float* op = tips->typed_data();
   run_parallel(pool, n, [=](int64_t b, int64_t e) {
-    variant().lm_positions(tp, wp, pp, sp, qp, ip, vp, op, b, e, &g, S.get());
+    variant().lm(tp, rp, wp, pp, sp, qp, ip, vp, op, b, e, &g, S.get());
   });
   return ffi::Error::Success();
 }
@@ -1240,10 +1332,11 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandAnalyticIKF32, AnalyticIKF32,
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::PRED>>());
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandLMPositionsF32, LMPositionsF32,
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandLMF32, LMF32,
                               bind_with_geometry()
                                   .Arg<ffi::Buffer<ffi::F32>>()  // the side's sign
                                   .Arg<ffi::Buffer<ffi::F32>>()  // targets
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // their rotations (poses)
                                   .Arg<ffi::Buffer<ffi::F32>>()  // weights
                                   .Arg<ffi::Buffer<ffi::F32>>()  // priors
                                   .Arg<ffi::Buffer<ffi::F32>>()  // starts
@@ -1251,7 +1344,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandLMPositionsF32, LMPositionsF32,
                                   .Arg<ffi::Buffer<ffi::F32>>()  // upper bounds
                                   .Arg<ffi::Buffer<ffi::F32>>()  // coupling rows
                                   .Arg<ffi::Buffer<ffi::F32>>()  // their offsets
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // prior and coupling weights
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // prior, coupling and rotation weights
                                   .Arg<ffi::Buffer<ffi::S32>>()  // steps
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::S32>>()
