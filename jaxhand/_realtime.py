@@ -3,7 +3,7 @@
 A teleoperation or haptics loop runs at 100 Hz to 1 kHz and asks for one hand per
 frame, from NumPy. Every public function pays its checks, its conversions and JAX's
 dispatch on every call: on the project's 2-core machine 45-115 us for fingertip poses,
-0.1 ms for ``analytic_ik`` and 0.7 ms for ``solve_ik`` at batch 1, most of it around
+0.1 ms for ``analytic_ik`` and 0.5-0.6 ms for ``solve_ik`` at batch 1, most of it around
 the compiled work (docs/benchmarks.md). ``RealTimeHand`` pays them once per hand:
 
 * fingertip poses and positions, and ``analytic_ik`` (with the CMC prior 0), call the
@@ -11,8 +11,9 @@ the compiled work (docs/benchmarks.md). ``RealTimeHand`` pays them once per hand
   buffers, on the calling thread; where the kernel is not in use (or ``native=False``),
   ahead-of-time compiled XLA programs of the closed forms (the kernel's oracles);
 * ``solve_ik`` is the public function traced once per input shape and compiled ahead of
-  time (``jax.jit(...).lower(...).compile()``), so a call is the
-  compiled program alone, without re-checking the geometry or JAX's cache lookups
+  time (``jax.jit(...).lower(...).compile()``), so a call is the compiled program alone
+  (around the native kernel's seed and LM steps, where it is in use), its inputs
+  value-checked on the host, without re-checking the geometry or JAX's cache lookups
   (``solve_ik``'s program takes whether ``q0`` is the start as an argument: a loop's
   cold first frame and its warm-started rest run one program);
 * ``solve_keypoints`` likewise (one frame of a camera tracker, warm-started from the last);
