@@ -48,7 +48,7 @@ from ._keypoints import keypoints as keypoints_of
 from ._names import N_JOINTS
 from ._reduced import ReducedDescription, _expand_affine, _project_affine
 from ._native_kernel import analytic_ik_native, kernel_geometry, native_kernel_status, poses_checked
-from ._validate import check_angle_values, check_positions, value_checks, value_checks_enabled
+from ._validate import check_angle_values, check_angles, check_positions, value_checks, value_checks_enabled
 
 _DTYPE = np.float32
 # solve_ik's options and their defaults (q0 is a call's argument)
@@ -123,6 +123,12 @@ class RealTimeHand:
         if unknown:
             raise TypeError(f"RealTimeHand: {unknown} are not options of solve_ik (q0 is solve_ik's call argument here)")
         self._ik_options = {**_SOLVE_IK_DEFAULTS, **solve_ik_options}
+        # the options' checks here, once: the programs trace them with the targets (traced,
+        # so solve_ik's eager checks of its other arguments do not run) and without value checks
+        if self._ik_options["prior"] is not None:
+            self._ik_options["prior"] = check_angles(self._ik_options["prior"], "prior", host=True)
+        if self._ik_options["weights"] is not None and np.any(np.asarray(self._ik_options["weights"]) < 0):
+            raise ValueError("weights must be >= 0")
         self._compiled: dict = {}
         self._lock = threading.Lock()
         self._local = threading.local()

@@ -243,3 +243,19 @@ def test_the_generic_variant_solves_as_the_widest():
         assert r["fk_err"] < 2e-6 and r["analytic_err"] < 1e-3, r
         for mode in ("positions", "poses"):
             assert r[mode][0] and r[mode][1] < 0.1, r
+
+
+def test_realtime_hand_checks_its_ik_inputs_on_the_host():
+    g = HandGeometry.default()
+    rt = RealTimeHand(g)
+    tips = np.asarray(fingertip_positions(g, np.zeros(24)), F32)
+    with pytest.raises(ValueError, match="q0 has angles beyond pi"):
+        rt.solve_ik(tips, q0=np.full(24, 40.0, F32))
+    with pytest.raises(ValueError, match="q0 contains NaN"):
+        rt.solve_ik(tips, q0=np.full(24, np.nan, F32))
+    with pytest.raises(ValueError, match="targets contains inf"):
+        rt.solve_ik(np.full((5, 3), np.inf, F32))
+    with pytest.raises(ValueError, match="prior has angles beyond pi"):
+        RealTimeHand(g, prior=np.full(24, 40.0))
+    with pytest.raises(ValueError, match="weights must be >= 0"):
+        RealTimeHand(g, weights=-np.ones(5))
