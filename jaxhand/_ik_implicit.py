@@ -16,7 +16,8 @@ from ._ik_problems import _hand_cost
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
 def _optimum(pose_mode, solver, theta, q_start, iterations):
     """(q, iterations, stationary, fingertips at q) at the optimum; q differentiable by the
-    implicit function theorem (the fingertips, for the status, are not differentiated). ``iterations``: the traced step count, and the side's sign (``theta``'s last
+    implicit function theorem (the fingertips, for the status, are not differentiated).
+    ``iterations``: the traced step count, and the side's sign (``theta``'s last
     entry), are arguments, not closures: a custom_jvp function must not close over tracers."""
     return solver(theta, q_start, iterations)
 

@@ -24,8 +24,8 @@ from the implicit function theorem at the optimum (``jax.custom_jvp``), free joi
 
 By concern: the seed (``_ik_seed``), the two modes' problems for the LM core
 (``_ik_problems``), the implicit derivative (``_ik_implicit``); here the public call,
-its checks, the per-element status, and the positions mode's native path (float32 on
-CPU: the seed and the steps as two custom calls of ``_native/fingertip_poses.cc``, whose
+its checks, the per-element status, and the native path (float32 on CPU: the positions
+seed and both modes' steps as custom calls of ``_native/fingertip_poses.cc``, whose
 oracles are ``_seed_from_positions`` and ``_lm_steps``).
 """
 
@@ -113,10 +113,11 @@ def solve_ik(geometry: HandGeometry, targets: Real[ArrayLike, "*batch 5 3"] | Re
         ``IKResult`` with ``q (*, 24)`` and per-element status; never raises for an
         element that failed.
 
-    float32 positions on CPU run the seed and the LM steps in the native kernel
-    (``native_kernel_status``: the same operations in C++ on SIMD lanes, as accurate as
-    the XLA steps in float32; coupling tables up to 64 rows); poses, float64 and other
-    platforms run them in XLA. Derivatives are the implicit ones either way.
+    float32 on CPU runs the LM steps (both modes) and the positions seed in the native
+    kernel (``native_kernel_status``: the same operations in C++ on SIMD lanes, as
+    accurate as the XLA steps in float32; coupling tables up to 64 rows; the poses seed is
+    ``analytic_ik``'s kernel); float64 and other platforms run them in XLA. Derivatives
+    are the implicit ones either way.
     """
     return _solve_ik(geometry, targets, None, mask=mask, weights=weights, q0=q0, prior=prior, prior_weight=prior_weight,
                      couplings=couplings, coupling_weight=coupling_weight, rotation_weight=rotation_weight,

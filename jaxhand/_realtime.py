@@ -97,8 +97,8 @@ class RealTimeHand:
     Args:
         geometry: the hand.
         native: False to compute fingertip poses and ``analytic_ik`` with compiled XLA
-            programs of their closed forms even where the native kernel is in use (for
-            comparison).
+            programs of their closed forms, and ``solve_ik``'s seed and steps in XLA, even
+            where the native kernel is in use (for comparison).
         solve_ik_options: keyword arguments of ``solve_ik`` (``limits``, ``iterations``,
             ``prior``, ``couplings``...) fixed for this hand's IK calls.
 
