@@ -1,20 +1,25 @@
-// Fingertip poses of the 24-DoF hand and its closed-form IK, float32, as XLA FFI custom
-// calls on CPU.
+// Fingertip poses of the 24-DoF hand, its closed-form IK, and solve_ik's seed for
+// positions and block-Jacobi LM steps, float32, as XLA FFI custom calls on CPU.
 //
 // Poses: the same closed form as jaxhand/_fk.py (_chain_closed_form and _in_wrist_frame), with
 // the sine/cosine of jaxhand/_trig.py, written on GCC/Clang vector types so that the
-// compiler keeps one hand per lane of a SIMD register (16 with AVX-512, 8 below). XLA's CPU code generator emits the
+// compiler keeps one hand per lane of a SIMD register (16 with AVX-512, 8 with AVX, 4
+// below). XLA's CPU code generator emits the
 // (N, 5, 4, 4) output as a scalar interleaving loop and stops at 5-9 million poses/s
 // here; this kernel writes each hand's 80 floats contiguously and splits the batch over
-// XLA's intra-op thread pool (docs/benchmarks.md).
+// XLA's intra-op thread pool (docs/benchmarks.md). The IK, the seed and the LM are
+// jaxhand/_ik_analytic.py, _ik_seed.py and _lm.py on _ik_problems.py, operation for
+// operation on the same lanes.
 //
 // Built when jaxhand is installed (setup.py runs jaxhand/_native/build.py; the poses
-// checked with GCC 12 and Clang 14, the IK with GCC 12). The file compiles in two roles:
+// checked with GCC 12 and Clang 14, the IK, seed and LM with GCC 12). The file compiles in
+// two roles:
 // - with JAXHAND_VARIANT=<name>, the block kernels alone, once per instruction set
 //   (on x86-64: generic SSE2, avx2 with FMA, avx512f), exported as
-//   jaxhand_poses_range_<name> and jaxhand_analytic_range_<name>;
+//   jaxhand_{poses,positions,analytic,seed,lm}_range_<name>;
 // - without it, the XLA FFI handlers, which pick the widest variant this CPU runs
-//   (__builtin_cpu_supports, once) instead of a -march=native build for the build machine.
+//   (__builtin_cpu_supports, once; JAXHAND_NATIVE_VARIANT may ask for a narrower one)
+//   instead of a -march=native build for the build machine.
 
 #include <algorithm>
 #include <atomic>
