@@ -37,6 +37,8 @@ namespace {
 
 constexpr int kB = 16;          // hands per block of the dispatcher (a multiple of every variant's kL)
 constexpr int kJ = 24;          // joint angles per hand
+constexpr int kFirst[5] = {0, 4, 9, 14, 19};  // each finger's first joint (JOINT_NAMES order)
+constexpr int kCount[5] = {4, 5, 5, 5, 5};    // and its joints
 constexpr int kOut = 80;        // 5 fingers x 4 x 4 floats per hand
 constexpr int64_t kChunkBlocks = 64;  // blocks per task handed to a thread
 constexpr int64_t kStreamHands = 16384;  // 5 MB of output and more: non-temporal stores
@@ -65,10 +67,12 @@ struct JaxhandLMSettings {
   uint8_t touch[kMaxCouplingRows][5];  // row k has a nonzero entry at finger f's joints
 };
 
-// its closed-form seed's: the bounds and each finger's coupling ratio (_ik_seed._default_ratios)
+// its closed-form seed's: the bounds, each finger's coupling ratio (_ik_seed._default_ratios)
+// and its CMC candidates (0, 0.5, 1 of the range: _SEED_CMC) with their cosines and sines
 struct JaxhandSeedSettings {
   float lower[24], upper[24];
   float ratios[5];
+  float cmc[4][3], cmc_cos[4][3], cmc_sin[4][3];
 };
 
 #define JAXHAND_CAT2(a, b) a##b
@@ -221,7 +225,7 @@ inline void effective_angles(V (&a)[kJ]) {
   a[2] += a[1];
   a[3] += a[2];
   for (int k = 0; k < 4; ++k) {
-    const int o = 4 + 5 * k;
+    const int o = kFirst[k + 1];
     a[o + 3] += a[o + 2];
     a[o + 4] += a[o + 3];
   }
@@ -245,7 +249,7 @@ __attribute__((always_inline)) inline void finger_pose(int f, const V (&s)[kJ], 
     p[0] = c1 * px; p[1] = s1 * px; p[2] = py;
   } else {
     // Rz(t1) Tx(L4) Ry(-t2) [Rz(phi), (px, py, 0)]
-    const int o = 4 + 5 * (f - 1);
+    const int o = kFirst[f];
     const float* L = g.fingers[f - 1];
     const V c1 = c[o], s1 = s[o], c2 = c[o + 1], s2 = s[o + 1], c5 = c[o + 4], s5 = s[o + 4];
     const V px = L[1] * c[o + 2] + L[2] * c[o + 3] + L[3] * c5;
@@ -270,13 +274,28 @@ __attribute__((always_inline)) inline void finger_pose(int f, const V (&s)[kJ], 
   }
 }
 
+// kL hands' rows of `width` floats (row-major) -> their first `count` entries as lanes
+template <int width, int count = width>
+__attribute__((always_inline)) inline void load_lanes(const float* __restrict rows, V (&out)[count]) {
+  alignas(64) float cols[count][kL];
+  for (int i = 0; i < kL; ++i)
+    for (int j = 0; j < count; ++j) cols[j][i] = rows[i * width + j];
+  for (int j = 0; j < count; ++j) std::memcpy(&out[j], cols[j], sizeof(V));
+}
+
+// the inverse: lanes -> kL rows of `count` floats
+template <int count>
+__attribute__((always_inline)) inline void store_lanes(const V (&in)[count], float* __restrict rows) {
+  alignas(64) float cols[count][kL];
+  for (int j = 0; j < count; ++j) std::memcpy(cols[j], &in[j], sizeof(V));
+  for (int i = 0; i < kL; ++i)
+    for (int j = 0; j < count; ++j) rows[i * count + j] = cols[j][i];
+}
+
 // kL hands' angles (kL x 24, row-major) -> the sines and cosines of their effective angles
 __attribute__((always_inline)) inline void load_sincos(const float* __restrict q, V (&s)[kJ], V (&c)[kJ]) {
-  alignas(64) float cols[kJ][kL];
-  for (int i = 0; i < kL; ++i)
-    for (int j = 0; j < kJ; ++j) cols[j][i] = q[i * kJ + j];
   V a[kJ];
-  for (int j = 0; j < kJ; ++j) std::memcpy(&a[j], cols[j], sizeof(V));
+  load_lanes<kJ>(q, a);
   effective_angles(a);
   for (int j = 0; j < kJ; ++j) sincos_lanes(a[j], s[j], c[j]);
 }
@@ -457,7 +476,7 @@ void analytic_block(const float* __restrict tips, const float* __restrict prior,
     } else {
       V prior_f;
       std::memcpy(&prior_f, pr[f - 1], sizeof(V));
-      finger_ik_lanes(R, p, g.fingers[f - 1], prior_f, a + 4 + 5 * (f - 1), ok[f]);
+      finger_ik_lanes(R, p, g.fingers[f - 1], prior_f, a + kFirst[f], ok[f]);
     }
   }
   V s[kJ], c[kJ];
@@ -485,8 +504,7 @@ void analytic_block(const float* __restrict tips, const float* __restrict prior,
     for (int k = 0; k < (f == 0 ? 3 : 4); ++k) scale += L[k];
     const VI v = (vsqrt(pos2) <= splat(2e-3f * scale)) & (rot <= splat(2e-3f)) & ok[f] & ~bad[f];
     std::memcpy(ok_out[f], &v, sizeof(V));
-    const int first = f == 0 ? 0 : 4 + 5 * (f - 1), count = f == 0 ? 4 : 5;
-    for (int j = first; j < first + count; ++j) a[j] = vsel(bad[f], nan, a[j]);
+    for (int j = kFirst[f]; j < kFirst[f] + kCount[f]; ++j) a[j] = vsel(bad[f], nan, a[j]);
   }
   alignas(64) float cols[kJ][kL];
   for (int j = 0; j < kJ; ++j) std::memcpy(cols[j], &a[j], sizeof(V));
@@ -518,8 +536,6 @@ void analytic_range(const float* tips, const float* prior, float* q, bool* valid
 // _fingertip_problem, positions or poses, operation for operation) ---
 
 using LMSettings = JaxhandLMSettings;
-constexpr int kFirst[5] = {0, 4, 9, 14, 19};  // each finger's first joint (JOINT_NAMES order)
-constexpr int kCount[5] = {4, 5, 5, 5, 5};
 
 // Finger F's tip position p and the Jacobian columns J (3 x its joints, the wrist frame)
 // from the sines and cosines of its effective angles (its slots of s and c): finger_pose's
@@ -790,26 +806,11 @@ void lm_block(const float* __restrict tgt, const float* __restrict rot, const fl
               int32_t* __restrict iters, bool* __restrict stationary, float* __restrict tips, const Geometry& g,
               const LMSettings& S) {
   LMLanes st;
-  {
-    alignas(64) float t[45][kL];
-    for (int i = 0; i < kL; ++i)
-      for (int j = 0; j < 15; ++j) t[j][i] = tgt[i * 15 + j];
-    for (int j = 0; j < 15; ++j) std::memcpy(&st.tgt[j], t[j], sizeof(V));
-    if constexpr (Poses) {
-      for (int i = 0; i < kL; ++i)
-        for (int j = 0; j < 45; ++j) t[j][i] = rot[i * 45 + j];
-      for (int j = 0; j < 45; ++j) std::memcpy(&st.rot[j], t[j], sizeof(V));
-    }
-    for (int i = 0; i < kL; ++i)
-      for (int j = 0; j < 5; ++j) t[j][i] = w[i * 5 + j];
-    for (int j = 0; j < 5; ++j) std::memcpy(&st.w[j], t[j], sizeof(V));
-    for (int i = 0; i < kL; ++i)
-      for (int j = 0; j < kJ; ++j) t[j][i] = prior[i * kJ + j];
-    for (int j = 0; j < kJ; ++j) std::memcpy(&st.prior[j], t[j], sizeof(V));
-    for (int i = 0; i < kL; ++i)
-      for (int j = 0; j < kJ; ++j) t[j][i] = q0[i * kJ + j];
-    for (int j = 0; j < kJ; ++j) std::memcpy(&st.q[j], t[j], sizeof(V));
-  }
+  load_lanes<15>(tgt, st.tgt);
+  if constexpr (Poses) load_lanes<45>(rot, st.rot);
+  load_lanes<5>(w, st.w);
+  load_lanes<kJ>(prior, st.prior);
+  load_lanes<kJ>(q0, st.q);
   for (int f = 0; f < 5; ++f) st.mu[f] = V{} + 1e-3f;
   VI n_acc = VI{};
   V cosine[5], tip[15];
@@ -844,22 +845,18 @@ void lm_block(const float* __restrict tgt, const float* __restrict rot, const fl
     for (int j = 0; j < kJ; ++j) st.q[j] = q_next[j];
     n_acc -= moved;  // true is -1
   }
-  alignas(64) float cols[kJ][kL];
+  store_lanes<kJ>(st.q, q);
+  store_lanes<15>(tip, tips);
   alignas(64) int32_t counts[kL];
   alignas(64) int32_t stat[5][kL];
-  for (int j = 0; j < kJ; ++j) std::memcpy(cols[j], &st.q[j], sizeof(V));
   std::memcpy(counts, &n_acc, sizeof(VI));
   for (int f = 0; f < 5; ++f) {
     const VI s = cosine[f] <= splat(1e-3f);  // _ik_problems.STATIONARY_COSINE
     std::memcpy(stat[f], &s, sizeof(VI));
   }
-  alignas(64) float tip_cols[15][kL];
-  for (int j = 0; j < 15; ++j) std::memcpy(tip_cols[j], &tip[j], sizeof(V));
   for (int i = 0; i < kL; ++i) {
-    for (int j = 0; j < kJ; ++j) q[i * kJ + j] = cols[j][i];
     iters[i] = counts[i];
     for (int f = 0; f < 5; ++f) stationary[i * 5 + f] = stat[f][i] != 0;
-    for (int j = 0; j < 15; ++j) tips[i * 15 + j] = tip_cols[j][i];
   }
 }
 
@@ -931,24 +928,26 @@ inline V seed_score(const V* cand, int n, const float* lower, const float* upper
 
 // kL hands: targets (kL x 15) -> seed postures (kL x 24), inside the bounds
 void seed_block(const float* __restrict tgt, float* __restrict q, const Geometry& g, const JaxhandSeedSettings& S) {
-  alignas(64) float t[15][kL];
-  for (int i = 0; i < kL; ++i)
-    for (int j = 0; j < 15; ++j) t[j][i] = tgt[i * 15 + j];
+  V t[15];
+  load_lanes<15>(tgt, t);
   const V zero = V{} + 0.0f, one = V{} + 1.0f;
   V out[kJ];
   for (int f = 0; f < 5; ++f) {
     // the target in the finger's base frame, R^T (t - o), mirrored for a left hand
     const float(*B)[4] = g.bases[f];
     V d[3], p[3];
-    for (int r = 0; r < 3; ++r) {
-      std::memcpy(&d[r], t[f * 3 + r], sizeof(V));
-      d[r] = d[r] - B[r][3];
-    }
+    for (int r = 0; r < 3; ++r) d[r] = t[f * 3 + r] - B[r][3];
     for (int a = 0; a < 3; ++a) p[a] = d[0] * B[0][a] + d[1] * B[1][a] + d[2] * B[2][a];
     if (g.left) p[2] = zero - p[2];
-    const int o = f == 0 ? 0 : 4 + 5 * (f - 1), n = f == 0 ? 4 : 5;
+    const int o = kFirst[f], n = kCount[f];
     const float ks[3] = {S.ratios[f], 0.2f, 1.2f};  // _SEED_RATIOS after the table's
     V best = zero, chosen[5] = {}, cand[5];
+    auto keep_best = [&](int c, V gap) {  // the first of the lowest scores
+      const V score = seed_score(cand, n, S.lower + o, S.upper + o, gap);
+      const VI better = c == 0 ? (VI{} - 1) : (score < best);
+      best = vsel(better, score, best);
+      for (int j = 0; j < n; ++j) chosen[j] = vsel(better, cand[j], chosen[j]);
+    };
     if (f == 0) {
       const float* L = g.thumb;
       const V sg = vsel(p[0] < zero, zero - 1.0f, one);  // a thumb curled back: negative planar reach
@@ -958,17 +957,13 @@ void seed_block(const float* __restrict tgt, float* __restrict q, const Geometry
         V a, b, gap;
         planar_coupled_lanes(px, p[2], L[0], L[1], L[2], ks[c], S.upper[2], a, b, gap);
         cand[0] = t1; cand[1] = wrap_lanes(a); cand[2] = b; cand[3] = ks[c] * b;
-        const V score = seed_score(cand, n, S.lower + o, S.upper + o, gap);
-        const VI better = c == 0 ? (VI{} - 1) : (score < best);  // the first of the lowest scores
-        best = vsel(better, score, best);
-        for (int j = 0; j < n; ++j) chosen[j] = vsel(better, cand[j], chosen[j]);
+        keep_best(c, gap);
       }
     } else {
       const float* L = g.fingers[f - 1];
       for (int c = 0; c < 9; ++c) {  // ratios x CMC fractions (0, 0.5, 1 of its range)
-        const float k = ks[c / 3], u = 0.5f * static_cast<float>(c % 3);
-        const float lo = S.lower[o], t1 = lo + u * (S.upper[o] - lo);
-        const float c1 = std::cos(t1), s1 = std::sin(t1);
+        const float k = ks[c / 3], t1 = S.cmc[f - 1][c % 3];
+        const float c1 = S.cmc_cos[f - 1][c % 3], s1 = S.cmc_sin[f - 1][c % 3];
         const V x0 = c1 * p[0] + s1 * p[1] - L[0];
         const V y0 = -s1 * p[0] + c1 * p[1];
         const V z0 = p[2];
@@ -978,18 +973,12 @@ void seed_block(const float* __restrict tgt, float* __restrict q, const Geometry
         V a, b, gap;
         planar_coupled_lanes(px, y0, L[1], L[2], L[3], k, S.upper[o + 3], a, b, gap);
         cand[0] = V{} + t1; cand[1] = t2; cand[2] = wrap_lanes(a); cand[3] = b; cand[4] = k * b;
-        const V score = seed_score(cand, n, S.lower + o, S.upper + o, gap);
-        const VI better = c == 0 ? (VI{} - 1) : (score < best);
-        best = vsel(better, score, best);
-        for (int j = 0; j < n; ++j) chosen[j] = vsel(better, cand[j], chosen[j]);
+        keep_best(c, gap);
       }
     }
     for (int j = 0; j < n; ++j) out[o + j] = vclip(chosen[j], splat(S.lower[o + j]), splat(S.upper[o + j]));
   }
-  alignas(64) float cols[kJ][kL];
-  for (int j = 0; j < kJ; ++j) std::memcpy(cols[j], &out[j], sizeof(V));
-  for (int i = 0; i < kL; ++i)
-    for (int j = 0; j < kJ; ++j) q[i * kJ + j] = cols[j][i];
+  store_lanes<kJ>(out, q);
 }
 
 void seed_range(const float* tgt, float* q, int64_t begin, int64_t end, const Geometry& g,
@@ -1165,6 +1154,17 @@ bool read_geometry(const ffi::Buffer<ffi::F32>& thumb, const ffi::Buffer<ffi::F3
   return true;
 }
 
+// read_geometry with the side from its sign ((), -1 for a left hand); an error message
+// naming `what`, or empty.
+std::string read_sided_geometry(const ffi::Buffer<ffi::F32>& thumb, const ffi::Buffer<ffi::F32>& fingers,
+                                const ffi::Buffer<ffi::F32>& bases, const ffi::Buffer<ffi::F32>& side,
+                                const char* what, Geometry& g) {
+  if (side.element_count() != 1) return std::string("jaxhand ") + what + ": side must be a scalar";
+  if (!read_geometry(thumb, fingers, bases, side.typed_data()[0] < 0.0f, g))
+    return std::string("jaxhand ") + what + ": geometry must be (3,), (4, 4), (5, 4, 4)";
+  return "";
+}
+
 // Fingertip poses (..., 5, 4, 4), or with `positions` their positions (..., 5, 3), of q (..., 24).
 ffi::Error FingertipPosesF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<ffi::F32> fingers,
                              ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> q, int32_t left, int32_t positions,
@@ -1196,10 +1196,9 @@ ffi::Error AnalyticIKF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi:
                          ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> side, ffi::Buffer<ffi::F32> tips,
                          ffi::Buffer<ffi::F32> prior, ffi::ResultBuffer<ffi::F32> q,
                          ffi::ResultBuffer<ffi::PRED> valid) {
-  if (side.element_count() != 1) return ffi::Error::InvalidArgument("jaxhand analytic IK: side must be a scalar");
   Geometry g;
-  if (!read_geometry(thumb, fingers, bases, side.typed_data()[0] < 0.0f, g))
-    return ffi::Error::InvalidArgument("jaxhand analytic IK: geometry must be (3,), (4, 4), (5, 4, 4)");
+  if (auto bad = read_sided_geometry(thumb, fingers, bases, side, "analytic IK", g); !bad.empty())
+    return ffi::Error::InvalidArgument(bad);
   const int64_t n = tips.element_count() / kOut;
   if (tips.element_count() != n * kOut || prior.element_count() != n * 4 || q->element_count() != n * kJ ||
       valid->element_count() != n * 5)
@@ -1233,10 +1232,9 @@ const char* read_lm_settings(const ffi::Buffer<ffi::F32>& lower, const ffi::Buff
   for (int64_t k = 0; k < rows; ++k) {
     for (int j = 0; j < kJ; ++j) S.C[k][j] = c[k * kJ + j];
     S.off[k] = off.typed_data()[k];
-    const int first[5] = {0, 4, 9, 14, 19}, count[5] = {4, 5, 5, 5, 5};
     for (int f = 0; f < 5; ++f) {
       bool t = false;
-      for (int i = 0; i < count[f]; ++i) t = t || S.C[k][first[f] + i] != 0.0f;
+      for (int i = 0; i < kCount[f]; ++i) t = t || S.C[k][kFirst[f] + i] != 0.0f;
       S.touch[k][f] = t;
     }
   }
@@ -1262,10 +1260,9 @@ ffi::Error LMF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<
                  ffi::Buffer<ffi::F32> C, ffi::Buffer<ffi::F32> off, ffi::Buffer<ffi::F32> term_weights,
                  ffi::Buffer<ffi::S32> steps, ffi::ResultBuffer<ffi::F32> q, ffi::ResultBuffer<ffi::S32> iters,
                  ffi::ResultBuffer<ffi::PRED> stationary, ffi::ResultBuffer<ffi::F32> tips) {
-  if (side.element_count() != 1) return ffi::Error::InvalidArgument("jaxhand LM: side must be a scalar");
   Geometry g;
-  if (!read_geometry(thumb, fingers, bases, side.typed_data()[0] < 0.0f, g))
-    return ffi::Error::InvalidArgument("jaxhand LM: geometry must be (3,), (4, 4), (5, 4, 4)");
+  if (auto bad = read_sided_geometry(thumb, fingers, bases, side, "LM", g); !bad.empty())
+    return ffi::Error::InvalidArgument(bad);
   const int64_t n = q0.element_count() / kJ;
   if (q0.element_count() != n * kJ || targets.element_count() != n * 15 || weights.element_count() != n * 5 ||
       prior.element_count() != n * kJ || q->element_count() != n * kJ || iters->element_count() != n ||
@@ -1296,10 +1293,9 @@ ffi::Error SeedPositionsF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, f
                             ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> side, ffi::Buffer<ffi::F32> targets,
                             ffi::Buffer<ffi::F32> lower, ffi::Buffer<ffi::F32> upper, ffi::Buffer<ffi::F32> ratios,
                             ffi::ResultBuffer<ffi::F32> q) {
-  if (side.element_count() != 1) return ffi::Error::InvalidArgument("jaxhand seed: side must be a scalar");
   Geometry g;
-  if (!read_geometry(thumb, fingers, bases, side.typed_data()[0] < 0.0f, g))
-    return ffi::Error::InvalidArgument("jaxhand seed: geometry must be (3,), (4, 4), (5, 4, 4)");
+  if (auto bad = read_sided_geometry(thumb, fingers, bases, side, "seed", g); !bad.empty())
+    return ffi::Error::InvalidArgument(bad);
   const int64_t n = q->element_count() / kJ;
   if (q->element_count() != n * kJ || targets.element_count() != n * 15 || lower.element_count() != kJ ||
       upper.element_count() != kJ || ratios.element_count() != 5)
@@ -1308,6 +1304,13 @@ ffi::Error SeedPositionsF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, f
   std::memcpy(S.lower, lower.typed_data(), sizeof(S.lower));
   std::memcpy(S.upper, upper.typed_data(), sizeof(S.upper));
   std::memcpy(S.ratios, ratios.typed_data(), sizeof(S.ratios));
+  for (int f = 1; f < 5; ++f)
+    for (int i = 0; i < 3; ++i) {
+      const float lo = S.lower[kFirst[f]], t1 = lo + 0.5f * static_cast<float>(i) * (S.upper[kFirst[f]] - lo);
+      S.cmc[f - 1][i] = t1;
+      S.cmc_cos[f - 1][i] = std::cos(t1);
+      S.cmc_sin[f - 1][i] = std::sin(t1);
+    }
   const float* tp = targets.typed_data();
   float* qp = q->typed_data();
   run_parallel(pool, n, [=](int64_t b, int64_t e) { variant().seed(tp, qp, b, e, &g, &S); });
