@@ -18,6 +18,13 @@ base, the four MCPs) by a weighted Kabsch fit to the model's palm, then each fin
 angles read from its points in its base frame (the plane of the finger, then the angle
 of each segment in it); most frames then need a few steps. Markers: the wrist pose by a
 Kabsch fit of the palm markers, the angles at the prior (or a warm start).
+
+Keypoints in float32 on a CPU run all of it (seed, LM, residuals, status) as one native
+call (``_native/solve_keypoints.inc``, the same operations on SIMD lanes; its palm fit
+takes Horn's quaternion eigenvector where this file takes an SVD, the same rotation):
+a new batch size compiles in milliseconds, not the XLA program's seconds, and each
+block of 8 or 16 frames stops when its own frames are done. Its derivatives, a ``vmap``
+over the geometry, and every other dtype and platform are the XLA program's.
 """
 
 from __future__ import annotations
@@ -30,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Real
 
+from . import _native_kernel
 from ._compile import jit
 from ._fk import _mirror_vector, side_sign
 from ._geometry import HandGeometry, check_geometry
@@ -109,7 +117,7 @@ STRAGGLER_BUCKET = 64  # the second pass's batch (one program for every call of 
 CHUNK = CHUNK_ROWS  # eager batches above it run in chunks of it (_bucket)
 
 
-def _bucketed(leaves, y, w, pr, s0, qs, consts, side, layout, seed, warm, steps, at_least=1, xp=np):
+def _bucketed(leaves, y, w, pr, s0, qs, consts, side, layout, seed, warm, steps, at_least=1, xp=np, native=False):
     """``_solve_jit`` with the batch padded to a bucket size (a power of two), so that a
     stream of varying batch sizes compiles a few programs, not one per size; padded
     frames are all-NaN (invalid, and cheap). ``xp``: NumPy for eager calls (the padding
@@ -120,7 +128,7 @@ def _bucketed(leaves, y, w, pr, s0, qs, consts, side, layout, seed, warm, steps,
     if xp is np and n > CHUNK:  # whole chunks, the last one padded to tail_size
         last = tail_size(n, CHUNK)
         return in_chunks(lambda r: _bucketed(leaves, y[r], w[r], pr[r], s0[r], qs[r], consts, side, layout, seed, warm,
-                                             steps, max(at_least, last if r.stop > n else CHUNK), xp), n, CHUNK)
+                                             steps, max(at_least, last if r.stop > n else CHUNK), xp, native), n, CHUNK)
     m = bucket_size(max(n, at_least))
 
     def pad(x):
@@ -128,7 +136,7 @@ def _bucketed(leaves, y, w, pr, s0, qs, consts, side, layout, seed, warm, steps,
 
     yp = pad_rows(y, m, fill=np.nan, xp=xp)
     res = _solve_jit(*leaves, yp, pad(w), pad(pr), pad(s0), pad(qs), *consts, xp.asarray(warm), xp.asarray(steps, np.int32),
-                     xp.asarray(side_sign(side, y.dtype)), layout=layout, seed=seed)
+                     xp.asarray(side_sign(side, y.dtype)), layout=layout, seed=seed, native=native)
     if xp is np:  # the device's arrays when nothing was padded; else NumPy views, sliced
         return res if m == n else tuple(np.asarray(x)[:n] for x in res)
     return tuple(x[:n] for x in res)
@@ -438,13 +446,26 @@ def _median_present(x, present):
     return jnp.where(count > 0, middle, jnp.nan)
 
 
-@functools.partial(jit, static_argnames=("layout", "seed"))
+@functools.partial(jit, static_argnames=("layout", "seed", "native"))
 def _solve_jit(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, prior_weight, lower, upper, poor_fit_mm,
-               shared_model, offsets, warm, max_steps, side, *, layout, seed):
+               shared_model, offsets, warm, max_steps, side, *, layout, seed, native=False):
     """``seed``: ``"keypoints"`` (the closed-form keypoint seed) or ``"palm"`` (the palm
     points' Kabsch fit), used unless ``warm`` (a traced bool: start at ``s0``, ``q0``);
     ``max_steps`` a traced int; ``side`` a traced sign (``side_sign``: one program for
-    both hands)."""
+    both hands). ``native``: the keypoints through the native kernel
+    (``_native_keypoints_usable``)."""
+    if native:
+        params = jnp.stack([prior_weight, poor_fit_mm]).astype(jnp.float32)
+        flags = jnp.stack([jnp.asarray(warm).astype(jnp.int32), jnp.asarray(max_steps).astype(jnp.int32)])
+        return _native_kernel.on_cpu(_NATIVE_KEYPOINTS, _keypoints_xla, thumb_lengths, finger_lengths, bases, side, y,
+                                     w, prior, q0, s0, lower, upper, params, flags)
+    return _solve_xla(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, prior_weight, lower, upper,
+                      poor_fit_mm, shared_model, offsets, warm, max_steps, side, layout=layout, seed=seed)
+
+
+def _solve_xla(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, prior_weight, lower, upper, poor_fit_mm,
+               shared_model, offsets, warm, max_steps, side, *, layout, seed):
+    """``_solve_jit``'s XLA program (every dtype, layout and platform)."""
     dtype = y.dtype
     present = jnp.all(jnp.isfinite(y), -1) & (w > 0)
     y0 = jnp.where(present[..., None], y, 0.0)
@@ -483,6 +504,51 @@ def _solve_jit(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, prior_
     return q, wrist, resid, code.astype(jnp.int32), sol.iterations, sol.cost
 
 
+def _keypoints_xla(thumb_lengths, finger_lengths, bases, side, y, w, prior, q0, s0, lower, upper, params, flags):
+    """The native kernel's arguments through ``_solve_xla`` (its oracle, and the path of
+    other platforms and of a ``vmap`` over what the batch shares): ``params`` the prior's
+    weight and the poor-fit threshold (mm), ``flags`` warm and the step count."""
+    return _solve_xla(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, params[0], lower, upper, params[1],
+                      _keypoint_shared_model(bases), None, flags[0] != 0, flags[1], side, layout=KEYPOINT_LAYOUT,
+                      seed="keypoints")
+
+
+def _native_keypoints():
+    """``_keypoints_xla`` through the native kernel (``_native/solve_keypoints.inc``: the
+    seed, the arrow LM and the result on SIMD lanes, float32, CPU: a call compiles a
+    program of one custom call, where XLA's takes seconds per batch size, and every 8 or
+    16 frames stop on their own instead of the batch running until its slowest frame).
+
+    Batching: a ``vmap`` over the per-frame inputs (points, weights, priors, warm starts)
+    folds into the kernel's batch; one over anything the batch shares runs the XLA
+    program. Derivatives (forward mode) are the XLA program's."""
+
+    def kernel(*args):
+        _native_kernel.available()  # loaded and registered before a program names it
+        n, f32, i32 = args[4].shape[0], jnp.float32, jnp.int32
+        out = (jax.ShapeDtypeStruct((n, 24), f32), jax.ShapeDtypeStruct((n, 4, 4), f32),
+               jax.ShapeDtypeStruct((n, N_KEYPOINTS), f32), jax.ShapeDtypeStruct((n,), i32),
+               jax.ShapeDtypeStruct((n,), i32), jax.ShapeDtypeStruct((n,), f32))
+        return jax.ffi.ffi_call(_native_kernel.KEYPOINTS_TARGET, out)(*args)
+
+    # the per-frame inputs: points, weights, priors, the warm start
+    solve = jax.custom_jvp(_native_kernel.batched_kernel(kernel, _keypoints_xla, per_row=slice(4, 9)))
+
+    @solve.defjvp
+    def _solve_jvp(primals, tangents):
+        return jax.jvp(_keypoints_xla, primals, tangents)
+
+    return solve
+
+
+_NATIVE_KEYPOINTS = _native_keypoints()
+
+
+def _native_keypoints_usable(dtype, layout, offsets) -> bool:
+    """Whether ``_solve_jit`` runs the native kernel: float32 keypoints (not markers)."""
+    return dtype == jnp.float32 and layout is KEYPOINT_LAYOUT and offsets is None and _native_kernel.available()
+
+
 _COMMON_ARGS = """weights: ``(*, M)`` or ``(M,)`` per-point weights >= 0 (a confidence, or a
             robust loss's weights; default 1). Residuals are in metres times sqrt(weight).
         q0, wrist0: ``(*, 24)`` and ``(*, 4, 4)`` a warm start (both, e.g. the previous
@@ -511,12 +577,18 @@ def solve_keypoints(geometry: HandGeometry, points: Real[ArrayLike, "*batch 21 3
     Returns:
         ``KeypointSolution``; never raises for a frame that failed: its ``result`` says why.
     """
+    return _solve_keypoints(geometry, points, weights, q0, wrist0, prior, prior_weight, limits, max_steps, poor_fit_mm)
+
+
+def _solve_keypoints(geometry, points, weights=None, q0=None, wrist0=None, prior=None, prior_weight=1e-5, limits=None,
+                     max_steps=40, poor_fit_mm=15.0, native=True) -> KeypointSolution:
+    """``solve_keypoints``; ``native`` as ``_solve_points``."""
     check_geometry(geometry)
     y = _check_points(points, N_KEYPOINTS, "points", "KEYPOINT_NAMES order")
     xp = jnp if any_traced(y, geometry.bases) else np
     shared_model = _keypoint_shared_model(xp.asarray(geometry.bases, y.dtype), xp)
     return _solve_points(geometry, y, KEYPOINT_LAYOUT, shared_model, None, "keypoints", weights, q0, wrist0, prior,
-                         prior_weight, limits, max_steps, poor_fit_mm)
+                         prior_weight, limits, max_steps, poor_fit_mm, native)
 
 
 def solve_markers(geometry: HandGeometry, markers: Real[ArrayLike, "*batch markers 3"], marker_set: MarkerSet, *,
@@ -562,8 +634,10 @@ def _check_points(points, m, name, order):
 
 
 def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights, q0, wrist0, prior, prior_weight,
-                  limits, max_steps, poor_fit_mm) -> KeypointSolution:
-    """The batch around ``_solve_jit``: per-frame arguments, buckets, the second pass."""
+                  limits, max_steps, poor_fit_mm, native=True) -> KeypointSolution:
+    """The batch around ``_solve_jit``: per-frame arguments, buckets, the second pass.
+    ``native`` False: the XLA program even where the native kernel would run
+    (``RealTimeHand(native=False)``, comparisons)."""
     if max_steps < 1:
         raise ValueError("max_steps must be >= 1")
     m = layout.n_points
@@ -617,10 +691,13 @@ def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights
     # FIRST_PASS_STEPS and only the frames still going continue, in batches of one size
     # (eager calls only: under a user's jit all frames run the full count in one pass).
     # A batch smaller than that size runs in one pass too: a second pass would cost it a
-    # second program (compiling takes seconds) and more frames of work than it has.
-    one_pass = traced or bucket_size(n) < STRAGGLER_BUCKET
+    # second program (compiling takes seconds) and more frames of work than it has. The
+    # native kernel runs one pass: each SIMD block of frames stops when its own are done.
+    native = native and _native_keypoints_usable(dtype, layout, offsets)
+    one_pass = native or traced or bucket_size(n) < STRAGGLER_BUCKET
     first = int(max_steps) if one_pass else min(int(max_steps), FIRST_PASS_STEPS)
-    res = _bucketed(leaves, y, w, pr, s0, qs, consts, geometry.side, layout, seed_kind, warm, first, xp=xp)
+    res = _bucketed(leaves, y, w, pr, s0, qs, consts, geometry.side, layout, seed_kind, warm, first, xp=xp,
+                    native=native)
     q, wrist, resid, code, iters, cost = res
     if not traced and first < max_steps:
         again = np.flatnonzero(np.asarray(code) == MAX_STEPS)

@@ -246,9 +246,7 @@ def _native_lm():
     to the XLA steps. Derivatives are ``_ik_implicit``'s, at the answer, whichever path
     made it.
     """
-    per_hand = slice(4, 9)
 
-    @jax.custom_batching.custom_vmap
     def call(*args):
         _native_kernel.available()  # loaded and registered before a program names it
         n = args[8].shape[0]
@@ -256,19 +254,7 @@ def _native_lm():
                jax.ShapeDtypeStruct((n, 5), jnp.bool_), jax.ShapeDtypeStruct((n, 5, 3), jnp.float32))
         return jax.ffi.ffi_call(_native_kernel.LM_TARGET, out)(*args[:-1], args[-1].astype(jnp.int32))
 
-    @call.def_vmap
-    def _call_vmap(axis_size, in_batched, *args):
-        if any(in_batched[:per_hand.start] + in_batched[per_hand.stop:]):
-            axes = tuple(0 if b else None for b in in_batched)
-            return jax.vmap(_lm_steps, in_axes=axes)(*args), (True,) * 4
-        args = list(args)
-        for k in range(per_hand.start, per_hand.stop):  # the vmapped axis in front of the hands: one call
-            x = args[k] if in_batched[k] else jnp.broadcast_to(args[k], (axis_size,) + args[k].shape)
-            args[k] = x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:])  # (no -1: rot may be empty)
-        out = call(*args)
-        return tuple(x.reshape((axis_size, -1) + x.shape[1:]) for x in out), (True,) * 4
-
-    return call
+    return _native_kernel.batched_kernel(call, _lm_steps, per_row=slice(4, 9))  # the per-hand inputs
 
 
 _NATIVE_LM = _native_lm()
@@ -286,19 +272,13 @@ def _native_positions_seed(ratios):
         return _seed_from_positions((thumb_lengths, finger_lengths, bases), pos, lower, upper, side, ratios,
                                     jnp.asarray(True))
 
-    @jax.custom_batching.custom_vmap
-    def call(thumb_lengths, finger_lengths, bases, side, pos, lower, upper):
+    def kernel(thumb_lengths, finger_lengths, bases, side, pos, lower, upper):
         _native_kernel.available()
         out = jax.ShapeDtypeStruct(pos.shape[:-2] + (24,), jnp.float32)
         return jax.ffi.ffi_call(_native_kernel.SEED_POSITIONS_TARGET, out)(
             thumb_lengths, finger_lengths, bases, side, pos, lower, upper, ratio_array)
 
-    @call.def_vmap
-    def _call_vmap(axis_size, in_batched, *args):
-        if any(in_batched[:4] + in_batched[5:]):
-            return jax.vmap(xla, in_axes=tuple(0 if b else None for b in in_batched))(*args), True
-        pos = args[4]
-        return call(*args[:4], pos.reshape((-1,) + pos.shape[2:]), *args[5:]).reshape(pos.shape[:2] + (24,)), True
+    call = _native_kernel.batched_kernel(kernel, xla, per_row=slice(4, 5))  # the targets
 
     def seed(*args):
         args = jax.lax.stop_gradient(args)

@@ -1,12 +1,14 @@
 """The native float32 kernels (fingertip poses, closed-form IK, ``solve_ik``'s
-LM): built when jaxhand is installed, loaded and registered with XLA at the
-first float32 ``fingertip_poses``, ``analytic_ik`` or ``solve_ik`` on a CPU backend.
+LM, the keypoint solver): built when jaxhand is installed, loaded and registered with
+XLA at the first float32 ``fingertip_poses``, ``analytic_ik``, ``solve_ik`` or
+``solve_keypoints`` on a CPU backend.
 
 ``jaxhand/_native/fingertip_poses.cc`` is the closed form of ``_fk.py``, that of
 ``_ik_analytic.py``, ``solve_ik``'s seed for positions (``_ik_seed.py``) and its
-block-Jacobi LM steps (``_lm.py`` on ``_ik_problems.py``'s problem) written on SIMD vector
-types, as XLA FFI custom calls on CPU (why:
-docs/benchmarks.md). ``setup.py`` compiles it at install (``jaxhand/_native/build.py``),
+block-Jacobi LM steps (``_lm.py`` on ``_ik_problems.py``'s problem), and
+``solve_keypoints`` whole (``_native/solve_keypoints.inc``: ``_ik_points.py``'s seed,
+arrow LM and per-frame result), written on SIMD vector types, as XLA FFI custom calls
+on CPU (why: docs/benchmarks.md). ``setup.py`` compiles it at install (``jaxhand/_native/build.py``),
 with one variant per instruction set that the library chooses between on the running CPU. Nothing is compiled at run time:
 where the install could not build it (no compiler, a failed build, another jaxlib than
 it was built against), jaxhand uses the XLA closed form (same results to float32
@@ -42,6 +44,8 @@ LM_TARGET = "jaxhand_lm_f32"
 _LM_SYMBOL = "JaxhandLMF32"
 SEED_POSITIONS_TARGET = "jaxhand_seed_positions_f32"
 _SEED_POSITIONS_SYMBOL = "JaxhandSeedPositionsF32"
+KEYPOINTS_TARGET = "jaxhand_keypoints_f32"
+_KEYPOINTS_SYMBOL = "JaxhandKeypointsF32"
 # coupling rows the LM kernel takes (kMaxCouplingRows): a larger table runs the XLA path
 LM_MAX_COUPLING_ROWS = 64
 _VARIANT_SYMBOL = "JaxhandFingertipPosesVariant"
@@ -103,13 +107,14 @@ def _load(library: Path) -> NativeKernelStatus:
         variant_of.restype = ctypes.c_char_p
         variant = variant_of().decode()
         missing = [name for name in (_SYMBOL, _ANALYTIC_SYMBOL, _LM_SYMBOL, _SEED_POSITIONS_SYMBOL,
-                                     _CHECKED_SYMBOL, _ANALYTIC_CHECKED_SYMBOL) if not hasattr(lib, name)]
+                                     _KEYPOINTS_SYMBOL, _CHECKED_SYMBOL, _ANALYTIC_CHECKED_SYMBOL) if not hasattr(lib, name)]
         if missing:  # e.g. an editable install whose source moved on since it was built
             return NativeKernelStatus(False, f"the library predates this jaxhand (it lacks {', '.join(missing)}): "
                                              "reinstall jaxhand to rebuild it")
         handlers = {TARGET: getattr(lib, _SYMBOL), ANALYTIC_TARGET: getattr(lib, _ANALYTIC_SYMBOL),
                     LM_TARGET: getattr(lib, _LM_SYMBOL),
-                    SEED_POSITIONS_TARGET: getattr(lib, _SEED_POSITIONS_SYMBOL)}
+                    SEED_POSITIONS_TARGET: getattr(lib, _SEED_POSITIONS_SYMBOL),
+                    KEYPOINTS_TARGET: getattr(lib, _KEYPOINTS_SYMBOL)}
         for target, handler in handlers.items():
             jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(handler), platform="cpu")
         global _library
@@ -150,6 +155,31 @@ def on_cpu(kernel, other, *args):
     if set(jax.extend.backend.backends()) <= {"cpu"}:
         return kernel(*args)
     return jax.lax.platform_dependent(*args, cpu=kernel, default=other)
+
+
+def batched_kernel(kernel, fallback, per_row: slice):
+    """``kernel`` (one FFI call, its arguments ``per_row`` carrying the batch on their
+    first axis, the others shared by the batch) with a batching rule: a ``vmap`` over
+    those rows alone folds the mapped axis into the kernel's batch (one call over
+    ``axis_size * n`` rows); one over any shared argument maps ``fallback`` (the XLA
+    program of the same arguments and outputs)."""
+    import jax.numpy as jnp
+
+    call = jax.custom_batching.custom_vmap(kernel)
+
+    @call.def_vmap
+    def _call_vmap(axis_size, in_batched, *args):
+        if any(in_batched[:per_row.start] + in_batched[per_row.stop:]):
+            out = jax.vmap(fallback, in_axes=tuple(0 if b else None for b in in_batched))(*args)
+        else:
+            args = list(args)
+            for k in range(per_row.start, per_row.stop):  # the mapped axis in front of the rows
+                x = args[k] if in_batched[k] else jnp.broadcast_to(args[k], (axis_size,) + args[k].shape)
+                args[k] = x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:])  # (no -1: a row may be empty)
+            out = jax.tree.map(lambda x: x.reshape((axis_size, -1) + x.shape[1:]), call(*args))
+        return out, jax.tree.map(lambda _: True, out)
+
+    return call
 
 
 class KernelGeometry(ctypes.Structure):

@@ -16,7 +16,8 @@ the compiled work (docs/benchmarks.md). ``RealTimeHand`` pays them once per hand
   value-checked on the host, without re-checking the geometry or JAX's cache lookups
   (``solve_ik``'s program takes whether ``q0`` is the start as an argument: a loop's
   cold first frame and its warm-started rest run one program);
-* ``solve_keypoints`` likewise (one frame of a camera tracker, warm-started from the last);
+* ``solve_keypoints`` likewise (one frame of a camera tracker, warm-started from the last;
+  float32 keypoints run the native kernel's seed, LM and result, where it is in use);
 * ``project`` and ``expand`` (a reduced description) are its affine maps in NumPy (the
   same code as the public methods', run on NumPy arrays).
 
@@ -41,7 +42,7 @@ from ._fk import _poses_closed_form, side_sign
 from ._geometry import HandGeometry, check_geometry
 from ._ik_analytic import AnalyticIKResult
 from ._ik_analytic import _closed_form as _ik_closed_form
-from ._ik_points import KeypointSolution, solve_keypoints
+from ._ik_points import KeypointSolution, _solve_keypoints
 from ._ik_solve import IKResult, _solve_ik, solve_ik
 from ._keypoints import N_KEYPOINTS
 from ._keypoints import keypoints as keypoints_of
@@ -97,8 +98,9 @@ class RealTimeHand:
     Args:
         geometry: the hand.
         native: False to compute fingertip poses and ``analytic_ik`` with compiled XLA
-            programs of their closed forms, and ``solve_ik``'s seed and steps in XLA, even
-            where the native kernel is in use (for comparison).
+            programs of their closed forms, and ``solve_ik``'s seed and steps and
+            ``solve_keypoints`` in XLA, even where the native kernel is in use (for
+            comparison).
         solve_ik_options: keyword arguments of ``solve_ik`` (``limits``, ``iterations``,
             ``prior``, ``couplings``...) fixed for this hand's IK calls.
 
@@ -169,8 +171,8 @@ class RealTimeHand:
     def warm_up(self, batch: int | None = None, *, ik: bool = True, keypoints: bool = False) -> RealTimeHand:
         """Compile the programs for one hand (``batch`` None) or batches of ``batch``
         hands now, instead of at the first call in a loop: the IK programs (``ik``) and
-        the keypoint solver's, cold and warm (``keypoints``: about 10 s more). Returns
-        ``self``."""
+        the keypoint solver's, cold and warm (``keypoints``: a fraction of a second more
+        on the native kernel, about 10 s for XLA's programs). Returns ``self``."""
         lead = () if batch is None else (int(batch),)
         q = np.zeros(lead + (N_JOINTS,), _DTYPE)
         poses = self.fingertip_poses(q)
@@ -306,7 +308,8 @@ class RealTimeHand:
         if (q0 is None) != (wrist0 is None):
             raise ValueError("a warm start needs both q0 and wrist0")
         if q0 is None:
-            prog = self._program("solve_keypoints", lambda p: solve_keypoints(self.geometry, p), y.shape)
+            prog = self._program("solve_keypoints", lambda p: _solve_keypoints(self.geometry, p, native=self._native),
+                                 y.shape)
             return KeypointSolution(*(np.asarray(x) for x in prog(y)))
         q0 = check_angle_values(_hands(q0, (N_JOINTS,), "q0", "one angle per joint, radians"), "q0")
         wrist0 = _hands(wrist0, (4, 4), "wrist0", "the wrist frame's 4x4 pose")
@@ -318,4 +321,4 @@ class RealTimeHand:
 
     def _warm_keypoints_program(self, points, q0, wrist0):
         with value_checks(False):  # checked on the host, as solve_ik's
-            return solve_keypoints(self.geometry, points, q0=q0, wrist0=wrist0)
+            return _solve_keypoints(self.geometry, points, q0=q0, wrist0=wrist0, native=self._native)

@@ -227,6 +227,8 @@ out["analytic_err"] = float(np.nanmax(np.abs(np.asarray(jaxhand.fingertip_poses(
 for mode, t in (("positions", poses[..., :3, 3]), ("poses", poses)):
     r = jaxhand.solve_ik(g, t)
     out[mode] = [bool(np.all(r.converged)), float(np.nanmax(r.residual_mm))]
+k = jaxhand.solve_keypoints(g, np.asarray(jaxhand.keypoints(g, q)).astype(np.float32))
+out["keypoints"] = [float(np.mean(np.asarray(k.result) == 0)), float(np.nanmedian(k.residual_mm))]
 print(json.dumps(out))
 """
 
@@ -243,6 +245,7 @@ def test_the_generic_variant_solves_as_the_widest():
         assert r["fk_err"] < 2e-6 and r["analytic_err"] < 1e-3, r
         for mode in ("positions", "poses"):
             assert r[mode][0] and r[mode][1] < 0.1, r
+        assert r["keypoints"][0] > 0.9 and r["keypoints"][1] < 0.1, r
 
 
 def test_realtime_hand_checks_its_ik_inputs_on_the_host():

@@ -1,5 +1,6 @@
-// Fingertip poses of the 24-DoF hand, its closed-form IK, and solve_ik's seed for
-// positions and block-Jacobi LM steps, float32, as XLA FFI custom calls on CPU.
+// Fingertip poses of the 24-DoF hand, its closed-form IK, solve_ik's seed for positions
+// and block-Jacobi LM steps, and solve_keypoints whole (solve_keypoints.inc), float32, as
+// XLA FFI custom calls on CPU.
 //
 // Poses: the same closed form as jaxhand/_fk.py (_chain_closed_form and _in_wrist_frame), with
 // the sine/cosine of jaxhand/_trig.py, written on GCC/Clang vector types so that the
@@ -8,15 +9,15 @@
 // (N, 5, 4, 4) output as a scalar interleaving loop and stops at 5-9 million poses/s
 // here; this kernel writes each hand's 80 floats contiguously and splits the batch over
 // XLA's intra-op thread pool (docs/benchmarks.md). The IK, the seed and the LM are
-// jaxhand/_ik_analytic.py, _ik_seed.py and _lm.py on _ik_problems.py, operation for
-// operation on the same lanes.
+// jaxhand/_ik_analytic.py, _ik_seed.py and _lm.py on _ik_problems.py, and the keypoint
+// solver _ik_points.py, operation for operation on the same lanes.
 //
 // Built when jaxhand is installed (setup.py runs jaxhand/_native/build.py; the poses
-// checked with GCC 12 and Clang 14, the IK, seed and LM with GCC 12). The file compiles in
+// checked with GCC 12 and Clang 14, the IK, seed, LM and keypoints with GCC 12). The file compiles in
 // two roles:
 // - with JAXHAND_VARIANT=<name>, the block kernels alone, once per instruction set
 //   (on x86-64: generic SSE2, avx2 with FMA, avx512f), exported as
-//   jaxhand_{poses,positions,analytic,seed,lm}_range_<name>;
+//   jaxhand_{poses,positions,analytic,seed,lm,keypoints}_range_<name>;
 // - without it, the XLA FFI handlers, which pick the widest variant this CPU runs
 //   (__builtin_cpu_supports, once; JAXHAND_NATIVE_VARIANT may ask for a narrower one)
 //   instead of a -march=native build for the build machine.
@@ -28,6 +29,7 @@
 #include <cstring>
 #include <memory>
 #include <thread>
+#include <type_traits>
 
 #if defined(__SSE__)
 #include <immintrin.h>
@@ -73,6 +75,15 @@ struct JaxhandSeedSettings {
   float lower[24], upper[24];
   float ratios[5];
   float cmc[4][3], cmc_cos[4][3], cmc_sin[4][3];
+};
+
+// solve_keypoints: what the batch shares (jaxhand/_ik_points.py's _solve_jit arguments)
+struct JaxhandKeypointSettings {
+  float lower[24], upper[24];
+  float pw2;          // the prior's weight, squared
+  float poor_fit_mm;  // a median residual above it: unreachable
+  int32_t steps;      // LM steps at most
+  int32_t warm;       // start at the given pose and angles instead of the seed
 };
 
 #define JAXHAND_CAT2(a, b) a##b
@@ -995,6 +1006,8 @@ void seed_range(const float* tgt, float* q, int64_t begin, int64_t end, const Ge
   }
 }
 
+#include "solve_keypoints.inc"
+
 }  // namespace
 
 extern "C" void JAXHAND_CAT(jaxhand_poses_range_, JAXHAND_VARIANT)(const float* q, float* out, int64_t begin,
@@ -1027,6 +1040,13 @@ extern "C" void JAXHAND_CAT(jaxhand_seed_range_, JAXHAND_VARIANT)(const float* t
   seed_range(targets, q, begin, end, *g, *settings);
 }
 
+extern "C" void JAXHAND_CAT(jaxhand_keypoints_range_, JAXHAND_VARIANT)(
+    const float* y, const float* w, const float* prior, const float* q0, const float* s0, float* q, float* wrist,
+    float* resid, int32_t* code, int32_t* iters, float* cost, int64_t begin, int64_t end, const JaxhandGeometry* g,
+    const JaxhandKeypointSettings* settings) {
+  keypoints_range(y, w, prior, q0, s0, q, wrist, resid, code, iters, cost, begin, end, *g, *settings);
+}
+
 #else  // the FFI handler and the dispatch
 
 #include <cstdlib>
@@ -1044,6 +1064,9 @@ using LMRangeFn = void (*)(const float*, const float*, const float*, const float
                           bool*, float*, int64_t, int64_t, const JaxhandGeometry*, const JaxhandLMSettings*);
 using SeedRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*,
                             const JaxhandSeedSettings*);
+using KeypointsRangeFn = void (*)(const float*, const float*, const float*, const float*, const float*, float*, float*,
+                                 float*, int32_t*, int32_t*, float*, int64_t, int64_t, const JaxhandGeometry*,
+                                 const JaxhandKeypointSettings*);
 
 #define JAXHAND_DECLARE_VARIANT(name)                                                                        \
   void jaxhand_poses_range_##name(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);      \
@@ -1054,7 +1077,10 @@ using SeedRangeFn = void (*)(const float*, float*, int64_t, int64_t, const Jaxha
                                 int32_t*, bool*, float*, int64_t, int64_t, const JaxhandGeometry*,                  \
                                 const JaxhandLMSettings*);                                                          \
   void jaxhand_seed_range_##name(const float*, float*, int64_t, int64_t, const JaxhandGeometry*,                 \
-                                 const JaxhandSeedSettings*);
+                                 const JaxhandSeedSettings*);                                                   \
+  void jaxhand_keypoints_range_##name(const float*, const float*, const float*, const float*, const float*, float*, \
+                                      float*, float*, int32_t*, int32_t*, float*, int64_t, int64_t,                \
+                                      const JaxhandGeometry*, const JaxhandKeypointSettings*);
 extern "C" {
 JAXHAND_DECLARE_VARIANT(generic)
 #if defined(JAXHAND_X86_VARIANTS)
@@ -1071,12 +1097,13 @@ struct Variant {
   AnalyticRangeFn analytic;
   LMRangeFn lm;
   SeedRangeFn seed;
+  KeypointsRangeFn keypoints;
   const char* name;
 };
 
 #define JAXHAND_VARIANT_ENTRY(name) \
   {jaxhand_poses_range_##name, jaxhand_positions_range_##name, jaxhand_analytic_range_##name, \
-   jaxhand_lm_range_##name, jaxhand_seed_range_##name, #name}
+   jaxhand_lm_range_##name, jaxhand_seed_range_##name, jaxhand_keypoints_range_##name, #name}
 
 // The widest variant this CPU runs, or a narrower one that JAXHAND_NATIVE_VARIANT names
 // (for tests and comparisons; a name this CPU cannot run is ignored).
@@ -1317,6 +1344,48 @@ ffi::Error SeedPositionsF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, f
   return ffi::Error::Success();
 }
 
+// solve_keypoints: geometry, the side's sign (()), points (n, 21, 3; NaN: missing), weights
+// (n, 21), priors and warm starts (n, 24), warm start poses (n, 12: R's rows, t), the joint
+// bounds (24,), the prior's weight and the poor-fit threshold in mm (2,), warm and the LM
+// step count (2,) int32 -> angles (n, 24), wrist frames (n, 4, 4), residuals in mm (n, 21),
+// result codes, accepted steps (n,) int32, costs (n,).
+ffi::Error KeypointsF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<ffi::F32> fingers,
+                        ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> side, ffi::Buffer<ffi::F32> points,
+                        ffi::Buffer<ffi::F32> weights, ffi::Buffer<ffi::F32> prior, ffi::Buffer<ffi::F32> q0,
+                        ffi::Buffer<ffi::F32> s0, ffi::Buffer<ffi::F32> lower, ffi::Buffer<ffi::F32> upper,
+                        ffi::Buffer<ffi::F32> params, ffi::Buffer<ffi::S32> flags, ffi::ResultBuffer<ffi::F32> q,
+                        ffi::ResultBuffer<ffi::F32> wrist, ffi::ResultBuffer<ffi::F32> resid,
+                        ffi::ResultBuffer<ffi::S32> code, ffi::ResultBuffer<ffi::S32> iters,
+                        ffi::ResultBuffer<ffi::F32> cost) {
+  Geometry g;
+  if (auto bad = read_sided_geometry(thumb, fingers, bases, side, "keypoints", g); !bad.empty())
+    return ffi::Error::InvalidArgument(bad);
+  const int64_t n = q->element_count() / kJ;
+  if (q->element_count() != n * kJ || points.element_count() != n * 63 || weights.element_count() != n * 21 ||
+      prior.element_count() != n * kJ || q0.element_count() != n * kJ || s0.element_count() != n * 12 ||
+      wrist->element_count() != n * 16 || resid->element_count() != n * 21 || code->element_count() != n ||
+      iters->element_count() != n || cost->element_count() != n || lower.element_count() != kJ ||
+      upper.element_count() != kJ || params.element_count() != 2 || flags.element_count() != 2)
+    return ffi::Error::InvalidArgument("jaxhand keypoints: shapes must be (n, 21, 3), (n, 21), (n, 24), (n, 24), "
+                                       "(n, 12), (24,), (24,), (2,), (2,)");
+  auto S = std::make_shared<JaxhandKeypointSettings>();  // shared with pool tasks (run_parallel)
+  std::memcpy(S->lower, lower.typed_data(), sizeof(S->lower));
+  std::memcpy(S->upper, upper.typed_data(), sizeof(S->upper));
+  const float pw = params.typed_data()[0];
+  S->pw2 = pw * pw;
+  S->poor_fit_mm = params.typed_data()[1];
+  S->warm = flags.typed_data()[0] != 0;
+  S->steps = std::max<int32_t>(flags.typed_data()[1], 0);
+  const float *yp = points.typed_data(), *wp = weights.typed_data(), *pp = prior.typed_data(),
+              *qp0 = q0.typed_data(), *sp0 = s0.typed_data();
+  float *qp = q->typed_data(), *wr = wrist->typed_data(), *rp = resid->typed_data(), *cp = cost->typed_data();
+  int32_t *codep = code->typed_data(), *ip = iters->typed_data();
+  run_parallel(pool, n, [=](int64_t b, int64_t e) {
+    variant().keypoints(yp, wp, pp, qp0, sp0, qp, wr, rp, codep, ip, cp, b, e, &g, S.get());
+  });
+  return ffi::Error::Success();
+}
+
 // Both handlers' first arguments: the pool, then the geometry (thumb, fingers, bases).
 auto bind_with_geometry() {
   using F32 = ffi::Buffer<ffi::F32>;
@@ -1366,6 +1435,25 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandSeedPositionsF32, SeedPositionsF32,
                                   .Arg<ffi::Buffer<ffi::F32>>()  // lower bounds
                                   .Arg<ffi::Buffer<ffi::F32>>()  // upper bounds
                                   .Arg<ffi::Buffer<ffi::F32>>()  // coupling ratios
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandKeypointsF32, KeypointsF32,
+                              bind_with_geometry()
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // the side's sign
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // points
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // weights
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // priors
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // warm-start angles
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // warm-start poses
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // lower bounds
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // upper bounds
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // prior weight, poor-fit threshold (mm)
+                                  .Arg<ffi::Buffer<ffi::S32>>()  // warm, steps
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::S32>>()
+                                  .Ret<ffi::Buffer<ffi::S32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>());
 
 // Which variant this CPU runs ("avx512f", "avx2" or "generic"), for jaxhand info.
