@@ -40,11 +40,11 @@ BASE_NAMES = [f"{f}_base_{a}" for f in FINGERS for a in "xyz"]
 FRAME_NAMES = ["marker_rot_x", "marker_rot_y", "marker_rot_z", "marker_t_x", "marker_t_y", "marker_t_z"]
 
 
-def _rodrigues(w):
-    th = jnp.sqrt(jnp.sum(w * w) + 1e-30)
+def _rodrigues(w, xp=jnp):
+    th = xp.sqrt(xp.sum(w * w) + 1e-30)
     k = w / th
-    K = jnp.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]], dtype=w.dtype)
-    return jnp.eye(3, dtype=w.dtype) + jnp.sin(th) * K + (1 - jnp.cos(th)) * (K @ K)
+    K = xp.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]], dtype=w.dtype)
+    return xp.eye(3, dtype=w.dtype) + xp.sin(th) * K + (1 - xp.cos(th)) * (K @ K)
 
 
 def _sensor_param_names(sensors) -> list[str]:
@@ -196,17 +196,24 @@ def _positions(thumb, fingers, bases, q, side):
 
 def _unpack(theta, bases0, fit_bases, fit_marker_frame):
     """theta -> (thumb, fingers, bases, R, t); sensor parameters, if any, follow and are
-    read by ``_postures_from_raw``."""
+    read by ``_postures_from_raw``. NumPy in, NumPy out (the report: no small eager
+    programs to compile); else JAX (the residuals)."""
+    xp = np if isinstance(theta, np.ndarray) else jnp
     thumb = theta[0:3] / 1000.0
     fingers = theta[3:19].reshape(4, 4) / 1000.0
-    bases = bases0
+    bases = xp.asarray(bases0)
     k = 19
     if fit_bases:
-        bases = bases.at[:, :3, 3].add(theta[k:k + 15].reshape(5, 3) / 1000.0)
+        shift = theta[k:k + 15].reshape(5, 3) / 1000.0
+        if xp is np:
+            bases = bases.copy()
+            bases[:, :3, 3] += shift
+        else:
+            bases = bases.at[:, :3, 3].add(shift)
         k += 15
-    R, t = jnp.eye(3, dtype=theta.dtype), jnp.zeros(3, dtype=theta.dtype)
+    R, t = xp.eye(3, dtype=theta.dtype), xp.zeros(3, dtype=theta.dtype)
     if fit_marker_frame:
-        R = _rodrigues(theta[k:k + 3])
+        R = _rodrigues(theta[k:k + 3], xp)
         t = theta[k + 3:k + 6] / 1000.0
     return thumb, fingers, bases, R, t
 
@@ -258,11 +265,6 @@ def _residual_function(cfg):
         return jnp.concatenate(parts)
 
     return residuals
-
-
-@functools.lru_cache(maxsize=32)
-def _jacobian(residuals):
-    return jit(jax.jacfwd(residuals))
 
 
 def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None = None, *, pinches=None,
@@ -347,6 +349,16 @@ class _GeometryProblem:
     prior_sd: float
     sensor_prior_pct: float
     sensor_prior_counts: float
+    evaluated: dict = field(default_factory=dict)  # theta's bytes -> (r, J), NumPy
+
+    def residuals_and_jacobian(self, theta):
+        """``(r, J)`` at ``theta``: the solver's own evaluation where it ended there (no
+        second program to compile), else ``_residuals_and_jacobian``'s."""
+        key = np.asarray(theta).tobytes()
+        if key not in self.evaluated:
+            rj = _residuals_and_jacobian(self.residuals)(jnp.asarray(theta), self.args)
+            self.evaluated[key] = tuple(np.asarray(x) for x in rj)
+        return self.evaluated[key]
 
 
 def _check_inputs(postures, markers, initial, pinches, hand_length, anthropometric_prior, raw, sensors, fit_sensors,
@@ -484,14 +496,59 @@ def _build_problem(q, raw_arr, sensors, m, valid, pin, pin_idx, side, *, markers
                             sensor_prior_counts)
 
 
-def _lm_fit(residuals, start, args, max_steps):
-    """optimistix's Levenberg-Marquardt from ``start``: ``(value, converged, steps)``."""
+@functools.lru_cache(maxsize=32)
+def _lm_program(residuals, max_steps: int, tol: float, with_jacobian: bool):
+    """optimistix's Levenberg-Marquardt on ``residuals`` as one program, cached per
+    residual function (repeated fits reuse it) and compiled with jaxhand's options
+    (``jaxhand.jit``). The damped step is solved by its normal equations (Cholesky of the
+    n x n ``J^T J + lambda I``) rather than by QR of the (rows + n) x n stack: n is 19-40
+    and the rows are 3 per marker, so that is a smaller program to compile and to run;
+    the damping keeps it positive definite where a column is zero or two nearly agree.
+    ``with_jacobian``: also the residuals and their Jacobian at the answer (the
+    covariance's), in the same program rather than a second one compiled after it.
+    Together a first calibration of 10,000 frames went from 5-6 s to 3-4 s
+    (docs/benchmarks.md)."""
+    import lineax as lx
     import optimistix as optx
 
+    solver = optx.LevenbergMarquardt(rtol=tol, atol=tol, linear_solver=lx.Normal(lx.Cholesky()))
+
+    def run(start, args):
+        sol = optx.least_squares(residuals, solver, start, args=args, max_steps=max_steps, throw=False)
+        out = (sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"])
+        if with_jacobian:
+            out += (residuals(sol.value, args), jax.jacfwd(residuals)(sol.value, args))
+        return out
+
+    return jit(run)
+
+
+def _lm_fit(residuals, start, args, max_steps, problem=None):
+    """optimistix's Levenberg-Marquardt from ``start``: ``(value, converged, steps)``;
+    with ``problem``, its residuals and Jacobian at the answer are kept there
+    (``_GeometryProblem.residuals_and_jacobian``)."""
     tol = 1e-10 if start.dtype == jnp.float64 else 1e-6  # mm; float32 cannot do better
-    sol = optx.least_squares(residuals, optx.LevenbergMarquardt(rtol=tol, atol=tol), start, args=args,
-                             max_steps=max_steps, throw=False)
-    return sol.value, bool(sol.result == optx.RESULTS.successful), int(sol.stats["num_steps"])
+    value, ok, steps, *rj = _lm_program(residuals, int(max_steps), tol, problem is not None)(start, args)
+    if problem is not None:
+        problem.evaluated[np.asarray(value).tobytes()] = tuple(np.asarray(x) for x in rj)
+    return value, bool(ok), int(steps)
+
+
+@functools.lru_cache(maxsize=32)
+def _held_residuals(residuals):
+    """``residuals`` of the free parameters, the others held: ``a`` carries the full
+    parameter vector ``base``, the ``free`` indices and the problem's own arguments."""
+
+    def held(phi, a):
+        return residuals(a["base"].at[a["free"]].set(phi), a["args"])
+
+    return held
+
+
+@functools.lru_cache(maxsize=32)
+def _residuals_and_jacobian(residuals):
+    """One program for the residuals and their Jacobian at a point (the covariance's)."""
+    return jit(lambda theta, a: (residuals(theta, a), jax.jacfwd(residuals)(theta, a)))
 
 
 def _in_human_range(lengths_mm, L0) -> bool:
@@ -506,7 +563,7 @@ def _solve(problem: _GeometryProblem, method, bounds, max_steps):
     steps = 0
     notes = []
     if method == "lm":
-        theta, converged, steps = _lm_fit(residuals, theta0, args, max_steps)
+        theta, converged, steps = _lm_fit(residuals, theta0, args, max_steps, problem)
     elif method == "lbfgsb":
         from ._bounded import minimize_bounded
 
@@ -531,8 +588,7 @@ def _uncertainty(problem: _GeometryProblem, theta, notes):
     sensor_prior_pct, sensor_prior_counts, prior_sd = (problem.sensor_prior_pct, problem.sensor_prior_counts,
                                                         problem.prior_sd)
     # uncertainty from the Jacobian at the optimum
-    J = np.asarray(_jacobian(residuals)(theta, args))
-    r = np.asarray(jit(residuals)(theta, args))
+    r, J = problem.residuals_and_jacobian(theta)
     dof = max(len(r) - len(names), 1)
     # residuals are standardised by stated uncertainties: inflate only if they scatter more
     # than stated (reduced chi-square > 1), never shrink below the stated uncertainty
@@ -581,11 +637,8 @@ def _refit_held(problem: _GeometryProblem, theta, und, steps, notes, method, max
         # with reset values (on a synthetic glove session: 3.1 mm marker RMS, not 10.4). The
         # standard errors stay those of the full problem, which count the held ones' freedom.
         base, free = theta0, np.flatnonzero(~held)  # a fresh fit from the start, the held ones fixed
-
-        def held_residuals(phi, a):
-            return residuals(base.at[free].set(phi), a)
-
-        value, ok, n_steps = _lm_fit(held_residuals, base[free], args, max_steps)
+        held_args = {"base": base, "free": jnp.asarray(free), "args": args}
+        value, ok, n_steps = _lm_fit(_held_residuals(residuals), base[free], held_args, max_steps)
         refit = base.at[free].set(value)
         if ok and _in_human_range(refit[:19], L0):
             theta = refit
@@ -619,7 +672,7 @@ def _fit_result(problem: _GeometryProblem, theta, cov, se, chi2_red, und, undete
         raise ValueError("the fit left the range of human link lengths (" + ", ".join(bad) + "): the data "
                          "contradict the model (wrong glove calibration, markers in another frame, or "
                          "mislabelled pinches); method='lbfgsb' keeps lengths within bounds")
-    thumb, fingers, bases, R, t = unpack(jnp.asarray(th_safe))
+    thumb, fingers, bases, R, t = unpack(np.asarray(th_safe))
     geometry = HandGeometry(np.asarray(thumb), np.asarray(fingers), np.asarray(bases), side)
     fitted_cal = sensors
     sg, sgs, so, sos = {}, {}, {}, {}
@@ -655,9 +708,11 @@ def _fit_result(problem: _GeometryProblem, theta, cov, se, chi2_red, und, undete
         pin_q_fit = q_fit[pin_idx] if len(pin_idx) else None
     rms = {}
     if has_markers:
-        p = np.asarray(_positions(thumb, fingers, bases, q_fit, side)) @ np.asarray(R).T + np.asarray(t)
-        dd = np.linalg.norm(p - m, axis=-1) * 1000
-        rms["markers"] = float(np.sqrt(np.nanmean(dd**2)))
+        # the marker residuals at the reported parameters, by the covariance's program (compiled
+        # already): standardised, zero where a marker is missing
+        r_fit = problem.residuals_and_jacobian(th_safe)[0]
+        dd = np.linalg.norm(r_fit[:m.size].reshape(m.shape), axis=-1)[valid] * marker_sd_mm
+        rms["markers"] = float(np.sqrt(np.mean(dd**2)))
     if len(pin_idx):
         p = np.asarray(_positions(thumb, fingers, bases, pin_q_fit, side))
         dd = np.linalg.norm(p[:, 0] - p[np.arange(len(pin_f)), pin_f], axis=-1) * 1000

@@ -10,6 +10,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 import jaxhand
+from compile_counter import COMPILES
 from jaxhand._compile import COMPILER_OPTIONS, _Jitted
 
 
@@ -51,29 +52,6 @@ def test_library_solvers_run_inside_a_user_jit():
     tips = jaxhand.fingertip_positions(g, q)
     inside = jax.jit(lambda qq: jaxhand.fingertip_positions(g, jaxhand.analytic_ik(g, jaxhand.fingertip_poses(g, qq)).q))(q)
     np.testing.assert_allclose(inside, tips, atol=1e-9)
-
-
-class _CompileCounter:
-    """Backend compilations, from JAX's monitoring events (one listener for the module,
-    counting only inside ``with``)."""
-
-    def __init__(self):
-        self.count, self.active = 0, False
-        jax.monitoring.register_event_duration_secs_listener(self._event)
-
-    def _event(self, name, _duration, **_kwargs):
-        if self.active and name == "/jax/core/compile/backend_compile_duration":
-            self.count += 1
-
-    def __enter__(self):
-        self.count, self.active = 0, True
-        return self
-
-    def __exit__(self, *exc):
-        self.active = False
-
-
-COMPILES = _CompileCounter()
 
 
 @pytest.mark.slow

@@ -462,6 +462,36 @@ def small_fit():
     return u, fitting.calibrate_geometry(rec.q, markers=m, initial=init)
 
 
+def test_a_repeated_calibration_compiles_nothing_and_its_errors_are_the_jacobians(small_fit):
+    """The LM and the residuals and Jacobian at its answer are one cached program per
+    residual function and side (each compilation costs a first call seconds): a second
+    calibration, another user's recording of the same shape and side (``small_fit``'s
+    left hand), compiles nothing. The standard errors,
+    from that program's Jacobian, match a central-difference Jacobian at the answer."""
+    from compile_counter import COMPILES
+
+    u = ds.sample_users(1, 11)[0]
+    assert u.side == small_fit[0].side
+    rec = ds.grasp_recording(u.geometry, "free", 400, seed=9)
+    m, _ = ds.marker_positions(u.geometry, rec.q, seed=10, noise_mm=1.0)
+    init = HandGeometry.from_hand_size(u.hand_length, u.hand_breadth, u.side)
+    with COMPILES as counted:
+        f = fitting.calibrate_geometry(rec.q, markers=m, initial=init)
+    assert counted.count == 0 and f.converged and not f.undetermined
+    saved = f._problem
+    theta, h = np.asarray(saved["theta"]), 1e-3  # mm: the residuals are near-linear in the lengths
+    cols = []
+    for k in range(theta.size):
+        e = np.zeros_like(theta)
+        e[k] = h
+        cols.append((np.asarray(saved["residuals"](jnp.asarray(theta + e), saved["args"]))
+                     - np.asarray(saved["residuals"](jnp.asarray(theta - e), saved["args"]))) / (2 * h))
+    J = np.stack(cols, 1)
+    se = np.sqrt(np.diag(np.linalg.inv(J.T @ J)) * max(saved["chi2_red"], 1.0))
+    np.testing.assert_allclose([f.stderr_mm[n] for n in f.names], se, rtol=1e-6)
+    assert f.residual_rms_mm["markers"] == pytest.approx(1.0 * np.sqrt(3), rel=0.1)  # 1 mm noise on each axis
+
+
 def test_geometry_posterior_matches_the_jacobian_and_saves_its_chain(small_fit, tmp_path):
     _, f = small_fit
     post = fitting.sample_geometry(f, steps=2500, seed=1, chain_path=tmp_path / "chain.npz")
