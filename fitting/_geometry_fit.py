@@ -527,7 +527,10 @@ def _lm_fit(residuals, start, args, max_steps, problem=None):
     """optimistix's Levenberg-Marquardt from ``start``: ``(value, converged, steps)``;
     with ``problem``, its residuals and Jacobian at the answer are kept there
     (``_GeometryProblem.residuals_and_jacobian``)."""
-    tol = 1e-10 if start.dtype == jnp.float64 else 1e-6  # mm; float32 cannot do better
+    # mm. float32 steps stall at 1e-6 (a 50 mm length in float32 is known to 4e-6 mm): up to
+    # 200 steps and "not converged" on some recordings; at 1e-4 (0.1 um) they stop in 4-16,
+    # at the same lengths to 1e-5 mm
+    tol = 1e-10 if start.dtype == jnp.float64 else 1e-4
     value, ok, steps, *rj = _lm_program(residuals, int(max_steps), tol, problem is not None)(start, args)
     if problem is not None:
         problem.evaluated[np.asarray(value).tobytes()] = tuple(np.asarray(x) for x in rj)

@@ -1,3 +1,7 @@
+import os
+import subprocess
+import sys
+import textwrap
 import warnings
 
 import jax.numpy as jnp
@@ -490,6 +494,41 @@ def test_a_repeated_calibration_compiles_nothing_and_its_errors_are_the_jacobian
     se = np.sqrt(np.diag(np.linalg.inv(J.T @ J)) * max(saved["chi2_red"], 1.0))
     np.testing.assert_allclose([f.stderr_mm[n] for n in f.names], se, rtol=1e-6)
     assert f.residual_rms_mm["markers"] == pytest.approx(1.0 * np.sqrt(3), rel=0.1)  # 1 mm noise on each axis
+
+
+def test_a_float32_calibration_converges_to_the_float64_lengths():
+    """Without ``jax_enable_x64`` (the CLI, the demo, a user's script) the fit runs in
+    float32, whose steps cannot meet float64's tolerance: at 1e-6 mm this recording (a
+    marker in seven missing) took all 200 steps and was reported not converged. In a fresh
+    process, float32, both fits converge in a few steps to the float64 lengths."""
+    script = textwrap.dedent("""
+        import warnings, numpy as np, data_synth as ds, fitting, jaxhand
+        u = ds.sample_users(1, 3)[0]
+        rec = ds.grasp_recording(u.geometry, "free", 10_000, seed=1)
+        m, _ = ds.marker_positions(u.geometry, rec.q, seed=2)
+        m[::7, 2] = np.nan
+        init = jaxhand.HandGeometry.from_hand_size(u.hand_length, u.hand_breadth, u.side)
+        warnings.simplefilter("ignore")
+        for kw in ({}, {"fit_marker_frame": True}):
+            f = fitting.calibrate_geometry(rec.q, markers=m, initial=init, **kw)
+            print(np.asarray(f.geometry.finger_lengths).dtype, f.converged, f.steps,
+                  *np.r_[np.ravel(f.geometry.thumb_lengths), np.ravel(f.geometry.finger_lengths)])
+    """)
+    env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True, env=env).stdout
+    u = ds.sample_users(1, 3)[0]
+    rec = ds.grasp_recording(u.geometry, "free", 10_000, seed=1)
+    m, _ = ds.marker_positions(u.geometry, rec.q, seed=2)
+    m[::7, 2] = np.nan
+    init = HandGeometry.from_hand_size(u.hand_length, u.hand_breadth, u.side)
+    for line, kw in zip(out.strip().splitlines(), ({}, {"fit_marker_frame": True})):
+        dtype, converged, steps, *lengths = line.split()
+        assert dtype == "float32" and converged == "True" and int(steps) <= 40, line[:60]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            f = fitting.calibrate_geometry(rec.q, markers=m, initial=init, **kw)
+        truth = np.r_[np.ravel(f.geometry.thumb_lengths), np.ravel(f.geometry.finger_lengths)]
+        np.testing.assert_allclose(np.array(lengths, float), truth, atol=2e-6)  # metres: 2 um
 
 
 def test_geometry_posterior_matches_the_jacobian_and_saves_its_chain(small_fit, tmp_path):
