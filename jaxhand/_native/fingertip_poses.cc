@@ -614,16 +614,22 @@ __attribute__((always_inline)) inline void finger_sincos(const V (&x)[5], V (&s)
   for (int i = 0; i < n; ++i) sincos_lanes(e[i], s[o + i], c[o + i]);
 }
 
-// _lm.cholesky_rows and cholesky_solve_rows: A x = b for SPD A (its lower triangle read)
-template <int n>
-__attribute__((always_inline)) inline void chol_solve_lanes(const V (&A)[5][5], const V (&b)[5], V (&x)[5]) {
-  V L[5][5], y[5];
+// _lm.cholesky_rows: the lower Cholesky factor of an n x n SPD matrix (its lower triangle
+// read; N: the arrays' size, n <= N)
+template <int n, int N>
+__attribute__((always_inline)) inline void cholesky_lanes(const V (&A)[N][N], V (&L)[N][N]) {
   for (int i = 0; i < n; ++i)
     for (int j = 0; j <= i; ++j) {
       V acc = A[i][j];
       for (int k = 0; k < j; ++k) acc = acc - L[i][k] * L[j][k];
       L[i][j] = i == j ? vsqrt(vmax(acc, V{} + 1e-30f)) : acc / L[j][j];
     }
+}
+
+// _lm.cholesky_solve_rows: x with L L^T x = b
+template <int n, int N>
+__attribute__((always_inline)) inline void cholesky_solve_lanes(const V (&L)[N][N], const V (&b)[N], V (&x)[N]) {
+  V y[N];
   for (int i = 0; i < n; ++i) {
     V acc = b[i];
     for (int k = 0; k < i; ++k) acc = acc - L[i][k] * y[k];
@@ -790,7 +796,9 @@ __attribute__((always_inline)) inline void finger_pass(LMLanes& st, V (&q_next)[
     A[i][i] = H[i][i] * free_[i] * free_[i] + (free_[i] * st.mu[F] * (H[i][i] + 1e-12f) + (one - free_[i]));
     b[i] = grad[i] * free_[i];
   }
-  chol_solve_lanes<n>(A, b, y);
+  V L[5][5];
+  cholesky_lanes<n>(A, L);
+  cholesky_solve_lanes<n>(L, b, y);
   VI changed = VI{};
   for (int i = 0; i < n; ++i) {
     xt[i] = vclip(x[i] + (zero - y[i]) * free_[i], splat(S.lower[o + i]), splat(S.upper[o + i]));

@@ -265,33 +265,6 @@ __attribute__((always_inline)) inline void retract_lanes(const V (&s)[12], const
   for (int a = 0; a < 3; ++a) out[9 + a] = s[9 + a] + ds[3 + a];
 }
 
-// Cholesky factor (lower, _lm.cholesky_rows) of an n x n SPD matrix given by its lower
-// triangle, and the solve with it (cholesky_solve_rows)
-template <int n>
-__attribute__((always_inline)) inline void cholesky_lanes(const V (&A)[6][6], V (&L)[6][6]) {
-  for (int i = 0; i < n; ++i)
-    for (int j = 0; j <= i; ++j) {
-      V acc = A[i][j];
-      for (int k = 0; k < j; ++k) acc = acc - L[i][k] * L[j][k];
-      L[i][j] = i == j ? vsqrt(vmax(acc, V{} + 1e-30f)) : acc / L[j][j];
-    }
-}
-
-template <int n>
-__attribute__((always_inline)) inline void cholesky_solve_lanes(const V (&L)[6][6], const V (&b)[6], V (&x)[6]) {
-  V y[6];
-  for (int i = 0; i < n; ++i) {
-    V acc = b[i];
-    for (int k = 0; k < i; ++k) acc = acc - L[i][k] * y[k];
-    y[i] = acc / L[i][i];
-  }
-  for (int i = n - 1; i >= 0; --i) {
-    V acc = y[i];
-    for (int k = i + 1; k < n; ++k) acc = acc - L[k][i] * x[k];
-    x[i] = acc / L[i][i];
-  }
-}
-
 // Finger F's part of the damped Schur step (_lm._step): its damped, frozen-aware D
 // solved against [Bf^T, g f] (Y: 6 x n, y: n), S and rhs reduced by it.
 template <int F>
