@@ -1,5 +1,6 @@
 """A small adapter over jaxopt's box-constrained L-BFGS-B (jaxopt is unmaintained upstream:
-everything else uses optimistix; this is the one thing jaxopt adds)."""
+the least-squares fits use jaxhand's LM core or optimistix; this is the one thing jaxopt
+adds)."""
 
 from __future__ import annotations
 

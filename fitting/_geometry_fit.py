@@ -11,8 +11,8 @@ marker (mocap) frame and the wrist frame, and, from raw glove counts, each senso
 * a measured hand length (wrist crease to middle fingertip) with its uncertainty;
 * anthropometric priors from hand length and breadth (Buchholz fractions, ``prior_sd``).
 
-Solved with optimistix's Levenberg-Marquardt (or, ``method="lbfgsb"``, jaxopt's bounded
-L-BFGS-B, which keeps every length within ``bounds`` times its start). Standard errors
+Solved with jaxhand's Levenberg-Marquardt (``jaxhand.least_squares``, the core of
+``solve_ik``) (or, ``method="lbfgsb"``, jaxopt's bounded L-BFGS-B, which keeps every length within ``bounds`` times its start). Standard errors
 and correlations come from the Jacobian at the optimum; parameters the data cannot
 determine are named, not given a number.
 """
@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxhand import FINGERS, LINK_NAMES, HandGeometry, Side, fingertip_positions, jit, value_checks
+from jaxhand import FINGERS, LINK_NAMES, HandGeometry, Side, fingertip_positions, jit, least_squares, value_checks
 from jaxhand.glove import sensor_to_joint_matrix, with_gains
 
 from ._sensor_fit import postures_from_counts, refined_sensor_maps
@@ -324,13 +324,13 @@ class _GeometryProblem:
 
     names: list
     n_geo: int
-    theta0: jnp.ndarray
+    theta0: np.ndarray
     L0: np.ndarray
     residuals: object
     args: dict
     unpack: object
     side: str
-    qj: jnp.ndarray
+    qj: np.ndarray
     raw_arr: np.ndarray | None
     sensors: object
     sensor_idx: np.ndarray
@@ -338,8 +338,8 @@ class _GeometryProblem:
     valid: np.ndarray
     pin_idx: np.ndarray
     pin_f: np.ndarray
-    pin_q: jnp.ndarray | None
-    prior_L: jnp.ndarray | None
+    pin_q: np.ndarray | None
+    prior_L: np.ndarray | None
     has_markers: bool
     fit_sensors: bool
     fit_marker_frame: bool
@@ -464,31 +464,37 @@ def _build_problem(q, raw_arr, sensors, m, valid, pin, pin_idx, side, *, markers
         fitted_sensors = [sensors.sensor_names[i] for i in sensor_idx]
         names += _sensor_param_names(fitted_sensors)
         p0.append(np.zeros(2 * len(sensor_idx)))
-    theta0 = jnp.asarray(np.concatenate(p0))
-    bases0 = jnp.asarray(initial.bases)
+    # NumPy arrays in JAX's dtypes (float32 without x64), handed to the programs as they
+    # are: jnp.asarray compiles a copy program per shape in jax 0.10 (0.1-0.2 s of a first
+    # calibration went to a dozen of them)
+    fdt = jax.dtypes.canonicalize_dtype(np.float64)
+    theta0 = np.concatenate(p0).astype(fdt)
+    bases0 = np.asarray(initial.bases, fdt)
     prior_L = None
     if anthropometric_prior:
-        prior_L = jnp.asarray(list(HandGeometry.from_hand_size(hand_length, hand_breadth or 0.085, side)
-                                   .link_lengths_mm().values()))
-    qj = jnp.asarray(q)
-    mj = jnp.asarray(np.where(np.isfinite(m), m, 0.0))
-    vj = jnp.asarray(valid.astype(float))
-    pin_q = jnp.asarray(q[pin_idx]) if len(pin_idx) else None
+        prior_L = np.array(list(HandGeometry.from_hand_size(hand_length, hand_breadth or 0.085, side)
+                                .link_lengths_mm().values()), fdt)
+    qj = np.asarray(q, fdt)
+    mj = np.where(np.isfinite(m), m, 0.0).astype(fdt)
+    vj = valid.astype(fdt)
+    pin_q = qj[pin_idx] if len(pin_idx) else None
     pin_f = np.asarray(pin[pin_idx])
 
     cfg = (markers is not None, pin_q is not None, hand_length is not None, prior_L is not None, fit_bases,
            fit_marker_frame, contact_mm == 0, side, bool(fit_sensors))
     residuals = _residual_function(cfg)
     args = {"bases0": bases0, "q": qj, "m": mj, "valid": vj, "marker_sd": marker_sd_mm,
-            "pin_q": pin_q if pin_q is not None else jnp.zeros((1, 24)), "pin_f": jnp.asarray(pin_f if len(pin_f) else [1]),
+            "pin_q": pin_q if pin_q is not None else np.zeros((1, 24), fdt), "pin_f": np.asarray(pin_f if len(pin_f) else [1]),
             "contact": contact_mm, "contact_sd": contact_sd_mm, "hand_length": hand_length or 0.0,
-            "hand_length_sd": hand_length_sd, "prior_L": prior_L if prior_L is not None else jnp.zeros(19),
+            "hand_length_sd": hand_length_sd, "prior_L": prior_L if prior_L is not None else np.zeros(19, fdt),
             "prior_sd": prior_sd}
     if fit_sensors:
         args.update({"raw": raw_arr, "pin_raw": raw_arr[pin_idx] if len(pin_idx) else np.zeros((1, sensors.n_sensors)),
                      "W": W, "gain0": sensors.gains_deg, "offset0": sensors.offsets, "sensor_idx": sensor_idx,
                      "sensor_prior_pct": float(sensor_prior_pct), "sensor_prior_counts": float(sensor_prior_counts)})
-    args = jax.tree_util.tree_map(jnp.asarray, args)
+    idt = jax.dtypes.canonicalize_dtype(np.int64)
+    args = jax.tree_util.tree_map(lambda x: np.asarray(x, fdt if np.issubdtype(np.asarray(x).dtype, np.floating)
+                                                        or np.ndim(x) == 0 else idt), args)
     unpack = functools.partial(_unpack, bases0=bases0, fit_bases=fit_bases, fit_marker_frame=fit_marker_frame)
     return _GeometryProblem(names, n_geo, theta0, L0, residuals, args, unpack, side, qj, raw_arr, sensors, sensor_idx,
                             m, valid, pin_idx, pin_f, pin_q, prior_L, markers is not None, bool(fit_sensors),
@@ -497,41 +503,36 @@ def _build_problem(q, raw_arr, sensors, m, valid, pin, pin_idx, side, *, markers
 
 
 @functools.lru_cache(maxsize=32)
-def _lm_program(residuals, max_steps: int, tol: float, with_jacobian: bool):
-    """optimistix's Levenberg-Marquardt on ``residuals`` as one program, cached per
-    residual function (repeated fits reuse it) and compiled with jaxhand's options
-    (``jaxhand.jit``). The damped step is solved by its normal equations (Cholesky of the
-    n x n ``J^T J + lambda I``) rather than by QR of the (rows + n) x n stack: n is 19-40
-    and the rows are 3 per marker, so that is a smaller program to compile and to run;
-    the damping keeps it positive definite where a column is zero or two nearly agree.
+def _lm_program(residuals, max_steps: int, with_jacobian: bool):
+    """jaxhand's Levenberg-Marquardt (``jaxhand.least_squares``: the core ``solve_ik``
+    uses, dense) on ``residuals`` as one program, cached per residual function (repeated
+    fits reuse it) and compiled with jaxhand's options (``jaxhand.jit``).
     ``with_jacobian``: also the residuals and their Jacobian at the answer (the
     covariance's), in the same program rather than a second one compiled after it.
-    Together a first calibration of 10,000 frames went from 5-6 s to 3-4 s
-    (docs/benchmarks.md)."""
-    import lineax as lx
-    import optimistix as optx
-
-    solver = optx.LevenbergMarquardt(rtol=tol, atol=tol, linear_solver=lx.Normal(lx.Cholesky()))
+    optimistix's LM, used before, built a program that took 2.5-3.5 s to trace and compile
+    for 10,000 frames on 2 cores (its linearise-transpose-materialise step); this one
+    gives the same lengths to 1e-12 relative in about 1.5 s less (docs/benchmarks.md)."""
 
     def run(start, args):
-        sol = optx.least_squares(residuals, solver, start, args=args, max_steps=max_steps, throw=False)
-        out = (sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"])
+        # float64: stop on stationarity to 1e-10 (a cosine), not on the cost's decrease:
+        # the lengths then agree with optimistix's answer at 1e-10 mm to 1e-12 relative.
+        # float32: the core's defaults (a 50 mm length in float32 is known to 4e-6 mm)
+        f64 = start.dtype == jnp.float64
+        sol = least_squares(residuals, start, args, max_steps=max_steps, ftol=0.0 if f64 else None,
+                            gtol=1e-10 if f64 else None, jacobian=with_jacobian)
+        out = (sol.value, sol.result == 0, sol.steps)
         if with_jacobian:
-            out += (residuals(sol.value, args), jax.jacfwd(residuals)(sol.value, args))
+            out += (sol.residuals, sol.jacobian)
         return out
 
     return jit(run)
 
 
 def _lm_fit(residuals, start, args, max_steps, problem=None):
-    """optimistix's Levenberg-Marquardt from ``start``: ``(value, converged, steps)``;
-    with ``problem``, its residuals and Jacobian at the answer are kept there
+    """Levenberg-Marquardt from ``start``: ``(value, converged, steps)``; with ``problem``,
+    its residuals and Jacobian at the answer are kept there
     (``_GeometryProblem.residuals_and_jacobian``)."""
-    # mm. float32 steps stall at 1e-6 (a 50 mm length in float32 is known to 4e-6 mm): up to
-    # 200 steps and "not converged" on some recordings; at 1e-4 (0.1 um) they stop in 4-16,
-    # at the same lengths to 1e-5 mm
-    tol = 1e-10 if start.dtype == jnp.float64 else 1e-4
-    value, ok, steps, *rj = _lm_program(residuals, int(max_steps), tol, problem is not None)(start, args)
+    value, ok, steps, *rj = _lm_program(residuals, int(max_steps), problem is not None)(start, args)
     if problem is not None:
         problem.evaluated[np.asarray(value).tobytes()] = tuple(np.asarray(x) for x in rj)
     return value, bool(ok), int(steps)
@@ -597,9 +598,12 @@ def _uncertainty(problem: _GeometryProblem, theta, notes):
     # than stated (reduced chi-square > 1), never shrink below the stated uncertainty
     chi2_red = float(r @ r) / dof
     s2 = max(chi2_red, 1.0)
-    col = np.linalg.norm(J, axis=0)
-    col = np.where(col > 0, col, 1.0)
-    U, S, Vt = np.linalg.svd(J / col, full_matrices=False)
+    col = np.sqrt(np.einsum("ij,ij->j", J, J))
+    zero_column = col == 0  # a parameter no residual depends on
+    col = np.where(zero_column, 1.0, col)
+    # the SVD of the scaled Jacobian through its QR: the same S and V, but a tall
+    # (150,000 x 19) SVD took 0.16 s where the QR takes a fifth of that
+    _, S, Vt = np.linalg.svd(np.linalg.qr(J / col, mode="r"), full_matrices=False)
     tol = S.max() * 1e-6 if S.size else 0.0
     null = Vt[S <= tol]
     cov_scaled = (Vt[S > tol].T / S[S > tol] ** 2) @ Vt[S > tol]
@@ -617,7 +621,7 @@ def _uncertainty(problem: _GeometryProblem, theta, notes):
         und |= set(weak)
         if weak:
             notes.append("sensor parameters set by their prior alone (the data do not inform them): " + ", ".join(weak))
-    und |= {names[i] for i in range(len(names)) if np.asarray(J)[:, i].any() == False}  # noqa: E712
+    und |= {names[i] for i in np.flatnonzero(zero_column)}
     prior_only = []
     if prior_L is not None:
         # a length the data barely inform: its uncertainty is (nearly) the prior's
@@ -640,9 +644,10 @@ def _refit_held(problem: _GeometryProblem, theta, und, steps, notes, method, max
         # with reset values (on a synthetic glove session: 3.1 mm marker RMS, not 10.4). The
         # standard errors stay those of the full problem, which count the held ones' freedom.
         base, free = theta0, np.flatnonzero(~held)  # a fresh fit from the start, the held ones fixed
-        held_args = {"base": base, "free": jnp.asarray(free), "args": args}
+        held_args = {"base": base, "free": free, "args": args}
         value, ok, n_steps = _lm_fit(_held_residuals(residuals), base[free], held_args, max_steps)
-        refit = base.at[free].set(value)
+        refit = base.copy()
+        refit[free] = np.asarray(value)
         if ok and _in_human_range(refit[:19], L0):
             theta = refit
             steps += n_steps

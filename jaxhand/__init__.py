@@ -88,6 +88,10 @@ from ._realtime import RealTimeHand  # noqa: E402
 
 __all__ += ["RealTimeHand"]
 
+from ._least_squares import LeastSquaresSolution, least_squares  # noqa: E402
+
+__all__ += ["LeastSquaresSolution", "least_squares"]
+
 from ._bucket import bucket_size  # noqa: E402
 from ._ik_points import KeypointSolution, solve_keypoints, solve_markers  # noqa: E402
 from ._markers import SEGMENTS, MarkerSet, marker_positions  # noqa: E402

@@ -5,7 +5,8 @@ none) and independent *blocks* (one per finger) that meet only through them. The
 equations are then an arrow: ``[[A, B], [B^T, D]]`` with ``D`` block-diagonal, solved by
 the Schur complement on the shared part, so a step costs a 6x6 and five 4x4/5x5
 factorisations instead of one 30x30. Small systems are factorised unrolled (elementwise
-over the batch: no per-element LAPACK call).
+over the batch: no per-element LAPACK call); a problem of many shared parameters and no
+blocks (``least_squares``: a calibration's 19-80) by one batched Cholesky.
 
 Per element, independently (the batch is the last axis of every array, so the
 per-element arithmetic runs as vectorised loops over the batch; a ``while_loop``, so the
@@ -281,6 +282,19 @@ def _gradient_cosine(g_s, A, parts, cost):
     return cos
 
 
+# shared parts up to this size are factorised unrolled (a wrist pose: 6); a larger one
+# without blocks (a dense fit's tens of parameters, ``least_squares``) by one batched
+# Cholesky: an unrolled n x n factor is n^3 / 6 operations to trace and compile (19
+# lengths: 1,100; with glove sensors, 60-80 parameters: 40,000-90,000)
+UNROLLED_MAX = 8
+
+
+def _dense_spd_solve(M, b):
+    """``M^-1 b`` per element: ``M (p, p, N)`` SPD, ``b (p, N)`` -> ``(p, N)``."""
+    factor = jnp.linalg.cholesky(jnp.moveaxis(M, -1, 0))
+    return jax.scipy.linalg.cho_solve((factor, True), b.T[..., None])[..., 0].T
+
+
 def _step(g_s, A, parts, mu, mu_blocks, eps, live):
     """The damped Schur-complement step ``(ds (p, N), [dx_g (c, n, N)])``; ``mu (N,)`` the
     shared parameters' damping, ``mu_blocks[g] (c, N)`` each block's."""
@@ -288,6 +302,8 @@ def _step(g_s, A, parts, mu, mu_blocks, eps, live):
     p = g_s.shape[0]
     eps = jnp.asarray((1e-12 if dtype == jnp.float64 else 1e-7) if eps is None else eps, dtype)
     S = _with_diag(A, mu[None] * (_diag(A) + eps)) if p else A
+    if p > UNROLLED_MAX and not parts:
+        return -computed_once(live, _dense_spd_solve, S, g_s), []
     S = [[S[i, j] for j in range(i + 1)] for i in range(p)]  # lower triangle, as lists
     rhs = [g_s[i] for i in range(p)]
     ys = []

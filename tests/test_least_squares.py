@@ -1,0 +1,103 @@
+"""``jaxhand.least_squares``: the LM core on dense problems, against scipy's
+``least_squares`` (MINPACK's trust-region LM, an independent implementation), on both of
+the core's factorisations of the shared step (unrolled up to ``UNROLLED_MAX`` parameters,
+a batched Cholesky above)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import least_squares as scipy_least_squares
+
+import jaxhand
+from jaxhand._lm import UNROLLED_MAX
+
+T = np.linspace(0.0, 4.0, 200)
+
+
+def damped_waves(x, t):
+    """Residuals of a sum of ``len(x) // 3`` damped cosines ``a exp(-l t) cos(w t)``
+    against data ``t = (times, values)``; any array module."""
+    times, values = t
+    xp = jnp if isinstance(x, jax.Array) or isinstance(times, jax.Array) else np
+    a, lam, w = x[0::3], x[1::3], x[2::3]
+    model = xp.sum(a[:, None] * xp.exp(-lam[:, None] * times[None]) * xp.cos(w[:, None] * times[None]), 0)
+    return model - values
+
+
+def problem(k, seed):
+    rng = np.random.default_rng(seed)
+    truth = np.stack([rng.uniform(0.5, 2.0, k), rng.uniform(0.1, 1.0, k), np.arange(1, k + 1) * 1.7], 1).ravel()
+    values = damped_waves(truth, (T, np.zeros_like(T))) + rng.normal(0.0, 0.01, T.shape)
+    start = truth * (1.0 + rng.uniform(-0.05, 0.05, truth.shape))
+    return truth, (T, values), start
+
+
+@jax.jit
+def fit(x0, data):
+    return jaxhand.least_squares(damped_waves, x0, data, ftol=0.0, gtol=1e-12, jacobian=True)
+
+
+@pytest.mark.parametrize("k", [1, 2, 4])  # 3, 6 (unrolled) and 12 (dense) parameters
+def test_the_answer_is_scipys_on_both_factorisations(k):
+    truth, data, start = problem(k, seed=k)
+    assert (3 * k > UNROLLED_MAX) == (k == 4)
+    sol = fit(jnp.asarray(start), jax.tree_util.tree_map(jnp.asarray, data))
+    ref = scipy_least_squares(damped_waves, start, args=(data,), method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    assert int(sol.result) == 0 and ref.success
+    # scipy stops on its step size (xtol) about 1e-9 relative short of the optimum on the
+    # 12-parameter problem (its gradient cosine there 2e-9, ours 1e-11): as close as that,
+    # and never a higher cost
+    np.testing.assert_allclose(np.asarray(sol.value), ref.x, rtol=1e-7, atol=1e-10)
+    assert float(sol.cost) <= ref.cost * (1.0 + 1e-13)
+    np.testing.assert_allclose(float(sol.cost), ref.cost, rtol=1e-12)
+    assert np.all(np.abs(np.asarray(sol.value) - truth) < 0.1 * np.abs(truth))  # near the truth, not elsewhere
+
+
+def test_residuals_and_jacobian_at_the_answer_are_finite_differences():
+    _, data, start = problem(4, seed=7)
+    sol = fit(jnp.asarray(start), jax.tree_util.tree_map(jnp.asarray, data))
+    x = np.asarray(sol.value)
+    np.testing.assert_allclose(np.asarray(sol.residuals), damped_waves(x, data), rtol=0, atol=1e-14)
+    h = 1e-6
+    fd = np.stack([(damped_waves(x + h * e, data) - damped_waves(x - h * e, data)) / (2 * h) for e in np.eye(len(x))], 1)
+    np.testing.assert_allclose(np.asarray(sol.jacobian), fd, rtol=0, atol=1e-7 * np.abs(fd).max())
+    assert sol.jacobian.shape == (len(T), 12)
+
+
+def rosenbrock(x, _args):
+    return jnp.stack([10.0 * (x[1] - x[0] ** 2), 1.0 - x[0]])
+
+
+def test_rosenbrock_from_the_classic_start_eagerly_and_jitted():
+    x0 = jnp.asarray([-1.2, 1.0])
+    eager = jaxhand.least_squares(rosenbrock, x0)
+    jitted = jax.jit(lambda x: jaxhand.least_squares(rosenbrock, x))(x0)
+    for sol in (eager, jitted):
+        assert int(sol.result) == 0
+        np.testing.assert_allclose(np.asarray(sol.value), [1.0, 1.0], atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(eager.value), np.asarray(jitted.value))
+    assert eager.residuals is None and eager.jacobian is None
+
+
+def test_float32_stays_float32_and_converges():
+    sol = jaxhand.least_squares(rosenbrock, jnp.asarray([-1.2, 1.0], jnp.float32))
+    assert sol.value.dtype == jnp.float32 and int(sol.result) == 0
+    np.testing.assert_allclose(np.asarray(sol.value), [1.0, 1.0], atol=1e-3)
+
+
+def test_out_of_steps_and_invalid_starts_are_result_codes():
+    x0 = jnp.asarray([-1.2, 1.0])
+    short = jaxhand.least_squares(rosenbrock, x0, max_steps=2)
+    assert int(short.result) == 1 and int(short.steps) <= 2 and np.all(np.isfinite(np.asarray(short.value)))
+
+    def undefined_at_start(x, _args):
+        return jnp.stack([jnp.log(x[0]), x[1]])
+
+    for sol in (jaxhand.least_squares(undefined_at_start, jnp.asarray([-1.0, 1.0])),
+                jax.jit(lambda x: jaxhand.least_squares(undefined_at_start, x))(jnp.asarray([-1.0, 1.0]))):
+        assert jaxhand.RESULT_NAMES[int(sol.result)] == "invalid_input"
+    with pytest.raises(ValueError, match="x0 must be a vector"):
+        jaxhand.least_squares(rosenbrock, jnp.zeros((1, 2)))
