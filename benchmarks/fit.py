@@ -32,6 +32,36 @@ def table20():
     return CouplingTable([*coupling_table("circular"), *extra], "circular+5")
 
 
+_DEFAULT_CALIBRATION = """
+import time, warnings
+import jax
+jax.config.update("jax_enable_x64", True)
+import data_synth, fitting
+user = data_synth.sample_users(1, 3)[0]
+rec = data_synth.grasp_recording(user.geometry, "free", 10_000, seed=1)
+m, _ = data_synth.marker_positions(user.geometry, rec.q, seed=2)
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    t = time.perf_counter()
+    fitting.calibrate_geometry(rec.q, markers=m)
+    first = time.perf_counter() - t
+    t = time.perf_counter()
+    fitting.calibrate_geometry(rec.q, markers=m)
+    print(first, time.perf_counter() - t)
+"""
+
+
+def _default_calibration_in_a_fresh_process():
+    """``calibrate_geometry`` with its defaults (no ``initial``: ``sized_to_markers``
+    first), first call and again, in a new process (this one has compiled the fit)."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _DEFAULT_CALIBRATION], capture_output=True, text=True, check=True)
+    first, again = map(float, out.stdout.split()[-2:])
+    return first, again
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--json", help="also write the figures here (benchmarks/run.py)")
@@ -48,6 +78,7 @@ def main(argv=None):
         t = time.perf_counter()
         f = fitting.calibrate_geometry(rec.q, markers=m, initial=init)
         again = time.perf_counter() - t
+    first_default, again_default = _default_calibration_in_a_fresh_process()
     from scipy.optimize import least_squares
     import sys
     from pathlib import Path
@@ -68,6 +99,8 @@ def main(argv=None):
     t_sp = time.perf_counter() - t
     print(f"calibrate_geometry, 10,000 frames of markers: {first:.1f} s first call (compile included), "
           f"{again:.2f} s again; scipy least_squares (NumPy FK): {t_sp:.1f} s; residual {f.residual_rms_mm['markers']:.2f} mm")
+    print(f"the same without a starting hand (the default: the hand-size search first), a fresh process: "
+          f"{first_default:.1f} s first call, {again_default:.2f} s again")
 
     t20 = table20()
     table = coupling_table("circular").with_ratios({("index_pip_flex", "index_dip_flex"): 1 / 0.35})
@@ -95,6 +128,10 @@ def main(argv=None):
         figure("calibrate_geometry.float64.1e4", "calibrate_geometry, 10,000 frames of markers (again)", again, "s",
                batch=10_000, dtype="float64", first_s=first, peer="scipy least_squares, NumPy FK", peer_value=t_sp,
                note=f"residual {f.residual_rms_mm['markers']:.2f} mm"),
+        figure("calibrate_geometry.default.float64.1e4",
+               "calibrate_geometry, no starting hand (hand-size search included; again)", again_default, "s",
+               batch=10_000, dtype="float64", first_s=first_default, peer="scipy least_squares, NumPy FK",
+               peer_value=t_sp),
         figure("sample_couplings.20.1e4", "sample_couplings, 20 relations, 10,000 frames (defaults)", t_mc, "s",
                batch=10_000, dtype="float64", peer="emcee, NumPy log-prob, one 20-parameter ensemble (5,000 steps)",
                peer_value=t_np, success=float(p.converged),

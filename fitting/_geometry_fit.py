@@ -168,15 +168,13 @@ def sized_to_markers(postures, markers, side: Side = "right", *, rigid: bool = F
     target = m[ok]
 
     def cost(sizes):
-        g = [HandGeometry.from_hand_size(L, B, side) for L, B in sizes]
-        leaves = [jnp.asarray(np.stack([np.asarray(getattr(x, f)) for x in g]))
-                  for f in ("thumb_lengths", "finger_lengths", "bases")]
-        tips = np.asarray(jax.vmap(_positions, (0, 0, 0, None, None))(*leaves, jnp.asarray(q), side))[:, ok]
+        leaves = [np.stack(x) for x in zip(*(_hand_size_leaves(float(L), float(B), side) for L, B in sizes))]
+        tips = _candidate_tips(leaves, q, side)[:, ok]
         x = target
         if rigid:  # Kabsch per candidate: the markers' best rigid map onto the fingertips
             tc, mc = tips.mean(1, keepdims=True), target.mean(0)
             U, _, Vt = np.linalg.svd(np.einsum("pi,cpj->cij", target - mc, tips - tc))
-            D = np.ones((len(g), 3))
+            D = np.ones((len(sizes), 3))
             D[:, 2] = np.sign(np.linalg.det(U @ Vt))
             R = np.swapaxes(Vt, 1, 2) @ (D[:, :, None] * np.swapaxes(U, 1, 2))
             x = np.einsum("cij,pj->cpi", R, target - mc) + tc
@@ -186,6 +184,40 @@ def sized_to_markers(postures, markers, side: Side = "right", *, rigid: bool = F
     L0, B0 = grid[int(np.argmin(cost(grid)))]
     fine = [(L0 + i, B0 + j) for i in np.arange(-0.004, 0.0041, 0.001) for j in np.arange(-0.004, 0.0041, 0.001)]
     return HandGeometry.from_hand_size(*fine[int(np.argmin(cost(fine)))], side)
+
+
+@functools.lru_cache(maxsize=4096)
+def _hand_size_leaves(length: float, breadth: float, side: str):
+    """``HandGeometry.from_hand_size``'s arrays (NumPy), kept: the sizing grid is the same
+    on every call, and building (and checking) a geometry costs about 1 ms."""
+    g = HandGeometry.from_hand_size(length, breadth, side)
+    return tuple(np.asarray(x) for x in (g.thumb_lengths, g.finger_lengths, g.bases))
+
+
+# candidate hands per program call: one compiled program serves the coarse grid (348
+# hands, three calls) and the fine one (81, one call), padded
+_CANDIDATES = 128
+
+
+@functools.lru_cache(maxsize=8)
+def _candidate_tips_program(side: str):
+    return jit(jax.vmap(lambda thumb, fingers, bases, q: _positions(thumb, fingers, bases, q, side), (0, 0, 0, None)))
+
+
+def _candidate_tips(leaves, q, side):
+    """Fingertips ``(C, N, 5, 3)`` of ``C`` candidate hands (``leaves``: stacked thumb,
+    finger lengths and bases, NumPy) at postures ``q (N, 24)``, NumPy; compiled once per
+    side and frame count (op by op under an eager vmap, the sizing search took 1.6 s of
+    a first calibration's 3.3)."""
+    program = _candidate_tips_program(side)
+    c = len(leaves[0])
+    out = []
+    for start in range(0, c, _CANDIDATES):
+        chunk = [x[start:start + _CANDIDATES] for x in leaves]
+        k = len(chunk[0])
+        chunk = [np.concatenate([x, np.repeat(x[-1:], _CANDIDATES - k, 0)]) for x in chunk]  # padded with the last
+        out.append(np.asarray(program(*chunk, q))[:k])
+    return np.concatenate(out)
 
 
 def _positions(thumb, fingers, bases, q, side):

@@ -106,6 +106,17 @@ def _check_rigid(T, what: str) -> None:
         raise ValueError(f"{what} must have bottom row [0, 0, 0, 1], got {T[3]}")
 
 
+def _rigid(T) -> np.ndarray:
+    """Per transform of ``T (k, 4, 4)`` (finite floats or not), whether ``_check_rigid``
+    passes it: the same tests, all at once (a geometry's five bases one by one took most
+    of building it, about 1 ms; a hand-size search builds hundreds)."""
+    with np.errstate(invalid="ignore"):
+        R = T[:, :3, :3]
+        ortho = np.all(np.isclose(np.einsum("kji,kjl->kil", R, R), np.eye(3), atol=1e-5), axis=(1, 2))
+        bottom = np.all(np.isclose(T[:, 3], [0.0, 0.0, 0.0, 1.0], atol=1e-9), axis=1)
+        return np.all(np.isfinite(T), axis=(1, 2)) & ortho & ~(np.linalg.det(R) < 0) & bottom
+
+
 @jax.tree_util.register_pytree_node_class
 class HandGeometry:
     """Link lengths and base transforms of a 24-DoF hand.
@@ -140,8 +151,9 @@ class HandGeometry:
                     raise ValueError(f"link lengths of the {finger} must be positive and finite (metres), got {L}")
                 if np.any(L > 0.5):
                     raise ValueError(f"link lengths of the {finger} look like millimetres, not metres: {L}")
-            for finger, T in zip(FINGERS, bs):
-                _check_rigid(T, f"base transform of the {finger}")
+            for finger, T, ok in zip(FINGERS, bs, _rigid(bs)):
+                if not ok:  # the message names what is wrong
+                    _check_rigid(T, f"base transform of the {finger}")
         self.thumb_lengths = jnp.asarray(thumb_lengths)
         self.finger_lengths = jnp.asarray(finger_lengths)
         self.bases = jnp.asarray(bases)

@@ -94,3 +94,40 @@ def test_hand_size_validation():
         HandGeometry.from_hand_size(190, 85)
     with pytest.raises(ValueError, match="positive"):
         HandGeometry.from_hand_size(-0.1, 0.08)
+
+
+def test_the_bases_check_at_once_rejects_what_the_single_check_rejects():
+    """``_rigid`` (the constructor's five bases at once) against ``_check_rigid`` (one
+    transform, the messages), on bases perturbed around both tolerances, NaN and a
+    reflection; and the constructor raises the single check's message for a bad one."""
+    from jaxhand._geometry import _check_rigid, _rigid
+
+    good = np.asarray(HandGeometry.default().bases)
+    rng = np.random.default_rng(5)
+    kinds_seen = {True: 0, False: 0}
+    for _ in range(600):
+        T = good.copy()
+        k, kind = rng.integers(5), rng.integers(4)
+        if kind == 0:  # the rotation, around the 1e-5 orthonormality tolerance
+            T[k, rng.integers(3), rng.integers(3)] += rng.normal(0.0, 10 ** rng.uniform(-8, -3))
+        elif kind == 1:  # the bottom row, around its 1e-9
+            T[k, 3, rng.integers(4)] += rng.normal(0.0, 10 ** rng.uniform(-11, -7))
+        elif kind == 2:
+            T[k, rng.integers(4), rng.integers(4)] = np.nan
+        else:
+            T[k, :3, :3] = T[k, :3, :3] @ np.diag([1.0, 1.0, -1.0])
+        single = []
+        for t in T:
+            try:
+                _check_rigid(t, "base")
+                single.append(True)
+            except ValueError:
+                single.append(False)
+        assert list(_rigid(T)) == single
+        kinds_seen[all(single)] += 1
+    assert min(kinds_seen.values()) > 50  # both outcomes were exercised
+    bad = good.copy()
+    bad[2, 3, 0] = 0.5
+    g = HandGeometry.default()
+    with pytest.raises(ValueError, match="base transform of the middle must have bottom row"):
+        HandGeometry(g.thumb_lengths, g.finger_lengths, bad)
