@@ -5,12 +5,14 @@ from 10,000 frames of markers, with glove sensor gains 60-80 parameters): the pr
 ``_lm.solve_arrow``'s with every parameter shared and no blocks, so its damping,
 acceptance and stopping are those of ``solve_ik`` and ``solve_keypoints``. Each step
 takes the Jacobian forward-mode (one JVP per parameter, vectorised: few parameters, many
-rows) and solves the damped normal equations by one Cholesky of ``n x n``.
+rows) and solves the damped normal equations by one Cholesky of ``n x n``; each trial
+point is evaluated with its Jacobian, which the next step uses if the point is kept (one
+copy of the model in the compiled program).
 
 Why not optimistix's LM, which the calibration used before: its program (linearise,
 transpose, materialise ``J^T J`` through lineax inside its loop) took 2.5-3.5 s to trace
 and compile for the 10,000-frame calibration on 2 cores; this one, the same fit to
-1e-12 relative, about 1.5 s less (docs/benchmarks.md).
+1e-12 relative, 1.5-2 s less (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -65,24 +67,23 @@ def least_squares(residuals: Callable, x0: Float[Array, " n"], args=None, *, max
     if x0.ndim != 1:
         raise ValueError(f"least_squares: x0 must be a vector (n,), got shape {x0.shape}")
     n = x0.shape[0]
-    # solve_arrow sees a batch of one, last; the arguments stay as they are, closed over
+    # solve_arrow sees a batch of one, last; the arguments stay as they are, closed over.
+    # Each trial point is evaluated with its Jacobian (ArrowProblem.evaluate): one copy of
+    # the model in the program, and the Jacobian at the answer comes out of the loop
 
-    def normal_equations(s, _blocks, _data):
+    def evaluate(s, _data):
         x = s[:, 0]
         r = residuals(x, args)
         J = jax.jacfwd(residuals)(x, args)
-        return (J.T @ r)[:, None], (J.T @ J)[..., None], []
+        aux = (r[:, None], J[..., None]) if jacobian else ()
+        return (0.5 * (r @ r))[None], (J.T @ r)[:, None], (J.T @ J)[..., None], aux
 
-    def cost(s, _blocks, _data):
-        r = residuals(s[:, 0], args)
-        return (0.5 * (r @ r))[None]
-
-    prob = ArrowProblem(normal_equations, cost, lambda s, ds: s + ds, n, ())
+    prob = ArrowProblem(None, None, lambda s, ds: s + ds, n, (), evaluate=evaluate)
     sol = solve_arrow(prob, x0[None], (), (), (), (), max_steps=max_steps, ftol=ftol, gtol=gtol, damping=damping)
-    value = sol.shared[0]
     # a start whose cost is not finite: no step is ever kept, and the answer is no answer
     result = jnp.where(jnp.isfinite(sol.cost[0]), sol.result[0], INVALID_INPUT).astype(jnp.int32)
-    out = LeastSquaresSolution(value, result, sol.iterations[0], sol.cost[0], sol.gradient_cosine[0])
+    out = LeastSquaresSolution(sol.shared[0], result, sol.iterations[0], sol.cost[0], sol.gradient_cosine[0])
     if jacobian:
-        out = out._replace(residuals=residuals(value, args), jacobian=jax.jacfwd(residuals)(value, args))
+        r, J = sol.aux
+        out = out._replace(residuals=r[0], jacobian=J[0])
     return out

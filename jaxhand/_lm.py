@@ -216,14 +216,22 @@ class ArrowProblem(NamedTuple):
     [(count, N) per group]``, each block's cost with that block alone at its trial value;
     given, ``normal_equations``' groups carry each block's current cost as a fourth part
     ``(g, B, D, cost)``, and ``cost`` is not called.
+    ``evaluate`` (optional, no blocks): ``(s, data) -> (cost, g_s, A, aux)``, the cost and
+    the normal equations at one point together (``aux``: a pytree, batch last, that the
+    solution carries at its answer, e.g. the residuals and Jacobian); given, each trial
+    point is evaluated with its derivatives, kept for the next step if accepted, and
+    ``normal_equations`` and ``cost`` are not called. The program then holds one copy of
+    the model (not the cost's and the derivatives'): a dense fit of 10,000 frames
+    compiled in 0.5 s instead of 0.9 s. A rejected trial costs a Jacobian, not a cost.
     """
 
-    normal_equations: Callable
+    normal_equations: Callable | None
     cost: Callable | None
     retract: Callable
     n_shared: int
     groups: tuple
     trial_costs: Callable | None = None
+    evaluate: Callable | None = None
 
 
 class LMSolution(NamedTuple):
@@ -234,7 +242,8 @@ class LMSolution(NamedTuple):
     by its own tolerance), ``gradient_cosine`` (largest cosine between the residual and a free Jacobian
     column: 0 at a stationary point; the last iterate's before its step), and
     block-Jacobi only, ``block_cosine`` (per group ``(N, count)``, each block's cosine at
-    the final iterate; ``None`` otherwise)."""
+    the final iterate; ``None`` otherwise); with ``ArrowProblem.evaluate``, ``aux`` at
+    the answer (batch first)."""
 
     shared: jax.Array
     blocks: tuple
@@ -243,6 +252,7 @@ class LMSolution(NamedTuple):
     result: jax.Array
     gradient_cosine: jax.Array
     block_cosine: tuple | None = None
+    aux: object = None
 
 
 def _normal_equations(prob, s, blocks, data, lower, upper):
@@ -344,6 +354,9 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
     per_block = prob.trial_costs is not None
     if per_block and prob.n_shared:
         raise ValueError("block-Jacobi steps need a problem without shared parameters")
+    at_trial = prob.evaluate is not None
+    if at_trial and (prob.groups or per_block):
+        raise ValueError("derivatives at the trial point (evaluate) need a problem without blocks")
     dtype = jnp.result_type(s0)
     f32 = dtype == jnp.float32
     # a step that lowers the cost by less than ftol of it ends the run (fits of real data
@@ -414,8 +427,37 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
         done = done | small | (cosine <= gtol) | (mu >= damping.ceiling)
         return (s, blocks, mu, cost, it + 1, done, n_acc + take.astype(jnp.int32), keep(active, cosine, cos_prev))
 
+    def body_at_trial(st):  # ArrowProblem.evaluate: the point's derivatives are carried
+        s, mu, cost, it, done, n_acc, cos_prev, (g_s, A, aux) = st
+        start = it == 0  # the first pass evaluates the start itself (one evaluate in the program)
+        active = ~done
+        cosine = jnp.where(start, jnp.inf, _gradient_cosine(g_s, A, [], cost))
+        ds, _ = _step(g_s, A, [], mu, [], damping.eps, it >= 0)
+        s_try = jnp.where(start, s, prob.retract(s, ds))
+        cost_try, *ev_try = prob.evaluate(s_try, d)
+        accept = jnp.isfinite(cost_try) & ((cost_try < cost) | start)
+        small = accept & (cost - cost_try <= ftol * cost) & ~start
+        take = active & accept
+        s = keep(take, s_try, s)
+        ev = jax.tree_util.tree_map(lambda a, b: keep(take, a, b), tuple(ev_try), (g_s, A, aux))
+        mu = jnp.where(start, mu, keep(active, damped(accept, mu), mu))
+        cost = keep(take, cost_try, cost)
+        done = done | ((small | (cosine <= gtol) | (mu >= damping.ceiling)) & ~start)
+        return (s, mu, cost, it + 1, done, n_acc + (take & ~start).astype(jnp.int32), keep(active, cosine, cos_prev), ev)
+
     mu0 = jnp.full((n,), damping.initial, dtype)
     cos0 = jnp.full((n,), jnp.inf, dtype)
+    if at_trial:
+        shapes = jax.eval_shape(prob.evaluate, s, d)[1:]
+        ev0 = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), tuple(shapes))
+        st0 = (s, mu0, jnp.full((n,), jnp.inf, dtype), jnp.asarray(0, jnp.int32), jnp.zeros((n,), bool),
+               jnp.zeros((n,), jnp.int32), cos0, ev0)
+        # max_steps steps after the start's evaluation
+        s, mu, cost, it, done, n_acc, cosine, (_g, _A, aux) = jax.lax.while_loop(
+            lambda st: (st[3] <= max_steps) & jnp.any(~st[4]), body_at_trial, st0)
+        ok = done & ((cosine <= 1e3 * gtol) | (cost <= 0))
+        return LMSolution(jnp.moveaxis(s, -1, 0), (), cost, n_acc, jnp.where(ok, SUCCESS, MAX_STEPS).astype(jnp.int32),
+                          cosine, aux=jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), aux))
     if per_block:  # the cost and cosines are the loop's last evaluation (its final pass)
         mu0 = tuple(jnp.full((count, n), damping.initial, dtype) for count, _size in prob.groups)
         cost0 = jnp.zeros((n,), dtype)
