@@ -11,10 +11,11 @@ marker (mocap) frame and the wrist frame, and, from raw glove counts, each senso
 * a measured hand length (wrist crease to middle fingertip) with its uncertainty;
 * anthropometric priors from hand length and breadth (Buchholz fractions, ``prior_sd``).
 
-Solved with jaxhand's Levenberg-Marquardt (``jaxhand.least_squares``, the core of
-``solve_ik``) (or, ``method="lbfgsb"``, jaxopt's bounded L-BFGS-B, which keeps every length within ``bounds`` times its start). Standard errors
-and correlations come from the Jacobian at the optimum; parameters the data cannot
-determine are named, not given a number.
+Solved with jaxhand's Levenberg-Marquardt (``jaxhand.least_squares``, on the core of
+``solve_ik``), or with ``method="lbfgsb"`` jaxopt's bounded L-BFGS-B, which keeps every
+length within ``bounds`` times its start. Standard errors and correlations come from the
+Jacobian at the optimum; parameters the data cannot determine are named, not given a
+number.
 """
 
 from __future__ import annotations
@@ -541,9 +542,9 @@ def _lm_program(residuals, max_steps: int, with_jacobian: bool):
     fits reuse it) and compiled with jaxhand's options (``jaxhand.jit``).
     ``with_jacobian``: also the residuals and their Jacobian at the answer (the
     covariance's), in the same program rather than a second one compiled after it.
-    optimistix's LM, used before, built a program that took 2.5-3.5 s to trace and compile
+    optimistix's LM, used before, built a program that took 1.5-2.5 s to trace and compile
     for 10,000 frames on 2 cores (its linearise-transpose-materialise step); this one
-    gives the same lengths to 1e-12 relative in about 1.5 s less (docs/benchmarks.md)."""
+    takes 0.6-0.8 s and gives the same lengths to 3e-13 relative (docs/benchmarks.md)."""
 
     def run(start, args):
         # float64: stop on stationarity to 1e-10 (a cosine), not on the cost's decrease:

@@ -10,9 +10,9 @@ point is evaluated with its Jacobian, which the next step uses if the point is k
 copy of the model in the compiled program).
 
 Why not optimistix's LM, which the calibration used before: its program (linearise,
-transpose, materialise ``J^T J`` through lineax inside its loop) took 2.5-3.5 s to trace
+transpose, materialise ``J^T J`` through lineax inside its loop) took 1.5-2.5 s to trace
 and compile for the 10,000-frame calibration on 2 cores; this one, the same fit to
-1e-12 relative, 1.5-2 s less (docs/benchmarks.md).
+3e-13 relative, 0.6-0.8 s (docs/benchmarks.md).
 """
 
 from __future__ import annotations
