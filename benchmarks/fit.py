@@ -32,32 +32,35 @@ def table20():
     return CouplingTable([*coupling_table("circular"), *extra], "circular+5")
 
 
-_DEFAULT_CALIBRATION = """
-import time, warnings
-import jax
-jax.config.update("jax_enable_x64", True)
-import data_synth, fitting
-user = data_synth.sample_users(1, 3)[0]
-rec = data_synth.grasp_recording(user.geometry, "free", 10_000, seed=1)
-m, _ = data_synth.marker_positions(user.geometry, rec.q, seed=2)
-with warnings.catch_warnings():
-    warnings.simplefilter("ignore")
-    t = time.perf_counter()
-    fitting.calibrate_geometry(rec.q, markers=m)
-    first = time.perf_counter() - t
-    t = time.perf_counter()
-    fitting.calibrate_geometry(rec.q, markers=m)
-    print(first, time.perf_counter() - t)
-"""
+def marker_recording():
+    """The calibration benchmarks' person and 10,000 frames of fingertip markers."""
+    user = data_synth.sample_users(1, 3)[0]
+    rec = data_synth.grasp_recording(user.geometry, "free", 10_000, seed=1)
+    m, _ = data_synth.marker_positions(user.geometry, rec.q, seed=2)
+    return user, rec, m
+
+
+def timed_calibrations(q, markers, **kwargs):
+    """``calibrate_geometry`` twice: ``(first s, again s, the second fit)``."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        t = time.perf_counter()
+        fitting.calibrate_geometry(q, markers=markers, **kwargs)
+        first = time.perf_counter() - t
+        t = time.perf_counter()
+        f = fitting.calibrate_geometry(q, markers=markers, **kwargs)
+        return first, time.perf_counter() - t, f
 
 
 def _default_calibration_in_a_fresh_process():
     """``calibrate_geometry`` with its defaults (no ``initial``: ``sized_to_markers``
-    first), first call and again, in a new process (this one has compiled the fit)."""
+    first), first call and again, in a new process (this one has compiled the fit): this
+    script with ``--default-calibration``."""
     import subprocess
     import sys
 
-    out = subprocess.run([sys.executable, "-c", _DEFAULT_CALIBRATION], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, __file__, "--default-calibration"], capture_output=True, text=True,
+                         check=True)
     first, again = map(float, out.stdout.split()[-2:])
     return first, again
 
@@ -65,19 +68,16 @@ def _default_calibration_in_a_fresh_process():
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--json", help="also write the figures here (benchmarks/run.py)")
+    ap.add_argument("--default-calibration", action="store_true",
+                    help="only time calibrate_geometry without a starting hand, printing first and again (s)")
     args = ap.parse_args(argv)
-    user = data_synth.sample_users(1, 3)[0]
-    rec = data_synth.grasp_recording(user.geometry, "free", 10_000, seed=1)
-    m, _ = data_synth.marker_positions(user.geometry, rec.q, seed=2)
+    user, rec, m = marker_recording()
+    if args.default_calibration:
+        first, again, _ = timed_calibrations(rec.q, m)
+        print(first, again)
+        return
     init = jaxhand.HandGeometry.from_hand_size(user.hand_length, user.hand_breadth, user.side)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        t = time.perf_counter()
-        fitting.calibrate_geometry(rec.q, markers=m, initial=init)
-        first = time.perf_counter() - t
-        t = time.perf_counter()
-        f = fitting.calibrate_geometry(rec.q, markers=m, initial=init)
-        again = time.perf_counter() - t
+    first, again, f = timed_calibrations(rec.q, m, initial=init)
     first_default, again_default = _default_calibration_in_a_fresh_process()
     from scipy.optimize import least_squares
     import sys
