@@ -378,6 +378,21 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
         return jnp.where(accept, jnp.maximum(mu / damping.decrease, damping.floor),
                          jnp.minimum(mu * damping.increase, damping.ceiling))
 
+    def judged(cost, cost_try, mu, done, cosine, start=None):
+        """A trial's verdict per element, ``(take, mu, cost, done)``: kept if finite and
+        lower; the damping eased or raised; done on a small decrease, stationarity or the
+        damping's ceiling. ``start`` (the evaluate mode's first pass) takes the start as
+        it is and judges nothing."""
+        active = ~done
+        better = cost_try < cost if start is None else (cost_try < cost) | start
+        accept = jnp.isfinite(cost_try) & better
+        small = accept & (cost - cost_try <= ftol * cost)
+        mu_next = keep(active, damped(accept, mu), mu)
+        stop = small | (cosine <= gtol) | (mu_next >= damping.ceiling)
+        if start is not None:
+            mu_next, stop = jnp.where(start, mu, mu_next), stop & ~start
+        return active & accept, mu_next, keep(active & accept, cost_try, cost), done | stop
+
     def cond(st):
         if per_block:  # max_steps steps, then a pass that only evaluates where they ended
             return st[4] <= max_steps
@@ -417,14 +432,9 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
         s_try = prob.retract(s, ds)
         b_try = tuple(jnp.clip(x + dxk, lo, hi) for x, dxk, lo, hi in zip(blocks, dx, lower, upper))
         cost_try = computed_once(it >= 0, prob.cost, s_try, b_try, d)
-        accept = jnp.isfinite(cost_try) & (cost_try < cost)
-        small = accept & (cost - cost_try <= ftol * cost)
-        take = active & accept
+        take, mu, cost, done = judged(cost, cost_try, mu, done, cosine)
         s = keep(take, s_try, s)
         blocks = tuple(keep(take, a, b) for a, b in zip(b_try, blocks))
-        mu = keep(active, damped(accept, mu), mu)
-        cost = keep(take, cost_try, cost)
-        done = done | small | (cosine <= gtol) | (mu >= damping.ceiling)
         return (s, blocks, mu, cost, it + 1, done, n_acc + take.astype(jnp.int32), keep(active, cosine, cos_prev))
 
     def body_at_trial(st):  # ArrowProblem.evaluate: the point's derivatives are carried
@@ -435,14 +445,9 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
         ds, _ = _step(g_s, A, [], mu, [], damping.eps, it >= 0)
         s_try = jnp.where(start, s, prob.retract(s, ds))
         cost_try, *ev_try = prob.evaluate(s_try, d)
-        accept = jnp.isfinite(cost_try) & ((cost_try < cost) | start)
-        small = accept & (cost - cost_try <= ftol * cost) & ~start
-        take = active & accept
+        take, mu, cost, done = judged(cost, cost_try, mu, done, cosine, start)
         s = keep(take, s_try, s)
         ev = jax.tree_util.tree_map(lambda a, b: keep(take, a, b), tuple(ev_try), (g_s, A, aux))
-        mu = jnp.where(start, mu, keep(active, damped(accept, mu), mu))
-        cost = keep(take, cost_try, cost)
-        done = done | ((small | (cosine <= gtol) | (mu >= damping.ceiling)) & ~start)
         return (s, mu, cost, it + 1, done, n_acc + (take & ~start).astype(jnp.int32), keep(active, cosine, cos_prev), ev)
 
     mu0 = jnp.full((n,), damping.initial, dtype)
