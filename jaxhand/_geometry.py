@@ -65,32 +65,75 @@ _THUMB_PALMAR_DEG = 35.0
 
 def _across_palm_normal(x):
     """The unit component of the palm normal (the wrist frame's ``y``) perpendicular to
-    the unit vector ``x``: the second axis of a base frame whose ``x`` is ``x``."""
+    the unit vectors ``x (..., 3)``: the second axis of a base frame whose ``x`` is ``x``."""
     palm = np.array([0.0, 1.0, 0.0])
-    h = palm - x * (x @ palm)
-    return h / np.linalg.norm(h)
+    h = palm - x * (x @ palm)[..., None]
+    return h / np.linalg.norm(h, axis=-1, keepdims=True)
 
 
-def _frame(x, y, z, origin):
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, origin
+def _frames(x, y, z, origin):
+    """Transforms ``(..., 4, 4)`` with axes ``x, y, z`` at ``origin``, each ``(..., 3)``."""
+    shape = np.broadcast_shapes(x.shape, y.shape, z.shape, np.shape(origin))[:-1]
+    T = np.zeros(shape + (4, 4))
+    T[..., :3, 0], T[..., :3, 1], T[..., :3, 2], T[..., :3, 3] = x, y, z, origin
+    T[..., 3, 3] = 1.0
     return T
 
 
-def _finger_base(origin, direction):
-    d = np.asarray(direction, float)
-    d /= np.linalg.norm(d)
+def _finger_bases(origin, direction):
+    """Index..little base frames ``(..., 4, 4)``: ``x`` along the metacarpal ``direction``,
+    ``y`` palmar, at ``origin`` (both ``(..., 3)``)."""
+    d = direction / np.linalg.norm(direction, axis=-1, keepdims=True)
     y = _across_palm_normal(d)
-    return _frame(d, y, np.cross(d, y), origin)
+    return _frames(d, y, np.cross(d, y), origin)
 
 
-def _thumb_base(origin):
+def _thumb_bases(origin):
+    """Thumb base frames ``(..., 4, 4)`` at ``origin (..., 3)``: the same rotation for
+    every hand size."""
     a, b = np.radians(_THUMB_SPLAY_DEG), np.radians(_THUMB_PALMAR_DEG)
     x = np.array([np.cos(a) * np.cos(b), np.sin(b), np.sin(a) * np.cos(b)])
     # z is palmar-ish (perpendicular to x, in the plane of x and the palm normal), so
     # that positive TMC flexion moves the thumb towards the palm.
     z = _across_palm_normal(x)
-    return _frame(x, np.cross(z, x), z, origin)
+    return _frames(x, np.cross(z, x), z, origin)
+
+
+def _hand_size_leaves(HL, HB, side):
+    """The anthropometric hands of lengths ``HL`` and breadths ``HB`` (``(C,)``, metres,
+    checked by the caller): thumb ``(C, 3)``, fingers ``(C, 4, 4)``, bases ``(C, 5, 4,
+    4)``, NumPy. One code for one hand and for a search over hundreds."""
+    zero = np.zeros_like(HL)
+    thumb = np.array(_PHALANX_FRACTIONS["thumb"]) * HL[:, None]
+    fingers = []
+    bases = [_thumb_bases(np.stack([_THUMB_CMC[0] * HL, zero, _THUMB_CMC[1] * HB], -1))]
+    for f in FINGERS[1:]:
+        along, across = _METACARPAL[f]
+        vec = np.stack([along * HL, zero, across * HB], -1)
+        fingers.append(np.concatenate([np.linalg.norm(vec, axis=-1, keepdims=True),
+                                       np.array(_PHALANX_FRACTIONS[f]) * HL[:, None]], -1))
+        bases.append(_finger_bases(np.stack([_CMC_ROW * HL, zero, _CMC_ACROSS[f] * HB], -1), vec))
+    bases = np.stack(bases, 1)
+    if side == "left":
+        bases = MIRROR @ bases @ MIRROR
+    return thumb, np.stack(fingers, 1), bases
+
+
+def _hand_sizes(length, breadth):
+    """``length``, ``breadth`` as float arrays ``(C,)``, or a ``ValueError``."""
+    length = np.atleast_1d(np.asarray(length, float))
+    breadth = np.atleast_1d(np.asarray(breadth, float))
+    if length.ndim != 1 or length.shape != breadth.shape:
+        raise ValueError(f"hand lengths and breadths must be (C,) each, got shapes {length.shape} and {breadth.shape}")
+    bad = ~(np.isfinite(length) & np.isfinite(breadth)) | (length <= 0) | (breadth <= 0)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"hand length and breadth must be positive, got {length[i]}, {breadth[i]}")
+    big = (length > 0.5) | (breadth > 0.3)
+    if big.any():
+        i = int(np.flatnonzero(big)[0])
+        raise ValueError(f"hand size looks like millimetres, not metres: {length[i]}, {breadth[i]}")
+    return length, breadth
 
 
 def _check_rigid(T, what: str) -> None:
@@ -174,23 +217,17 @@ class HandGeometry:
     @classmethod
     def from_hand_size(cls, length: float, breadth: float, side: Side = "right") -> "HandGeometry":
         """Geometry from hand length (wrist crease to middle tip) and breadth, metres."""
-        length, breadth = float(length), float(breadth)
-        if not (np.isfinite(length) and np.isfinite(breadth)) or length <= 0 or breadth <= 0:
-            raise ValueError(f"hand length and breadth must be positive, got {length}, {breadth}")
-        if length > 0.5 or breadth > 0.3:
-            raise ValueError(f"hand size looks like millimetres, not metres: {length}, {breadth}")
-        HL, HB = length, breadth
-        thumb = np.array(_PHALANX_FRACTIONS["thumb"]) * HL
-        fingers, bases = [], [_thumb_base([_THUMB_CMC[0] * HL, 0.0, _THUMB_CMC[1] * HB])]
-        for f in FINGERS[1:]:
-            along, across = _METACARPAL[f]
-            vec = np.array([along * HL, 0.0, across * HB])
-            fingers.append([np.linalg.norm(vec), *(np.array(_PHALANX_FRACTIONS[f]) * HL)])
-            bases.append(_finger_base([_CMC_ROW * HL, 0.0, _CMC_ACROSS[f] * HB], vec))
-        bases = np.stack(bases)
-        if side == "left":
-            bases = MIRROR @ bases @ MIRROR
-        return cls(thumb, np.array(fingers), bases, side)
+        thumb, fingers, bases = _hand_size_leaves(*_hand_sizes(float(length), float(breadth)), side)
+        return cls(thumb[0], fingers[0], bases[0], side)  # checks the side (and the rest)
+
+    @classmethod
+    def from_hand_sizes(cls, lengths, breadths, side: Side = "right") -> "HandGeometry":
+        """A batch of ``C`` anthropometric hands (``from_hand_size`` of each length and
+        breadth, ``(C,)`` metres): a geometry whose NumPy leaves carry a leading axis,
+        ``(C, 3)``, ``(C, 4, 4)``, ``(C, 5, 4, 4)``, for ``jax.vmap`` or NumPy over
+        candidate hands (a hand-size search). Built at once (one hand at a time, with
+        its checks, costs about 0.5 ms); valid by construction, so not checked again."""
+        return cls.from_arrays(*_hand_size_leaves(*_hand_sizes(lengths, breadths), side), side)  # checks the side
 
     @classmethod
     def default(cls, side: Side = "right") -> "HandGeometry":

@@ -25,6 +25,27 @@ def test_from_hand_size_scales_lengths():
     np.testing.assert_allclose(np.asarray(b.lengths("index"))[1:] / np.asarray(a.lengths("index"))[1:], 0.20 / 0.18)
 
 
+def test_from_hand_sizes_is_from_hand_size_of_each_hand():
+    """The batch builder (a hand-size search's) gives each hand's ``from_hand_size``
+    leaves bit for bit, and refuses what ``from_hand_size`` refuses."""
+    lengths, breadths = np.array([0.12, 0.1893, 0.2011, 0.26]), np.array([0.06, 0.085, 0.0917, 0.115])
+    for side in ("right", "left"):
+        batch = HandGeometry.from_hand_sizes(lengths, breadths, side)
+        assert batch.side == side and batch.bases.shape == (4, 5, 4, 4) and batch.thumb_lengths.shape == (4, 3)
+        for i, (L, B) in enumerate(zip(lengths, breadths)):
+            one = HandGeometry.from_hand_size(L, B, side)
+            for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(batch)):
+                np.testing.assert_array_equal(np.asarray(a), b[i])
+    with pytest.raises(ValueError, match="millimetres"):
+        HandGeometry.from_hand_sizes([0.19, 189.0], [0.085, 85.0])
+    with pytest.raises(ValueError, match="positive"):
+        HandGeometry.from_hand_sizes([0.19, np.nan], [0.085, 0.085])
+    with pytest.raises(ValueError, match=r"\(C,\)"):
+        HandGeometry.from_hand_sizes([0.19, 0.2], [0.085])
+    with pytest.raises(ValueError, match="side"):
+        HandGeometry.from_hand_sizes([0.19], [0.085], "both")
+
+
 def test_from_lengths_roundtrip_and_bases():
     lengths = {"thumb": [0.045, 0.015, 0.01], "index": [0.045, 0.037, 0.03, 0.015], "middle": [0.048, 0.04, 0.035, 0.017],
                "ring": [0.045, 0.037, 0.03, 0.015], "little": [0.04, 0.027, 0.025, 0.01]}
