@@ -165,21 +165,23 @@ def sized_to_markers(postures, markers, side: Side = "right", *, rigid: bool = F
         raise ValueError("fewer than 10 fingertip marker observations: too few to size a hand")
     pick = np.unique(np.linspace(0, len(q) - 1, min(len(q), max_frames)).astype(int))
     q, m = q[pick], m[pick]
-    ok = np.all(np.isfinite(m), -1)
-    target = m[ok]
+    ok = np.all(np.isfinite(m), -1).T  # (5, N): the candidates' fingertips come finger by finger
+    target = np.swapaxes(m, 0, 1)[ok]
+    u = _link_vectors(q, side)
 
     def cost(sizes):
-        leaves = [np.stack(x) for x in zip(*(_hand_size_leaves(float(L), float(B), side) for L, B in sizes))]
-        tips = _candidate_tips(leaves, q, side)[:, ok]
-        x = target
+        sizes = np.asarray(sizes)
+        tips = _candidate_tips(HandGeometry.from_hand_sizes(sizes[:, 0], sizes[:, 1], side), u)[ok]  # (P, C, 3)
+        x = target[:, None]
         if rigid:  # Kabsch per candidate: the markers' best rigid map onto the fingertips
-            tc, mc = tips.mean(1, keepdims=True), target.mean(0)
-            U, _, Vt = np.linalg.svd(np.einsum("pi,cpj->cij", target - mc, tips - tc))
+            tc, mc = tips.mean(0), target.mean(0)
+            U, _, Vt = np.linalg.svd(np.einsum("pi,pcj->cij", target - mc, tips - tc))
             D = np.ones((len(sizes), 3))
             D[:, 2] = np.sign(np.linalg.det(U @ Vt))
             R = np.swapaxes(Vt, 1, 2) @ (D[:, :, None] * np.swapaxes(U, 1, 2))
-            x = np.einsum("cij,pj->cpi", R, target - mc) + tc
-        return np.sum((tips - x) ** 2, axis=(-1, -2))
+            x = np.einsum("cij,pj->pci", R, target - mc) + tc
+        d = tips - x
+        return np.einsum("pci,pci->c", d, d)
 
     grid = [(L, B) for L in np.arange(0.120, 0.2601, 0.005) for B in np.arange(0.060, 0.1151, 0.005)]
     L0, B0 = grid[int(np.argmin(cost(grid)))]
@@ -187,38 +189,48 @@ def sized_to_markers(postures, markers, side: Side = "right", *, rigid: bool = F
     return HandGeometry.from_hand_size(*fine[int(np.argmin(cost(fine)))], side)
 
 
-@functools.lru_cache(maxsize=4096)
-def _hand_size_leaves(length: float, breadth: float, side: str):
-    """``HandGeometry.from_hand_size``'s arrays (NumPy), kept: the sizing grid is the same
-    on every call, and building (and checking) a geometry costs about 1 ms."""
-    g = HandGeometry.from_hand_size(length, breadth, side)
-    return tuple(np.asarray(x) for x in (g.thumb_lengths, g.finger_lengths, g.bases))
+# each link of the probe hands (metres) whose fingertips give the links' vectors
+_PROBE_LENGTH = 0.05
 
 
-# candidate hands per program call: one compiled program serves the coarse grid (348
-# hands, three calls) and the fine one (81, one call), padded
-_CANDIDATES = 128
+def _link_vectors(q, side):
+    """``(N, 5, 4, 3)``: at each posture of ``q (N, 24)``, each finger's fingertip
+    displacement per metre of each of its links, the finger's base at the wrist (a left
+    hand's mirrored; the thumb's fourth, which it lacks, zero). A fingertip is linear in
+    its finger's lengths: ``tip = t + R sum_k L_k u_k`` for a base ``(R, t)``.
+
+    From ``fingertip_positions`` of five probe hands with identity bases, every link
+    ``_PROBE_LENGTH`` long, then each link index in turn twice as long: one compiled
+    program of one hand, where evaluating hundreds of candidate hands through the
+    kinematics (a vmapped program) took 0.45 s to compile."""
+    eye = np.broadcast_to(np.eye(4), (5, 4, 4))
+
+    def tips(thumb, fingers):
+        return np.asarray(fingertip_positions(HandGeometry(thumb, fingers, eye, side), q))
+
+    ell = _PROBE_LENGTH
+    start = tips(np.full(3, ell), np.full((4, 4), ell))
+    u = []
+    for k in range(4):
+        thumb, fingers = np.full(3, ell), np.full((4, 4), ell)
+        thumb[k:k + 1] *= 2.0  # none for k = 3: the thumb has three links
+        fingers[:, k] *= 2.0
+        u.append((tips(thumb, fingers) - start) / ell)
+    return np.stack(u, -2)
 
 
-@functools.lru_cache(maxsize=8)
-def _candidate_tips_program(side: str):
-    return jit(jax.vmap(lambda thumb, fingers, bases, q: _positions(thumb, fingers, bases, q, side), (0, 0, 0, None)))
-
-
-def _candidate_tips(leaves, q, side):
-    """Fingertips ``(C, N, 5, 3)`` of ``C`` candidate hands (``leaves``: stacked thumb,
-    finger lengths and bases, NumPy) at postures ``q (N, 24)``, NumPy; compiled once per
-    side and frame count (op by op under an eager vmap, the sizing search took 1.6 s of
-    a first calibration's 3.3)."""
-    program = _candidate_tips_program(side)
-    c = len(leaves[0])
-    out = []
-    for start in range(0, c, _CANDIDATES):
-        chunk = [x[start:start + _CANDIDATES] for x in leaves]
-        k = len(chunk[0])
-        chunk = [np.concatenate([x, np.repeat(x[-1:], _CANDIDATES - k, 0)]) for x in chunk]  # padded with the last
-        out.append(np.asarray(program(*chunk, q))[:k])
-    return np.concatenate(out)
+def _candidate_tips(hands: HandGeometry, u):
+    """Fingertips ``(5, N, C, 3)`` (finger, posture, candidate, xyz) of ``C`` candidate
+    hands (``HandGeometry.from_hand_sizes``) from the link vectors ``u (N, 5, 4, 3)``
+    (``_link_vectors``): per finger one matrix product of ``u``'s rows and the
+    candidates' rotated lengths ``L_k R``."""
+    thumb, fingers, bases = hands.thumb_lengths, hands.finger_lengths, hands.bases
+    c, n = len(bases), len(u)
+    lengths = np.concatenate([np.pad(thumb, ((0, 0), (0, 1)))[:, None], fingers], 1)  # (C, 5, 4)
+    R, t = bases[:, :, :3, :3], bases[:, :, :3, 3]
+    # M[(k, j), (c, i)] = L[c, k] R[c, i, j], so that tips[:, c, i] = sum_kj u[:, k, j] M[(k, j), (c, i)]
+    return np.stack([(u[:, f].reshape(n, 12) @ np.einsum("ck,cij->kjci", lengths[:, f], R[:, f]).reshape(12, 3 * c))
+                     .reshape(n, c, 3) + t[:, f] for f in range(5)])
 
 
 def _positions(thumb, fingers, bases, q, side):

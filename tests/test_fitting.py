@@ -731,20 +731,21 @@ def test_a_session_calibration_checks_its_outputs_first_and_recovers_the_user(tm
 
 
 def test_the_hand_size_search_evaluates_each_candidate_as_fingertip_positions():
-    """``sized_to_markers``' one compiled program over padded chunks of candidate hands
-    gives each candidate's ``fingertip_positions`` (130 candidates: a full chunk and a
-    padded one), and a second search compiles nothing."""
+    """``sized_to_markers`` evaluates its candidate hands from the fingertips being linear
+    in the link lengths (link vectors from five probe hands, then one matrix product per
+    finger): each candidate's fingertips are its ``fingertip_positions``, on both sides,
+    and a second search compiles nothing."""
     from compile_counter import COMPILES
-    from fitting._geometry_fit import _candidate_tips, _hand_size_leaves
+    from fitting._geometry_fit import _candidate_tips, _link_vectors
 
-    sizes = [(0.15 + 0.0005 * i, 0.07 + 0.0002 * i) for i in range(130)]
+    lengths, breadths = 0.15 + 0.0005 * np.arange(130), 0.07 + 0.0002 * np.arange(130)
     q = np.random.default_rng(2).uniform(-0.2, 0.8, (40, 24))
-    leaves = [np.stack(x) for x in zip(*(_hand_size_leaves(L, B, "left") for L, B in sizes))]
-    tips = _candidate_tips(leaves, q, "left")
-    assert tips.shape == (130, 40, 5, 3)
-    for i in (0, 127, 128, 129):
-        ref = jaxhand.fingertip_positions(HandGeometry.from_hand_size(*sizes[i], "left"), q)
-        np.testing.assert_allclose(tips[i], np.asarray(ref), rtol=0, atol=1e-15)
+    for side in ("left", "right"):
+        tips = _candidate_tips(HandGeometry.from_hand_sizes(lengths, breadths, side), _link_vectors(q, side))
+        assert tips.shape == (5, 40, 130, 3)  # finger, posture, candidate, xyz
+        for i in (0, 77, 129):
+            ref = jaxhand.fingertip_positions(HandGeometry.from_hand_size(lengths[i], breadths[i], side), q)
+            np.testing.assert_allclose(tips[:, :, i].transpose(1, 0, 2), np.asarray(ref), rtol=0, atol=1e-15)
     rec = ds.grasp_recording(HandGeometry.from_hand_size(0.2, 0.09, "left"), "free", 300, seed=3)
     m, _ = ds.marker_positions(HandGeometry.from_hand_size(0.2, 0.09, "left"), rec.q, seed=4)
     first = fitting.sized_to_markers(rec.q, m, "left")
