@@ -239,27 +239,32 @@ def _positions(thumb, fingers, bases, q, side):
         return fingertip_positions(HandGeometry.from_arrays(thumb, fingers, bases, side), q)
 
 
-def _unpack(theta, bases0, fit_bases, fit_marker_frame):
-    """theta -> (thumb, fingers, bases, R, t); sensor parameters, if any, follow and are
-    read by ``_postures_from_raw``. NumPy in, NumPy out (the report: no small eager
-    programs to compile); else JAX (the residuals)."""
+def _split(theta, fit_bases, fit_marker_frame):
+    """theta -> (thumb, fingers, base shifts (5, 3) or None, R, t), metres; sensor
+    parameters, if any, follow and are read by ``_postures_from_raw``. NumPy in, NumPy
+    out (the report: no small eager programs to compile); else JAX (the residuals)."""
     xp = np if isinstance(theta, np.ndarray) else jnp
     thumb = theta[0:3] / 1000.0
     fingers = theta[3:19].reshape(4, 4) / 1000.0
-    bases = xp.asarray(bases0)
-    k = 19
-    if fit_bases:
-        shift = theta[k:k + 15].reshape(5, 3) / 1000.0
-        if xp is np:
-            bases = bases.copy()
-            bases[:, :3, 3] += shift
-        else:
-            bases = bases.at[:, :3, 3].add(shift)
-        k += 15
+    shift = theta[19:34].reshape(5, 3) / 1000.0 if fit_bases else None
+    k = 19 + 15 * fit_bases
     R, t = xp.eye(3, dtype=theta.dtype), xp.zeros(3, dtype=theta.dtype)
     if fit_marker_frame:
         R = _rodrigues(theta[k:k + 3], xp)
         t = theta[k + 3:k + 6] / 1000.0
+    return thumb, fingers, shift, R, t
+
+
+def _unpack(theta, bases0, fit_bases, fit_marker_frame):
+    """theta -> (thumb, fingers, bases, R, t): ``_split``'s, the shifts added to the
+    starting bases' translations."""
+    thumb, fingers, shift, R, t = _split(theta, fit_bases, fit_marker_frame)
+    if isinstance(theta, np.ndarray):
+        bases = np.array(bases0)  # a copy
+        if shift is not None:
+            bases[:, :3, 3] += shift
+    else:
+        bases = jnp.asarray(bases0) if shift is None else jnp.asarray(bases0).at[:, :3, 3].add(shift)
     return thumb, fingers, bases, R, t
 
 
@@ -282,23 +287,34 @@ def _residual_function(cfg):
     k0 = _n_geometric(fit_bases, fit_frame)
 
     def residuals(theta, a):
-        thumb, fingers, bases, R, t = _unpack(theta, a["bases0"], fit_bases, fit_frame)
+        thumb, fingers, shift, R, t = _split(theta, fit_bases, fit_frame)
+
+        def tips(q):
+            # a base's shift moves its fingertip alike in every posture: added to the
+            # fingertips of the starting bases, so the kinematics' derivatives are the
+            # lengths' alone (the program then runs as fast as the plain fit's)
+            p = _positions(thumb, fingers, a["bases0"], q, side)
+            return p if shift is None else p + shift[None]
+
         parts = []
         if has_markers:
             q = _postures_from_raw(theta, a, k0, a["raw"]) if fit_sensors else a["q"]
-            p = _positions(thumb, fingers, bases, q, side)
-            p = p @ R.T + t[None, None, :]
+            p = tips(q)
+            if fit_frame:  # R p + t, written out: as a (N, 5, 3) x (3, 3) product its Jacobian
+                # cost twice as much a step (XLA's small matrix products and layouts)
+                p = jnp.stack([p[..., 0] * R[i, 0] + p[..., 1] * R[i, 1] + p[..., 2] * R[i, 2] + t[i]
+                               for i in range(3)], -1)
             parts.append((((p - a["m"]) * 1000.0 / a["marker_sd"]) * a["valid"][..., None]).reshape(-1))
         if has_pinches:
             pin_q = _postures_from_raw(theta, a, k0, a["pin_raw"]) if fit_sensors else a["pin_q"]
-            p = _positions(thumb, fingers, bases, pin_q, side)
+            p = tips(pin_q)
             d = p[:, 0] - p[jnp.arange(p.shape[0]), a["pin_f"]]
             if point_contact:
                 parts.append((d * 1000.0 / a["contact_sd"]).reshape(-1))
             else:
                 parts.append((jnp.sqrt(jnp.sum(d * d, -1)) * 1000.0 - a["contact"]) / a["contact_sd"])
         if has_hl:
-            tip = _positions(thumb, fingers, bases, jnp.zeros((1, 24), theta.dtype), side)[0, 2]
+            tip = tips(jnp.zeros((1, 24), theta.dtype))[0, 2]
             parts.append(jnp.atleast_1d((jnp.sqrt(jnp.sum(tip * tip)) - a["hand_length"]) / a["hand_length_sd"]))
         if has_prior:
             parts.append((theta[:19] - a["prior_L"]) / (a["prior_sd"] * a["prior_L"]))

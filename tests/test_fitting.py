@@ -4,6 +4,7 @@ import sys
 import textwrap
 import warnings
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -72,6 +73,38 @@ def test_marker_frame_and_bases_options():
         warnings.simplefilter("ignore", fitting.IdentifiabilityWarning)
         fb = fitting.calibrate_geometry(rec.q, markers=m, initial=u.geometry, fit_bases=True, fit_marker_frame=True)
     assert fb.undetermined and all(np.isnan(fb.values_mm[n]) for n in fb.undetermined)
+
+
+def test_the_residual_model_is_the_public_kinematics_of_the_fitted_hand():
+    """The calibration's residuals, which add each base's shift to the fingertips of the
+    starting bases (and map them into the marker frame), are those of the hand with the
+    shifted bases through ``fingertip_positions``: markers, pinch contacts and the hand
+    length, at a parameter vector away from the start."""
+    from fitting._geometry_fit import _build_problem, _check_inputs, _unpack
+
+    u = ds.sample_users(1, 5)[0]
+    rec = ds.grasp_recording(u.geometry, "free", 300, seed=5)
+    m, _ = ds.marker_positions(u.geometry, rec.q, seed=6)
+    pinches = np.where(np.arange(300) % 5 == 0, 1 + np.arange(300) % 4, -1)  # labels only: the model's contacts
+    data = _check_inputs(rec.q, m, u.geometry, pinches, u.hand_length, False, None, None, False, 5.0, 3.0)
+    problem = _build_problem(*data, markers=m, initial=u.geometry, hand_length=u.hand_length, hand_length_sd=0.003,
+                             hand_breadth=None, anthropometric_prior=False, prior_sd=0.04, marker_sd_mm=1.0,
+                             contact_mm=15.0, contact_sd_mm=0.5, fit_bases=True, fit_marker_frame=True,
+                             fit_sensors=False, sensor_prior_pct=5.0, sensor_prior_counts=3.0)
+    theta = problem.theta0 + np.random.default_rng(0).normal(0, 1.0, len(problem.theta0))  # mm; the rotation in rad
+    r = np.asarray(jax.jit(problem.residuals)(theta, problem.args))
+    thumb, fingers, bases, R, t = _unpack(theta, np.asarray(u.geometry.bases), True, True)
+    hand = HandGeometry(thumb, fingers, bases, u.side)
+    tips = np.asarray(jaxhand.fingertip_positions(hand, rec.q)) @ R.T + t
+    valid = np.all(np.isfinite(m), -1)
+    expect = np.where(valid[..., None], (tips - np.nan_to_num(m)) * 1000.0, 0.0).ravel()  # marker_sd 1 mm
+    np.testing.assert_allclose(r[:expect.size], expect, rtol=0, atol=1e-9)
+    pin = pinches >= 0
+    p = np.asarray(jaxhand.fingertip_positions(hand, rec.q[pin]))
+    gap = np.linalg.norm(p[:, 0] - p[np.arange(pin.sum()), pinches[pin]], axis=-1) * 1000.0
+    np.testing.assert_allclose(r[expect.size:expect.size + pin.sum()], (gap - 15.0) / 0.5, rtol=0, atol=1e-9)
+    tip = np.asarray(jaxhand.fingertip_positions(hand, np.zeros(24)))[2]
+    np.testing.assert_allclose(r[expect.size + pin.sum()], (np.linalg.norm(tip) - u.hand_length) / 0.003, atol=1e-9)
 
 
 def test_pinches_with_measured_hand_length_within_3mm():
