@@ -73,8 +73,8 @@ def least_squares(residuals: Callable, x0: Float[Array, " n"], args=None, *, max
 
     def evaluate(s, _data):
         x = s[:, 0]
-        r = residuals(x, args)
-        J = jax.jacfwd(residuals)(x, args)
+        # the residuals as jacfwd's aux: one copy of the model in the traced program
+        J, r = jax.jacfwd(lambda y: (residuals(y, args),) * 2, has_aux=True)(x)
         aux = (r[:, None], J[..., None]) if jacobian else ()
         return (0.5 * (r @ r))[None], (J.T @ r)[:, None], (J.T @ J)[..., None], aux
 
