@@ -378,6 +378,13 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
         return jnp.where(accept, jnp.maximum(mu / damping.decrease, damping.floor),
                          jnp.minimum(mu * damping.increase, damping.ceiling))
 
+    def first(x):  # the batch back in front
+        return jnp.moveaxis(x, -1, 0)
+
+    def result_code(done, cosine, cost):
+        # the cosine is the last iterate's before its step: a converged run's is small
+        return jnp.where(done & ((cosine <= 1e3 * gtol) | (cost <= 0)), SUCCESS, MAX_STEPS).astype(jnp.int32)
+
     def judged(cost, cost_try, mu, done, cosine, start=None):
         """A trial's verdict per element, ``(take, mu, cost, done)``: kept if finite and
         lower; the damping eased or raised; done on a small decrease, stationarity or the
@@ -460,9 +467,8 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
         # max_steps steps after the start's evaluation
         s, mu, cost, it, done, n_acc, cosine, (_g, _A, aux) = jax.lax.while_loop(
             lambda st: (st[3] <= max_steps) & jnp.any(~st[4]), body_at_trial, st0)
-        ok = done & ((cosine <= 1e3 * gtol) | (cost <= 0))
-        return LMSolution(jnp.moveaxis(s, -1, 0), (), cost, n_acc, jnp.where(ok, SUCCESS, MAX_STEPS).astype(jnp.int32),
-                          cosine, aux=jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), aux))
+        return LMSolution(first(s), (), cost, n_acc, result_code(done, cosine, cost), cosine,
+                          aux=jax.tree_util.tree_map(first, aux))
     if per_block:  # the cost and cosines are the loop's last evaluation (its final pass)
         mu0 = tuple(jnp.full((count, n), damping.initial, dtype) for count, _size in prob.groups)
         cost0 = jnp.zeros((n,), dtype)
@@ -471,15 +477,11 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
         cost0 = prob.cost(s, blocks, d)
     st0 = (s, blocks, mu0, cost0, jnp.asarray(0, jnp.int32), jnp.zeros((n,), bool), jnp.zeros((n,), jnp.int32), cos0)
     s, blocks, mu, cost, it, done, n_acc, cosine = jax.lax.while_loop(cond, body, st0)
-    first = lambda x: jnp.moveaxis(x, -1, 0)  # noqa: E731
     if per_block:  # cosine: each group's block cosines at the final iterate
         return LMSolution(first(s), tuple(first(b) for b in blocks), cost, n_acc,
                           jnp.full((n,), MAX_STEPS, jnp.int32), jnp.max(jnp.concatenate(cosine, 0), 0),
                           tuple(first(c) for c in cosine))
-    # the cosine is the last iterate's before its step: a converged run's is small
-    ok = done & ((cosine <= 1e3 * gtol) | (cost <= 0))
-    return LMSolution(first(s), tuple(first(b) for b in blocks), cost, n_acc,
-                      jnp.where(ok, SUCCESS, MAX_STEPS).astype(jnp.int32), cosine)
+    return LMSolution(first(s), tuple(first(b) for b in blocks), cost, n_acc, result_code(done, cosine, cost), cosine)
 
 
 def cayley(w):
