@@ -1,7 +1,8 @@
 """Fitting speed: link-length calibration on 10,000 frames of markers, and an emcee run of
 32 walkers x 5,000 steps on a 20-relation table with 10,000 frames.
 
-Run: python benchmarks/fit.py [--json PATH]
+Run: python benchmarks/fit.py [--json PATH]; --fresh VARIANT times one calibration variant alone
+(first call, again), as the rows timed in a fresh process do
 Baselines in the same run: scipy.optimize.least_squares on the same calibration problem
 (NumPy residuals), and emcee with a plain NumPy log-probability over all frames.
 """
@@ -40,6 +41,11 @@ def marker_recording():
     return user, rec, m
 
 
+def starting_hand(user):
+    """The benchmarks' starting hand: the person's measured length and breadth."""
+    return jaxhand.HandGeometry.from_hand_size(user.hand_length, user.hand_breadth, user.side)
+
+
 def timed_calibrations(q, markers, **kwargs):
     """``calibrate_geometry`` twice: ``(first s, again s, the second fit)``."""
     with warnings.catch_warnings():
@@ -52,15 +58,30 @@ def timed_calibrations(q, markers, **kwargs):
         return first, time.perf_counter() - t, f
 
 
-def _default_calibration_in_a_fresh_process():
-    """``calibrate_geometry`` with its defaults (no ``initial``: ``sized_to_markers``
-    first), first call and again, in a new process (this one has compiled the fit): this
-    script with ``--default-calibration``."""
+# calibrations timed in a fresh process of their own (this one has compiled the plain
+# fit, whose programs they partly share): option -> what its row says
+FRESH = {
+    "default": "no starting hand, the hand-size search included",
+    "fit_bases": "fit_bases, starting hand given",
+    "fit_marker_frame": "fit_marker_frame, starting hand given",
+}
+
+
+def _fresh_options(variant, user):
+    """``calibrate_geometry``'s options for a ``FRESH`` variant: its defaults, or the
+    person's hand size as the start and the variant's option on."""
+    if variant == "default":
+        return {}
+    return {"initial": starting_hand(user), variant: True}
+
+
+def _calibration_in_a_fresh_process(variant):
+    """First call and again (s) of a ``FRESH`` variant, in a new process: this script with
+    ``--fresh VARIANT``."""
     import subprocess
     import sys
 
-    out = subprocess.run([sys.executable, __file__, "--default-calibration"], capture_output=True, text=True,
-                         check=True)
+    out = subprocess.run([sys.executable, __file__, "--fresh", variant], capture_output=True, text=True, check=True)
     first, again = map(float, out.stdout.split()[-2:])
     return first, again
 
@@ -68,17 +89,17 @@ def _default_calibration_in_a_fresh_process():
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--json", help="also write the figures here (benchmarks/run.py)")
-    ap.add_argument("--default-calibration", action="store_true",
-                    help="only time calibrate_geometry without a starting hand, printing first and again (s)")
+    ap.add_argument("--fresh", choices=sorted(FRESH),
+                    help="only time this calibration variant (first call, again; s) and print both")
     args = ap.parse_args(argv)
     user, rec, m = marker_recording()
-    if args.default_calibration:
-        first, again, _ = timed_calibrations(rec.q, m)
+    if args.fresh:
+        first, again, _ = timed_calibrations(rec.q, m, **_fresh_options(args.fresh, user))
         print(first, again)
         return
-    init = jaxhand.HandGeometry.from_hand_size(user.hand_length, user.hand_breadth, user.side)
+    init = starting_hand(user)
     first, again, f = timed_calibrations(rec.q, m, initial=init)
-    first_default, again_default = _default_calibration_in_a_fresh_process()
+    fresh = {variant: _calibration_in_a_fresh_process(variant) for variant in FRESH}
     from scipy.optimize import least_squares
     import sys
     from pathlib import Path
@@ -99,8 +120,9 @@ def main(argv=None):
     t_sp = time.perf_counter() - t
     print(f"calibrate_geometry, 10,000 frames of markers: {first:.1f} s first call (compile included), "
           f"{again:.2f} s again; scipy least_squares (NumPy FK): {t_sp:.1f} s; residual {f.residual_rms_mm['markers']:.2f} mm")
-    print(f"the same without a starting hand (the default: the hand-size search first), a fresh process: "
-          f"{first_default:.1f} s first call, {again_default:.2f} s again")
+    for variant, (first_v, again_v) in fresh.items():
+        print(f"the same, {FRESH[variant]}, a fresh process: {first_v:.1f} s first call, "
+              f"{again_v:.2f} s again")
 
     t20 = table20()
     table = coupling_table("circular").with_ratios({("index_pip_flex", "index_dip_flex"): 1 / 0.35})
@@ -128,10 +150,10 @@ def main(argv=None):
         figure("calibrate_geometry.float64.1e4", "calibrate_geometry, 10,000 frames of markers (again)", again, "s",
                batch=10_000, dtype="float64", first_s=first, peer="scipy least_squares, NumPy FK", peer_value=t_sp,
                note=f"residual {f.residual_rms_mm['markers']:.2f} mm"),
-        figure("calibrate_geometry.default.float64.1e4",
-               "calibrate_geometry, no starting hand (hand-size search included; again)", again_default, "s",
-               batch=10_000, dtype="float64", first_s=first_default, peer="scipy least_squares, NumPy FK",
-               peer_value=t_sp),
+        *(figure(f"calibrate_geometry.{variant}.float64.1e4", f"calibrate_geometry, {what} (again)", fresh[variant][1], "s",
+                 batch=10_000, dtype="float64", first_s=fresh[variant][0],
+                 **({"peer": "scipy least_squares, NumPy FK", "peer_value": t_sp} if variant == "default" else {}))
+          for variant, what in FRESH.items()),
         figure("sample_couplings.20.1e4", "sample_couplings, 20 relations, 10,000 frames (defaults)", t_mc, "s",
                batch=10_000, dtype="float64", peer="emcee, NumPy log-prob, one 20-parameter ensemble (5,000 steps)",
                peer_value=t_np, success=float(p.converged),
