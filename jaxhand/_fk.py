@@ -269,20 +269,63 @@ def _fingertip_poses_core(thumb_lengths, finger_lengths, bases, q, side):
     return _native_or_closed_form(thumb_lengths, finger_lengths, bases, q, side, positions=False)
 
 
-def _per_posture(core, geometry, q):
+def _per_posture(core, geometry, q, out=None, into=None, tail=()):
     """``core(thumb_lengths, finger_lengths, bases, q, side)`` of angles ``q (*, 24)``, the
-    batch padded to a bucket eagerly (one program per bucket in a stream of sizes)."""
+    batch padded to a bucket eagerly (one program per bucket in a stream of sizes). With
+    ``out`` (an answer's ``(*, *tail)`` buffer), ``into`` (``core`` with ``out`` donated)
+    writes the answer into its memory, at ``q``'s exact shape."""
     leaves = (geometry.thumb_lengths, geometry.finger_lengths, geometry.bases)
-    return call_bucketed(lambda flat: core(*leaves, flat, geometry.side), (q,), ((N_JOINTS,),),
-                         any_traced(q, *leaves))
+    traced = any_traced(q, out, *leaves)
+    if out is not None:
+        _check_out(out, q.shape[:-1] + tail, jax.dtypes.canonicalize_dtype(q.dtype), traced)
+        # under a trace there is no buffer to give: the caller's program owns its memory
+        return core(*leaves, q, geometry.side) if traced else into(*leaves, q, out, geometry.side)
+    return call_bucketed(lambda flat: core(*leaves, flat, geometry.side), (q,), ((N_JOINTS,),), traced)
 
 
-def fingertip_poses(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) -> Float[Array, "*batch 5 4 4"]:
+def _check_out(out, shape, dtype, traced):
+    """``out`` is a JAX array of the answer's ``shape`` and ``dtype`` that can be given
+    (not given to an earlier call already), or an error naming what is wrong."""
+    if not isinstance(out, jax.Array):
+        raise TypeError(f"out must be a JAX array (the answer of an earlier call, or jnp.empty({shape}, "
+                        f"{jnp.dtype(dtype).name})): a NumPy array's memory cannot be given to XLA; got "
+                        f"{type(out).__name__}")
+    if tuple(out.shape) != tuple(shape) or out.dtype != dtype:
+        raise ValueError(f"out must have the answer's shape {tuple(shape)} and dtype {jnp.dtype(dtype).name}, got "
+                         f"{tuple(out.shape)} {out.dtype}")
+    if not traced and out.is_deleted():
+        raise ValueError("out was given to an earlier call already (its memory now holds that call's answer): "
+                         "pass the array that call returned")
+
+
+def _written_into(core):
+    """``core`` as a program that writes its answer into a donated ``out`` of the same
+    shape and dtype (kept although unused, so that XLA can alias it to the answer)."""
+
+    def into(thumb_lengths, finger_lengths, bases, q, out, side):
+        del out  # its buffer becomes the answer's
+        return core(thumb_lengths, finger_lengths, bases, q, side)
+
+    return jit(into, static_argnames=("side",), donate_argnames=("out",), keep_unused=True)
+
+
+_fingertip_poses_into = _written_into(_fingertip_poses_core.__wrapped__)
+
+
+def fingertip_poses(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"], *,
+                    out: Float[Array, "*batch 5 4 4"] | None = None) -> Float[Array, "*batch 5 4 4"]:
     """Pose of each fingertip in the wrist frame.
 
     Args:
         geometry: a ``HandGeometry`` (unbatched; use ``jax.vmap`` for many geometries).
         q: ``(*, 24)`` joint angles, radians, ``JOINT_NAMES`` order; float32 or float64.
+        out: optional ``(*, 5, 4, 4)`` JAX array of the answer's dtype whose memory the
+            answer is written into. It is given away (donated: use the returned array,
+            which occupies its buffer; ``out`` itself is deleted). A loop over batches of
+            one size that passes each answer back as the next ``out`` writes into
+            memory already touched instead of fresh pages: at 1e6 hands in float32 the
+            difference is several times the speed (docs/benchmarks.md). One program per
+            shape (no bucket padding). Under a trace it is only checked.
 
     Returns:
         ``(*, 5, 4, 4)`` homogeneous transforms, fingers in ``FINGERS`` order, metres,
@@ -294,7 +337,7 @@ def fingertip_poses(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) -> 
     """
     check_geometry(geometry)
     q = check_angles(q, host=True)  # NumPy stays NumPy up to the compiled call
-    return _per_posture(_fingertip_poses_core, geometry, q)
+    return _per_posture(_fingertip_poses_core, geometry, q, out, _fingertip_poses_into, (5, 4, 4))
 
 
 def _frames_closed_form(thumb_lengths, finger_lengths, bases, q, side):
@@ -403,10 +446,15 @@ def _positions_core(thumb_lengths, finger_lengths, bases, q, side):
     return _native_or_closed_form(thumb_lengths, finger_lengths, bases, q, side, positions=True)
 
 
-def fingertip_positions(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) -> Float[Array, "*batch 5 3"]:
+_positions_into = _written_into(_positions_core.__wrapped__)
+
+
+def fingertip_positions(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"], *,
+                        out: Float[Array, "*batch 5 3"] | None = None) -> Float[Array, "*batch 5 3"]:
     """``(*, 5, 3)`` fingertip positions in the wrist frame, metres, from ``q (*, 24)``
     radians (the poses' translations; float32 on CPU: the native kernel, as
-    ``fingertip_poses``)."""
+    ``fingertip_poses``). ``out``: a ``(*, 5, 3)`` buffer to write into, given away, as
+    ``fingertip_poses``'."""
     check_geometry(geometry)
     q = check_angles(q, host=True)  # NumPy stays NumPy up to the compiled call
-    return _per_posture(_positions_core, geometry, q)
+    return _per_posture(_positions_core, geometry, q, out, _positions_into, (5, 3))

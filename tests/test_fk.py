@@ -278,3 +278,43 @@ def test_compiles_once_per_shape(geometry, rng):
     for _ in range(3):
         fingertip_poses(geometry, _random_q(rng, 33))
     assert _fingertip_poses_core._cache_size() == n
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_an_answer_written_into_a_given_buffer_is_the_same_and_takes_its_memory(rng, dtype):
+    """``out=``: the answer equals the fresh call's, lies in ``out``'s buffer (donated:
+    ``out`` is deleted), and a loop that gives each answer back compiles one program;
+    batch shapes of any rank, positions too, and the same outcome under ``jax.jit``."""
+    from compile_counter import COMPILES
+
+    g = HandGeometry.from_hand_size(0.2, 0.09, "left").astype(dtype)
+    q = jnp.asarray(_random_q(rng, 300, 1.5).astype(dtype))
+    for fk, tail in ((jaxhand.fingertip_poses, (5, 4, 4)), (jaxhand.fingertip_positions, (5, 3))):
+        ref = np.asarray(fk(g, q))
+        out = jnp.zeros((300,) + tail, dtype)
+        pointer = out.unsafe_buffer_pointer()
+        got = fk(g, q, out=out)
+        assert out.is_deleted() and got.unsafe_buffer_pointer() == pointer
+        np.testing.assert_array_equal(np.asarray(got), ref)
+        with COMPILES as counted:
+            for _ in range(3):
+                got = fk(g, q, out=got)
+        assert counted.count == 0
+        np.testing.assert_array_equal(np.asarray(got), ref)
+        with pytest.raises(ValueError, match="earlier call"):
+            fk(g, q, out=out)  # already given away
+        q3 = q[:24].reshape(2, 3, 4, 24)
+        np.testing.assert_array_equal(np.asarray(fk(g, q3, out=jnp.zeros((2, 3, 4) + tail, dtype))),
+                                      ref[:24].reshape((2, 3, 4) + tail))
+        np.testing.assert_array_equal(np.asarray(fk(g, q[0], out=jnp.zeros(tail, dtype))), ref[0])
+        jitted = jax.jit(lambda q, o: fk(g, q, out=o))  # the user's program: its own fusion, to rounding
+        np.testing.assert_allclose(np.asarray(jitted(q, jnp.zeros((300,) + tail, dtype))), ref, rtol=0,
+                                   atol=8 * np.finfo(dtype).eps)
+        for bad, error, match in ((jnp.zeros((299,) + tail, dtype), ValueError, "shape"),
+                                  (jnp.zeros((300,) + tail, np.float16), ValueError, "dtype"),
+                                  (np.zeros((300,) + tail, dtype), TypeError, "NumPy")):
+            with pytest.raises(error, match=match):
+                fk(g, q, out=bad)
+            if error is ValueError:
+                with pytest.raises(error, match=match):
+                    jitted(q, bad)
