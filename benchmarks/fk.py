@@ -5,7 +5,9 @@ Run: python benchmarks/fk.py [--sizes 1 1000 100000 1000000] [--repeats 5] [--js
 Compile time (lowering and compiling for a new shape, ahead of time) is reported apart
 from the steady state; "first call" is the first public call for that shape, compile and
 the first run included. float32 uses the native kernel when it is available (the status
-line says); the "xla path" column times the XLA closed form alone in the same run.
+line says); the "xla path" column times the XLA closed form alone in the same run, the
+"out=" column the public call writing into a reused buffer (each answer given back as
+the next call's ``out``: memory already touched instead of fresh pages).
 """
 
 from __future__ import annotations
@@ -56,25 +58,35 @@ def main(argv=None):
             jax.block_until_ready(jaxhand.fingertip_poses(g, q))
             first_s = time.perf_counter() - t0
             t_jax = best_of(lambda: jax.block_until_ready(jaxhand.fingertip_poses(g, q)), args.repeats)
+            # the same into a reused buffer: each answer given back as the next call's out
+            answer = [jaxhand.fingertip_poses(g, q)]
+
+            def into():
+                answer[0] = jax.block_until_ready(jaxhand.fingertip_poses(g, q, out=answer[0]))
+
+            into()  # its program (one per shape)
+            t_into = best_of(into, args.repeats)
+            del answer
             t_xla = float("nan")
             if dtype == np.float32:
                 jax.block_until_ready(xla_path(*arrs, q))
                 t_xla = best_of(lambda: jax.block_until_ready(xla_path(*arrs, q)), args.repeats)
             reps = max(1, min(args.repeats, int(2e6 // max(n, 1))))
             t_np = best_of(lambda: tip_poses(*arrs, q_np), reps if n <= 100_000 else 1)
-            rows.append((np.dtype(dtype).name, n, compile_s, first_s, n / t_jax, n / t_np, t_np / t_jax, n / t_xla))
+            rows.append((np.dtype(dtype).name, n, compile_s, first_s, n / t_jax, n / t_np, t_np / t_jax, n / t_xla,
+                         n / t_into))
     print(f"jaxhand {jaxhand.__version__}, jax {jax.__version__}, backend {jax.default_backend()}, "
           f"{jax.device_count()} device(s)")
     print(f"native float32 kernel: {'in use' if status.available else 'NOT in use'} ({status.reason}; "
           f"{status_s:.2f} s)")
     print(f"{'dtype':8s} {'batch':>9s} {'compile s':>10s} {'first s':>8s} {'jaxhand /s':>11s} {'numpy /s':>10s} "
-          f"{'ratio':>6s} {'xla path /s':>12s}")
-    for d, n, c, f, a, b, r, x in rows:
+          f"{'ratio':>6s} {'xla path /s':>12s} {'out= /s':>10s}")
+    for d, n, c, f, a, b, r, x, o in rows:
         xs = f"{x:12.3e}" if np.isfinite(x) else f"{'-':>12s}"
-        print(f"{d:8s} {n:9d} {c:10.3f} {f:8.3f} {a:11.3e} {b:10.3e} {r:6.1f} {xs}")
+        print(f"{d:8s} {n:9d} {c:10.3f} {f:8.3f} {a:11.3e} {b:10.3e} {r:6.1f} {xs} {o:10.3e}")
     figures = []
     kernel = "native kernel" if status.available else "XLA path (no native kernel)"
-    for d, n, c, f, a, b, _r, x in rows:
+    for d, n, c, f, a, b, _r, x, o in rows:
         what = f"FK fingertip poses, {kernel if d == 'float32' else 'XLA path'}"
         peer = "NumPy DH chain"
         if n == 1:  # one hand: the time of a call is the figure
@@ -83,6 +95,9 @@ def main(argv=None):
         else:
             figures.append(figure(f"fk.{d}.{size_key(n)}", what, a, "hands/s", batch=n, dtype=d,
                                   first_s=f, compile_s=c, peer=peer, peer_value=b))
+            if d == "float32":  # float64's XLA path is bound by its arithmetic, not by fresh memory
+                figures.append(figure(f"fk.into.{d}.{size_key(n)}", f"{what}, into a reused buffer (out=)", o,
+                                      "hands/s", batch=n, dtype=d, peer=peer, peer_value=b))
     write_json(args.json, figures)
 
 

@@ -31,7 +31,7 @@ HERE = Path(__file__).resolve().parent
 
 # script, full-run arguments, --quick arguments
 SCRIPTS = {
-    "fk": ("fk.py", ["--sizes", "1", "100000", "--repeats", "5"], ["--sizes", "1", "1000", "--repeats", "2"]),
+    "fk": ("fk.py", ["--sizes", "1", "100000", "1000000", "--repeats", "5"], ["--sizes", "1", "1000", "--repeats", "2"]),
     "ik": ("ik.py", ["--sizes", "1", "100000", "--baseline-solves", "200"],
            ["--sizes", "1", "1000", "--baseline-solves", "10", "--repeats", "1"]),
     "keypoints": ("keypoints.py", ["--float32", "--sizes", "1", "10000", "--baseline-frames", "20"],
