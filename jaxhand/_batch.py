@@ -19,7 +19,7 @@ from ._limits import JointLimits, joint_limits
 from ._names import FINGERS, JOINT_NAMES
 from .io import BadLine, atomic_output, iter_posture_chunks
 from .io._postures import posture_source
-from ._reduced import ReducedDescription, _reconstruct_jit, reduced_description
+from ._reduced import ReducedDescription, _map_structure, _reconstruct_jit, reduced_description
 from ._ik_solve import RESULT_NAMES, solve_ik
 from ._lm import INVALID_INPUT, SUCCESS
 from ._typing import OnBadRow, Projection
@@ -88,6 +88,7 @@ class ChunkReconstructor:
         n = len(self.devices)
         self.chunk_rows = int(np.ceil(chunk_rows / n) * n)
         self.geometry, self.description, self.method, self.dtype = geometry.astype(dtype), description, method, dtype
+        self.structure = _map_structure(description)
         limits = limits or joint_limits("active")
         self.lower, self.upper = jnp.asarray(limits.lower, dtype), jnp.asarray(limits.upper, dtype)
         if n > 1:
@@ -104,7 +105,7 @@ class ChunkReconstructor:
         x = jax.device_put(pad, self.sharding) if self.sharding is not None else jnp.asarray(pad)
         g = self.geometry
         r = _reconstruct_jit(g.thumb_lengths, g.finger_lengths, g.bases, self.description, self.lower, self.upper,
-                             x, g.side, self.method)
+                             x, g.side, self.method, self.structure)
         return (np.asarray(r.q)[:n], np.asarray(r.error.mm)[:n], np.asarray(r.error.percent)[:n],
                 np.asarray(r.within_limits)[:n])
 

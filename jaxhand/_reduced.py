@@ -289,38 +289,96 @@ class Reconstruction(NamedTuple):
     valid: jax.Array
 
 
-@functools.partial(jit, static_argnames=("side", "method"))
-def _reconstruct_step(thumb_lengths, finger_lengths, bases, desc, lower, upper, q, side, method):
+def _map_structure(desc: ReducedDescription):
+    """The static structure of a description's map where each joint follows at most one
+    independent joint (a coupling table's description, every preset's): per joint row,
+    ``"unit"`` for an exact unit row with zero offset (an independent joint), else the
+    column of its one nonzero entry, ``(k,)``, or ``()`` for a constant joint. ``None``
+    for any other map (a fitted one's rows are dense: the products are as fast) and
+    under a trace."""
+    if any_traced(desc.matrix, desc.offset):
+        return None
+    kept = getattr(desc, "_structure", None)  # (matrix, offset, structure) of an earlier call
+    if kept is not None and kept[0] is desc.matrix and kept[1] is desc.offset:
+        return kept[2]
+    A, b = np.asarray(desc.matrix), np.asarray(desc.offset)
+    nonzero = A != 0
+    if (nonzero.sum(1) > 1).any():
+        structure = None
+    else:
+        col = np.where(nonzero.any(1), nonzero.argmax(1), -1)
+        k = np.arange(len(desc.indices))
+        unit = np.zeros(N_JOINTS, bool)
+        unit[desc.indices] = (col[desc.indices] == k) & (A[desc.indices, k] == 1.0) & (b[desc.indices] == 0.0)
+        structure = tuple("unit" if unit[j] else ((int(col[j]),) if col[j] >= 0 else ()) for j in range(N_JOINTS))
+    desc._structure = (desc.matrix, desc.offset, structure)
+    return structure
+
+
+@functools.partial(jit, static_argnames=("side", "method", "structure"))
+def _reconstruct_step(thumb_lengths, finger_lengths, bases, desc, lower, upper, q, side, method, structure=None):
     """Everything per element, on contiguous joint rows ``(24, N)``; the per-finger errors
-    come back unstacked (``_error_assemble`` stacks them in a second compiled step)."""
+    come back unstacked (``_error_assemble`` stacks them in a second compiled step).
+
+    ``structure``: ``_map_structure(desc)``, or ``None`` (dense products). With it, the
+    same numbers in less time (docs/benchmarks.md): each joint's reconstruction is one
+    scaled column (the dense rows add exact zeros), the joint-major one for the chain
+    row by row and the frame-major one a gather instead of a matrix product, and under
+    ``"select"`` an independent joint's is its input column itself, whose sines and
+    cosines the chain shares with the input's."""
     lead = q.shape[:-1]
     dtype = q.dtype
     flat = q.reshape(-1, N_JOINTS)
-    z = flat[:, desc.indices] if method == "select" else _project_affine(desc, flat)
     A, off = desc.matrix.astype(dtype), desc.offset.astype(dtype)
-    q_rec = z @ A.T + off[None, :]
     refT = flat.T
-    recT = A @ z.T + off[:, None]  # the same numbers, joint-major for the chain
-    mm, pct = _error_columns(thumb_lengths, finger_lengths, bases, [refT[i] for i in range(N_JOINTS)],
-                             [recT[i] for i in range(N_JOINTS)], side)
+    select = method == "select"
+    z = flat[:, desc.indices] if select else _project_affine(desc, flat)
+    if structure is None:
+        q_rec = z @ A.T + off[None, :]
+        recT = A @ z.T + off[:, None]  # the same numbers, joint-major for the chain
+        rec_cols = [recT[i] for i in range(N_JOINTS)]
+    else:
+        zT = [refT[j] for j in desc.indices] if select else list(z.T)
+        own = {int(j): k for k, j in enumerate(desc.indices)}
+        rec_cols = [(refT[j] if select else zT[own[j]]) if row == "unit"
+                    else (A[j, row[0]] * zT[row[0]] + off[j] if row else jnp.full(flat.shape[:1], off[j]))
+                    for j, row in enumerate(structure)]
+        one, zero = jnp.ones((), dtype), jnp.zeros((), dtype)
+        src = np.asarray([own[j] if row == "unit" else (row[0] if row else 0) for j, row in enumerate(structure)])
+        scale = jnp.stack([one if row == "unit" else (A[j, row[0]] if row else zero) for j, row in enumerate(structure)])
+        picked = flat[:, desc.indices[src]] if select else z[:, src]
+        q_rec = picked * scale[None, :] + off[None, :]
+    mm, pct = _error_columns(thumb_lengths, finger_lengths, bases, [refT[i] for i in range(N_JOINTS)], rec_cols, side)
     tol = 1e-6
-    within = jnp.all((recT >= lower.astype(dtype)[:, None] - tol) & (recT <= upper.astype(dtype)[:, None] + tol), axis=0)
+    lo, hi = lower.astype(dtype) - tol, upper.astype(dtype) + tol
+    within = functools.reduce(jnp.logical_and, [(c >= lo[j]) & (c <= hi[j]) for j, c in enumerate(rec_cols)])
+    if structure is not None:
+        # The dense product's zero entries meet a missing (NaN) or, checks off, infinite
+        # independent value as 0 * nan = nan: every other joint of the frame is NaN there,
+        # and then every fingertip error and the limit check. The same here, so that both
+        # paths give the same numbers for any input (a traced map takes the dense one).
+        n_bad = functools.reduce(jnp.add, [(~jnp.isfinite(c)).astype(jnp.int32) for c in zT])
+        own_bad = ~jnp.isfinite(picked) & np.asarray([row != () for row in structure])[None, :]
+        nan = jnp.asarray(jnp.nan, dtype)
+        q_rec = jnp.where(n_bad[:, None] - own_bad.astype(jnp.int32) > 0, nan, q_rec)
+        mm, pct = (tuple(jnp.where(n_bad > 0, nan, x) for x in xs) for xs in (mm, pct))
+        within = within & (n_bad == 0)
+    # the input's finiteness from the chain's columns: fused with it, not a second pass over q
+    valid = functools.reduce(jnp.logical_and, [jnp.isfinite(refT[i]) for i in range(N_JOINTS)])
     return (q_rec.reshape(lead + (N_JOINTS,)), tuple(m.reshape(lead) for m in mm), tuple(x.reshape(lead) for x in pct),
-            within.reshape(lead))
+            (within & valid).reshape(lead), valid.reshape(lead))
 
 
-def _reconstruct_jit(thumb_lengths, finger_lengths, bases, desc, lower, upper, q, side, method):
-    q_rec, mm, pct, within = _reconstruct_step(thumb_lengths, finger_lengths, bases, desc, lower, upper, q, side,
-                                               method)
-    return _reconstruct_finish(q, q_rec, mm, pct, within)
+def _reconstruct_jit(thumb_lengths, finger_lengths, bases, desc, lower, upper, q, side, method, structure=None):
+    return _reconstruct_finish(*_reconstruct_step(thumb_lengths, finger_lengths, bases, desc, lower, upper, q, side,
+                                                  method, structure))
 
 
 @jit
-def _reconstruct_finish(q, q_rec, mm, pct, within):
-    """The second compiled step (the errors stacked, ``_error_assemble``), with the
-    validity flags: nothing runs eagerly (an eager op compiles a program per shape)."""
-    valid = jnp.all(jnp.isfinite(q), -1)
-    return Reconstruction(q_rec, _error_assemble(mm, pct), within & valid, valid)
+def _reconstruct_finish(q_rec, mm, pct, within, valid):
+    """The second compiled step: the errors stacked (``_error_assemble``); nothing runs
+    eagerly (an eager op compiles a program per shape)."""
+    return Reconstruction(q_rec, _error_assemble(mm, pct), within, valid)
 
 
 def reconstruct(geometry: HandGeometry, description: ReducedDescription | str, q: Real[ArrayLike, "*batch 24"],
@@ -342,5 +400,6 @@ def reconstruct(geometry: HandGeometry, description: ReducedDescription | str, q
     q = check_angles(q, allow_missing=True, host=True)
     limits = limits or joint_limits("active")
     args = (geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, description, limits.lower, limits.upper)
-    return call_bucketed(lambda flat: _reconstruct_jit(*args, flat, geometry.side, method), (q,), ((N_JOINTS,),),
+    structure = _map_structure(description)
+    return call_bucketed(lambda flat: _reconstruct_jit(*args, flat, geometry.side, method, structure), (q,), ((N_JOINTS,),),
                          any_traced(q, geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, description.matrix))

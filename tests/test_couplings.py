@@ -73,6 +73,72 @@ def test_expand_then_project_is_exact_and_tables_reconstruct_exactly(name, rng, 
     np.testing.assert_allclose(np.asarray(r.error.mm), 0, atol=1e-9)
 
 
+def _structured_and_dense(geometry, d, q, method):
+    """``reconstruct``'s step with the map's static structure and with dense products."""
+    import jax.numpy as jnp
+
+    from jaxhand._reduced import _map_structure, _reconstruct_jit
+
+    lim = jaxhand.joint_limits("active")
+    args = (geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, d, jnp.asarray(lim.lower, q.dtype),
+            jnp.asarray(lim.upper, q.dtype), jnp.asarray(q), geometry.side, method)
+    structure = _map_structure(d)
+    return structure, _reconstruct_jit(*args, structure), _reconstruct_jit(*args, None)
+
+
+def _equal_to_rounding(a, b):
+    """Flags equal; numbers (angles, millimetres) to a few roundings of their largest."""
+    a, b = np.asarray(a), np.asarray(b)
+    if b.dtype == bool:
+        np.testing.assert_array_equal(a, b)
+    else:
+        np.testing.assert_allclose(a, b, rtol=0, atol=8 * np.finfo(b.dtype).eps * np.max(np.abs(b[np.isfinite(b)])))
+
+
+@pytest.mark.parametrize("dtype, method", [(np.float32, "select"), (np.float64, "lstsq")])
+def test_a_coupling_tables_reconstruction_by_its_structure_is_the_dense_ones_bit_for_bit(dtype, method, rng, geometry):
+    """A description whose joints each follow at most one independent joint (every preset,
+    a table with offsets, a constant joint) is reconstructed from that structure (one
+    scaled column per joint, an independent joint's own input): the dense products'
+    numbers exactly (to one rounding where a joint has an offset), NaN and (checks off)
+    inf frames included, so a traced map, which takes the dense path, gives the same
+    answer; a fitted (dense) map has no structure."""
+    import jax
+
+    g = geometry.astype(dtype)
+    table = CouplingTable([Relation("index_dip_flex", "index_pip_flex", 0.35, 0.02),
+                           Relation("ring_mcp_abd", "middle_mcp_abd", -0.5, 0.01)], "mine")
+    A = np.asarray(ReducedDescription.from_table(table).matrix).copy()
+    A[JOINT_NAMES.index("index_dip_flex")] = 0.0  # a constant joint: its offset alone
+    constant = ReducedDescription(ReducedDescription.from_table(table).names, A,
+                                  np.where(np.arange(24) == JOINT_NAMES.index("index_dip_flex"), 0.1, 0.0))
+    for d in [reduced_description(n) for n in ("circular-9", "prismatic-9", "circular-6")] + [
+            ReducedDescription.from_table(table), constant]:
+        q = rng.uniform(-0.3, 1.6, (64, 24)).astype(dtype)
+        q[1, d.indices[0]] = np.nan
+        q[2, 5] = np.nan
+        q[3] = np.nan
+        q[4, d.indices[1]] = np.inf
+        q[5, d.indices[:2]] = [np.inf, -np.inf]
+        q[6, d.indices[2]], q[6, d.indices[0]] = np.nan, np.inf
+        structure, got, dense = _structured_and_dense(g, d, q, method)
+        assert structure is not None and "unit" in structure
+        for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(dense)):
+            if np.any(np.asarray(d.offset)):  # a * z + b may round once (a fused multiply-add), not twice
+                _equal_to_rounding(a, b)
+            else:
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        assert np.isfinite(np.asarray(got.error.mm)[7:]).all() and not np.asarray(got.valid)[1:7].any()
+    fitted = ReducedDescription.fit(rng.uniform(0, 0.8, (300, 24)), NINE)
+    assert _structured_and_dense(g, fitted, q, method)[0] is None
+    d = reduced_description("circular-9")
+    q = rng.uniform(-0.3, 1.6, (64, 24)).astype(dtype)
+    q[3, d.indices[4]] = np.nan
+    traced = jax.jit(lambda desc, q: jaxhand.reconstruct(g, desc, q))(d, q)
+    for a, b in zip(jax.tree_util.tree_leaves(traced), jax.tree_util.tree_leaves(jaxhand.reconstruct(g, d, q))):
+        _equal_to_rounding(a, b)  # the user's program fuses (and contracts) its own way
+
+
 def test_reconstruction_outside_limits_is_reported(geometry):
     d = reduced_description("circular-9")
     z = np.zeros((2, 9))
