@@ -340,7 +340,8 @@ def _reconstruct_step(thumb_lengths, finger_lengths, bases, desc, lower, upper, 
     else:
         zT = [refT[j] for j in desc.indices] if select else list(z.T)
         own = {int(j): k for k, j in enumerate(desc.indices)}
-        rec_cols = [(refT[j] if select else zT[own[j]]) if row == "unit"
+        # under "select" zT holds the input's own rows: an independent joint's is its input
+        rec_cols = [zT[own[j]] if row == "unit"
                     else (A[j, row[0]] * zT[row[0]] + off[j] if row else jnp.full(flat.shape[:1], off[j]))
                     for j, row in enumerate(structure)]
         one, zero = jnp.ones((), dtype), jnp.zeros((), dtype)
