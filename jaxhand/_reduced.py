@@ -371,14 +371,10 @@ def _reconstruct_step(thumb_lengths, finger_lengths, bases, desc, lower, upper, 
 
 
 def _reconstruct_jit(thumb_lengths, finger_lengths, bases, desc, lower, upper, q, side, method, structure=None):
-    return _reconstruct_finish(*_reconstruct_step(thumb_lengths, finger_lengths, bases, desc, lower, upper, q, side,
-                                                  method, structure))
-
-
-@jit
-def _reconstruct_finish(q_rec, mm, pct, within, valid):
-    """The second compiled step: the errors stacked (``_error_assemble``); nothing runs
-    eagerly (an eager op compiles a program per shape)."""
+    q_rec, mm, pct, within, valid = _reconstruct_step(thumb_lengths, finger_lengths, bases, desc, lower, upper, q, side,
+                                                      method, structure)
+    # the errors stacked in a second compiled step (``_error_assemble``); the other outputs
+    # stay out of it: an array a program passes through is copied (q_rec: 1 ms at 1e5)
     return Reconstruction(q_rec, _error_assemble(mm, pct), within, valid)
 
 
