@@ -23,7 +23,7 @@ from ._error import FingertipError, _error_assemble, _error_columns
 from ._geometry import HandGeometry, check_geometry
 from ._limits import JointLimits, joint_limits
 from ._names import JOINT_NAMES, N_JOINTS, joint_index
-from ._validate import any_traced, as_float_array, check_angles
+from ._validate import any_traced, as_float_array, check_angle_maxima, check_angles, largest_abs_angle
 from ._typing import Projection
 
 PRESETS = ("circular-9", "prismatic-9", "circular-6", "prismatic-6")
@@ -366,16 +366,18 @@ def _reconstruct_step(thumb_lengths, finger_lengths, bases, desc, lower, upper, 
         within = within & (n_bad == 0)
     # the input's finiteness from the chain's columns: fused with it, not a second pass over q
     valid = functools.reduce(jnp.logical_and, [jnp.isfinite(refT[i]) for i in range(N_JOINTS)])
+    abs_max = largest_abs_angle([refT[i] for i in range(N_JOINTS)])  # the input checks' figure, the same pass
     return (q_rec.reshape(lead + (N_JOINTS,)), tuple(m.reshape(lead) for m in mm), tuple(x.reshape(lead) for x in pct),
-            (within & valid).reshape(lead), valid.reshape(lead))
+            (within & valid).reshape(lead), valid.reshape(lead), abs_max.reshape(lead))
 
 
 def _reconstruct_jit(thumb_lengths, finger_lengths, bases, desc, lower, upper, q, side, method, structure=None):
-    q_rec, mm, pct, within, valid = _reconstruct_step(thumb_lengths, finger_lengths, bases, desc, lower, upper, q, side,
+    """``(Reconstruction, each posture's largest |angle| (check_angle_maxima))``."""
+    q_rec, mm, pct, within, valid, abs_max = _reconstruct_step(thumb_lengths, finger_lengths, bases, desc, lower, upper, q, side,
                                                       method, structure)
     # the errors stacked in a second compiled step (``_error_assemble``); the other outputs
     # stay out of it: an array a program passes through is copied (q_rec: 1 ms at 1e5)
-    return Reconstruction(q_rec, _error_assemble(mm, pct), within, valid)
+    return Reconstruction(q_rec, _error_assemble(mm, pct), within, valid), abs_max
 
 
 def reconstruct(geometry: HandGeometry, description: ReducedDescription | str, q: Real[ArrayLike, "*batch 24"],
@@ -394,9 +396,15 @@ def reconstruct(geometry: HandGeometry, description: ReducedDescription | str, q
         description = reduced_description(description)
     if method not in ("lstsq", "select"):
         raise ValueError(f"method must be 'lstsq' or 'select', got {method!r}")
-    q = check_angles(q, allow_missing=True, host=True)
+    traced = any_traced(q, geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, description.matrix)
+    # eagerly the value checks read each posture's largest |angle| from the compiled step
+    # (0.5-0.6 ms of a pass over q at 1e5 saved); traced, they are the usual error_if
+    q = check_angles(q, allow_missing=True, host=True, values=traced)
     limits = limits or joint_limits("active")
     args = (geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, description, limits.lower, limits.upper)
     structure = _map_structure(description)
-    return call_bucketed(lambda flat: _reconstruct_jit(*args, flat, geometry.side, method, structure), (q,), ((N_JOINTS,),),
-                         any_traced(q, geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, description.matrix))
+    out, abs_max = call_bucketed(lambda flat: _reconstruct_jit(*args, flat, geometry.side, method, structure), (q,),
+                                 ((N_JOINTS,),), traced)
+    if not traced:
+        check_angle_maxima(abs_max)
+    return out

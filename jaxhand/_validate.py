@@ -2,8 +2,9 @@
 
 Shape checks always run (shapes are static). Value checks (NaN, inf, degrees passed as
 radians) give the same outcome eagerly and inside a user's ``jax.jit``: eagerly a
-``ValueError`` before anything runs; traced, the same message raised when the program
-runs (``equinox.error_if``). They read on the device only what they need: arrays on the
+``ValueError`` before anything runs (``reconstruct``: before its answer is given back,
+from the largest angles its compiled step computes on the way); traced, the same message
+raised when the program runs (``equinox.error_if``). They read on the device only what they need: arrays on the
 host (NumPy, or JAX on CPU) are looked at in place, others are reduced where they lie.
 ``value_checks(False)`` turns them off (``JAXHAND_VALUE_CHECKS=0`` for a whole process).
 Batched solvers take NaN as a missing value and report it per element instead.
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import functools
 import os
 
 import equinox as eqx
@@ -106,28 +108,53 @@ def as_float_array(x, name: str, host: bool = False):
 
 
 def check_angles(q, name: str = "q", n: int = N_JOINTS, limit: float = np.pi, allow_missing: bool = False,
-                 host: bool = False):
+                 host: bool = False, values: bool = True):
     """Validate joint angles ``(..., n)`` in radians and return them as a float array.
 
     Raises ``ValueError`` for a wrong last axis, NaN or inf, or values beyond
     ``limit`` (default pi), which for a hand means degrees were passed. With
     ``allow_missing``, NaN marks a missing posture (per-element results) and only the
-    finite values are checked. ``host``: as ``as_float_array``'s.
+    finite values are checked. ``host``: as ``as_float_array``'s. ``values=False``: the
+    shape checks alone, for a caller whose compiled step also gives each posture's
+    largest ``|angle|`` (``check_angle_maxima`` then, with no pass of its own over ``q``).
     """
     q = as_float_array(q, name, host)
     if q.ndim == 0 or q.shape[-1] != n:
         raise ValueError(
             f"{name} must have shape (..., {n}) (one angle per joint, radians), got shape {tuple(q.shape)}"
         )
-    return check_angle_values(q, name, limit, allow_missing)
+    return check_angle_values(q, name, limit, allow_missing) if values else q
+
+
+def _degrees_message(name, limit):
+    return f"{name} has angles beyond {'pi' if limit == np.pi else f'{limit:g}'}: they look like degrees; " \
+           "the API takes radians (use numpy.radians)"
 
 
 def check_angle_values(q, name: str = "q", limit: float = np.pi, allow_missing: bool = False):
     """``check_angles``' value checks alone, for a float array (JAX or NumPy: a NumPy
     array stays one)."""
-    deg_msg = f"{name} has angles beyond {'pi' if limit == np.pi else f'{limit:g}'}: they look like degrees; " \
-              "the API takes radians (use numpy.radians)"
-    return _check_values(q, name, limit, allow_missing, "posture", deg_msg, "largest |angle|")
+    return _check_values(q, name, limit, allow_missing, "posture", _degrees_message(name, limit), "largest |angle|")
+
+
+def largest_abs_angle(rows):
+    """Each posture's largest ``|angle|`` (NaN, a missing value, counts as 0; inf stays
+    inf) from its joints' contiguous rows ``[(N,)] * n``, inside a compiled step: one
+    more output of a loop over the same columns, nearly free (``check_angle_maxima``)."""
+    return functools.reduce(jnp.maximum, [jnp.where(jnp.isnan(r), jnp.zeros((), r.dtype), jnp.abs(r)) for r in rows])
+
+
+def check_angle_maxima(abs_max, name: str = "q", limit: float = np.pi):
+    """``check_angles(..., allow_missing=True)``'s value checks from ``largest_abs_angle``
+    (an eager call's, after its step ran): the same errors, raised before the answer is
+    given back, without a pass of their own over the angles."""
+    if not abs_max.size or not value_checks_enabled():
+        return
+    _, any_inf, beyond = _summary(abs_max, limit)
+    if any_inf:
+        raise ValueError(_inf_message(name, "posture"))
+    if beyond:
+        raise ValueError(f"{_degrees_message(name, limit)}; largest |angle| {float(np.max(np.asarray(abs_max))):.3g}")
 
 
 def check_positions(x, name: str, limit_m: float = 1.0):
@@ -138,13 +165,17 @@ def check_positions(x, name: str, limit_m: float = 1.0):
     return _check_values(x, name, limit_m, True, "fingertip", mm_msg, "largest |coordinate|")
 
 
+def _inf_message(name, missing_what):
+    return f"{name} contains inf (a missing {missing_what} is NaN)"
+
+
 def _check_values(x, name, limit, allow_missing, missing_what, beyond_msg, largest_what):
     """The value checks (see the module): NaN or inf (NaN allowed where it marks a missing
     ``missing_what``), and finite values beyond ``limit`` (``beyond_msg``). Eagerly a
     ``ValueError``; traced, the same message when the program runs."""
     if not x.size or not value_checks_enabled():
         return x
-    inf_msg = f"{name} contains inf (a missing {missing_what} is NaN)"
+    inf_msg = _inf_message(name, missing_what)
     nan_msg = f"{name} contains NaN or inf"
     if is_traced(x):
         finite = jnp.isfinite(x)

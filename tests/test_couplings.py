@@ -83,7 +83,7 @@ def _structured_and_dense(geometry, d, q, method):
     args = (geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, d, jnp.asarray(lim.lower, q.dtype),
             jnp.asarray(lim.upper, q.dtype), jnp.asarray(q), geometry.side, method)
     structure = _map_structure(d)
-    return structure, _reconstruct_jit(*args, structure), _reconstruct_jit(*args, None)
+    return structure, _reconstruct_jit(*args, structure)[0], _reconstruct_jit(*args, None)[0]
 
 
 def _equal_to_rounding(a, b):

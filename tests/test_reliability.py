@@ -20,6 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import data_synth as ds
 import jaxhand
@@ -326,6 +328,31 @@ def test_solve_ik_target_checks_are_the_same_under_jit(bad, message):
     np.testing.assert_array_equal(np.asarray(jax.jit(f)(t)), np.asarray(f(t)))
     with pytest.raises(ValueError, match=message):
         jaxhand.solve_ik(G, np.where(np.isnan(t), bad, t))  # and the solver says it, eagerly
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.sampled_from([0.0, -0.3, 3.1, -3.2, 7.5, 180.0, np.nan, np.inf, -np.inf]), min_size=24, max_size=96),
+       st.sampled_from([np.float32, np.float64]))
+def test_the_value_checks_from_a_steps_largest_angles_say_what_the_pass_over_q_says(values, dtype):
+    """reconstruct's eager checks read each posture's largest |angle| off its compiled
+    step (``largest_abs_angle``, ``check_angle_maxima``): the same outcome, message and
+    largest angle included, as ``check_angle_values`` on ``q`` for any mix of NaN, inf,
+    degrees and radians."""
+    from jaxhand._validate import check_angle_maxima, check_angle_values, largest_abs_angle
+
+    q = np.asarray(values[:len(values) // 24 * 24], dtype).reshape(-1, 24)
+
+    def outcome(check):
+        try:
+            check()
+        except ValueError as e:
+            return str(e)
+        return None
+
+    rows = [jnp.asarray(q[:, j]) for j in range(24)]
+    folded = outcome(lambda: check_angle_maxima(jax.jit(largest_abs_angle)(rows)))
+    assert folded == outcome(lambda: check_angle_values(q, allow_missing=True))
+    assert folded == outcome(lambda: jaxhand.reconstruct(G, "circular-9", q))
 
 
 def test_missing_postures_stay_per_element_under_jit():
