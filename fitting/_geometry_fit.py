@@ -163,11 +163,21 @@ def sized_to_markers(postures, markers, side: Side = "right", *, rigid: bool = F
         raise ValueError(f"postures must be (N, 24) radians and markers (N, 5, 3) metres, got {q.shape} and {m.shape}")
     if np.count_nonzero(np.all(np.isfinite(m), -1)) < 10:
         raise ValueError("fewer than 10 fingertip marker observations: too few to size a hand")
-    pick = np.unique(np.linspace(0, len(q) - 1, min(len(q), max_frames)).astype(int))
-    q, m = q[pick], m[pick]
+    pick = _spread_frames(len(q), max_frames)
+    return _sized_from_link_vectors(_link_vectors(q[pick], side), m[pick], side, rigid)
+
+
+def _spread_frames(n, max_frames=1000):
+    """The indices of up to ``max_frames`` frames spread over ``n`` (the size search's)."""
+    return np.unique(np.linspace(0, n - 1, min(n, max_frames)).astype(int))
+
+
+def _sized_from_link_vectors(u, m, side, rigid):
+    """``sized_to_markers``' search from the link vectors ``u (N, 5, 4, 3)`` of its frames
+    (``_link_vectors``) and their markers ``(N, 5, 3)`` (a calibration has them for every
+    frame already: its residuals are built from them)."""
     ok = np.all(np.isfinite(m), -1).T  # (5, N): the candidates' fingertips come finger by finger
     target = np.swapaxes(m, 0, 1)[ok]
-    u = _link_vectors(q, side)
 
     def cost(sizes):
         sizes = np.asarray(sizes)
@@ -189,33 +199,25 @@ def sized_to_markers(postures, markers, side: Side = "right", *, rigid: bool = F
     return HandGeometry.from_hand_size(*fine[int(np.argmin(cost(fine)))], side)
 
 
-# each link of the probe hands (metres) whose fingertips give the links' vectors
-_PROBE_LENGTH = 0.05
-
-
 def _link_vectors(q, side):
     """``(N, 5, 4, 3)``: at each posture of ``q (N, 24)``, each finger's fingertip
     displacement per metre of each of its links, the finger's base at the wrist (a left
     hand's mirrored; the thumb's fourth, which it lacks, zero). A fingertip is linear in
     its finger's lengths: ``tip = t + R sum_k L_k u_k`` for a base ``(R, t)``.
 
-    From ``fingertip_positions`` of five probe hands with identity bases, every link
-    ``_PROBE_LENGTH`` long, then each link index in turn twice as long: one compiled
-    program of one hand, where evaluating hundreds of candidate hands through the
-    kinematics (a vmapped program) took 0.45 s to compile."""
+    The fingertips of four probe hands with identity bases, in the ``k``-th of which
+    every finger's ``k``-th link is 1 m long and the others 0: each gives ``u_k`` itself.
+    One compiled program of one hand (``fingertip_positions``), run four times, where
+    evaluating hundreds of candidate hands through the kinematics (a vmapped program)
+    took 0.45 s to compile, and a calibration's residuals through it 1-1.5 s to trace
+    and compile."""
     eye = np.broadcast_to(np.eye(4), (5, 4, 4))
-
-    def tips(thumb, fingers):
-        return np.asarray(fingertip_positions(HandGeometry(thumb, fingers, eye, side), q))
-
-    ell = _PROBE_LENGTH
-    start = tips(np.full(3, ell), np.full((4, 4), ell))
     u = []
     for k in range(4):
-        thumb, fingers = np.full(3, ell), np.full((4, 4), ell)
-        thumb[k:k + 1] *= 2.0  # none for k = 3: the thumb has three links
-        fingers[:, k] *= 2.0
-        u.append((tips(thumb, fingers) - start) / ell)
+        thumb, fingers = np.zeros(3), np.zeros((4, 4))
+        thumb[k:k + 1] = 1.0  # none for k = 3: the thumb has three links
+        fingers[:, k] = 1.0
+        u.append(np.asarray(fingertip_positions(HandGeometry.from_arrays(thumb, fingers, eye, side), q)))
     return np.stack(u, -2)
 
 
@@ -289,32 +291,37 @@ def _residual_function(cfg):
     def residuals(theta, a):
         thumb, fingers, shift, R, t = _split(theta, fit_bases, fit_frame)
 
-        def tips(q):
-            # a base's shift moves its fingertip alike in every posture: added to the
-            # fingertips of the starting bases, so the kinematics' derivatives are the
-            # lengths' alone (the program then runs as fast as the plain fit's)
-            p = _positions(thumb, fingers, a["bases0"], q, side)
+        def tips(q, v):
+            # postures given (v, their link vectors): linear in the lengths, no kinematics
+            # in the program; from the sensors (q): through the kinematics. A base's shift
+            # moves its fingertip alike in every posture: added to the fingertips of the
+            # starting bases
+            if fit_sensors:
+                p = _positions(thumb, fingers, a["bases0"], q, side)
+            else:
+                L = jnp.concatenate([jnp.concatenate([thumb, jnp.zeros(1, thumb.dtype)])[None], fingers])  # (5, 4)
+                p = functools.reduce(jnp.add, [L[None, :, k, None] * v[:, :, k] for k in range(4)]) + a["t0"][None]
             return p if shift is None else p + shift[None]
 
         parts = []
         if has_markers:
-            q = _postures_from_raw(theta, a, k0, a["raw"]) if fit_sensors else a["q"]
-            p = tips(q)
+            q = _postures_from_raw(theta, a, k0, a["raw"]) if fit_sensors else None
+            p = tips(q, a.get("v"))
             if fit_frame:  # R p + t, written out: as a (N, 5, 3) x (3, 3) product its Jacobian
                 # cost twice as much a step (XLA's small matrix products and layouts)
                 p = jnp.stack([p[..., 0] * R[i, 0] + p[..., 1] * R[i, 1] + p[..., 2] * R[i, 2] + t[i]
                                for i in range(3)], -1)
             parts.append((((p - a["m"]) * 1000.0 / a["marker_sd"]) * a["valid"][..., None]).reshape(-1))
         if has_pinches:
-            pin_q = _postures_from_raw(theta, a, k0, a["pin_raw"]) if fit_sensors else a["pin_q"]
-            p = tips(pin_q)
+            pin_q = _postures_from_raw(theta, a, k0, a["pin_raw"]) if fit_sensors else None
+            p = tips(pin_q, a.get("pin_v"))
             d = p[:, 0] - p[jnp.arange(p.shape[0]), a["pin_f"]]
             if point_contact:
                 parts.append((d * 1000.0 / a["contact_sd"]).reshape(-1))
             else:
                 parts.append((jnp.sqrt(jnp.sum(d * d, -1)) * 1000.0 - a["contact"]) / a["contact_sd"])
         if has_hl:
-            tip = tips(jnp.zeros((1, 24), theta.dtype))[0, 2]
+            tip = tips(jnp.zeros((1, 24), theta.dtype), a.get("v0"))[0, 2]
             parts.append(jnp.atleast_1d((jnp.sqrt(jnp.sum(tip * tip)) - a["hand_length"]) / a["hand_length_sd"]))
         if has_prior:
             parts.append((theta[:19] - a["prior_L"]) / (a["prior_sd"] * a["prior_L"]))
@@ -502,10 +509,16 @@ def _build_problem(q, raw_arr, sensors, m, valid, pin, pin_idx, side, *, markers
                    hand_breadth, anthropometric_prior, prior_sd, marker_sd_mm, contact_mm, contact_sd_mm, fit_bases,
                    fit_marker_frame, fit_sensors, sensor_prior_pct, sensor_prior_counts) -> _GeometryProblem:
     """The starting hand, the parameters and the residual function of one calibration."""
+    # angles given (not fitted with the sensors): every fingertip is linear in the lengths,
+    # through the link vectors of its posture (_link_vectors), computed once here; the
+    # hand length's is that of the zero posture, one more row
+    has_hl = hand_length is not None
+    u = None if fit_sensors else _link_vectors(np.concatenate([q, np.zeros((1, 24))]) if has_hl else q, side)
     if initial is None and hand_length:
         initial = HandGeometry.from_hand_size(hand_length, hand_breadth or 0.085, side)
     elif initial is None and markers is not None and not fit_sensors:  # the size the markers say (bases kept)
-        initial = sized_to_markers(q, markers, side, rigid=fit_marker_frame)
+        pick = _spread_frames(len(q))  # sized_to_markers' search, on the link vectors at hand
+        initial = _sized_from_link_vectors(u[pick], np.asarray(markers, float)[pick], side, fit_marker_frame)
     elif initial is None:
         initial = HandGeometry.default(side)
     L0 = np.array(list(initial.link_lengths_mm().values()))
@@ -549,6 +562,13 @@ def _build_problem(q, raw_arr, sensors, m, valid, pin, pin_idx, side, *, markers
             "contact": contact_mm, "contact_sd": contact_sd_mm, "hand_length": hand_length or 0.0,
             "hand_length_sd": hand_length_sd, "prior_L": prior_L if prior_L is not None else np.zeros(19, fdt),
             "prior_sd": prior_sd}
+    if u is not None:
+        # the link vectors in the wrist frame, through the starting bases (kept, or shifted
+        # alike in every posture with fit_bases): a fingertip is t + sum_k L_k v_k
+        v = u @ np.swapaxes(bases0[:, :3, :3], -1, -2)[None]  # v[n, f, k] = R_f u[n, f, k]
+        none = np.zeros((1, 5, 4, 3))
+        args.update({"t0": bases0[:, :3, 3], "v": v[:len(q)], "pin_v": v[pin_idx] if len(pin_idx) else none,
+                     "v0": v[len(q):] if has_hl else none})
     if fit_sensors:
         args.update({"raw": raw_arr, "pin_raw": raw_arr[pin_idx] if len(pin_idx) else np.zeros((1, sensors.n_sensors)),
                      "W": W, "gain0": sensors.gains_deg, "offset0": sensors.offsets, "sensor_idx": sensor_idx,

@@ -75,26 +75,29 @@ def test_marker_frame_and_bases_options():
     assert fb.undetermined and all(np.isnan(fb.values_mm[n]) for n in fb.undetermined)
 
 
-def test_the_residual_model_is_the_public_kinematics_of_the_fitted_hand():
-    """The calibration's residuals, which add each base's shift to the fingertips of the
-    starting bases (and map them into the marker frame), are those of the hand with the
-    shifted bases through ``fingertip_positions``: markers, pinch contacts and the hand
-    length, at a parameter vector away from the start."""
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_the_residual_model_is_the_public_kinematics_of_the_fitted_hand(side):
+    """The calibration's residuals, fingertips linear in the lengths through their
+    postures' link vectors, each base's shift added to the fingertips of the starting
+    bases, mapped into the marker frame, are those of the hand with the shifted bases
+    through ``fingertip_positions``: markers, pinch contacts and the hand length, at a
+    parameter vector away from the start, on both sides."""
     from fitting._geometry_fit import _build_problem, _check_inputs, _unpack
 
     u = ds.sample_users(1, 5)[0]
-    rec = ds.grasp_recording(u.geometry, "free", 300, seed=5)
-    m, _ = ds.marker_positions(u.geometry, rec.q, seed=6)
+    start = HandGeometry(u.geometry.thumb_lengths, u.geometry.finger_lengths, u.geometry.bases, side)
+    rec = ds.grasp_recording(start, "free", 300, seed=5)
+    m, _ = ds.marker_positions(start, rec.q, seed=6)
     pinches = np.where(np.arange(300) % 5 == 0, 1 + np.arange(300) % 4, -1)  # labels only: the model's contacts
-    data = _check_inputs(rec.q, m, u.geometry, pinches, u.hand_length, False, None, None, False, 5.0, 3.0)
-    problem = _build_problem(*data, markers=m, initial=u.geometry, hand_length=u.hand_length, hand_length_sd=0.003,
+    data = _check_inputs(rec.q, m, start, pinches, u.hand_length, False, None, None, False, 5.0, 3.0)
+    problem = _build_problem(*data, markers=m, initial=start, hand_length=u.hand_length, hand_length_sd=0.003,
                              hand_breadth=None, anthropometric_prior=False, prior_sd=0.04, marker_sd_mm=1.0,
                              contact_mm=15.0, contact_sd_mm=0.5, fit_bases=True, fit_marker_frame=True,
                              fit_sensors=False, sensor_prior_pct=5.0, sensor_prior_counts=3.0)
     theta = problem.theta0 + np.random.default_rng(0).normal(0, 1.0, len(problem.theta0))  # mm; the rotation in rad
     r = np.asarray(jax.jit(problem.residuals)(theta, problem.args))
-    thumb, fingers, bases, R, t = _unpack(theta, np.asarray(u.geometry.bases), True, True)
-    hand = HandGeometry(thumb, fingers, bases, u.side)
+    thumb, fingers, bases, R, t = _unpack(theta, np.asarray(start.bases), True, True)
+    hand = HandGeometry(thumb, fingers, bases, side)
     tips = np.asarray(jaxhand.fingertip_positions(hand, rec.q)) @ R.T + t
     valid = np.all(np.isfinite(m), -1)
     expect = np.where(valid[..., None], (tips - np.nan_to_num(m)) * 1000.0, 0.0).ravel()  # marker_sd 1 mm
@@ -765,7 +768,7 @@ def test_a_session_calibration_checks_its_outputs_first_and_recovers_the_user(tm
 
 def test_the_hand_size_search_evaluates_each_candidate_as_fingertip_positions():
     """``sized_to_markers`` evaluates its candidate hands from the fingertips being linear
-    in the link lengths (link vectors from five probe hands, then one matrix product per
+    in the link lengths (link vectors from four probe hands, then one matrix product per
     finger): each candidate's fingertips are its ``fingertip_positions``, on both sides,
     and a second search compiles nothing."""
     from compile_counter import COMPILES
