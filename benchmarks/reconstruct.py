@@ -1,6 +1,6 @@
 """Reconstruction plus fingertip error, frames per second, beside a NumPy baseline.
 
-Run: python benchmarks/reconstruct.py [--sizes 1000 100000 1000000] [--json PATH]
+Run: python benchmarks/reconstruct.py [--sizes 1000 100000 1000000] [--repeats 10] [--json PATH]
      python benchmarks/reconstruct.py --file-frames 10000000   # streams a 10M-frame CSV
 The in-memory table compares jaxhand.reconstruct (float32, jitted) with the same
 computation in NumPy (expand, then a vectorised DH chain for both postures). The file
@@ -26,13 +26,16 @@ import jaxhand
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from oracle import tip_poses  # noqa: E402
-from _timing import figure, size_key, write_json  # noqa: E402
+from _timing import best_of, figure, size_key, write_json  # noqa: E402
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 100_000, 1_000_000])
     ap.add_argument("--file-frames", type=int, default=0, help="also stream a CSV with this many frames")
+    ap.add_argument("--repeats", type=int, default=10,
+                    help="timed calls after the first, the best kept (the first few after a compile run "
+                         "1.5-2.5x slower on this host: fresh pages, a cold allocator)")
     ap.add_argument("--json", help="also write the figures here (benchmarks/run.py)")
     args = ap.parse_args(argv)
     hand = jaxhand.HandGeometry.default().astype(jnp.float32)
@@ -48,11 +51,7 @@ def main(argv=None):
         t0 = time.perf_counter()
         jax.block_until_ready(jaxhand.reconstruct(hand, d, qj))
         first = time.perf_counter() - t0
-        best = np.inf
-        for _ in range(3):
-            t0 = time.perf_counter()
-            jax.block_until_ready(jaxhand.reconstruct(hand, d, qj))
-            best = min(best, time.perf_counter() - t0)
+        best = best_of(lambda: jax.block_until_ready(jaxhand.reconstruct(hand, d, qj)), args.repeats)
         m = min(n, 100_000)
         t0 = time.perf_counter()
         z = q[:m, d.indices]
