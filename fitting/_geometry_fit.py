@@ -332,6 +332,11 @@ def _residual_function(cfg):
             parts.append(theta[k0 + m:k0 + 2 * m] / a["sensor_prior_counts"])
         return jnp.concatenate(parts)
 
+    # the marker frame's Jacobian columns apart from the others' (least_squares' groups):
+    # taken together, every tangent goes through both the lengths' linear model and the
+    # rotation, 43 against 11 ms an evaluation at 10,000 frames (the frame's columns are
+    # the last six where the sensors are not fitted)
+    residuals.jacobian_groups = (k0 - 6, 6) if fit_frame and not fit_sensors else None
     return residuals
 
 
@@ -600,7 +605,8 @@ def _lm_program(residuals, max_steps: int, with_jacobian: bool):
         # float32: the core's defaults (a 50 mm length in float32 is known to 4e-6 mm)
         f64 = start.dtype == jnp.float64
         sol = least_squares(residuals, start, args, max_steps=max_steps, ftol=0.0 if f64 else None,
-                            gtol=1e-10 if f64 else None, jacobian=with_jacobian)
+                            gtol=1e-10 if f64 else None, jacobian=with_jacobian,
+                            groups=getattr(residuals, "jacobian_groups", None))
         out = (sol.value, sol.result == 0, sol.steps)
         if with_jacobian:
             out += (sol.residuals, sol.jacobian)

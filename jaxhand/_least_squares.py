@@ -44,7 +44,7 @@ class LeastSquaresSolution(NamedTuple):
 
 def least_squares(residuals: Callable, x0: Float[Array, " n"], args=None, *, max_steps: int = 100,
                   ftol: float | None = None, gtol: float | None = None, damping: Damping = DAMPING,
-                  jacobian: bool = False) -> LeastSquaresSolution:
+                  jacobian: bool = False, groups: tuple[int, ...] | None = None) -> LeastSquaresSolution:
     """Minimise ``0.5 |residuals(x, args)|^2`` over ``x (n,)`` from ``x0`` by
     Levenberg-Marquardt (Marquardt damping ``J^T J + mu diag(J^T J)``; a step is kept if
     it lowers the cost).
@@ -57,7 +57,10 @@ def least_squares(residuals: Callable, x0: Float[Array, " n"], args=None, *, max
     ``while_loop``: compiled once, whatever the step count); unbounded; ``x0``'s dtype
     is the fit's. ``jacobian=True`` also returns the residuals and their Jacobian at the
     answer (a covariance's), from the same program. ``result`` is 3 (invalid input) where
-    the cost at ``x0`` is not finite.
+    the cost at ``x0`` is not finite. ``groups``: sizes of consecutive blocks of ``x``
+    (summing to ``n``) whose Jacobian columns are taken apart, one forward-mode pass per
+    block: the same Jacobian, cheaper where a block reaches only part of the model
+    (a calibration's marker frame: its rotation's tangents then skip the lengths' model).
 
     ``residuals`` and ``args`` are closed over by the loop, so call it inside a jitted
     function that takes ``args`` as an argument (as ``fitting.calibrate_geometry`` does):
@@ -67,14 +70,26 @@ def least_squares(residuals: Callable, x0: Float[Array, " n"], args=None, *, max
     if x0.ndim != 1:
         raise ValueError(f"least_squares: x0 must be a vector (n,), got shape {x0.shape}")
     n = x0.shape[0]
+    if groups is not None and (sum(groups) != n or min(groups, default=0) < 1):
+        raise ValueError(f"least_squares: groups must be positive block sizes summing to len(x0) = {n}, got "
+                         f"{tuple(groups)}")
     # solve_arrow sees a batch of one, last; the arguments stay as they are, closed over.
     # Each trial point is evaluated with its Jacobian (ArrowProblem.evaluate): one copy of
     # the model in the program, and the Jacobian at the answer comes out of the loop
 
     def evaluate(s, _data):
         x = s[:, 0]
-        # the residuals as jacfwd's aux: one copy of the model in the traced program
-        J, r = jax.jacfwd(lambda y: (residuals(y, args),) * 2, has_aux=True)(x)
+        if groups is None:
+            # the residuals as jacfwd's aux: one copy of the model in the traced program
+            J, r = jax.jacfwd(lambda y: (residuals(y, args),) * 2, has_aux=True)(x)
+        else:
+            cols, start = [], 0
+            for size in groups:
+                part = slice(start, start + size)
+                Jg, r = jax.jacfwd(lambda y: (residuals(x.at[part].set(y), args),) * 2, has_aux=True)(x[part])
+                cols.append(Jg)
+                start += size
+            J = jnp.concatenate(cols, 1)
         aux = (r[:, None], J[..., None]) if jacobian else ()
         return (0.5 * (r @ r))[None], (J.T @ r)[:, None], (J.T @ J)[..., None], aux
 

@@ -101,3 +101,25 @@ def test_out_of_steps_and_invalid_starts_are_result_codes():
         assert jaxhand.RESULT_NAMES[int(sol.result)] == "invalid_input"
     with pytest.raises(ValueError, match="x0 must be a vector"):
         jaxhand.least_squares(rosenbrock, jnp.zeros((1, 2)))
+
+
+def test_a_jacobian_taken_in_groups_is_the_same_fit():
+    """``groups``: the Jacobian's columns block by block, one forward-mode pass each; the
+    same Jacobian (to rounding), so the same fit, and bad block sizes are an error. (On
+    this flat 12-parameter optimum the two stop a few steps apart, both at the cost's
+    rounding floor: the answers agree as closely as scipy's does.)"""
+    _, data, start = problem(4, seed=3)
+    data = jax.tree_util.tree_map(jnp.asarray, data)
+    run = jax.jit(lambda x, d, groups: jaxhand.least_squares(damped_waves, x, d, ftol=0.0, gtol=1e-12, jacobian=True,
+                                                           groups=groups), static_argnums=2)
+    whole, grouped = run(jnp.asarray(start), data, None), run(jnp.asarray(start), data, (5, 1, 6))
+    assert int(grouped.result) == 0
+    np.testing.assert_allclose(float(grouped.cost), float(whole.cost), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(grouped.value), np.asarray(whole.value), rtol=1e-7)
+    at = grouped.value
+    np.testing.assert_allclose(np.asarray(grouped.jacobian), np.asarray(jax.jacfwd(damped_waves)(at, data)), rtol=0,
+                               atol=1e-14 * np.abs(np.asarray(whole.jacobian)).max())
+    np.testing.assert_allclose(np.asarray(grouped.residuals), np.asarray(damped_waves(at, data)), rtol=0, atol=1e-15)
+    for bad in [(5, 6), (12, 0), (6, 7)]:
+        with pytest.raises(ValueError, match="groups must be positive block sizes summing to len"):
+            jaxhand.least_squares(damped_waves, jnp.asarray(start), data, groups=bad)
