@@ -30,7 +30,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxhand import FINGERS, LINK_NAMES, HandGeometry, Side, fingertip_positions, jit, least_squares, value_checks
+from jaxhand import (FINGERS, LINK_NAMES, HandGeometry, Side, fingertip_positions, forward_kinematics, jit, least_squares,
+                     value_checks)
 from jaxhand.glove import sensor_to_joint_matrix, with_gains
 
 from ._sensor_fit import postures_from_counts, refined_sensor_maps
@@ -241,6 +242,46 @@ def _positions(thumb, fingers, bases, q, side):
         return fingertip_positions(HandGeometry.from_arrays(thumb, fingers, bases, side), q)
 
 
+# forward_kinematics' frames (JOINT_NAMES order): each finger's first joint and its tip,
+# and the frames at the distal ends of its links (thumb L1-L3; L4-L7: the MCP, then PIP..tip)
+_FIRST_JOINT, _TIP_FRAME = (0, 4, 9, 14, 19), (3, 8, 13, 18, 23)
+_LINK_END_FRAMES = ((1, 2, 3),) + tuple((4 + 5 * k, 6 + 5 * k, 7 + 5 * k, 8 + 5 * k) for k in range(4))
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(4,))
+def _positions_of_angles(thumb, fingers, bases, q, side):
+    """``_positions`` of postures ``q (N, 24)`` that are themselves fitted (the glove's
+    sensors), with the derivatives from the joint frames: a revolute joint moves a
+    fingertip ``p`` by ``z x (p - o)`` per radian (``z``, ``o``: the axis and origin of the
+    frame before it, the finger's base for its first joint; on a mirrored left hand too,
+    whose frames' ``z`` flip with it), a link by its frame's ``x`` per metre. Forward mode
+    through the kinematics took 7 ms a parameter at 10,000 frames (0.4 s a Jacobian of
+    59 columns); this is one frames evaluation, whose products the parameters' tangents
+    share. ``bases`` are the starting ones, constants of the fit."""
+    return _positions(thumb, fingers, bases, q, side)
+
+
+@_positions_of_angles.defjvp
+def _positions_of_angles_jvp(side, primals, tangents):
+    thumb, fingers, bases, q = primals
+    d_thumb, d_fingers, _, dq = tangents
+    with value_checks(False):
+        F = forward_kinematics(HandGeometry.from_arrays(thumb, fingers, bases, side), q)  # (N, 24, 4, 4)
+    d_lengths = [d_thumb] + [d_fingers[k] for k in range(4)]
+    tips = []
+    for f in range(5):
+        # joint by joint and link by link: a tangent's products stay (N, 3) (stacked, the
+        # tangents' batch of a Jacobian made them (n, N, 24, 3) and the step 3x slower)
+        p = F[:, _TIP_FRAME[f], :3, 3]
+        dp = functools.reduce(jnp.add, [F[:, fr, :3, 0] * d_lengths[f][k] for k, fr in enumerate(_LINK_END_FRAMES[f])])
+        for j in range(_FIRST_JOINT[f], _TIP_FRAME[f] + 1):
+            z, o = (bases[f, None, :3, 2], bases[f, None, :3, 3]) if j == _FIRST_JOINT[f] else (F[:, j - 1, :3, 2],
+                                                                                                F[:, j - 1, :3, 3])
+            dp = dp + jnp.cross(jnp.broadcast_to(z, p.shape), p - o) * dq[:, j, None]
+        tips.append(dp)
+    return _positions_of_angles(thumb, fingers, bases, q, side), jnp.stack(tips, 1)
+
+
 def _split(theta, fit_bases, fit_marker_frame):
     """theta -> (thumb, fingers, base shifts (5, 3) or None, R, t), metres; sensor
     parameters, if any, follow and are read by ``_postures_from_raw``. NumPy in, NumPy
@@ -297,7 +338,7 @@ def _residual_function(cfg):
             # moves its fingertip alike in every posture: added to the fingertips of the
             # starting bases
             if fit_sensors:
-                p = _positions(thumb, fingers, a["bases0"], q, side)
+                p = _positions_of_angles(thumb, fingers, a["bases0"], q, side)
             else:
                 L = jnp.concatenate([jnp.concatenate([thumb, jnp.zeros(1, thumb.dtype)])[None], fingers])  # (5, 4)
                 p = functools.reduce(jnp.add, [L[None, :, k, None] * v[:, :, k] for k in range(4)]) + a["t0"][None]

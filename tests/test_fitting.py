@@ -766,6 +766,27 @@ def test_a_session_calibration_checks_its_outputs_first_and_recovers_the_user(tm
         fitting.calibrate_session(tmp_path / "nowhere", tmp_path / "hand.json")  # before reading the session
 
 
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_the_fingertips_derivatives_from_the_joint_frames_are_forward_mode_through_the_kinematics(side):
+    """With the sensors fitted, the fingertips' derivatives in the lengths and angles come
+    from the joint frames (z x (p - o) per radian, a link's x per metre): the same
+    Jacobian as forward mode through ``fingertip_positions``, on both sides, for the
+    lengths and every joint, and the same positions."""
+    from fitting._geometry_fit import _positions, _positions_of_angles
+
+    g = HandGeometry.from_hand_size(0.19, 0.085, side)
+    q = np.random.default_rng(4).uniform(-0.4, 1.2, (6, 24))
+    args = (jnp.asarray(g.thumb_lengths), jnp.asarray(g.finger_lengths))
+    for f in (_positions_of_angles, _positions):
+        assert f(*args, g.bases, q, side).shape == (6, 5, 3)
+    frames = jax.jacfwd(lambda t, F, x: _positions_of_angles(t, F, g.bases, x, side), argnums=(0, 1, 2))(*args, q)
+    kinematics = jax.jacfwd(lambda t, F, x: _positions(t, F, g.bases, x, side), argnums=(0, 1, 2))(*args, q)
+    for a, b in zip(frames, kinematics):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(np.asarray(_positions_of_angles(*args, g.bases, q, side)),
+                                  np.asarray(_positions(*args, g.bases, q, side)))
+
+
 def test_the_hand_size_search_evaluates_each_candidate_as_fingertip_positions():
     """``sized_to_markers`` evaluates its candidate hands from the fingertips being linear
     in the link lengths (link vectors from four probe hands, then one matrix product per
