@@ -47,7 +47,8 @@ def starting_hand(user):
 
 
 def timed_calibrations(q, markers, **kwargs):
-    """``calibrate_geometry`` twice: ``(first s, again s, the second fit)``."""
+    """``calibrate_geometry`` twice: ``(first s, again s, the second fit)``; ``q`` None
+    where ``kwargs`` give raw glove counts."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         t = time.perf_counter()
@@ -58,12 +59,26 @@ def timed_calibrations(q, markers, **kwargs):
         return first, time.perf_counter() - t, f
 
 
+def glove_counts(user, q):
+    """The benchmarks' 22-sensor CyberGlove counts of ``q`` and a starting calibration
+    known to 5 % (gains) and 3 counts (offsets), as from reference postures."""
+    from jaxhand.glove import calibration_from_gains
+
+    glove = data_synth.CyberGloveModel(22, side=user.side, seed=16)
+    q = glove.representable(q)
+    rng = np.random.default_rng(5)
+    start = calibration_from_gains(22, glove.gains * (1 + 0.05 * rng.standard_normal(22)),
+                                   glove.offsets + 3 * rng.standard_normal(22), glove.thumb_cross, user.side)
+    return q, glove.to_raw(q, seed=8), start
+
+
 # calibrations timed in a fresh process of their own (this one has compiled the plain
 # fit, whose programs they partly share): option -> what its row says
 FRESH = {
     "default": "no starting hand, the hand-size search included",
     "fit_bases": "fit_bases, starting hand given",
     "fit_marker_frame": "fit_marker_frame, starting hand given",
+    "fit_sensors": "fit_sensors (22 glove sensors' gains and offsets with the lengths, raw counts), starting hand given",
 }
 
 
@@ -93,6 +108,12 @@ def main(argv=None):
                     help="only time this calibration variant (first call, again; s) and print both")
     args = ap.parse_args(argv)
     user, rec, m = marker_recording()
+    if args.fresh == "fit_sensors":  # the glove's counts of the same postures, markers where they put the hand
+        q, raw, start = glove_counts(user, rec.q)
+        m, _ = data_synth.marker_positions(user.geometry, q, seed=2)
+        first, again, _ = timed_calibrations(None, m, raw=raw, sensors=start, **_fresh_options(args.fresh, user))
+        print(first, again)
+        return
     if args.fresh:
         first, again, _ = timed_calibrations(rec.q, m, **_fresh_options(args.fresh, user))
         print(first, again)
