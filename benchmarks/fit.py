@@ -78,7 +78,8 @@ FRESH = {
     "default": "no starting hand, the hand-size search included",
     "fit_bases": "fit_bases, starting hand given",
     "fit_marker_frame": "fit_marker_frame, starting hand given",
-    "fit_sensors": "fit_sensors (22 glove sensors' gains and offsets with the lengths, raw counts), starting hand given",
+    "fit_sensors": "fit_sensors (22 glove sensors' gains and offsets with the lengths, raw counts), "
+                   "starting hand given",
 }
 
 

@@ -30,8 +30,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxhand import (FINGERS, LINK_NAMES, HandGeometry, Side, fingertip_positions, forward_kinematics, jit, least_squares,
-                     value_checks)
+from jaxhand import (FINGERS, LINK_NAMES, HandGeometry, Side, fingertip_positions, forward_kinematics, jit,
+                     least_squares, value_checks)
 from jaxhand.glove import sensor_to_joint_matrix, with_gains
 
 from ._sensor_fit import postures_from_counts, refined_sensor_maps

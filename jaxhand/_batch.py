@@ -105,7 +105,7 @@ class ChunkReconstructor:
         x = jax.device_put(pad, self.sharding) if self.sharding is not None else jnp.asarray(pad)
         g = self.geometry
         r, _ = _reconstruct_jit(g.thumb_lengths, g.finger_lengths, g.bases, self.description, self.lower, self.upper,
-                             x, g.side, self.method, self.structure)
+                                x, g.side, self.method, self.structure)
         return (np.asarray(r.q)[:n], np.asarray(r.error.mm)[:n], np.asarray(r.error.percent)[:n],
                 np.asarray(r.within_limits)[:n])
 

@@ -373,8 +373,8 @@ def _reconstruct_step(thumb_lengths, finger_lengths, bases, desc, lower, upper, 
 
 def _reconstruct_jit(thumb_lengths, finger_lengths, bases, desc, lower, upper, q, side, method, structure=None):
     """``(Reconstruction, each posture's largest |angle| (check_angle_maxima))``."""
-    q_rec, mm, pct, within, valid, abs_max = _reconstruct_step(thumb_lengths, finger_lengths, bases, desc, lower, upper, q, side,
-                                                      method, structure)
+    q_rec, mm, pct, within, valid, abs_max = _reconstruct_step(thumb_lengths, finger_lengths, bases, desc, lower,
+                                                               upper, q, side, method, structure)
     # the errors stacked in a second compiled step (``_error_assemble``); the other outputs
     # stay out of it: an array a program passes through is copied (q_rec: 1 ms at 1e5)
     return Reconstruction(q_rec, _error_assemble(mm, pct), within, valid), abs_max

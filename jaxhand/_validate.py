@@ -4,8 +4,9 @@ Shape checks always run (shapes are static). Value checks (NaN, inf, degrees pas
 radians) give the same outcome eagerly and inside a user's ``jax.jit``: eagerly a
 ``ValueError`` before anything runs (``reconstruct``: before its answer is given back,
 from the largest angles its compiled step computes on the way); traced, the same message
-raised when the program runs (``equinox.error_if``). They read on the device only what they need: arrays on the
-host (NumPy, or JAX on CPU) are looked at in place, others are reduced where they lie.
+raised when the program runs (``equinox.error_if``). They read on the device only what
+they need: arrays on the host (NumPy, or JAX on CPU) are looked at in place, others are
+reduced where they lie.
 ``value_checks(False)`` turns them off (``JAXHAND_VALUE_CHECKS=0`` for a whole process).
 Batched solvers take NaN as a missing value and report it per element instead.
 """
