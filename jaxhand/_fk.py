@@ -181,6 +181,28 @@ def _mirror_chain(R, p, side="left"):
     return R, [p[0], p[1], _mirror_z(p[2], side)]
 
 
+class BaseEntries:
+    """A base ``B (4, 4)``'s upper ``3 x 4`` entries, each sliced once, read as ``E[r, c]``
+    like ``B`` itself. ``_in_wrist_frame`` reads 39 entries a frame, and a traced
+    ``B[r, c]`` is two operations each time: the program of ``forward_kinematics``' 24
+    frames had 4,357 operations, 2,567 with the entries sliced once per finger (tracing
+    0.9 -> 0.4 s); XLA's result is the same."""
+
+    __slots__ = ("rows",)
+
+    def __init__(self, B):
+        self.rows = [[B[r, c] for c in range(4)] for r in range(3)]
+
+    def __getitem__(self, rc):
+        return self.rows[rc[0]][rc[1]]
+
+
+def base_entries(B):
+    """``B`` as ``BaseEntries`` (itself if it is one already): a chain's callers slice
+    it once and hand the entries to every frame and joint that reads it."""
+    return B if isinstance(B, BaseEntries) else BaseEntries(B)
+
+
 def _in_wrist_frame(B, R, p, side):
     """A chain pose in its finger's base frame -> the wrist frame: ``B S chain S`` (the
     mirror ``S`` for a left hand only; ``side`` as ``_mirror_z``). ``R``: 3x3 nested list
@@ -201,7 +223,7 @@ def _poses_closed_form(thumb_lengths, finger_lengths, bases, q, side):
     one = jnp.ones_like(zero)
     mats = []
     for f, (R, p) in enumerate(chains):
-        R_w, p_w = _in_wrist_frame(bases[f], R, p, side)
+        R_w, p_w = _in_wrist_frame(base_entries(bases[f]), R, p, side)
         rows = [jnp.stack(R_w[r] + [p_w[r]], -1) for r in range(3)]
         rows.append(jnp.stack([zero, zero, zero, one], -1))
         mats.append(jnp.stack(rows, -2))
@@ -353,8 +375,9 @@ def _frames_closed_form(thumb_lengths, finger_lengths, bases, q, side):
     bottom = jnp.stack([zero, zero, zero, zero + 1], -1)
     mats = []
     for f, frames in enumerate(per_finger):
+        base_f = base_entries(bases[f])
         for R, p in frames:
-            R_w, p_w = _in_wrist_frame(bases[f], R, p, side)
+            R_w, p_w = _in_wrist_frame(base_f, R, p, side)
             mats.append(jnp.stack([jnp.stack(R_w[r] + [p_w[r]], -1) for r in range(3)] + [bottom], -2))
     return jnp.stack(mats, -3)
 

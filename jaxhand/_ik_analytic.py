@@ -36,7 +36,7 @@ from jaxtyping import ArrayLike, Real
 from . import _native_kernel
 from ._bucket import call_bucketed
 from ._compile import jit
-from ._fk import _chains_from_columns, _in_wrist_frame, _may_mirror, _mirror_chain, side_sign
+from ._fk import _chains_from_columns, _in_wrist_frame, _may_mirror, _mirror_chain, base_entries, side_sign
 from ._geometry import HandGeometry, check_geometry
 from ._trig import arccos, atan2, safe_sqrt, sincos, wrap_angle
 from ._validate import any_traced, check_last_axes
@@ -148,7 +148,7 @@ def _thumb_ik(R, p, L):
 def _local_frames(bases, tips, f, side):
     """Finger ``f``'s tip pose in its base frame, ``B^-1 T`` (mirrored for a left hand),
     as (R 3x3 nested list, p 3 list) of ``(...,)`` arrays: no batched 4x4 products."""
-    B = bases[f]
+    B = base_entries(bases[f])
     Rt = [[tips[..., f, i, j] for j in range(3)] for i in range(3)]
     d = [tips[..., f, i, 3] - B[i, 3] for i in range(3)]
     R = [[sum(B[k, i] * Rt[k][j] for k in range(3)) for j in range(3)] for i in range(3)]
@@ -182,7 +182,7 @@ def _analytic_columns(thumb_lengths, finger_lengths, bases, tips, cmc_prior, sid
     tol = 1e-6 if dtype == jnp.float64 else 2e-3  # relative to finger length; radians
     valid = []
     for f, (R, p) in enumerate(chains):
-        R_w, p_w = _in_wrist_frame(bases[f], R, p, side)
+        R_w, p_w = _in_wrist_frame(base_entries(bases[f]), R, p, side)
         scale = jnp.sum(L_t) if f == 0 else jnp.sum(L_f[f - 1])
         pos2, rot = 0.0, 0.0
         for r in range(3):

@@ -39,7 +39,7 @@ from jaxtyping import ArrayLike, Real
 
 from . import _native_kernel
 from ._compile import jit
-from ._fk import _mirror_vector, side_sign
+from ._fk import _mirror_vector, base_entries, side_sign
 from ._geometry import HandGeometry, check_geometry
 from ._bucket import CHUNK_ROWS, bucket_size, in_chunks, pad_rows, shaped_outputs, tail_size
 from ._keypoints import (
@@ -227,13 +227,14 @@ def _problem(side, frames, live):
             velocities ``dP[i][j]`` of point i under joint j (None: not moved)."""
             off = d.get("offsets")
             off = None if off is None else [[off[i, a] for a in range(3)] for i in range(len(frames[group]))]
-            P, local, chain = _finger_point_columns(0 if group == 0 else 1, d["lengths"], d["base"], list(x), side,
+            base = base_entries(d["base"])  # sliced once for every point and joint
+            P, local, chain = _finger_point_columns(0 if group == 0 else 1, d["lengths"], base, list(x), side,
                                                     frames[group], off)
             yw = _to_wrist_frame(R, t, d["points"])
             e = [[P[i][a] - yw[i][a] for a in range(3)] for i in range(len(P))]
             if not derivatives:
                 return P, e, None
-            return P, e, [_joint_velocities(chain, p, fr, d["base"], side) + [None] * (n - 1 - fr)
+            return P, e, [_joint_velocities(chain, p, fr, base, side) + [None] * (n - 1 - fr)
                           for fr, p in zip(frames[group], local)]
 
         P, e, dP = computed_once(live, points, x, d, R, t) if derivatives else points(x, d, R, t)

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._couplings import CouplingTable
-from ._fk import _in_wrist_frame, _mirror_z
+from ._fk import _in_wrist_frame, _mirror_z, base_entries
 from ._lm import HAND_GROUPS, ArrowProblem, Damping, computed_once, hand_angles, hand_blocks, solve_arrow
 from ._markers import _base_rotated, _cross, _finger_point_columns, _joint_axis, _joint_velocities
 from ._names import FINGER_SLICES, FINGERS, joint_index
@@ -26,6 +26,7 @@ def _finger_world(f, L, B, qf, side):
     """Tip pose of finger ``f`` in the wrist frame, ``(R (3, 3), p (3,))``, from the joint
     angles ``qf`` of that finger alone: the one closed form of the chains
     (``_fk._thumb_frames`` / ``_finger_frames``, then the base and mirror)."""
+    B = base_entries(B)
     _points, _local, chain = _finger_point_columns(f, L, B, [qf[i] for i in range(qf.shape[-1])], side, ())
     R, p = _in_wrist_frame(B, *chain[-1], side)
     return jnp.stack([jnp.stack(row) for row in R]), jnp.stack(p)
@@ -105,7 +106,7 @@ def _tip_and_jacobian_group(kind, L, B, rows, side, rotations=False):
     """
     nj = len(rows)
     lengths = [_col(L[:, k]) for k in range(L.shape[1])]
-    base = jnp.moveaxis(B, 0, -1)[..., None]  # (4, 4, F, 1): base[r, c] broadcasts over the batch
+    base = base_entries(jnp.moveaxis(B, 0, -1)[..., None])  # base[r, c] (F, 1) broadcasts over the batch
     tips, local, chain = _finger_point_columns(kind, lengths, base, rows, side, (nj - 1,))
     cols = _joint_velocities(chain, local[0], nj - 1, base, side)
     J = [[cols[j][m] for j in range(nj)] for m in range(3)]

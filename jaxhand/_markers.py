@@ -24,7 +24,8 @@ from jaxtyping import Array, ArrayLike, Float, Real
 
 from ._bucket import call_bucketed
 from ._compile import jit
-from ._fk import _finger_effective, _finger_frames, _in_wrist_frame, _mirror_vector, _mirror_z, _thumb_frames
+from ._fk import (_finger_effective, _finger_frames, _in_wrist_frame, _mirror_vector, _mirror_z, _thumb_frames,
+                  base_entries)
 from ._geometry import HandGeometry, check_geometry
 from ._names import FINGER_SLICES, FINGERS, LINK_NAMES, N_JOINTS
 from ._trig import sincos
@@ -99,7 +100,8 @@ def _finger_points(f, lengths, base, qf, side, frames, offsets=None):
     """``_finger_point_columns`` batch first: ``qf (..., n_f)``, ``offsets (...,
     len(frames), 3)`` or None -> ``(..., len(frames), 3)`` in the wrist frame."""
     o = None if offsets is None else [[offsets[..., i, a] for a in range(3)] for i in range(len(frames))]
-    cols, _local, _chain = _finger_point_columns(f, lengths, base, [qf[..., i] for i in range(qf.shape[-1])], side, frames, o)
+    cols, _local, _chain = _finger_point_columns(f, lengths, base_entries(base),
+                                                 [qf[..., i] for i in range(qf.shape[-1])], side, frames, o)
     return jnp.stack([jnp.stack(p, -1) for p in cols], -2)
 
 
