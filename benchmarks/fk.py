@@ -7,7 +7,10 @@ from the steady state; "first call" is the first public call for that shape, com
 the first run included. float32 uses the native kernel when it is available (the status
 line says); the "xla path" column times the XLA closed form alone in the same run, the
 "out=" column the public call writing into a reused buffer (each answer given back as
-the next call's ``out``: memory already touched instead of fresh pages).
+the next call's ``out``: memory already touched instead of fresh pages). The last rows
+time ``forward_kinematics`` (all 24 frames, the XLA closed form in both dtypes) beside
+the NumPy chain's 24 frames; their "first s" is the first call of a program this process
+has not compiled (tracing, compiling and the run).
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ from jaxhand._fk import _fingertip_poses_core, _poses_closed_form  # noqa: E402
 from _timing import best_of, figure, size_key, write_json  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from oracle import tip_poses  # noqa: E402  (the vectorised NumPy DH chain)
+from oracle import joint_frames, tip_poses  # noqa: E402  (the vectorised NumPy DH chain)
 
 
 def main(argv=None):
@@ -75,6 +78,7 @@ def main(argv=None):
             t_np = best_of(lambda: tip_poses(*arrs, q_np), reps if n <= 100_000 else 1)
             rows.append((np.dtype(dtype).name, n, compile_s, first_s, n / t_jax, n / t_np, t_np / t_jax, n / t_xla,
                          n / t_into))
+    frames = _every_frame(g64, rng, [n for n in args.sizes if n in (1, 100_000)], args.repeats)
     print(f"jaxhand {jaxhand.__version__}, jax {jax.__version__}, backend {jax.default_backend()}, "
           f"{jax.device_count()} device(s)")
     print(f"native float32 kernel: {'in use' if status.available else 'NOT in use'} ({status.reason}; "
@@ -98,7 +102,36 @@ def main(argv=None):
             if d == "float32":  # float64's XLA path is bound by its arithmetic, not by fresh memory
                 figures.append(figure(f"fk.into.{d}.{size_key(n)}", f"{what}, into a reused buffer (out=)", o,
                                       "hands/s", batch=n, dtype=d, peer=peer, peer_value=b))
+    print(f"\nforward_kinematics, all 24 frames\n{'dtype':8s} {'batch':>9s} {'first s':>8s} {'jaxhand /s':>11s} "
+          f"{'numpy /s':>10s} {'ratio':>6s}")
+    for d, n, f, a, b in frames:
+        print(f"{d:8s} {n:9d} {f:8.3f} {a:11.3e} {b:10.3e} {a / b:6.1f}")
+        what, peer = "forward_kinematics, all 24 frames (XLA)", "NumPy DH chain, 24 frames"
+        if n == 1:
+            figures.append(figure(f"fk.frames.{d}.1", what, 1e6 / a, "us", batch=1, dtype=d, first_s=f, peer=peer,
+                                  peer_value=1e6 / b))
+        else:
+            figures.append(figure(f"fk.frames.{d}.{size_key(n)}", what, a, "hands/s", batch=n, dtype=d, first_s=f,
+                                  peer=peer, peer_value=b))
     write_json(args.json, figures)
+
+
+def _every_frame(g64, rng, sizes, repeats):
+    """``forward_kinematics`` rows: ``(dtype, batch, first call s, hands/s, NumPy hands/s)``."""
+    rows = []
+    for dtype in (np.float32, np.float64):
+        g = g64.astype(dtype)
+        arrs = tuple(np.asarray(x, dtype) for x in (g.thumb_lengths, g.finger_lengths, g.bases))
+        for n in sizes:
+            q = jax.device_put(rng.uniform(-1.5, 1.5, (n, 24)).astype(dtype))
+            t0 = time.perf_counter()
+            jax.block_until_ready(jaxhand.forward_kinematics(g, q))
+            first_s = time.perf_counter() - t0
+            t_jax = best_of(lambda: jax.block_until_ready(jaxhand.forward_kinematics(g, q)), repeats)
+            q_np = np.asarray(q)
+            t_np = best_of(lambda: joint_frames(*arrs, q_np), max(1, min(repeats, int(2e5 // n))))
+            rows.append((np.dtype(dtype).name, n, first_s, n / t_jax, n / t_np))
+    return rows
 
 
 if __name__ == "__main__":
