@@ -182,8 +182,9 @@ def _mirror_chain(R, p, side="left"):
 
 
 class BaseEntries:
-    """A base ``B (4, 4)``'s upper ``3 x 4`` entries, each sliced once, read as ``E[r, c]``
-    like ``B`` itself. ``_in_wrist_frame`` reads 39 entries a frame, and a traced
+    """A base ``B (4, 4, ...)``'s upper ``3 x 4`` entries (each ``(...)``: the IK problems'
+    bases carry their fingers and a batch axis behind), each sliced once, read as
+    ``E[r, c]`` like ``B`` itself. ``_in_wrist_frame`` reads 39 entries a frame, and a traced
     ``B[r, c]`` is two operations each time: the program of ``forward_kinematics``' 24
     frames had 4,357 operations, 2,567 with the entries sliced once per finger (tracing
     0.9 -> 0.4 s); XLA's result is the same."""
