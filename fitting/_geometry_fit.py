@@ -603,8 +603,10 @@ def _build_problem(q, raw_arr, sensors, m, valid, pin, pin_idx, side, *, markers
     cfg = (markers is not None, pin_q is not None, hand_length is not None, prior_L is not None, fit_bases,
            fit_marker_frame, contact_mm == 0, side, bool(fit_sensors))
     residuals = _residual_function(cfg)
-    args = {"bases0": bases0, "q": qj, "m": mj, "valid": vj, "marker_sd": marker_sd_mm,
-            "pin_q": pin_q if pin_q is not None else np.zeros((1, 24), fdt), "pin_f": np.asarray(pin_f if len(pin_f) else [1]),
+    # the postures themselves are not arguments: the residuals read them as link vectors
+    # (v, below) or from the glove's counts (raw)
+    args = {"bases0": bases0, "m": mj, "valid": vj, "marker_sd": marker_sd_mm,
+            "pin_f": np.asarray(pin_f if len(pin_f) else [1]),
             "contact": contact_mm, "contact_sd": contact_sd_mm, "hand_length": hand_length or 0.0,
             "hand_length_sd": hand_length_sd, "prior_L": prior_L if prior_L is not None else np.zeros(19, fdt),
             "prior_sd": prior_sd}
