@@ -5,7 +5,7 @@ Ctrl-C) and answers the glove's command set from a thread, streaming records at 
 rate from a raw array (a recording, or a ``CyberGloveModel``'s output). Faults are
 injected on demand: garbage bytes, a zero inside a record, a sensor byte of 255, the
 glove unplugged (``eg``), a stall, a disconnect (the pty goes away; with ``link`` a
-stable symlink then points at a new one, as udev's by-id links do).
+stable symlink goes with it and then points at a new one, as udev's by-id links do).
 
 Emulated time can run faster than wall time (``speed``), so a minute at 100 Hz takes
 seconds in a test; time stamps count emulated milliseconds.
@@ -125,6 +125,9 @@ class GloveEmulator:
         if self._thread:
             self._thread.join(timeout=2)
         self._close_pty()
+        self._remove_link()
+
+    def _remove_link(self) -> None:
         if self.link and os.path.islink(self.link):
             os.unlink(self.link)
 
@@ -282,6 +285,9 @@ class GloveEmulator:
             if pending_disconnect:
                 self._streaming = False
                 self._close_pty()
+                # the link goes too, as udev removes a by-id link: a stale one would point at a
+                # pts number the kernel hands to the next pty opened, another program's
+                self._remove_link()
                 time.sleep(float(pending_disconnect.split(":")[1]))
                 if self._stop.is_set():
                     return

@@ -1,4 +1,5 @@
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -195,6 +196,24 @@ def test_bad_command_reply_and_unopenable_port(tmp_path):
             g._reply(b"Z")
     with pytest.raises(GloveDisconnected, match="cannot open"):
         CyberGlove(str(tmp_path / "nope"))
+
+
+def test_emulated_disconnect_removes_the_link_while_the_glove_is_away(tmp_path):
+    # udev removes a by-id link when its device goes; a stale link would point at a pts
+    # number the kernel hands to the next pty opened (another test's emulator, in another
+    # worker), and a reconnecting reader would record that glove's frames
+    link = str(tmp_path / "glove")
+    with GloveEmulator(n_sensors=22, link=link) as emu:
+        assert os.path.realpath(link) == emu.slave_name
+        emu.inject("disconnect", 0.6)
+        deadline = time.monotonic() + 2.0
+        while os.path.lexists(link) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert not os.path.lexists(link)
+        while not os.path.lexists(link) and time.monotonic() < deadline + 2.0:
+            time.sleep(0.01)
+        assert os.path.realpath(link) == emu.slave_name
+    assert not os.path.lexists(link)
 
 
 # --- the recorder -------------------------------------------------------------------------
