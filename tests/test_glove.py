@@ -218,21 +218,34 @@ def test_emulated_disconnect_removes_the_link_while_the_glove_is_away(tmp_path):
 
 # --- the recorder -------------------------------------------------------------------------
 
+def _record_during(emu, out, faults):
+    """Record from ``emu`` while ``faults(stop)`` runs in a thread (it sets ``stop`` to end)."""
+    stop = threading.Event()
+    threading.Thread(target=faults, args=(stop,), daemon=True).start()
+    try:
+        return record(emu.port, out, stop_event=stop, status_line=False, timeout=0.3)
+    finally:
+        emu.stop()
+
+
+def _assert_sent_intact_in_order(sess, emu):
+    """Every recorded frame is one the emulator streamed intact, in the order it sent them."""
+    sent = [tuple(x.data[1:1 + emu.n_sensors]) for x in emu.valid_sent if x.data[:1] == b"S"]
+    pos = 0
+    for got in (tuple(r) for r in sess.raw):
+        pos = sent.index(got, pos) + 1
+
+
 def test_recorder_survives_disconnect_and_never_overwrites(tmp_path):
     emu = GloveEmulator(n_sensors=22, speed=1.0, link=str(tmp_path / "glove"), seed=2).start()
-    stop = threading.Event()
 
-    def faults():
+    def faults(stop):
         time.sleep(0.5)
         emu.inject("disconnect", 0.4)
         time.sleep(1.2)
         stop.set()
 
-    threading.Thread(target=faults, daemon=True).start()
-    try:
-        s = record(emu.port, tmp_path / "sess", stop_event=stop, status_line=False, timeout=0.3)
-    finally:
-        emu.stop()
+    s = _record_during(emu, tmp_path / "sess", faults)
     sess = load_glove_session(s.path)
     # the injected unplugging gives at least one reconnection; on a loaded machine a read
     # can also pass the 0.3 s timeout and count as another, so the segments are 0..k, k >= 1,
@@ -242,12 +255,7 @@ def test_recorder_survives_disconnect_and_never_overwrites(tmp_path):
     assert np.all(np.diff(sess.segment) >= 0)
     events = (s.path / "events.csv").read_text()
     assert "disconnect" in events and events.count(",reconnect,") == k
-    # every recorded frame is one the emulator sent intact, in order
-    sent = [tuple(x.data[1:23]) for x in emu.valid_sent if x.data[:1] == b"S"]
-    got = [tuple(r) for r in sess.raw]
-    pos = 0
-    for g in got:
-        pos = sent.index(g, pos) + 1
+    _assert_sent_intact_in_order(sess, emu)
     # a second session goes to a new directory
     emu2 = GloveEmulator(n_sensors=22, speed=5.0).start()
     try:
@@ -255,6 +263,46 @@ def test_recorder_survives_disconnect_and_never_overwrites(tmp_path):
     finally:
         emu2.stop()
     assert s2.path != s.path and s2.path.name == "sess-2" and len(load_glove_session(s.path).raw) == s.frames
+
+
+def test_recorder_refuses_another_glove_at_its_port(tmp_path):
+    # while this glove is away, a left-handed one answers at the same port: its frames are
+    # not this session's
+    link = str(tmp_path / "glove")
+    emu = GloveEmulator(n_sensors=22, speed=1.0, link=link, seed=2).start()
+    other = []
+
+    def events():
+        sessions = list(tmp_path.glob("sess*/events.csv"))
+        return sessions[0].read_text() if sessions else ""
+
+    def wait_for(cond, seconds):
+        deadline = time.monotonic() + seconds
+        while not cond() and time.monotonic() < deadline:
+            time.sleep(0.01)
+
+    def faults(stop):
+        time.sleep(0.5)
+        emu.inject("disconnect", 4.0)
+        wait_for(lambda: not os.path.lexists(link), 2.0)
+        other.append(GloveEmulator(n_sensors=22, right_handed=False, speed=1.0, link=link, seed=5).start())
+        wait_for(lambda: ",other_glove," in events(), 3.0)  # the recorder has met it
+        other[0].stop()
+        wait_for(lambda: ",reconnect," in events(), 10.0)  # and found its own glove again
+        time.sleep(0.5)
+        stop.set()
+
+    try:
+        s = _record_during(emu, tmp_path / "sess", faults)
+    finally:
+        for o in other:
+            o.stop()
+    events = (s.path / "events.csv").read_text()
+    assert events.count(",other_glove,") >= 1 and "right_handed False (recorded: True)" in events
+    assert other[0].commands and not any(x.data[:1] == b"S" for x in other[0].sent)  # asked, never streamed
+    sess = load_glove_session(s.path)
+    _assert_sent_intact_in_order(sess, emu)
+    assert s.segments >= 2 and sess.segment[-1] == s.segments - 1
 
 
 def _recorder_process(port, out):

@@ -7,8 +7,11 @@ calibration ``calibration.json`` (copied in at the start, so the session carries
 it was recorded with and ``load_glove_session`` applies it), and, after a clean stop,
 ``summary.json``. SIGKILL loses at most the last quarter second; SIGINT
 and SIGTERM lose nothing that was received. A disconnect is survived by reopening the
-port (the same session goes on, the ``segment`` column counts reconnections). An
-existing session is never overwritten: a new name is chosen.
+port (the same session goes on, the ``segment`` column counts reconnections); a glove
+that answers there with another sensor count, hand or version is not the one recorded
+(a device name the system gave to another adapter): its frames are refused, an
+``other_glove`` event says so, and the recorder waits for its own. An existing session
+is never overwritten: a new name is chosen.
 """
 
 from __future__ import annotations
@@ -59,6 +62,19 @@ def new_session_dir(out) -> Path:
             os.unlink(cand / CLAIM)
             continue
         return cand
+
+
+class _OtherGlove(GloveError):
+    """A glove at the port that is not the one this session records."""
+
+
+_SAME_GLOVE = ("sensors", "right_handed", "version")
+
+
+def _check_same_glove(first: dict, now: dict) -> None:
+    diff = [f"{k} {now.get(k)!r} (recorded: {first.get(k)!r})" for k in _SAME_GLOVE if now.get(k) != first.get(k)]
+    if diff:
+        raise _OtherGlove("another glove at the port: " + "; ".join(diff))
 
 
 def _release_if_empty(path: Path) -> None:
@@ -185,6 +201,7 @@ def record(port: str, out, rate: float = 100.0, minutes: float | None = None, ma
     frame = 0
     last_status = -1.0  # the status line's first write is the first frame's
     live = ""
+    other_glove = ""
     try:
         while not stop.is_set():
             try:
@@ -220,10 +237,12 @@ def record(port: str, out, rate: float = 100.0, minutes: float | None = None, ma
                         writer = _Writer(path, n)
                         writer.event(0.0, "start", f"{n} sensors at {actual:.2f} Hz")
                     else:
+                        _check_same_glove(identity, glove.identity())
                         glove.set_rate(rate)
                         glove.set_timestamp(timestamp)
                         glove.set_status_byte(status)
                         segment += 1
+                        other_glove = ""
                         writer.event(time.monotonic() - t0, "reconnect", f"segment {segment}")
                     for rec in glove.stream():
                         t = time.monotonic() - t0
@@ -260,6 +279,14 @@ def record(port: str, out, rate: float = 100.0, minutes: float | None = None, ma
                             break
                     summary.dropped += glove.dropped
                     summary.garbage_bytes += glove.garbage_bytes
+            except _OtherGlove as e:
+                if str(e) != other_glove:  # said once, not at every try
+                    other_glove = str(e)
+                    writer.event(time.monotonic() - t0, "other_glove", other_glove)
+                if not reconnect or time.monotonic() - gone_since > reconnect_timeout:
+                    why["by"] = why["by"] or f"glove gone for {reconnect_timeout} s ({e})"
+                    break
+                time.sleep(0.1)
             except (GloveDisconnected, GloveTimeout) as e:
                 summary.dropped += glove.dropped
                 summary.garbage_bytes += glove.garbage_bytes
