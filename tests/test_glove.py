@@ -198,6 +198,13 @@ def test_bad_command_reply_and_unopenable_port(tmp_path):
         CyberGlove(str(tmp_path / "nope"))
 
 
+def _wait_for(cond, seconds):
+    """Poll ``cond`` until it holds or ``seconds`` pass (the caller asserts what it needs)."""
+    deadline = time.monotonic() + seconds
+    while not cond() and time.monotonic() < deadline:
+        time.sleep(0.01)
+
+
 def test_emulated_disconnect_removes_the_link_while_the_glove_is_away(tmp_path):
     # udev removes a by-id link when its device goes; a stale link would point at a pts
     # number the kernel hands to the next pty opened (another test's emulator, in another
@@ -206,12 +213,9 @@ def test_emulated_disconnect_removes_the_link_while_the_glove_is_away(tmp_path):
     with GloveEmulator(n_sensors=22, link=link) as emu:
         assert os.path.realpath(link) == emu.slave_name
         emu.inject("disconnect", 0.6)
-        deadline = time.monotonic() + 2.0
-        while os.path.lexists(link) and time.monotonic() < deadline:
-            time.sleep(0.01)
+        _wait_for(lambda: not os.path.lexists(link), 2.0)
         assert not os.path.lexists(link)
-        while not os.path.lexists(link) and time.monotonic() < deadline + 2.0:
-            time.sleep(0.01)
+        _wait_for(lambda: os.path.lexists(link), 2.0)
         assert os.path.realpath(link) == emu.slave_name
     assert not os.path.lexists(link)
 
@@ -272,23 +276,18 @@ def test_recorder_refuses_another_glove_at_its_port(tmp_path):
     emu = GloveEmulator(n_sensors=22, speed=1.0, link=link, seed=2).start()
     other = []
 
-    def events():
+    def session_events():
         sessions = list(tmp_path.glob("sess*/events.csv"))
         return sessions[0].read_text() if sessions else ""
-
-    def wait_for(cond, seconds):
-        deadline = time.monotonic() + seconds
-        while not cond() and time.monotonic() < deadline:
-            time.sleep(0.01)
 
     def faults(stop):
         time.sleep(0.5)
         emu.inject("disconnect", 4.0)
-        wait_for(lambda: not os.path.lexists(link), 2.0)
+        _wait_for(lambda: not os.path.lexists(link), 2.0)
         other.append(GloveEmulator(n_sensors=22, right_handed=False, speed=1.0, link=link, seed=5).start())
-        wait_for(lambda: ",other_glove," in events(), 3.0)  # the recorder has met it
+        _wait_for(lambda: ",other_glove," in session_events(), 3.0)  # the recorder has met it
         other[0].stop()
-        wait_for(lambda: ",reconnect," in events(), 10.0)  # and found its own glove again
+        _wait_for(lambda: ",reconnect," in session_events(), 10.0)  # and found its own glove again
         time.sleep(0.5)
         stop.set()
 

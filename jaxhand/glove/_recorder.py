@@ -202,6 +202,15 @@ def record(port: str, out, rate: float = 100.0, minutes: float | None = None, ma
     last_status = -1.0  # the status line's first write is the first frame's
     live = ""
     other_glove = ""
+
+    def given_up(e) -> bool:
+        """Whether to stop waiting for the glove (away too long, or no reconnecting); else wait a little."""
+        if not reconnect or time.monotonic() - gone_since > reconnect_timeout:
+            why["by"] = why["by"] or f"glove gone for {reconnect_timeout} s ({e})"
+            return True
+        time.sleep(0.1)
+        return False
+
     try:
         while not stop.is_set():
             try:
@@ -209,10 +218,8 @@ def record(port: str, out, rate: float = 100.0, minutes: float | None = None, ma
             except GloveError as e:
                 if writer is None:
                     raise
-                if not reconnect or time.monotonic() - gone_since > reconnect_timeout:
-                    why["by"] = why["by"] or f"glove gone for {reconnect_timeout} s ({e})"
+                if given_up(e):
                     break
-                time.sleep(0.1)
                 continue
             try:
                 with glove:
@@ -283,10 +290,8 @@ def record(port: str, out, rate: float = 100.0, minutes: float | None = None, ma
                 if str(e) != other_glove:  # said once, not at every try
                     other_glove = str(e)
                     writer.event(time.monotonic() - t0, "other_glove", other_glove)
-                if not reconnect or time.monotonic() - gone_since > reconnect_timeout:
-                    why["by"] = why["by"] or f"glove gone for {reconnect_timeout} s ({e})"
+                if given_up(e):
                     break
-                time.sleep(0.1)
             except (GloveDisconnected, GloveTimeout) as e:
                 summary.dropped += glove.dropped
                 summary.garbage_bytes += glove.garbage_bytes
