@@ -112,7 +112,7 @@ def test_analytic_derivatives_are_finite_differences_and_finite_at_the_redundanc
     q[:, [2, 7, 12, 17, 22]] = np.maximum(q[:, [2, 7, 12, 17, 22]], 0.3)  # no straight two-link joint
     poses = np.asarray(fingertip_poses(geometry, q))
     dp, w = rng.normal(size=poses.shape) * 1e-2, rng.normal(size=(6, 24))
-    grad = jax.jit(jax.grad(lambda p: jnp.sum(analytic_ik(geometry, p).q * w)))
+    grad = jaxhand.jit(jax.grad(lambda p: jnp.sum(analytic_ik(geometry, p).q * w)))
     h = 1e-6
     f = lambda t: np.sum(np.asarray(analytic_ik(geometry, poses + t * dp).q) * w)  # noqa: E731
     assert np.sum(np.asarray(grad(poses)) * dp) == pytest.approx((f(h) - f(-h)) / (2 * h), rel=1e-6)
@@ -263,7 +263,7 @@ def test_implicit_derivative_matches_finite_differences(geometry, rng, mode):
         g = HandGeometry.tree_unflatten("right", (geometry.thumb_lengths, L, geometry.bases))
         return solve_ik(g, t, iterations=200, prior_weight=1e-2).q
 
-    along = jax.jit(lambda t, L, dt, dL: jax.jvp(solve, (t, L), (dt, dL)))
+    along = jaxhand.jit(lambda t, L, dt, dL: jax.jvp(solve, (t, L), (dt, dL)))
     zt, zL = np.zeros_like(t0), np.zeros_like(L0)
     q_star = np.asarray(along(t0, L0, zt, zL)[0])
     # at a joint limit the derivative is one-sided (the joint stays put): compare free joints

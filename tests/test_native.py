@@ -35,7 +35,7 @@ N_SMALL, N_THREADED = 37, 5000
 
 @pytest.fixture(scope="session")
 def closed_form():
-    return jax.jit(_poses_closed_form, static_argnames=("side",))
+    return jaxhand.jit(_poses_closed_form, static_argnames=("side",))
 
 
 def _f32(g):
@@ -117,8 +117,8 @@ def test_kernel_gradients_are_those_of_the_closed_form(closed_form, rng):
     q = jnp.asarray(rng.uniform(-1.5, 1.5, (N_SMALL, 24)).astype(np.float32))
     w = jnp.asarray(rng.normal(size=(N_SMALL, 5, 4, 4)).astype(np.float32))
     all_args = (0, 1, 2, 3)
-    native = jax.jit(jax.grad(lambda *a: jnp.sum(_fingertip_poses_core(*a, "right") * w), argnums=all_args))
-    xla = jax.jit(jax.grad(lambda *a: jnp.sum(_poses_closed_form(*a, "right") * w), argnums=all_args))
+    native = jaxhand.jit(jax.grad(lambda *a: jnp.sum(_fingertip_poses_core(*a, "right") * w), argnums=all_args))
+    xla = jaxhand.jit(jax.grad(lambda *a: jnp.sum(_poses_closed_form(*a, "right") * w), argnums=all_args))
     for gn, gx in zip(native(*_args(g), q), xla(*_args(g), q)):
         np.testing.assert_allclose(np.asarray(gn), np.asarray(gx), rtol=1e-5, atol=1e-5)
     # forward mode through the public Jacobian helper, against float64
@@ -138,7 +138,7 @@ def test_positions_kernel_matches_the_closed_form_batched_and_differentiated(rng
     q = rng.uniform(-np.pi, np.pi, (N_THREADED, 24)).astype(np.float32)
     got = np.asarray(jaxhand.fingertip_positions(g, q))
     assert got.shape == (N_THREADED, 5, 3)
-    closed = jax.jit(_positions_closed_form, static_argnames=("side",))
+    closed = jaxhand.jit(_positions_closed_form, static_argnames=("side",))
     np.testing.assert_allclose(got, np.asarray(closed(*_args(g), jnp.asarray(q), side=side)), atol=1e-6)
     want = tip_poses(*(np.asarray(x, float) for x in _args(g)), q.astype(float), side)[..., :3, 3]
     np.testing.assert_allclose(got, want, atol=3e-6)
@@ -147,8 +147,8 @@ def test_positions_kernel_matches_the_closed_form_batched_and_differentiated(rng
     v = jax.vmap(lambda x: _positions_core(*_args(g), x, side))(qb)
     np.testing.assert_array_equal(np.asarray(v), np.asarray(_positions_core(*_args(g), qb, side)))
     w = jnp.asarray(rng.normal(size=(N_SMALL, 5, 3)).astype(np.float32))
-    native = jax.jit(jax.grad(lambda x: jnp.sum(_positions_core(*_args(g), x, side) * w)))(qb[0])
-    xla = jax.jit(jax.grad(lambda x: jnp.sum(_positions_closed_form(*_args(g), x, side) * w)))(qb[0])
+    native = jaxhand.jit(jax.grad(lambda x: jnp.sum(_positions_core(*_args(g), x, side) * w)))(qb[0])
+    xla = jaxhand.jit(jax.grad(lambda x: jnp.sum(_positions_closed_form(*_args(g), x, side) * w)))(qb[0])
     np.testing.assert_allclose(np.asarray(native), np.asarray(xla), rtol=1e-5, atol=1e-6)
 
 

@@ -34,7 +34,7 @@ def _geometry(rng, side):
     return HandGeometry(*random_geometry_arrays(rng), side)
 
 
-_CLOSED_FORM = jax.jit(_closed_form)  # one program per batch size, any geometry and side
+_CLOSED_FORM = jaxhand.jit(_closed_form)  # one program per batch size, any geometry and side
 
 
 def _xla32(g, poses, prior):
@@ -146,8 +146,8 @@ def test_kernel_derivatives_are_finite_differences_of_the_float64_closed_form(rn
     dp[..., 3, :] = 0.0
     w = rng.normal(size=(N_SMALL, 24))
     g32 = g.astype(jnp.float32)
-    gp, gc = jax.jit(jax.grad(lambda p, c: jnp.sum(analytic_ik(g32, p, c).q * w.astype(np.float32)), argnums=(0, 1)))(
-        jnp.asarray(poses, jnp.float32), jnp.asarray(prior, jnp.float32))
+    grad = jaxhand.jit(jax.grad(lambda p, c: jnp.sum(analytic_ik(g32, p, c).q * w.astype(np.float32)), argnums=(0, 1)))
+    gp, gc = grad(jnp.asarray(poses, jnp.float32), jnp.asarray(prior, jnp.float32))
     assert np.all(np.isfinite(np.asarray(gp))) and np.all(np.isfinite(np.asarray(gc)))
     along = np.sum(np.asarray(gp, float) * dp) + np.sum(np.asarray(gc, float) * dc)
     h = 1e-6

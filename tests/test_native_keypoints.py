@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+import jaxhand
 from jaxhand import HandGeometry, RealTimeHand, joint_limits, keypoints, solve_keypoints
 from jaxhand._ik_points import KEYPOINT_LAYOUT, _keypoints_xla, _NATIVE_KEYPOINTS, _native_keypoints_usable
 from jaxhand._ik_points import _solve_keypoints
@@ -26,7 +27,7 @@ pytestmark = needs_kernel
 F32 = np.float32
 LIMITS = joint_limits("active")
 N = 1500  # two of the kernel's 1,024-frame tasks and a tail that is not a whole SIMD block
-_xla = jax.jit(_keypoints_xla)
+_xla = jaxhand.jit(_keypoints_xla)
 
 
 def _frames(rng, g, n):

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import jaxhand
 from jaxhand import HandGeometry, RealTimeHand, coupling_table, fingertip_poses, fingertip_positions, joint_limits, solve_ik
 from jaxhand._fk import side_sign
 from jaxhand._ik_problems import _coupling_rows
@@ -39,7 +40,7 @@ def _leaves(g):
     return tuple(np.asarray(x, F32) for x in (g.thumb_lengths, g.finger_lengths, g.bases)) + (side_sign(g.side, F32),)
 
 
-_XLA_STEPS = jax.jit(_lm_steps)
+_XLA_STEPS = jaxhand.jit(_lm_steps)
 _NATIVE_STEPS = jax.jit(_NATIVE_LM)
 
 
@@ -57,7 +58,7 @@ def _lm_arguments(rng, g, n, couplings, prior_weight, coupling_weight=1e-2, pose
     # padded with zero rows (that touch no finger) to one shape: one program per mode for all tests
     C, off = np.concatenate([C, np.zeros((24 - len(C), 24), F32)]), np.concatenate([off, np.zeros(24 - len(off), F32)])
     leaves = _leaves(g)
-    start = np.asarray(jax.jit(_seed_from_positions, static_argnums=(5,))(
+    start = np.asarray(jaxhand.jit(_seed_from_positions, static_argnums=(5,))(
         leaves[:3], pos, LOWER, UPPER, leaves[3], tuple(_default_ratios(couplings)), jnp.asarray(True)))
     cw = coupling_weight if couplings is not None else 0.0
     return (*leaves, pos, rot, w, prior, start, LOWER, UPPER, C, off, np.asarray([prior_weight, cw, 0.02], F32),
@@ -123,8 +124,8 @@ def test_seed_kernel_picks_a_best_scoring_candidate(rng):
     pos = _reachable_targets(rng, g, N_THREADED)
     ratios = tuple(_default_ratios(None))
     leaves = _leaves(g)
-    native = np.asarray(jax.jit(lambda p: _native_positions_seed(ratios)(*leaves, p, LOWER, UPPER))(pos))
-    xla = np.asarray(jax.jit(lambda p: _seed_from_positions(leaves[:3], p, LOWER, UPPER, leaves[3], ratios,
+    native = np.asarray(jaxhand.jit(lambda p: _native_positions_seed(ratios)(*leaves, p, LOWER, UPPER))(pos))
+    xla = np.asarray(jaxhand.jit(lambda p: _seed_from_positions(leaves[:3], p, LOWER, UPPER, leaves[3], ratios,
                                                             jnp.asarray(True)))(pos))
     assert native.shape == (N_THREADED, 24) and np.all((native >= LOWER) & (native <= UPPER))
     same = np.abs(native - xla).max(1) < 1e-4
@@ -135,7 +136,7 @@ def test_seed_kernel_picks_a_best_scoring_candidate(rng):
             continue
         B = leaves[2][f]
         p = (pos[rows, f] - B[:3, 3]) @ B[:3, :3] * np.asarray([1, 1, -1], F32)  # the base frame, mirrored
-        cand, score = jax.jit(_finger_candidates, static_argnums=(0, 1))(
+        cand, score = jaxhand.jit(_finger_candidates, static_argnums=(0, 1))(
             f, ratios[f], [jnp.asarray(p[:, a])[None] for a in range(3)], leaves[0], leaves[1], LOWER, UPPER)
         cand = np.clip(np.stack([np.asarray(c) for c in cand], -1), LOWER[sl], UPPER[sl])  # (C, rows, joints)
         score = np.asarray(score)
