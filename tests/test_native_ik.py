@@ -34,12 +34,21 @@ def _geometry(rng, side):
     return HandGeometry(*random_geometry_arrays(rng), side)
 
 
-_CLOSED_FORM = jaxhand.jit(_closed_form)  # one program per batch size, any geometry and side
+_CLOSED_FORM = jaxhand.jit(_closed_form)  # any geometry and side
+ORACLE_ROWS = N_THREADED  # the oracle's one batch size: each program takes 6-8 s to compile
 
 
 def _xla32(g, poses, prior):
-    return _CLOSED_FORM(*(jnp.asarray(x, jnp.float32) for x in (g.thumb_lengths, g.finger_lengths, g.bases)),
-                        jnp.asarray(poses, jnp.float32), jnp.asarray(prior, jnp.float32), side_sign(g.side, np.float32))
+    """The XLA closed form in float32 of ``poses (n, 5, 4, 4)`` and ``prior (n, 4)``, n up to
+    ``ORACLE_ROWS``, run at that size (rows repeated; elementwise, so each row's answer is
+    its own): one program for the module's tests instead of one per batch size."""
+    n = len(poses)
+    rows = np.arange(ORACLE_ROWS) % n
+    q, valid = _CLOSED_FORM(*(jnp.asarray(x, jnp.float32) for x in (g.thumb_lengths, g.finger_lengths, g.bases)),
+                            jnp.asarray(np.asarray(poses)[rows], jnp.float32), jnp.asarray(np.asarray(prior)[rows],
+                                                                                            jnp.float32),
+                            side_sign(g.side, np.float32))
+    return q[:n], valid[:n]
 
 
 def test_float32_analytic_ik_runs_the_kernel_and_float64_the_closed_form(geometry):
@@ -84,7 +93,7 @@ def test_property_kernel_matches_the_closed_form_for_any_batch_and_geometry(seed
     g = _geometry(rng, "left" if seed % 2 else "right")
     poses = np.asarray(fingertip_poses(g, _postures(rng, 40))).astype(np.float32)
     got = analytic_ik(g.astype(jnp.float32), poses[:n])  # blocks of 8 or 16 hands and a partial one
-    want = _xla32(g, poses, np.zeros((40, 4)))  # the oracle at one shape
+    want = _xla32(g, poses, np.zeros((40, 4)))
     assert _wrapped(got.q, want[0][:n]).max() < 5e-3
     assert np.mean(np.asarray(got.valid) == np.asarray(want[1][:n])) >= 0.95
 
