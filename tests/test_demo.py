@@ -1,16 +1,27 @@
 import json
+import subprocess
+import sysconfig
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from jaxhand.cli import main
+
+def _jaxhand(*args):
+    """The installed ``jaxhand`` command, the README's main job, in a fresh process: float32
+    (JAX's default; the suite's float64 is this process's flag only), as users run it. Its
+    compiled programs go to the suite's cache folder (``JAXHAND_XLA_CACHE``, conftest)."""
+    exe = Path(sysconfig.get_path("scripts")) / "jaxhand"
+    assert exe.exists(), f"the jaxhand command is not installed at {exe}"
+    r = subprocess.run([str(exe), *args], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return r.stdout
 
 
 @pytest.mark.slow
-def test_demo_end_to_end_recovers_the_synthetic_truth(tmp_path, capsys):
+def test_demo_end_to_end_recovers_the_synthetic_truth(tmp_path):
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--frames", "2000", "--steps", "1500"]) == 0
-    text = capsys.readouterr().out
+    text = _jaxhand("demo", "--out", str(out), "--frames", "2000", "--steps", "1500")
     for heading in ("Hand model", "Table IV", "Table V", "Table VI", "Time per step"):
         assert heading in text
     rep = json.loads((out / "report.json").read_text())
@@ -28,7 +39,6 @@ def test_demo_end_to_end_recovers_the_synthetic_truth(tmp_path, capsys):
         assert (out / f.split("/")[-1]).stat().st_size > 10_000
     # --session runs the same pipeline on an existing session (a short chain: only the
     # lengths are checked here, and sampling continues until converged anyway)
-    assert main(["demo", "--out", str(tmp_path / "again"), "--session", str(out / "session"), "--steps", "200",
-                 "--json"]) == 0
-    again = json.loads(capsys.readouterr().out)
+    again = json.loads(_jaxhand("demo", "--out", str(tmp_path / "again"), "--session", str(out / "session"),
+                                "--steps", "200", "--json"))
     assert again["max_length_error_mm"] < 1.5
