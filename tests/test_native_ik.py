@@ -43,11 +43,11 @@ def _xla32(g, poses, prior):
     ``ORACLE_ROWS``, run at that size (rows repeated; elementwise, so each row's answer is
     its own): one program for the module's tests instead of one per batch size."""
     n = len(poses)
+    assert 0 < n <= ORACLE_ROWS
     rows = np.arange(ORACLE_ROWS) % n
+    poses, prior = (jnp.asarray(np.asarray(x)[rows], jnp.float32) for x in (poses, prior))
     q, valid = _CLOSED_FORM(*(jnp.asarray(x, jnp.float32) for x in (g.thumb_lengths, g.finger_lengths, g.bases)),
-                            jnp.asarray(np.asarray(poses)[rows], jnp.float32), jnp.asarray(np.asarray(prior)[rows],
-                                                                                            jnp.float32),
-                            side_sign(g.side, np.float32))
+                            poses, prior, side_sign(g.side, np.float32))
     return q[:n], valid[:n]
 
 

@@ -126,7 +126,7 @@ def test_seed_kernel_picks_a_best_scoring_candidate(rng):
     leaves = _leaves(g)
     native = np.asarray(jaxhand.jit(lambda p: _native_positions_seed(ratios)(*leaves, p, LOWER, UPPER))(pos))
     xla = np.asarray(jaxhand.jit(lambda p: _seed_from_positions(leaves[:3], p, LOWER, UPPER, leaves[3], ratios,
-                                                            jnp.asarray(True)))(pos))
+                                                                jnp.asarray(True)))(pos))
     assert native.shape == (N_THREADED, 24) and np.all((native >= LOWER) & (native <= UPPER))
     same = np.abs(native - xla).max(1) < 1e-4
     assert np.mean(same) > 0.95
