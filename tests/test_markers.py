@@ -13,7 +13,6 @@ import data_synth
 import fitting
 import jaxhand
 import oracle
-from jaxhand._compile import jit  # jaxhand's compiler options: half the compile time
 from jaxhand.io import read_qualisys_tsv
 
 # the glove markers in the order of the shared Qualisys recording: the same layout, so the
@@ -167,7 +166,7 @@ def _dense_normal_equations(g, s, q, y, w, prior, pw, model_points):
         J = jax.jacfwd(residual)(x, s1, y1, w1, p1)
         return J.T @ r, J.T @ J, 0.5 * r @ r
 
-    return jit(jax.vmap(one))(s, q, y, w, prior)
+    return jaxhand.jit(jax.vmap(one))(s, q, y, w, prior)  # jaxhand's compiler options: half the compile time
 
 
 @pytest.mark.parametrize("kind", ["keypoints", "markers"])
@@ -214,8 +213,8 @@ def _check_normal_equations(kind, side, programs, also_float32):
                                   shared, offsets)
     sign = jnp.asarray(-1.0 if side == "left" else 1.0)
     if not programs:
-        programs["ne"] = jit(lambda sg, *a: _ik_points._problem(sg, layout.frames, True).normal_equations(*a))
-        programs["cost"] = jit(lambda sg, *a: _ik_points._problem(sg, layout.frames, True).cost(*a))
+        programs["ne"] = jaxhand.jit(lambda sg, *a: _ik_points._problem(sg, layout.frames, True).normal_equations(*a))
+        programs["cost"] = jaxhand.jit(lambda sg, *a: _ik_points._problem(sg, layout.frames, True).cost(*a))
     ne, cost_of = programs["ne"], programs["cost"]
     last = lambda x: jnp.moveaxis(jnp.asarray(x), 0, -1)  # noqa: E731
     blocks = (last(q[:, None, :4]), last(q[:, 4:].reshape(n, 4, 5)))
