@@ -7,7 +7,11 @@ acceptance and stopping are those of ``solve_ik`` and ``solve_keypoints``. Each 
 takes the Jacobian forward-mode (one JVP per parameter, vectorised: few parameters, many
 rows) and solves the damped normal equations by one Cholesky of ``n x n``; each trial
 point is evaluated with its Jacobian, which the next step uses if the point is kept (one
-copy of the model in the compiled program).
+copy of the model in the compiled program). Where the Jacobian is sparse by blocks (a
+calibration that fits the glove's sensors: each fingertip depends on a sixth of the
+parameters), the caller may give it in row blocks with its own derivatives (``blocks``),
+and ``J^T J`` is summed block by block; parameters may be held at their start by a traced
+mask (``fixed``), so that a refit with some of them held reuses the fit's program.
 
 Why not optimistix's LM, which the calibration used before: its program (linearise,
 transpose, materialise ``J^T J`` through lineax inside its loop) took 1.5-2.5 s to trace
@@ -21,7 +25,8 @@ from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._lm import DAMPING, INVALID_INPUT, ArrowProblem, Damping, solve_arrow
 
@@ -44,7 +49,8 @@ class LeastSquaresSolution(NamedTuple):
 
 def least_squares(residuals: Callable, x0: Float[Array, " n"], args=None, *, max_steps: int = 100,
                   ftol: float | None = None, gtol: float | None = None, damping: Damping = DAMPING,
-                  jacobian: bool = False, groups: tuple[int, ...] | None = None) -> LeastSquaresSolution:
+                  jacobian: bool = False, groups: tuple[int, ...] | None = None,
+                  blocks: Callable | None = None, fixed: Bool[ArrayLike, " n"] | None = None) -> LeastSquaresSolution:
     """Minimise ``0.5 |residuals(x, args)|^2`` over ``x (n,)`` from ``x0`` by
     Levenberg-Marquardt (Marquardt damping ``J^T J + mu diag(J^T J)``; a step is kept if
     it lowers the cost).
@@ -62,6 +68,24 @@ def least_squares(residuals: Callable, x0: Float[Array, " n"], args=None, *, max
     block: the same Jacobian, cheaper where a block reaches only part of the model
     (a calibration's marker frame: its rotation's tangents then skip the lengths' model).
 
+    ``blocks``: the residuals and their Jacobian in row blocks, for a Jacobian that is
+    sparse by blocks (a calibration's fingers: each fingertip depends on its own lengths
+    and sensors). ``blocks(x, args) -> [(r_b, J_b, rows_b, cols_b), ...]``: ``rows_b`` and
+    ``cols_b`` static NumPy integer arrays, ``r_b (*rows_b.shape)`` the residuals
+    ``residuals(x, args)[rows_b]`` and ``J_b (*rows_b.shape, len(cols_b))`` their
+    derivatives with respect to ``x[cols_b]`` (every other column of those rows zero). The
+    blocks' rows partition ``range(m)``. Given, ``residuals`` is not evaluated by the
+    solver: each step assembles ``J^T J`` block by block (``m_b k_b^2`` products instead of
+    ``m n^2``) from derivatives the caller computes its own way, and the dense Jacobian
+    (``jacobian=True``) is formed once, at the answer. ``groups`` then does not apply.
+
+    ``fixed``: a boolean ``(n,)`` mask of parameters held at their values in ``x0`` (the
+    others fitted as if those columns were gone: their gradient and normal-equation rows
+    are zeroed, with a unit diagonal, so their steps are exactly zero). A traced
+    argument: one compiled program serves every choice (a calibration's refit with its
+    undetermined parameters held is the first fit's program). ``jacobian`` stays the full
+    ``(m, n)``.
+
     ``residuals`` and ``args`` are closed over by the loop, so call it inside a jitted
     function that takes ``args`` as an argument (as ``fitting.calibrate_geometry`` does):
     called eagerly it works, but compiles again on every call, with ``args`` as
@@ -73,12 +97,35 @@ def least_squares(residuals: Callable, x0: Float[Array, " n"], args=None, *, max
     if groups is not None and (sum(groups) != n or min(groups, default=0) < 1):
         raise ValueError(f"least_squares: groups must be positive block sizes summing to len(x0) = {n}, got "
                          f"{tuple(groups)}")
+    if blocks is not None and groups is not None:
+        raise ValueError("least_squares: groups= and blocks= are two ways of taking the Jacobian: give one")
     # solve_arrow sees a batch of one, last; the arguments stay as they are, closed over.
     # Each trial point is evaluated with its Jacobian (ArrowProblem.evaluate): one copy of
     # the model in the program, and the Jacobian at the answer comes out of the loop
 
-    def evaluate(s, _data):
+    layout = []
+    if fixed is not None:
+        fixed = jnp.asarray(fixed)
+        if fixed.shape != (n,) or fixed.dtype != bool:
+            raise ValueError(f"least_squares: fixed must be a boolean mask of shape ({n},), got {fixed.shape} "
+                             f"{fixed.dtype}")
+        free = ~fixed
+
+    def evaluate(s, data):
+        cost, g, A, aux = normal_equations(s, data)
+        if fixed is None:
+            return cost, g, A, aux
+        # held parameters: no gradient, no coupling, a unit diagonal (a zero step, exactly)
+        both = (free[:, None] & free[None, :])[..., None]
+        held_diagonal = jnp.diag(fixed.astype(A.dtype))[..., None]
+        return cost, jnp.where(free[:, None], g, 0.0), jnp.where(both, A, held_diagonal), aux
+
+    def normal_equations(s, _data):
         x = s[:, 0]
+        if blocks is not None:
+            parts = _check_blocks(blocks(x, args), n)
+            layout[:] = [(rows, cols) for _r, _J, rows, cols in parts]  # static: the answer's dense layout
+            return _evaluate_blocks(parts, n, jacobian)
         if groups is None:
             # the residuals as jacfwd's aux: one copy of the model in the traced program
             J, r = jax.jacfwd(lambda y: (residuals(y, args),) * 2, has_aux=True)(x)
@@ -99,6 +146,89 @@ def least_squares(residuals: Callable, x0: Float[Array, " n"], args=None, *, max
     result = jnp.where(jnp.isfinite(sol.cost[0]), sol.result[0], INVALID_INPUT).astype(jnp.int32)
     out = LeastSquaresSolution(sol.shared[0], result, sol.iterations[0], sol.cost[0], sol.gradient_cosine[0])
     if jacobian:
+        if blocks is not None:  # the blocks at the answer, placed in the dense residuals and Jacobian
+            r, J = _dense_from_blocks(jax.tree_util.tree_map(lambda a: a[0], sol.aux), layout, n)
+            return out._replace(residuals=r, jacobian=J)
         r, J = sol.aux
         out = out._replace(residuals=r[0], jacobian=J[0])
     return out
+
+
+def _check_blocks(parts, n):
+    """``blocks``' answer as ``[(r_b, J_b, rows, cols)]`` with NumPy ``rows`` and ``cols``,
+    or a ``ValueError`` naming what does not fit (checked at trace time: static)."""
+    out, seen = [], []
+    for k, (r_b, J_b, rows, cols) in enumerate(parts):
+        rows, cols = np.asarray(rows), np.asarray(cols)
+        if not (np.issubdtype(rows.dtype, np.integer) and np.issubdtype(cols.dtype, np.integer) and cols.ndim == 1):
+            raise ValueError(f"least_squares: block {k}'s rows and cols must be static integer arrays (cols a vector)")
+        if r_b.shape != rows.shape or J_b.shape != rows.shape + cols.shape:
+            raise ValueError(f"least_squares: block {k}: r_b {r_b.shape} and J_b {J_b.shape} must have the shapes of "
+                             f"rows {rows.shape} and rows + cols {rows.shape + cols.shape}")
+        if cols.size and (cols.min() < 0 or cols.max() >= n or len(np.unique(cols)) != cols.size):
+            raise ValueError(f"least_squares: block {k}'s cols must be distinct indices of x (0..{n - 1})")
+        out.append((r_b, J_b, rows, cols))
+        seen.append(rows.ravel())
+    seen = np.concatenate(seen) if seen else np.zeros(0, int)
+    if not np.array_equal(np.sort(seen), np.arange(seen.size)):
+        raise ValueError("least_squares: the blocks' rows must partition the residuals' rows 0..m-1 (each row in "
+                         "exactly one block)")
+    return out
+
+
+def _evaluate_blocks(parts, n, jacobian):
+    """``ArrowProblem.evaluate``'s answer from checked row blocks: the cost, ``J^T r`` and
+    ``J^T J`` summed block by block (batch of one, last); the blocks' residuals and
+    Jacobians as ``aux`` where the answer's dense Jacobian is asked for."""
+    dtype = jnp.result_type(*(r_b for r_b, *_ in parts))
+    cost, g, A = jnp.zeros((), dtype), jnp.zeros((n,), dtype), jnp.zeros((n, n), dtype)
+    for r_b, J_b, _rows, cols in parts:
+        r_flat = r_b.reshape(-1)
+        cost = cost + 0.5 * (r_flat @ r_flat)
+        if cols.size:
+            J_flat = J_b.reshape(-1, cols.size)
+            g = g.at[cols].add(J_flat.T @ r_flat, unique_indices=True)
+            A = A.at[np.ix_(cols, cols)].add(J_flat.T @ J_flat, unique_indices=True)
+    aux = tuple((r_b[..., None], J_b[..., None]) for r_b, J_b, _rows, _cols in parts) if jacobian else ()
+    return cost[None], g[:, None], A[..., None], aux
+
+
+def _dense_from_blocks(parts, layout, n):
+    """``(r (m,), J (m, n))`` with each block's ``(r_b, J_b)`` at its rows and columns.
+
+    Runs of blocks of one shape whose rows interleave along one axis (a calibration's
+    fingers: rows ``15 i + 3 f + c``) are stacked on that axis, so that the rows come out
+    in order without an index per row in the program; any other layout is put in order by
+    one row gather."""
+    pieces = []  # (first row, rows, r, J) of contiguous runs of rows, in block order
+    k = 0
+    while k < len(parts):
+        shape = layout[k][0].shape
+        run = k + 1
+        while run < len(parts) and layout[run][0].shape == shape:
+            run += 1
+        rows = np.stack([layout[b][0] for b in range(k, run)])
+        dense = [_dense_block(*parts[b], layout[b][1], n) for b in range(k, run)]
+        for axis in range(len(shape) + 1):
+            flat = np.moveaxis(rows, 0, axis).reshape(-1)
+            if flat.size and np.array_equal(flat, flat[0] + np.arange(flat.size)):
+                r = jnp.moveaxis(jnp.stack([d[0] for d in dense]), 0, axis).reshape(-1)
+                J = jnp.moveaxis(jnp.stack([d[1] for d in dense]), 0, axis).reshape(-1, n)
+                pieces.append((flat, r, J))
+                break
+        else:
+            pieces += [(layout[b][0].reshape(-1), d[0].reshape(-1), d[1].reshape(-1, n)) for b, d in
+                       zip(range(k, run), dense)]
+        k = run
+    r = jnp.concatenate([p[1] for p in pieces])
+    J = jnp.concatenate([p[2] for p in pieces])
+    order = np.argsort(np.concatenate([p[0] for p in pieces]), kind="stable")
+    if np.array_equal(order, np.arange(order.size)):
+        return r, J
+    order = order.astype(np.int32)
+    return r[order], J[order]
+
+
+def _dense_block(r_b, J_b, cols, n):
+    """A block's residuals and its Jacobian rows on all ``n`` columns."""
+    return r_b, jnp.zeros(J_b.shape[:-1] + (n,), J_b.dtype).at[..., cols].set(J_b, unique_indices=True)

@@ -12,6 +12,7 @@ import pytest
 from scipy.optimize import least_squares as scipy_least_squares
 
 import jaxhand
+from jaxhand._least_squares import _dense_from_blocks
 from jaxhand._lm import UNROLLED_MAX
 
 T = np.linspace(0.0, 4.0, 200)
@@ -123,3 +124,109 @@ def test_a_jacobian_taken_in_groups_is_the_same_fit():
     for bad in [(5, 6), (12, 0), (6, 7)]:
         with pytest.raises(ValueError, match="groups must be positive block sizes summing to len"):
             jaxhand.least_squares(damped_waves, jnp.asarray(start), data, groups=bad)
+
+
+def two_waves_and_a_prior(x, t):
+    """Two damped cosines sharing an offset ``x[6]``, their residuals interleaved (row
+    ``2 i + f`` is wave ``f`` at time ``i``), and a prior row on the offset."""
+    times, values = t
+    a, lam, w = x[np.array([0, 3])], x[np.array([1, 4])], x[np.array([2, 5])]
+    model = a[None] * jnp.exp(-lam[None] * times[:, None]) * jnp.cos(w[None] * times[:, None]) + x[6]
+    return jnp.concatenate([(model - values).reshape(-1), x[6:7] / 10.0])
+
+
+def two_waves_blocks(x, t):
+    """``two_waves_and_a_prior`` as row blocks, each wave on its own three parameters and
+    the offset, derivatives by forward mode on those columns alone."""
+    times, values = t
+    out = []
+    for f in range(2):
+        cols = np.array([3 * f, 3 * f + 1, 3 * f + 2, 6])
+
+        def wave(y, f=f):
+            return y[0] * jnp.exp(-y[1] * times) * jnp.cos(y[2] * times) + y[3] - values[:, f]
+
+        out.append((wave(x[cols]), jax.jacfwd(wave)(x[cols]), 2 * np.arange(len(times)) + f, cols))
+    out.append((x[6:7] / 10.0, jnp.full((1, 1), 0.1, x.dtype), np.array([2 * len(times)]), np.array([6])))
+    return out
+
+
+def test_a_jacobian_given_in_row_blocks_is_the_same_fit():
+    """``blocks``: the residuals in row blocks (rows interleaved, columns shared), each with
+    its Jacobian on its own columns; the same fit as the dense Jacobian's, the residuals
+    and Jacobian at the answer placed back in the residuals' order (the Jacobian equal to
+    ``jacfwd``'s, zeros outside the blocks); blocks that do not partition the rows, or do
+    not match their shapes, are an error naming it, eagerly and under ``jit``."""
+    rng = np.random.default_rng(11)
+    truth = np.array([1.2, 0.4, 1.7, 0.8, 0.2, 3.1, 0.3])
+    clean = np.asarray(two_waves_and_a_prior(jnp.asarray(truth), (jnp.asarray(T), jnp.zeros((len(T), 2)))))
+    values = clean[:-1].reshape(len(T), 2) + rng.normal(0.0, 0.01, (len(T), 2))
+    data = (jnp.asarray(T), jnp.asarray(values))
+    start = jnp.asarray(truth * (1.0 + rng.uniform(-0.05, 0.05, 7)))
+    run = jaxhand.jit(lambda x, d, blocks: jaxhand.least_squares(two_waves_and_a_prior, x, d, ftol=0.0, gtol=1e-12,
+                                                                jacobian=True, blocks=blocks), static_argnums=2)
+    whole, blocked = run(start, data, None), run(start, data, two_waves_blocks)
+    assert int(blocked.result) == 0
+    np.testing.assert_allclose(float(blocked.cost), float(whole.cost), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(blocked.value), np.asarray(whole.value), rtol=1e-8)
+    at = blocked.value
+    np.testing.assert_allclose(np.asarray(blocked.residuals), np.asarray(two_waves_and_a_prior(at, data)), rtol=0,
+                               atol=1e-15)
+    np.testing.assert_allclose(np.asarray(blocked.jacobian), np.asarray(jax.jacfwd(two_waves_and_a_prior)(at, data)),
+                               rtol=0, atol=1e-14)
+    # rows given in another order (the prior's row first, a wave's rows reversed): the same placement
+    def shuffled(x, t):
+        (r0, J0, rows0, c0), wave1, prior = two_waves_blocks(x, t)
+        return [prior, (r0[::-1], J0[::-1], rows0[::-1], c0), wave1]
+
+    for blocks in (two_waves_blocks, shuffled):  # stacked along the interleaving axis, or put in order by a gather
+        parts = blocks(at, data)
+        r, J = _dense_from_blocks([p[:2] for p in parts], [p[2:] for p in parts], 7)
+        np.testing.assert_allclose(np.asarray(r), np.asarray(blocked.residuals), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(np.asarray(J), np.asarray(blocked.jacobian), rtol=0, atol=1e-15)
+
+    def overlapping(x, t):
+        parts = two_waves_blocks(x, t)
+        return parts[:2] + [(parts[2][0], parts[2][1], np.array([0]), parts[2][3])]
+
+    def misshapen(x, t):
+        parts = two_waves_blocks(x, t)
+        return [(parts[0][0], parts[0][1][:, :3], parts[0][2], parts[0][3])] + parts[1:]
+
+    for bad, message in [(overlapping, "partition the residuals' rows"), (misshapen, "must have the shapes")]:
+        for call in (jaxhand.least_squares, lambda *a, **k: jax.jit(lambda x: jaxhand.least_squares(*a[:1], x, *a[2:],
+                                                                                                  **k))(a[1])):
+            with pytest.raises(ValueError, match=message):
+                call(two_waves_and_a_prior, start, data, blocks=bad)
+    with pytest.raises(ValueError, match="give one"):
+        jaxhand.least_squares(two_waves_and_a_prior, start, data, blocks=two_waves_blocks, groups=(6, 1))
+
+
+def test_fixed_parameters_are_held_and_the_rest_is_the_reduced_fit():
+    """``fixed``: the masked parameters stay at their start, exactly, and the others are
+    the fit of the problem with those parameters substituted (scipy's, as the full fit's
+    is); the mask is a traced argument (one program for every choice), and a mask of the
+    wrong shape or dtype is an error."""
+    _, data, start = problem(2, seed=5)
+    held = np.zeros(6, bool)
+    held[[1, 4]] = True
+    run = jaxhand.jit(lambda x, d, fixed: jaxhand.least_squares(damped_waves, x, d, ftol=0.0, gtol=1e-12, fixed=fixed))
+    sol = run(jnp.asarray(start), jax.tree_util.tree_map(jnp.asarray, data), held)
+    assert int(sol.result) == 0
+    np.testing.assert_array_equal(np.asarray(sol.value)[held], start[held])
+
+    def reduced(y):
+        x = start.copy()
+        x[~held] = y
+        return damped_waves(x, data)
+
+    ref = scipy_least_squares(reduced, start[~held], method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    np.testing.assert_allclose(np.asarray(sol.value)[~held], ref.x, rtol=1e-7, atol=1e-10)
+    np.testing.assert_allclose(float(sol.cost), ref.cost, rtol=1e-10)
+    none_held = run(jnp.asarray(start), jax.tree_util.tree_map(jnp.asarray, data), np.zeros(6, bool))
+    assert run._cache_size() == 1  # the same program for both masks
+    full = scipy_least_squares(damped_waves, start, args=(data,), method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    np.testing.assert_allclose(np.asarray(none_held.value), full.x, rtol=1e-7, atol=1e-10)
+    for bad in (np.zeros(5, bool), np.zeros(6)):
+        with pytest.raises(ValueError, match="fixed must be a boolean mask of shape"):
+            jaxhand.least_squares(damped_waves, jnp.asarray(start), data, fixed=bad)
