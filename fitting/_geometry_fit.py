@@ -325,11 +325,12 @@ def _postures_from_raw(theta, a, k0, raw):
 
 @functools.lru_cache(maxsize=32)
 def _residual_function(cfg):
-    """One residual function per static configuration, so repeated fits reuse compilations."""
-    has_markers, has_pinches, has_hl, has_prior, fit_bases, fit_frame, point_contact, side, fit_sensors = cfg
+    """One residual function per static configuration, so repeated fits reuse compilations.
+    With the glove's sensors fitted it carries ``jacobian_blocks`` (``_sensor_fit_blocks``)."""
+    has_markers, has_pinches, has_hl, has_prior, fit_bases, fit_frame, point_contact, side, fit_sensors = cfg[:9]
     k0 = _n_geometric(fit_bases, fit_frame)
 
-    def residuals(theta, a):
+    def residuals(theta, a, kinematic=True):
         thumb, fingers, shift, R, t = _split(theta, fit_bases, fit_frame)
 
         def tips(q, v):
@@ -345,7 +346,7 @@ def _residual_function(cfg):
             return p if shift is None else p + shift[None]
 
         parts = []
-        if has_markers:
+        if has_markers and kinematic:
             q = _postures_from_raw(theta, a, k0, a["raw"]) if fit_sensors else None
             p = tips(q, a.get("v"))
             if fit_frame:  # R p + t, written out: as a (N, 5, 3) x (3, 3) product its Jacobian
@@ -353,7 +354,7 @@ def _residual_function(cfg):
                 p = jnp.stack([p[..., 0] * R[i, 0] + p[..., 1] * R[i, 1] + p[..., 2] * R[i, 2] + t[i]
                                for i in range(3)], -1)
             parts.append((((p - a["m"]) * 1000.0 / a["marker_sd"]) * a["valid"][..., None]).reshape(-1))
-        if has_pinches:
+        if has_pinches and kinematic:
             pin_q = _postures_from_raw(theta, a, k0, a["pin_raw"]) if fit_sensors else None
             p = tips(pin_q, a.get("pin_v"))
             d = p[:, 0] - p[jnp.arange(p.shape[0]), a["pin_f"]]
@@ -361,7 +362,7 @@ def _residual_function(cfg):
                 parts.append((d * 1000.0 / a["contact_sd"]).reshape(-1))
             else:
                 parts.append((jnp.sqrt(jnp.sum(d * d, -1)) * 1000.0 - a["contact"]) / a["contact_sd"])
-        if has_hl:
+        if has_hl and kinematic:
             tip = tips(jnp.zeros((1, 24), theta.dtype), a.get("v0"))[0, 2]
             parts.append(jnp.atleast_1d((jnp.sqrt(jnp.sum(tip * tip)) - a["hand_length"]) / a["hand_length_sd"]))
         if has_prior:
@@ -371,14 +372,138 @@ def _residual_function(cfg):
             m = a["sensor_idx"].shape[0]
             parts.append(theta[k0:k0 + m] / a["sensor_prior_pct"])
             parts.append(theta[k0 + m:k0 + 2 * m] / a["sensor_prior_counts"])
-        return jnp.concatenate(parts)
+        return jnp.concatenate(parts) if parts else jnp.zeros((0,), theta.dtype)
 
     # the marker frame's Jacobian columns apart from the others' (least_squares' groups):
     # taken together, every tangent goes through both the lengths' linear model and the
     # rotation, 43 against 11 ms an evaluation at 10,000 frames (the frame's columns are
     # the last six where the sensors are not fitted)
     residuals.jacobian_groups = (k0 - 6, 6) if fit_frame and not fit_sensors else None
+    residuals.jacobian_blocks = _sensor_fit_blocks(residuals, cfg) if fit_sensors and has_markers else None
     return residuals
+
+
+def _sensor_fit_blocks(residuals, cfg):
+    """``least_squares``' ``blocks`` of a calibration that fits the glove's sensors. Each
+    finger's markers are one block, on that finger's lengths (and base shift), the marker
+    frame and the sensors that move its joints; the pinch contacts one block, and the hand
+    length one row, on the columns of the fingers they join; the priors' rows one block on
+    every column, by forward mode (no kinematics in them). The fingertips' derivatives
+    come from the joint frames (``_positions_of_angles``' rule) through the sensor map's,
+    from one ``forward_kinematics`` of every posture (the markers', the pinches' and the
+    hand length's zero posture).
+
+    Every fingertip depends on a sixth of the parameters: through ``jacfwd`` each step
+    formed the dense ``(15 N, 59)`` Jacobian (0.23 s at 10,000 frames on 2 cores) and its
+    ``J^T J`` (0.09 s); block by block the same normal equations take a fraction of that
+    (docs/benchmarks.md)."""
+    has_markers, has_pinches, has_hl, has_prior, fit_bases, fit_frame, point_contact, side, fit_sensors = cfg[:9]
+    sensor_idx, touch = cfg[9]
+    k0 = _n_geometric(fit_bases, fit_frame)
+    m_s = len(sensor_idx)
+    length_cols = [np.arange(3)] + [3 + 4 * k + np.arange(4) for k in range(4)]
+
+    def finger_tips(theta, a, thumb, fingers, shift):
+        """Per finger, at every posture (markers', pinches', the zero one): ``(p (M, 3), J
+        (M, 3, k), cols (k,))``, the fingertip (its base shifted) and its derivatives."""
+        raw, W, idx = a["raw"], a["W"], a["sensor_idx"]
+        gain, offset = refined_sensor_maps(a["gain0"], a["offset0"], idx, theta[k0:k0 + m_s],
+                                           theta[k0 + m_s:k0 + 2 * m_s])
+        if has_pinches:
+            raw = jnp.concatenate([raw, a["pin_raw"]])
+        q = postures_from_counts(raw, gain, offset, W)
+        zero_rows = int(has_hl)  # the hand length's posture: zero angles, no sensor in them
+        if has_hl:
+            q = jnp.concatenate([q, jnp.zeros((1, 24), q.dtype)])
+        with value_checks(False):
+            F = forward_kinematics(HandGeometry.from_arrays(thumb, fingers, a["bases0"], side), q)  # (M, 24, 4, 4)
+        rad = jnp.deg2rad(1.0) * jnp.ones((), theta.dtype)
+        out = []
+        for f in range(5):
+            p = F[:, _TIP_FRAME[f], :3, 3]
+            joints = np.arange(_FIRST_JOINT[f], _TIP_FRAME[f] + 1)
+            # per radian of each joint: z x (p - o), the frame before it (the base for the first)
+            dp_dq = []
+            for j in joints:
+                z, o = ((a["bases0"][f, None, :3, 2], a["bases0"][f, None, :3, 3]) if j == _FIRST_JOINT[f]
+                        else (F[:, j - 1, :3, 2], F[:, j - 1, :3, 3]))
+                dp_dq.append(jnp.cross(jnp.broadcast_to(z, p.shape), p - o))
+            dp_dq = jnp.stack(dp_dq, -1)  # (M, 3, joints)
+            # the joints' angles per sensor parameter: gain (per cent) and offset (counts)
+            s_f = np.asarray(touch[f], int)  # the fitted sensors (their positions) that move finger f
+            i_f = np.asarray(sensor_idx, int)[s_f]  # and their columns in the glove's counts
+            Wf = W[joints][:, i_f]  # (joints, sensors)
+            d_gain = Wf[None] * ((raw[:, i_f] - offset[None, i_f]) * (rad * a["gain0"][None, i_f] / 100.0))[:, None, :]
+            d_offset = jnp.broadcast_to(Wf * (-rad * gain[None, i_f]), (raw.shape[0],) + Wf.shape)
+            dq = jnp.concatenate([d_gain, d_offset], -1)  # (rows with counts, joints, 2 sensors)
+            dq = jnp.concatenate([dq, jnp.zeros((zero_rows,) + dq.shape[1:], dq.dtype)])
+            n = q.shape[0]
+            cols = [length_cols[f]]
+            J = [jnp.stack([F[:, fr, :3, 0] for fr in _LINK_END_FRAMES[f]], -1) / 1000.0]  # per mm of each link
+            if fit_bases:
+                p = p + shift[f][None]
+                cols.append(19 + 3 * f + np.arange(3))
+                J.append(jnp.broadcast_to(jnp.eye(3, dtype=theta.dtype) / 1000.0, (n, 3, 3)))
+            J.append(jnp.einsum("ncj,njs->ncs", dp_dq, dq))
+            cols += [k0 + s_f, k0 + m_s + s_f]
+            out.append((p, jnp.concatenate(J, -1), np.concatenate(cols)))
+        return out
+
+    def blocks(theta, a):
+        thumb, fingers, shift, R, t = _split(theta, fit_bases, fit_frame)
+        tips = finger_tips(theta, a, thumb, fingers, shift)
+        n = a["raw"].shape[0]
+        out = []
+        if fit_frame:  # the rotation's derivatives at w: (3 w, 3, 3), tiny
+            dR = jnp.moveaxis(jax.jacfwd(_rodrigues)(theta[k0 - 6:k0 - 3]), -1, 0)
+        for f, (p, J, cols) in enumerate(tips):
+            p, J = p[:n], J[:n]
+            if fit_frame:  # R p + t: every column rotated; then the frame's own six
+                J = jnp.concatenate([jnp.einsum("ic,nck->nik", R, J), jnp.einsum("kic,nc->nik", dR, p),
+                                     jnp.broadcast_to(jnp.eye(3, dtype=theta.dtype) / 1000.0, (n, 3, 3))], -1)
+                p = p @ R.T + t[None]
+                cols = np.concatenate([cols, k0 - 6 + np.arange(6)])
+            weight = (1000.0 / a["marker_sd"] * a["valid"][:, f])[:, None]
+            out.append(((p - a["m"][:, f]) * weight, J * weight[..., None], 15 * np.arange(n)[:, None] + 3 * f
+                        + np.arange(3), cols))
+        row = 15 * n
+        # the pinches and the hand length join fingers: their columns together
+        union = np.unique(np.concatenate([cols for _p, _J, cols in tips]))
+        at = {int(c): i for i, c in enumerate(union)}
+
+        def on_union(J, cols):
+            where = np.asarray([at[int(c)] for c in cols])
+            return jnp.zeros(J.shape[:-1] + (len(union),), J.dtype).at[..., where].set(J, unique_indices=True)
+
+        if has_pinches:  # the thumb tip against the pinched finger's, frame by frame
+            n_pin = a["pin_raw"].shape[0]
+            rows = slice(n, n + n_pin)
+            P = jnp.stack([p[rows] for p, _J, _c in tips], 1)  # (pinches, 5, 3)
+            JU = jnp.stack([on_union(J[rows], cols) for _p, J, cols in tips], 1)  # (pinches, 5, 3, union)
+            k = jnp.arange(n_pin)
+            d, Jd = P[:, 0] - P[k, a["pin_f"]], JU[:, 0] - JU[k, a["pin_f"]]
+            if point_contact:
+                out.append((d * 1000.0 / a["contact_sd"], Jd * 1000.0 / a["contact_sd"],
+                            row + 3 * np.arange(n_pin)[:, None] + np.arange(3), union))
+            else:
+                dist = jnp.sqrt(jnp.sum(d * d, -1))
+                out.append(((dist * 1000.0 - a["contact"]) / a["contact_sd"],
+                            jnp.einsum("nc,nck->nk", d / dist[:, None], Jd) * 1000.0 / a["contact_sd"],
+                            row + np.arange(n_pin), union))
+            row += out[-1][0].size
+        if has_hl:  # the middle fingertip at the zero posture, from the wrist
+            p, J, cols = tips[2]
+            tip, length = p[-1], jnp.sqrt(jnp.sum(p[-1] * p[-1]))
+            out.append((((length - a["hand_length"]) / a["hand_length_sd"])[None],
+                        ((tip / length) @ J[-1] / a["hand_length_sd"])[None], np.array([row]), cols))
+            row += 1
+        priors = functools.partial(residuals, a=a, kinematic=False)
+        r = priors(theta)
+        if r.shape[0]:
+            out.append((r, jax.jacfwd(priors)(theta), row + np.arange(r.shape[0]), np.arange(theta.shape[0])))
+        return out
+
+    return blocks
 
 
 def calibrate_geometry(postures=None, markers=None, initial: HandGeometry | None = None, *, pinches=None,
@@ -473,6 +598,15 @@ class _GeometryProblem:
             rj = _residuals_and_jacobian(self.residuals)(jnp.asarray(theta), self.args)
             self.evaluated[key] = tuple(np.asarray(x) for x in rj)
         return self.evaluated[key]
+
+    def residuals_at(self, theta):
+        """The residuals at ``theta``: the solver's where it ended there, else the residual
+        function's own program (after a refit with parameters held: a Jacobian's program
+        would cost seconds to compile for what the report reads of it)."""
+        key = np.asarray(theta).tobytes()
+        if key in self.evaluated:
+            return self.evaluated[key][0]
+        return np.asarray(_residuals_program(self.residuals)(jnp.asarray(theta), self.args))
 
 
 def _check_inputs(postures, markers, initial, pinches, hand_length, anthropometric_prior, raw, sensors, fit_sensors,
@@ -600,8 +734,13 @@ def _build_problem(q, raw_arr, sensors, m, valid, pin, pin_idx, side, *, markers
     pin_q = qj[pin_idx] if len(pin_idx) else None
     pin_f = np.asarray(pin[pin_idx])
 
+    # with the sensors fitted: which of them move each finger's joints (static: the blocks of
+    # the Jacobian, _sensor_fit_blocks)
+    touch = (tuple(int(i) for i in sensor_idx),
+             tuple(tuple(int(s) for s in np.flatnonzero(np.any(W[a:a + c][:, sensor_idx] != 0, 0)))
+                   for a, c in zip((0, 4, 9, 14, 19), (4, 5, 5, 5, 5)))) if fit_sensors else None
     cfg = (markers is not None, pin_q is not None, hand_length is not None, prior_L is not None, fit_bases,
-           fit_marker_frame, contact_mm == 0, side, bool(fit_sensors))
+           fit_marker_frame, contact_mm == 0, side, bool(fit_sensors), touch)
     residuals = _residual_function(cfg)
     # the postures themselves are not arguments: the residuals read them as link vectors
     # (v, below) or from the glove's counts (raw)
@@ -642,14 +781,15 @@ def _lm_program(residuals, max_steps: int, with_jacobian: bool):
     for 10,000 frames on 2 cores (its linearise-transpose-materialise step); this one
     takes 0.6-0.8 s and gives the same lengths to 3e-13 relative (docs/benchmarks.md)."""
 
-    def run(start, args):
+    def run(start, args, fixed):
         # float64: stop on stationarity to 1e-10 (a cosine), not on the cost's decrease:
         # the lengths then agree with optimistix's answer at 1e-10 mm to 1e-12 relative.
         # float32: the core's defaults (a 50 mm length in float32 is known to 4e-6 mm)
         f64 = start.dtype == jnp.float64
         sol = least_squares(residuals, start, args, max_steps=max_steps, ftol=0.0 if f64 else None,
                             gtol=1e-10 if f64 else None, jacobian=with_jacobian,
-                            groups=getattr(residuals, "jacobian_groups", None))
+                            groups=getattr(residuals, "jacobian_groups", None),
+                            blocks=getattr(residuals, "jacobian_blocks", None), fixed=fixed)
         out = (sol.value, sol.result == 0, sol.steps)
         if with_jacobian:
             out += (sol.residuals, sol.jacobian)
@@ -658,31 +798,36 @@ def _lm_program(residuals, max_steps: int, with_jacobian: bool):
     return jit(run)
 
 
-def _lm_fit(residuals, start, args, max_steps, problem=None):
+def _lm_fit(residuals, start, args, max_steps, problem=None, fixed=None):
     """Levenberg-Marquardt from ``start``: ``(value, converged, steps)``; with ``problem``,
     its residuals and Jacobian at the answer are kept there
-    (``_GeometryProblem.residuals_and_jacobian``)."""
-    value, ok, steps, *rj = _lm_program(residuals, int(max_steps), problem is not None)(start, args)
+    (``_GeometryProblem.residuals_and_jacobian``). ``fixed``: parameters held at their
+    start (a mask; an argument of the same program)."""
+    fixed = np.zeros(len(start), bool) if fixed is None else np.asarray(fixed, bool)
+    value, ok, steps, *rj = _lm_program(residuals, int(max_steps), problem is not None)(start, args, fixed)
     if problem is not None:
         problem.evaluated[np.asarray(value).tobytes()] = tuple(np.asarray(x) for x in rj)
     return value, bool(ok), int(steps)
 
 
 @functools.lru_cache(maxsize=32)
-def _held_residuals(residuals):
-    """``residuals`` of the free parameters, the others held: ``a`` carries the full
-    parameter vector ``base``, the ``free`` indices and the problem's own arguments."""
-
-    def held(phi, a):
-        return residuals(a["base"].at[a["free"]].set(phi), a["args"])
-
-    return held
+def _residuals_program(residuals):
+    """The residuals alone, one program per residual function."""
+    return jit(residuals)
 
 
 @functools.lru_cache(maxsize=32)
 def _residuals_and_jacobian(residuals):
-    """One program for the residuals and their Jacobian at a point (the covariance's)."""
-    return jit(lambda theta, a: (residuals(theta, a), jax.jacfwd(residuals)(theta, a)))
+    """One program for the residuals and their Jacobian at a point (the covariance's):
+    the LM's own evaluation of the start, no step (its Jacobian blocks where it has them)."""
+
+    def at(theta, a):
+        sol = least_squares(residuals, theta, a, max_steps=0, jacobian=True,
+                            groups=getattr(residuals, "jacobian_groups", None),
+                            blocks=getattr(residuals, "jacobian_blocks", None))
+        return sol.residuals, sol.jacobian
+
+    return jit(at)
 
 
 def _in_human_range(lengths_mm, L0) -> bool:
@@ -773,11 +918,11 @@ def _refit_held(problem: _GeometryProblem, theta, und, steps, notes, method, max
         # held there, so the hand and sensors reported are one optimum, not a fitted set mixed
         # with reset values (on a synthetic glove session: 3.1 mm marker RMS, not 10.4). The
         # standard errors stay those of the full problem, which count the held ones' freedom.
-        base, free = theta0, np.flatnonzero(~held)  # a fresh fit from the start, the held ones fixed
-        held_args = {"base": base, "free": free, "args": args}
-        value, ok, n_steps = _lm_fit(_held_residuals(residuals), base[free], held_args, max_steps)
-        refit = base.copy()
-        refit[free] = np.asarray(value)
+        # a fresh fit from the start, the held ones fixed there: the first fit's program, the
+        # held parameters a mask (no second program to compile), its residuals and
+        # Jacobian at the answer kept for the report
+        value, ok, n_steps = _lm_fit(residuals, theta0, args, max_steps, problem, fixed=held)
+        refit = np.array(value)
         if ok and _in_human_range(refit[:19], L0):
             theta = refit
             steps += n_steps
@@ -846,9 +991,9 @@ def _fit_result(problem: _GeometryProblem, theta, cov, se, chi2_red, und, undete
         pin_q_fit = q_fit[pin_idx] if len(pin_idx) else None
     rms = {}
     if has_markers:
-        # the marker residuals at the reported parameters, by the covariance's program (compiled
-        # already): standardised, zero where a marker is missing
-        r_fit = problem.residuals_and_jacobian(th_safe)[0]
+        # the marker residuals at the reported parameters (the solver's own where it ended
+        # there): standardised, zero where a marker is missing
+        r_fit = problem.residuals_at(th_safe)
         dd = np.linalg.norm(r_fit[:m.size].reshape(m.shape), axis=-1)[valid] * marker_sd_mm
         rms["markers"] = float(np.sqrt(np.mean(dd**2)))
     if len(pin_idx):

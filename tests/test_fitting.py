@@ -787,6 +787,44 @@ def test_the_fingertips_derivatives_from_the_joint_frames_are_forward_mode_throu
                                   np.asarray(_positions(*args, g.bases, q, side)))
 
 
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_the_sensor_fits_jacobian_blocks_are_forward_mode_through_its_residuals(side):
+    """With the glove's sensors fitted, the LM takes the Jacobian in row blocks (each
+    finger's markers on its own lengths, base shift, the marker frame and the sensors that
+    move it; the pinches and the hand length on the fingers they join; the priors on every
+    column): the residuals and Jacobian they place are ``jacfwd``'s of the residuals, with
+    the bases and marker frame fitted too, pinches at a distance and the hand length
+    (right) or pinches in point contact (left)."""
+    from fitting._geometry_fit import _build_problem, _check_inputs, _residuals_and_jacobian
+    from jaxhand.glove import calibration_from_gains
+
+    u = ds.sample_users(1, 5)[0]
+    start = HandGeometry(u.geometry.thumb_lengths, u.geometry.finger_lengths, u.geometry.bases, side)
+    rec = ds.grasp_recording(start, "free", 40, seed=5)
+    glove = ds.CyberGloveModel(22, side=side, seed=16)
+    q = glove.representable(rec.q)
+    raw = glove.to_raw(q, seed=8)
+    m, _ = ds.marker_positions(start, q, seed=6)
+    m[3, 2] = np.nan  # an occluded marker: its rows are zero
+    cal = calibration_from_gains(22, glove.gains * 1.03, glove.offsets + 2.0, glove.thumb_cross, side)
+    pinches = np.where(np.arange(40) % 5 == 0, 1 + np.arange(40) % 4, -1)
+    hand_length, contact_mm = (u.hand_length, 15.0) if side == "right" else (None, 0.0)
+    data = _check_inputs(None, m, start, pinches, hand_length, False, raw, cal, True, 5.0, 3.0)
+    problem = _build_problem(*data, markers=m, initial=start, hand_length=hand_length, hand_length_sd=0.003,
+                             hand_breadth=None, anthropometric_prior=False, prior_sd=0.04, marker_sd_mm=1.0,
+                             contact_mm=contact_mm, contact_sd_mm=0.5, fit_bases=True, fit_marker_frame=True,
+                             fit_sensors=True, sensor_prior_pct=5.0, sensor_prior_counts=3.0)
+    residuals, args = problem.residuals, problem.args
+    assert residuals.jacobian_blocks is not None
+    theta = problem.theta0 + np.random.default_rng(0).normal(0, 0.5, len(problem.theta0))
+    r_ref, J_ref = jaxhand.jit(lambda x, a: (residuals(x, a), jax.jacfwd(residuals)(x, a)))(theta, args)
+    r, J = _residuals_and_jacobian(residuals)(theta, args)
+    assert r.shape == r_ref.shape and J.shape == J_ref.shape
+    np.testing.assert_allclose(np.asarray(r), np.asarray(r_ref), rtol=0, atol=1e-9 * np.abs(r_ref).max())
+    np.testing.assert_allclose(np.asarray(J), np.asarray(J_ref), rtol=0, atol=1e-9 * np.abs(J_ref).max())
+    assert np.all(np.asarray(J)[15 * 3 + 6:15 * 3 + 9] == 0)  # the occluded marker's rows
+
+
 def test_the_hand_size_search_evaluates_each_candidate_as_fingertip_positions():
     """``sized_to_markers`` evaluates its candidate hands from the fingertips being linear
     in the link lengths (link vectors from four probe hands, then one matrix product per
