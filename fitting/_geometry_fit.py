@@ -818,14 +818,17 @@ def _residuals_program(residuals):
 
 @functools.lru_cache(maxsize=32)
 def _residuals_and_jacobian(residuals):
-    """One program for the residuals and their Jacobian at a point (the covariance's):
-    the LM's own evaluation of the start, no step (its Jacobian blocks where it has them)."""
+    """One program for the residuals and their Jacobian at a point (the covariance's);
+    from the residuals' Jacobian blocks where they have them (the LM's own evaluation of
+    the point, no step: NaN where the residuals are not finite, as ``jacfwd``'s would be)."""
+    blocks = getattr(residuals, "jacobian_blocks", None)
+    if blocks is None:
+        return jit(lambda theta, a: (residuals(theta, a), jax.jacfwd(residuals)(theta, a)))
 
     def at(theta, a):
-        sol = least_squares(residuals, theta, a, max_steps=0, jacobian=True,
-                            groups=getattr(residuals, "jacobian_groups", None),
-                            blocks=getattr(residuals, "jacobian_blocks", None))
-        return sol.residuals, sol.jacobian
+        sol = least_squares(residuals, theta, a, max_steps=0, jacobian=True, blocks=blocks)
+        ok = jnp.isfinite(sol.cost)  # else the solver never took the point: no evaluation to give
+        return jnp.where(ok, sol.residuals, jnp.nan), jnp.where(ok, sol.jacobian, jnp.nan)
 
     return jit(at)
 

@@ -794,7 +794,7 @@ def test_the_sensor_fits_jacobian_blocks_are_forward_mode_through_its_residuals(
     move it; the pinches and the hand length on the fingers they join; the priors on every
     column): the residuals and Jacobian they place are ``jacfwd``'s of the residuals, with
     the bases and marker frame fitted too, pinches at a distance and the hand length
-    (right) or pinches in point contact (left)."""
+    (right) or pinches in point contact (left); at a point where they are not finite, NaN."""
     from fitting._geometry_fit import _build_problem, _check_inputs, _residuals_and_jacobian
     from jaxhand.glove import calibration_from_gains
 
@@ -823,6 +823,9 @@ def test_the_sensor_fits_jacobian_blocks_are_forward_mode_through_its_residuals(
     np.testing.assert_allclose(np.asarray(r), np.asarray(r_ref), rtol=0, atol=1e-9 * np.abs(r_ref).max())
     np.testing.assert_allclose(np.asarray(J), np.asarray(J_ref), rtol=0, atol=1e-9 * np.abs(J_ref).max())
     assert np.all(np.asarray(J)[15 * 3 + 6:15 * 3 + 9] == 0)  # the occluded marker's rows
+    # residuals that are not finite come back NaN (as jacfwd's), never as the zeros of no evaluation
+    r, J = _residuals_and_jacobian(residuals)(np.where(np.arange(len(theta)) == 4, np.nan, theta), args)
+    assert np.isnan(np.asarray(r)).all() and np.isnan(np.asarray(J)).all()
 
 
 def test_the_hand_size_search_evaluates_each_candidate_as_fingertip_positions():
