@@ -787,19 +787,71 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _sigterm_as_interrupt():
-    """SIGTERM stops a command the way Ctrl-C does: outputs are cleaned up, never half-written."""
-    import signal
-    import threading
+class _Interrupts:
+    """Ctrl-C and SIGTERM raise ``KeyboardInterrupt`` in the main thread, and none is lost.
 
-    if threading.current_thread() is threading.main_thread():
-        def handler(signum, frame):
-            raise KeyboardInterrupt
+    Python runs a signal's handler wherever the main thread is, a garbage collector's
+    callback included (JAX registers one), and an exception raised in such a callback is
+    printed and dropped: half the SIGTERMs sent to a running ``jaxhand reconstruct`` were
+    lost that way, the command ending 0 with its whole output written. So collections are
+    bracketed by a callback that runs before every other one and one after every other one
+    (of those that exist when the command starts), and a signal handled inside a collection
+    is not raised there: a thread sends it again 10 ms later (the main thread handles it
+    outside the collector; one simulated from the callback, ``_thread.interrupt_main``, is
+    handled inside it)."""
 
+    RESEND_S = 0.01
+
+    def __init__(self):
+        self.collecting = False
+
+    def before(self, phase, _info):
+        if phase == "start":
+            self.collecting = True
+
+    def after(self, phase, _info):
+        if phase == "stop":
+            self.collecting = False
+
+    def handler(self, signum, frame):
+        if self.collecting or (frame is not None and frame.f_code in (self.before.__code__, self.after.__code__)):
+            import threading
+
+            threading.Thread(target=self._resend, args=(signum,), daemon=True).start()
+            return
+        raise KeyboardInterrupt
+
+    def _resend(self, signum):
+        import os
+        import time
+
+        time.sleep(self.RESEND_S)
+        os.kill(os.getpid(), signum)
+
+    def install(self):
+        import gc
+        import signal
+        import threading
+
+        if threading.current_thread() is not threading.main_thread():  # pragma: no cover - embedded use
+            return
         try:
-            signal.signal(signal.SIGTERM, handler)
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, self.handler)
         except ValueError:  # pragma: no cover - not the main interpreter thread
-            pass
+            return
+        if self.before not in gc.callbacks:
+            gc.callbacks.insert(0, self.before)
+            gc.callbacks.append(self.after)
+
+
+_INTERRUPTS = _Interrupts()
+
+
+def _sigterm_as_interrupt():
+    """SIGTERM stops a command the way Ctrl-C does (outputs are cleaned up, never
+    half-written), and neither is lost to a garbage collection (``_Interrupts``)."""
+    _INTERRUPTS.install()
 
 
 def main(argv: list[str] | None = None) -> int:

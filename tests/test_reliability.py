@@ -481,6 +481,39 @@ def test_sigterm_stops_reconstruct_without_leaving_a_part_file(tmp_path):
     assert not (tmp_path / "o.csv").exists() and not list(tmp_path.glob("*.part"))
 
 
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_a_signal_handled_during_a_garbage_collection_still_stops_the_command(sig):
+    """Python runs a signal's handler wherever the main thread is, a garbage collector's
+    callback included (JAX registers one), and drops an exception raised there: a SIGTERM
+    sent to ``jaxhand reconstruct`` was lost about half the time, the command ending 0.
+    Here a callback registered before the CLI's (as JAX's is) sends the signal from inside
+    a collection: the command's handler sends it again once the collection is over, so it
+    still raises ``KeyboardInterrupt`` in the main thread (once)."""
+    code = f"""
+import gc, os, signal, time
+armed = []
+def callback(phase, info):  # the handler runs in here, inside the collection
+    if phase == "start" and armed:
+        armed.clear()
+        os.kill(os.getpid(), signal.{sig})
+        for _ in range(10000):
+            pass
+gc.callbacks.append(callback)
+from jaxhand.cli import _sigterm_as_interrupt  # (imports collect garbage too: not armed yet)
+_sigterm_as_interrupt()
+armed.append(1)
+try:
+    gc.collect()
+    time.sleep(5)
+    print("not interrupted")
+except KeyboardInterrupt:
+    time.sleep(0.1)  # a second delivery would raise again here
+    print("interrupted")
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.stdout.strip() == "interrupted" and "Exception ignored" not in out.stderr, out.stderr
+
+
 def test_calibrate_takes_the_side_the_recording_stores(tmp_path, capsys):
     left = next(u for u in ds.sample_users(20, 5) if u.side == "left")
     ds.synthesize_recording(tmp_path / "rec", left, "free", 600, seed=2)
