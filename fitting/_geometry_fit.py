@@ -261,6 +261,21 @@ def _positions_of_angles(thumb, fingers, bases, q, side):
     return _positions(thumb, fingers, bases, q, side)
 
 
+def _tip_derivatives(F, bases, f):
+    """Finger ``f``'s fingertip from ``forward_kinematics``' frames ``F (N, 24, 4, 4)`` and
+    its derivatives, the joint-frame rule of ``_positions_of_angles``: ``(p (N, 3), per
+    metre of each link [(N, 3)], per radian of each joint [(N, 3)])``; ``bases`` the
+    frames the fingers' first joints turn in."""
+    p = F[:, _TIP_FRAME[f], :3, 3]
+    per_link = [F[:, fr, :3, 0] for fr in _LINK_END_FRAMES[f]]
+    per_joint = []
+    for j in range(_FIRST_JOINT[f], _TIP_FRAME[f] + 1):
+        z, o = (bases[f, None, :3, 2], bases[f, None, :3, 3]) if j == _FIRST_JOINT[f] else (F[:, j - 1, :3, 2],
+                                                                                            F[:, j - 1, :3, 3])
+        per_joint.append(jnp.cross(jnp.broadcast_to(z, p.shape), p - o))
+    return p, per_link, per_joint
+
+
 @_positions_of_angles.defjvp
 def _positions_of_angles_jvp(side, primals, tangents):
     thumb, fingers, bases, q = primals
@@ -272,12 +287,10 @@ def _positions_of_angles_jvp(side, primals, tangents):
     for f in range(5):
         # joint by joint and link by link: a tangent's products stay (N, 3) (stacked, the
         # tangents' batch of a Jacobian made them (n, N, 24, 3) and the step 3x slower)
-        p = F[:, _TIP_FRAME[f], :3, 3]
-        dp = functools.reduce(jnp.add, [F[:, fr, :3, 0] * d_lengths[f][k] for k, fr in enumerate(_LINK_END_FRAMES[f])])
-        for j in range(_FIRST_JOINT[f], _TIP_FRAME[f] + 1):
-            z, o = (bases[f, None, :3, 2], bases[f, None, :3, 3]) if j == _FIRST_JOINT[f] else (F[:, j - 1, :3, 2],
-                                                                                                F[:, j - 1, :3, 3])
-            dp = dp + jnp.cross(jnp.broadcast_to(z, p.shape), p - o) * dq[:, j, None]
+        _p, per_link, per_joint = _tip_derivatives(F, bases, f)
+        dp = functools.reduce(jnp.add, [x * d_lengths[f][k] for k, x in enumerate(per_link)])
+        for j, dp_dj in zip(range(_FIRST_JOINT[f], _TIP_FRAME[f] + 1), per_joint):
+            dp = dp + dp_dj * dq[:, j, None]
         tips.append(dp)
     return _positions_of_angles(thumb, fingers, bases, q, side), jnp.stack(tips, 1)
 
@@ -315,12 +328,15 @@ def _n_geometric(fit_bases, fit_frame) -> int:
     return 19 + 15 * fit_bases + 6 * fit_frame
 
 
+def _sensor_maps(theta, a, k0):
+    """The (partly fitted) per-sensor gains (degrees per count) and offsets (counts)."""
+    m = a["sensor_idx"].shape[0]
+    return refined_sensor_maps(a["gain0"], a["offset0"], a["sensor_idx"], theta[k0:k0 + m], theta[k0 + m:k0 + 2 * m])
+
+
 def _postures_from_raw(theta, a, k0, raw):
     """Joint angles (N, 24) from raw counts through the (partly fitted) per-sensor map."""
-    m = a["sensor_idx"].shape[0]
-    gain, offset = refined_sensor_maps(a["gain0"], a["offset0"], a["sensor_idx"], theta[k0:k0 + m],
-                                       theta[k0 + m:k0 + 2 * m])
-    return postures_from_counts(raw, gain, offset, a["W"])
+    return postures_from_counts(raw, *_sensor_maps(theta, a, k0), a["W"])
 
 
 @functools.lru_cache(maxsize=32)
@@ -406,9 +422,8 @@ def _sensor_fit_blocks(residuals, cfg):
     def finger_tips(theta, a, thumb, fingers, shift):
         """Per finger, at every posture (markers', pinches', the zero one): ``(p (M, 3), J
         (M, 3, k), cols (k,))``, the fingertip (its base shifted) and its derivatives."""
-        raw, W, idx = a["raw"], a["W"], a["sensor_idx"]
-        gain, offset = refined_sensor_maps(a["gain0"], a["offset0"], idx, theta[k0:k0 + m_s],
-                                           theta[k0 + m_s:k0 + 2 * m_s])
+        raw, W = a["raw"], a["W"]
+        gain, offset = _sensor_maps(theta, a, k0)
         if has_pinches:
             raw = jnp.concatenate([raw, a["pin_raw"]])
         q = postures_from_counts(raw, gain, offset, W)
@@ -420,15 +435,9 @@ def _sensor_fit_blocks(residuals, cfg):
         rad = jnp.deg2rad(1.0) * jnp.ones((), theta.dtype)
         out = []
         for f in range(5):
-            p = F[:, _TIP_FRAME[f], :3, 3]
+            p, per_link, per_joint = _tip_derivatives(F, a["bases0"], f)
             joints = np.arange(_FIRST_JOINT[f], _TIP_FRAME[f] + 1)
-            # per radian of each joint: z x (p - o), the frame before it (the base for the first)
-            dp_dq = []
-            for j in joints:
-                z, o = ((a["bases0"][f, None, :3, 2], a["bases0"][f, None, :3, 3]) if j == _FIRST_JOINT[f]
-                        else (F[:, j - 1, :3, 2], F[:, j - 1, :3, 3]))
-                dp_dq.append(jnp.cross(jnp.broadcast_to(z, p.shape), p - o))
-            dp_dq = jnp.stack(dp_dq, -1)  # (M, 3, joints)
+            dp_dq = jnp.stack(per_joint, -1)  # (M, 3, joints), per radian
             # the joints' angles per sensor parameter: gain (per cent) and offset (counts)
             s_f = np.asarray(touch[f], int)  # the fitted sensors (their positions) that move finger f
             i_f = np.asarray(sensor_idx, int)[s_f]  # and their columns in the glove's counts
@@ -439,7 +448,7 @@ def _sensor_fit_blocks(residuals, cfg):
             dq = jnp.concatenate([dq, jnp.zeros((zero_rows,) + dq.shape[1:], dq.dtype)])
             n = q.shape[0]
             cols = [length_cols[f]]
-            J = [jnp.stack([F[:, fr, :3, 0] for fr in _LINK_END_FRAMES[f]], -1) / 1000.0]  # per mm of each link
+            J = [jnp.stack(per_link, -1) / 1000.0]  # per mm of each link
             if fit_bases:
                 p = p + shift[f][None]
                 cols.append(19 + 3 * f + np.arange(3))
@@ -737,8 +746,8 @@ def _build_problem(q, raw_arr, sensors, m, valid, pin, pin_idx, side, *, markers
     # with the sensors fitted: which of them move each finger's joints (static: the blocks of
     # the Jacobian, _sensor_fit_blocks)
     touch = (tuple(int(i) for i in sensor_idx),
-             tuple(tuple(int(s) for s in np.flatnonzero(np.any(W[a:a + c][:, sensor_idx] != 0, 0)))
-                   for a, c in zip((0, 4, 9, 14, 19), (4, 5, 5, 5, 5)))) if fit_sensors else None
+             tuple(tuple(int(s) for s in np.flatnonzero(np.any(W[first:last + 1][:, sensor_idx] != 0, 0)))
+                   for first, last in zip(_FIRST_JOINT, _TIP_FRAME))) if fit_sensors else None
     cfg = (markers is not None, pin_q is not None, hand_length is not None, prior_L is not None, fit_bases,
            fit_marker_frame, contact_mm == 0, side, bool(fit_sensors), touch)
     residuals = _residual_function(cfg)

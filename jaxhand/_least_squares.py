@@ -200,7 +200,7 @@ def _dense_from_blocks(parts, layout, n):
     fingers: rows ``15 i + 3 f + c``) are stacked on that axis, so that the rows come out
     in order without an index per row in the program; any other layout is put in order by
     one row gather."""
-    pieces = []  # (first row, rows, r, J) of contiguous runs of rows, in block order
+    pieces = []  # (rows, r, J), in block order: a run stacked along its rows, or each block as it is
     k = 0
     while k < len(parts):
         shape = layout[k][0].shape
