@@ -18,8 +18,10 @@ outputs through scalar interleaving loops (positions of 1e5 hands: 16 ms in XLA,
 the kernel, on the project's 2-core machine). Its derivatives are those
 of the XLA closed form (a custom JVP), so gradients do not depend on which ran.
 
-``forward_kinematics`` returns every joint frame from the same closed form (plots,
-exports, markers); the plain DH product lives in the tests, as their oracle.
+``forward_kinematics`` returns every joint frame (plots, exports, the sensor calibration's
+derivatives) from the same factors, composed from the wrist frame outwards
+(``_finger_frames_in_wrist``: one small product per factor instead of the base applied to
+each chain frame); the plain DH product lives in the tests, as their oracle.
 """
 
 from __future__ import annotations
@@ -363,23 +365,65 @@ def fingertip_poses(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"], *,
     return _per_posture(_fingertip_poses_core, geometry, q, out, _fingertip_poses_into, (5, 4, 4))
 
 
+def _rot_z_right(A, c, s):
+    """``A Rz(t)`` of a nested 3x3 ``A`` from ``c, s = cos t, sin t``: the columns
+    ``(A0 c + A1 s, A1 c - A0 s, A2)``."""
+    return [[A[r][0] * c + A[r][1] * s, A[r][1] * c - A[r][0] * s, A[r][2]] for r in range(3)]
+
+
+def _finger_frames_in_wrist(f, L, B, s, c, side):
+    """Finger ``f``'s DH frames in the wrist frame, ``B S chain S``, composed from the
+    base outwards: ``A = B S Rz(t1)`` once, then each factor of the chain
+    (``_thumb_frames`` / ``_finger_frames``: ``Rx(pi/2)``, ``Ry(-t2)``, the planar
+    joints) as one product with the frame before. The same frames as the base applied to
+    each chain frame, to rounding, in half the operations (tracing and compiling
+    ``forward_kinematics``: docs/benchmarks.md). ``S`` commutes with ``Rz``, so the
+    mirror is ``B``'s third column and each rotation's (a left hand only).
+
+    ``L``: the finger's lengths; ``B``: ``BaseEntries``; ``s``, ``c``: its effective
+    angles' sines and cosines (``_finger_effective``). Returns a list of ``(R, p)``."""
+    BS = [[B[r, 0], B[r, 1], _mirror_z(B[r, 2], side)] for r in range(3)]
+    A = _rot_z_right(BS, c[0], s[0])
+    b = [B[r, 3] for r in range(3)]
+
+    def mirrored(R):  # R S
+        return [[R[r][0], R[r][1], _mirror_z(R[r][2], side)] for r in range(3)]
+
+    X = [[A[r][0], A[r][2], -A[r][1]] for r in range(3)]  # A Rx(pi/2)
+    if f == 0:  # Rz(t1) Rx(pi/2) Rz(phi_j) at the ends of L1..L3
+        C, origin, planar, links = X, b, 1, [L[0], L[1], L[2]]
+        frames = [(mirrored(X), b)]
+    else:  # Rz(t1) Tx(L4) Ry(-t2) Rz(phi_j) at the ends of L5..L7
+        c2, s2 = c[1], s[1]
+        C = [[A[r][0] * c2 + A[r][2] * s2, A[r][1], A[r][2] * c2 - A[r][0] * s2] for r in range(3)]  # A Ry(-t2)
+        origin, planar, links = [b[r] + A[r][0] * L[0] for r in range(3)], 2, [L[1], L[2], L[3]]
+        frames = [(mirrored(X), origin), (mirrored(C), origin)]
+    cs, ss = c[planar:planar + 3], s[planar:planar + 3]
+    for (px, py), ck, sk in zip(_planar_ends(links, cs, ss), cs, ss):
+        frames.append((mirrored(_rot_z_right(C, ck, sk)), [origin[r] + C[r][0] * px + C[r][1] * py for r in range(3)]))
+    return frames
+
+
 def _frames_closed_form(thumb_lengths, finger_lengths, bases, q, side):
-    """Every DH frame of every finger in the wrist frame: ``(..., 24, 4, 4)`` (the closed
-    form's ``_thumb_frames`` / ``_finger_frames``, mirrored for a left hand)."""
+    """Every DH frame of every finger in the wrist frame: ``(..., 24, 4, 4)``
+    (``_finger_frames_in_wrist``)."""
     dtype = q.dtype
     thumb_lengths, finger_lengths, bases = thumb_lengths.astype(dtype), finger_lengths.astype(dtype), bases.astype(dtype)
     s, c = sincos(_effective_angles(q))
     s, c = [s[..., i] for i in range(N_JOINTS)], [c[..., i] for i in range(N_JOINTS)]
-    per_finger = [_thumb_frames(thumb_lengths, s[0:4], c[0:4])]
-    per_finger += [_finger_frames(finger_lengths[k], s[4 + 5 * k:9 + 5 * k], c[4 + 5 * k:9 + 5 * k]) for k in range(4)]
     zero = jnp.zeros_like(q[..., 0])
     bottom = jnp.stack([zero, zero, zero, zero + 1], -1)
+
+    def row(entries):  # a base's entries are scalars where no angle reaches them
+        return jnp.stack([x if jnp.ndim(x) == zero.ndim else x + zero for x in entries], -1)
+
     mats = []
-    for f, frames in enumerate(per_finger):
-        base_f = base_entries(bases[f])
-        for R, p in frames:
-            R_w, p_w = _in_wrist_frame(base_f, R, p, side)
-            mats.append(jnp.stack([jnp.stack(R_w[r] + [p_w[r]], -1) for r in range(3)] + [bottom], -2))
+    for f in range(5):
+        o = 0 if f == 0 else 4 + 5 * (f - 1)
+        n = 4 if f == 0 else 5
+        L = thumb_lengths if f == 0 else finger_lengths[f - 1]
+        for R, p in _finger_frames_in_wrist(f, L, base_entries(bases[f]), s[o:o + n], c[o:o + n], side):
+            mats.append(jnp.stack([row(R[r] + [p[r]]) for r in range(3)] + [bottom], -2))
     return jnp.stack(mats, -3)
 
 
