@@ -381,7 +381,8 @@ def _finger_frames_in_wrist(f, L, B, s, c, side):
     mirror is ``B``'s third column and each rotation's (a left hand only).
 
     ``L``: the finger's lengths; ``B``: ``BaseEntries``; ``s``, ``c``: its effective
-    angles' sines and cosines (``_finger_effective``). Returns a list of ``(R, p)``."""
+    angles' sines and cosines (``_finger_effective``). Returns a list of ``(R, p)``. Any
+    entries that broadcast: the four fingers at once, each along a last axis."""
     BS = [[B[r, 0], B[r, 1], _mirror_z(B[r, 2], side)] for r in range(3)]
     A = _rot_z_right(BS, c[0], s[0])
     b = [B[r, 3] for r in range(3)]
@@ -406,25 +407,30 @@ def _finger_frames_in_wrist(f, L, B, s, c, side):
 
 def _frames_closed_form(thumb_lengths, finger_lengths, bases, q, side):
     """Every DH frame of every finger in the wrist frame: ``(..., 24, 4, 4)``
-    (``_finger_frames_in_wrist``)."""
+    (``_finger_frames_in_wrist``). Index..little share one chain, so they are traced once,
+    on arrays with the four fingers on a last axis (their lengths and bases along it): a
+    third of the program of five chains, the same numbers."""
     dtype = q.dtype
     thumb_lengths, finger_lengths, bases = thumb_lengths.astype(dtype), finger_lengths.astype(dtype), bases.astype(dtype)
     s, c = sincos(_effective_angles(q))
-    s, c = [s[..., i] for i in range(N_JOINTS)], [c[..., i] for i in range(N_JOINTS)]
-    zero = jnp.zeros_like(q[..., 0])
-    bottom = jnp.stack([zero, zero, zero, zero + 1], -1)
 
-    def row(entries):  # a base's entries are scalars where no angle reaches them
-        return jnp.stack([x if jnp.ndim(x) == zero.ndim else x + zero for x in entries], -1)
+    def stacked(frames, zero):  # a list of (R, p) of arrays shaped like zero -> (*zero.shape, frames, 4, 4)
+        bottom = jnp.stack([zero, zero, zero, zero + 1], -1)
 
-    mats = []
-    for f in range(5):
-        o = 0 if f == 0 else 4 + 5 * (f - 1)
-        n = 4 if f == 0 else 5
-        L = thumb_lengths if f == 0 else finger_lengths[f - 1]
-        for R, p in _finger_frames_in_wrist(f, L, base_entries(bases[f]), s[o:o + n], c[o:o + n], side):
-            mats.append(jnp.stack([row(R[r] + [p[r]]) for r in range(3)] + [bottom], -2))
-    return jnp.stack(mats, -3)
+        def row(entries):  # a base's entries are constants where no angle reaches them
+            return jnp.stack([x if jnp.shape(x) == zero.shape else x + zero for x in entries], -1)
+
+        return jnp.stack([jnp.stack([row(R[r] + [p[r]]) for r in range(3)] + [bottom], -2) for R, p in frames], -3)
+
+    thumb = _finger_frames_in_wrist(0, thumb_lengths, base_entries(bases[0]), [s[..., i] for i in range(4)],
+                                    [c[..., i] for i in range(4)], side)
+    s4, c4 = s[..., 4:].reshape(q.shape[:-1] + (4, 5)), c[..., 4:].reshape(q.shape[:-1] + (4, 5))
+    per_finger = (1,) * (q.ndim - 1) + (4,)  # the angles' rank: no rank promotion
+    B4 = BaseEntries(jnp.moveaxis(bases[1:], 0, -1).reshape((4, 4) + per_finger))
+    fingers = _finger_frames_in_wrist(1, [L.reshape(per_finger) for L in finger_lengths.T], B4,
+                                      [s4[..., j] for j in range(5)], [c4[..., j] for j in range(5)], side)
+    fingers = stacked(fingers, jnp.zeros_like(s4[..., 0]))  # (..., 4 fingers, 5 frames, 4, 4)
+    return jnp.concatenate([stacked(thumb, jnp.zeros_like(q[..., 0])), fingers.reshape(q.shape[:-1] + (20, 4, 4))], -3)
 
 
 _frames_core = jit(_frames_closed_form, static_argnames=("side",))
