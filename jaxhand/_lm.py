@@ -174,8 +174,11 @@ def _member_gram_vec(a, v):
 
 
 def _diag(M):
-    """The diagonal ``(n, *N)`` of ``M (n, n, *N)`` (batch last)."""
-    return jnp.stack([M[i, i] for i in range(M.shape[0])])
+    """The diagonal ``(n, *N)`` of ``M (n, n, *N)`` (batch last): one strided slice of
+    the flattened rows (a stack of ``n`` slices compiled as ``n`` kernels of their own:
+    59 of a glove-sensor calibration's 240)."""
+    n = M.shape[0]
+    return M.reshape((n * n,) + M.shape[2:])[::n + 1]
 
 
 def _with_diag(M, d):
