@@ -181,14 +181,24 @@ def _evaluate_blocks(parts, n, jacobian):
     ``J^T J`` summed block by block (batch of one, last); the blocks' residuals and
     Jacobians as ``aux`` where the answer's dense Jacobian is asked for."""
     dtype = jnp.result_type(*(r_b for r_b, *_ in parts))
-    cost, g, A = jnp.zeros((), dtype), jnp.zeros((n,), dtype), jnp.zeros((n, n), dtype)
+    cost = jnp.zeros((), dtype)
+    g_at, g_val, A_at, A_val = [], [], [], []
     for r_b, J_b, _rows, cols in parts:
         r_flat = r_b.reshape(-1)
         cost = cost + 0.5 * (r_flat @ r_flat)
         if cols.size:
             J_flat = J_b.reshape(-1, cols.size)
-            g = g.at[cols].add(J_flat.T @ r_flat, unique_indices=True)
-            A = A.at[np.ix_(cols, cols)].add(J_flat.T @ J_flat, unique_indices=True)
+            g_at.append(cols)
+            g_val.append(J_flat.T @ r_flat)
+            A_at.append((cols[:, None] * n + cols[None]).ravel())
+            A_val.append((J_flat.T @ J_flat).ravel())
+    # every block's sums in one scatter-add each (in block order, as one add per block
+    # would): a scatter a block compiled as kernels of their own
+    g, A = jnp.zeros((n,), dtype), jnp.zeros((n * n,), dtype)
+    if g_at:
+        g = g.at[np.concatenate(g_at)].add(jnp.concatenate(g_val))
+        A = A.at[np.concatenate(A_at)].add(jnp.concatenate(A_val))
+    A = A.reshape(n, n)
     aux = tuple((r_b[..., None], J_b[..., None]) for r_b, J_b, _rows, _cols in parts) if jacobian else ()
     return cost[None], g[:, None], A[..., None], aux
 
