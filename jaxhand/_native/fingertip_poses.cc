@@ -231,6 +231,32 @@ inline void transpose16(V (&r)[16]) {
 #endif  // else through memory (poses_block): clang's shuffles need constant masks, and
         // below AVX-512 GCC turns two-source shuffles into scalar code
 
+#if defined(__AVX__) && !defined(__AVX512F__)
+#define JAXHAND_AVX_TRANSPOSE 1
+// In-register transpose of an 8 x 8 tile with AVX's own shuffles (constant masks, so
+// both compilers keep them vector code): r[i]'s lane l -> r[l]'s lane i. The poses'
+// stores and the angles' loads went through memory a float at a time: 24 shuffles
+// instead of 64 scalar stores and loads.
+static_assert(kL == 8, "AVX without AVX-512: 8 hands a block");
+inline void transpose8(__m256 (&r)[8]) {
+  __m256 t[8], u[8];
+  for (int i = 0; i < 8; i += 2) {  // t[i] = a0 b0 a1 b1 | a4 b4 a5 b5, t[i + 1] = a2 b2 a3 b3 | a6 b6 a7 b7
+    t[i] = _mm256_unpacklo_ps(r[i], r[i + 1]);
+    t[i + 1] = _mm256_unpackhi_ps(r[i], r[i + 1]);
+  }
+  for (int i = 0; i < 8; i += 4) {  // u[i + k] = lane k of rows i..i+3 | lane k + 4 of them
+    u[i] = _mm256_shuffle_ps(t[i], t[i + 2], _MM_SHUFFLE(1, 0, 1, 0));
+    u[i + 1] = _mm256_shuffle_ps(t[i], t[i + 2], _MM_SHUFFLE(3, 2, 3, 2));
+    u[i + 2] = _mm256_shuffle_ps(t[i + 1], t[i + 3], _MM_SHUFFLE(1, 0, 1, 0));
+    u[i + 3] = _mm256_shuffle_ps(t[i + 1], t[i + 3], _MM_SHUFFLE(3, 2, 3, 2));
+  }
+  for (int k = 0; k < 4; ++k) {
+    r[k] = _mm256_permute2f128_ps(u[k], u[k + 4], 0x20);
+    r[k + 4] = _mm256_permute2f128_ps(u[k], u[k + 4], 0x31);
+  }
+}
+#endif
+
 // Effective angles of the planar links (running sums of their flexions), in place.
 inline void effective_angles(V (&a)[kJ]) {
   a[2] += a[1];
@@ -288,6 +314,17 @@ __attribute__((always_inline)) inline void finger_pose(int f, const V (&s)[kJ], 
 // kL hands' rows of `width` floats (row-major) -> their first `count` entries as lanes
 template <int width, int count = width>
 __attribute__((always_inline)) inline void load_lanes(const float* __restrict rows, V (&out)[count]) {
+#if defined(JAXHAND_AVX_TRANSPOSE)
+  if constexpr (count % 8 == 0) {  // whole 8 x 8 tiles: transposed in registers
+    for (int j = 0; j < count; j += 8) {
+      __m256 r[8];
+      for (int i = 0; i < 8; ++i) r[i] = _mm256_loadu_ps(rows + i * width + j);
+      transpose8(r);
+      for (int k = 0; k < 8; ++k) out[j + k] = (V)r[k];
+    }
+    return;
+  }
+#endif
   alignas(64) float cols[count][kL];
   for (int i = 0; i < kL; ++i)
     for (int j = 0; j < count; ++j) cols[j][i] = rows[i * width + j];
@@ -297,6 +334,17 @@ __attribute__((always_inline)) inline void load_lanes(const float* __restrict ro
 // the inverse: lanes -> kL rows of `count` floats
 template <int count>
 __attribute__((always_inline)) inline void store_lanes(const V (&in)[count], float* __restrict rows) {
+#if defined(JAXHAND_AVX_TRANSPOSE)
+  if constexpr (count % 8 == 0) {  // whole 8 x 8 tiles: transposed in registers
+    for (int j = 0; j < count; j += 8) {
+      __m256 r[8];
+      for (int k = 0; k < 8; ++k) r[k] = (__m256)in[j + k];
+      transpose8(r);
+      for (int i = 0; i < 8; ++i) _mm256_storeu_ps(rows + i * count + j, r[i]);
+    }
+    return;
+  }
+#endif
   alignas(64) float cols[count][kL];
   for (int j = 0; j < count; ++j) std::memcpy(cols[j], &in[j], sizeof(V));
   for (int i = 0; i < kL; ++i)
@@ -351,6 +399,24 @@ void poses_block(const float* __restrict q, float* __restrict out, const Geometr
 #if defined(JAXHAND_REGISTER_TRANSPOSE)
     transpose16(E);  // E[i]: hand i's pose
     for (int i = 0; i < kL; ++i) store16(out + i * kOut + f * 16, reinterpret_cast<const float*>(&E[i]), stream);
+#elif defined(JAXHAND_AVX_TRANSPOSE)
+    __m256 lo[8], hi[8];  // the pose's first and last 8 entries; after the transposes, hand i's
+    for (int e = 0; e < 8; ++e) {
+      lo[e] = (__m256)E[e];
+      hi[e] = (__m256)E[8 + e];
+    }
+    transpose8(lo);
+    transpose8(hi);
+    for (int i = 0; i < 8; ++i) {
+      float* o = out + i * kOut + f * 16;
+      if (stream) {  // 64-byte aligned: XLA's buffers, 320 bytes a hand, 64 a finger
+        _mm256_stream_ps(o, lo[i]);
+        _mm256_stream_ps(o + 8, hi[i]);
+      } else {
+        _mm256_storeu_ps(o, lo[i]);
+        _mm256_storeu_ps(o + 8, hi[i]);
+      }
+    }
 #else
     alignas(64) float t[kL][16];  // t[i]: hand i's pose
     for (int e = 0; e < 16; ++e)
