@@ -364,6 +364,25 @@ __attribute__((always_inline)) inline void load_sincos(const float* __restrict q
 void positions_block(const float* __restrict q, float* __restrict out, const Geometry& g) {
   V s[kJ], c[kJ];
   load_sincos(q, s, c);
+#if defined(JAXHAND_AVX_TRANSPOSE)
+  __m256 lo[8], hi[8];  // entries 0-7 and 8-14 (and a pad) of the 15; after the transposes, hand i's
+  for (int f = 0; f < 5; ++f) {
+    V E[12];
+    finger_pose(f, s, c, g, E);
+    for (int r = 0; r < 3; ++r) {
+      const int e = f * 3 + r;
+      (e < 8 ? lo[e] : hi[e - 8]) = (__m256)E[r * 4 + 3];
+    }
+  }
+  hi[7] = _mm256_setzero_ps();
+  transpose8(lo);
+  transpose8(hi);
+  const __m256i seven = _mm256_setr_epi32(-1, -1, -1, -1, -1, -1, -1, 0);  // a hand's last 7 floats
+  for (int i = 0; i < 8; ++i) {
+    _mm256_storeu_ps(out + i * 15, lo[i]);
+    _mm256_maskstore_ps(out + i * 15 + 8, seven, hi[i]);
+  }
+#else
   alignas(64) float t[kL][15];
   for (int f = 0; f < 5; ++f) {
     V E[12];
@@ -372,6 +391,7 @@ void positions_block(const float* __restrict q, float* __restrict out, const Geo
       for (int i = 0; i < kL; ++i) t[i][f * 3 + r] = E[r * 4 + 3][i];
   }
   std::memcpy(out, t, sizeof(t));
+#endif
 }
 
 void positions_range(const float* q, float* out, int64_t begin, int64_t end, const Geometry& g) {
