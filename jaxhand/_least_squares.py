@@ -192,8 +192,10 @@ def _evaluate_blocks(parts, n, jacobian):
             g_val.append(J_flat.T @ r_flat)
             A_at.append((cols[:, None] * n + cols[None]).ravel())
             A_val.append((J_flat.T @ J_flat).ravel())
-    # every block's sums in one scatter-add each (in block order, as one add per block
-    # would): a scatter a block compiled as kernels of their own
+    # every block's sums in one scatter-add each, not two scatters a block (each compiled
+    # as kernels of their own). XLA's CPU scatter adds the updates in order, so an entry
+    # two blocks share is summed as one add per block would; a backend that combines
+    # duplicate indices in another order differs in rounding only
     g, A = jnp.zeros((n,), dtype), jnp.zeros((n * n,), dtype)
     if g_at:
         g = g.at[np.concatenate(g_at)].add(jnp.concatenate(g_val))
