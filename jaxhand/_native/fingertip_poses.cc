@@ -193,21 +193,31 @@ inline V wrap_lanes(V a) {
 // Store one hand's pose for one finger (16 floats). With ``stream``, non-temporal: the
 // 32 MB of a 1e5 batch would otherwise be read into the cache before being overwritten,
 // doubling the memory traffic (small batches stay in the cache for the next op instead).
+// (AVX without AVX-512 stores from registers instead: store16_halves.)
 inline void store16(float* __restrict out, const float* __restrict src, bool stream) {
 #if defined(__AVX512F__)
   if (stream) {
     _mm512_stream_ps(out, _mm512_load_ps(src));
     return;
   }
-#elif defined(__AVX__)
-  if (stream) {
-    _mm256_stream_ps(out, _mm256_load_ps(src));
-    _mm256_stream_ps(out + 8, _mm256_load_ps(src + 8));
-    return;
-  }
 #endif
   std::memcpy(out, src, 16 * sizeof(float));
 }
+
+#if defined(__AVX__) && !defined(__AVX512F__)
+// store16 of a pose held as two registers, its first and last 8 floats (the AVX
+// transposes' output); streamed stores need ``out`` 32-byte aligned (XLA's buffers are
+// 64: 320 bytes a hand, 64 a finger)
+inline void store16_halves(float* __restrict out, __m256 lo, __m256 hi, bool stream) {
+  if (stream) {
+    _mm256_stream_ps(out, lo);
+    _mm256_stream_ps(out + 8, hi);
+  } else {
+    _mm256_storeu_ps(out, lo);
+    _mm256_storeu_ps(out + 8, hi);
+  }
+}
+#endif
 
 // In-register transpose of a 16 x 16 tile (rows: pose entries, lanes: hands -> rows:
 // hands, lanes: entries). Each stage swaps one bit of the row index with the same bit of
@@ -428,16 +438,7 @@ void poses_block(const float* __restrict q, float* __restrict out, const Geometr
     }
     transpose8(lo);
     transpose8(hi);
-    for (int i = 0; i < 8; ++i) {
-      float* o = out + i * kOut + f * 16;
-      if (stream) {  // 64-byte aligned: XLA's buffers, 320 bytes a hand, 64 a finger
-        _mm256_stream_ps(o, lo[i]);
-        _mm256_stream_ps(o + 8, hi[i]);
-      } else {
-        _mm256_storeu_ps(o, lo[i]);
-        _mm256_storeu_ps(o + 8, hi[i]);
-      }
-    }
+    for (int i = 0; i < 8; ++i) store16_halves(out + i * kOut + f * 16, lo[i], hi[i], stream);
 #else
     alignas(64) float t[kL][16];  // t[i]: hand i's pose
     for (int e = 0; e < 16; ++e)
