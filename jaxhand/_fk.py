@@ -219,18 +219,22 @@ def _in_wrist_frame(B, R, p, side):
     return [[B[r, 0] * R[0][j] + B[r, 1] * R[1][j] + B[r, 2] * R[2][j] for j in range(3)] for r in range(3)], p_w
 
 
+def _homogeneous(frames, zero):
+    """A list of ``(R, p)`` (nested lists of arrays shaped like ``zero``, or of constants
+    where no angle reaches them: a base's entries) -> ``(*zero.shape, len(frames), 4, 4)``."""
+    bottom = jnp.stack([zero, zero, zero, jnp.ones_like(zero)], -1)
+
+    def row(entries):
+        return jnp.stack([x if jnp.shape(x) == zero.shape else x + zero for x in entries], -1)
+
+    return jnp.stack([jnp.stack([row(R[r] + [p[r]]) for r in range(3)] + [bottom], -2) for R, p in frames], -3)
+
+
 def _poses_closed_form(thumb_lengths, finger_lengths, bases, q, side):
     """The XLA closed form: geometry in the dtype of ``q`` -> ``(..., 5, 4, 4)``."""
     chains = _chains_from_angles(thumb_lengths, finger_lengths, q)
-    zero = jnp.zeros_like(q[..., 0])
-    one = jnp.ones_like(zero)
-    mats = []
-    for f, (R, p) in enumerate(chains):
-        R_w, p_w = _in_wrist_frame(base_entries(bases[f]), R, p, side)
-        rows = [jnp.stack(R_w[r] + [p_w[r]], -1) for r in range(3)]
-        rows.append(jnp.stack([zero, zero, zero, one], -1))
-        mats.append(jnp.stack(rows, -2))
-    return jnp.stack(mats, -3)
+    return _homogeneous([_in_wrist_frame(base_entries(bases[f]), R, p, side) for f, (R, p) in enumerate(chains)],
+                        jnp.zeros_like(q[..., 0]))
 
 
 def _native_fk(side, positions):
@@ -413,15 +417,6 @@ def _frames_closed_form(thumb_lengths, finger_lengths, bases, q, side):
     dtype = q.dtype
     thumb_lengths, finger_lengths, bases = thumb_lengths.astype(dtype), finger_lengths.astype(dtype), bases.astype(dtype)
     s, c = sincos(_effective_angles(q))
-
-    def stacked(frames, zero):  # a list of (R, p) of arrays shaped like zero -> (*zero.shape, frames, 4, 4)
-        bottom = jnp.stack([zero, zero, zero, zero + 1], -1)
-
-        def row(entries):  # a base's entries are constants where no angle reaches them
-            return jnp.stack([x if jnp.shape(x) == zero.shape else x + zero for x in entries], -1)
-
-        return jnp.stack([jnp.stack([row(R[r] + [p[r]]) for r in range(3)] + [bottom], -2) for R, p in frames], -3)
-
     thumb = _finger_frames_in_wrist(0, thumb_lengths, base_entries(bases[0]), [s[..., i] for i in range(4)],
                                     [c[..., i] for i in range(4)], side)
     s4, c4 = s[..., 4:].reshape(q.shape[:-1] + (4, 5)), c[..., 4:].reshape(q.shape[:-1] + (4, 5))
@@ -429,8 +424,9 @@ def _frames_closed_form(thumb_lengths, finger_lengths, bases, q, side):
     B4 = BaseEntries(jnp.moveaxis(bases[1:], 0, -1).reshape((4, 4) + per_finger))
     fingers = _finger_frames_in_wrist(1, [L.reshape(per_finger) for L in finger_lengths.T], B4,
                                       [s4[..., j] for j in range(5)], [c4[..., j] for j in range(5)], side)
-    fingers = stacked(fingers, jnp.zeros_like(s4[..., 0]))  # (..., 4 fingers, 5 frames, 4, 4)
-    return jnp.concatenate([stacked(thumb, jnp.zeros_like(q[..., 0])), fingers.reshape(q.shape[:-1] + (20, 4, 4))], -3)
+    fingers = _homogeneous(fingers, jnp.zeros_like(s4[..., 0]))  # (..., 4 fingers, 5 frames, 4, 4)
+    return jnp.concatenate([_homogeneous(thumb, jnp.zeros_like(q[..., 0])), fingers.reshape(q.shape[:-1] + (20, 4, 4))],
+                           -3)
 
 
 _frames_core = jit(_frames_closed_form, static_argnames=("side",))
