@@ -427,21 +427,20 @@ def _median_present(x, present):
     """``np.nanmedian`` of each row of ``x (N, m)`` over its ``present`` entries that are
     not NaN (NaN for a row without any), exactly, from each entry's rank among them:
     ``jnp.nanmedian`` sorts the rows (12 ms of a 350 ms keypoint solve of 8,192 frames,
-    measured)."""
+    measured). The ranks come from one ``(m, m, N)`` comparison (an entry per pair, not
+    per pair an operation: the unrolled form was a fifth of the solver's program)."""
     present = present & ~jnp.isnan(x)
     v = jnp.where(present, x, jnp.inf).T  # (m, N): absent entries rank last
     m = v.shape[0]
-    # rank_i: how many entries come before i (smaller, or equal and earlier)
-    rank = [sum([(v[j] <= v[i]).astype(jnp.int32) for j in range(i)]
-                + [(v[j] < v[i]).astype(jnp.int32) for j in range(i + 1, m)], jnp.zeros(v.shape[1:], jnp.int32))
-            for i in range(m)]
+    index = np.arange(m)
+    # before[i, j]: entry j comes before entry i (smaller, or equal and earlier)
+    earlier = jnp.asarray(index[None, :, None] < index[:, None, None])
+    before = (v[None] < v[:, None]) | ((v[None] == v[:, None]) & earlier)
+    rank = jnp.sum(before, 1, dtype=jnp.int32)  # a permutation of 0..m-1 per frame
     count = jnp.sum(present, -1)
 
-    def at_rank(r):
-        out = v[0]
-        for i in range(1, m):
-            out = jnp.where(rank[i] == r, v[i], out)
-        return out
+    def at_rank(r):  # the one entry of rank r (-inf where none: r < 0, a row without any)
+        return jnp.max(jnp.where(rank == r[None], v, -jnp.inf), 0)
 
     middle = 0.5 * (at_rank((count - 1) // 2) + at_rank(count // 2))
     return jnp.where(count > 0, middle, jnp.nan)
