@@ -114,6 +114,10 @@ class KeypointSolution(NamedTuple):
 
 FIRST_PASS_STEPS = 12
 STRAGGLER_BUCKET = 64  # the second pass's batch (one program for every call of a process)
+# a first pass of a bucket up to this size runs its second pass at that bucket: the
+# program it compiled already (an XLA keypoint program takes 8-10 s to compile in
+# float64), for at most this many frames of padded work
+SAME_PROGRAM_BUCKET = 4 * STRAGGLER_BUCKET
 CHUNK = CHUNK_ROWS  # eager batches above it run in chunks of it (_bucket)
 
 
@@ -689,7 +693,9 @@ def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights
     consts = (xp.asarray(prior_weight, dtype), lower, upper, xp.asarray(poor_fit_mm, dtype), shared_model, offsets)
     # Every frame of a batch runs until the slowest is done, so a first pass stops at
     # FIRST_PASS_STEPS and only the frames still going continue, in batches of one size
-    # (eager calls only: under a user's jit all frames run the full count in one pass).
+    # (STRAGGLER_BUCKET; a first pass of up to SAME_PROGRAM_BUCKET frames: its own, so one
+    # program serves both passes) (eager calls only: under a user's jit all frames run
+    # the full count in one pass).
     # A batch smaller than that size runs in one pass too: a second pass would cost it a
     # second program (compiling takes seconds) and more frames of work than it has. The
     # native kernel runs one pass: each SIMD block of frames stops when its own are done.
@@ -704,10 +710,12 @@ def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights
         if again.size:
             q, wrist, resid, code, iters, cost = (np.array(x) for x in res)  # writable copies
             s1 = np.concatenate([wrist[again, :3, :3].reshape(-1, 9), wrist[again, :3, 3]], -1)
-            parts = [_bucketed(leaves, y[c], w[c], pr[c], s1[i:i + STRAGGLER_BUCKET], q[c], consts, geometry.side,
-                               layout, seed_kind, True, int(max_steps) - first, at_least=STRAGGLER_BUCKET, xp=np)
-                     for i in range(0, again.size, STRAGGLER_BUCKET)
-                     for c in [again[i:i + STRAGGLER_BUCKET]]]
+            # each frame's answer is its own (the batch is elementwise), whatever it is padded to
+            size = bucket_size(n) if bucket_size(n) <= SAME_PROGRAM_BUCKET else STRAGGLER_BUCKET
+            parts = [_bucketed(leaves, y[c], w[c], pr[c], s1[i:i + size], q[c], consts, geometry.side,
+                               layout, seed_kind, True, int(max_steps) - first, at_least=size, xp=np)
+                     for i in range(0, again.size, size)
+                     for c in [again[i:i + size]]]
             more = [np.concatenate(x) for x in zip(*parts)]
             for a, b in zip((q, wrist, resid, code, cost), (more[0], more[1], more[2], more[3], more[5])):
                 a[again] = b

@@ -135,6 +135,32 @@ def test_solver_reports_each_frame(monkeypatch):
         jaxhand.solve_keypoints(truth, y[:1], weights=-np.ones(21))
 
 
+def test_a_small_batch_runs_both_passes_in_one_program(monkeypatch):
+    """A batch of up to SAME_PROGRAM_BUCKET frames runs its second pass (the frames still
+    going after FIRST_PASS_STEPS) at its own bucket, through the program its first pass
+    compiled, with each frame's answer what the smaller straggler bucket gives it."""
+    from jaxhand import _ik_points
+
+    truth, _q, y, _R, _t = _synthetic(100, seed=11, noise_m=0.003)
+    sizes = []
+    solve_jit = _ik_points._solve_jit
+
+    def recorded(*args, **kwargs):
+        sizes.append(args[3].shape[0])  # the padded batch of points
+        return solve_jit(*args, **kwargs)
+
+    monkeypatch.setattr(_ik_points, "_solve_jit", recorded)
+    one = jaxhand.solve_keypoints(truth, y)
+    assert np.asarray(one.iterations).max() > _ik_points.FIRST_PASS_STEPS  # a second pass ran
+    assert sizes == [128, 128]
+    sizes.clear()
+    monkeypatch.setattr(_ik_points, "SAME_PROGRAM_BUCKET", 0)
+    two = jaxhand.solve_keypoints(truth, y)
+    assert sizes[0] == 128 and set(sizes[1:]) == {_ik_points.STRAGGLER_BUCKET}
+    for name in one._fields:
+        np.testing.assert_array_equal(np.asarray(getattr(one, name)), np.asarray(getattr(two, name)))
+
+
 def test_same_outcome_under_jit():
     """Inside a user's jit the solver runs one pass of the full step count (no host-side
     second pass), and reports the same frames the same way."""
