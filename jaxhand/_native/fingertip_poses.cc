@@ -114,9 +114,16 @@ typedef uint32_t VU __attribute__((vector_size(kL * sizeof(uint32_t))));
 // [-pi/4, pi/4]; the constants of jaxhand/_trig.py.
 inline void sincos_lanes(V x, V& sn, V& cn) {
   const V t = x * 0.636619772367581343f + 0.5f;
+#if defined(__AVX__) && !defined(__AVX512F__)
+  // AVX: floor(t) in one rounding (the integer conversion below is then exact), the
+  // same k as the truncation and step below
+  const V k = (V)_mm256_floor_ps((__m256)t);
+  const VI ki = __builtin_convertvector(k, VI);
+#else
   VI ki = __builtin_convertvector(t, VI);        // truncates towards zero ...
   ki += (t < __builtin_convertvector(ki, V));    // ... so step down where t < 0 (true is -1)
   const V k = __builtin_convertvector(ki, V);
+#endif
   const V r = ((x - k * 1.5703125f) - k * 4.837512969970703125e-4f) - k * 7.54978995489188216e-8f;
   const V r2 = r * r;
   const V s = r + r * r2 * (-1.6666654611e-1f + r2 * (8.3321608736e-3f + r2 * -1.9515295891e-4f));
@@ -124,13 +131,22 @@ inline void sincos_lanes(V x, V& sn, V& cn) {
               r2 * r2 * (4.166664568298827e-2f + r2 * (-1.388731625493765e-3f + r2 * 2.443315711809948e-5f));
   // selects and sign flips as bit operations on the lanes: below AVX-512, GCC lowers a
   // 16-lane vector ``?:`` to a scalar test per lane (5x slower on an AVX2 Zen)
+#if defined(__AVX__) && !defined(__AVX512F__)
+  // AVX's blend reads the mask's sign bit: bit 0 of k (an odd quadrant) shifted there
+  const __m256 odd = (__m256)((VU)ki << 31);
+  const VI a = (VI)_mm256_blendv_ps((__m256)s, (__m256)c, odd);
+  const VI b = (VI)_mm256_blendv_ps((__m256)c, (__m256)s, odd);
+#else
   const VI swap = -(ki & 1);  // all ones where the quadrant is odd
   const VI si = (VI)s, ci = (VI)c;
   const VI a = (ci & swap) | (si & ~swap);
   const VI b = (si & swap) | (ci & ~swap);
+#endif
   const VU k2 = (VU)ki;  // unsigned: shifting a negative k left is well defined
-  sn = (V)(a ^ (VI)((k2 << 30) & 0x80000000u));        // bit 1 of k: the sine changes sign
-  cn = (V)(b ^ (VI)(((k2 + 1u) << 30) & 0x80000000u));  // bit 1 of k + 1: the cosine does
+  const VU k30 = k2 << 30;  // bit 1 of k at the sign bit
+  sn = (V)(a ^ (VI)(k30 & 0x80000000u));  // bit 1 of k: the sine changes sign
+  // bit 1 of k + 1 (bit 1 of k, flipped by a carry from bit 0): the cosine does
+  cn = (V)(b ^ (VI)((k30 ^ (k2 << 31)) & 0x80000000u));
 }
 
 // Lane helpers for the inverse kinematics, each the jnp operation of jaxhand/_trig.py and
