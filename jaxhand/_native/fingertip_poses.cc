@@ -152,7 +152,14 @@ inline void sincos_lanes(V x, V& sn, V& cn) {
 // Lane helpers for the inverse kinematics, each the jnp operation of jaxhand/_trig.py and
 // jaxhand/_ik_analytic.py that it replaces. Selects are bit operations (see sincos_lanes).
 inline V splat(float x) { return V{} + x; }
-inline V vsel(VI m, V a, V b) { return (V)(((VI)a & m) | ((VI)b & ~m)); }  // m all ones: a
+// m all ones: a; all zeros: b (every mask here is a comparison's, or their &, |, ~)
+inline V vsel(VI m, V a, V b) {
+#if defined(__AVX__) && !defined(__AVX512F__)
+  return (V)_mm256_blendv_ps((__m256)b, (__m256)a, (__m256)m);  // one blend (it reads m's sign bits)
+#else
+  return (V)(((VI)a & m) | ((VI)b & ~m));
+#endif
+}
 inline V vabs(V x) { return (V)((VI)x & 0x7fffffff); }
 inline V vneg_where(VI m, V x) { return (V)((VI)x ^ (m & (VI{} + INT32_MIN))); }  // -x where m
 // jnp.maximum / jnp.minimum: NaN in either operand gives NaN
@@ -567,20 +574,17 @@ inline void local_frame(const V (&T)[12], const float (*B)[4], bool left, V (&R)
 // NaN angles and valid false.
 void analytic_block(const float* __restrict tips, const float* __restrict prior, float* __restrict q,
                     bool* __restrict valid, const Geometry& g) {
-  alignas(64) float in[5 * 12][kL];
-  alignas(64) float pr[4][kL];
-  for (int i = 0; i < kL; ++i) {
-    for (int f = 0; f < 5; ++f)
-      for (int e = 0; e < 12; ++e) in[f * 12 + e][i] = tips[i * kOut + f * 16 + e];
-    for (int k = 0; k < 4; ++k) pr[k][i] = prior[i * 4 + k];
-  }
+  V in[5][16];  // each finger's pose entries as lanes (the whole 4 x 4: whole tiles; the bottom row unused)
+  for (int f = 0; f < 5; ++f) load_lanes<kOut, 16>(tips + f * 16, in[f]);
+  V pr[4];
+  load_lanes<4>(prior, pr);
   V a[kJ];
   VI ok[5], bad[5];
   for (int f = 0; f < 5; ++f) {
     V T[12];
     VI b = VI{};
     for (int e = 0; e < 12; ++e) {
-      std::memcpy(&T[e], in[f * 12 + e], sizeof(V));
+      T[e] = in[f][e];
       b |= (T[e] - T[e]) != splat(0.0f);  // NaN or inf
     }
     bad[f] = b;
@@ -589,9 +593,7 @@ void analytic_block(const float* __restrict tips, const float* __restrict prior,
     if (f == 0) {
       thumb_ik_lanes(R, p, g.thumb, a, ok[0]);
     } else {
-      V prior_f;
-      std::memcpy(&prior_f, pr[f - 1], sizeof(V));
-      finger_ik_lanes(R, p, g.fingers[f - 1], prior_f, a + kFirst[f], ok[f]);
+      finger_ik_lanes(R, p, g.fingers[f - 1], pr[f - 1], a + kFirst[f], ok[f]);
     }
   }
   V s[kJ], c[kJ];
@@ -608,8 +610,7 @@ void analytic_block(const float* __restrict tips, const float* __restrict prior,
     finger_pose(f, s, c, g, E);
     V pos2 = V{} + 0.0f, rot = V{} + 0.0f;
     for (int r = 0; r < 3; ++r) {
-      V T[4];
-      for (int j = 0; j < 4; ++j) std::memcpy(&T[j], in[f * 12 + r * 4 + j], sizeof(V));
+      const V* T = in[f] + r * 4;
       const V dp = E[r * 4 + 3] - T[3];
       pos2 = pos2 + dp * dp;
       for (int j = 0; j < 3; ++j) rot = vmax(rot, vabs(E[r * 4 + j] - T[j]));
@@ -621,12 +622,9 @@ void analytic_block(const float* __restrict tips, const float* __restrict prior,
     std::memcpy(ok_out[f], &v, sizeof(V));
     for (int j = kFirst[f]; j < kFirst[f] + kCount[f]; ++j) a[j] = vsel(bad[f], nan, a[j]);
   }
-  alignas(64) float cols[kJ][kL];
-  for (int j = 0; j < kJ; ++j) std::memcpy(cols[j], &a[j], sizeof(V));
-  for (int i = 0; i < kL; ++i) {
-    for (int j = 0; j < kJ; ++j) q[i * kJ + j] = cols[j][i];
+  store_lanes<kJ>(a, q);
+  for (int i = 0; i < kL; ++i)
     for (int f = 0; f < 5; ++f) valid[i * 5 + f] = ok_out[f][i] != 0;
-  }
 }
 
 void analytic_range(const float* tips, const float* prior, float* q, bool* valid, int64_t begin, int64_t end,
