@@ -13,8 +13,9 @@
 // solver _ik_points.py, operation for operation on the same lanes.
 //
 // Built when jaxhand is installed (setup.py runs jaxhand/_native/build.py; the poses
-// checked with GCC 12 and Clang 14, the IK, seed, LM and keypoints, and the AVX2 register
-// transposes, with GCC 12). The file compiles in
+// checked with GCC 12 and Clang 14, the IK, seed, LM and keypoints, the AVX2 register
+// transposes and the AVX2 floor and blends of sincos_lanes and vsel, with GCC 12). The
+// file compiles in
 // two roles:
 // - with JAXHAND_VARIANT=<name>, the block kernels alone, once per instruction set
 //   (on x86-64: generic SSE2, avx2 with FMA, avx512f), exported as
