@@ -103,6 +103,9 @@ using Geometry = JaxhandGeometry;
 constexpr int kL = 16;
 #elif defined(__AVX__)
 constexpr int kL = 8;
+// AVX without AVX-512: 8-lane registers, where AVX's own intrinsics (floor, blends,
+// shuffles for the 8 x 8 transposes) beat what GCC makes of the vector extensions
+#define JAXHAND_AVX8 1
 #else
 constexpr int kL = 4;
 #endif
@@ -115,7 +118,7 @@ typedef uint32_t VU __attribute__((vector_size(kL * sizeof(uint32_t))));
 // [-pi/4, pi/4]; the constants of jaxhand/_trig.py.
 inline void sincos_lanes(V x, V& sn, V& cn) {
   const V t = x * 0.636619772367581343f + 0.5f;
-#if defined(__AVX__) && !defined(__AVX512F__)
+#if defined(JAXHAND_AVX8)
   // AVX: floor(t) in one rounding (the integer conversion below is then exact), the
   // same k as the truncation and step below
   const V k = (V)_mm256_floor_ps((__m256)t);
@@ -132,7 +135,7 @@ inline void sincos_lanes(V x, V& sn, V& cn) {
               r2 * r2 * (4.166664568298827e-2f + r2 * (-1.388731625493765e-3f + r2 * 2.443315711809948e-5f));
   // selects and sign flips as bit operations on the lanes: below AVX-512, GCC lowers a
   // 16-lane vector ``?:`` to a scalar test per lane (5x slower on an AVX2 Zen)
-#if defined(__AVX__) && !defined(__AVX512F__)
+#if defined(JAXHAND_AVX8)
   // AVX's blend reads the mask's sign bit: bit 0 of k (an odd quadrant) shifted there
   const __m256 odd = (__m256)((VU)ki << 31);
   const VI a = (VI)_mm256_blendv_ps((__m256)s, (__m256)c, odd);
@@ -151,11 +154,11 @@ inline void sincos_lanes(V x, V& sn, V& cn) {
 }
 
 // Lane helpers for the inverse kinematics, each the jnp operation of jaxhand/_trig.py and
-// jaxhand/_ik_analytic.py that it replaces. Selects are bit operations (see sincos_lanes).
+// jaxhand/_ik_analytic.py that it replaces. Selects are bit operations, or AVX blends (see sincos_lanes).
 inline V splat(float x) { return V{} + x; }
 // m all ones: a; all zeros: b (every mask here is a comparison's, or their &, |, ~)
 inline V vsel(VI m, V a, V b) {
-#if defined(__AVX__) && !defined(__AVX512F__)
+#if defined(JAXHAND_AVX8)
   return (V)_mm256_blendv_ps((__m256)b, (__m256)a, (__m256)m);  // one blend (it reads m's sign bits)
 #else
   return (V)(((VI)a & m) | ((VI)b & ~m));
@@ -228,7 +231,7 @@ inline void store16(float* __restrict out, const float* __restrict src, bool str
   std::memcpy(out, src, 16 * sizeof(float));
 }
 
-#if defined(__AVX__) && !defined(__AVX512F__)
+#if defined(JAXHAND_AVX8)
 // store16 of a pose held as two registers, its first and last 8 floats (the AVX
 // transposes' output); streamed stores need ``out`` 32-byte aligned (XLA's buffers are
 // 64: 320 bytes a hand, 64 a finger)
@@ -266,13 +269,11 @@ inline void transpose16(V (&r)[16]) {
 #endif  // else through memory (poses_block): clang's shuffles need constant masks, and
         // below AVX-512 GCC turns two-source shuffles into scalar code
 
-#if defined(__AVX__) && !defined(__AVX512F__)
-#define JAXHAND_AVX_TRANSPOSE 1
+#if defined(JAXHAND_AVX8)
 // In-register transpose of an 8 x 8 tile with AVX's own shuffles (constant masks, so
 // both compilers keep them vector code): r[i]'s lane l -> r[l]'s lane i. The poses'
 // stores and the angles' loads went through memory a float at a time: 24 shuffles
 // instead of 64 scalar stores and loads.
-static_assert(kL == 8, "AVX without AVX-512: 8 hands a block");
 inline void transpose8(__m256 (&r)[8]) {
   __m256 t[8], u[8];
   for (int i = 0; i < 8; i += 2) {  // t[i] = a0 b0 a1 b1 | a4 b4 a5 b5, t[i + 1] = a2 b2 a3 b3 | a6 b6 a7 b7
@@ -349,7 +350,7 @@ __attribute__((always_inline)) inline void finger_pose(int f, const V (&s)[kJ], 
 // kL hands' rows of `width` floats (row-major) -> their first `count` entries as lanes
 template <int width, int count = width>
 __attribute__((always_inline)) inline void load_lanes(const float* __restrict rows, V (&out)[count]) {
-#if defined(JAXHAND_AVX_TRANSPOSE)
+#if defined(JAXHAND_AVX8)
   if constexpr (count % 8 == 0) {  // whole 8 x 8 tiles: transposed in registers
     for (int j = 0; j < count; j += 8) {
       __m256 r[8];
@@ -369,7 +370,7 @@ __attribute__((always_inline)) inline void load_lanes(const float* __restrict ro
 // the inverse: lanes -> kL rows of `count` floats
 template <int count>
 __attribute__((always_inline)) inline void store_lanes(const V (&in)[count], float* __restrict rows) {
-#if defined(JAXHAND_AVX_TRANSPOSE)
+#if defined(JAXHAND_AVX8)
   if constexpr (count % 8 == 0) {  // whole 8 x 8 tiles: transposed in registers
     for (int j = 0; j < count; j += 8) {
       __m256 r[8];
@@ -399,7 +400,7 @@ __attribute__((always_inline)) inline void load_sincos(const float* __restrict q
 void positions_block(const float* __restrict q, float* __restrict out, const Geometry& g) {
   V s[kJ], c[kJ];
   load_sincos(q, s, c);
-#if defined(JAXHAND_AVX_TRANSPOSE)
+#if defined(JAXHAND_AVX8)
   __m256 lo[8], hi[8];  // entries 0-7 and 8-14 (and a pad) of the 15; after the transposes, hand i's
   for (int f = 0; f < 5; ++f) {
     V E[12];
@@ -454,7 +455,7 @@ void poses_block(const float* __restrict q, float* __restrict out, const Geometr
 #if defined(JAXHAND_REGISTER_TRANSPOSE)
     transpose16(E);  // E[i]: hand i's pose
     for (int i = 0; i < kL; ++i) store16(out + i * kOut + f * 16, reinterpret_cast<const float*>(&E[i]), stream);
-#elif defined(JAXHAND_AVX_TRANSPOSE)
+#elif defined(JAXHAND_AVX8)
     __m256 lo[8], hi[8];  // the pose's first and last 8 entries; after the transposes, hand i's
     for (int e = 0; e < 8; ++e) {
       lo[e] = (__m256)E[e];
