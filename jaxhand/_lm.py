@@ -360,6 +360,10 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
     at_trial = prob.evaluate is not None
     if at_trial and (prob.groups or per_block):
         raise ValueError("derivatives at the trial point (evaluate) need a problem without blocks")
+    # one trace of the evaluation: the carry's shapes (eval_shape, before the loop) and the
+    # loop body's call share it through jit's trace cache (the sensor calibration's
+    # evaluation traced 0.17 s, half of its program's tracing); XLA inlines the call
+    evaluate = jax.jit(prob.evaluate) if at_trial else None
     dtype = jnp.result_type(s0)
     f32 = dtype == jnp.float32
     # a step that lowers the cost by less than ftol of it ends the run (fits of real data
@@ -454,7 +458,7 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
         cosine = jnp.where(start, jnp.inf, _gradient_cosine(g_s, A, [], cost))
         ds, _ = _step(g_s, A, [], mu, [], damping.eps, it >= 0)
         s_try = jnp.where(start, s, prob.retract(s, ds))
-        cost_try, *ev_try = prob.evaluate(s_try, d)
+        cost_try, *ev_try = evaluate(s_try, d)
         take, mu, cost, done = judged(cost, cost_try, mu, done, cosine, start)
         s = keep(take, s_try, s)
         ev = jax.tree_util.tree_map(lambda a, b: keep(take, a, b), tuple(ev_try), (g_s, A, aux))
@@ -463,7 +467,7 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
     mu0 = jnp.full((n,), damping.initial, dtype)
     cos0 = jnp.full((n,), jnp.inf, dtype)
     if at_trial:
-        shapes = jax.eval_shape(prob.evaluate, s, d)[1:]
+        shapes = jax.eval_shape(evaluate, s, d)[1:]
         ev0 = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), tuple(shapes))
         st0 = (s, mu0, jnp.full((n,), jnp.inf, dtype), jnp.asarray(0, jnp.int32), jnp.zeros((n,), bool),
                jnp.zeros((n,), jnp.int32), cos0, ev0)
