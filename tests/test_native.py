@@ -152,6 +152,36 @@ def test_positions_kernel_matches_the_closed_form_batched_and_differentiated(rng
     np.testing.assert_allclose(np.asarray(native), np.asarray(xla), rtol=1e-5, atol=1e-6)
 
 
+def _vm_flags(address: int) -> list[str]:
+    """The kernel's ``VmFlags`` of the mapping of this process that holds ``address``."""
+    inside = False
+    for line in Path("/proc/self/smaps").read_text().splitlines():
+        head = re.match(r"^([0-9a-f]+)-([0-9a-f]+) ", line)
+        if head:
+            inside = int(head[1], 16) <= address < int(head[2], 16)
+        elif inside and line.startswith("VmFlags:"):
+            return line.split()[1:]
+    raise AssertionError(f"no mapping holds {address:#x}")
+
+
+@needs_kernel
+@pytest.mark.skipif(not Path("/sys/kernel/mm/transparent_hugepage").is_dir(), reason="no transparent huge pages (Linux)")
+@pytest.mark.parametrize("positions", [False, True])
+def test_a_large_answer_of_the_kernel_is_given_huge_pages_before_it_is_written(rng, positions):
+    """A default call's large answer is a buffer XLA maps anew; its first touch in 4 KiB
+    pages took most of the call at 1e6 hands (docs/benchmarks.md), so the kernel advises
+    huge pages (MADV_HUGEPAGE: ``hg`` in the mapping's flags) for its whole 2 MiB pages."""
+    q = rng.uniform(-1.0, 1.0, (80_000, 24)).astype(np.float32)  # 25.6 MB of poses, 4.8 MB of positions
+    g = HandGeometry.default()
+    out = (jaxhand.fingertip_positions if positions else jaxhand.fingertip_poses)(g, q)
+    huge = 1 << 21
+    page = (out.unsafe_buffer_pointer() + huge - 1) // huge * huge
+    assert page + huge <= out.unsafe_buffer_pointer() + out.nbytes
+    assert "hg" in _vm_flags(page)
+    assert np.array_equal(np.asarray(out), np.asarray(fingertip_poses(g, q))[..., :3, 3] if positions else
+                          np.asarray(_fingertip_poses_core(*_args(g), jnp.asarray(q), "right")))
+
+
 def _run_python(code, env_extra=None):
     env = {k: v for k, v in os.environ.items() if k not in ("CXX", "JAXHAND_NATIVE")}
     env.update(env_extra or {})

@@ -36,6 +36,9 @@
 #if defined(__SSE__)
 #include <immintrin.h>
 #endif
+#if defined(__linux__)
+#include <sys/mman.h>
+#endif
 
 namespace {
 
@@ -1245,6 +1248,22 @@ inline void store_fence() {
 #endif
 }
 
+// Transparent huge pages for the whole 2 MiB pages of a large output, before its first
+// write. XLA maps a large answer's buffer anew for each call, and where huge pages are
+// given on request (THP "madvise", the usual setting) its first touch faulted 4 KiB at a
+// time: at 1e6 hands most of a default call's time (NumPy asks the same for its own
+// arrays). Only advice: nothing changes where the pages are already there or THP is off.
+void advise_huge_pages(void* data, int64_t bytes) {
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+  constexpr uintptr_t kHuge = uintptr_t{1} << 21;
+  const uintptr_t begin = (reinterpret_cast<uintptr_t>(data) + kHuge - 1) & ~(kHuge - 1);
+  const uintptr_t end = (reinterpret_cast<uintptr_t>(data) + static_cast<uintptr_t>(bytes)) & ~(kHuge - 1);
+  if (end > begin) madvise(reinterpret_cast<void*>(begin), end - begin, MADV_HUGEPAGE);
+#else
+  (void)data, (void)bytes;
+#endif
+}
+
 using Geometry = JaxhandGeometry;
 
 // One call's hands in chunks of kChunkBlocks * kB, shared by the calling thread and the
@@ -1319,6 +1338,7 @@ ffi::Error FingertipPosesF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, 
     return ffi::Error::InvalidArgument("jaxhand fingertip poses: output must have shape (..., 5, 4, 4) or (..., 5, 3)");
   const float* qp = q.typed_data();
   float* op = out->typed_data();
+  advise_huge_pages(op, out->element_count() * static_cast<int64_t>(sizeof(float)));
   if (positions) {
     run_parallel(pool, n, [qp, op, g](int64_t b, int64_t e) { variant().positions(qp, op, b, e, &g); });
     return ffi::Error::Success();
