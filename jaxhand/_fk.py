@@ -352,8 +352,8 @@ def fingertip_poses(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"], *,
             answer is written into. It is given away (donated: use the returned array,
             which occupies its buffer; ``out`` itself is deleted). A loop over batches of
             one size that passes each answer back as the next ``out`` writes into
-            memory already touched instead of fresh pages: at 1e6 hands in float32 the
-            difference is several times the speed (docs/benchmarks.md). One program per
+            memory already touched instead of fresh pages: at 1e6 hands in float32
+            about twice the speed (docs/benchmarks.md). One program per
             shape (no bucket padding). Under a trace it is only checked.
 
     Returns:
