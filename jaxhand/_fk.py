@@ -39,7 +39,7 @@ from ._compile import jit
 from ._geometry import HandGeometry, check_geometry
 from ._names import N_JOINTS
 from ._trig import sincos
-from ._validate import any_traced, check_angles
+from ._validate import any_traced, check_angle_values, check_angles, value_checks_enabled
 
 
 def _effective_angles(q):
@@ -362,11 +362,15 @@ def fingertip_poses(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"], *,
 
     float32 on CPU runs a native kernel where one could be built (see
     ``native_kernel_status``); its values equal the XLA closed form's to float32 rounding
-    and its derivatives are the closed form's.
+    and its derivatives are the closed form's. Eagerly (without ``out``) it also checks
+    the angles as it reads them: NaN, inf or degrees raise the usual ``ValueError`` once
+    it has run (no pass over ``q`` of their own: at 1e5 hands a fifth of the call).
+
+    Raises:
+        ValueError: ``q`` of another shape, or (value checks on: ``value_checks``) with
+            NaN, inf, or angles beyond pi (degrees).
     """
-    check_geometry(geometry)
-    q = check_angles(q, host=True)  # NumPy stays NumPy up to the compiled call
-    return _per_posture(_fingertip_poses_core, geometry, q, out, _fingertip_poses_into, (5, 4, 4))
+    return _fingertips(geometry, q, out, positions=False)
 
 
 def _rot_z_right(A, c, s):
@@ -519,12 +523,56 @@ def _positions_core(thumb_lengths, finger_lengths, bases, q, side):
 _positions_into = _written_into(_positions_core.__wrapped__)
 
 
+def _checked_kernel(thumb_lengths, finger_lengths, bases, q, side, positions):
+    """float32 poses (or positions) through the native kernel with the angles checked:
+    ``(answer, bad)``, ``bad`` a () int32, 1 where an angle is NaN or beyond pi. For the
+    eager public calls alone (no batching or derivative rules): their value checks read
+    from the kernel's own pass over ``q`` instead of a NumPy pass before it (0.37 ms of
+    a 2.0 ms call at 1e5 hands: docs/benchmarks.md)."""
+    tail = (5, 3) if positions else (5, 4, 4)
+    shapes = (jax.ShapeDtypeStruct(q.shape[:-1] + tail, q.dtype), jax.ShapeDtypeStruct((), jnp.int32))
+    # float32(pi) rounds up: the NumPy checks' own bound for float32 angles (|q| <= pi in float32)
+    return jax.ffi.ffi_call(_native_kernel.CHECKED_TARGET, shapes)(
+        thumb_lengths.astype(q.dtype), finger_lengths.astype(q.dtype), bases.astype(q.dtype), q,
+        left=np.int32(side == "left"), positions=np.int32(positions), limit=np.float32(np.pi))
+
+
+_CHECKED_CORE = {positions: jit(functools.partial(_checked_kernel, positions=positions), static_argnames=("side",))
+                 for positions in (False, True)}
+
+
+def _fingertips(geometry, q, out, positions):
+    """``fingertip_poses`` / ``fingertip_positions`` (``positions``) of ``q (*, 24)``. An
+    eager float32 call without ``out`` on a CPU-only process checks the angles in the
+    native kernel (``_checked_kernel``), raising the same errors once it has run; the
+    others check them first (with ``out``, so that a bad call leaves ``out`` alone)."""
+    check_geometry(geometry)
+    q = check_angles(q, host=True, values=False)  # NumPy stays NumPy up to the compiled call
+    core, into, tail = ((_positions_core, _positions_into, (5, 3)) if positions else
+                        (_fingertip_poses_core, _fingertip_poses_into, (5, 4, 4)))
+    leaves = (geometry.thumb_lengths, geometry.finger_lengths, geometry.bases)
+    if (out is not None or q.dtype != np.float32 or not value_checks_enabled() or any_traced(q, *leaves)
+            or not _native_kernel.available() or not _native_kernel.cpu_only()):
+        check_angle_values(q)
+        return _per_posture(core, geometry, q, out, into, tail)
+    flags = []
+
+    def checked(*args):
+        answer, bad = _CHECKED_CORE[positions](*args)
+        flags.append(bad)
+        return answer
+
+    answer = _per_posture(checked, geometry, q, tail=tail)
+    if any(int(bad) for bad in flags):
+        check_angle_values(q)  # raises the checks' own message
+        raise ValueError("q has an angle that is NaN or beyond pi")  # pragma: no cover (the line above raises)
+    return answer
+
+
 def fingertip_positions(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"], *,
                         out: Float[Array, "*batch 5 3"] | None = None) -> Float[Array, "*batch 5 3"]:
     """``(*, 5, 3)`` fingertip positions in the wrist frame, metres, from ``q (*, 24)``
     radians (the poses' translations; float32 on CPU: the native kernel, as
     ``fingertip_poses``). ``out``: a ``(*, 5, 3)`` buffer to write into, given away, as
     ``fingertip_poses``'."""
-    check_geometry(geometry)
-    q = check_angles(q, host=True)  # NumPy stays NumPy up to the compiled call
-    return _per_posture(_positions_core, geometry, q, out, _positions_into, (5, 3))
+    return _fingertips(geometry, q, out, positions=True)

@@ -37,6 +37,9 @@ NATIVE_DIR = Path(__file__).parent / "_native"
 LIBRARY_STEM = "_fingertip_poses"
 TARGET = "jaxhand_fingertip_poses_f32"
 _SYMBOL = "JaxhandFingertipPosesF32"
+# the same with the angles checked (a second result): the eager public calls' value checks
+CHECKED_TARGET = "jaxhand_fingertip_poses_checked_f32"
+_CHECKED_FK_SYMBOL = "JaxhandFingertipPosesCheckedF32"
 ANALYTIC_TARGET = "jaxhand_analytic_ik_f32"
 _ANALYTIC_SYMBOL = "JaxhandAnalyticIKF32"
 _ANALYTIC_CHECKED_SYMBOL = "JaxhandAnalyticIK"
@@ -106,12 +109,13 @@ def _load(library: Path) -> NativeKernelStatus:
         variant_of = getattr(lib, _VARIANT_SYMBOL)
         variant_of.restype = ctypes.c_char_p
         variant = variant_of().decode()
-        missing = [name for name in (_SYMBOL, _ANALYTIC_SYMBOL, _LM_SYMBOL, _SEED_POSITIONS_SYMBOL,
+        missing = [name for name in (_SYMBOL, _CHECKED_FK_SYMBOL, _ANALYTIC_SYMBOL, _LM_SYMBOL, _SEED_POSITIONS_SYMBOL,
                                      _KEYPOINTS_SYMBOL, _CHECKED_SYMBOL, _ANALYTIC_CHECKED_SYMBOL) if not hasattr(lib, name)]
         if missing:  # e.g. an editable install whose source moved on since it was built
             return NativeKernelStatus(False, f"the library predates this jaxhand (it lacks {', '.join(missing)}): "
                                              "reinstall jaxhand to rebuild it")
-        handlers = {TARGET: getattr(lib, _SYMBOL), ANALYTIC_TARGET: getattr(lib, _ANALYTIC_SYMBOL),
+        handlers = {TARGET: getattr(lib, _SYMBOL), CHECKED_TARGET: getattr(lib, _CHECKED_FK_SYMBOL),
+                    ANALYTIC_TARGET: getattr(lib, _ANALYTIC_SYMBOL),
                     LM_TARGET: getattr(lib, _LM_SYMBOL),
                     SEED_POSITIONS_TARGET: getattr(lib, _SEED_POSITIONS_SYMBOL),
                     KEYPOINTS_TARGET: getattr(lib, _KEYPOINTS_SYMBOL)}
@@ -150,11 +154,16 @@ def on_cpu(kernel, other, *args):
     platforms (the kernel is registered for CPU only). In a process whose only backend is
     the CPU (the usual case) ``other`` is not traced at all: ``lax.platform_dependent``
     traces every branch, and tracing the XLA LM steps took a first ``solve_ik`` 4.5 s."""
-    import jax.extend.backend
-
-    if set(jax.extend.backend.backends()) <= {"cpu"}:
+    if cpu_only():
         return kernel(*args)
     return jax.lax.platform_dependent(*args, cpu=kernel, default=other)
+
+
+def cpu_only() -> bool:
+    """Whether this process's only backend is the CPU (then every program runs there)."""
+    import jax.extend.backend
+
+    return set(jax.extend.backend.backends()) <= {"cpu"}
 
 
 def batched_kernel(kernel, fallback, per_row: slice):

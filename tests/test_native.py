@@ -152,6 +152,45 @@ def test_positions_kernel_matches_the_closed_form_batched_and_differentiated(rng
     np.testing.assert_allclose(np.asarray(native), np.asarray(xla), rtol=1e-5, atol=1e-6)
 
 
+@needs_kernel
+@pytest.mark.parametrize("positions", [False, True])
+@pytest.mark.parametrize("n", [1, N_SMALL, N_THREADED])
+def test_an_eager_call_checks_its_angles_in_the_kernel_with_the_checks_own_errors(rng, monkeypatch, positions, n):
+    """An eager float32 call reads its value checks from the kernel's own pass over ``q``
+    (no NumPy pass before it): valid angles give the unchecked kernel's answer bit for
+    bit; NaN, inf or an angle beyond pi in any hand (the first, a middle one, the last of
+    a partial block) raises the checks' own error, and nothing with the checks off;
+    float32(pi) itself passes, as in NumPy. With ``out`` the angles are checked first, so
+    a bad call leaves ``out`` alone."""
+    from jaxhand import _fk
+
+    public = jaxhand.fingertip_positions if positions else jaxhand.fingertip_poses
+    unchecked = _fk._positions_core if positions else _fk._fingertip_poses_core
+    kernel_calls = []
+    checked = _fk._CHECKED_CORE[positions]
+    monkeypatch.setitem(_fk._CHECKED_CORE, positions, lambda *a: kernel_calls.append(a[3].shape) or checked(*a))
+    g = HandGeometry.default()
+    q = rng.uniform(-1.5, 1.5, (n, 24)).astype(np.float32)
+    got = public(g, q)
+    assert kernel_calls, "the checked kernel did not run"
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(unchecked(*_args(g), jnp.asarray(q), "right")))
+    for row in sorted({0, n // 2, n - 1}):
+        for value, message in ((np.nan, "contains NaN"), (np.inf, "contains NaN or inf"), (3.2, "look like degrees"),
+                               (-200.0, "look like degrees")):
+            bad = q.copy()
+            bad[row, (7 * row) % 24] = value
+            with pytest.raises(ValueError, match=message):
+                public(g, bad)
+            with jaxhand.value_checks(False):
+                public(g, bad)
+            with pytest.raises(ValueError, match=message):
+                public(g, bad, out=got)
+            assert not got.is_deleted()
+    edge = q.copy()
+    edge[-1, 5] = -np.float32(np.pi)
+    np.testing.assert_array_equal(np.asarray(public(g, edge)), np.asarray(unchecked(*_args(g), jnp.asarray(edge), "right")))
+
+
 def _vm_flags(address: int) -> list[str]:
     """The kernel's ``VmFlags`` of the mapping of this process that holds ``address``."""
     inside = False

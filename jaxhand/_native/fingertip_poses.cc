@@ -390,19 +390,26 @@ __attribute__((always_inline)) inline void store_lanes(const V (&in)[count], flo
     for (int j = 0; j < count; ++j) rows[i * count + j] = cols[j][i];
 }
 
-// kL hands' angles (kL x 24, row-major) -> the sines and cosines of their effective angles
-__attribute__((always_inline)) inline void load_sincos(const float* __restrict q, V (&s)[kJ], V (&c)[kJ]) {
+// kL hands' angles (kL x 24, row-major) -> the sines and cosines of their effective angles.
+// `check`: the lanes of `bad` whose hand has an angle that is NaN or beyond `limit`
+// (degrees passed as radians) become all ones, from the registers the angles are in.
+template <bool check = false>
+__attribute__((always_inline)) inline void load_sincos(const float* __restrict q, V (&s)[kJ], V (&c)[kJ],
+                                                       VI* bad = nullptr, float limit = 0.0f) {
   V a[kJ];
   load_lanes<kJ>(q, a);
+  if constexpr (check)
+    for (int j = 0; j < kJ; ++j) *bad |= ~(vabs(a[j]) <= limit);
   effective_angles(a);
   for (int j = 0; j < kJ; ++j) sincos_lanes(a[j], s[j], c[j]);
 }
 
 // kL hands: q (kL x 24) -> fingertip positions (kL x 15, row-major): the poses' last
 // columns, without the rotations (the compiler drops what finger_pose computes for them).
-void positions_block(const float* __restrict q, float* __restrict out, const Geometry& g) {
+template <bool check>
+void positions_block(const float* __restrict q, float* __restrict out, const Geometry& g, VI* bad, float limit) {
   V s[kJ], c[kJ];
-  load_sincos(q, s, c);
+  load_sincos<check>(q, s, c, bad, limit);
 #if defined(JAXHAND_AVX8)
   __m256 lo[8], hi[8];  // entries 0-7 and 8-14 (and a pad) of the 15; after the transposes, hand i's
   for (int f = 0; f < 5; ++f) {
@@ -433,23 +440,35 @@ void positions_block(const float* __restrict q, float* __restrict out, const Geo
 #endif
 }
 
-void positions_range(const float* q, float* out, int64_t begin, int64_t end, const Geometry& g) {
+// 1 in *bad where a lane of the blocks' marks is set (load_sincos)
+inline void report(const VI& marks, int32_t* bad) {
+  for (int i = 0; i < kL; ++i)
+    if (marks[i]) *bad = 1;
+}
+
+template <bool check>
+void positions_range(const float* q, float* out, int64_t begin, int64_t end, const Geometry& g, float limit,
+                     int32_t* bad) {
+  VI marks = VI{};
   int64_t i = begin;
-  for (; i + kL <= end; i += kL) positions_block(q + i * kJ, out + i * 15, g);
+  for (; i + kL <= end; i += kL) positions_block<check>(q + i * kJ, out + i * 15, g, &marks, limit);
   if (i < end) {
-    alignas(64) float qb[kL * kJ] = {0.0f};
+    alignas(64) float qb[kL * kJ] = {0.0f};  // zeros: angles that pass the check
     alignas(64) float ob[kL * 15];
     const int64_t m = end - i;
     std::memcpy(qb, q + i * kJ, sizeof(float) * m * kJ);
-    positions_block(qb, ob, g);
+    positions_block<check>(qb, ob, g, &marks, limit);
     std::memcpy(out + i * 15, ob, sizeof(float) * m * 15);
   }
+  if constexpr (check) report(marks, bad);
 }
 
 // kL hands: q (kL x 24, row-major) -> out (kL x 80, row-major).
-void poses_block(const float* __restrict q, float* __restrict out, const Geometry& g, bool stream) {
+template <bool check>
+void poses_block(const float* __restrict q, float* __restrict out, const Geometry& g, bool stream, VI* bad,
+                 float limit) {
   V s[kJ], c[kJ];
-  load_sincos(q, s, c);
+  load_sincos<check>(q, s, c, bad, limit);
   const V zero = V{} + 0.0f;
   for (int f = 0; f < 5; ++f) {
     V E[16];  // the 4 x 4 pose, row-major, each entry over the block's kL hands
@@ -476,17 +495,21 @@ void poses_block(const float* __restrict q, float* __restrict out, const Geometr
   }
 }
 
-void poses_range(const float* q, float* out, int64_t begin, int64_t end, const Geometry& g, bool stream) {
+template <bool check>
+void poses_range(const float* q, float* out, int64_t begin, int64_t end, const Geometry& g, bool stream, float limit,
+                 int32_t* bad) {
+  VI marks = VI{};
   int64_t i = begin;
-  for (; i + kL <= end; i += kL) poses_block(q + i * kJ, out + i * kOut, g, stream);
+  for (; i + kL <= end; i += kL) poses_block<check>(q + i * kJ, out + i * kOut, g, stream, &marks, limit);
   if (i < end) {
-    alignas(64) float qb[kL * kJ] = {0.0f};
+    alignas(64) float qb[kL * kJ] = {0.0f};  // zeros: angles that pass the check
     alignas(64) float ob[kL * kOut];
     const int64_t m = end - i;
     std::memcpy(qb, q + i * kJ, sizeof(float) * m * kJ);
-    poses_block(qb, ob, g, false);
+    poses_block<check>(qb, ob, g, false, &marks, limit);
     std::memcpy(out + i * kOut, ob, sizeof(float) * m * kOut);
   }
+  if constexpr (check) report(marks, bad);
 }
 
 // --- closed-form inverse kinematics (jaxhand/_ik_analytic.py, operation for operation) ---
@@ -1125,15 +1148,24 @@ void seed_range(const float* tgt, float* q, int64_t begin, int64_t end, const Ge
 
 }  // namespace
 
+// With `bad`, *bad = 1 where an angle of the range is NaN or beyond `limit` (load_sincos),
+// else left alone
 extern "C" void JAXHAND_CAT(jaxhand_poses_range_, JAXHAND_VARIANT)(const float* q, float* out, int64_t begin,
                                                                    int64_t end, const JaxhandGeometry* g,
-                                                                   int stream) {
-  poses_range(q, out, begin, end, *g, stream != 0);
+                                                                   int stream, float limit, int32_t* bad) {
+  if (bad)
+    poses_range<true>(q, out, begin, end, *g, stream != 0, limit, bad);
+  else
+    poses_range<false>(q, out, begin, end, *g, stream != 0, limit, bad);
 }
 
 extern "C" void JAXHAND_CAT(jaxhand_positions_range_, JAXHAND_VARIANT)(const float* q, float* out, int64_t begin,
-                                                                       int64_t end, const JaxhandGeometry* g) {
-  positions_range(q, out, begin, end, *g);
+                                                                       int64_t end, const JaxhandGeometry* g,
+                                                                       float limit, int32_t* bad) {
+  if (bad)
+    positions_range<true>(q, out, begin, end, *g, limit, bad);
+  else
+    positions_range<false>(q, out, begin, end, *g, limit, bad);
 }
 
 extern "C" void JAXHAND_CAT(jaxhand_analytic_range_, JAXHAND_VARIANT)(const float* tips, const float* prior, float* q,
@@ -1172,9 +1204,9 @@ extern "C" void JAXHAND_CAT(jaxhand_keypoints_range_, JAXHAND_VARIANT)(
 
 namespace ffi = xla::ffi;
 
-using RangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);
+using RangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int, float, int32_t*);
 using AnalyticRangeFn = void (*)(const float*, const float*, float*, bool*, int64_t, int64_t, const JaxhandGeometry*);
-using PositionsRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*);
+using PositionsRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, float, int32_t*);
 using LMRangeFn = void (*)(const float*, const float*, const float*, const float*, const float*, float*, int32_t*,
                           bool*, float*, int64_t, int64_t, const JaxhandGeometry*, const JaxhandLMSettings*);
 using SeedRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*,
@@ -1184,8 +1216,10 @@ using KeypointsRangeFn = void (*)(const float*, const float*, const float*, cons
                                  const JaxhandKeypointSettings*);
 
 #define JAXHAND_DECLARE_VARIANT(name)                                                                        \
-  void jaxhand_poses_range_##name(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);      \
-  void jaxhand_positions_range_##name(const float*, float*, int64_t, int64_t, const JaxhandGeometry*);       \
+  void jaxhand_poses_range_##name(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int, float,  \
+                                  int32_t*);                                                                 \
+  void jaxhand_positions_range_##name(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, float, \
+                                      int32_t*);                                                             \
   void jaxhand_analytic_range_##name(const float*, const float*, float*, bool*, int64_t, int64_t,            \
                                      const JaxhandGeometry*);                                                \
   void jaxhand_lm_range_##name(const float*, const float*, const float*, const float*, const float*, float*,       \
@@ -1323,10 +1357,14 @@ std::string read_sided_geometry(const ffi::Buffer<ffi::F32>& thumb, const ffi::B
   return "";
 }
 
-// Fingertip poses (..., 5, 4, 4), or with `positions` their positions (..., 5, 3), of q (..., 24).
-ffi::Error FingertipPosesF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<ffi::F32> fingers,
-                             ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> q, int32_t left, int32_t positions,
-                             ffi::ResultBuffer<ffi::F32> out) {
+// Fingertip poses (..., 5, 4, 4), or with `positions` their positions (..., 5, 3), of q
+// (..., 24). With `bad`, the angles are checked too, in the registers the kernel loads
+// them into (load_sincos): *bad 1 where one is NaN or beyond `limit` (the answer is then
+// not used), else 0; the eager public call's value checks without a pass over q of their own.
+ffi::Error fingertip_poses(ffi::ThreadPool& pool, const ffi::Buffer<ffi::F32>& thumb,
+                           const ffi::Buffer<ffi::F32>& fingers, const ffi::Buffer<ffi::F32>& bases,
+                           const ffi::Buffer<ffi::F32>& q, int32_t left, int32_t positions,
+                           ffi::ResultBuffer<ffi::F32>& out, float limit, int32_t* bad) {
   Geometry g;
   if (!read_geometry(thumb, fingers, bases, left != 0, g))
     return ffi::Error::InvalidArgument("jaxhand fingertip poses: geometry must be (3,), (4, 4), (5, 4, 4)");
@@ -1339,14 +1377,36 @@ ffi::Error FingertipPosesF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, 
   const float* qp = q.typed_data();
   float* op = out->typed_data();
   advise_huge_pages(op, out->element_count() * static_cast<int64_t>(sizeof(float)));
-  if (positions) {
-    run_parallel(pool, n, [qp, op, g](int64_t b, int64_t e) { variant().positions(qp, op, b, e, &g); });
-    return ffi::Error::Success();
-  }
   // stream outputs too large to stay in the cache, where the stores can be aligned
   const int stream = n >= kStreamHands && reinterpret_cast<uintptr_t>(op) % 64 == 0;
-  run_parallel(pool, n, [qp, op, g, stream](int64_t b, int64_t e) { variant().range(qp, op, b, e, &g, stream); });
+  auto flag = bad ? std::make_shared<std::atomic<int32_t>>(0) : nullptr;  // shared with pool tasks
+  run_parallel(pool, n, [qp, op, g, stream, positions, flag, limit](int64_t b, int64_t e) {
+    int32_t found = 0;
+    int32_t* check = flag ? &found : nullptr;
+    if (positions)
+      variant().positions(qp, op, b, e, &g, limit, check);
+    else
+      variant().range(qp, op, b, e, &g, stream, limit, check);
+    if (found) flag->store(1, std::memory_order_relaxed);
+  });
+  if (bad) *bad = flag->load(std::memory_order_relaxed);  // run_parallel's wait ordered every store before
   return ffi::Error::Success();
+}
+
+ffi::Error FingertipPosesF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<ffi::F32> fingers,
+                             ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> q, int32_t left, int32_t positions,
+                             ffi::ResultBuffer<ffi::F32> out) {
+  return fingertip_poses(pool, thumb, fingers, bases, q, left, positions, out, 0.0f, nullptr);
+}
+
+// The same with the angles checked: a second result, () int32, 1 where one is NaN or
+// beyond the attribute `limit`.
+ffi::Error FingertipPosesCheckedF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb,
+                                    ffi::Buffer<ffi::F32> fingers, ffi::Buffer<ffi::F32> bases,
+                                    ffi::Buffer<ffi::F32> q, int32_t left, int32_t positions, float limit,
+                                    ffi::ResultBuffer<ffi::F32> out, ffi::ResultBuffer<ffi::S32> bad) {
+  if (bad->element_count() != 1) return ffi::Error::InvalidArgument("jaxhand fingertip poses: the flag is a scalar");
+  return fingertip_poses(pool, thumb, fingers, bases, q, left, positions, out, limit, bad->typed_data());
 }
 
 // Closed-form IK: geometry, the side's sign ((), -1 for a left hand), tip poses
@@ -1533,6 +1593,15 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandFingertipPosesF32, FingertipPosesF32,
                                   .Attr<int32_t>("positions")
                                   .Ret<ffi::Buffer<ffi::F32>>());
 
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandFingertipPosesCheckedF32, FingertipPosesCheckedF32,
+                              bind_with_geometry()
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // q
+                                  .Attr<int32_t>("left")
+                                  .Attr<int32_t>("positions")
+                                  .Attr<float>("limit")
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::S32>>());
+
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandAnalyticIKF32, AnalyticIKF32,
                               bind_with_geometry()
                                   .Arg<ffi::Buffer<ffi::F32>>()  // the side's sign
@@ -1600,7 +1669,7 @@ extern "C" int64_t JaxhandPosesChecked(const float* q, float* out, int64_t n, co
   if (limit >= 0.0f)
     for (int64_t i = 0; i < n * kJ; ++i)
       if (!(std::fabs(q[i]) <= limit)) return i;
-  variant().range(q, out, 0, n, g, 0);
+  variant().range(q, out, 0, n, g, 0, 0.0f, nullptr);
   return -1;
 }
 
