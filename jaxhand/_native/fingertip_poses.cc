@@ -399,7 +399,7 @@ __attribute__((always_inline)) inline void load_sincos(const float* __restrict q
   V a[kJ];
   load_lanes<kJ>(q, a);
   if constexpr (check)
-    for (int j = 0; j < kJ; ++j) *bad |= ~(vabs(a[j]) <= limit);
+    for (int j = 0; j < kJ; ++j) *bad |= ~(vabs(a[j]) <= splat(limit));
   effective_angles(a);
   for (int j = 0; j < kJ; ++j) sincos_lanes(a[j], s[j], c[j]);
 }
