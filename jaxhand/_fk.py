@@ -553,7 +553,7 @@ def _fingertips(geometry, q, out, positions):
     leaves = (geometry.thumb_lengths, geometry.finger_lengths, geometry.bases)
     if (out is not None or q.dtype != np.float32 or not value_checks_enabled() or any_traced(q, *leaves)
             or not _native_kernel.available() or not _native_kernel.cpu_only()):
-        check_angle_values(q)
+        q = check_angle_values(q)  # traced: the checked array (its error rides with it)
         return _per_posture(core, geometry, q, out, into, tail)
     flags = []
 
