@@ -188,7 +188,8 @@ def test_an_eager_call_checks_its_angles_in_the_kernel_with_the_checks_own_error
             assert not got.is_deleted()
     edge = q.copy()
     edge[-1, 5] = -np.float32(np.pi)
-    np.testing.assert_array_equal(np.asarray(public(g, edge)), np.asarray(unchecked(*_args(g), jnp.asarray(edge), "right")))
+    np.testing.assert_array_equal(np.asarray(public(g, edge)),
+                                  np.asarray(unchecked(*_args(g), jnp.asarray(edge), "right")))
 
 
 def _vm_flags(address: int) -> list[str]:
@@ -204,7 +205,8 @@ def _vm_flags(address: int) -> list[str]:
 
 
 @needs_kernel
-@pytest.mark.skipif(not Path("/sys/kernel/mm/transparent_hugepage").is_dir(), reason="no transparent huge pages (Linux)")
+@pytest.mark.skipif(not Path("/sys/kernel/mm/transparent_hugepage").is_dir(),
+                    reason="no transparent huge pages (Linux)")
 @pytest.mark.parametrize("positions", [False, True])
 def test_a_large_answer_of_the_kernel_is_given_huge_pages_before_it_is_written(rng, positions):
     """A default call's large answer is a buffer XLA maps anew; its first touch in 4 KiB
