@@ -121,8 +121,8 @@ def test_kernel_gradients_are_those_of_the_closed_form(closed_form, rng):
     xla = jaxhand.jit(jax.grad(lambda *a: jnp.sum(_poses_closed_form(*a, "right") * w), argnums=all_args))
     for gn, gx in zip(native(*_args(g), q), xla(*_args(g), q)):
         np.testing.assert_allclose(np.asarray(gn), np.asarray(gx), rtol=1e-5, atol=1e-5)
-    # forward mode through the public Jacobian helper, against float64
-    J32 = jaxhand.fingertip_jacobian(g, q[:4])
+    # forward mode through the kernel's JVP, against float64's analytic Jacobian
+    J32 = jax.vmap(jax.jacfwd(lambda qq: _fingertip_poses_core(*_args(g), qq, "right")[..., :3, 3]))(q[:4])
     J64 = jaxhand.fingertip_jacobian(HandGeometry.default(), q[:4].astype(jnp.float64))
     np.testing.assert_allclose(np.asarray(J32, float), np.asarray(J64), atol=2e-6)
 
