@@ -210,6 +210,32 @@ __attribute__((always_inline)) inline void keypoint_palm_sums(const KeypointData
   }
 }
 
+// _problem's shared_rows: the wrist pose's rows of the arrow (gs, A) from the sums over
+// every point, rotated by the pose s (R's rows, then t)
+__attribute__((always_inline)) inline void shared_rows(const PointSums& sums, const V (&s)[12], KeypointArrow* out) {
+  const V zero = V{} + 0.0f;
+  auto Rv = [&](const V (&v)[3], int a) { return s[3 * a] * v[0] + s[3 * a + 1] * v[1] + s[3 * a + 2] * v[2]; };
+  for (int a = 0; a < 3; ++a) {
+    out->gs[a] = Rv(sums.g_rot, a);
+    out->gs[3 + a] = Rv(sums.g_t, a);
+  }
+  const V Mf[3][3] = {{sums.M[0], sums.M[1], sums.M[2]}, {sums.M[1], sums.M[3], sums.M[4]},
+                      {sums.M[2], sums.M[4], sums.M[5]}};
+  V RM[3][3];
+  for (int a = 0; a < 3; ++a)
+    for (int b = 0; b < 3; ++b) RM[a][b] = s[3 * a] * Mf[0][b] + s[3 * a + 1] * Mf[1][b] + s[3 * a + 2] * Mf[2][b];
+  V c[3];
+  for (int a = 0; a < 3; ++a) c[a] = Rv(sums.m, a);
+  const V Art[3][3] = {{zero, zero - c[2], c[1]}, {c[2], zero, zero - c[0]}, {zero - c[1], c[0], zero}};  // [R m]x
+  for (int a = 0; a < 3; ++a)
+    for (int b = 0; b < 3; ++b) {
+      out->A[a][b] = RM[a][0] * s[3 * b] + RM[a][1] * s[3 * b + 1] + RM[a][2] * s[3 * b + 2];  // R M R^T
+      out->A[a][3 + b] = Art[a][b];
+      out->A[3 + a][b] = Art[b][a];
+      out->A[3 + a][3 + b] = a == b ? sums.W : zero;
+    }
+}
+
 // Half the weighted sum of squares at (s, x); with Derivatives, the arrow's parts into out
 template <bool Derivatives>
 inline V keypoint_system(const KeypointData& d, const V (&s)[12], const V (&x)[kJ], const Geometry& g, float pw2,
@@ -222,29 +248,7 @@ inline V keypoint_system(const KeypointData& d, const V (&s)[12], const V (&x)[k
   keypoint_block<2, Derivatives>(d, s, x, g, pw2, sums, out);
   keypoint_block<3, Derivatives>(d, s, x, g, pw2, sums, out);
   keypoint_block<4, Derivatives>(d, s, x, g, pw2, sums, out);
-  if constexpr (Derivatives) {  // _problem's shared_rows
-    const V zero = V{} + 0.0f;
-    auto Rv = [&](const V (&v)[3], int a) { return s[3 * a] * v[0] + s[3 * a + 1] * v[1] + s[3 * a + 2] * v[2]; };
-    for (int a = 0; a < 3; ++a) {
-      out->gs[a] = Rv(sums.g_rot, a);
-      out->gs[3 + a] = Rv(sums.g_t, a);
-    }
-    const V Mf[3][3] = {{sums.M[0], sums.M[1], sums.M[2]}, {sums.M[1], sums.M[3], sums.M[4]},
-                        {sums.M[2], sums.M[4], sums.M[5]}};
-    V RM[3][3];
-    for (int a = 0; a < 3; ++a)
-      for (int b = 0; b < 3; ++b) RM[a][b] = s[3 * a] * Mf[0][b] + s[3 * a + 1] * Mf[1][b] + s[3 * a + 2] * Mf[2][b];
-    V c[3];
-    for (int a = 0; a < 3; ++a) c[a] = Rv(sums.m, a);
-    const V Art[3][3] = {{zero, zero - c[2], c[1]}, {c[2], zero, zero - c[0]}, {zero - c[1], c[0], zero}};  // [R m]x
-    for (int a = 0; a < 3; ++a)
-      for (int b = 0; b < 3; ++b) {
-        out->A[a][b] = RM[a][0] * s[3 * b] + RM[a][1] * s[3 * b + 1] + RM[a][2] * s[3 * b + 2];  // R M R^T
-        out->A[a][3 + b] = Art[a][b];
-        out->A[3 + a][b] = Art[b][a];
-        out->A[3 + a][3 + b] = a == b ? sums.W : zero;
-      }
-  }
+  if constexpr (Derivatives) shared_rows(sums, s, out);
   return sums.cost;
 }
 
@@ -393,6 +397,43 @@ inline void horn_rotation(const V (&H)[3][3], V (&R)[3][3]) {
   R[2][2] = (w * w - x * x - y * y + z * z) * nn;
 }
 
+// _ik_points._wrist_fit over kL frames: the pose s (R's rows, then t) of the weighted rigid
+// fit y ~ R rest + t of the points `fixed` in the wrist frame where 3 or more of them are
+// present, else of all points (Horn's rotation, as _kabsch's)
+template <int m>
+inline void wrist_fit_lanes(const V (&rest)[m][3], const V (&y)[m][3], const V (&w)[m], const bool (&fixed)[m],
+                            V (&s)[12]) {
+  const V zero = V{} + 0.0f;
+  VI count = VI{};
+  for (int i = 0; i < m; ++i)
+    if (fixed[i]) count -= w[i] > zero;
+  const VI enough = count >= 3;
+  V wk[m];
+  for (int i = 0; i < m; ++i) wk[i] = fixed[i] ? w[i] : vsel(enough, zero, w[i]);
+  V wsum = zero, mc[3] = {zero, zero, zero}, yc[3] = {zero, zero, zero};
+  for (int i = 0; i < m; ++i) wsum = wsum + wk[i];
+  wsum = vmax(wsum, V{} + 1e-30f);
+  for (int i = 0; i < m; ++i)
+    for (int a = 0; a < 3; ++a) {
+      mc[a] = mc[a] + wk[i] * rest[i][a];
+      yc[a] = yc[a] + wk[i] * y[i][a];
+    }
+  for (int a = 0; a < 3; ++a) { mc[a] = mc[a] / wsum; yc[a] = yc[a] / wsum; }
+  V H[3][3];
+  for (int a = 0; a < 3; ++a)
+    for (int b = 0; b < 3; ++b) {
+      V acc = zero;
+      for (int i = 0; i < m; ++i) acc = acc + (rest[i][a] - mc[a]) * wk[i] * (y[i][b] - yc[b]);
+      H[a][b] = acc;
+    }
+  V R[3][3];
+  horn_rotation(H, R);
+  for (int a = 0; a < 3; ++a) {
+    for (int b = 0; b < 3; ++b) s[3 * a + b] = R[a][b];
+    s[9 + a] = yc[a] - (R[a][0] * mc[0] + R[a][1] * mc[1] + R[a][2] * mc[2]);
+  }
+}
+
 // _ik_points._segment_joint_angles of a planar 3-link chain: link ends (u, v) -> the first
 // segment's absolute angle, then each segment's angle relative to the one before
 __attribute__((always_inline)) inline void segment_angles(const V (&u)[3], const V (&v)[3], V (&out)[3]) {
@@ -414,39 +455,9 @@ inline void keypoint_seed(const KeypointData& d, const Geometry& g, const Keypoi
     V eye[12] = {one, zero, zero, zero, one, zero, zero, zero, one, zero, zero, zero};
     keypoint_model(eye, d.prior, g, rest);
   }
-  // _wrist_fit: the palm points alone where 3 or more are present, else all points
-  VI count = VI{};
-  for (int k : kPalm) count -= d.w[k] > zero;
-  const VI enough = count >= 3;
-  V wk[kPoints];
-  for (int i = 0; i < kPoints; ++i) wk[i] = d.w[i];
-  for (int i = 0; i < kPoints; ++i) {
-    bool palm = false;
-    for (int k : kPalm) palm = palm || k == i;
-    if (!palm) wk[i] = vsel(enough, zero, d.w[i]);
-  }
-  V wsum = zero, mc[3] = {zero, zero, zero}, yc[3] = {zero, zero, zero};
-  for (int i = 0; i < kPoints; ++i) wsum = wsum + wk[i];
-  wsum = vmax(wsum, V{} + 1e-30f);
-  for (int i = 0; i < kPoints; ++i)
-    for (int a = 0; a < 3; ++a) {
-      mc[a] = mc[a] + wk[i] * rest[i][a];
-      yc[a] = yc[a] + wk[i] * d.y[i][a];
-    }
-  for (int a = 0; a < 3; ++a) { mc[a] = mc[a] / wsum; yc[a] = yc[a] / wsum; }
-  V H[3][3];
-  for (int a = 0; a < 3; ++a)
-    for (int b = 0; b < 3; ++b) {
-      V acc = zero;
-      for (int i = 0; i < kPoints; ++i) acc = acc + (rest[i][a] - mc[a]) * wk[i] * (d.y[i][b] - yc[b]);
-      H[a][b] = acc;
-    }
-  V R[3][3];
-  horn_rotation(H, R);
-  for (int a = 0; a < 3; ++a) {
-    for (int b = 0; b < 3; ++b) s[3 * a + b] = R[a][b];
-    s[9 + a] = yc[a] - (R[a][0] * mc[0] + R[a][1] * mc[1] + R[a][2] * mc[2]);
-  }
+  bool palm[kPoints] = {};
+  for (int k : kPalm) palm[k] = true;
+  wrist_fit_lanes<kPoints>(rest, d.y, d.w, palm, s);
   for (int j = 0; j < kJ; ++j) x[j] = d.prior[j];
   for (int f = 0; f < 5; ++f) {
     const float(*B)[4] = g.bases[f];
@@ -494,47 +505,26 @@ inline void keypoint_seed(const KeypointData& d, const Geometry& g, const Keypoi
   for (int j = 0; j < kJ; ++j) x[j] = vclip(x[j], splat(S.lower[j]), splat(S.upper[j]));
 }
 
-// kL frames: points (kL x 63), weights (kL x 21), priors, starts (kL x 24), start poses
-// (kL x 12; read when S.warm) -> angles (kL x 24), wrist frames (kL x 16), residuals in mm
-// (kL x 21), result codes, accepted steps, costs (kL each).
-void keypoints_block(const float* __restrict yin, const float* __restrict win, const float* __restrict prior,
-                     const float* __restrict q0, const float* __restrict s0, float* __restrict q,
-                     float* __restrict wrist, float* __restrict resid, int32_t* __restrict code,
-                     int32_t* __restrict iters, float* __restrict cost_out, const Geometry& g,
-                     const KeypointSettings& S) {
+// _lm.solve_arrow over kL frames (float32 tolerances, DAMPING) from (s, x), in place:
+// system(std::true_type or std::false_type, s, x, out) is the problem's half sum of
+// squares at (s, x), with true_type also its arrow's parts into *out. Returns the cost at
+// the answer, which frames converged (ok) and their accepted steps (n_acc).
+template <class System>
+__attribute__((always_inline)) inline void arrow_lm(const System& system, const KeypointSettings& S, V (&s)[12],
+                                                    V (&x)[kJ], V& cost, VI& ok, VI& n_acc) {
   const V zero = V{} + 0.0f, one = V{} + 1.0f;
-  KeypointData d;
-  V yraw[kPoints * 3], wraw[kPoints];
-  load_lanes<kPoints * 3>(yin, yraw);
-  load_lanes<kPoints>(win, wraw);
-  load_lanes<kJ>(prior, d.prior);
-  VI present[kPoints];
-  for (int i = 0; i < kPoints; ++i) {
-    VI finite = VI{} - 1;
-    for (int a = 0; a < 3; ++a) finite &= (yraw[3 * i + a] - yraw[3 * i + a]) == zero;
-    present[i] = finite & (wraw[i] > zero);
-    for (int a = 0; a < 3; ++a) d.y[i][a] = vsel(present[i], yraw[3 * i + a], zero);
-    d.w[i] = vsel(present[i], wraw[i], zero);
-  }
-  V s[12], x[kJ];
-  if (S.warm) {
-    load_lanes<12>(s0, s);
-    load_lanes<kJ>(q0, x);
-  } else {
-    keypoint_seed(d, g, S, s, x);
-  }
-  // _lm.solve_arrow (float32 tolerances, DAMPING)
   const float ftol = 1e-5f, gtol = 1e-4f, eps = 1e-7f;
-  V cost = keypoint_system<false>(d, s, x, g, S.pw2, nullptr);
+  cost = system(std::false_type{}, s, x, nullptr);
   V mu = V{} + 1e-3f, cos_prev = V{} + INFINITY;
-  VI done = VI{}, n_acc = VI{};
+  VI done = VI{};
+  n_acc = VI{};
   KeypointArrow ar;
   for (int it = 0; it < S.steps; ++it) {
     bool any_active = false;
     for (int i = 0; i < kL; ++i) any_active = any_active || done[i] == 0;
     if (!any_active) break;
     const VI active = ~done;
-    keypoint_system<true>(d, s, x, g, S.pw2, &ar);
+    system(std::true_type{}, s, x, &ar);
     V free_[kJ];
     for (int j = 0; j < kJ; ++j) {
       const VI frozen = ((x[j] <= splat(S.lower[j])) & (ar.g[j] > zero)) | ((x[j] >= splat(S.upper[j])) & (ar.g[j] < zero));
@@ -574,7 +564,7 @@ void keypoints_block(const float* __restrict yin, const float* __restrict win, c
     V s_try[12], x_try[kJ];
     retract_lanes(s, ds, s_try);
     for (int j = 0; j < kJ; ++j) x_try[j] = vclip(x[j] + dx[j], splat(S.lower[j]), splat(S.upper[j]));
-    const V cost_try = keypoint_system<false>(d, s_try, x_try, g, S.pw2, nullptr);
+    const V cost_try = system(std::false_type{}, s_try, x_try, nullptr);
     const VI accept = ((cost_try - cost_try) == zero) & (cost_try < cost);
     const VI small = accept & ((cost - cost_try) <= ftol * cost);
     const VI take = active & accept;
@@ -587,57 +577,69 @@ void keypoints_block(const float* __restrict yin, const float* __restrict win, c
     n_acc -= take;
     cos_prev = vsel(active, cosine, cos_prev);
   }
-  const VI ok = done & ((cos_prev <= splat(1e3f * gtol)) | (cost <= zero));
-  // the answer: its keypoints, the residuals (mm), then per frame the median and checks
-  V model[kPoints][3], res[kPoints];
-  keypoint_model(s, x, g, model);
-  for (int i = 0; i < kPoints; ++i) {
+  ok = done & ((cos_prev <= splat(1e3f * gtol)) | (cost <= zero));
+}
+
+// The answer of kL frames of m points: the model points at it (model: the data's frame), the
+// data where present (y, zero elsewhere), the pose s and angles x, its cost, which frames
+// converged and their steps -> angles (kL x 24), wrist frames (kL x 16), residuals in mm
+// (kL x m), result codes, steps, costs (kL each): _ik_points._solve_xla's residuals, their
+// median, the sanity checks and the result code.
+template <int m>
+inline void finish_frames(const V (&model)[m][3], const V (&y)[m][3], const VI (&present)[m], const V (&s)[12],
+                          const V (&x)[kJ], V cost, VI ok, VI n_acc, const KeypointSettings& S, float* __restrict q,
+                          float* __restrict wrist, float* __restrict resid, int32_t* __restrict code,
+                          int32_t* __restrict iters, float* __restrict cost_out) {
+  const V zero = V{} + 0.0f;
+  V res[m];
+  for (int i = 0; i < m; ++i) {
     V acc = zero;
     for (int a = 0; a < 3; ++a) {
-      const V e = model[i][a] - d.y[i][a];
+      const V e = model[i][a] - y[i][a];
       acc = acc + e * e;
     }
     res[i] = vsel(present[i], vsqrt(acc) * 1000.0f, V{} + NAN);
   }
-  alignas(64) float qb[kL * kJ], sb[kL * 12], rb[kL * kPoints], yb[kL * kPoints * 3], cb[kL];
-  alignas(64) int32_t okb[kL], nb[kL], pb[kPoints][kL];
+  V ycols[m * 3];
+  alignas(64) float qb[kL * kJ], sb[kL * 12], rb[kL * m], yb[kL * m * 3], cb[kL];
+  alignas(64) int32_t okb[kL], nb[kL], pb[m][kL];
   store_lanes<kJ>(x, qb);
   store_lanes<12>(s, sb);
-  store_lanes<kPoints>(res, rb);
-  for (int i = 0; i < kPoints; ++i)
-    for (int a = 0; a < 3; ++a) yraw[3 * i + a] = d.y[i][a];
-  store_lanes<kPoints * 3>(yraw, yb);
+  store_lanes<m>(res, rb);
+  for (int i = 0; i < m; ++i)
+    for (int a = 0; a < 3; ++a) ycols[3 * i + a] = y[i][a];
+  store_lanes<m * 3>(ycols, yb);
   std::memcpy(cb, &cost, sizeof(V));
   std::memcpy(okb, &ok, sizeof(VI));
   std::memcpy(nb, &n_acc, sizeof(VI));
-  for (int i = 0; i < kPoints; ++i) std::memcpy(pb[i], &present[i], sizeof(VI));
+  for (int i = 0; i < m; ++i) std::memcpy(pb[i], &present[i], sizeof(VI));
   for (int h = 0; h < kL; ++h) {
     // _median_present: the median of the present residuals that are not NaN
-    float sorted[kPoints];
-    int m = 0;
-    for (int i = 0; i < kPoints; ++i) {
-      const float r = rb[h * kPoints + i];
+    float sorted[m];
+    int count = 0;
+    for (int i = 0; i < m; ++i) {
+      const float r = rb[h * m + i];
       if (pb[i][h] && r == r) {
-        int k = m++;
+        int k = count++;
         for (; k > 0 && sorted[k - 1] > r; --k) sorted[k] = sorted[k - 1];
         sorted[k] = r;
       }
     }
-    const float median = m ? 0.5f * (sorted[(m - 1) / 2] + sorted[m / 2]) : NAN;
+    const float median = count ? 0.5f * (sorted[(count - 1) / 2] + sorted[count / 2]) : NAN;
     // a frame that cannot be a hand in metres: too few points, or an implausible extent
     int n_present = 0;
     float centroid[3] = {0.0f, 0.0f, 0.0f};
-    for (int i = 0; i < kPoints; ++i) {
+    for (int i = 0; i < m; ++i) {
       n_present += pb[i][h] != 0;
-      for (int a = 0; a < 3; ++a) centroid[a] += yb[h * kPoints * 3 + 3 * i + a];
+      for (int a = 0; a < 3; ++a) centroid[a] += yb[h * m * 3 + 3 * i + a];
     }
     for (int a = 0; a < 3; ++a) centroid[a] /= static_cast<float>(std::max(n_present, 1));
     float extent = 0.0f;
-    for (int i = 0; i < kPoints; ++i) {
+    for (int i = 0; i < m; ++i) {
       if (!pb[i][h]) continue;
       float acc = 0.0f;
       for (int a = 0; a < 3; ++a) {
-        const float e = yb[h * kPoints * 3 + 3 * i + a] - centroid[a];
+        const float e = yb[h * m * 3 + 3 * i + a] - centroid[a];
         acc += e * e;
       }
       extent = std::max(extent, std::sqrt(acc));
@@ -646,7 +648,7 @@ void keypoints_block(const float* __restrict yin, const float* __restrict win, c
     code[h] = !sane ? 3 : (median > S.poor_fit_mm ? 2 : (okb[h] ? 0 : 1));
     iters[h] = nb[h];
     cost_out[h] = cb[h];
-    for (int i = 0; i < kPoints; ++i) resid[h * kPoints + i] = rb[h * kPoints + i];
+    for (int i = 0; i < m; ++i) resid[h * m + i] = rb[h * m + i];
     for (int j = 0; j < kJ; ++j) q[h * kJ + j] = sane ? qb[h * kJ + j] : NAN;
     float* W = wrist + h * 16;
     for (int r = 0; r < 3; ++r) {
@@ -657,6 +659,45 @@ void keypoints_block(const float* __restrict yin, const float* __restrict win, c
     if (!sane)
       for (int k = 0; k < 16; ++k) W[k] = NAN;
   }
+}
+
+// kL frames: points (kL x 63), weights (kL x 21), priors, starts (kL x 24), start poses
+// (kL x 12; read when S.warm) -> angles (kL x 24), wrist frames (kL x 16), residuals in mm
+// (kL x 21), result codes, accepted steps, costs (kL each).
+void keypoints_block(const float* __restrict yin, const float* __restrict win, const float* __restrict prior,
+                     const float* __restrict q0, const float* __restrict s0, float* __restrict q,
+                     float* __restrict wrist, float* __restrict resid, int32_t* __restrict code,
+                     int32_t* __restrict iters, float* __restrict cost_out, const Geometry& g,
+                     const KeypointSettings& S) {
+  const V zero = V{} + 0.0f;
+  KeypointData d;
+  V yraw[kPoints * 3], wraw[kPoints];
+  load_lanes<kPoints * 3>(yin, yraw);
+  load_lanes<kPoints>(win, wraw);
+  load_lanes<kJ>(prior, d.prior);
+  VI present[kPoints];
+  for (int i = 0; i < kPoints; ++i) {
+    VI finite = VI{} - 1;
+    for (int a = 0; a < 3; ++a) finite &= (yraw[3 * i + a] - yraw[3 * i + a]) == zero;
+    present[i] = finite & (wraw[i] > zero);
+    for (int a = 0; a < 3; ++a) d.y[i][a] = vsel(present[i], yraw[3 * i + a], zero);
+    d.w[i] = vsel(present[i], wraw[i], zero);
+  }
+  V s[12], x[kJ];
+  if (S.warm) {
+    load_lanes<12>(s0, s);
+    load_lanes<kJ>(q0, x);
+  } else {
+    keypoint_seed(d, g, S, s, x);
+  }
+  V cost;
+  VI ok, n_acc;
+  arrow_lm([&](auto derivatives, const V (&ss)[12], const V (&xx)[kJ], KeypointArrow* out) {
+    return keypoint_system<decltype(derivatives)::value>(d, ss, xx, g, S.pw2, out);
+  }, S, s, x, cost, ok, n_acc);
+  V model[kPoints][3];
+  keypoint_model(s, x, g, model);
+  finish_frames<kPoints>(model, d.y, present, s, x, cost, ok, n_acc, S, q, wrist, resid, code, iters, cost_out);
 }
 
 void keypoints_range(const float* y, const float* w, const float* prior, const float* q0, const float* s0, float* q,
