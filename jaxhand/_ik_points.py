@@ -457,12 +457,15 @@ def _solve_jit(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, prior_
     points' Kabsch fit), used unless ``warm`` (a traced bool: start at ``s0``, ``q0``);
     ``max_steps`` a traced int; ``side`` a traced sign (``side_sign``: one program for
     both hands). ``native``: the keypoints through the native kernel
-    (``_native_keypoints_usable``)."""
+    (``_native_usable``: float32 keypoints, or markers of a set within its sizes)."""
     if native:
         params = jnp.stack([prior_weight, poor_fit_mm]).astype(jnp.float32)
         flags = jnp.stack([jnp.asarray(warm).astype(jnp.int32), jnp.asarray(max_steps).astype(jnp.int32)])
-        return _native_kernel.on_cpu(_NATIVE_KEYPOINTS, _keypoints_xla, thumb_lengths, finger_lengths, bases, side, y,
-                                     w, prior, q0, s0, lower, upper, params, flags)
+        args = (thumb_lengths, finger_lengths, bases, side, y, w, prior, q0, s0, lower, upper, params, flags)
+        if layout is KEYPOINT_LAYOUT:
+            return _native_kernel.on_cpu(_NATIVE_KEYPOINTS, _keypoints_xla, *args)
+        kernel, fallback = _native_markers(layout)
+        return _native_kernel.on_cpu(kernel, fallback, *args, shared_model, *offsets)
     return _solve_xla(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, prior_weight, lower, upper,
                       poor_fit_mm, shared_model, offsets, warm, max_steps, side, layout=layout, seed=seed)
 
@@ -548,9 +551,87 @@ def _native_keypoints():
 _NATIVE_KEYPOINTS = _native_keypoints()
 
 
-def _native_keypoints_usable(dtype, layout, offsets) -> bool:
-    """Whether ``_solve_jit`` runs the native kernel: float32 keypoints (not markers)."""
-    return dtype == jnp.float32 and layout is KEYPOINT_LAYOUT and offsets is None and _native_kernel.available()
+@functools.lru_cache(maxsize=64)
+def _native_markers(layout):
+    """``(kernel, fallback)`` of one marker layout: ``_solve_xla`` on it through the native
+    kernel (``_native/solve_markers.inc``: the keypoint kernel's LM, sums and answer on the
+    layout's points, read as data, and the palm seed), batched and differentiated as
+    ``_native_keypoints``. Their arguments: the keypoint kernel's, then the palm points in
+    the wrist frame ``(n_palm, 3)`` and the slots' offsets (``_marker_layout``)."""
+    ints, palm_rows, offset_rows = _native_marker_layout(layout)
+    m = layout.n_points
+    pad = _native_kernel.MAX_MARKERS - m
+
+    def fallback(thumb_lengths, finger_lengths, bases, side, y, w, prior, q0, s0, lower, upper, params, flags,
+                 shared_model, thumb_offsets, finger_offsets):
+        return _solve_xla(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, params[0], lower, upper, params[1],
+                          shared_model, (thumb_offsets, finger_offsets), flags[0] != 0, flags[1], side, layout=layout,
+                          seed="palm")
+
+    def kernel(*args):
+        _native_kernel.available()  # loaded and registered before a program names it
+        y, w, shared_model, thumb_offsets, finger_offsets = args[4], args[5], args[13], args[14], args[15]
+        n, f32, i32 = y.shape[0], jnp.float32, jnp.int32
+        zero = jnp.zeros((1, 3), f32)
+        floats = jnp.concatenate([jnp.concatenate([shared_model.astype(f32), zero])[palm_rows].reshape(-1),
+                                  jnp.concatenate([thumb_offsets.reshape(-1, 3).astype(f32),
+                                                   finger_offsets.reshape(-1, 3).astype(f32), zero])[offset_rows]
+                                  .reshape(-1)])
+        y = jnp.concatenate([y, jnp.full((n, pad, 3), jnp.nan, f32)], 1)
+        w = jnp.concatenate([w, jnp.zeros((n, pad), f32)], 1)
+        out = (jax.ShapeDtypeStruct((n, 24), f32), jax.ShapeDtypeStruct((n, 4, 4), f32),
+               jax.ShapeDtypeStruct((n, _native_kernel.MAX_MARKERS), f32), jax.ShapeDtypeStruct((n,), i32),
+               jax.ShapeDtypeStruct((n,), i32), jax.ShapeDtypeStruct((n,), f32))
+        res = jax.ffi.ffi_call(_native_kernel.MARKERS_TARGET, out)(*args[:4], y, w, *args[6:13], jnp.asarray(ints),
+                                                                    floats)
+        return res[:2] + (res[2][:, :m],) + res[3:]
+
+    solve = jax.custom_jvp(_native_kernel.batched_kernel(kernel, fallback, per_row=slice(4, 9)))
+
+    @solve.defjvp
+    def _solve_jvp(primals, tangents):
+        return jax.jvp(fallback, primals, tangents)
+
+    return solve, fallback
+
+
+def _native_marker_layout(layout):
+    """A marker ``_Layout`` as the kernel reads it (``JaxhandMarkerLayout``): its integers
+    (palm flags per point, each finger's count, its points' indices and DH frames, padded
+    to ``MAX_FINGER_MARKERS``), and the rows of the palm points ``(n_palm + 1, 3)`` and of
+    the slots' offsets (thumb's, then the fingers' flattened, then a zero row) that fill
+    its floats (the palm points per point, the offsets per finger and slot)."""
+    mm, mf = _native_kernel.MAX_MARKERS, _native_kernel.MAX_FINGER_MARKERS
+    palm = np.zeros(mm, np.int32)
+    palm_rows = np.full(mm, len(layout.shared), np.int32)  # the zero row
+    for k, i in enumerate(layout.shared):
+        palm[i], palm_rows[i] = 1, k
+    n_thumb, n_slots = len(layout.thumb), len(layout.frames[1])
+    zero_row = n_thumb + 4 * n_slots
+    count = np.zeros(5, np.int32)
+    index, frame = np.zeros((5, mf), np.int32), np.zeros((5, mf), np.int32)
+    offset_rows = np.full((5, mf), zero_row, np.int32)
+    per_finger = [[(i, j, k) for k, (i, j) in enumerate(zip(layout.thumb, layout.frames[0]))]]
+    per_finger += [[(i, j, n_thumb + f * n_slots + k) for k, (i, j) in enumerate(zip(slots, layout.frames[1]))
+                    if i >= 0] for f, slots in enumerate(layout.fingers)]
+    for f, points in enumerate(per_finger):
+        count[f] = len(points)
+        for k, (i, j, row) in enumerate(points):
+            index[f, k], frame[f, k], offset_rows[f, k] = i, j, row
+    ints = np.concatenate([palm, count, index.ravel(), frame.ravel()])
+    return ints, palm_rows, offset_rows
+
+
+def _native_usable(dtype, layout, offsets) -> bool:
+    """Whether ``_solve_jit`` runs the native kernel: float32 keypoints, or float32 markers
+    of a set within the marker kernel's sizes."""
+    if dtype != jnp.float32 or not _native_kernel.available():
+        return False
+    if layout is KEYPOINT_LAYOUT:
+        return offsets is None
+    slots = [len(layout.thumb)] + [sum(1 for i in slots if i >= 0) for slots in layout.fingers]
+    return (offsets is not None and layout.n_points <= _native_kernel.MAX_MARKERS
+            and max(slots) <= _native_kernel.MAX_FINGER_MARKERS)
 
 
 _COMMON_ARGS = """weights: ``(*, M)`` or ``(M,)`` per-point weights >= 0 (a confidence, or a
@@ -621,9 +702,11 @@ def solve_markers(geometry: HandGeometry, markers: Real[ArrayLike, "*batch marke
     if not isinstance(marker_set.offsets, jax.core.Tracer) and not np.isfinite(np.asarray(marker_set.offsets)).all():
         raise ValueError("marker_set.offsets must be finite (fitting.fit_markers places unknown ones)")
     layout, palm, offsets = _marker_layout(marker_set.segments, marker_set.offsets)
-    offsets = tuple(jnp.asarray(o, y.dtype) for o in offsets)
-    return _solve_points(geometry, y, layout, _palm_points(jnp.asarray(palm, y.dtype), geometry.side), offsets, "palm", weights, q0, wrist0, prior,
-                         prior_weight, limits, max_steps, poor_fit_mm)
+    xp = jnp if any_traced(y, marker_set.offsets) else np  # eagerly NumPy up to the compiled call
+    offsets = tuple(xp.asarray(o, y.dtype) for o in offsets)
+    palm = _palm_points(xp.asarray(palm, y.dtype), geometry.side)
+    return _solve_points(geometry, y, layout, palm, offsets, "palm", weights, q0, wrist0, prior, prior_weight, limits,
+                         max_steps, poor_fit_mm)
 
 
 solve_keypoints.__doc__ = solve_keypoints.__doc__.replace("{common}", _COMMON_ARGS)
@@ -699,7 +782,7 @@ def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights
     # A batch smaller than that size runs in one pass too: a second pass would cost it a
     # second program (compiling takes seconds) and more frames of work than it has. The
     # native kernel runs one pass: each SIMD block of frames stops when its own are done.
-    native = native and _native_keypoints_usable(dtype, layout, offsets)
+    native = native and _native_usable(dtype, layout, offsets)
     one_pass = native or traced or bucket_size(n) < STRAGGLER_BUCKET
     first = int(max_steps) if one_pass else min(int(max_steps), FIRST_PASS_STEPS)
     res = _bucketed(leaves, y, w, pr, s0, qs, consts, geometry.side, layout, seed_kind, warm, first, xp=xp,

@@ -194,7 +194,8 @@ def _marker_layout(segments, offsets):
         fingers.append(tuple(slots))
     thumb = tuple(i for i, _j in per_finger[0])
     layout = _Layout(palm, thumb, tuple(fingers), (tuple(j for _i, j in per_finger[0]), finger_frames), len(segments))
-    off = jnp.concatenate([jnp.asarray(offsets), jnp.zeros((1, 3), jnp.result_type(offsets))])
+    xp = jnp if any_traced(offsets) else np  # eagerly NumPy: no small programs dispatched per call
+    off = xp.concatenate([xp.asarray(offsets), xp.zeros((1, 3), xp.asarray(offsets).dtype)])
     return layout, off[np.asarray(palm, int).reshape(-1)], (off[np.asarray(thumb, int).reshape(-1)],
                                                            off[np.asarray(fingers, int).reshape(4, -1)])
 

@@ -49,6 +49,11 @@ SEED_POSITIONS_TARGET = "jaxhand_seed_positions_f32"
 _SEED_POSITIONS_SYMBOL = "JaxhandSeedPositionsF32"
 KEYPOINTS_TARGET = "jaxhand_keypoints_f32"
 _KEYPOINTS_SYMBOL = "JaxhandKeypointsF32"
+MARKERS_TARGET = "jaxhand_markers_f32"
+_MARKERS_SYMBOL = "JaxhandMarkersF32"
+# the marker kernel's sizes (kMaxMarkers, kMaxFingerMarkers): a larger set runs the XLA path
+MAX_MARKERS = 32
+MAX_FINGER_MARKERS = 8
 # coupling rows the LM kernel takes (kMaxCouplingRows): a larger table runs the XLA path
 LM_MAX_COUPLING_ROWS = 64
 _VARIANT_SYMBOL = "JaxhandFingertipPosesVariant"
@@ -110,7 +115,8 @@ def _load(library: Path) -> NativeKernelStatus:
         variant_of.restype = ctypes.c_char_p
         variant = variant_of().decode()
         missing = [name for name in (_SYMBOL, _CHECKED_FK_SYMBOL, _ANALYTIC_SYMBOL, _LM_SYMBOL, _SEED_POSITIONS_SYMBOL,
-                                     _KEYPOINTS_SYMBOL, _CHECKED_SYMBOL, _ANALYTIC_CHECKED_SYMBOL) if not hasattr(lib, name)]
+                                     _KEYPOINTS_SYMBOL, _MARKERS_SYMBOL, _CHECKED_SYMBOL, _ANALYTIC_CHECKED_SYMBOL)
+                   if not hasattr(lib, name)]
         if missing:  # e.g. an editable install whose source moved on since it was built
             return NativeKernelStatus(False, f"the library predates this jaxhand (it lacks {', '.join(missing)}): "
                                              "reinstall jaxhand to rebuild it")
@@ -118,7 +124,7 @@ def _load(library: Path) -> NativeKernelStatus:
                     ANALYTIC_TARGET: getattr(lib, _ANALYTIC_SYMBOL),
                     LM_TARGET: getattr(lib, _LM_SYMBOL),
                     SEED_POSITIONS_TARGET: getattr(lib, _SEED_POSITIONS_SYMBOL),
-                    KEYPOINTS_TARGET: getattr(lib, _KEYPOINTS_SYMBOL)}
+                    KEYPOINTS_TARGET: getattr(lib, _KEYPOINTS_SYMBOL), MARKERS_TARGET: getattr(lib, _MARKERS_SYMBOL)}
         for target, handler in handlers.items():
             jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(handler), platform="cpu")
         global _library

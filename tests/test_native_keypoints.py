@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 
 import jaxhand
 from jaxhand import HandGeometry, RealTimeHand, joint_limits, keypoints, solve_keypoints
-from jaxhand._ik_points import KEYPOINT_LAYOUT, _keypoints_xla, _NATIVE_KEYPOINTS, _native_keypoints_usable
+from jaxhand._ik_points import KEYPOINT_LAYOUT, _keypoints_xla, _NATIVE_KEYPOINTS, _native_usable
 from jaxhand._ik_points import _solve_keypoints
 from jaxhand._limits import resting_prior
 from jaxhand._lm import INVALID_INPUT, UNREACHABLE
@@ -129,9 +129,9 @@ def test_which_keypoint_path_runs():
     assert "target_name=jaxhand_keypoints_f32" in text and " while" not in text
     text = jax.make_jaxpr(lambda p: _solve_keypoints(g, p, native=False).q)(y).pretty_print()
     assert "jaxhand_keypoints_f32" not in text and " while" in text
-    assert _native_keypoints_usable(jnp.float32, KEYPOINT_LAYOUT, None)
-    assert not _native_keypoints_usable(jnp.float64, KEYPOINT_LAYOUT, None)
-    assert not _native_keypoints_usable(jnp.float32, KEYPOINT_LAYOUT, np.zeros((21, 3), F32))  # markers
+    assert _native_usable(jnp.float32, KEYPOINT_LAYOUT, None)
+    assert not _native_usable(jnp.float64, KEYPOINT_LAYOUT, None)
+    assert not _native_usable(jnp.float32, KEYPOINT_LAYOUT, np.zeros((21, 3), F32))  # markers
 
 
 def test_realtime_hand_solve_keypoints_runs_the_kernel():

@@ -230,6 +230,13 @@ for mode, t in (("positions", poses[..., :3, 3]), ("poses", poses)):
     out[mode] = [bool(np.all(r.converged)), float(np.nanmax(r.residual_mm))]
 k = jaxhand.solve_keypoints(g, np.asarray(jaxhand.keypoints(g, q)).astype(np.float32))
 out["keypoints"] = [float(np.mean(np.asarray(k.result) == 0)), float(np.nanmedian(k.residual_mm))]
+segments = ["palm"] * 3 + ["thumb_L3", "index_L7", "index_L5", "middle_L7", "ring_L6", "little_L7"]
+ms = jaxhand.MarkerSet([f"m{i}" for i in range(9)], segments, np.array(
+    [[0.03, -0.02, 0.02], [0.07, -0.02, -0.02], [0.06, -0.02, 0.04]] + [[-0.01, -0.01, 0.0]] * 6))
+qm = np.clip(np.asarray(jaxhand.resting_prior(lim)) + rng.normal(0, 0.1, (61, 24)), lim.lower, lim.upper)
+m = np.asarray(jaxhand.marker_positions(g, qm, ms)) + rng.normal(0, 2e-4, (61, 9, 3))
+k = jaxhand.solve_markers(g, m.astype(np.float32), ms)
+out["markers"] = [float(np.mean(np.asarray(k.result) == 0)), float(np.nanmedian(k.residual_mm))]
 print(json.dumps(out))
 """
 
@@ -247,6 +254,7 @@ def test_the_generic_variant_solves_as_the_widest():
         for mode in ("positions", "poses"):
             assert r[mode][0] and r[mode][1] < 0.1, r
         assert r["keypoints"][0] > 0.9 and r["keypoints"][1] < 0.1, r
+        assert r["markers"][0] > 0.8 and r["markers"][1] < 0.5, r
 
 
 def test_realtime_hand_checks_its_ik_inputs_on_the_host():

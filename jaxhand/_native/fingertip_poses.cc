@@ -91,6 +91,21 @@ struct JaxhandKeypointSettings {
   int32_t warm;       // start at the given pose and angles instead of the seed
 };
 
+// solve_markers: a marker set's layout (jaxhand/_ik_points.py's _native_marker_layout packs
+// it). Points are padded to kMaxMarkers; a finger carries at most kMaxFingerMarkers.
+constexpr int kMaxMarkers = 32;
+constexpr int kMaxFingerMarkers = 8;
+struct JaxhandMarkerLayout {
+  int32_t palm[kMaxMarkers];              // 1: the point is fixed in the wrist frame
+  int32_t count[5];                       // each finger's points
+  int32_t index[5][kMaxFingerMarkers];    // which points
+  int32_t frame[5][kMaxFingerMarkers];    // in which of the finger's DH frames
+  float palm_model[kMaxMarkers][3];       // a palm point in the wrist frame (a left hand's mirrored)
+  float offset[5][kMaxFingerMarkers][3];  // a finger point's offset in its frame (metres)
+};
+constexpr int kMarkerLayoutInts = kMaxMarkers + 5 + 2 * 5 * kMaxFingerMarkers;
+constexpr int kMarkerLayoutFloats = 3 * kMaxMarkers + 3 * 5 * kMaxFingerMarkers;
+
 #define JAXHAND_CAT2(a, b) a##b
 #define JAXHAND_CAT(a, b) JAXHAND_CAT2(a, b)
 
@@ -1145,6 +1160,7 @@ void seed_range(const float* tgt, float* q, int64_t begin, int64_t end, const Ge
 }
 
 #include "solve_keypoints.inc"
+#include "solve_markers.inc"
 
 }  // namespace
 
@@ -1194,11 +1210,19 @@ extern "C" void JAXHAND_CAT(jaxhand_keypoints_range_, JAXHAND_VARIANT)(
   keypoints_range(y, w, prior, q0, s0, q, wrist, resid, code, iters, cost, begin, end, *g, *settings);
 }
 
+extern "C" void JAXHAND_CAT(jaxhand_markers_range_, JAXHAND_VARIANT)(
+    const float* y, const float* w, const float* prior, const float* q0, const float* s0, float* q, float* wrist,
+    float* resid, int32_t* code, int32_t* iters, float* cost, int64_t begin, int64_t end, const JaxhandGeometry* g,
+    const JaxhandKeypointSettings* settings, const JaxhandMarkerLayout* layout) {
+  markers_range(y, w, prior, q0, s0, q, wrist, resid, code, iters, cost, begin, end, *g, *settings, *layout);
+}
+
 #else  // the FFI handler and the dispatch
 
 #include <cstdlib>
 #include <functional>
 #include <string>
+#include <utility>
 
 #include "xla/ffi/api/ffi.h"
 
@@ -1214,6 +1238,9 @@ using SeedRangeFn = void (*)(const float*, float*, int64_t, int64_t, const Jaxha
 using KeypointsRangeFn = void (*)(const float*, const float*, const float*, const float*, const float*, float*, float*,
                                  float*, int32_t*, int32_t*, float*, int64_t, int64_t, const JaxhandGeometry*,
                                  const JaxhandKeypointSettings*);
+using MarkersRangeFn = void (*)(const float*, const float*, const float*, const float*, const float*, float*, float*,
+                               float*, int32_t*, int32_t*, float*, int64_t, int64_t, const JaxhandGeometry*,
+                               const JaxhandKeypointSettings*, const JaxhandMarkerLayout*);
 
 #define JAXHAND_DECLARE_VARIANT(name)                                                                        \
   void jaxhand_poses_range_##name(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int, float,  \
@@ -1229,7 +1256,11 @@ using KeypointsRangeFn = void (*)(const float*, const float*, const float*, cons
                                  const JaxhandSeedSettings*);                                                   \
   void jaxhand_keypoints_range_##name(const float*, const float*, const float*, const float*, const float*, float*, \
                                       float*, float*, int32_t*, int32_t*, float*, int64_t, int64_t,                \
-                                      const JaxhandGeometry*, const JaxhandKeypointSettings*);
+                                      const JaxhandGeometry*, const JaxhandKeypointSettings*);     \
+  void jaxhand_markers_range_##name(const float*, const float*, const float*, const float*, const float*, float*,   \
+                                    float*, float*, int32_t*, int32_t*, float*, int64_t, int64_t,                  \
+                                    const JaxhandGeometry*, const JaxhandKeypointSettings*,                        \
+                                    const JaxhandMarkerLayout*);
 extern "C" {
 JAXHAND_DECLARE_VARIANT(generic)
 #if defined(JAXHAND_X86_VARIANTS)
@@ -1247,12 +1278,14 @@ struct Variant {
   LMRangeFn lm;
   SeedRangeFn seed;
   KeypointsRangeFn keypoints;
+  MarkersRangeFn markers;
   const char* name;
 };
 
 #define JAXHAND_VARIANT_ENTRY(name) \
   {jaxhand_poses_range_##name, jaxhand_positions_range_##name, jaxhand_analytic_range_##name, \
-   jaxhand_lm_range_##name, jaxhand_seed_range_##name, jaxhand_keypoints_range_##name, #name}
+   jaxhand_lm_range_##name, jaxhand_seed_range_##name, jaxhand_keypoints_range_##name,      \
+   jaxhand_markers_range_##name, #name}
 
 // The widest variant this CPU runs, or a narrower one that JAXHAND_NATIVE_VARIANT names
 // (for tests and comparisons; a name this CPU cannot run is ignored).
@@ -1536,6 +1569,24 @@ ffi::Error SeedPositionsF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, f
   return ffi::Error::Success();
 }
 
+// What a keypoint or marker batch shares: the joint bounds (24,), the prior's weight and the
+// poor-fit threshold in mm (2,), warm and the LM step count (2,) int32. Held by shared_ptr:
+// pool tasks (run_parallel) may read it after the call returns.
+std::shared_ptr<JaxhandKeypointSettings> point_settings(const ffi::Buffer<ffi::F32>& lower,
+                                                        const ffi::Buffer<ffi::F32>& upper,
+                                                        const ffi::Buffer<ffi::F32>& params,
+                                                        const ffi::Buffer<ffi::S32>& flags) {
+  auto S = std::make_shared<JaxhandKeypointSettings>();
+  std::memcpy(S->lower, lower.typed_data(), sizeof(S->lower));
+  std::memcpy(S->upper, upper.typed_data(), sizeof(S->upper));
+  const float pw = params.typed_data()[0];
+  S->pw2 = pw * pw;
+  S->poor_fit_mm = params.typed_data()[1];
+  S->warm = flags.typed_data()[0] != 0;
+  S->steps = std::max<int32_t>(flags.typed_data()[1], 0);
+  return S;
+}
+
 // solve_keypoints: geometry, the side's sign (()), points (n, 21, 3; NaN: missing), weights
 // (n, 21), priors and warm starts (n, 24), warm start poses (n, 12: R's rows, t), the joint
 // bounds (24,), the prior's weight and the poor-fit threshold in mm (2,), warm and the LM
@@ -1560,14 +1611,7 @@ ffi::Error KeypointsF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::
       upper.element_count() != kJ || params.element_count() != 2 || flags.element_count() != 2)
     return ffi::Error::InvalidArgument("jaxhand keypoints: shapes must be (n, 21, 3), (n, 21), (n, 24), (n, 24), "
                                        "(n, 12), (24,), (24,), (2,), (2,)");
-  auto S = std::make_shared<JaxhandKeypointSettings>();  // shared with pool tasks (run_parallel)
-  std::memcpy(S->lower, lower.typed_data(), sizeof(S->lower));
-  std::memcpy(S->upper, upper.typed_data(), sizeof(S->upper));
-  const float pw = params.typed_data()[0];
-  S->pw2 = pw * pw;
-  S->poor_fit_mm = params.typed_data()[1];
-  S->warm = flags.typed_data()[0] != 0;
-  S->steps = std::max<int32_t>(flags.typed_data()[1], 0);
+  auto S = point_settings(lower, upper, params, flags);
   const float *yp = points.typed_data(), *wp = weights.typed_data(), *pp = prior.typed_data(),
               *qp0 = q0.typed_data(), *sp0 = s0.typed_data();
   float *qp = q->typed_data(), *wr = wrist->typed_data(), *rp = resid->typed_data(), *cp = cost->typed_data();
@@ -1578,10 +1622,92 @@ ffi::Error KeypointsF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::
   return ffi::Error::Success();
 }
 
+// solve_markers: as KeypointsF32 with kMaxMarkers points a frame (padded: NaN, weight 0),
+// then the marker layout as kMarkerLayoutInts int32 (palm flags, counts, indices, frames) and
+// kMarkerLayoutFloats float32 (palm points, offsets), JaxhandMarkerLayout's fields in order.
+ffi::Error MarkersF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<ffi::F32> fingers,
+                      ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> side, ffi::Buffer<ffi::F32> points,
+                      ffi::Buffer<ffi::F32> weights, ffi::Buffer<ffi::F32> prior, ffi::Buffer<ffi::F32> q0,
+                      ffi::Buffer<ffi::F32> s0, ffi::Buffer<ffi::F32> lower, ffi::Buffer<ffi::F32> upper,
+                      ffi::Buffer<ffi::F32> params, ffi::Buffer<ffi::S32> flags, ffi::Buffer<ffi::S32> ilayout,
+                      ffi::Buffer<ffi::F32> flayout, ffi::ResultBuffer<ffi::F32> q, ffi::ResultBuffer<ffi::F32> wrist,
+                      ffi::ResultBuffer<ffi::F32> resid, ffi::ResultBuffer<ffi::S32> code,
+                      ffi::ResultBuffer<ffi::S32> iters, ffi::ResultBuffer<ffi::F32> cost) {
+  Geometry g;
+  if (auto bad = read_sided_geometry(thumb, fingers, bases, side, "markers", g); !bad.empty())
+    return ffi::Error::InvalidArgument(bad);
+  constexpr int m = kMaxMarkers;
+  const int64_t n = q->element_count() / kJ;
+  if (q->element_count() != n * kJ || points.element_count() != n * m * 3 || weights.element_count() != n * m ||
+      prior.element_count() != n * kJ || q0.element_count() != n * kJ || s0.element_count() != n * 12 ||
+      wrist->element_count() != n * 16 || resid->element_count() != n * m || code->element_count() != n ||
+      iters->element_count() != n || cost->element_count() != n || lower.element_count() != kJ ||
+      upper.element_count() != kJ || params.element_count() != 2 || flags.element_count() != 2 ||
+      ilayout.element_count() != kMarkerLayoutInts || flayout.element_count() != kMarkerLayoutFloats)
+    return ffi::Error::InvalidArgument("jaxhand markers: shapes must be (n, " + std::to_string(m) + ", 3), (n, " +
+                                       std::to_string(m) + "), (n, 24), (n, 24), (n, 12), (24,), (24,), (2,), (2,), (" +
+                                       std::to_string(kMarkerLayoutInts) + ",), (" +
+                                       std::to_string(kMarkerLayoutFloats) + ",)");
+  auto lay = std::make_shared<JaxhandMarkerLayout>();  // shared with pool tasks, as the settings
+  const int32_t* il = ilayout.typed_data();
+  std::memcpy(lay->palm, il, sizeof(lay->palm));
+  std::memcpy(lay->count, il + kMaxMarkers, sizeof(lay->count));
+  std::memcpy(lay->index, il + kMaxMarkers + 5, sizeof(lay->index));
+  std::memcpy(lay->frame, il + kMaxMarkers + 5 + 5 * kMaxFingerMarkers, sizeof(lay->frame));
+  std::memcpy(lay->palm_model, flayout.typed_data(), sizeof(lay->palm_model));
+  std::memcpy(lay->offset, flayout.typed_data() + 3 * kMaxMarkers, sizeof(lay->offset));
+  for (int f = 0; f < 5; ++f) {  // a layout the kernel would read out of bounds: refused, never run
+    if (lay->count[f] < 0 || lay->count[f] > kMaxFingerMarkers)
+      return ffi::Error::InvalidArgument("jaxhand markers: a finger's marker count is out of range");
+    for (int i = 0; i < lay->count[f]; ++i)
+      if (lay->index[f][i] < 0 || lay->index[f][i] >= m || lay->frame[f][i] < 0 || lay->frame[f][i] >= kCount[f])
+        return ffi::Error::InvalidArgument("jaxhand markers: a marker's index or frame is out of range");
+  }
+  auto S = point_settings(lower, upper, params, flags);
+  const float *yp = points.typed_data(), *wp = weights.typed_data(), *pp = prior.typed_data(),
+              *qp0 = q0.typed_data(), *sp0 = s0.typed_data();
+  float *qp = q->typed_data(), *wr = wrist->typed_data(), *rp = resid->typed_data(), *cp = cost->typed_data();
+  int32_t *codep = code->typed_data(), *ip = iters->typed_data();
+  run_parallel(pool, n, [=](int64_t b, int64_t e) {
+    variant().markers(yp, wp, pp, qp0, sp0, qp, wr, rp, codep, ip, cp, b, e, &g, S.get(), lay.get());
+  });
+  return ffi::Error::Success();
+}
+
 // Both handlers' first arguments: the pool, then the geometry (thumb, fingers, bases).
 auto bind_with_geometry() {
   using F32 = ffi::Buffer<ffi::F32>;
   return ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<F32>().Arg<F32>().Arg<F32>();
+}
+
+// The keypoint and marker handlers' arguments after the geometry (the marker layout's two
+// come after them), and their results
+auto bind_point_args() {
+  using F32 = ffi::Buffer<ffi::F32>;
+  return bind_with_geometry()
+      .Arg<F32>()                     // the side's sign
+      .Arg<F32>()                     // points
+      .Arg<F32>()                     // weights
+      .Arg<F32>()                     // priors
+      .Arg<F32>()                     // warm-start angles
+      .Arg<F32>()                     // warm-start poses
+      .Arg<F32>()                     // lower bounds
+      .Arg<F32>()                     // upper bounds
+      .Arg<F32>()                     // prior weight, poor-fit threshold (mm)
+      .Arg<ffi::Buffer<ffi::S32>>();  // warm, steps
+}
+
+template <class Binding>
+auto point_results(Binding binding) {
+  using F32 = ffi::Buffer<ffi::F32>;
+  using S32 = ffi::Buffer<ffi::S32>;
+  return std::move(binding)  // a binding is consumed as it grows
+      .template Ret<F32>()     // angles
+      .template Ret<F32>()     // wrist frames
+      .template Ret<F32>()     // residuals (mm)
+      .template Ret<S32>()     // result codes
+      .template Ret<S32>()     // accepted steps
+      .template Ret<F32>();    // costs
 }
 
 }  // namespace
@@ -1638,24 +1764,12 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandSeedPositionsF32, SeedPositionsF32,
                                   .Arg<ffi::Buffer<ffi::F32>>()  // coupling ratios
                                   .Ret<ffi::Buffer<ffi::F32>>());
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandKeypointsF32, KeypointsF32,
-                              bind_with_geometry()
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // the side's sign
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // points
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // weights
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // priors
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // warm-start angles
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // warm-start poses
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // lower bounds
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // upper bounds
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // prior weight, poor-fit threshold (mm)
-                                  .Arg<ffi::Buffer<ffi::S32>>()  // warm, steps
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::S32>>()
-                                  .Ret<ffi::Buffer<ffi::S32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandKeypointsF32, KeypointsF32, point_results(bind_point_args()));
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandMarkersF32, MarkersF32,
+                              point_results(bind_point_args()
+                                                .Arg<ffi::Buffer<ffi::S32>>()    // the layout's integers
+                                                .Arg<ffi::Buffer<ffi::F32>>()));  // its palm points and offsets
 
 // Which variant this CPU runs ("avx512f", "avx2" or "generic"), for jaxhand info.
 extern "C" const char* JaxhandFingertipPosesVariant() { return variant().name; }
