@@ -1,4 +1,5 @@
-"""Keypoints -> joint angles: jaxhand's solve_keypoints beside scipy's least_squares.
+"""Keypoints -> joint angles: jaxhand's solve_keypoints beside scipy's least_squares; then
+solve_markers on a glove's 13 markers (the shared Qualisys recording's layout), no peer.
 
 Run: python benchmarks/keypoints.py [--sizes 1 1000 10000] [--baseline-frames 30] [--float32] [--json PATH]
 Synthetic frames (random postures within the limits, a random rigid frame, 1 mm noise).
@@ -6,7 +7,9 @@ The baseline in the same run fits the same 30 unknowns per frame (wrist rotation
 translation, 24 bounded angles) with ``scipy.optimize.least_squares`` (trust-region
 reflective, bounds) on a NumPy chain of the same keypoints (tests/oracle.py's plain DH
 product), one frame at a time, as a per-frame retargeting optimiser does. Compile time
-is reported apart from steady state.
+is reported apart from steady state. The marker frames: random postures near rest (the
+markers do not fix every joint), a random rigid frame, 1 mm noise, the back-of-hand
+offsets placed as ``fitting.fit_markers`` would start them.
 """
 
 from __future__ import annotations
@@ -116,7 +119,50 @@ def main(argv=None) -> None:
         else:
             figures.append(figure(f"keypoints.{d}.{size_key(n)}", "solve_keypoints (21 keypoints)", n / steady,
                                   "frames/s", peer_value=1 / base_s, **common))
+    figures += _markers(args.sizes, dtype)
     write_json(args.json, figures)
+
+
+GLOVE = ["hand_top", "hand_left", "hand_right", "thumb_tip", "thumb_middle", "little_tip", "little_middle", "ring_tip",
+         "ring_middle", "middle_middle", "middle_tip", "index_tip", "index_middle"]
+
+
+def _markers(sizes, dtype):
+    """``solve_markers`` rows: first call and steady state per batch size."""
+    from scipy.spatial.transform import Rotation
+
+    import fitting
+
+    rng = np.random.default_rng(2)
+    lim = jaxhand.joint_limits("active")
+    g = jaxhand.HandGeometry.from_hand_size(0.18, 0.082)
+    ms, _ = fitting.glove_markers(GLOVE, g)
+    off = np.asarray(ms.offsets)
+    off[:3] = [[0.03, -0.02, 0.02], [0.07, -0.02, -0.02], [0.06, -0.02, 0.04]]
+    ms = ms.with_offsets(off)
+    figures, d = [], np.dtype(dtype).name
+    for n in sizes:
+        q = np.clip(np.asarray(jaxhand.resting_prior(lim)) + rng.normal(0, 0.25, (n, 24)), lim.lower, lim.upper)
+        m = np.asarray(jaxhand.marker_positions(g, q, ms))
+        R = Rotation.random(n, random_state=3).as_matrix()
+        y = (np.einsum("nij,nkj->nki", R, m) + rng.normal(0, 0.3, (n, 1, 3)) + rng.normal(0, 0.001, m.shape))
+        gd, y = g.astype(dtype), y.astype(dtype)
+        t = time.perf_counter()
+        jax.block_until_ready(jaxhand.solve_markers(gd, y, ms).q)
+        first = time.perf_counter() - t
+        steady = best_of(lambda: jax.block_until_ready(jaxhand.solve_markers(gd, y, ms).q), 3)
+        sol = jaxhand.solve_markers(gd, y, ms)
+        ok = float(np.mean(np.asarray(sol.result) == 0))
+        res = float(np.nanmedian(np.asarray(sol.residual_mm)))
+        print(f"solve_markers, batch {n:6d}: first call {first:6.2f} s; {n / steady:9.0f} frames/s; "
+              f"{ok * 100:.1f} % converged; median residual {res:.2f} mm")
+        common = dict(batch=n, dtype=d, first_s=first, success=ok, note=f"median residual {res:.2f} mm")
+        what = "solve_markers (13 glove markers)"
+        if n == 1:
+            figures.append(figure(f"markers.{d}.1", what, steady * 1e3, "ms", **common))
+        else:
+            figures.append(figure(f"markers.{d}.{size_key(n)}", what, n / steady, "frames/s", **common))
+    return figures
 
 
 if __name__ == "__main__":
