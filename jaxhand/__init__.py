@@ -5,7 +5,6 @@ Spec: Cobos, Ferre et al., "Efficient Human Hand Kinematics for Manipulation Tas
 """
 
 from ._fk import (
-    fingertip_jacobian,
     fingertip_poses,
     fingertip_positions,
     forward_kinematics,
@@ -15,6 +14,7 @@ from ._geometry import HandGeometry
 from ._limits import JointLimits, joint_limits, limits_table_deg, named_posture, resting_prior
 from ._names import FINGER_SLICES, FINGERS, JOINT_NAMES, LINK_NAMES, finger_index, joint_index
 from ._native_kernel import NativeKernelStatus, native_kernel_status
+from ._jacobian import fingertip_jacobian
 from ._validate import value_checks
 from ._compile import jit
 from ._typing import Grasp, KeypointFormat, KeypointOrder, LimitKind, OnBadRow, Projection, Side
