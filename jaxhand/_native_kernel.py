@@ -146,7 +146,8 @@ def native_kernel_status() -> NativeKernelStatus:
             _status = _load(library_path())
             quiet = _status.reason.startswith(("turned off", "the default backend"))
             if not _status.available and not quiet:
-                warnings.warn(f"jaxhand: float32 fingertip poses use the XLA path (slower; analytic_ik and solve_ik too): {_status.reason}",
+                warnings.warn(f"jaxhand: float32 fingertip poses use the XLA path (slower; analytic_ik, solve_ik and the "
+                              f"keypoint and marker solvers too): {_status.reason}",
                               RuntimeWarning, stacklevel=2)
         return _status
 
