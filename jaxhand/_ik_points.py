@@ -532,18 +532,29 @@ def _native_keypoints():
 
     def kernel(*args):
         _native_kernel.available()  # loaded and registered before a program names it
-        n, f32, i32 = args[4].shape[0], jnp.float32, jnp.int32
-        out = (jax.ShapeDtypeStruct((n, 24), f32), jax.ShapeDtypeStruct((n, 4, 4), f32),
-               jax.ShapeDtypeStruct((n, N_KEYPOINTS), f32), jax.ShapeDtypeStruct((n,), i32),
-               jax.ShapeDtypeStruct((n,), i32), jax.ShapeDtypeStruct((n,), f32))
-        return jax.ffi.ffi_call(_native_kernel.KEYPOINTS_TARGET, out)(*args)
+        return jax.ffi.ffi_call(_native_kernel.KEYPOINTS_TARGET, _point_outputs(args[4].shape[0], N_KEYPOINTS))(*args)
 
-    # the per-frame inputs: points, weights, priors, the warm start
-    solve = jax.custom_jvp(_native_kernel.batched_kernel(kernel, _keypoints_xla, per_row=slice(4, 9)))
+    return _with_rules(kernel, _keypoints_xla)
+
+
+def _point_outputs(n, m):
+    """The point kernels' results for ``n`` frames of ``m`` points: angles, wrist frames,
+    residuals (mm), result codes, accepted steps, costs."""
+    f32, i32 = jnp.float32, jnp.int32
+    return (jax.ShapeDtypeStruct((n, 24), f32), jax.ShapeDtypeStruct((n, 4, 4), f32),
+            jax.ShapeDtypeStruct((n, m), f32), jax.ShapeDtypeStruct((n,), i32), jax.ShapeDtypeStruct((n,), i32),
+            jax.ShapeDtypeStruct((n,), f32))
+
+
+def _with_rules(kernel, fallback):
+    """A point kernel with its batching rule (a ``vmap`` over the per-frame inputs, the
+    arguments 4-8: points, weights, priors, the warm start, folds into its batch) and
+    ``fallback``'s derivatives (forward mode)."""
+    solve = jax.custom_jvp(_native_kernel.batched_kernel(kernel, fallback, per_row=slice(4, 9)))
 
     @solve.defjvp
     def _solve_jvp(primals, tangents):
-        return jax.jvp(_keypoints_xla, primals, tangents)
+        return jax.jvp(fallback, primals, tangents)
 
     return solve
 
@@ -555,8 +566,8 @@ _NATIVE_KEYPOINTS = _native_keypoints()
 def _native_markers(layout):
     """``(kernel, fallback)`` of one marker layout: ``_solve_xla`` on it through the native
     kernel (``_native/solve_markers.inc``: the keypoint kernel's LM, sums and answer on the
-    layout's points, read as data, and the palm seed), batched and differentiated as
-    ``_native_keypoints``. Their arguments: the keypoint kernel's, then the palm points in
+    layout's points, read as data, and the palm seed), with ``_with_rules``' batching and
+    derivatives. Their arguments: the keypoint kernel's, then the palm points in
     the wrist frame ``(n_palm, 3)`` and the slots' offsets (``_marker_layout``)."""
     ints, palm_rows, offset_rows = _native_marker_layout(layout)
     m = layout.n_points
@@ -571,7 +582,7 @@ def _native_markers(layout):
     def kernel(*args):
         _native_kernel.available()  # loaded and registered before a program names it
         y, w, shared_model, thumb_offsets, finger_offsets = args[4], args[5], args[13], args[14], args[15]
-        n, f32, i32 = y.shape[0], jnp.float32, jnp.int32
+        n, f32 = y.shape[0], jnp.float32
         zero = jnp.zeros((1, 3), f32)
         floats = jnp.concatenate([jnp.concatenate([shared_model.astype(f32), zero])[palm_rows].reshape(-1),
                                   jnp.concatenate([thumb_offsets.reshape(-1, 3).astype(f32),
@@ -579,20 +590,12 @@ def _native_markers(layout):
                                   .reshape(-1)])
         y = jnp.concatenate([y, jnp.full((n, pad, 3), jnp.nan, f32)], 1)
         w = jnp.concatenate([w, jnp.zeros((n, pad), f32)], 1)
-        out = (jax.ShapeDtypeStruct((n, 24), f32), jax.ShapeDtypeStruct((n, 4, 4), f32),
-               jax.ShapeDtypeStruct((n, _native_kernel.MAX_MARKERS), f32), jax.ShapeDtypeStruct((n,), i32),
-               jax.ShapeDtypeStruct((n,), i32), jax.ShapeDtypeStruct((n,), f32))
+        out = _point_outputs(n, _native_kernel.MAX_MARKERS)
         res = jax.ffi.ffi_call(_native_kernel.MARKERS_TARGET, out)(*args[:4], y, w, *args[6:13], jnp.asarray(ints),
                                                                     floats)
         return res[:2] + (res[2][:, :m],) + res[3:]
 
-    solve = jax.custom_jvp(_native_kernel.batched_kernel(kernel, fallback, per_row=slice(4, 9)))
-
-    @solve.defjvp
-    def _solve_jvp(primals, tangents):
-        return jax.jvp(fallback, primals, tangents)
-
-    return solve, fallback
+    return _with_rules(kernel, fallback), fallback
 
 
 def _native_marker_layout(layout):
