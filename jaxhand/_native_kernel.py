@@ -40,6 +40,9 @@ _SYMBOL = "JaxhandFingertipPosesF32"
 # the same with the angles checked (a second result): the eager public calls' value checks
 CHECKED_TARGET = "jaxhand_fingertip_poses_checked_f32"
 _CHECKED_FK_SYMBOL = "JaxhandFingertipPosesCheckedF32"
+# fingertip distances between two postures (fingertip_error, reconstruct)
+TIP_ERRORS_TARGET = "jaxhand_tip_errors_f32"
+_TIP_ERRORS_SYMBOL = "JaxhandTipErrorsF32"
 ANALYTIC_TARGET = "jaxhand_analytic_ik_f32"
 _ANALYTIC_SYMBOL = "JaxhandAnalyticIKF32"
 _ANALYTIC_CHECKED_SYMBOL = "JaxhandAnalyticIK"
@@ -114,13 +117,14 @@ def _load(library: Path) -> NativeKernelStatus:
         variant_of = getattr(lib, _VARIANT_SYMBOL)
         variant_of.restype = ctypes.c_char_p
         variant = variant_of().decode()
-        missing = [name for name in (_SYMBOL, _CHECKED_FK_SYMBOL, _ANALYTIC_SYMBOL, _LM_SYMBOL, _SEED_POSITIONS_SYMBOL,
+        missing = [name for name in (_SYMBOL, _CHECKED_FK_SYMBOL, _TIP_ERRORS_SYMBOL, _ANALYTIC_SYMBOL, _LM_SYMBOL, _SEED_POSITIONS_SYMBOL,
                                      _KEYPOINTS_SYMBOL, _MARKERS_SYMBOL, _CHECKED_SYMBOL, _ANALYTIC_CHECKED_SYMBOL)
                    if not hasattr(lib, name)]
         if missing:  # e.g. an editable install whose source moved on since it was built
             return NativeKernelStatus(False, f"the library predates this jaxhand (it lacks {', '.join(missing)}): "
                                              "reinstall jaxhand to rebuild it")
         handlers = {TARGET: getattr(lib, _SYMBOL), CHECKED_TARGET: getattr(lib, _CHECKED_FK_SYMBOL),
+                    TIP_ERRORS_TARGET: getattr(lib, _TIP_ERRORS_SYMBOL),
                     ANALYTIC_TARGET: getattr(lib, _ANALYTIC_SYMBOL),
                     LM_TARGET: getattr(lib, _LM_SYMBOL),
                     SEED_POSITIONS_TARGET: getattr(lib, _SEED_POSITIONS_SYMBOL),

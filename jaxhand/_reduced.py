@@ -19,7 +19,7 @@ from jaxtyping import Array, ArrayLike, Float, Real
 from ._bucket import call_bucketed
 from ._compile import jit
 from ._couplings import NINE_DOF_NAMES, SIX_DOF_NAMES, SIX_DOF_RELATIONS, CouplingTable, coupling_table
-from ._error import FingertipError, _error_assemble, _error_columns
+from ._error import FingertipError, _error_assemble, _error_columns, native_errors
 from ._geometry import HandGeometry, check_geometry
 from ._limits import JointLimits, joint_limits
 from ._names import JOINT_NAMES, N_JOINTS, joint_index
@@ -349,10 +349,10 @@ def _reconstruct_step(thumb_lengths, finger_lengths, bases, desc, lower, upper, 
         scale = jnp.stack([one if row == "unit" else (A[j, row[0]] if row else zero) for j, row in enumerate(structure)])
         picked = flat[:, desc.indices[src]] if select else z[:, src]
         q_rec = picked * scale[None, :] + off[None, :]
-    mm, pct = _error_columns(thumb_lengths, finger_lengths, bases, [refT[i] for i in range(N_JOINTS)], rec_cols, side)
     tol = 1e-6
     lo, hi = lower.astype(dtype) - tol, upper.astype(dtype) + tol
     within = functools.reduce(jnp.logical_and, [(c >= lo[j]) & (c <= hi[j]) for j, c in enumerate(rec_cols)])
+    native = native_errors(dtype)
     if structure is not None:
         # The dense product's zero entries meet a missing (NaN) or, checks off, infinite
         # independent value as 0 * nan = nan: every other joint of the frame is NaN there,
@@ -362,8 +362,14 @@ def _reconstruct_step(thumb_lengths, finger_lengths, bases, desc, lower, upper, 
         own_bad = ~jnp.isfinite(picked) & np.asarray([row != () for row in structure])[None, :]
         nan = jnp.asarray(jnp.nan, dtype)
         q_rec = jnp.where(n_bad[:, None] - own_bad.astype(jnp.int32) > 0, nan, q_rec)
-        mm, pct = (tuple(jnp.where(n_bad > 0, nan, x) for x in xs) for xs in (mm, pct))
         within = within & (n_bad == 0)
+    # the native kernel reads the rows (q_rec masked: its fingers are NaN where the map's
+    # are); the XLA chain the columns, the errors masked after it (else XLA recomputes
+    # the mask, through a transpose of q, in each of the ten outputs' loops)
+    mm, pct = _error_columns(thumb_lengths, finger_lengths, bases, [refT[i] for i in range(N_JOINTS)], rec_cols,
+                             side, rows=(flat, q_rec) if native else None)
+    if structure is not None and not native:
+        mm, pct = (tuple(jnp.where(n_bad > 0, nan, x) for x in xs) for xs in (mm, pct))
     # the input's finiteness from the chain's columns: fused with it, not a second pass over q
     valid = functools.reduce(jnp.logical_and, [jnp.isfinite(refT[i]) for i in range(N_JOINTS)])
     abs_max = largest_abs_angle([refT[i] for i in range(N_JOINTS)])  # the input checks' figure, the same pass
@@ -389,7 +395,7 @@ def reconstruct(geometry: HandGeometry, description: ReducedDescription | str, q
     ``"lstsq"`` uses the least-squares projection. Returns the reconstruction, its
     fingertip error against ``q`` and whether each reconstructed posture is within
     ``limits`` (active Table III ranges by default): out-of-range results are reported,
-    not clipped.
+    not clipped. float32 on CPU: the errors are the native kernel's (``fingertip_error``).
     """
     check_geometry(geometry)
     if isinstance(description, str):

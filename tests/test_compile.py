@@ -66,6 +66,7 @@ def test_a_stream_of_200_batch_sizes_compiles_one_program_per_bucket():
     rng = np.random.default_rng(16)
     g = jaxhand.HandGeometry.from_hand_size(0.19, 0.087)
     lim = jaxhand.joint_limits()
+    g32 = g.astype(np.float32)
     desc = jaxhand.reduced_description("circular-9")
     markers = jaxhand.MarkerSet(["a", "b"], ["palm", "index_L6"], np.array([[0.03, 0.0, -0.01], [0.0, -0.008, 0.0]]))
     sizes = np.unique(np.exp(rng.uniform(0.0, np.log(8192), 200)).astype(int))
@@ -75,6 +76,9 @@ def test_a_stream_of_200_batch_sizes_compiles_one_program_per_bucket():
         "keypoints": (lambda q: jaxhand.keypoints(g, q), 1, (21, 3)),
         "marker_positions": (lambda q: jaxhand.marker_positions(g, q, markers), 1, (2, 3)),
         "reconstruct": (lambda q: jaxhand.reconstruct(g, desc, q).q, 2, (24,)),
+        # float32 (the native kernel: each of float64's chains takes a second to compile)
+        "fingertip_error": (lambda q: jaxhand.fingertip_error(g32, *(x.astype(np.float32) for x in (q, q[::-1]))).mm,
+                            2, (5,)),
     }
     for name, (fun, per_bucket, tail) in entries.items():
         fun(rng.uniform(lim.lower, lim.upper, (3, 24)))  # the one-off programs of a first call

@@ -478,6 +478,46 @@ void positions_range(const float* q, float* out, int64_t begin, int64_t end, con
   if constexpr (check) report(marks, bad);
 }
 
+// kL hands' fingertip distances between two postures a and b (kL x 24 each), millimetres
+// (kL x 5, row-major): fingertip_error's, from positions_block's positions. A NaN or
+// infinite angle gives its finger NaN, as the XLA chain's sine does.
+void tip_errors_block(const float* __restrict a, const float* __restrict b, float* __restrict out, const Geometry& g) {
+  V pa[5][3];
+  {
+    V s[kJ], c[kJ];
+    load_sincos(a, s, c);
+    for (int f = 0; f < 5; ++f) {
+      V E[12];
+      finger_pose(f, s, c, g, E);
+      for (int r = 0; r < 3; ++r) pa[f][r] = E[r * 4 + 3];
+    }
+  }
+  V s[kJ], c[kJ];
+  load_sincos(b, s, c);
+  V mm[5];
+  for (int f = 0; f < 5; ++f) {
+    V E[12];
+    finger_pose(f, s, c, g, E);
+    const V dx = pa[f][0] - E[3], dy = pa[f][1] - E[7], dz = pa[f][2] - E[11];
+    mm[f] = vsqrt(dx * dx + dy * dy + dz * dz) * 1000.0f;
+  }
+  store_lanes<5>(mm, out);
+}
+
+void tip_errors_range(const float* a, const float* b, float* out, int64_t begin, int64_t end, const Geometry& g) {
+  int64_t i = begin;
+  for (; i + kL <= end; i += kL) tip_errors_block(a + i * kJ, b + i * kJ, out + i * 5, g);
+  if (i < end) {
+    alignas(64) float ab[kL * kJ] = {0.0f}, bb[kL * kJ] = {0.0f};
+    alignas(64) float ob[kL * 5];
+    const int64_t m = end - i;
+    std::memcpy(ab, a + i * kJ, sizeof(float) * m * kJ);
+    std::memcpy(bb, b + i * kJ, sizeof(float) * m * kJ);
+    tip_errors_block(ab, bb, ob, g);
+    std::memcpy(out + i * 5, ob, sizeof(float) * m * 5);
+  }
+}
+
 // kL hands: q (kL x 24, row-major) -> out (kL x 80, row-major).
 template <bool check>
 void poses_block(const float* __restrict q, float* __restrict out, const Geometry& g, bool stream, VI* bad,
@@ -1184,6 +1224,12 @@ extern "C" void JAXHAND_CAT(jaxhand_positions_range_, JAXHAND_VARIANT)(const flo
     positions_range<false>(q, out, begin, end, *g, limit, bad);
 }
 
+extern "C" void JAXHAND_CAT(jaxhand_tip_errors_range_, JAXHAND_VARIANT)(const float* a, const float* b, float* out,
+                                                                        int64_t begin, int64_t end,
+                                                                        const JaxhandGeometry* g) {
+  tip_errors_range(a, b, out, begin, end, *g);
+}
+
 extern "C" void JAXHAND_CAT(jaxhand_analytic_range_, JAXHAND_VARIANT)(const float* tips, const float* prior, float* q,
                                                                       bool* valid, int64_t begin, int64_t end,
                                                                       const JaxhandGeometry* g) {
@@ -1231,6 +1277,7 @@ namespace ffi = xla::ffi;
 using RangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int, float, int32_t*);
 using AnalyticRangeFn = void (*)(const float*, const float*, float*, bool*, int64_t, int64_t, const JaxhandGeometry*);
 using PositionsRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, float, int32_t*);
+using TipErrorsRangeFn = void (*)(const float*, const float*, float*, int64_t, int64_t, const JaxhandGeometry*);
 using LMRangeFn = void (*)(const float*, const float*, const float*, const float*, const float*, float*, int32_t*,
                           bool*, float*, int64_t, int64_t, const JaxhandGeometry*, const JaxhandLMSettings*);
 using SeedRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*,
@@ -1247,6 +1294,8 @@ using MarkersRangeFn = void (*)(const float*, const float*, const float*, const 
                                   int32_t*);                                                                 \
   void jaxhand_positions_range_##name(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, float, \
                                       int32_t*);                                                             \
+  void jaxhand_tip_errors_range_##name(const float*, const float*, float*, int64_t, int64_t,               \
+                                       const JaxhandGeometry*);                                              \
   void jaxhand_analytic_range_##name(const float*, const float*, float*, bool*, int64_t, int64_t,            \
                                      const JaxhandGeometry*);                                                \
   void jaxhand_lm_range_##name(const float*, const float*, const float*, const float*, const float*, float*,       \
@@ -1274,6 +1323,7 @@ namespace {
 struct Variant {
   RangeFn range;
   PositionsRangeFn positions;
+  TipErrorsRangeFn tip_errors;
   AnalyticRangeFn analytic;
   LMRangeFn lm;
   SeedRangeFn seed;
@@ -1283,7 +1333,8 @@ struct Variant {
 };
 
 #define JAXHAND_VARIANT_ENTRY(name) \
-  {jaxhand_poses_range_##name, jaxhand_positions_range_##name, jaxhand_analytic_range_##name, \
+  {jaxhand_poses_range_##name, jaxhand_positions_range_##name, jaxhand_tip_errors_range_##name, \
+   jaxhand_analytic_range_##name,                                                                  \
    jaxhand_lm_range_##name, jaxhand_seed_range_##name, jaxhand_keypoints_range_##name,      \
    jaxhand_markers_range_##name, #name}
 
@@ -1440,6 +1491,23 @@ ffi::Error FingertipPosesCheckedF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> 
                                     ffi::ResultBuffer<ffi::F32> out, ffi::ResultBuffer<ffi::S32> bad) {
   if (bad->element_count() != 1) return ffi::Error::InvalidArgument("jaxhand fingertip poses: the flag is a scalar");
   return fingertip_poses(pool, thumb, fingers, bases, q, left, positions, out, limit, bad->typed_data());
+}
+
+// Fingertip errors: q_ref, q_rec (..., 24) -> each finger's fingertip distance (..., 5), mm.
+ffi::Error TipErrorsF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<ffi::F32> fingers,
+                        ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> ref, ffi::Buffer<ffi::F32> rec,
+                        int32_t left, ffi::ResultBuffer<ffi::F32> mm) {
+  Geometry g;
+  if (!read_geometry(thumb, fingers, bases, left != 0, g))
+    return ffi::Error::InvalidArgument("jaxhand fingertip errors: geometry must be (3,), (4, 4), (5, 4, 4)");
+  const int64_t n = ref.element_count() / kJ;
+  if (ref.element_count() != n * kJ || rec.element_count() != n * kJ || mm->element_count() != n * 5)
+    return ffi::Error::InvalidArgument("jaxhand fingertip errors: shapes must be (n, 24), (n, 24) -> (n, 5)");
+  const float* a = ref.typed_data();
+  const float* b = rec.typed_data();
+  float* op = mm->typed_data();
+  run_parallel(pool, n, [a, b, op, g](int64_t begin, int64_t end) { variant().tip_errors(a, b, op, begin, end, &g); });
+  return ffi::Error::Success();
 }
 
 // Closed-form IK: geometry, the side's sign ((), -1 for a left hand), tip poses
@@ -1727,6 +1795,13 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandFingertipPosesCheckedF32, FingertipPosesChe
                                   .Attr<float>("limit")
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::S32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandTipErrorsF32, TipErrorsF32,
+                              bind_with_geometry()
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // q_ref
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // q_rec
+                                  .Attr<int32_t>("left")
+                                  .Ret<ffi::Buffer<ffi::F32>>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandAnalyticIKF32, AnalyticIKF32,
                               bind_with_geometry()
