@@ -138,7 +138,7 @@ def fingertip_error(geometry: HandGeometry, q_ref: Real[ArrayLike, "*batch 24"],
 
     float32 on CPU runs the native kernel (``native_kernel_status``: both postures'
     fingertips in SIMD lanes, only the distances written; the XLA chain's values to
-    float32 rounding, its derivatives). A NaN angle gives its finger's errors NaN.
+    float32 rounding, its derivatives).
     """
     check_geometry(geometry)
     # NumPy stays NumPy up to the compiled call (each eager JAX operation of a new shape

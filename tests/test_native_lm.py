@@ -237,6 +237,8 @@ qm = np.clip(np.asarray(jaxhand.resting_prior(lim)) + rng.normal(0, 0.1, (61, 24
 m = np.asarray(jaxhand.marker_positions(g, qm, ms)) + rng.normal(0, 2e-4, (61, 9, 3))
 k = jaxhand.solve_markers(g, m.astype(np.float32), ms)
 out["markers"] = [float(np.mean(np.asarray(k.result) == 0)), float(np.nanmedian(k.residual_mm))]
+e32 = jaxhand.fingertip_error(g.astype(np.float32), q.astype(np.float32), qm.astype(np.float32)).mm
+out["error_err"] = float(np.abs(np.asarray(e32, float) - np.asarray(jaxhand.fingertip_error(g, q, qm).mm)).max())
 print(json.dumps(out))
 """
 
@@ -250,7 +252,7 @@ def test_the_generic_variant_solves_as_the_widest():
     widest, _ = _run_python(_VARIANT_PROBE)
     assert generic["variant"] == "generic"
     for r in (generic, widest):
-        assert r["fk_err"] < 2e-6 and r["analytic_err"] < 1e-3, r
+        assert r["fk_err"] < 2e-6 and r["analytic_err"] < 1e-3 and r["error_err"] < 5e-4, r
         for mode in ("positions", "poses"):
             assert r[mode][0] and r[mode][1] < 0.1, r
         assert r["keypoints"][0] > 0.9 and r["keypoints"][1] < 0.1, r
