@@ -131,7 +131,7 @@ def _solve_ik(geometry, targets, start_given, *, mask, weights, q0, prior, prior
     through one compiled program. ``native`` False: the XLA steps even where the native
     kernel would run them (``RealTimeHand(native=False)``)."""
     check_geometry(geometry)
-    targets = as_float_array(targets, "targets")
+    targets = as_float_array(targets, "targets", host=True)  # NumPy stays NumPy (jnp.asarray compiles per shape)
     if targets.ndim >= 3 and targets.shape[-3:] == (5, 4, 4):
         pose_mode = True
         batch = targets.shape[:-3]

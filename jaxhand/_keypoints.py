@@ -141,7 +141,7 @@ BONES: tuple[tuple[str, str, str], ...] = (
 def bone_lengths(points: Real[ArrayLike, "*batch 21 3"]) -> Float[np.ndarray, "*batch 15"]:
     """``(*, 21, 3)`` keypoints -> ``(*, 15)`` distances along ``BONES`` (same unit; NaN
     where a point is missing). For a model hand these are its link lengths."""
-    points = check_last_axes(np.asarray(points, float), (21, 3), "points", "21 keypoints")
+    points = check_last_axes(np.asarray(points, float), (21, 3), "points", "21 keypoints", host=True)
     a = np.asarray(points)
     i = [KEYPOINT_INDEX[p] for p, _c, _n in BONES]
     j = [KEYPOINT_INDEX[c] for _p, c, _n in BONES]

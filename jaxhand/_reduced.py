@@ -186,17 +186,18 @@ class ReducedDescription:
     # -- maps -----------------------------------------------------------------------
     def expand(self, z: Real[ArrayLike, "*batch k"]) -> Float[Array, "*batch 24"]:
         """``z (*, k)`` radians -> ``q (*, 24)`` radians."""
-        z = as_float_array(z, "z")
+        z = as_float_array(z, "z", host=True)  # NumPy stays NumPy up to the compiled call
         if z.ndim == 0 or z.shape[-1] != self.k:
             raise ValueError(f"z must have shape (..., {self.k}) for {self.name}, got {tuple(z.shape)}")
-        return _expand(self, z)
+        # a stream of batch sizes compiles one program per bucket (call_bucketed)
+        return call_bucketed(lambda x: _expand(self, x), (z,), ((self.k,),), any_traced(z, self.matrix))
 
     def project(self, q: Real[ArrayLike, "*batch 24"], method: Projection = "lstsq") -> Float[Array, "*batch k"]:
         """``q (*, 24)`` -> ``z (*, k)``: least-squares inverse, or ``"select"`` (read the joints)."""
-        q = check_angles(q)
+        q = check_angles(q, host=True)
         if method not in ("lstsq", "select"):
             raise ValueError(f"method must be 'lstsq' or 'select', got {method!r}")
-        return _project(self, q, method)
+        return call_bucketed(lambda x: _project(self, x, method), (q,), ((N_JOINTS,),), any_traced(q, self.matrix))
 
 
 def _expand_affine(desc, z, xp=jnp):
@@ -216,10 +217,11 @@ _expand = jit(_expand_affine, static_argnames="xp")
 _project_lstsq = jit(_project_affine, static_argnames="xp")
 
 
+_select = jit(lambda desc, q: q[..., desc.indices])
+
+
 def _project(desc, q, method):
-    if method == "select":
-        return q[..., desc.indices]
-    return _project_lstsq(desc, q)
+    return _select(desc, q) if method == "select" else _project_lstsq(desc, q)
 
 
 def reduced_description(name) -> ReducedDescription:

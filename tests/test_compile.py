@@ -77,6 +77,9 @@ def test_a_stream_of_200_batch_sizes_compiles_one_program_per_bucket():
         "marker_positions": (lambda q: jaxhand.marker_positions(g, q, markers), 1, (2, 3)),
         "reconstruct": (lambda q: jaxhand.reconstruct(g, desc, q).q, 2, (24,)),
         # float32 (the native kernel: each of float64's chains takes a second to compile)
+        "expand": (lambda q: desc.expand(q[:, :9]), 1, (24,)),
+        "project": (lambda q: desc.project(q), 1, (9,)),
+        "project, select": (lambda q: desc.project(q, "select"), 1, (9,)),
         "fingertip_error": (lambda q: jaxhand.fingertip_error(g32, *(x.astype(np.float32) for x in (q, q[::-1]))).mm,
                             2, (5,)),
     }
@@ -96,5 +99,12 @@ def test_a_stream_of_200_batch_sizes_compiles_one_program_per_bucket():
         for p in poses:
             assert jaxhand.analytic_ik(g, p).q.shape == (len(p), 24)
     assert counted.count <= 2 * len({jaxhand.bucket_size(n) for n in sizes})
+    # and solve_ik (float32: the native kernel's program, quick to compile), whose targets
+    # had been made JAX arrays eagerly, a small program per shape
+    tips = [np.asarray(p[..., :3, 3], np.float32) for p in poses]
+    with COMPILES as counted:
+        for t in tips:
+            assert jaxhand.solve_ik(g32, t).q.shape == (len(t), 24)
+    assert counted.count <= len({jaxhand.bucket_size(n) for n in sizes})
     q = rng.uniform(lim.lower, lim.upper, (2, 3, 24))
     np.testing.assert_allclose(jaxhand.fingertip_positions(g, q), jaxhand.fingertip_poses(g, q)[..., :3, 3], atol=1e-15)
