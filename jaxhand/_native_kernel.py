@@ -1,9 +1,9 @@
-"""The native float32 kernels (fingertip poses, closed-form IK, ``solve_ik``'s
-LM, the keypoint solver): built when jaxhand is installed, loaded and registered with
-XLA at the first float32 ``fingertip_poses``, ``analytic_ik``, ``solve_ik`` or
-``solve_keypoints`` on a CPU backend.
+"""The native float32 kernels (fingertip poses, fingertip errors, closed-form IK,
+``solve_ik``'s LM, the keypoint and marker solvers): built when jaxhand is installed,
+loaded and registered with XLA at the first float32 call that uses one on a CPU backend.
 
-``jaxhand/_native/fingertip_poses.cc`` is the closed form of ``_fk.py``, that of
+``jaxhand/_native/fingertip_poses.cc`` is the closed form of ``_fk.py`` (and the
+fingertip distances of ``_error.py`` from it), that of
 ``_ik_analytic.py``, ``solve_ik``'s seed for positions (``_ik_seed.py``) and its
 block-Jacobi LM steps (``_lm.py`` on ``_ik_problems.py``'s problem), and
 ``solve_keypoints`` whole (``_native/solve_keypoints.inc``: ``_ik_points.py``'s seed,
