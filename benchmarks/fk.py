@@ -8,9 +8,9 @@ the first run included. float32 uses the native kernel when it is available (the
 line says); the "xla path" column times the XLA closed form alone in the same run, the
 "out=" column the public call writing into a reused buffer (each answer given back as
 the next call's ``out``: memory already touched instead of fresh pages). The last rows
-time ``forward_kinematics`` (all 24 frames, the XLA closed form in both dtypes) beside
-the NumPy chain's 24 frames; their "first s" is the first call of a program this process
-has not compiled (tracing, compiling and the run).
+time ``forward_kinematics`` (all 24 frames: float32 the native kernel where it is in use,
+float64 the XLA closed form) beside the NumPy chain's 24 frames; their "first s" is the
+first call of a program this process has not compiled (tracing, compiling and the run).
 """
 
 from __future__ import annotations
@@ -106,7 +106,8 @@ def main(argv=None):
           f"{'numpy /s':>10s} {'ratio':>6s}")
     for d, n, f, a, b in frames:
         print(f"{d:8s} {n:9d} {f:8.3f} {a:11.3e} {b:10.3e} {a / b:6.1f}")
-        what, peer = "forward_kinematics, all 24 frames (XLA)", "NumPy DH chain, 24 frames"
+        path = "native kernel" if d == "float32" and jaxhand.native_kernel_status().available else "XLA"
+        what, peer = f"forward_kinematics, all 24 frames ({path})", "NumPy DH chain, 24 frames"
         if n == 1:
             figures.append(figure(f"fk.frames.{d}.1", what, 1e6 / a, "us", batch=1, dtype=d, first_s=f, peer=peer,
                                   peer_value=1e6 / b))

@@ -21,7 +21,9 @@ of the XLA closed form (a custom JVP), so gradients do not depend on which ran.
 ``forward_kinematics`` returns every joint frame (plots, exports, the sensor calibration's
 derivatives) from the same factors, composed from the wrist frame outwards
 (``_finger_frames_in_wrist``: one small product per factor instead of the base applied to
-each chain frame); the plain DH product lives in the tests, as their oracle.
+each chain frame); the plain DH product lives in the tests, as their oracle. In float32
+on CPU the native kernel writes them (the solvers' chain frames, ``finger_frames_lanes``,
+through each base: 1.5 KB a hand, which XLA's program wrote at 0.3-0.7 M hands/s).
 """
 
 from __future__ import annotations
@@ -239,20 +241,26 @@ def _poses_closed_form(thumb_lengths, finger_lengths, bases, q, side):
 
 def _native_fk(side, positions):
     """float32 fingertip poses (``positions``: their positions) through the native kernel
-    (``_native_kernel``), for one side.
+    (``_native_kernel``), for one side (``_native_chain``)."""
+    attrs = {"left": np.int32(side == "left"), "positions": np.int32(positions)}
+    return _native_chain(_native_kernel.TARGET, attrs, (5, 3) if positions else (5, 4, 4),
+                         _closed_form_of(side, positions))
+
+
+def _native_chain(target, attrs, tail, closed_form):
+    """The native kernel's FFI ``target`` (attributes ``attrs``) as ``f(thumb_lengths,
+    finger_lengths, bases, q (..., 24)) -> (..., *tail)``, float32, with rules.
 
     Batching: a ``vmap`` over ``q`` alone folds into the kernel's batch; one over the
-    geometry falls back to the XLA closed form. Derivatives: the kernel gives the primal,
-    the XLA closed form the tangents (so gradients are those of the same formulas).
+    geometry falls back to ``closed_form`` (the XLA program of the same arguments).
+    Derivatives: the kernel gives the primal, ``closed_form`` the tangents (so gradients
+    are those of the same formulas).
     """
-    attrs = {"left": np.int32(side == "left"), "positions": np.int32(positions)}
-    closed_form = _closed_form_of(side, positions)
-    tail = (5, 3) if positions else (5, 4, 4)
 
     @jax.custom_batching.custom_vmap
     def call(thumb_lengths, finger_lengths, bases, q):
         out = jax.ShapeDtypeStruct(q.shape[:-1] + tail, q.dtype)
-        return jax.ffi.ffi_call(_native_kernel.TARGET, out)(thumb_lengths, finger_lengths, bases, q, **attrs)
+        return jax.ffi.ffi_call(target, out)(thumb_lengths, finger_lengths, bases, q, **attrs)
 
     @call.def_vmap
     def _call_vmap(axis_size, in_batched, thumb_lengths, finger_lengths, bases, q):
@@ -433,7 +441,21 @@ def _frames_closed_form(thumb_lengths, finger_lengths, bases, q, side):
                            -3)
 
 
-_frames_core = jit(_frames_closed_form, static_argnames=("side",))
+_NATIVE_FRAMES = {side: _native_chain(_native_kernel.FRAMES_TARGET, {"left": np.int32(side == "left")}, (24, 4, 4),
+                                       functools.partial(_frames_closed_form, side=side)) for side in ("right", "left")}
+
+
+def _frames(thumb_lengths, finger_lengths, bases, q, side):
+    """Every joint frame of ``q (..., 24)``: the native kernel for float32 where it is in
+    use (the XLA program's output, 1.5 KB a hand, is written at a tenth of the memory's
+    speed: docs/benchmarks.md), else the XLA closed form."""
+    if q.dtype == jnp.float32 and _native_kernel.available():
+        args = (thumb_lengths.astype(q.dtype), finger_lengths.astype(q.dtype), bases.astype(q.dtype), q)
+        return _native_kernel.on_cpu(_NATIVE_FRAMES[side], functools.partial(_frames_closed_form, side=side), *args)
+    return _frames_closed_form(thumb_lengths, finger_lengths, bases, q, side)
+
+
+_frames_core = jit(_frames, static_argnames=("side",))
 
 
 def forward_kinematics(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) -> Float[Array, "*batch 24 4 4"]:
@@ -469,7 +491,7 @@ def skeleton_points(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) -> 
 
 @functools.partial(jit, static_argnames=("side",))
 def _skeleton_core(thumb_lengths, finger_lengths, bases, q, side):
-    frames = _frames_closed_form(thumb_lengths, finger_lengths, bases, q, side)[..., :3, 3]
+    frames = _frames(thumb_lengths, finger_lengths, bases, q, side)[..., :3, 3]
     bases = jnp.broadcast_to(bases[:, :3, 3].astype(frames.dtype), q.shape[:-1] + (5, 3))
     rows = []
     thumb = jnp.concatenate([bases[..., 0:1, :], frames[..., 0:4, :], frames[..., 3:4, :]], -2)

@@ -47,6 +47,7 @@ constexpr int kJ = 24;          // joint angles per hand
 constexpr int kFirst[5] = {0, 4, 9, 14, 19};  // each finger's first joint (JOINT_NAMES order)
 constexpr int kCount[5] = {4, 5, 5, 5, 5};    // and its joints
 constexpr int kOut = 80;        // 5 fingers x 4 x 4 floats per hand
+constexpr int kFramesOut = 384;  // 24 joint frames x 4 x 4 floats per hand (forward_kinematics)
 constexpr int64_t kChunkBlocks = 64;  // blocks per task handed to a thread
 constexpr int64_t kStreamHands = 16384;  // 5 MB of output and more: non-temporal stores
 
@@ -518,35 +519,42 @@ void tip_errors_range(const float* a, const float* b, float* out, int64_t begin,
   }
 }
 
+// One 4 x 4 frame of kL hands (E row-major, each entry over the lanes; its bottom row
+// set here) -> hand i's 16 floats at out + i * stride.
+__attribute__((always_inline)) inline void store_frame_lanes(V (&E)[16], float* __restrict out, int64_t stride,
+                                                             bool stream) {
+  const V zero = V{} + 0.0f;
+  E[12] = zero; E[13] = zero; E[14] = zero; E[15] = zero + 1.0f;
+#if defined(JAXHAND_REGISTER_TRANSPOSE)
+  transpose16(E);  // E[i]: hand i's frame
+  for (int i = 0; i < kL; ++i) store16(out + i * stride, reinterpret_cast<const float*>(&E[i]), stream);
+#elif defined(JAXHAND_AVX8)
+  __m256 lo[8], hi[8];  // the frame's first and last 8 entries; after the transposes, hand i's
+  for (int e = 0; e < 8; ++e) {
+    lo[e] = (__m256)E[e];
+    hi[e] = (__m256)E[8 + e];
+  }
+  transpose8(lo);
+  transpose8(hi);
+  for (int i = 0; i < 8; ++i) store16_halves(out + i * stride, lo[i], hi[i], stream);
+#else
+  alignas(64) float t[kL][16];  // t[i]: hand i's frame
+  for (int e = 0; e < 16; ++e)
+    for (int i = 0; i < kL; ++i) t[i][e] = E[e][i];
+  for (int i = 0; i < kL; ++i) store16(out + i * stride, t[i], stream);
+#endif
+}
+
 // kL hands: q (kL x 24, row-major) -> out (kL x 80, row-major).
 template <bool check>
 void poses_block(const float* __restrict q, float* __restrict out, const Geometry& g, bool stream, VI* bad,
                  float limit) {
   V s[kJ], c[kJ];
   load_sincos<check>(q, s, c, bad, limit);
-  const V zero = V{} + 0.0f;
   for (int f = 0; f < 5; ++f) {
     V E[16];  // the 4 x 4 pose, row-major, each entry over the block's kL hands
     finger_pose(f, s, c, g, reinterpret_cast<V(&)[12]>(E));
-    E[12] = zero; E[13] = zero; E[14] = zero; E[15] = zero + 1.0f;
-#if defined(JAXHAND_REGISTER_TRANSPOSE)
-    transpose16(E);  // E[i]: hand i's pose
-    for (int i = 0; i < kL; ++i) store16(out + i * kOut + f * 16, reinterpret_cast<const float*>(&E[i]), stream);
-#elif defined(JAXHAND_AVX8)
-    __m256 lo[8], hi[8];  // the pose's first and last 8 entries; after the transposes, hand i's
-    for (int e = 0; e < 8; ++e) {
-      lo[e] = (__m256)E[e];
-      hi[e] = (__m256)E[8 + e];
-    }
-    transpose8(lo);
-    transpose8(hi);
-    for (int i = 0; i < 8; ++i) store16_halves(out + i * kOut + f * 16, lo[i], hi[i], stream);
-#else
-    alignas(64) float t[kL][16];  // t[i]: hand i's pose
-    for (int e = 0; e < 16; ++e)
-      for (int i = 0; i < kL; ++i) t[i][e] = E[e][i];
-    for (int i = 0; i < kL; ++i) store16(out + i * kOut + f * 16, t[i], stream);
-#endif
+    store_frame_lanes(E, out + f * 16, kOut, stream);
   }
 }
 
@@ -1202,6 +1210,54 @@ void seed_range(const float* tgt, float* q, int64_t begin, int64_t end, const Ge
 #include "solve_keypoints.inc"
 #include "solve_markers.inc"
 
+// Every DH frame of finger F in the wrist frame (forward_kinematics: B S T S of each chain
+// frame T, from finger_frames_lanes) for the kL hands of angles a, into out (kL x 384).
+template <int F>
+__attribute__((always_inline)) inline void finger_frames_out(const V (&a)[kJ], const Geometry& g,
+                                                             float* __restrict out, bool stream) {
+  constexpr int n = kCount[F];
+  V x[5];
+  for (int i = 0; i < n; ++i) x[i] = a[kFirst[F] + i];
+  V R[5][3][3], o[5][3];
+  finger_frames_lanes<F>(x, g, R, o);
+  const float(*B)[4] = g.bases[F];
+  for (int k = 0; k < n; ++k) {
+    if (g.left) {  // S R S and S o, S = diag(1, 1, -1)
+      R[k][0][2] = -R[k][0][2]; R[k][1][2] = -R[k][1][2]; R[k][2][0] = -R[k][2][0]; R[k][2][1] = -R[k][2][1];
+      o[k][2] = -o[k][2];
+    }
+    V E[16];
+    for (int r = 0; r < 3; ++r) {
+      for (int j = 0; j < 3; ++j) E[r * 4 + j] = B[r][0] * R[k][0][j] + B[r][1] * R[k][1][j] + B[r][2] * R[k][2][j];
+      E[r * 4 + 3] = B[r][3] + B[r][0] * o[k][0] + B[r][1] * o[k][1] + B[r][2] * o[k][2];
+    }
+    store_frame_lanes(E, out + (kFirst[F] + k) * 16, kFramesOut, stream);
+  }
+}
+
+void frames_block(const float* __restrict q, float* __restrict out, const Geometry& g, bool stream) {
+  V a[kJ];
+  load_lanes<kJ>(q, a);
+  finger_frames_out<0>(a, g, out, stream);
+  finger_frames_out<1>(a, g, out, stream);
+  finger_frames_out<2>(a, g, out, stream);
+  finger_frames_out<3>(a, g, out, stream);
+  finger_frames_out<4>(a, g, out, stream);
+}
+
+void frames_range(const float* q, float* out, int64_t begin, int64_t end, const Geometry& g, bool stream) {
+  int64_t i = begin;
+  for (; i + kL <= end; i += kL) frames_block(q + i * kJ, out + i * kFramesOut, g, stream);
+  if (i < end) {
+    alignas(64) float qb[kL * kJ] = {0.0f};
+    alignas(64) float ob[kL * kFramesOut];
+    const int64_t m = end - i;
+    std::memcpy(qb, q + i * kJ, sizeof(float) * m * kJ);
+    frames_block(qb, ob, g, false);
+    std::memcpy(out + i * kFramesOut, ob, sizeof(float) * m * kFramesOut);
+  }
+}
+
 }  // namespace
 
 // With `bad`, *bad = 1 where an angle of the range is NaN or beyond `limit` (load_sincos),
@@ -1222,6 +1278,11 @@ extern "C" void JAXHAND_CAT(jaxhand_positions_range_, JAXHAND_VARIANT)(const flo
     positions_range<true>(q, out, begin, end, *g, limit, bad);
   else
     positions_range<false>(q, out, begin, end, *g, limit, bad);
+}
+
+extern "C" void JAXHAND_CAT(jaxhand_frames_range_, JAXHAND_VARIANT)(const float* q, float* out, int64_t begin,
+                                                                    int64_t end, const JaxhandGeometry* g, int stream) {
+  frames_range(q, out, begin, end, *g, stream != 0);
 }
 
 extern "C" void JAXHAND_CAT(jaxhand_tip_errors_range_, JAXHAND_VARIANT)(const float* a, const float* b, float* out,
@@ -1278,6 +1339,7 @@ using RangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGe
 using AnalyticRangeFn = void (*)(const float*, const float*, float*, bool*, int64_t, int64_t, const JaxhandGeometry*);
 using PositionsRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, float, int32_t*);
 using TipErrorsRangeFn = void (*)(const float*, const float*, float*, int64_t, int64_t, const JaxhandGeometry*);
+using FramesRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);
 using LMRangeFn = void (*)(const float*, const float*, const float*, const float*, const float*, float*, int32_t*,
                           bool*, float*, int64_t, int64_t, const JaxhandGeometry*, const JaxhandLMSettings*);
 using SeedRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*,
@@ -1296,6 +1358,7 @@ using MarkersRangeFn = void (*)(const float*, const float*, const float*, const 
                                       int32_t*);                                                             \
   void jaxhand_tip_errors_range_##name(const float*, const float*, float*, int64_t, int64_t,               \
                                        const JaxhandGeometry*);                                              \
+  void jaxhand_frames_range_##name(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);  \
   void jaxhand_analytic_range_##name(const float*, const float*, float*, bool*, int64_t, int64_t,            \
                                      const JaxhandGeometry*);                                                \
   void jaxhand_lm_range_##name(const float*, const float*, const float*, const float*, const float*, float*,       \
@@ -1324,6 +1387,7 @@ struct Variant {
   RangeFn range;
   PositionsRangeFn positions;
   TipErrorsRangeFn tip_errors;
+  FramesRangeFn frames;
   AnalyticRangeFn analytic;
   LMRangeFn lm;
   SeedRangeFn seed;
@@ -1334,7 +1398,7 @@ struct Variant {
 
 #define JAXHAND_VARIANT_ENTRY(name) \
   {jaxhand_poses_range_##name, jaxhand_positions_range_##name, jaxhand_tip_errors_range_##name, \
-   jaxhand_analytic_range_##name,                                                                  \
+   jaxhand_frames_range_##name, jaxhand_analytic_range_##name,                                     \
    jaxhand_lm_range_##name, jaxhand_seed_range_##name, jaxhand_keypoints_range_##name,      \
    jaxhand_markers_range_##name, #name}
 
@@ -1491,6 +1555,25 @@ ffi::Error FingertipPosesCheckedF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> 
                                     ffi::ResultBuffer<ffi::F32> out, ffi::ResultBuffer<ffi::S32> bad) {
   if (bad->element_count() != 1) return ffi::Error::InvalidArgument("jaxhand fingertip poses: the flag is a scalar");
   return fingertip_poses(pool, thumb, fingers, bases, q, left, positions, out, limit, bad->typed_data());
+}
+
+// Every joint frame: q (..., 24) -> (..., 24, 4, 4) (forward_kinematics).
+ffi::Error JointFramesF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<ffi::F32> fingers,
+                          ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> q, int32_t left,
+                          ffi::ResultBuffer<ffi::F32> out) {
+  Geometry g;
+  if (!read_geometry(thumb, fingers, bases, left != 0, g))
+    return ffi::Error::InvalidArgument("jaxhand joint frames: geometry must be (3,), (4, 4), (5, 4, 4)");
+  const int64_t n = q.element_count() / kJ;
+  if (q.element_count() != n * kJ || out->element_count() != n * kFramesOut)
+    return ffi::Error::InvalidArgument("jaxhand joint frames: shapes must be (n, 24) -> (n, 24, 4, 4)");
+  const float* qp = q.typed_data();
+  float* op = out->typed_data();
+  advise_huge_pages(op, out->element_count() * static_cast<int64_t>(sizeof(float)));
+  // streamed where the answer is too large for the cache (as the poses': 5 MB and more)
+  const int stream = n * kFramesOut >= kStreamHands * kOut && reinterpret_cast<uintptr_t>(op) % 64 == 0;
+  run_parallel(pool, n, [qp, op, g, stream](int64_t b, int64_t e) { variant().frames(qp, op, b, e, &g, stream); });
+  return ffi::Error::Success();
 }
 
 // Fingertip errors: q_ref, q_rec (..., 24) -> each finger's fingertip distance (..., 5), mm.
@@ -1795,6 +1878,12 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandFingertipPosesCheckedF32, FingertipPosesChe
                                   .Attr<float>("limit")
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::S32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandJointFramesF32, JointFramesF32,
+                              bind_with_geometry()
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // q
+                                  .Attr<int32_t>("left")
+                                  .Ret<ffi::Buffer<ffi::F32>>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandTipErrorsF32, TipErrorsF32,
                               bind_with_geometry()
