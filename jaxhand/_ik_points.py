@@ -71,6 +71,9 @@ from ._markers import (
     _joint_velocities,
     _layout_points,
     _marker_layout,
+    _native_layout_fits,
+    _native_layout_floats,
+    _native_marker_layout,
     _palm_points,
 )
 from ._names import FINGER_SLICES, FINGERS
@@ -583,11 +586,7 @@ def _native_markers(layout):
         _native_kernel.available()  # loaded and registered before a program names it
         y, w, shared_model, thumb_offsets, finger_offsets = args[4], args[5], args[13], args[14], args[15]
         n, f32 = y.shape[0], jnp.float32
-        zero = jnp.zeros((1, 3), f32)
-        floats = jnp.concatenate([jnp.concatenate([shared_model.astype(f32), zero])[palm_rows].reshape(-1),
-                                  jnp.concatenate([thumb_offsets.reshape(-1, 3).astype(f32),
-                                                   finger_offsets.reshape(-1, 3).astype(f32), zero])[offset_rows]
-                                  .reshape(-1)])
+        floats = _native_layout_floats(shared_model, thumb_offsets, finger_offsets, palm_rows, offset_rows)
         y = jnp.concatenate([y, jnp.full((n, pad, 3), jnp.nan, f32)], 1)
         w = jnp.concatenate([w, jnp.zeros((n, pad), f32)], 1)
         out = _point_outputs(n, _native_kernel.MAX_MARKERS)
@@ -598,33 +597,6 @@ def _native_markers(layout):
     return _with_rules(kernel, fallback), fallback
 
 
-def _native_marker_layout(layout):
-    """A marker ``_Layout`` as the kernel reads it (``JaxhandMarkerLayout``): its integers
-    (palm flags per point, each finger's count, its points' indices and DH frames, padded
-    to ``MAX_FINGER_MARKERS``), and the rows of the palm points ``(n_palm + 1, 3)`` and of
-    the slots' offsets (thumb's, then the fingers' flattened, then a zero row) that fill
-    its floats (the palm points per point, the offsets per finger and slot)."""
-    mm, mf = _native_kernel.MAX_MARKERS, _native_kernel.MAX_FINGER_MARKERS
-    palm = np.zeros(mm, np.int32)
-    palm_rows = np.full(mm, len(layout.shared), np.int32)  # the zero row
-    for k, i in enumerate(layout.shared):
-        palm[i], palm_rows[i] = 1, k
-    n_thumb, n_slots = len(layout.thumb), len(layout.frames[1])
-    zero_row = n_thumb + 4 * n_slots
-    count = np.zeros(5, np.int32)
-    index, frame = np.zeros((5, mf), np.int32), np.zeros((5, mf), np.int32)
-    offset_rows = np.full((5, mf), zero_row, np.int32)
-    per_finger = [[(i, j, k) for k, (i, j) in enumerate(zip(layout.thumb, layout.frames[0]))]]
-    per_finger += [[(i, j, n_thumb + f * n_slots + k) for k, (i, j) in enumerate(zip(slots, layout.frames[1]))
-                    if i >= 0] for f, slots in enumerate(layout.fingers)]
-    for f, points in enumerate(per_finger):
-        count[f] = len(points)
-        for k, (i, j, row) in enumerate(points):
-            index[f, k], frame[f, k], offset_rows[f, k] = i, j, row
-    ints = np.concatenate([palm, count, index.ravel(), frame.ravel()])
-    return ints, palm_rows, offset_rows
-
-
 def _native_usable(dtype, layout, offsets) -> bool:
     """Whether ``_solve_jit`` runs the native kernel: float32 keypoints, or float32 markers
     of a set within the marker kernel's sizes."""
@@ -632,9 +604,7 @@ def _native_usable(dtype, layout, offsets) -> bool:
         return False
     if layout is KEYPOINT_LAYOUT:
         return offsets is None
-    slots = [len(layout.thumb)] + [sum(1 for i in slots if i >= 0) for slots in layout.fingers]
-    return (offsets is not None and layout.n_points <= _native_kernel.MAX_MARKERS
-            and max(slots) <= _native_kernel.MAX_FINGER_MARKERS)
+    return offsets is not None and _native_layout_fits(layout)
 
 
 _COMMON_ARGS = """weights: ``(*, M)`` or ``(M,)`` per-point weights >= 0 (a confidence, or a

@@ -26,7 +26,7 @@ from jaxtyping import Array, ArrayLike, Float, Real
 from ._compile import jit
 from ._fk import _per_posture
 from ._geometry import HandGeometry, check_geometry
-from ._markers import _Layout, _layout_points
+from ._markers import _Layout, _layout_points, _points_of_layout
 from ._names import FINGERS
 from ._validate import check_angles, check_last_axes
 from ._typing import KeypointOrder
@@ -117,7 +117,12 @@ def _keypoints_from_angles(thumb_lengths, finger_lengths, bases, q, side):
                           _keypoint_shared_model(bases), None)
 
 
-_keypoints_core = jit(_keypoints_from_angles, static_argnames=("side",))
+@functools.partial(jit, static_argnames=("side",))
+def _keypoints_core(thumb_lengths, finger_lengths, bases, q, side):
+    """``keypoints``' program: ``_keypoints_from_angles`` (the solvers' XLA form), float32
+    on CPU through the native kernel (``_markers._points_of_layout``)."""
+    return _points_of_layout(thumb_lengths, finger_lengths, bases, q, side, KEYPOINT_LAYOUT,
+                             _keypoint_shared_model(bases), None)
 
 
 def keypoints(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"]) -> Float[Array, "*batch 21 3"]:

@@ -10,11 +10,14 @@ are the right hand's mirrored (the same anatomical place).
 
 ``MarkerSet`` names the markers, their segments and their offsets (metres);
 ``marker_positions(g, q, markers)`` gives them in the wrist frame, read off the one
-closed form of the chains (the keypoints are markers with zero offsets at link ends).
+closed form of the chains (the keypoints are markers with zero offsets at link ends); in
+float32 on CPU through the native kernel (``_points_of_layout``), the solvers' programs
+through the XLA form (``_layout_points``).
 """
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -22,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Real
 
+from . import _native_kernel
 from ._bucket import call_bucketed
 from ._compile import jit
 from ._fk import (_finger_effective, _finger_frames, _in_wrist_frame, _mirror_vector, _mirror_z, _thumb_frames,
@@ -234,9 +238,103 @@ def _layout_points(thumb_lengths, finger_lengths, bases, q, side, layout, shared
     return jnp.stack(out, -2)
 
 
+def _native_marker_layout(layout):
+    """A marker ``_Layout`` as the kernel reads it (``JaxhandMarkerLayout``): its integers
+    (palm flags per point, each finger's count, its points' indices and DH frames, padded
+    to ``MAX_FINGER_MARKERS``), and the rows of the palm points ``(n_palm + 1, 3)`` and of
+    the slots' offsets (thumb's, then the fingers' flattened, then a zero row) that fill
+    its floats (the palm points per point, the offsets per finger and slot)."""
+    mm, mf = _native_kernel.MAX_MARKERS, _native_kernel.MAX_FINGER_MARKERS
+    palm = np.zeros(mm, np.int32)
+    palm_rows = np.full(mm, len(layout.shared), np.int32)  # the zero row
+    for k, i in enumerate(layout.shared):
+        palm[i], palm_rows[i] = 1, k
+    n_thumb, n_slots = len(layout.thumb), len(layout.frames[1])
+    zero_row = n_thumb + 4 * n_slots
+    count = np.zeros(5, np.int32)
+    index, frame = np.zeros((5, mf), np.int32), np.zeros((5, mf), np.int32)
+    offset_rows = np.full((5, mf), zero_row, np.int32)
+    per_finger = [[(i, j, k) for k, (i, j) in enumerate(zip(layout.thumb, layout.frames[0]))]]
+    per_finger += [[(i, j, n_thumb + f * n_slots + k) for k, (i, j) in enumerate(zip(slots, layout.frames[1]))
+                    if i >= 0] for f, slots in enumerate(layout.fingers)]
+    for f, points in enumerate(per_finger):
+        count[f] = len(points)
+        for k, (i, j, row) in enumerate(points):
+            index[f, k], frame[f, k], offset_rows[f, k] = i, j, row
+    ints = np.concatenate([palm, count, index.ravel(), frame.ravel()])
+    return ints, palm_rows, offset_rows
+
+
+def _native_layout_fits(layout) -> bool:
+    """Whether a layout is within the native kernel's sizes (``MAX_MARKERS`` points,
+    ``MAX_FINGER_MARKERS`` on a finger)."""
+    slots = [len(layout.thumb)] + [sum(1 for i in slots if i >= 0) for slots in layout.fingers]
+    return layout.n_points <= _native_kernel.MAX_MARKERS and max(slots) <= _native_kernel.MAX_FINGER_MARKERS
+
+
+def _native_layout_floats(shared_model, thumb_offsets, finger_offsets, palm_rows, offset_rows):
+    """The floats of a ``JaxhandMarkerLayout`` (``_native_marker_layout``' rows): the palm
+    points per point, then the offsets per finger and slot, float32."""
+    f32 = jnp.float32
+    zero = jnp.zeros((1, 3), f32)
+    return jnp.concatenate([jnp.concatenate([shared_model.astype(f32), zero])[palm_rows].reshape(-1),
+                            jnp.concatenate([thumb_offsets.reshape(-1, 3).astype(f32),
+                                             finger_offsets.reshape(-1, 3).astype(f32), zero])[offset_rows]
+                            .reshape(-1)])
+
+
+@functools.lru_cache(maxsize=64)
+def _native_points(layout, side, with_offsets: bool):
+    """``_layout_points`` of one layout and side in float32 through the native kernel
+    (``layout_points_block``: the marker solver's ``finger_markers`` on SIMD lanes), as
+    ``f(thumb_lengths, finger_lengths, bases, q, shared_model, thumb_offsets,
+    finger_offsets)`` (without offsets, the keypoints: zeros in their place), and that XLA
+    program (``fallback``). A ``vmap`` over ``q`` alone folds into the kernel's batch;
+    derivatives and other batching are the XLA program's."""
+    ints, palm_rows, offset_rows = _native_marker_layout(layout)
+    m = layout.n_points
+
+    def fallback(thumb_lengths, finger_lengths, bases, q, shared_model, thumb_offsets, finger_offsets):
+        offsets = (thumb_offsets, finger_offsets) if with_offsets else None
+        return _layout_points(thumb_lengths, finger_lengths, bases, q, side, layout, shared_model, offsets)
+
+    def kernel(thumb_lengths, finger_lengths, bases, q, shared_model, thumb_offsets, finger_offsets):
+        _native_kernel.available()  # loaded and registered before a program names it
+        floats = _native_layout_floats(shared_model, thumb_offsets, finger_offsets, palm_rows, offset_rows)
+        out = jax.ShapeDtypeStruct(q.shape[:-1] + (m, 3), jnp.float32)
+        return jax.ffi.ffi_call(_native_kernel.POINTS_TARGET, out)(
+            thumb_lengths, finger_lengths, bases, q, jnp.asarray(ints), floats, left=np.int32(side == "left"))
+
+    call = jax.custom_jvp(_native_kernel.batched_kernel(kernel, fallback, per_row=slice(3, 4)))
+
+    @call.defjvp
+    def _points_jvp(primals, tangents):
+        return call(*primals), jax.jvp(fallback, primals, tangents)[1]
+
+    return call, fallback
+
+
+def _points_of_layout(thumb_lengths, finger_lengths, bases, q, side, layout, shared_model, offsets):
+    """``_layout_points`` for the public functions (``keypoints``, ``marker_positions``):
+    float32 on CPU through the native kernel where the layout fits it (``_native_points``),
+    else the XLA program."""
+    if q.dtype != jnp.float32 or not _native_kernel.available() or not _native_layout_fits(layout):
+        return _layout_points(thumb_lengths, finger_lengths, bases, q, side, layout, shared_model, offsets)
+    f32 = jnp.float32
+    if offsets is None:  # the keypoints: the frames' origins
+        offsets = (jnp.zeros((len(layout.thumb), 3), f32), jnp.zeros((4, len(layout.frames[1]), 3), f32))
+        with_offsets = False
+    else:
+        with_offsets = True
+    args = (thumb_lengths.astype(f32), finger_lengths.astype(f32), bases.astype(f32), q, shared_model.astype(f32),
+            offsets[0].astype(f32), offsets[1].astype(f32))
+    return _native_kernel.on_cpu(*_native_points(layout, side, with_offsets), *args)
+
+
 def _marker_positions_from_angles(thumb_lengths, finger_lengths, bases, offsets, q, side, segments):
     layout, palm, slot_offsets = _marker_layout(segments, offsets)
-    return _layout_points(thumb_lengths, finger_lengths, bases, q, side, layout, _palm_points(palm, side), slot_offsets)
+    return _points_of_layout(thumb_lengths, finger_lengths, bases, q, side, layout, _palm_points(palm, side),
+                             slot_offsets)
 
 
 _marker_positions_core = jit(_marker_positions_from_angles, static_argnames=("side", "segments"))

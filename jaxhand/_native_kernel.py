@@ -1,9 +1,11 @@
-"""The native float32 kernels (fingertip poses, joint frames, fingertip errors, closed-form IK,
-``solve_ik``'s LM, the keypoint and marker solvers): built when jaxhand is installed,
-loaded and registered with XLA at the first float32 call that uses one on a CPU backend.
+"""The native float32 kernels (fingertip poses, joint frames, keypoints and markers,
+fingertip errors, closed-form IK, ``solve_ik``'s LM, the keypoint and marker solvers):
+built when jaxhand is installed, loaded and registered with XLA at the first float32 call
+that uses one on a CPU backend.
 
 ``jaxhand/_native/fingertip_poses.cc`` is the closed form of ``_fk.py`` (fingertip poses,
-every joint frame, and the fingertip distances of ``_error.py``), that of
+every joint frame, the points of ``_markers._layout_points``, the fingertip distances of
+``_error.py``), that of
 ``_ik_analytic.py``, ``solve_ik``'s seed for positions (``_ik_seed.py``) and its
 block-Jacobi LM steps (``_lm.py`` on ``_ik_problems.py``'s problem), and
 ``solve_keypoints`` whole (``_native/solve_keypoints.inc``: ``_ik_points.py``'s seed,
@@ -43,6 +45,9 @@ _CHECKED_FK_SYMBOL = "JaxhandFingertipPosesCheckedF32"
 # every joint frame (forward_kinematics, skeleton_points)
 FRAMES_TARGET = "jaxhand_joint_frames_f32"
 _FRAMES_SYMBOL = "JaxhandJointFramesF32"
+# a layout's points (keypoints, marker_positions)
+POINTS_TARGET = "jaxhand_layout_points_f32"
+_POINTS_SYMBOL = "JaxhandLayoutPointsF32"
 # fingertip distances between two postures (fingertip_error, reconstruct)
 TIP_ERRORS_TARGET = "jaxhand_tip_errors_f32"
 _TIP_ERRORS_SYMBOL = "JaxhandTipErrorsF32"
@@ -120,14 +125,15 @@ def _load(library: Path) -> NativeKernelStatus:
         variant_of = getattr(lib, _VARIANT_SYMBOL)
         variant_of.restype = ctypes.c_char_p
         variant = variant_of().decode()
-        missing = [name for name in (_SYMBOL, _CHECKED_FK_SYMBOL, _FRAMES_SYMBOL, _TIP_ERRORS_SYMBOL, _ANALYTIC_SYMBOL, _LM_SYMBOL, _SEED_POSITIONS_SYMBOL,
+        missing = [name for name in (_SYMBOL, _CHECKED_FK_SYMBOL, _FRAMES_SYMBOL, _POINTS_SYMBOL, _TIP_ERRORS_SYMBOL, _ANALYTIC_SYMBOL, _LM_SYMBOL, _SEED_POSITIONS_SYMBOL,
                                      _KEYPOINTS_SYMBOL, _MARKERS_SYMBOL, _CHECKED_SYMBOL, _ANALYTIC_CHECKED_SYMBOL)
                    if not hasattr(lib, name)]
         if missing:  # e.g. an editable install whose source moved on since it was built
             return NativeKernelStatus(False, f"the library predates this jaxhand (it lacks {', '.join(missing)}): "
                                              "reinstall jaxhand to rebuild it")
         handlers = {TARGET: getattr(lib, _SYMBOL), CHECKED_TARGET: getattr(lib, _CHECKED_FK_SYMBOL),
-                    FRAMES_TARGET: getattr(lib, _FRAMES_SYMBOL), TIP_ERRORS_TARGET: getattr(lib, _TIP_ERRORS_SYMBOL),
+                    FRAMES_TARGET: getattr(lib, _FRAMES_SYMBOL), POINTS_TARGET: getattr(lib, _POINTS_SYMBOL),
+                    TIP_ERRORS_TARGET: getattr(lib, _TIP_ERRORS_SYMBOL),
                     ANALYTIC_TARGET: getattr(lib, _ANALYTIC_SYMBOL),
                     LM_TARGET: getattr(lib, _LM_SYMBOL),
                     SEED_POSITIONS_TARGET: getattr(lib, _SEED_POSITIONS_SYMBOL),
@@ -153,8 +159,9 @@ def native_kernel_status() -> NativeKernelStatus:
             _status = _load(library_path())
             quiet = _status.reason.startswith(("turned off", "the default backend"))
             if not _status.available and not quiet:
-                warnings.warn(f"jaxhand: float32 fingertip poses use the XLA path (slower; analytic_ik, solve_ik and the "
-                              f"keypoint and marker solvers too): {_status.reason}",
+                warnings.warn(f"jaxhand: float32 fingertip poses use the XLA path (slower; the joint frames, keypoints, "
+                              f"fingertip errors, analytic_ik, solve_ik and the keypoint and marker solvers too): "
+                              f"{_status.reason}",
                               RuntimeWarning, stacklevel=2)
         return _status
 

@@ -225,6 +225,8 @@ fk = np.asarray(jaxhand.fingertip_poses(g.astype(np.float32), q.astype(np.float3
 out = {"variant": jaxhand.native_kernel_status().variant, "fk_err": float(np.abs(fk - poses).max())}
 frames = np.asarray(jaxhand.forward_kinematics(g.astype(np.float32), q.astype(np.float32)), float)
 out["frames_err"] = float(np.abs(frames - np.asarray(jaxhand.forward_kinematics(g, q))).max())
+kp32 = np.asarray(jaxhand.keypoints(g.astype(np.float32), q.astype(np.float32)), float)
+out["points_err"] = float(np.abs(kp32 - np.asarray(jaxhand.keypoints(g, q))).max())
 a = jaxhand.analytic_ik(g, poses)
 out["analytic_err"] = float(np.nanmax(np.abs(np.asarray(jaxhand.fingertip_poses(g, np.asarray(a.q, float))) - poses)))
 for mode, t in (("positions", poses[..., :3, 3]), ("poses", poses)):
@@ -254,7 +256,8 @@ def test_the_generic_variant_solves_as_the_widest():
     widest, _ = _run_python(_VARIANT_PROBE)
     assert generic["variant"] == "generic"
     for r in (generic, widest):
-        assert r["fk_err"] < 2e-6 and r["frames_err"] < 2e-6 and r["analytic_err"] < 1e-3 and r["error_err"] < 5e-4, r
+        assert r["fk_err"] < 2e-6 and r["frames_err"] < 2e-6 and r["points_err"] < 2e-6, r
+        assert r["analytic_err"] < 1e-3 and r["error_err"] < 5e-4, r
         for mode in ("positions", "poses"):
             assert r[mode][0] and r[mode][1] < 0.1, r
         assert r["keypoints"][0] > 0.9 and r["keypoints"][1] < 0.1, r

@@ -1245,6 +1245,52 @@ void frames_block(const float* __restrict q, float* __restrict out, const Geomet
   finger_frames_out<4>(a, g, out, stream);
 }
 
+// Finger F's points of a layout (finger_markers, no velocities) into pts, by point index.
+template <int F>
+__attribute__((always_inline)) inline void layout_finger(const V (&a)[kJ], const Geometry& g, const MarkerLayout& lay,
+                                                         V (&pts)[kMaxMarkers][3]) {
+  V x[5], P[kMaxFingerMarkers][3], dP[kMaxFingerMarkers][5][3];
+  for (int i = 0; i < kCount[F]; ++i) x[i] = a[kFirst[F] + i];
+  finger_markers<F, false>(x, g, lay, P, dP);
+  for (int i = 0; i < lay.count[F]; ++i)
+    for (int c = 0; c < 3; ++c) pts[lay.index[F][i]][c] = P[i][c];
+}
+
+// A layout's m points (keypoints, marker_positions: _markers._layout_points) of kL hands:
+// out (kL x m x 3, row-major; a point the layout does not name is zero).
+void layout_points_block(const float* __restrict q, float* __restrict out, const Geometry& g,
+                         const MarkerLayout& lay, int m) {
+  V a[kJ];
+  load_lanes<kJ>(q, a);
+  const V zero = V{} + 0.0f;
+  V pts[kMaxMarkers][3];
+  for (int i = 0; i < kMaxMarkers; ++i)
+    for (int c = 0; c < 3; ++c) pts[i][c] = lay.palm[i] ? zero + lay.palm_model[i][c] : zero;
+  layout_finger<0>(a, g, lay, pts);
+  layout_finger<1>(a, g, lay, pts);
+  layout_finger<2>(a, g, lay, pts);
+  layout_finger<3>(a, g, lay, pts);
+  layout_finger<4>(a, g, lay, pts);
+  alignas(64) float rows[kL * 3 * kMaxMarkers];  // every slot, then each hand's first m points
+  store_lanes<3 * kMaxMarkers>(reinterpret_cast<const V(&)[3 * kMaxMarkers]>(pts), rows);
+  for (int i = 0; i < kL; ++i) std::memcpy(out + i * 3 * m, rows + i * 3 * kMaxMarkers, sizeof(float) * 3 * m);
+}
+
+void layout_points_range(const float* q, float* out, int64_t begin, int64_t end, const Geometry& g,
+                         const MarkerLayout& lay, int m) {
+  const int w = 3 * m;
+  int64_t i = begin;
+  for (; i + kL <= end; i += kL) layout_points_block(q + i * kJ, out + i * w, g, lay, m);
+  if (i < end) {
+    alignas(64) float qb[kL * kJ] = {0.0f};
+    alignas(64) float ob[kL * 3 * kMaxMarkers];
+    const int64_t rest = end - i;
+    std::memcpy(qb, q + i * kJ, sizeof(float) * rest * kJ);
+    layout_points_block(qb, ob, g, lay, m);
+    std::memcpy(out + i * w, ob, sizeof(float) * rest * w);
+  }
+}
+
 void frames_range(const float* q, float* out, int64_t begin, int64_t end, const Geometry& g, bool stream) {
   int64_t i = begin;
   for (; i + kL <= end; i += kL) frames_block(q + i * kJ, out + i * kFramesOut, g, stream);
@@ -1283,6 +1329,12 @@ extern "C" void JAXHAND_CAT(jaxhand_positions_range_, JAXHAND_VARIANT)(const flo
 extern "C" void JAXHAND_CAT(jaxhand_frames_range_, JAXHAND_VARIANT)(const float* q, float* out, int64_t begin,
                                                                     int64_t end, const JaxhandGeometry* g, int stream) {
   frames_range(q, out, begin, end, *g, stream != 0);
+}
+
+extern "C" void JAXHAND_CAT(jaxhand_points_range_, JAXHAND_VARIANT)(const float* q, float* out, int64_t begin,
+                                                                    int64_t end, const JaxhandGeometry* g,
+                                                                    const JaxhandMarkerLayout* layout, int m) {
+  layout_points_range(q, out, begin, end, *g, *layout, m);
 }
 
 extern "C" void JAXHAND_CAT(jaxhand_tip_errors_range_, JAXHAND_VARIANT)(const float* a, const float* b, float* out,
@@ -1340,6 +1392,8 @@ using AnalyticRangeFn = void (*)(const float*, const float*, float*, bool*, int6
 using PositionsRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, float, int32_t*);
 using TipErrorsRangeFn = void (*)(const float*, const float*, float*, int64_t, int64_t, const JaxhandGeometry*);
 using FramesRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);
+using PointsRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*,
+                              const JaxhandMarkerLayout*, int);
 using LMRangeFn = void (*)(const float*, const float*, const float*, const float*, const float*, float*, int32_t*,
                           bool*, float*, int64_t, int64_t, const JaxhandGeometry*, const JaxhandLMSettings*);
 using SeedRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*,
@@ -1359,6 +1413,8 @@ using MarkersRangeFn = void (*)(const float*, const float*, const float*, const 
   void jaxhand_tip_errors_range_##name(const float*, const float*, float*, int64_t, int64_t,               \
                                        const JaxhandGeometry*);                                              \
   void jaxhand_frames_range_##name(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);  \
+  void jaxhand_points_range_##name(const float*, float*, int64_t, int64_t, const JaxhandGeometry*,         \
+                                   const JaxhandMarkerLayout*, int);                                         \
   void jaxhand_analytic_range_##name(const float*, const float*, float*, bool*, int64_t, int64_t,            \
                                      const JaxhandGeometry*);                                                \
   void jaxhand_lm_range_##name(const float*, const float*, const float*, const float*, const float*, float*,       \
@@ -1388,6 +1444,7 @@ struct Variant {
   PositionsRangeFn positions;
   TipErrorsRangeFn tip_errors;
   FramesRangeFn frames;
+  PointsRangeFn points;
   AnalyticRangeFn analytic;
   LMRangeFn lm;
   SeedRangeFn seed;
@@ -1398,7 +1455,7 @@ struct Variant {
 
 #define JAXHAND_VARIANT_ENTRY(name) \
   {jaxhand_poses_range_##name, jaxhand_positions_range_##name, jaxhand_tip_errors_range_##name, \
-   jaxhand_frames_range_##name, jaxhand_analytic_range_##name,                                     \
+   jaxhand_frames_range_##name, jaxhand_points_range_##name, jaxhand_analytic_range_##name,        \
    jaxhand_lm_range_##name, jaxhand_seed_range_##name, jaxhand_keypoints_range_##name,      \
    jaxhand_markers_range_##name, #name}
 
@@ -1773,6 +1830,62 @@ ffi::Error KeypointsF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::
   return ffi::Error::Success();
 }
 
+// A marker layout from its buffers (kMarkerLayoutInts int32: palm flags, counts, indices,
+// frames; kMarkerLayoutFloats float32: palm points, offsets: JaxhandMarkerLayout's fields
+// in order); an error message naming `what`, or empty. A layout the kernels would read
+// out of bounds is refused, never run.
+std::string read_marker_layout(const ffi::Buffer<ffi::S32>& ilayout, const ffi::Buffer<ffi::F32>& flayout,
+                               const char* what, JaxhandMarkerLayout& lay) {
+  const std::string name = std::string("jaxhand ") + what + ": ";
+  if (ilayout.element_count() != kMarkerLayoutInts || flayout.element_count() != kMarkerLayoutFloats)
+    return name + "the layout must be (" + std::to_string(kMarkerLayoutInts) + ",) int32 and (" +
+           std::to_string(kMarkerLayoutFloats) + ",) float32";
+  const int32_t* il = ilayout.typed_data();
+  std::memcpy(lay.palm, il, sizeof(lay.palm));
+  std::memcpy(lay.count, il + kMaxMarkers, sizeof(lay.count));
+  std::memcpy(lay.index, il + kMaxMarkers + 5, sizeof(lay.index));
+  std::memcpy(lay.frame, il + kMaxMarkers + 5 + 5 * kMaxFingerMarkers, sizeof(lay.frame));
+  std::memcpy(lay.palm_model, flayout.typed_data(), sizeof(lay.palm_model));
+  std::memcpy(lay.offset, flayout.typed_data() + 3 * kMaxMarkers, sizeof(lay.offset));
+  for (int f = 0; f < 5; ++f) {
+    if (lay.count[f] < 0 || lay.count[f] > kMaxFingerMarkers) return name + "a finger's marker count is out of range";
+    for (int i = 0; i < lay.count[f]; ++i)
+      if (lay.index[f][i] < 0 || lay.index[f][i] >= kMaxMarkers || lay.frame[f][i] < 0 ||
+          lay.frame[f][i] >= kCount[f])
+        return name + "a marker's index or frame is out of range";
+  }
+  return "";
+}
+
+// A layout's points: q (n, 24) and the layout's buffers (read_marker_layout) -> (n, m, 3),
+// m <= kMaxMarkers (a point the layout does not name: zero).
+ffi::Error LayoutPointsF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<ffi::F32> fingers,
+                           ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::S32> ilayout,
+                           ffi::Buffer<ffi::F32> flayout, int32_t left, ffi::ResultBuffer<ffi::F32> out) {
+  Geometry g;
+  if (!read_geometry(thumb, fingers, bases, left != 0, g))
+    return ffi::Error::InvalidArgument("jaxhand layout points: geometry must be (3,), (4, 4), (5, 4, 4)");
+  auto lay = std::make_shared<JaxhandMarkerLayout>();  // shared with pool tasks
+  if (auto bad = read_marker_layout(ilayout, flayout, "layout points", *lay); !bad.empty())
+    return ffi::Error::InvalidArgument(bad);
+  const auto od = out->dimensions();
+  const int64_t n = q.element_count() / kJ;
+  const int m = od.size() >= 2 ? static_cast<int>(od[od.size() - 2]) : -1;
+  if (q.element_count() != n * kJ || od.size() < 2 || od.back() != 3 || m < 0 || m > kMaxMarkers ||
+      out->element_count() != n * 3 * m)
+    return ffi::Error::InvalidArgument("jaxhand layout points: shapes must be (n, 24) -> (n, m, 3), m <= " +
+                                       std::to_string(kMaxMarkers));
+  for (int f = 0; f < 5; ++f)
+    for (int i = 0; i < lay->count[f]; ++i)
+      if (lay->index[f][i] >= m) return ffi::Error::InvalidArgument("jaxhand layout points: a point's index is >= m");
+  const float* qp = q.typed_data();
+  float* op = out->typed_data();
+  run_parallel(pool, n, [qp, op, g, lay, m](int64_t b, int64_t e) {
+    variant().points(qp, op, b, e, &g, lay.get(), m);
+  });
+  return ffi::Error::Success();
+}
+
 // solve_markers: as KeypointsF32 with kMaxMarkers points a frame (padded: NaN, weight 0),
 // then the marker layout as kMarkerLayoutInts int32 (palm flags, counts, indices, frames) and
 // kMarkerLayoutFloats float32 (palm points, offsets), JaxhandMarkerLayout's fields in order.
@@ -1800,20 +1913,8 @@ ffi::Error MarkersF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Bu
                                        std::to_string(kMarkerLayoutInts) + ",), (" +
                                        std::to_string(kMarkerLayoutFloats) + ",)");
   auto lay = std::make_shared<JaxhandMarkerLayout>();  // shared with pool tasks, as the settings
-  const int32_t* il = ilayout.typed_data();
-  std::memcpy(lay->palm, il, sizeof(lay->palm));
-  std::memcpy(lay->count, il + kMaxMarkers, sizeof(lay->count));
-  std::memcpy(lay->index, il + kMaxMarkers + 5, sizeof(lay->index));
-  std::memcpy(lay->frame, il + kMaxMarkers + 5 + 5 * kMaxFingerMarkers, sizeof(lay->frame));
-  std::memcpy(lay->palm_model, flayout.typed_data(), sizeof(lay->palm_model));
-  std::memcpy(lay->offset, flayout.typed_data() + 3 * kMaxMarkers, sizeof(lay->offset));
-  for (int f = 0; f < 5; ++f) {  // a layout the kernel would read out of bounds: refused, never run
-    if (lay->count[f] < 0 || lay->count[f] > kMaxFingerMarkers)
-      return ffi::Error::InvalidArgument("jaxhand markers: a finger's marker count is out of range");
-    for (int i = 0; i < lay->count[f]; ++i)
-      if (lay->index[f][i] < 0 || lay->index[f][i] >= m || lay->frame[f][i] < 0 || lay->frame[f][i] >= kCount[f])
-        return ffi::Error::InvalidArgument("jaxhand markers: a marker's index or frame is out of range");
-  }
+  if (auto bad = read_marker_layout(ilayout, flayout, "markers", *lay); !bad.empty())
+    return ffi::Error::InvalidArgument(bad);
   auto S = point_settings(lower, upper, params, flags);
   const float *yp = points.typed_data(), *wp = weights.typed_data(), *pp = prior.typed_data(),
               *qp0 = q0.typed_data(), *sp0 = s0.typed_data();
@@ -1882,6 +1983,14 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandFingertipPosesCheckedF32, FingertipPosesChe
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandJointFramesF32, JointFramesF32,
                               bind_with_geometry()
                                   .Arg<ffi::Buffer<ffi::F32>>()  // q
+                                  .Attr<int32_t>("left")
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandLayoutPointsF32, LayoutPointsF32,
+                              bind_with_geometry()
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // q
+                                  .Arg<ffi::Buffer<ffi::S32>>()  // the layout's integers
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // its floats
                                   .Attr<int32_t>("left")
                                   .Ret<ffi::Buffer<ffi::F32>>());
 
