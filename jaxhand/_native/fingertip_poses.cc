@@ -456,6 +456,33 @@ void positions_block(const float* __restrict q, float* __restrict out, const Geo
 #endif
 }
 
+// block(rows, out, tail) over hands [begin, end) of `inputs` (each n x 24 angles) into out
+// (n x width floats, width <= max_width): whole blocks of kL in place, the last partial one
+// through zero-filled copies of its rows (zeros: angles that pass the checks; tail true: a
+// buffer on the stack, not streamed) and back. The ranges of the kernels that read
+// postures and write rows of floats share it.
+template <int n_in, int max_width, class Block>
+__attribute__((always_inline)) inline void rows_by_blocks(const float* const (&inputs)[n_in], float* out, int width,
+                                                          int64_t begin, int64_t end, Block block) {
+  const float* rows[n_in];
+  int64_t i = begin;
+  for (; i + kL <= end; i += kL) {
+    for (int k = 0; k < n_in; ++k) rows[k] = inputs[k] + i * kJ;
+    block(rows, out + i * width, false);
+  }
+  if (i < end) {
+    alignas(64) float qb[n_in][kL * kJ] = {};
+    alignas(64) float ob[kL * max_width];
+    const int64_t m = end - i;
+    for (int k = 0; k < n_in; ++k) {
+      std::memcpy(qb[k], inputs[k] + i * kJ, sizeof(float) * m * kJ);
+      rows[k] = qb[k];
+    }
+    block(rows, ob, true);
+    std::memcpy(out + i * width, ob, sizeof(float) * m * width);
+  }
+}
+
 // 1 in *bad where a lane of the blocks' marks is set (load_sincos)
 inline void report(const VI& marks, int32_t* bad) {
   for (int i = 0; i < kL; ++i)
@@ -466,16 +493,9 @@ template <bool check>
 void positions_range(const float* q, float* out, int64_t begin, int64_t end, const Geometry& g, float limit,
                      int32_t* bad) {
   VI marks = VI{};
-  int64_t i = begin;
-  for (; i + kL <= end; i += kL) positions_block<check>(q + i * kJ, out + i * 15, g, &marks, limit);
-  if (i < end) {
-    alignas(64) float qb[kL * kJ] = {0.0f};  // zeros: angles that pass the check
-    alignas(64) float ob[kL * 15];
-    const int64_t m = end - i;
-    std::memcpy(qb, q + i * kJ, sizeof(float) * m * kJ);
-    positions_block<check>(qb, ob, g, &marks, limit);
-    std::memcpy(out + i * 15, ob, sizeof(float) * m * 15);
-  }
+  rows_by_blocks<1, 15>({q}, out, 15, begin, end, [&](const float* const (&r)[1], float* o, bool) {
+    positions_block<check>(r[0], o, g, &marks, limit);
+  });
   if constexpr (check) report(marks, bad);
 }
 
@@ -506,17 +526,8 @@ void tip_errors_block(const float* __restrict a, const float* __restrict b, floa
 }
 
 void tip_errors_range(const float* a, const float* b, float* out, int64_t begin, int64_t end, const Geometry& g) {
-  int64_t i = begin;
-  for (; i + kL <= end; i += kL) tip_errors_block(a + i * kJ, b + i * kJ, out + i * 5, g);
-  if (i < end) {
-    alignas(64) float ab[kL * kJ] = {0.0f}, bb[kL * kJ] = {0.0f};
-    alignas(64) float ob[kL * 5];
-    const int64_t m = end - i;
-    std::memcpy(ab, a + i * kJ, sizeof(float) * m * kJ);
-    std::memcpy(bb, b + i * kJ, sizeof(float) * m * kJ);
-    tip_errors_block(ab, bb, ob, g);
-    std::memcpy(out + i * 5, ob, sizeof(float) * m * 5);
-  }
+  rows_by_blocks<2, 5>({a, b}, out, 5, begin, end,
+                       [&](const float* const (&r)[2], float* o, bool) { tip_errors_block(r[0], r[1], o, g); });
 }
 
 // One 4 x 4 frame of kL hands (E row-major, each entry over the lanes; its bottom row
@@ -562,16 +573,9 @@ template <bool check>
 void poses_range(const float* q, float* out, int64_t begin, int64_t end, const Geometry& g, bool stream, float limit,
                  int32_t* bad) {
   VI marks = VI{};
-  int64_t i = begin;
-  for (; i + kL <= end; i += kL) poses_block<check>(q + i * kJ, out + i * kOut, g, stream, &marks, limit);
-  if (i < end) {
-    alignas(64) float qb[kL * kJ] = {0.0f};  // zeros: angles that pass the check
-    alignas(64) float ob[kL * kOut];
-    const int64_t m = end - i;
-    std::memcpy(qb, q + i * kJ, sizeof(float) * m * kJ);
-    poses_block<check>(qb, ob, g, false, &marks, limit);
-    std::memcpy(out + i * kOut, ob, sizeof(float) * m * kOut);
-  }
+  rows_by_blocks<1, kOut>({q}, out, kOut, begin, end, [&](const float* const (&r)[1], float* o, bool tail) {
+    poses_block<check>(r[0], o, g, stream && !tail, &marks, limit);
+  });
   if constexpr (check) report(marks, bad);
 }
 
@@ -1278,30 +1282,16 @@ void layout_points_block(const float* __restrict q, float* __restrict out, const
 
 void layout_points_range(const float* q, float* out, int64_t begin, int64_t end, const Geometry& g,
                          const MarkerLayout& lay, int m) {
-  const int w = 3 * m;
-  int64_t i = begin;
-  for (; i + kL <= end; i += kL) layout_points_block(q + i * kJ, out + i * w, g, lay, m);
-  if (i < end) {
-    alignas(64) float qb[kL * kJ] = {0.0f};
-    alignas(64) float ob[kL * 3 * kMaxMarkers];
-    const int64_t rest = end - i;
-    std::memcpy(qb, q + i * kJ, sizeof(float) * rest * kJ);
-    layout_points_block(qb, ob, g, lay, m);
-    std::memcpy(out + i * w, ob, sizeof(float) * rest * w);
-  }
+  rows_by_blocks<1, 3 * kMaxMarkers>({q}, out, 3 * m, begin, end, [&](const float* const (&r)[1], float* o, bool) {
+    layout_points_block(r[0], o, g, lay, m);
+  });
 }
 
 void frames_range(const float* q, float* out, int64_t begin, int64_t end, const Geometry& g, bool stream) {
-  int64_t i = begin;
-  for (; i + kL <= end; i += kL) frames_block(q + i * kJ, out + i * kFramesOut, g, stream);
-  if (i < end) {
-    alignas(64) float qb[kL * kJ] = {0.0f};
-    alignas(64) float ob[kL * kFramesOut];
-    const int64_t m = end - i;
-    std::memcpy(qb, q + i * kJ, sizeof(float) * m * kJ);
-    frames_block(qb, ob, g, false);
-    std::memcpy(out + i * kFramesOut, ob, sizeof(float) * m * kFramesOut);
-  }
+  rows_by_blocks<1, kFramesOut>({q}, out, kFramesOut, begin, end,
+                                [&](const float* const (&r)[1], float* o, bool tail) {
+                                  frames_block(r[0], o, g, stream && !tail);
+                                });
 }
 
 }  // namespace
