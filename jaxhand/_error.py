@@ -66,17 +66,7 @@ def _native_distances(side):
         return jax.ffi.ffi_call(_native_kernel.TIP_ERRORS_TARGET, out)(L_t, L_f, bases, ref, rec,
                                                                         left=np.int32(side == "left"))
 
-    call = _native_kernel.batched_kernel(kernel, fallback, slice(3, 5))
-
-    @jax.custom_jvp
-    def distances(L_t, L_f, bases, ref, rec):
-        return call(L_t, L_f, bases, ref, rec)
-
-    @distances.defjvp
-    def _distances_jvp(primals, tangents):
-        return distances(*primals), jax.jvp(fallback, primals, tangents)[1]
-
-    return distances
+    return _native_kernel.with_rules(kernel, fallback, per_row=slice(3, 5), any_lead=True)
 
 
 _NATIVE_DISTANCES = {side: _native_distances(side) for side in ("right", "left")}

@@ -249,38 +249,16 @@ def _native_fk(side, positions):
 
 def _native_chain(target, attrs, tail, closed_form):
     """The native kernel's FFI ``target`` (attributes ``attrs``) as ``f(thumb_lengths,
-    finger_lengths, bases, q (..., 24)) -> (..., *tail)``, float32, with rules.
+    finger_lengths, bases, q (..., 24)) -> (..., *tail)``, float32, with
+    ``_native_kernel.with_rules``: a ``vmap`` over ``q`` alone folds into the kernel's
+    batch, one over the geometry maps ``closed_form`` (the XLA program of the same
+    arguments), whose tangents are the derivatives."""
 
-    Batching: a ``vmap`` over ``q`` alone folds into the kernel's batch; one over the
-    geometry falls back to ``closed_form`` (the XLA program of the same arguments).
-    Derivatives: the kernel gives the primal, ``closed_form`` the tangents (so gradients
-    are those of the same formulas).
-    """
-
-    @jax.custom_batching.custom_vmap
     def call(thumb_lengths, finger_lengths, bases, q):
         out = jax.ShapeDtypeStruct(q.shape[:-1] + tail, q.dtype)
         return jax.ffi.ffi_call(target, out)(thumb_lengths, finger_lengths, bases, q, **attrs)
 
-    @call.def_vmap
-    def _call_vmap(axis_size, in_batched, thumb_lengths, finger_lengths, bases, q):
-        *geometry_batched, q_batched = in_batched
-        if not any(geometry_batched):  # q carries the batch axis in front: one kernel call
-            return call(thumb_lengths, finger_lengths, bases, q), True
-        if not q_batched:
-            q = jnp.broadcast_to(q, (axis_size,) + q.shape)
-        axes = tuple(0 if b else None for b in geometry_batched) + (0,)
-        return jax.vmap(closed_form, in_axes=axes)(thumb_lengths, finger_lengths, bases, q), True
-
-    @jax.custom_jvp
-    def fk(thumb_lengths, finger_lengths, bases, q):
-        return call(thumb_lengths, finger_lengths, bases, q)
-
-    @fk.defjvp
-    def _fk_jvp(primals, tangents):
-        return fk(*primals), jax.jvp(closed_form, primals, tangents)[1]
-
-    return fk
+    return _native_kernel.with_rules(call, closed_form, per_row=slice(3, 4), any_lead=True)
 
 
 def _closed_form_of(side, positions):
@@ -441,8 +419,9 @@ def _frames_closed_form(thumb_lengths, finger_lengths, bases, q, side):
                            -3)
 
 
-_NATIVE_FRAMES = {side: _native_chain(_native_kernel.FRAMES_TARGET, {"left": np.int32(side == "left")}, (24, 4, 4),
-                                       functools.partial(_frames_closed_form, side=side)) for side in ("right", "left")}
+_NATIVE_FRAMES = {side: _native_chain(_native_kernel.FRAMES_TARGET, {"left": np.int32(side == "left")},
+                                       (24, 4, 4), functools.partial(_frames_closed_form, side=side))
+                  for side in ("right", "left")}
 
 
 def _frames(thumb_lengths, finger_lengths, bases, q, side):

@@ -305,13 +305,7 @@ def _native_points(layout, side, with_offsets: bool):
         return jax.ffi.ffi_call(_native_kernel.POINTS_TARGET, out)(
             thumb_lengths, finger_lengths, bases, q, jnp.asarray(ints), floats, left=np.int32(side == "left"))
 
-    call = jax.custom_jvp(_native_kernel.batched_kernel(kernel, fallback, per_row=slice(3, 4)))
-
-    @call.defjvp
-    def _points_jvp(primals, tangents):
-        return call(*primals), jax.jvp(fallback, primals, tangents)[1]
-
-    return call, fallback
+    return _native_kernel.with_rules(kernel, fallback, per_row=slice(3, 4), any_lead=True), fallback
 
 
 def _points_of_layout(thumb_lengths, finger_lengths, bases, q, side, layout, shared_model, offsets):

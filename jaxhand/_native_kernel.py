@@ -187,12 +187,14 @@ def cpu_only() -> bool:
     return set(jax.extend.backend.backends()) <= {"cpu"}
 
 
-def batched_kernel(kernel, fallback, per_row: slice):
+def batched_kernel(kernel, fallback, per_row: slice, any_lead: bool = False):
     """``kernel`` (one FFI call, its arguments ``per_row`` carrying the batch on their
     first axis, the others shared by the batch) with a batching rule: a ``vmap`` over
     those rows alone folds the mapped axis into the kernel's batch (one call over
     ``axis_size * n`` rows); one over any shared argument maps ``fallback`` (the XLA
-    program of the same arguments and outputs)."""
+    program of the same arguments and outputs). ``any_lead``: a kernel whose rows may
+    have any leading shape, its outputs' following it (the closed forms'): the mapped
+    axis is left in front, so that rows of one element (``(24,)``) fold too."""
     import jax.numpy as jnp
 
     call = jax.custom_batching.custom_vmap(kernel)
@@ -205,9 +207,24 @@ def batched_kernel(kernel, fallback, per_row: slice):
             args = list(args)
             for k in range(per_row.start, per_row.stop):  # the mapped axis in front of the rows
                 x = args[k] if in_batched[k] else jnp.broadcast_to(args[k], (axis_size,) + args[k].shape)
-                args[k] = x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:])  # (no -1: a row may be empty)
-            out = jax.tree.map(lambda x: x.reshape((axis_size, -1) + x.shape[1:]), call(*args))
+                args[k] = x if any_lead else x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:])  # (a row may be empty)
+            out = call(*args)
+            if not any_lead:
+                out = jax.tree.map(lambda x: x.reshape((axis_size, -1) + x.shape[1:]), out)
         return out, jax.tree.map(lambda _: True, out)
+
+    return call
+
+
+def with_rules(kernel, fallback, per_row: slice, any_lead: bool = False):
+    """``batched_kernel(kernel, fallback, per_row, any_lead)`` with derivatives: the kernel
+    gives the primal, ``fallback`` the tangents (forward mode; reverse mode transposes
+    them), so gradients are those of the XLA program's formulas whichever path ran."""
+    call = jax.custom_jvp(batched_kernel(kernel, fallback, per_row, any_lead))
+
+    @call.defjvp
+    def _call_jvp(primals, tangents):
+        return call(*primals), jax.jvp(fallback, primals, tangents)[1]
 
     return call
 

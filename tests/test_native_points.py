@@ -13,13 +13,9 @@ from jaxhand._keypoints import _keypoints_core, _keypoints_from_angles
 from jaxhand._markers import _layout_points, _marker_layout, _marker_positions_core, _palm_points
 
 from oracle import random_geometry_arrays
-from test_native import N_SMALL, N_THREADED, needs_kernel
+from test_native import N_SMALL, N_THREADED, _args, needs_kernel
 
 pytestmark = needs_kernel
-
-
-def _args(g):
-    return g.thumb_lengths, g.finger_lengths, g.bases
 
 
 def _marker_set(rng, segments):
@@ -106,3 +102,17 @@ def test_rules_a_vmap_over_postures_folds_and_derivatives_are_the_xla_programs(r
     want = jaxhand.jit(lambda o, x, a, b: jax.jvp(xla, (o, x), (a, b)))(offsets, q[0], to, tq)
     for a, b in zip(native, want):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+
+
+def test_a_vmap_over_single_postures_folds_into_every_closed_form_kernel(rng):
+    """A user's ``vmap`` of a one-posture function: each element's ``q`` is ``(24,)``, and
+    the kernels' batching rule keeps the mapped axis in front of it (folding it into a
+    first axis the rows do not have failed to reshape)."""
+    g = HandGeometry.default().astype(np.float32)
+    ms = _marker_set(rng, SETS["glove-like"])
+    qs = rng.uniform(-1.0, 1.0, (6, 24)).astype(np.float32)
+    for f in (lambda q: jaxhand.fingertip_poses(g, q), lambda q: jaxhand.forward_kinematics(g, q),
+              lambda q: jaxhand.skeleton_points(g, q), lambda q: jaxhand.keypoints(g, q),
+              lambda q: jaxhand.marker_positions(g, q, ms), lambda q: jaxhand.fingertip_error(g, q, q + 0.1).mm,
+              lambda q: jaxhand.reconstruct(g, "circular-9", q).error.mm):
+        np.testing.assert_array_equal(np.asarray(jax.vmap(f)(qs)), np.asarray(f(qs)))
