@@ -125,21 +125,19 @@ def _load(library: Path) -> NativeKernelStatus:
         variant_of = getattr(lib, _VARIANT_SYMBOL)
         variant_of.restype = ctypes.c_char_p
         variant = variant_of().decode()
-        missing = [name for name in (_SYMBOL, _CHECKED_FK_SYMBOL, _FRAMES_SYMBOL, _POINTS_SYMBOL, _TIP_ERRORS_SYMBOL, _ANALYTIC_SYMBOL, _LM_SYMBOL, _SEED_POSITIONS_SYMBOL,
-                                     _KEYPOINTS_SYMBOL, _MARKERS_SYMBOL, _CHECKED_SYMBOL, _ANALYTIC_CHECKED_SYMBOL)
+        # the FFI targets' handlers, and the plain C entry points (poses_checked, analytic_ik_native)
+        handlers = {TARGET: _SYMBOL, CHECKED_TARGET: _CHECKED_FK_SYMBOL, FRAMES_TARGET: _FRAMES_SYMBOL,
+                    POINTS_TARGET: _POINTS_SYMBOL, TIP_ERRORS_TARGET: _TIP_ERRORS_SYMBOL,
+                    ANALYTIC_TARGET: _ANALYTIC_SYMBOL, LM_TARGET: _LM_SYMBOL,
+                    SEED_POSITIONS_TARGET: _SEED_POSITIONS_SYMBOL, KEYPOINTS_TARGET: _KEYPOINTS_SYMBOL,
+                    MARKERS_TARGET: _MARKERS_SYMBOL}
+        missing = [name for name in (*handlers.values(), _CHECKED_SYMBOL, _ANALYTIC_CHECKED_SYMBOL)
                    if not hasattr(lib, name)]
         if missing:  # e.g. an editable install whose source moved on since it was built
             return NativeKernelStatus(False, f"the library predates this jaxhand (it lacks {', '.join(missing)}): "
                                              "reinstall jaxhand to rebuild it")
-        handlers = {TARGET: getattr(lib, _SYMBOL), CHECKED_TARGET: getattr(lib, _CHECKED_FK_SYMBOL),
-                    FRAMES_TARGET: getattr(lib, _FRAMES_SYMBOL), POINTS_TARGET: getattr(lib, _POINTS_SYMBOL),
-                    TIP_ERRORS_TARGET: getattr(lib, _TIP_ERRORS_SYMBOL),
-                    ANALYTIC_TARGET: getattr(lib, _ANALYTIC_SYMBOL),
-                    LM_TARGET: getattr(lib, _LM_SYMBOL),
-                    SEED_POSITIONS_TARGET: getattr(lib, _SEED_POSITIONS_SYMBOL),
-                    KEYPOINTS_TARGET: getattr(lib, _KEYPOINTS_SYMBOL), MARKERS_TARGET: getattr(lib, _MARKERS_SYMBOL)}
-        for target, handler in handlers.items():
-            jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(handler), platform="cpu")
+        for target, name in handlers.items():
+            jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, name)), platform="cpu")
         global _library
         _library = lib
     except (OSError, AttributeError) as e:  # a damaged or foreign file: the XLA path, with the reason
@@ -159,9 +157,9 @@ def native_kernel_status() -> NativeKernelStatus:
             _status = _load(library_path())
             quiet = _status.reason.startswith(("turned off", "the default backend"))
             if not _status.available and not quiet:
-                warnings.warn(f"jaxhand: float32 fingertip poses use the XLA path (slower; the joint frames, keypoints, "
-                              f"fingertip errors, analytic_ik, solve_ik and the keypoint and marker solvers too): "
-                              f"{_status.reason}",
+                warnings.warn(f"jaxhand: float32 fingertip poses use the XLA path (slower; the joint frames, "
+                              f"keypoints, fingertip errors, analytic_ik, solve_ik and the keypoint and marker "
+                              f"solvers too): {_status.reason}",
                               RuntimeWarning, stacklevel=2)
         return _status
 

@@ -13,13 +13,9 @@ from jaxhand._error import _NATIVE_DISTANCES, _distances_of_rows, _error_step
 from jaxhand._reduced import _map_structure, _reconstruct_step
 
 from oracle import random_geometry_arrays, tip_poses
-from test_native import N_SMALL, N_THREADED, needs_kernel
+from test_native import N_SMALL, N_THREADED, _args, needs_kernel
 
 pytestmark = needs_kernel
-
-
-def _args(g):
-    return g.thumb_lengths, g.finger_lengths, g.bases
 
 
 def _oracle_mm(g, a, b):

@@ -12,13 +12,9 @@ from jaxhand import HandGeometry
 from jaxhand._fk import _frames_closed_form, _frames_core, _skeleton_core
 
 from oracle import joint_frames, random_geometry_arrays
-from test_native import N_SMALL, N_THREADED, needs_kernel
+from test_native import N_SMALL, N_THREADED, _args, needs_kernel
 
 pytestmark = needs_kernel
-
-
-def _args(g):
-    return g.thumb_lengths, g.finger_lengths, g.bases
 
 
 @pytest.fixture(scope="module")
