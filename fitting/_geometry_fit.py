@@ -597,15 +597,17 @@ class _GeometryProblem:
     prior_sd: float
     sensor_prior_pct: float
     sensor_prior_counts: float
-    evaluated: dict = field(default_factory=dict)  # theta's bytes -> (r, J), NumPy
+    evaluated: dict = field(default_factory=dict)  # theta's bytes -> (r, R), NumPy
 
-    def residuals_and_jacobian(self, theta):
-        """``(r, J)`` at ``theta``: the solver's own evaluation where it ended there (no
-        second program to compile), else ``_residuals_and_jacobian``'s."""
+    def residuals_and_jacobian_r(self, theta):
+        """``(r (m,), R (min(m, n), n))`` at ``theta``: the residuals and the triangular
+        factor of their Jacobian (``least_squares(jacobian="qr")``), the solver's own
+        evaluation where it ended there (no second program to compile), else from
+        ``_residuals_and_jacobian``'s dense Jacobian."""
         key = np.asarray(theta).tobytes()
         if key not in self.evaluated:
-            rj = _residuals_and_jacobian(self.residuals)(jnp.asarray(theta), self.args)
-            self.evaluated[key] = tuple(np.asarray(x) for x in rj)
+            r, J = (np.asarray(x) for x in _residuals_and_jacobian(self.residuals)(jnp.asarray(theta), self.args))
+            self.evaluated[key] = (r, np.linalg.qr(J, mode="r"))
         return self.evaluated[key]
 
     def residuals_at(self, theta):
@@ -784,8 +786,9 @@ def _lm_program(residuals, max_steps: int, with_jacobian: bool):
     """jaxhand's Levenberg-Marquardt (``jaxhand.least_squares``: the core ``solve_ik``
     uses, dense) on ``residuals`` as one program, cached per residual function (repeated
     fits reuse it) and compiled with jaxhand's options (``jaxhand.jit``).
-    ``with_jacobian``: also the residuals and their Jacobian at the answer (the
-    covariance's), in the same program rather than a second one compiled after it.
+    ``with_jacobian``: also the residuals and their Jacobian's triangular factor at the
+    answer (the covariance's; ``jacobian="qr"``), in the same program rather than a
+    second one compiled after it.
     optimistix's LM, used before, built a program that took 1.5-2.5 s to trace and compile
     for 10,000 frames on 2 cores (its linearise-transpose-materialise step); this one
     takes 0.6-0.8 s and gives the same lengths to 3e-13 relative (docs/benchmarks.md)."""
@@ -796,12 +799,12 @@ def _lm_program(residuals, max_steps: int, with_jacobian: bool):
         # float32: the core's defaults (a 50 mm length in float32 is known to 4e-6 mm)
         f64 = start.dtype == jnp.float64
         sol = least_squares(residuals, start, args, max_steps=max_steps, ftol=0.0 if f64 else None,
-                            gtol=1e-10 if f64 else None, jacobian=with_jacobian,
+                            gtol=1e-10 if f64 else None, jacobian="qr" if with_jacobian else False,
                             groups=getattr(residuals, "jacobian_groups", None),
                             blocks=getattr(residuals, "jacobian_blocks", None), fixed=fixed)
         out = (sol.value, sol.result == 0, sol.steps)
         if with_jacobian:
-            out += (sol.residuals, sol.jacobian)
+            out += (sol.residuals, sol.jacobian_r)
         return out
 
     return jit(run)
@@ -809,8 +812,8 @@ def _lm_program(residuals, max_steps: int, with_jacobian: bool):
 
 def _lm_fit(residuals, start, args, max_steps, problem=None, fixed=None):
     """Levenberg-Marquardt from ``start``: ``(value, converged, steps)``; with ``problem``,
-    its residuals and Jacobian at the answer are kept there
-    (``_GeometryProblem.residuals_and_jacobian``). ``fixed``: parameters held at their
+    its residuals and their Jacobian's triangular factor at the answer are kept there
+    (``_GeometryProblem.residuals_and_jacobian_r``). ``fixed``: parameters held at their
     start (a mask; an argument of the same program)."""
     fixed = np.zeros(len(start), bool) if fixed is None else np.asarray(fixed, bool)
     value, ok, steps, *rj = _lm_program(residuals, int(max_steps), problem is not None)(start, args, fixed)
@@ -878,19 +881,20 @@ def _uncertainty(problem: _GeometryProblem, theta, notes):
     fit_sensors, sensor_idx, prior_L = problem.fit_sensors, problem.sensor_idx, problem.prior_L
     sensor_prior_pct, sensor_prior_counts, prior_sd = (problem.sensor_prior_pct, problem.sensor_prior_counts,
                                                         problem.prior_sd)
-    # uncertainty from the Jacobian at the optimum
-    r, J = problem.residuals_and_jacobian(theta)
+    # uncertainty from the Jacobian at the optimum, through its triangular factor R (J = Q R:
+    # the same column norms, singular values and right singular vectors)
+    r, R = problem.residuals_and_jacobian_r(theta)
     dof = max(len(r) - len(names), 1)
     # residuals are standardised by stated uncertainties: inflate only if they scatter more
     # than stated (reduced chi-square > 1), never shrink below the stated uncertainty
     chi2_red = float(r @ r) / dof
     s2 = max(chi2_red, 1.0)
-    col = np.sqrt(np.einsum("ij,ij->j", J, J))
-    zero_column = col == 0  # a parameter no residual depends on
+    col = np.sqrt(np.einsum("ij,ij->j", R, R))
+    zero_column = col == 0  # a parameter no residual depends on (its column of R is zero too)
     col = np.where(zero_column, 1.0, col)
-    # the SVD of the scaled Jacobian through its QR: the same S and V, but a tall
-    # (150,000 x 19) SVD took 0.16 s where the QR takes a fifth of that
-    _, S, Vt = np.linalg.svd(np.linalg.qr(J / col, mode="r"), full_matrices=False)
+    # the scaled Jacobian J / col = Q (R / col): its SVD is that of R / col (a tall
+    # (150,000 x 19) SVD took 0.16 s; the dense Jacobian's QR 0.13 s at 59 columns)
+    _, S, Vt = np.linalg.svd(R / col, full_matrices=False)
     tol = S.max() * 1e-6 if S.size else 0.0
     null = Vt[S <= tol]
     cov_scaled = (Vt[S > tol].T / S[S > tol] ** 2) @ Vt[S > tol]

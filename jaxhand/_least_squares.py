@@ -21,7 +21,7 @@ and compile for the 10,000-frame calibration on 2 cores; this one, the same fit 
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from typing import Callable, Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -36,7 +36,10 @@ class LeastSquaresSolution(NamedTuple):
     3 invalid input); ``steps`` (accepted steps); ``cost`` (half the sum of squares at ``value``);
     ``gradient_cosine`` (the largest cosine between the residual and a Jacobian column at
     the last step: 0 at a stationary point); with ``jacobian=True``, ``residuals (m,)``
-    and ``jacobian (m, n)`` at ``value`` (else ``None``)."""
+    and ``jacobian (m, n)`` at ``value`` (else ``None``); with ``jacobian="qr"``,
+    ``residuals (m,)`` and ``jacobian_r (min(m, n), n)``, the upper-triangular factor of
+    ``jacobian = Q R`` (``R^T R = J^T J``: its singular values and right singular vectors
+    are the Jacobian's, a covariance's, without the ``m x n`` matrix)."""
 
     value: Float[Array, " n"]
     result: Int[Array, ""]
@@ -45,11 +48,12 @@ class LeastSquaresSolution(NamedTuple):
     gradient_cosine: Float[Array, ""]
     residuals: Float[Array, " m"] | None = None
     jacobian: Float[Array, "m n"] | None = None
+    jacobian_r: Float[Array, "k n"] | None = None
 
 
 def least_squares(residuals: Callable, x0: Float[Array, " n"], args=None, *, max_steps: int = 100,
                   ftol: float | None = None, gtol: float | None = None, damping: Damping = DAMPING,
-                  jacobian: bool = False, groups: tuple[int, ...] | None = None,
+                  jacobian: bool | Literal["qr"] = False, groups: tuple[int, ...] | None = None,
                   blocks: Callable | None = None, fixed: Bool[ArrayLike, " n"] | None = None) -> LeastSquaresSolution:
     """Minimise ``0.5 |residuals(x, args)|^2`` over ``x (n,)`` from ``x0`` by
     Levenberg-Marquardt (Marquardt damping ``J^T J + mu diag(J^T J)``; a step is kept if
@@ -62,7 +66,9 @@ def least_squares(residuals: Callable, x0: Float[Array, " n"], args=None, *, max
     float64, 1e-5 / 1e-4 in float32, ``solve_arrow``'s). Runs inside ``jax.jit`` (one
     ``while_loop``: compiled once, whatever the step count); unbounded; ``x0``'s dtype
     is the fit's. ``jacobian=True`` also returns the residuals and their Jacobian at the
-    answer (a covariance's), from the same program. ``result`` is 3 (invalid input) where
+    answer (a covariance's), from the same program; ``jacobian="qr"`` the residuals and
+    the Jacobian's triangular factor ``R`` instead (``LeastSquaresSolution``), for a
+    covariance of a tall Jacobian (a calibration's 150,000 x 59). ``result`` is 3 (invalid input) where
     the cost at ``x0`` is not finite. ``groups``: sizes of consecutive blocks of ``x``
     (summing to ``n``) whose Jacobian columns are taken apart, one forward-mode pass per
     block: the same Jacobian, cheaper where a block reaches only part of the model
@@ -77,14 +83,16 @@ def least_squares(residuals: Callable, x0: Float[Array, " n"], args=None, *, max
     blocks' rows partition ``range(m)``. Given, ``residuals`` is not evaluated by the
     solver: each step assembles ``J^T J`` block by block (``m_b k_b^2`` products instead of
     ``m n^2``) from derivatives the caller computes its own way, and the dense Jacobian
-    (``jacobian=True``) is formed once, at the answer. ``groups`` then does not apply.
+    (``jacobian=True``) is formed once, at the answer; its ``R`` (``"qr"``) from each
+    block's own QR on its columns, then one QR of those stacked (``m_b k_b^2`` products a
+    block, no dense Jacobian). ``groups`` then does not apply.
 
     ``fixed``: a boolean ``(n,)`` mask of parameters held at their values in ``x0`` (the
     others fitted as if those columns were gone: their gradient and normal-equation rows
     are zeroed, with a unit diagonal, so their steps are exactly zero). A traced
     argument: one compiled program serves every choice (a calibration's refit with its
-    undetermined parameters held is the first fit's program). ``jacobian`` stays the full
-    ``(m, n)``.
+    undetermined parameters held is the first fit's program). ``jacobian`` (and its ``R``)
+    stays the full ``(m, n)``'s.
 
     ``residuals`` and ``args`` are closed over by the loop, so call it inside a jitted
     function that takes ``args`` as an argument (as ``fitting.calibrate_geometry`` does):
@@ -94,6 +102,8 @@ def least_squares(residuals: Callable, x0: Float[Array, " n"], args=None, *, max
     if x0.ndim != 1:
         raise ValueError(f"least_squares: x0 must be a vector (n,), got shape {x0.shape}")
     n = x0.shape[0]
+    if not (isinstance(jacobian, bool) or jacobian == "qr"):
+        raise ValueError(f"least_squares: jacobian must be True, False or 'qr', got {jacobian!r}")
     if groups is not None and (sum(groups) != n or min(groups, default=0) < 1):
         raise ValueError(f"least_squares: groups must be positive block sizes summing to len(x0) = {n}, got "
                          f"{tuple(groups)}")
@@ -145,13 +155,18 @@ def least_squares(residuals: Callable, x0: Float[Array, " n"], args=None, *, max
     # a start whose cost is not finite: no step is ever kept, and the answer is no answer
     result = jnp.where(jnp.isfinite(sol.cost[0]), sol.result[0], INVALID_INPUT).astype(jnp.int32)
     out = LeastSquaresSolution(sol.shared[0], result, sol.iterations[0], sol.cost[0], sol.gradient_cosine[0])
-    if jacobian:
-        if blocks is not None:  # the blocks at the answer, placed in the dense residuals and Jacobian
-            r, J = _dense_from_blocks(jax.tree_util.tree_map(lambda a: a[0], sol.aux), layout, n)
-            return out._replace(residuals=r, jacobian=J)
-        r, J = sol.aux
-        out = out._replace(residuals=r[0], jacobian=J[0])
-    return out
+    if not jacobian:
+        return out
+    if blocks is not None:  # the blocks at the answer: the dense residuals, and the Jacobian or its R
+        parts = jax.tree_util.tree_map(lambda a: a[0], sol.aux)
+        r, J = _dense_from_blocks(parts, layout, n, with_jacobian=jacobian is True)
+        if jacobian == "qr":
+            return out._replace(residuals=r, jacobian_r=_r_from_blocks(parts, layout, n))
+        return out._replace(residuals=r, jacobian=J)
+    r, J = sol.aux
+    if jacobian == "qr":
+        return out._replace(residuals=r[0], jacobian_r=jnp.linalg.qr(J[0], mode="r"))
+    return out._replace(residuals=r[0], jacobian=J[0])
 
 
 def _check_blocks(parts, n):
@@ -205,8 +220,9 @@ def _evaluate_blocks(parts, n, jacobian):
     return cost[None], g[:, None], A[..., None], aux
 
 
-def _dense_from_blocks(parts, layout, n):
-    """``(r (m,), J (m, n))`` with each block's ``(r_b, J_b)`` at its rows and columns.
+def _dense_from_blocks(parts, layout, n, with_jacobian=True):
+    """``(r (m,), J (m, n))`` with each block's ``(r_b, J_b)`` at its rows and columns
+    (``J`` None unless ``with_jacobian``).
 
     Runs of blocks of one shape whose rows interleave along one axis (a calibration's
     fingers: rows ``15 i + 3 f + c``) are stacked on that axis, so that the rows come out
@@ -220,25 +236,46 @@ def _dense_from_blocks(parts, layout, n):
         while run < len(parts) and layout[run][0].shape == shape:
             run += 1
         rows = np.stack([layout[b][0] for b in range(k, run)])
-        dense = [_dense_block(*parts[b], layout[b][1], n) for b in range(k, run)]
+        dense = [(parts[b][0], _dense_block(*parts[b], layout[b][1], n)[1] if with_jacobian else None)
+                 for b in range(k, run)]
         for axis in range(len(shape) + 1):
             flat = np.moveaxis(rows, 0, axis).reshape(-1)
             if flat.size and np.array_equal(flat, flat[0] + np.arange(flat.size)):
                 r = jnp.moveaxis(jnp.stack([d[0] for d in dense]), 0, axis).reshape(-1)
-                J = jnp.moveaxis(jnp.stack([d[1] for d in dense]), 0, axis).reshape(-1, n)
+                J = jnp.moveaxis(jnp.stack([d[1] for d in dense]), 0, axis).reshape(-1, n) if with_jacobian else None
                 pieces.append((flat, r, J))
                 break
         else:
-            pieces += [(layout[b][0].reshape(-1), d[0].reshape(-1), d[1].reshape(-1, n)) for b, d in
-                       zip(range(k, run), dense)]
+            pieces += [(layout[b][0].reshape(-1), d[0].reshape(-1), d[1].reshape(-1, n) if with_jacobian else None)
+                       for b, d in zip(range(k, run), dense)]
         k = run
     r = jnp.concatenate([p[1] for p in pieces])
-    J = jnp.concatenate([p[2] for p in pieces])
+    J = jnp.concatenate([p[2] for p in pieces]) if with_jacobian else None
     order = np.argsort(np.concatenate([p[0] for p in pieces]), kind="stable")
     if np.array_equal(order, np.arange(order.size)):
         return r, J
     order = order.astype(np.int32)
-    return r[order], J[order]
+    return r[order], (J[order] if with_jacobian else None)
+
+
+def _r_from_blocks(parts, layout, n):
+    """``R (min(m, n), n)``, upper triangular, with ``R^T R = J^T J`` for the Jacobian
+    the blocks ``(r_b, J_b)`` make (``_dense_from_blocks``'): each block's QR on its own
+    columns, then one QR of their ``R_b`` stacked on all ``n`` (a tall-skinny QR, exact in
+    exact arithmetic: ``J^T J = sum_b J_b^T J_b = sum_b R_b^T R_b``), where the dense
+    ``(m, n)`` Jacobian of a calibration took 0.2 s more to compile and its QR 0.13 s."""
+    m = sum(rows.size for rows, _cols in layout)
+    dtype = jnp.result_type(*(r_b for r_b, _J_b in parts))
+    stacked = [jnp.zeros((0, n), dtype)]
+    for (_r_b, J_b), (rows, cols) in zip(parts, layout):
+        if rows.size and cols.size:
+            J_flat = J_b.reshape(-1, cols.size)
+            R_b = jnp.linalg.qr(J_flat, mode="r") if J_flat.shape[0] > cols.size else J_flat
+            stacked.append(jnp.zeros((R_b.shape[0], n), dtype).at[:, cols].set(R_b, unique_indices=True))
+    S = jnp.concatenate(stacked)
+    R = jnp.linalg.qr(S, mode="r")  # (min(rows of S, n), n)
+    # the dense Jacobian's shape: zero rows where the blocks' factors have fewer (a column no block reaches)
+    return jnp.concatenate([R, jnp.zeros((min(m, n) - R.shape[0], n), dtype)]) if R.shape[0] < min(m, n) else R
 
 
 def _dense_block(r_b, J_b, cols, n):

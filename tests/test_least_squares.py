@@ -202,6 +202,54 @@ def test_a_jacobian_given_in_row_blocks_is_the_same_fit():
         jaxhand.least_squares(two_waves_and_a_prior, start, data, blocks=two_waves_blocks, groups=(6, 1))
 
 
+def test_the_jacobians_triangular_factor_is_its_qr():
+    """``jacobian="qr"``: the residuals as ``jacobian=True`` gives them and, instead of the
+    ``(m, n)`` Jacobian, its triangular factor ``R (min(m, n), n)``: upper triangular,
+    ``R^T R = J^T J`` and the Jacobian's singular values (NumPy's SVD of ``jacfwd``'s
+    Jacobian the oracle), from the dense Jacobian and from row blocks (each block's QR,
+    then one of them stacked), with a column no block reaches (a zero column of R), and
+    with fewer rows than parameters (a short R); any other value is an error."""
+    rng = np.random.default_rng(12)
+    truth = np.array([1.2, 0.4, 1.7, 0.8, 0.2, 3.1, 0.3])
+    clean = np.asarray(two_waves_and_a_prior(jnp.asarray(truth), (jnp.asarray(T), jnp.zeros((len(T), 2)))))
+    data = (jnp.asarray(T), jnp.asarray(clean[:-1].reshape(len(T), 2) + rng.normal(0.0, 0.01, (len(T), 2))))
+    start = jnp.asarray(truth * (1.0 + rng.uniform(-0.05, 0.05, 7)))
+
+    def check(R, J):
+        J = np.asarray(J)
+        assert R.shape == (min(J.shape), J.shape[1])
+        np.testing.assert_array_equal(np.tril(R, -1), 0.0)
+        scale = np.abs(J.T @ J).max()
+        np.testing.assert_allclose(R.T @ R, J.T @ J, rtol=0, atol=1e-13 * scale)
+        np.testing.assert_allclose(np.linalg.svd(R, compute_uv=False), np.linalg.svd(J, compute_uv=False), rtol=0,
+                                   atol=1e-12 * np.sqrt(scale))
+
+    run = jaxhand.jit(lambda x, d, blocks, jac: jaxhand.least_squares(two_waves_and_a_prior, x, d, ftol=0.0,
+                                                                     gtol=1e-12, jacobian=jac, blocks=blocks),
+                      static_argnums=(2, 3))
+    for blocks in (None, two_waves_blocks):
+        dense, factored = run(start, data, blocks, True), run(start, data, blocks, "qr")
+        assert factored.jacobian is None and dense.jacobian_r is None
+        np.testing.assert_array_equal(np.asarray(factored.value), np.asarray(dense.value))
+        np.testing.assert_array_equal(np.asarray(factored.residuals), np.asarray(dense.residuals))
+        check(np.asarray(factored.jacobian_r), dense.jacobian)
+
+    # an eighth parameter that no block reaches: R's column of it is zero
+    x8 = jnp.concatenate([start, jnp.ones(1)])
+    sol = jaxhand.least_squares(lambda x, t: two_waves_and_a_prior(x[:7], t), x8, data, max_steps=0, jacobian="qr",
+                                blocks=lambda x, t: two_waves_blocks(x[:7], t))
+    J8 = np.pad(np.asarray(jax.jacfwd(two_waves_and_a_prior)(start, data)), ((0, 0), (0, 1)))
+    check(np.asarray(sol.jacobian_r), J8)
+    np.testing.assert_array_equal(np.asarray(sol.jacobian_r)[:, 7], 0.0)
+    # fewer rows than parameters: a short R
+    short = jaxhand.least_squares(lambda x, d: d - x[0] * x[1] - x[2], start[:3], jnp.ones(2), max_steps=0,
+                                  jacobian="qr")
+    row = np.asarray(jax.jacfwd(lambda x: -x[0] * x[1] - x[2])(start[:3]))
+    check(np.asarray(short.jacobian_r), np.stack([row, row]))
+    with pytest.raises(ValueError, match="jacobian must be True, False or 'qr'"):
+        jaxhand.least_squares(damped_waves, start[:3], (T, T), jacobian="dense")
+
+
 def test_fixed_parameters_are_held_and_the_rest_is_the_reduced_fit():
     """``fixed``: the masked parameters stay at their start, exactly, and the others are
     the fit of the problem with those parameters substituted (scipy's, as the full fit's
