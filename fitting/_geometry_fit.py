@@ -432,6 +432,9 @@ def _sensor_fit_blocks(residuals, cfg):
             q = jnp.concatenate([q, jnp.zeros((1, 24), q.dtype)])
         with value_checks(False):
             F = forward_kinematics(HandGeometry.from_arrays(thumb, fingers, a["bases0"], side), q)  # (M, 24, 4, 4)
+        # the frames into memory once: fused into each of the fingers' many slices of them,
+        # XLA computed the chain again per consumer (an evaluation 34 -> 26 ms at 10,000 frames)
+        F = jax.lax.optimization_barrier(F)
         rad = jnp.deg2rad(1.0) * jnp.ones((), theta.dtype)
         out = []
         for f in range(5):
