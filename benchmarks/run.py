@@ -40,6 +40,8 @@ SCRIPTS = {
     "pipeline": ("pipeline.py", ["--frames", "2000"], ["--frames", "100"]),
     "realtime": ("realtime.py", ["--calls", "3000"], ["--calls", "100"]),
     "fit": ("fit.py", [], []),
+    # every public entry point's first call, each in a fresh process (the 2 s target)
+    "first_calls": ("first_calls.py", [], ["--cases", "float32:1", "--only", "fingertip_poses", "solve_ik_positions"]),
 }
 
 # the issues' targets (#15, #16): key -> (comparison, value, what must also hold)

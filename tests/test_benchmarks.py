@@ -23,3 +23,18 @@ def test_runner_gathers_the_figures_of_its_scripts_with_targets(tmp_path):
     assert keys["reconstruct.float32.1e3"]["met"] is None  # no target at that size
     assert keys["pipeline.glove.public.1"]["met"] is None and keys["pipeline.glove.public.1"]["value"] > 0
     assert "figure" in proc.stdout and "glove record" in proc.stdout
+
+
+def test_first_calls_are_timed_each_in_a_fresh_process(tmp_path):
+    """benchmarks/first_calls.py: one row per entry point and case, its first call (s) and
+    the call again (ms), from a child process of its own."""
+    out = tmp_path / "first.json"
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "first_calls.py"), "--only", "bone_lengths",
+                           "expand", "--cases", "float32:1", "float64:3", "--json", str(out)], capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    rows = json.loads(out.read_text())
+    assert [(r["key"], r["dtype"], r["batch"]) for r in rows] == [
+        ("first.bone_lengths.float32.1", "float32", 1), ("first.bone_lengths.float64.3", "float64", 3),
+        ("first.expand.float32.1", "float32", 1), ("first.expand.float64.3", "float64", 3)]
+    assert all(r["first_s"] > 0 and r["value"] > 0 and r["unit"] == "ms" for r in rows)
