@@ -68,8 +68,8 @@ def least_squares(residuals: Callable, x0: Float[Array, " n"], args=None, *, max
     is the fit's. ``jacobian=True`` also returns the residuals and their Jacobian at the
     answer (a covariance's), from the same program; ``jacobian="qr"`` the residuals and
     the Jacobian's triangular factor ``R`` instead (``LeastSquaresSolution``), for a
-    covariance of a tall Jacobian (a calibration's 150,000 x 59). ``result`` is 3 (invalid input) where
-    the cost at ``x0`` is not finite. ``groups``: sizes of consecutive blocks of ``x``
+    covariance of a tall Jacobian (a calibration's 150,000 x 59). ``result`` is 3
+    (invalid input) where the cost at ``x0`` is not finite. ``groups``: sizes of consecutive blocks of ``x``
     (summing to ``n``) whose Jacobian columns are taken apart, one forward-mode pass per
     block: the same Jacobian, cheaper where a block reaches only part of the model
     (a calibration's marker frame: its rotation's tangents then skip the lengths' model).
@@ -102,7 +102,11 @@ def least_squares(residuals: Callable, x0: Float[Array, " n"], args=None, *, max
     if x0.ndim != 1:
         raise ValueError(f"least_squares: x0 must be a vector (n,), got shape {x0.shape}")
     n = x0.shape[0]
-    if not (isinstance(jacobian, bool) or jacobian == "qr"):
+    if isinstance(jacobian, str) and jacobian == "qr":
+        factor, jacobian = True, True  # the Jacobian's R, not the Jacobian
+    elif isinstance(jacobian, (bool, np.bool_)):
+        factor, jacobian = False, bool(jacobian)
+    else:
         raise ValueError(f"least_squares: jacobian must be True, False or 'qr', got {jacobian!r}")
     if groups is not None and (sum(groups) != n or min(groups, default=0) < 1):
         raise ValueError(f"least_squares: groups must be positive block sizes summing to len(x0) = {n}, got "
@@ -159,12 +163,12 @@ def least_squares(residuals: Callable, x0: Float[Array, " n"], args=None, *, max
         return out
     if blocks is not None:  # the blocks at the answer: the dense residuals, and the Jacobian or its R
         parts = jax.tree_util.tree_map(lambda a: a[0], sol.aux)
-        r, J = _dense_from_blocks(parts, layout, n, with_jacobian=jacobian is True)
-        if jacobian == "qr":
+        r, J = _dense_from_blocks(parts, layout, n, with_jacobian=not factor)
+        if factor:
             return out._replace(residuals=r, jacobian_r=_r_from_blocks(parts, layout, n))
         return out._replace(residuals=r, jacobian=J)
     r, J = sol.aux
-    if jacobian == "qr":
+    if factor:
         return out._replace(residuals=r[0], jacobian_r=jnp.linalg.qr(J[0], mode="r"))
     return out._replace(residuals=r[0], jacobian=J[0])
 
