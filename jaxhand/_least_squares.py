@@ -266,8 +266,9 @@ def _r_from_blocks(parts, layout, n):
     """``R (min(m, n), n)``, upper triangular, with ``R^T R = J^T J`` for the Jacobian
     the blocks ``(r_b, J_b)`` make (``_dense_from_blocks``'): each block's QR on its own
     columns, then one QR of their ``R_b`` stacked on all ``n`` (a tall-skinny QR, exact in
-    exact arithmetic: ``J^T J = sum_b J_b^T J_b = sum_b R_b^T R_b``), where the dense
-    ``(m, n)`` Jacobian of a calibration took 0.2 s more to compile and its QR 0.13 s."""
+    exact arithmetic: ``J^T J = sum_b J_b^T J_b = sum_b R_b^T R_b``). The glove-sensor
+    calibration's dense Jacobian (150,000 x 59, 70 MB) took 70 ms of its program to
+    assemble and 0.13 s to QR on the host; these QRs take 37 ms."""
     m = sum(rows.size for rows, _cols in layout)
     dtype = jnp.result_type(*(r_b for r_b, _J_b in parts))
     stacked = [jnp.zeros((0, n), dtype)]
