@@ -30,6 +30,7 @@ over the geometry, and every other dtype and platform are the XLA program's.
 from __future__ import annotations
 
 import functools
+import time
 from typing import NamedTuple
 
 import jax
@@ -121,6 +122,17 @@ STRAGGLER_BUCKET = 64  # the second pass's batch (one program for every call of 
 # program it compiled already (an XLA keypoint program takes 8-10 s to compile in
 # float64), for at most this many frames of padded work
 SAME_PROGRAM_BUCKET = 4 * STRAGGLER_BUCKET
+# A larger first pass, up to REUSE_BUCKET frames, of a configuration (dtype, layout, seed)
+# that has not compiled the stragglers' program yet runs its second pass through its own
+# program too, padded to its bucket, until those padded passes have taken REUSE_BUDGET_S in
+# all (about one compile of the stragglers' float64 program on 2 cores); then the
+# stragglers' program is compiled and kept (ski rental: about twice the better choice in
+# hindsight at worst). float64 keypoints, 1,000 frames: a first call of 15.8 s -> 7.2 s,
+# later calls 0.26 s instead of 0.14 s until the budget is spent. Timing only: a frame's
+# answer does not depend on what its batch is padded to.
+REUSE_BUCKET = 16 * STRAGGLER_BUCKET
+REUSE_BUDGET_S = 5.0
+_padded_pass_s: dict = {}  # configuration -> seconds of its padded second passes; None: it uses the stragglers'
 CHUNK = CHUNK_ROWS  # eager batches above it run in chunks of it (_bucket)
 
 
@@ -147,6 +159,19 @@ def _bucketed(leaves, y, w, pr, s0, qs, consts, side, layout, seed, warm, steps,
     if xp is np:  # the device's arrays when nothing was padded; else NumPy views, sliced
         return res if m == n else tuple(np.asarray(x)[:n] for x in res)
     return tuple(x[:n] for x in res)
+
+
+def _second_pass_bucket(first_bucket: int, key) -> int:
+    """The stragglers' batch after a first pass at ``first_bucket`` frames: that bucket up
+    to ``SAME_PROGRAM_BUCKET``, or up to ``REUSE_BUCKET`` while configuration ``key`` has
+    spent less than ``REUSE_BUDGET_S`` in such padded passes; else ``STRAGGLER_BUCKET``."""
+    if first_bucket <= SAME_PROGRAM_BUCKET:
+        return first_bucket
+    spent = _padded_pass_s.get(key, 0.0)
+    if spent is not None and first_bucket <= REUSE_BUCKET and spent < REUSE_BUDGET_S:
+        return first_bucket
+    _padded_pass_s[key] = None  # from now on the stragglers' program (compiled at its first use)
+    return STRAGGLER_BUCKET
 
 
 def _rotation(s):
@@ -767,12 +792,16 @@ def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights
             q, wrist, resid, code, iters, cost = (np.array(x) for x in res)  # writable copies
             s1 = np.concatenate([wrist[again, :3, :3].reshape(-1, 9), wrist[again, :3, 3]], -1)
             # each frame's answer is its own (the batch is elementwise), whatever it is padded to
-            size = bucket_size(n) if bucket_size(n) <= SAME_PROGRAM_BUCKET else STRAGGLER_BUCKET
+            key = (np.dtype(dtype).str, layout, seed_kind)
+            size = _second_pass_bucket(bucket_size(n), key)
+            start = time.perf_counter()
             parts = [_bucketed(leaves, y[c], w[c], pr[c], s1[i:i + size], q[c], consts, geometry.side,
                                layout, seed_kind, True, int(max_steps) - first, at_least=size, xp=np)
                      for i in range(0, again.size, size)
                      for c in [again[i:i + size]]]
             more = [np.concatenate(x) for x in zip(*parts)]
+            if SAME_PROGRAM_BUCKET < size != STRAGGLER_BUCKET and _padded_pass_s.get(key, 0.0) is not None:
+                _padded_pass_s[key] = _padded_pass_s.get(key, 0.0) + time.perf_counter() - start
             for a, b in zip((q, wrist, resid, code, cost), (more[0], more[1], more[2], more[3], more[5])):
                 a[again] = b
             iters[again] += more[4]

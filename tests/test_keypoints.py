@@ -155,10 +155,49 @@ def test_a_small_batch_runs_both_passes_in_one_program(monkeypatch):
     assert sizes == [128, 128]
     sizes.clear()
     monkeypatch.setattr(_ik_points, "SAME_PROGRAM_BUCKET", 0)
+    monkeypatch.setattr(_ik_points, "REUSE_BUCKET", 0)
     two = jaxhand.solve_keypoints(truth, y)
     assert sizes[0] == 128 and set(sizes[1:]) == {_ik_points.STRAGGLER_BUCKET}
     for name in one._fields:
         np.testing.assert_array_equal(np.asarray(getattr(one, name)), np.asarray(getattr(two, name)))
+
+
+def test_a_larger_batch_reuses_its_program_for_the_stragglers_until_that_costs_a_compile(monkeypatch):
+    """Above SAME_PROGRAM_BUCKET and up to REUSE_BUCKET, a configuration that has not
+    compiled the stragglers' program runs its second pass through the first pass's program
+    until those padded passes have taken REUSE_BUDGET_S; then the stragglers' program, for
+    good (ski rental), and every frame's answer the same bits whichever ran it."""
+    from jaxhand import _ik_points
+
+    truth, _q, y, _R, _t = _synthetic(100, seed=11, noise_m=0.003)
+    sizes = []
+    solve_jit = _ik_points._solve_jit
+
+    def recorded(*args, **kwargs):
+        sizes.append(args[3].shape[0])
+        return solve_jit(*args, **kwargs)
+
+    monkeypatch.setattr(_ik_points, "_solve_jit", recorded)
+    monkeypatch.setattr(_ik_points, "SAME_PROGRAM_BUCKET", 64)
+    monkeypatch.setattr(_ik_points, "REUSE_BUDGET_S", 1e-9)  # spent by the first padded pass
+    monkeypatch.setattr(_ik_points, "_padded_pass_s", {})
+    runs = []
+    for _ in range(3):
+        sizes.clear()
+        runs.append(jaxhand.solve_keypoints(truth, y))
+        runs[-1].q.block_until_ready()
+        assert sizes[0] == 128
+        runs[-1] = (runs[-1], sorted(set(sizes[1:])))
+    assert [s for _r, s in runs] == [[128], [_ik_points.STRAGGLER_BUCKET], [_ik_points.STRAGGLER_BUCKET]]
+    assert list(_ik_points._padded_pass_s.values()) == [None]
+    for sol, _s in runs[1:]:
+        for name in sol._fields:
+            np.testing.assert_array_equal(np.asarray(getattr(sol, name)), np.asarray(getattr(runs[0][0], name)))
+    monkeypatch.setattr(_ik_points, "REUSE_BUCKET", 64)  # above it: the stragglers' program at once
+    monkeypatch.setattr(_ik_points, "_padded_pass_s", {})
+    sizes.clear()
+    jaxhand.solve_keypoints(truth, y)
+    assert sizes[0] == 128 and set(sizes[1:]) == {_ik_points.STRAGGLER_BUCKET}
 
 
 def test_same_outcome_under_jit():
