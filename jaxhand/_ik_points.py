@@ -125,11 +125,11 @@ SAME_PROGRAM_BUCKET = 4 * STRAGGLER_BUCKET
 # A larger first pass, up to REUSE_BUCKET frames, of a configuration (dtype, layout, seed)
 # that has not compiled the stragglers' program yet runs its second pass through its own
 # program too, padded to its bucket, until those padded passes have taken REUSE_BUDGET_S in
-# all (about one compile of the stragglers' float64 program on 2 cores); then the
-# stragglers' program is compiled and kept (ski rental: about twice the better choice in
-# hindsight at worst). float64 keypoints, 1,000 frames: a first call of 15.8 s -> 7.2 s,
-# later calls 0.26 s instead of 0.14 s until the budget is spent. Timing only: a frame's
-# answer does not depend on what its batch is padded to.
+# all (about one compile of the stragglers' float64 program on 2 cores) or a first pass at
+# their bucket has compiled it; then the stragglers' program is kept (ski rental: about
+# twice the better choice in hindsight at worst). float64 keypoints, 1,000 frames: a first
+# call of 15.8 s -> 7.2 s, later calls 0.26 s instead of 0.14 s until the budget is spent.
+# Timing only: a frame's answer does not depend on what its batch is padded to.
 REUSE_BUCKET = 16 * STRAGGLER_BUCKET
 REUSE_BUDGET_S = 5.0
 _padded_pass_s: dict = {}  # configuration -> seconds of its padded second passes; None: it uses the stragglers'
@@ -785,6 +785,9 @@ def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights
     first = int(max_steps) if one_pass else min(int(max_steps), FIRST_PASS_STEPS)
     res = _bucketed(leaves, y, w, pr, s0, qs, consts, geometry.side, layout, seed_kind, warm, first, xp=xp,
                     native=native)
+    key = (np.dtype(dtype).str, layout, seed_kind)  # the configuration (_second_pass_bucket)
+    if not (native or traced) and bucket_size(n) == STRAGGLER_BUCKET:
+        _padded_pass_s[key] = None  # this first pass compiled the stragglers' program
     q, wrist, resid, code, iters, cost = res
     if not traced and first < max_steps:
         again = np.flatnonzero(np.asarray(code) == MAX_STEPS)
@@ -792,7 +795,6 @@ def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights
             q, wrist, resid, code, iters, cost = (np.array(x) for x in res)  # writable copies
             s1 = np.concatenate([wrist[again, :3, :3].reshape(-1, 9), wrist[again, :3, 3]], -1)
             # each frame's answer is its own (the batch is elementwise), whatever it is padded to
-            key = (np.dtype(dtype).str, layout, seed_kind)
             size = _second_pass_bucket(bucket_size(n), key)
             start = time.perf_counter()
             parts = [_bucketed(leaves, y[c], w[c], pr[c], s1[i:i + size], q[c], consts, geometry.side,

@@ -198,6 +198,14 @@ def test_a_larger_batch_reuses_its_program_for_the_stragglers_until_that_costs_a
     sizes.clear()
     jaxhand.solve_keypoints(truth, y)
     assert sizes[0] == 128 and set(sizes[1:]) == {_ik_points.STRAGGLER_BUCKET}
+    # a first pass at the stragglers' bucket compiles their program: no padded passes after it
+    monkeypatch.setattr(_ik_points, "REUSE_BUCKET", 1024)
+    monkeypatch.setattr(_ik_points, "REUSE_BUDGET_S", 1e9)
+    monkeypatch.setattr(_ik_points, "_padded_pass_s", {})
+    jaxhand.solve_keypoints(truth, y[:50])
+    sizes.clear()
+    jaxhand.solve_keypoints(truth, y)
+    assert sizes[0] == 128 and set(sizes[1:]) == {_ik_points.STRAGGLER_BUCKET}
 
 
 def test_same_outcome_under_jit():
