@@ -58,7 +58,8 @@ def _distances_of_rows(L_t, L_f, bases, ref, rec, side):
 def _native_distances(side):
     """``_distances_of_rows`` for float32 through the native kernel (``tip_errors_block``:
     both postures' fingertips in registers, only the distances written). A ``vmap`` over
-    the postures alone folds into the kernel's batch; derivatives are the XLA chain's."""
+    the postures alone folds into the kernel's batch; derivatives are the XLA chain's.
+    Returns ``(that, fallback)``: the kernel's call and the XLA program (other platforms)."""
     fallback = functools.partial(_distances_of_rows, side=side)
 
     def kernel(L_t, L_f, bases, ref, rec):
@@ -66,7 +67,7 @@ def _native_distances(side):
         return jax.ffi.ffi_call(_native_kernel.TIP_ERRORS_TARGET, out)(L_t, L_f, bases, ref, rec,
                                                                         left=np.int32(side == "left"))
 
-    return _native_kernel.with_rules(kernel, fallback, per_row=slice(3, 5), any_lead=True)
+    return _native_kernel.with_rules(kernel, fallback, per_row=slice(3, 5), any_lead=True), fallback
 
 
 _NATIVE_DISTANCES = {side: _native_distances(side) for side in ("right", "left")}
@@ -87,8 +88,7 @@ def _error_columns(thumb_lengths, finger_lengths, bases, ref_cols, rec_cols, sid
     L_t, L_f, bases = thumb_lengths.astype(dtype), finger_lengths.astype(dtype), bases.astype(dtype)
     lengths = [jnp.sum(L_t)] + [jnp.sum(L_f[k]) for k in range(4)]
     if rows is not None and native_errors(dtype):
-        distance = _native_kernel.on_cpu(_NATIVE_DISTANCES[side], functools.partial(_distances_of_rows, side=side),
-                                         L_t, L_f, bases, *rows)
+        distance = _native_kernel.on_cpu(*_NATIVE_DISTANCES[side], L_t, L_f, bases, *rows)
         mm = tuple(distance[:, f] for f in range(5))
     else:
         mm = _distances_of_columns(L_t, L_f, bases, ref_cols, rec_cols, side)

@@ -419,9 +419,15 @@ def _frames_closed_form(thumb_lengths, finger_lengths, bases, q, side):
                            -3)
 
 
-_NATIVE_FRAMES = {side: _native_chain(_native_kernel.FRAMES_TARGET, {"left": np.int32(side == "left")},
-                                       (24, 4, 4), functools.partial(_frames_closed_form, side=side))
-                  for side in ("right", "left")}
+def _native_frames(side):
+    """Every joint frame of one side through the native kernel, and its XLA program
+    (other platforms): ``(native, fallback)``."""
+    fallback = functools.partial(_frames_closed_form, side=side)
+    return _native_chain(_native_kernel.FRAMES_TARGET, {"left": np.int32(side == "left")}, (24, 4, 4),
+                         fallback), fallback
+
+
+_NATIVE_FRAMES = {side: _native_frames(side) for side in ("right", "left")}
 
 
 def _frames(thumb_lengths, finger_lengths, bases, q, side):
@@ -430,7 +436,7 @@ def _frames(thumb_lengths, finger_lengths, bases, q, side):
     speed: docs/benchmarks.md), else the XLA closed form."""
     if q.dtype == jnp.float32 and _native_kernel.available():
         args = (thumb_lengths.astype(q.dtype), finger_lengths.astype(q.dtype), bases.astype(q.dtype), q)
-        return _native_kernel.on_cpu(_NATIVE_FRAMES[side], functools.partial(_frames_closed_form, side=side), *args)
+        return _native_kernel.on_cpu(*_NATIVE_FRAMES[side], *args)
     return _frames_closed_form(thumb_lengths, finger_lengths, bases, q, side)
 
 

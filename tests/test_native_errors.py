@@ -56,7 +56,7 @@ def test_missing_and_infinite_angles_give_their_finger_nan(rng, xla_distances):
     b[17, 23] = np.nan        # little
     a[36, 14], b[36, 19] = np.inf, np.nan  # ring and little, in the partial block
     b[20] = np.nan            # every finger
-    got = np.asarray(_NATIVE_DISTANCES["right"](*_args(g), jnp.asarray(a), jnp.asarray(b)))
+    got = np.asarray(_NATIVE_DISTANCES["right"][0](*_args(g), jnp.asarray(a), jnp.asarray(b)))
     want = np.asarray(xla_distances(*_args(g), jnp.asarray(a), jnp.asarray(b), side="right"))
     np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
     expected = np.zeros((N_SMALL, 5), bool)
@@ -77,12 +77,12 @@ def test_eager_and_jit_give_the_kernels_distances_and_a_vmap_folds_into_the_kern
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     for x, y in ((eager.percent, traced.percent), (eager.mean_percent, traced.mean_percent)):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=2e-7)  # a user's program folds its own way
-    step = lambda x, y: _NATIVE_DISTANCES["right"](*_args(g), x, y)  # noqa: E731
+    step = lambda x, y: _NATIVE_DISTANCES["right"][0](*_args(g), x, y)  # noqa: E731
     v = jax.vmap(step)(jnp.asarray(a), jnp.asarray(b))
     np.testing.assert_array_equal(np.asarray(v), np.asarray(eager.mm))
     # a vmap over the geometry maps the XLA chain
     scales = jnp.asarray([0.9, 1.1], jnp.float32)
-    got = jax.vmap(lambda s: _NATIVE_DISTANCES["right"](g.thumb_lengths * s, g.finger_lengths * s, g.bases,
+    got = jax.vmap(lambda s: _NATIVE_DISTANCES["right"][0](g.thumb_lengths * s, g.finger_lengths * s, g.bases,
                                                          jnp.asarray(a[0]), jnp.asarray(b[0])))(scales)
     for i, s in enumerate(np.asarray(scales)):
         scaled = HandGeometry(np.asarray(g.thumb_lengths) * s, np.asarray(g.finger_lengths) * s, g.bases)
@@ -95,7 +95,7 @@ def test_derivatives_are_the_chains(rng):
     b = a + 0.1
     primals = (*_args(g), a, b)
     tangents = tuple(jnp.asarray(rng.normal(size=x.shape).astype(np.float32)) for x in primals)
-    native = jaxhand.jit(lambda p, t: jax.jvp(_NATIVE_DISTANCES["right"], p, t))(primals, tangents)
+    native = jaxhand.jit(lambda p, t: jax.jvp(_NATIVE_DISTANCES["right"][0], p, t))(primals, tangents)
     xla = jaxhand.jit(lambda p, t: jax.jvp(lambda *x: _distances_of_rows(*x, "right"), p, t))(primals, tangents)
     for gn, gx in zip(native, xla):
         np.testing.assert_allclose(np.asarray(gn), np.asarray(gx), rtol=1e-5, atol=1e-3)
