@@ -46,24 +46,19 @@ ENTRY_POINTS = {
     "bone_lengths": "bone_lengths (21 keypoints)",
 }
 CASES = ("float32:1", "float32:1000", "float64:1000")
-GLOVE = ["hand_top", "hand_left", "hand_right", "thumb_tip", "thumb_middle", "little_tip", "little_middle", "ring_tip",
-         "ring_middle", "middle_middle", "middle_tip", "index_tip", "index_middle"]
 
 
 def make_inputs(path: Path, n: int) -> None:
     """``n`` postures of one person and what the entry points take of them, in metres
     and radians, float64 (each child casts to its case's dtype)."""
-    import fitting
     import jaxhand
+    from keypoints import glove_marker_set
 
     rng = np.random.default_rng(16)
     lim = jaxhand.joint_limits("active")
     g = jaxhand.HandGeometry.from_hand_size(0.185, 0.084)
     q = np.clip(np.asarray(jaxhand.resting_prior(lim)) + rng.normal(0, 0.25, (n, 24)), lim.lower, lim.upper)
-    ms, _ = fitting.glove_markers(GLOVE, g)
-    offsets = np.asarray(ms.offsets)  # the three back-of-hand markers where benchmarks/keypoints.py puts them
-    offsets[:3] = [[0.03, -0.02, 0.02], [0.07, -0.02, -0.02], [0.06, -0.02, 0.04]]
-    ms = ms.with_offsets(offsets)
+    ms = glove_marker_set(g)  # benchmarks/keypoints.py's 13 glove markers
     np.savez(path, thumb=np.asarray(g.thumb_lengths), fingers=np.asarray(g.finger_lengths), bases=np.asarray(g.bases),
              q=q, q_other=np.clip(q + rng.normal(0, 0.05, q.shape), lim.lower, lim.upper),
              poses=np.asarray(jaxhand.fingertip_poses(g, q)), keypoints=np.asarray(jaxhand.keypoints(g, q)),

@@ -127,19 +127,25 @@ GLOVE = ["hand_top", "hand_left", "hand_right", "thumb_tip", "thumb_middle", "li
          "ring_middle", "middle_middle", "middle_tip", "index_tip", "index_middle"]
 
 
+def glove_marker_set(g):
+    """The benchmarks' 13 glove markers (``GLOVE``) on hand ``g``: ``fitting.glove_markers``'
+    set, the three back-of-hand markers placed (its offsets for them are unknown, NaN)."""
+    import fitting
+
+    ms, _ = fitting.glove_markers(GLOVE, g)
+    off = np.asarray(ms.offsets)
+    off[:3] = [[0.03, -0.02, 0.02], [0.07, -0.02, -0.02], [0.06, -0.02, 0.04]]
+    return ms.with_offsets(off)
+
+
 def _markers(sizes, dtype):
     """``solve_markers`` rows: first call and steady state per batch size."""
     from scipy.spatial.transform import Rotation
 
-    import fitting
-
     rng = np.random.default_rng(2)
     lim = jaxhand.joint_limits("active")
     g = jaxhand.HandGeometry.from_hand_size(0.18, 0.082)
-    ms, _ = fitting.glove_markers(GLOVE, g)
-    off = np.asarray(ms.offsets)
-    off[:3] = [[0.03, -0.02, 0.02], [0.07, -0.02, -0.02], [0.06, -0.02, 0.04]]
-    ms = ms.with_offsets(off)
+    ms = glove_marker_set(g)
     figures, d = [], np.dtype(dtype).name
     for n in sizes:
         q = np.clip(np.asarray(jaxhand.resting_prior(lim)) + rng.normal(0, 0.25, (n, 24)), lim.lower, lim.upper)
