@@ -63,7 +63,10 @@ def least_squares(residuals: Callable, x0: Float[Array, " n"], args=None, *, max
     a kept step lowers the cost by less than ``ftol`` of it, when the residual is
     orthogonal to every Jacobian column to ``gtol`` (a cosine), when the damping reaches
     its ceiling (no descent left), or after ``max_steps`` (``None``: 1e-9 / 1e-7 in
-    float64, 1e-5 / 1e-4 in float32, ``solve_arrow``'s). Runs inside ``jax.jit`` (one
+    float64, 1e-5 / 1e-4 in float32, ``solve_arrow``'s). Near the answer, where a step's
+    predicted decrease is below the cost's rounding (one unit of the dtype's precision),
+    the trial is kept if its gradient cosine is smaller and ends the run if not: the
+    costs' difference there is rounding. Runs inside ``jax.jit`` (one
     ``while_loop``: compiled once, whatever the step count); unbounded; ``x0``'s dtype
     is the fit's. ``jacobian=True`` also returns the residuals and their Jacobian at the
     answer (a covariance's), from the same program; ``jacobian="qr"`` the residuals and

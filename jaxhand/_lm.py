@@ -13,7 +13,9 @@ per-element arithmetic runs as vectorised loops over the batch; a ``while_loop``
 program is compiled once whatever the iteration count):
 
 * Marquardt damping ``H + mu diag(H)``, a step accepted if it lowers the cost, ``mu``
-  divided by 3 on success, multiplied by 8 on failure (``DAMPING``);
+  divided by 3 on success, multiplied by 8 on failure (``DAMPING``); where the step's
+  predicted decrease is below the cost's rounding (``least_squares``' mode, whose trial
+  carries its gradient), accepted if it is more stationary, else the end;
 * bounds on the block parameters by projection with an active set (a parameter at a
   bound whose gradient points outwards is frozen for the step): limits hold by
   construction;
@@ -295,6 +297,15 @@ def _gradient_cosine(g_s, A, parts, cost):
     return cos
 
 
+# the evaluate mode (``least_squares``) ranks a trial by its gradient cosine, not its cost,
+# where the step's predicted decrease is at most this many units of the dtype's precision
+# of the cost: the cost's difference is then rounding (of the sum, and of residuals that
+# cancel their data). A calibration's Gauss-Newton step at the answer changed its cost by
+# +-1 unit, kept or rejected by that rounding; rejected (XLA's legacy CPU emitters,
+# ``jaxhand.jit``), the fit spent 18 more steps raising the damping to its ceiling (0.35 s
+# of the glove-sensor fit's 0.63 s), its answer a cosine of 5e-10 from stationarity, 1e-11 kept
+FLAT_PREDICTED_EPS = 1.0
+
 # shared parts up to this size are factorised unrolled (a wrist pose: 6); a larger one
 # without blocks (a dense fit's tens of parameters, ``least_squares``) by one batched
 # Cholesky: an unrolled n x n factor is n^3 / 6 operations to trace and compile (19
@@ -392,17 +403,26 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
         # the cosine is the last iterate's before its step: a converged run's is small
         return jnp.where(done & ((cosine <= 1e3 * gtol) | (cost <= 0)), SUCCESS, MAX_STEPS).astype(jnp.int32)
 
-    def judged(cost, cost_try, mu, done, cosine, start=None):
+    def judged(cost, cost_try, mu, done, cosine, start=None, flat=None, cosine_try=None):
         """A trial's verdict per element, ``(take, mu, cost, done)``: kept if finite and
         lower; the damping eased or raised; done on a small decrease, stationarity or the
         damping's ceiling. ``start`` (the evaluate mode's first pass) takes the start as
-        it is and judges nothing."""
+        it is and judges nothing. ``flat`` (the evaluate mode: the step's predicted
+        decrease is below the cost's resolution, ``FLAT_PREDICTED_EPS``) ranks the trial
+        by its own gradient cosine ``cosine_try`` instead of its cost, whose difference is
+        rounding there: kept if more stationary, else done (no further reduction is
+        possible at this precision: MINPACK's ``info = 6``)."""
         active = ~done
-        better = cost_try < cost if start is None else (cost_try < cost) | start
+        lower = cost_try < cost
+        better = lower if flat is None else jnp.where(flat, cosine_try < cosine, lower)
+        if start is not None:
+            better = better | start
         accept = jnp.isfinite(cost_try) & better
-        small = accept & (cost - cost_try <= ftol * cost)
+        small = accept & lower & (cost - cost_try <= ftol * cost)
         mu_next = keep(active, damped(accept, mu), mu)
         stop = small | (cosine <= gtol) | (mu_next >= damping.ceiling)
+        if flat is not None:
+            stop = stop | (flat & ~accept)
         if start is not None:
             mu_next, stop = jnp.where(start, mu, mu_next), stop & ~start
         return active & accept, mu_next, keep(active & accept, cost_try, cost), done | stop
@@ -459,7 +479,11 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
         ds, _ = _step(g_s, A, [], mu, [], damping.eps, it >= 0)
         s_try = jnp.where(start, s, prob.retract(s, ds))
         cost_try, *ev_try = evaluate(s_try, d)
-        take, mu, cost, done = judged(cost, cost_try, mu, done, cosine, start)
+        # the Gauss-Newton model's decrease for this step: -(g.ds + ds.A ds / 2)
+        predicted = -jnp.sum(g_s * ds + 0.5 * ds * jnp.sum(A * ds[None], 1), 0)
+        flat = ~start & (predicted <= FLAT_PREDICTED_EPS * jnp.finfo(dtype).eps * cost)
+        cosine_try = _gradient_cosine(ev_try[0], ev_try[1], [], cost_try)
+        take, mu, cost, done = judged(cost, cost_try, mu, done, cosine, start, flat, cosine_try)
         s = keep(take, s_try, s)
         ev = jax.tree_util.tree_map(lambda a, b: keep(take, a, b), tuple(ev_try), (g_s, A, aux))
         return (s, mu, cost, it + 1, done, n_acc + (take & ~start).astype(jnp.int32), keep(active, cosine, cos_prev), ev)

@@ -57,6 +57,19 @@ def test_the_answer_is_scipys_on_both_factorisations(k):
     assert np.all(np.abs(np.asarray(sol.value) - truth) < 0.1 * np.abs(truth))  # near the truth, not elsewhere
 
 
+@pytest.mark.parametrize("k", [1, 2, 4])
+def test_at_the_costs_rounding_the_fit_goes_on_to_stationarity(k):
+    """Near the answer a step's predicted decrease is below the cost's rounding, and the
+    cost of the trial is as often a unit above as below: such trials are kept when their
+    gradient cosine is smaller (``FLAT_PREDICTED_EPS``). Ranked by their costs, these fits
+    stopped 4e-12 to 4e-10 from stationarity (a converged code only by the result's 1e3
+    leeway), after steps that raised the damping on rounding."""
+    _truth, data, start = problem(k, seed=k)
+    sol = fit(jnp.asarray(start), jax.tree_util.tree_map(jnp.asarray, data))
+    assert int(sol.result) == 0
+    assert float(sol.gradient_cosine) <= 1e-12  # fit()'s gtol
+
+
 def test_residuals_and_jacobian_at_the_answer_are_finite_differences():
     _, data, start = problem(4, seed=7)
     sol = fit(jnp.asarray(start), jax.tree_util.tree_map(jnp.asarray, data))
