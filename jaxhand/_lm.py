@@ -410,15 +410,18 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
         it is and judges nothing. ``flat`` (the evaluate mode: the step's predicted
         decrease is below the cost's resolution, ``FLAT_PREDICTED_EPS``) ranks the trial
         by its own gradient cosine ``cosine_try`` instead of its cost, whose difference is
-        rounding there: kept if more stationary, else done (no further reduction is
-        possible at this precision: MINPACK's ``info = 6``)."""
+        rounding there: kept if more stationary (and its cost at most ``sqrt(eps)`` above),
+        else done (no further reduction is possible at this precision: MINPACK's ``info =
+        6``)."""
         active = ~done
-        lower = cost_try < cost
-        better = lower if flat is None else jnp.where(flat, cosine_try < cosine, lower)
+        better = cost_try < cost
+        if flat is not None:  # never a cost more than sqrt(eps) of it above (1.5e-8 in float64)
+            near = cost_try <= cost * (1.0 + jnp.sqrt(jnp.finfo(dtype).eps))
+            better = jnp.where(flat, (cosine_try < cosine) & near, better)
         if start is not None:
             better = better | start
         accept = jnp.isfinite(cost_try) & better
-        small = accept & lower & (cost - cost_try <= ftol * cost)
+        small = accept & (cost_try < cost) & (cost - cost_try <= ftol * cost)
         mu_next = keep(active, damped(accept, mu), mu)
         stop = small | (cosine <= gtol) | (mu_next >= damping.ceiling)
         if flat is not None:
