@@ -88,7 +88,9 @@ def least_squares(residuals: Callable, x0: Float[Array, " n"], args=None, *, max
     ``m n^2``) from derivatives the caller computes its own way, and the dense Jacobian
     (``jacobian=True``) is formed once, at the answer; its ``R`` (``"qr"``) from each
     block's own QR on its columns, then one QR of those stacked (``m_b k_b^2`` products a
-    block, no dense Jacobian). ``groups`` then does not apply.
+    block, no dense Jacobian), on the host through a callback (NumPy's LAPACK: a program
+    that compiles 0.27 s faster than with XLA's QRs; this ``R`` has no derivatives).
+    ``groups`` then does not apply.
 
     ``fixed``: a boolean ``(n,)`` mask of parameters held at their values in ``x0`` (the
     others fitted as if those columns were gone: their gradient and normal-equation rows
@@ -269,21 +271,37 @@ def _r_from_blocks(parts, layout, n):
     """``R (min(m, n), n)``, upper triangular, with ``R^T R = J^T J`` for the Jacobian
     the blocks ``(r_b, J_b)`` make (``_dense_from_blocks``'): each block's QR on its own
     columns, then one QR of their ``R_b`` stacked on all ``n`` (a tall-skinny QR, exact in
-    exact arithmetic: ``J^T J = sum_b J_b^T J_b = sum_b R_b^T R_b``). The glove-sensor
+    exact arithmetic: ``J^T J = sum_b J_b^T J_b = sum_b R_b^T R_b``), on the host
+    (``_stacked_blocks_r``, NumPy's LAPACK) through a callback. The glove-sensor
     calibration's dense Jacobian (150,000 x 59, 70 MB) took 70 ms of its program to
-    assemble and 0.13 s to QR on the host; these QRs take 37 ms."""
+    assemble and 0.13 s to QR on the host; these QRs take 26 ms, and in the program (XLA's
+    own) 37 ms and 0.27 s of its 1.3 s compile. Not differentiable (a covariance's factor
+    at the answer)."""
     m = sum(rows.size for rows, _cols in layout)
     dtype = jnp.result_type(*(r_b for r_b, _J_b in parts))
-    stacked = [jnp.zeros((0, n), dtype)]
+    flats, colsets = [], []
     for (_r_b, J_b), (rows, cols) in zip(parts, layout):
         if rows.size and cols.size:
-            J_flat = J_b.reshape(-1, cols.size)
-            R_b = jnp.linalg.qr(J_flat, mode="r") if J_flat.shape[0] > cols.size else J_flat
-            stacked.append(jnp.zeros((R_b.shape[0], n), dtype).at[:, cols].set(R_b, unique_indices=True))
-    S = jnp.concatenate(stacked)
-    R = jnp.linalg.qr(S, mode="r")  # (min(rows of S, n), n)
+            flats.append(J_b.reshape(-1, cols.size))
+            colsets.append(cols)
+    out = jax.ShapeDtypeStruct((min(m, n), n), dtype)
+    return jax.pure_callback(lambda *Js: _stacked_blocks_r(Js, colsets, n, m).astype(dtype), out, *flats,
+                             vmap_method="sequential")
+
+
+def _stacked_blocks_r(Js, colsets, n, m):
+    """``_r_from_blocks``' factor from the blocks' Jacobians ``Js[b] (m_b, len(colsets[b]))``,
+    NumPy arrays."""
+    stacked = [np.zeros((0, n))]
+    for J, cols in zip(Js, colsets):
+        J = np.asarray(J, np.float64)
+        R_b = np.linalg.qr(J, mode="r") if J.shape[0] > cols.size else J
+        on_all = np.zeros((R_b.shape[0], n))
+        on_all[:, cols] = R_b
+        stacked.append(on_all)
+    R = np.linalg.qr(np.concatenate(stacked), mode="r")  # (min(rows of S, n), n)
     # the dense Jacobian's shape: zero rows where the blocks' factors have fewer (a column no block reaches)
-    return jnp.concatenate([R, jnp.zeros((min(m, n) - R.shape[0], n), dtype)]) if R.shape[0] < min(m, n) else R
+    return np.concatenate([R, np.zeros((min(m, n) - R.shape[0], n))]) if R.shape[0] < min(m, n) else R
 
 
 def _dense_block(r_b, J_b, cols, n):

@@ -247,6 +247,14 @@ def test_the_jacobians_triangular_factor_is_its_qr():
         np.testing.assert_array_equal(np.asarray(factored.residuals), np.asarray(dense.residuals))
         check(np.asarray(factored.jacobian_r), dense.jacobian)
 
+    # the blocks' factor is taken on the host (a callback): under vmap, each element's own
+    starts = jnp.stack([start, start * 1.01])
+    each = jax.jit(jax.vmap(lambda x: jaxhand.least_squares(two_waves_and_a_prior, x, data, ftol=0.0, gtol=1e-12,
+                                                            jacobian="qr", blocks=two_waves_blocks)))(starts)
+    for k in range(2):
+        alone = run(starts[k], data, two_waves_blocks, "qr")
+        np.testing.assert_allclose(np.asarray(each.jacobian_r[k]), np.asarray(alone.jacobian_r), rtol=0,
+                                   atol=1e-12 * np.abs(np.asarray(alone.jacobian_r)).max())
     # an eighth parameter that no block reaches: R's column of it is zero
     x8 = jnp.concatenate([start, jnp.ones(1)])
     sol = jaxhand.least_squares(lambda x, t: two_waves_and_a_prior(x[:7], t), x8, data, max_steps=0, jacobian="qr",
