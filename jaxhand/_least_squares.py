@@ -71,7 +71,8 @@ def least_squares(residuals: Callable, x0: Float[Array, " n"], args=None, *, max
     is the fit's. ``jacobian=True`` also returns the residuals and their Jacobian at the
     answer (a covariance's), from the same program; ``jacobian="qr"`` the residuals and
     the Jacobian's triangular factor ``R`` instead (``LeastSquaresSolution``), for a
-    covariance of a tall Jacobian (a calibration's 150,000 x 59). ``result`` is 3
+    covariance of a tall Jacobian (a calibration's 150,000 x 59), its QR taken on the
+    host (a callback: ``R`` has no derivatives). ``result`` is 3
     (invalid input) where the cost at ``x0`` is not finite. ``groups``: sizes of consecutive blocks of ``x``
     (summing to ``n``) whose Jacobian columns are taken apart, one forward-mode pass per
     block: the same Jacobian, cheaper where a block reaches only part of the model
@@ -88,8 +89,8 @@ def least_squares(residuals: Callable, x0: Float[Array, " n"], args=None, *, max
     ``m n^2``) from derivatives the caller computes its own way, and the dense Jacobian
     (``jacobian=True``) is formed once, at the answer; its ``R`` (``"qr"``) from each
     block's own QR on its columns, then one QR of those stacked (``m_b k_b^2`` products a
-    block, no dense Jacobian), on the host through a callback (NumPy's LAPACK: a program
-    that compiles 0.27 s faster than with XLA's QRs; this ``R`` has no derivatives).
+    block, no dense Jacobian), on the host too (NumPy's LAPACK: the sensor calibration's
+    program compiles 0.27 s faster than with XLA's QRs).
     ``groups`` then does not apply.
 
     ``fixed``: a boolean ``(n,)`` mask of parameters held at their values in ``x0`` (the
@@ -173,8 +174,9 @@ def least_squares(residuals: Callable, x0: Float[Array, " n"], args=None, *, max
             return out._replace(residuals=r, jacobian_r=_r_from_blocks(parts, layout, n))
         return out._replace(residuals=r, jacobian=J)
     r, J = sol.aux
-    if factor:
-        return out._replace(residuals=r[0], jacobian_r=jnp.linalg.qr(J[0], mode="r"))
+    if factor:  # the dense Jacobian as one block: its QR on the host too
+        whole = [(np.arange(r.shape[1]), np.arange(n))]
+        return out._replace(residuals=r[0], jacobian_r=_r_from_blocks([(r[0], J[0])], whole, n))
     return out._replace(residuals=r[0], jacobian=J[0])
 
 
