@@ -174,6 +174,14 @@ def _second_pass_bucket(first_bucket: int, key) -> int:
     return STRAGGLER_BUCKET
 
 
+def _spent_on_padding(key, size: int, seconds: float) -> None:
+    """A second pass at ``size`` (``_second_pass_bucket``'s) took ``seconds``: counted
+    against configuration ``key``'s budget where it was a padded pass of a larger bucket."""
+    spent = _padded_pass_s.get(key, 0.0)
+    if size > SAME_PROGRAM_BUCKET and spent is not None:
+        _padded_pass_s[key] = spent + seconds
+
+
 def _rotation(s):
     """Batch last: the rotation ``(3, 3, *N)`` of shared parameters ``s (12, *N)`` (its
     rows, then the translation)."""
@@ -802,8 +810,7 @@ def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights
                      for i in range(0, again.size, size)
                      for c in [again[i:i + size]]]
             more = [np.concatenate(x) for x in zip(*parts)]
-            if SAME_PROGRAM_BUCKET < size != STRAGGLER_BUCKET and _padded_pass_s.get(key, 0.0) is not None:
-                _padded_pass_s[key] = _padded_pass_s.get(key, 0.0) + time.perf_counter() - start
+            _spent_on_padding(key, size, time.perf_counter() - start)
             for a, b in zip((q, wrist, resid, code, cost), (more[0], more[1], more[2], more[3], more[5])):
                 a[again] = b
             iters[again] += more[4]
