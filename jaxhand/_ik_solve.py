@@ -24,9 +24,9 @@ from the implicit function theorem at the optimum (``jax.custom_jvp``), free joi
 
 By concern: the seed (``_ik_seed``), the two modes' problems for the LM core
 (``_ik_problems``), the implicit derivative (``_ik_implicit``); here the public call,
-its checks, the per-element status, and the native path (float32 on CPU: the positions
-seed and both modes' steps as custom calls of ``_native/fingertip_poses.cc``, whose
-oracles are ``_seed_from_positions`` and ``_lm_steps``).
+its checks, the per-element status, and the native path (float32 and float64 on CPU: the
+positions seed and both modes' steps as custom calls of ``_native/fingertip_poses.cc``,
+whose oracles are ``_seed_from_positions`` and ``_lm_steps``).
 """
 
 from __future__ import annotations
@@ -113,11 +113,11 @@ def solve_ik(geometry: HandGeometry, targets: Real[ArrayLike, "*batch 5 3"] | Re
         ``IKResult`` with ``q (*, 24)`` and per-element status; never raises for an
         element that failed.
 
-    float32 on CPU runs the LM steps (both modes) and the positions seed in the native
-    kernel (``native_kernel_status``: the same operations in C++ on SIMD lanes, as
-    accurate as the XLA steps in float32; coupling tables up to 64 rows; the poses seed is
-    ``analytic_ik``'s kernel); float64 and other platforms run them in XLA. Derivatives
-    are the implicit ones either way.
+    On CPU the LM steps (both modes) and the positions seed run in the native kernel
+    (``native_kernel_status``: the same operations in C++ on SIMD lanes; float32 as
+    accurate as the XLA steps, float64 the XLA steps' to rounding; coupling tables up to
+    64 rows; the poses seed is ``analytic_ik``'s, its kernel in float32); other platforms
+    run them in XLA. Derivatives are the implicit ones either way.
     """
     return _solve_ik(geometry, targets, None, mask=mask, weights=weights, q0=q0, prior=prior, prior_weight=prior_weight,
                      couplings=couplings, coupling_weight=coupling_weight, rotation_weight=rotation_weight,
@@ -237,9 +237,9 @@ def _lm_steps(thumb_lengths, finger_lengths, bases, side, pos, rot, w, prior, q_
 
 def _native_lm():
     """``_lm_steps`` through the native kernel (``_native/fingertip_poses.cc``: the same
-    block-Jacobi steps on SIMD lanes, float32, CPU; in XLA a step is some twenty loops
-    over the batch, one per entry of the normal equations, each reading the iterate
-    again).
+    block-Jacobi steps on SIMD lanes, float32 or float64, CPU; in XLA a step is some
+    twenty loops over the batch, one per entry of the normal equations, each reading the
+    iterate again, and float64's program took 1-2 s to compile).
 
     Batching: a ``vmap`` over the per-hand inputs (targets, rotations, weights, priors,
     starts) folds into the kernel's batch; one over anything the batch shares falls back
@@ -249,10 +249,11 @@ def _native_lm():
 
     def call(*args):
         _native_kernel.available()  # loaded and registered before a program names it
-        n = args[8].shape[0]
-        out = (jax.ShapeDtypeStruct((n, 24), jnp.float32), jax.ShapeDtypeStruct((n,), jnp.int32),
-               jax.ShapeDtypeStruct((n, 5), jnp.bool_), jax.ShapeDtypeStruct((n, 5, 3), jnp.float32))
-        return jax.ffi.ffi_call(_native_kernel.LM_TARGET, out)(*args[:-1], args[-1].astype(jnp.int32))
+        n, dtype = args[8].shape[0], args[8].dtype
+        out = (jax.ShapeDtypeStruct((n, 24), dtype), jax.ShapeDtypeStruct((n,), jnp.int32),
+               jax.ShapeDtypeStruct((n, 5), jnp.bool_), jax.ShapeDtypeStruct((n, 5, 3), dtype))
+        target = _native_kernel.LM_F64_TARGET if dtype == jnp.float64 else _native_kernel.LM_TARGET
+        return jax.ffi.ffi_call(target, out)(*args[:-1], args[-1].astype(jnp.int32))
 
     return _native_kernel.batched_kernel(call, _lm_steps, per_row=slice(4, 9))  # the per-hand inputs
 
@@ -266,17 +267,17 @@ def _native_positions_seed(ratios):
     candidates, and 2-3 s of a first call's compilation), for the seed's static
     ``ratios``. Batching as ``_native_lm`` (the targets alone fold into the
     kernel's batch). Not differentiated: the start of the LM has no derivative."""
-    ratio_array = np.asarray(ratios, np.float32)
-
     def xla(thumb_lengths, finger_lengths, bases, side, pos, lower, upper):
         return _seed_from_positions((thumb_lengths, finger_lengths, bases), pos, lower, upper, side, ratios,
                                     jnp.asarray(True))
 
     def kernel(thumb_lengths, finger_lengths, bases, side, pos, lower, upper):
         _native_kernel.available()
-        out = jax.ShapeDtypeStruct(pos.shape[:-2] + (24,), jnp.float32)
-        return jax.ffi.ffi_call(_native_kernel.SEED_POSITIONS_TARGET, out)(
-            thumb_lengths, finger_lengths, bases, side, pos, lower, upper, ratio_array)
+        out = jax.ShapeDtypeStruct(pos.shape[:-2] + (24,), pos.dtype)
+        f64 = pos.dtype == jnp.float64
+        target = _native_kernel.SEED_POSITIONS_F64_TARGET if f64 else _native_kernel.SEED_POSITIONS_TARGET
+        return jax.ffi.ffi_call(target, out)(thumb_lengths, finger_lengths, bases, side, pos, lower, upper,
+                                             np.asarray(ratios, pos.dtype))
 
     call = _native_kernel.batched_kernel(kernel, xla, per_row=slice(4, 5))  # the targets
 
@@ -288,7 +289,7 @@ def _native_positions_seed(ratios):
 
 
 def _native_lm_usable(dtype, coupling_rows: int) -> bool:
-    return (dtype == jnp.float32 and coupling_rows <= _native_kernel.LM_MAX_COUPLING_ROWS
+    return (dtype in (jnp.float32, jnp.float64) and coupling_rows <= _native_kernel.LM_MAX_COUPLING_ROWS
             and _native_kernel.available())
 
 

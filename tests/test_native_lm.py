@@ -1,6 +1,7 @@
-"""The native float32 kernels of ``solve_ik``'s positions mode (its closed-form seed and its
-block-Jacobi LM steps, on CPU) against the XLA code they transcribe: values, status,
-couplings, masks, a left hand, batching, derivatives, and which path runs."""
+"""The native kernels of ``solve_ik`` (its closed-form seed for positions and its
+block-Jacobi LM steps in both modes, on CPU; float32, and the same code in float64)
+against the XLA code they transcribe: values, status, couplings, masks, a left hand,
+batching, derivatives, and which path runs."""
 
 import jax
 import jax.numpy as jnp
@@ -116,6 +117,49 @@ def test_lm_kernel_with_default_weights_solves_as_the_xla_steps(rng):
     assert int(native.result[6]) == 2
 
 
+def _as_float64(args):
+    return tuple(x.astype(np.float64) if isinstance(x, np.ndarray) and x.dtype == F32 else x for x in args)
+
+
+@pytest.mark.parametrize("side, grasp, poses, prior_weight", [("right", None, False, 1e-4),
+                                                              ("left", "circular", False, 1e-2),
+                                                              ("right", "circular", True, 1e-4),
+                                                              ("left", None, True, 1e-2)])
+def test_float64_lm_kernel_takes_the_xla_steps(rng, side, grasp, poses, prior_weight):
+    """In float64 the kernel (the float32 source built on double lanes, the C library's
+    sines and cosines, which are XLA's) takes the XLA steps: the same step counts and
+    stationary fingers, angles apart by rounding (a median of 1e-15..1e-9 rad here; a
+    step accepted or not by rounding moves a hand by up to 5e-7), at the default prior
+    weight too (whose redundant directions are float32 rounding)."""
+    g = _geometry(rng, side)
+    args = _as_float64(_lm_arguments(rng, g, N_THREADED, coupling_table(grasp) if grasp else None,
+                                     prior_weight=prior_weight, poses=poses))
+    q_x, it_x, st_x, tip_x = (np.asarray(x) for x in _XLA_STEPS(*args))
+    q_n, it_n, st_n, tip_n = (np.asarray(x) for x in _NATIVE_STEPS(*args))
+    assert q_n.dtype == tip_n.dtype == np.float64 and q_n.shape == (N_THREADED, 24)
+    err = np.abs(q_n - q_x).max(1)
+    assert np.median(err) < 1e-8 and np.quantile(err, 0.99) < 1e-6, (np.median(err), np.quantile(err, 0.99))
+    assert np.mean(it_n == it_x) >= 0.99 and np.mean(st_n == st_x) >= 0.99
+    assert np.mean(it_n) > 1
+    # the kernel's fingertips are those of its answer (on the arguments' geometry, float32's rounding)
+    np.testing.assert_allclose(tip_n, np.asarray(fingertip_positions(HandGeometry(*args[:3], side), q_n)), atol=1e-12)
+
+
+def test_float64_seed_kernel_is_the_xla_seed(rng):
+    g = _geometry(rng, "left")
+    pos = _reachable_targets(rng, g, N_THREADED).astype(np.float64)
+    ratios = tuple(_default_ratios(None))
+    leaves = tuple(np.asarray(x, np.float64) for x in (g.thumb_lengths, g.finger_lengths, g.bases))
+    leaves += (side_sign(g.side, np.float64),)
+    lower, upper = LOWER.astype(np.float64), UPPER.astype(np.float64)
+    native = np.asarray(jaxhand.jit(lambda p: _native_positions_seed(ratios)(*leaves, p, lower, upper))(pos))
+    xla = np.asarray(jaxhand.jit(lambda p: _seed_from_positions(leaves[:3], p, lower, upper, leaves[3], ratios,
+                                                                jnp.asarray(True)))(pos))
+    assert native.dtype == np.float64
+    # the C library's arctangent is XLA's float64 one to a unit in the last place
+    assert np.mean(np.abs(native - xla).max(1) < 1e-10) > 0.999
+
+
 def test_seed_kernel_picks_a_best_scoring_candidate(rng):
     """The seed's candidates are ties to float32 rounding in places (two ratios both
     reach the target); wherever the paths disagree, the kernel's pick scores within
@@ -198,7 +242,10 @@ def test_which_path_runs():
     poses = np.broadcast_to(np.eye(4, dtype=F32), (4, 5, 4, 4))
     assert "jaxhand_lm_f32" in text(True, poses) and "jaxhand_seed_positions_f32" not in text(True, poses)
     assert "jaxhand_lm_f32" not in text(False, pos)
-    assert "jaxhand_lm_f32" not in text(True, pos.astype(np.float64))
+    pos64 = pos.astype(np.float64)
+    assert "jaxhand_lm_f64" in text(True, pos64) and "jaxhand_seed_positions_f64" in text(True, pos64)
+    assert "jaxhand_lm_f64" in text(True, poses.astype(np.float64))
+    assert "jaxhand_lm_f64" not in text(False, pos64) and "jaxhand_lm_f32" not in text(True, pos64)
 
 
 def test_realtime_hand_solve_ik_runs_the_kernel(rng):
@@ -232,6 +279,8 @@ out["analytic_err"] = float(np.nanmax(np.abs(np.asarray(jaxhand.fingertip_poses(
 for mode, t in (("positions", poses[..., :3, 3]), ("poses", poses)):
     r = jaxhand.solve_ik(g, t)
     out[mode] = [bool(np.all(r.converged)), float(np.nanmax(r.residual_mm))]
+    r64 = jaxhand.solve_ik(g, t.astype(np.float64))  # the float64 build of the LM (and the positions seed)
+    out[mode + "64"] = np.asarray(r64.q).tolist()
 k = jaxhand.solve_keypoints(g, np.asarray(jaxhand.keypoints(g, q)).astype(np.float32))
 out["keypoints"] = [float(np.mean(np.asarray(k.result) == 0)), float(np.nanmedian(k.residual_mm))]
 segments = ["palm"] * 3 + ["thumb_L3", "index_L7", "index_L5", "middle_L7", "ring_L6", "little_L7"]
@@ -260,6 +309,8 @@ def test_the_generic_variant_solves_as_the_widest():
         assert r["analytic_err"] < 1e-3 and r["error_err"] < 5e-4, r
         for mode in ("positions", "poses"):
             assert r[mode][0] and r[mode][1] < 0.1, r
+    for mode in ("positions64", "poses64"):  # float64: lanes of another width, and FMA or not
+        np.testing.assert_allclose(generic[mode], widest[mode], atol=1e-6)
         assert r["keypoints"][0] > 0.9 and r["keypoints"][1] < 0.1, r
         assert r["markers"][0] > 0.8 and r["markers"][1] < 0.5, r
 

@@ -1,8 +1,10 @@
-"""Build the native float32 kernels (fingertip poses, closed-form IK): run by ``setup.py`` when jaxhand is
+"""Build the native kernels (float32: fingertip poses, closed-form IK, the solvers; float64:
+solve_ik's LM and seed): run by ``setup.py`` when jaxhand is
 installed, never at run time (it imports neither jax nor jaxhand).
 
-``fingertip_poses.cc`` is compiled once per instruction set (on x86-64: generic SSE2,
-avx2 with FMA, avx512f) and once as the XLA FFI handler, which picks the widest variant
+``fingertip_poses.cc`` is compiled twice per instruction set (on x86-64: generic SSE2,
+avx2 with FMA, avx512f), its float32 kernels and (``JAXHAND_F64``) the float64 LM and
+seed, and once as the XLA FFI handler, which picks the widest variant
 the running CPU supports; the objects are linked into one shared library. The build
 record (a JSON file beside the library) says whether it was built, with what, and if
 not, why; ``jaxhand._native_kernel`` reads it to say which path float32 FK takes.
@@ -70,9 +72,11 @@ def build(out: Path, include_dir: Path, compiler: str | None = None) -> dict:
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="jaxhand-kernel-") as tmp:
         jobs = {}  # the objects compile in parallel: the handler (the FFI headers) dominates
-        for name, flags in [*variants.items(), ("handler", ())]:
+        # each variant twice: its float32 kernels, and solve_ik's LM and seed in float64
+        roles = [(f"{name}{suffix}", flags, [f"-DJAXHAND_VARIANT={name}", *f64])
+                 for name, flags in variants.items() for suffix, f64 in (("", []), ("_f64", ["-DJAXHAND_F64"]))]
+        for name, flags, role in [*roles, ("handler", (), ["-I", str(include_dir), *defines])]:
             obj = Path(tmp) / f"{name}.o"
-            role = [f"-DJAXHAND_VARIANT={name}"] if name != "handler" else ["-I", str(include_dir), *defines]
             cmd = [compiler, *FLAGS, *flags, *role, "-c", str(SOURCE), "-o", str(obj)]
             try:
                 jobs[obj] = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)

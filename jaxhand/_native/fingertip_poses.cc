@@ -1,6 +1,6 @@
 // Fingertip poses of the 24-DoF hand, its closed-form IK, solve_ik's seed for positions
 // and block-Jacobi LM steps, and solve_keypoints whole (solve_keypoints.inc), float32, as
-// XLA FFI custom calls on CPU.
+// XLA FFI custom calls on CPU; solve_ik's seed and LM also in float64 (JAXHAND_F64 below).
 //
 // Poses: the same closed form as jaxhand/_fk.py (_chain_closed_form and _in_wrist_frame), with
 // the sine/cosine of jaxhand/_trig.py, written on GCC/Clang vector types so that the
@@ -19,7 +19,9 @@
 // two roles:
 // - with JAXHAND_VARIANT=<name>, the block kernels alone, once per instruction set
 //   (on x86-64: generic SSE2, avx2 with FMA, avx512f), exported as
-//   jaxhand_{poses,positions,analytic,seed,lm,keypoints}_range_<name>;
+//   jaxhand_{poses,positions,analytic,seed,lm,keypoints}_range_<name>, and with JAXHAND_F64
+//   too, the seed and LM on double lanes, jaxhand_{seed64,lm64}_range_<name> (float64
+//   solve_ik: the XLA program it replaces took 1-2 s of a first call to compile);
 // - without it, the XLA FFI handlers, which pick the widest variant this CPU runs
 //   (__builtin_cpu_supports, once; JAXHAND_NATIVE_VARIANT may ask for a narrower one)
 //   instead of a -march=native build for the build machine.
@@ -29,6 +31,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <limits>
 #include <memory>
 #include <thread>
 #include <type_traits>
@@ -53,35 +56,42 @@ constexpr int64_t kStreamHands = 16384;  // 5 MB of output and more: non-tempora
 
 }  // namespace
 
-// Shared by every variant (the same layout in each object file).
-struct JaxhandGeometry {
-  float thumb[3];
-  float fingers[4][4];
-  float bases[5][3][4];  // top 3 rows of each wrist-to-base transform
+// Shared by every variant (the same layout in each object file), over the kernels' scalar
+// (float; double for solve_ik's float64 LM and seed).
+template <class T>
+struct JaxhandGeometryT {
+  T thumb[3];
+  T fingers[4][4];
+  T bases[5][3][4];  // top 3 rows of each wrist-to-base transform
   bool left;
 };
+using JaxhandGeometry = JaxhandGeometryT<float>;
 
 // solve_ik's LM: what the batch shares (jaxhand/_ik_solve.py's theta), as the dispatcher
 // prepares it for the variants.
 constexpr int kMaxCouplingRows = 64;
-struct JaxhandLMSettings {
-  float lower[24], upper[24];
-  float pw2, cw2;             // the prior's and the coupling rows' weights, squared
-  float rw;                   // poses: metres per radian of orientation error
+template <class T>
+struct JaxhandLMSettingsT {
+  T lower[24], upper[24];
+  T pw2, cw2;                 // the prior's and the coupling rows' weights, squared
+  T rw;                       // poses: metres per radian of orientation error
   int32_t steps, rows;        // LM steps; coupling rows in use
-  float C[kMaxCouplingRows][24];
-  float off[kMaxCouplingRows];
-  float CtC[24][24];
+  T C[kMaxCouplingRows][24];
+  T off[kMaxCouplingRows];
+  T CtC[24][24];
   uint8_t touch[kMaxCouplingRows][5];  // row k has a nonzero entry at finger f's joints
 };
+using JaxhandLMSettings = JaxhandLMSettingsT<float>;
 
 // its closed-form seed's: the bounds, each finger's coupling ratio (_ik_seed._default_ratios)
 // and its CMC candidates (0, 0.5, 1 of the range: _SEED_CMC) with their cosines and sines
-struct JaxhandSeedSettings {
-  float lower[24], upper[24];
-  float ratios[5];
-  float cmc[4][3], cmc_cos[4][3], cmc_sin[4][3];
+template <class T>
+struct JaxhandSeedSettingsT {
+  T lower[24], upper[24];
+  T ratios[5];
+  T cmc[4][3], cmc_cos[4][3], cmc_sin[4][3];
 };
+using JaxhandSeedSettings = JaxhandSeedSettingsT<float>;
 
 // solve_keypoints: what the batch shares (jaxhand/_ik_points.py's _solve_jit arguments)
 struct JaxhandKeypointSettings {
@@ -114,25 +124,53 @@ constexpr int kMarkerLayoutFloats = 3 * kMaxMarkers + 3 * 5 * kMaxFingerMarkers;
 
 namespace {
 
-using Geometry = JaxhandGeometry;
-// hands per block in this variant: one register of float32 lanes (16 with AVX-512, 8 with
-// AVX, 4 with SSE2 or NEON). A vector of two registers spills (the 48 live angle vectors)
-// and GCC compiled this file's LM for one in 62 s instead of 12.
+// The lanes' scalar: float, or with JAXHAND_F64 double (that build holds solve_ik's LM and
+// seed alone, for float64 callers: the same code, with the sines, cosines and arctangents
+// of the C library, which XLA's float64 sin and cos are, bit for bit)
+#if defined(JAXHAND_F64)
+using Real = double;
+using IntR = int64_t;
+using UIntR = uint64_t;
+#else
+using Real = float;
+using IntR = int32_t;
+using UIntR = uint32_t;
+#endif
+// a literal in the lanes' scalar (1e-12_r), rounded once from its decimal
+constexpr Real operator""_r(long double x) { return static_cast<Real>(x); }
+// _lm._tiny: what keeps a cosine's denominator above zero
+constexpr Real kTiny = sizeof(Real) == 8 ? 1e-300_r : 1e-30_r;
+
+using Geometry = JaxhandGeometryT<Real>;
+// hands per block in this variant: one register of lanes (float32: 16 with AVX-512, 8 with
+// AVX, 4 with SSE2 or NEON; float64 half as many). A vector of two registers spills (the
+// 48 live angle vectors) and GCC compiled this file's LM for one in 62 s instead of 12.
 #if defined(__AVX512F__)
-constexpr int kL = 16;
+constexpr int kL = 64 / sizeof(Real);
 #elif defined(__AVX__)
-constexpr int kL = 8;
+constexpr int kL = 32 / sizeof(Real);
+#if !defined(JAXHAND_F64)
 // AVX without AVX-512: 8-lane registers, where AVX's own intrinsics (floor, blends,
 // shuffles for the 8 x 8 transposes) beat what GCC makes of the vector extensions
 #define JAXHAND_AVX8 1
+#endif
 #else
-constexpr int kL = 4;
+constexpr int kL = 16 / sizeof(Real);
 #endif
 static_assert(kB % kL == 0, "the dispatcher's chunks hold whole blocks");
-typedef float V __attribute__((vector_size(kL * sizeof(float))));
-typedef int32_t VI __attribute__((vector_size(kL * sizeof(int32_t))));
-typedef uint32_t VU __attribute__((vector_size(kL * sizeof(uint32_t))));
+typedef Real V __attribute__((vector_size(kL * sizeof(Real))));
+typedef IntR VI __attribute__((vector_size(kL * sizeof(IntR))));
+typedef UIntR VU __attribute__((vector_size(kL * sizeof(UIntR))));
 
+#if defined(JAXHAND_F64)
+// float64: the C library's, lane by lane (jnp.sin and jnp.cos in float64, _trig.sincos)
+inline void sincos_lanes(V x, V& sn, V& cn) {
+  for (int i = 0; i < kL; ++i) {
+    sn[i] = std::sin(x[i]);
+    cn[i] = std::cos(x[i]);
+  }
+}
+#else
 // sin and cos of kL angles: one Cody-Waite reduction by pi/2, minimax polynomials on
 // [-pi/4, pi/4]; the constants of jaxhand/_trig.py.
 inline void sincos_lanes(V x, V& sn, V& cn) {
@@ -171,10 +209,11 @@ inline void sincos_lanes(V x, V& sn, V& cn) {
   // bit 1 of k + 1 (bit 1 of k, flipped by a carry from bit 0): the cosine does
   cn = (V)(b ^ (VI)((k30 ^ (k2 << 31)) & 0x80000000u));
 }
+#endif
 
 // Lane helpers for the inverse kinematics, each the jnp operation of jaxhand/_trig.py and
 // jaxhand/_ik_analytic.py that it replaces. Selects are bit operations, or AVX blends (see sincos_lanes).
-inline V splat(float x) { return V{} + x; }
+inline V splat(Real x) { return V{} + x; }
 // m all ones: a; all zeros: b (every mask here is a comparison's, or their &, |, ~)
 inline V vsel(VI m, V a, V b) {
 #if defined(JAXHAND_AVX8)
@@ -183,16 +222,25 @@ inline V vsel(VI m, V a, V b) {
   return (V)(((VI)a & m) | ((VI)b & ~m));
 #endif
 }
-inline V vabs(V x) { return (V)((VI)x & 0x7fffffff); }
-inline V vneg_where(VI m, V x) { return (V)((VI)x ^ (m & (VI{} + INT32_MIN))); }  // -x where m
+inline V vabs(V x) { return (V)((VI)x & std::numeric_limits<IntR>::max()); }
+inline V vneg_where(VI m, V x) { return (V)((VI)x ^ (m & (VI{} + std::numeric_limits<IntR>::min()))); }  // -x where m
 // jnp.maximum / jnp.minimum: NaN in either operand gives NaN
 inline V vmax(V a, V b) { return vsel(a != a, a, vsel((b > a) | (b != b), b, a)); }
 inline V vmin(V a, V b) { return vsel(a != a, a, vsel((b < a) | (b != b), b, a)); }
-inline V vclip(V x, float lo, float hi) { return vmin(vmax(x, V{} + lo), V{} + hi); }
+inline V vclip(V x, Real lo, Real hi) { return vmin(vmax(x, V{} + lo), V{} + hi); }
 inline V vclip(V x, V lo, V hi) { return vmin(vmax(x, lo), hi); }
 
 inline V vsqrt(V x) {
-#if defined(__AVX512F__)
+#if defined(JAXHAND_F64) && defined(__AVX512F__)
+  return (V)_mm512_sqrt_pd((__m512d)x);
+#elif defined(JAXHAND_F64) && defined(__AVX__)
+  return (V)_mm256_sqrt_pd((__m256d)x);
+#elif defined(JAXHAND_F64) && defined(__SSE2__)
+  return (V)_mm_sqrt_pd((__m128d)x);
+#elif defined(JAXHAND_F64)
+  for (int i = 0; i < kL; ++i) x[i] = std::sqrt(x[i]);
+  return x;
+#elif defined(__AVX512F__)
   return (V)_mm512_sqrt_ps((__m512)x);
 #elif defined(__AVX__)
   return (V)_mm256_sqrt_ps((__m256)x);
@@ -211,6 +259,15 @@ inline V vceil(V x) {
   return __builtin_convertvector(k, V);
 }
 
+#if defined(JAXHAND_F64)
+// float64: the C library's, lane by lane (jnp.arctan2, _trig.atan2; XLA's own differs from
+// it by one unit in the last place in about 8 % of arguments)
+inline V atan2_lanes(V y, V x) {
+  V r;
+  for (int i = 0; i < kL; ++i) r[i] = std::atan2(y[i], x[i]);
+  return r;
+}
+#else
 // _trig.atan2 (Cephes atanf coefficients, one octant, then the quadrant)
 inline V atan2_lanes(V y, V x) {
   const V one = V{} + 1.0f;
@@ -226,16 +283,18 @@ inline V atan2_lanes(V y, V x) {
   r = vsel(x < splat(0.0f), 3.14159265358979324f - r, r);
   return vneg_where(y < splat(0.0f), r);
 }
+#endif
 
 // _trig.arccos, for c in [-1, 1]
-inline V arccos_lanes(V c) { return atan2_lanes(vsqrt(vmax((1.0f - c) * (1.0f + c), V{} + 0.0f)), c); }
+inline V arccos_lanes(V c) { return atan2_lanes(vsqrt(vmax((1.0_r - c) * (1.0_r + c), V{} + 0.0_r)), c); }
 
 // _trig.wrap_angle: a wrapped to (-pi, pi]
 inline V wrap_lanes(V a) {
-  const float pi = 3.14159265358979324f, two_pi = 6.28318530717958648f;
+  const Real pi = 3.14159265358979324_r, two_pi = 6.28318530717958648_r;
   return a - two_pi * vceil((a - pi) / two_pi);
 }
 
+#if !defined(JAXHAND_F64)  // the float32 kernels alone
 // Store one hand's pose for one finger (16 floats). With ``stream``, non-temporal: the
 // 32 MB of a 1e5 batch would otherwise be read into the cache before being overwritten,
 // doubling the memory traffic (small batches stay in the cache for the next op instead).
@@ -312,6 +371,8 @@ inline void transpose8(__m256 (&r)[8]) {
 }
 #endif
 
+#endif  // !JAXHAND_F64
+
 // Effective angles of the planar links (running sums of their flexions), in place.
 inline void effective_angles(V (&a)[kJ]) {
   a[2] += a[1];
@@ -327,11 +388,11 @@ inline void effective_angles(V (&a)[kJ]) {
 // angles: E (12 entries, the top three rows of the 4 x 4, row-major), each over kL hands.
 __attribute__((always_inline)) inline void finger_pose(int f, const V (&s)[kJ], const V (&c)[kJ], const Geometry& g,
                                                        V (&E)[12]) {
-  const V zero = V{} + 0.0f;
+  const V zero = V{} + 0.0_r;
   V R[3][3], p[3];
   if (f == 0) {
     // thumb: Rz(t1) Rx(pi/2) [Rz(phi), (px, py, 0)]
-    const float* L = g.thumb;
+    const Real* L = g.thumb;
     const V c1 = c[0], s1 = s[0], cp = c[3], sp = s[3];
     const V px = L[0] * c[1] + L[1] * c[2] + L[2] * cp;
     const V py = L[0] * s[1] + L[1] * s[2] + L[2] * sp;
@@ -342,7 +403,7 @@ __attribute__((always_inline)) inline void finger_pose(int f, const V (&s)[kJ], 
   } else {
     // Rz(t1) Tx(L4) Ry(-t2) [Rz(phi), (px, py, 0)]
     const int o = kFirst[f];
-    const float* L = g.fingers[f - 1];
+    const Real* L = g.fingers[f - 1];
     const V c1 = c[o], s1 = s[o], c2 = c[o + 1], s2 = s[o + 1], c5 = c[o + 4], s5 = s[o + 4];
     const V px = L[1] * c[o + 2] + L[2] * c[o + 3] + L[3] * c5;
     const V py = L[1] * s[o + 2] + L[2] * s[o + 3] + L[3] * s5;
@@ -359,7 +420,7 @@ __attribute__((always_inline)) inline void finger_pose(int f, const V (&s)[kJ], 
     R[0][2] = -R[0][2]; R[1][2] = -R[1][2]; R[2][0] = -R[2][0]; R[2][1] = -R[2][1];
     p[2] = -p[2];
   }
-  const float(*B)[4] = g.bases[f];
+  const Real(*B)[4] = g.bases[f];
   for (int r = 0; r < 3; ++r) {
     for (int j = 0; j < 3; ++j) E[r * 4 + j] = B[r][0] * R[0][j] + B[r][1] * R[1][j] + B[r][2] * R[2][j];
     E[r * 4 + 3] = B[r][3] + B[r][0] * p[0] + B[r][1] * p[1] + B[r][2] * p[2];
@@ -368,7 +429,7 @@ __attribute__((always_inline)) inline void finger_pose(int f, const V (&s)[kJ], 
 
 // kL hands' rows of `width` floats (row-major) -> their first `count` entries as lanes
 template <int width, int count = width>
-__attribute__((always_inline)) inline void load_lanes(const float* __restrict rows, V (&out)[count]) {
+__attribute__((always_inline)) inline void load_lanes(const Real* __restrict rows, V (&out)[count]) {
 #if defined(JAXHAND_AVX8)
   if constexpr (count % 8 == 0) {  // whole 8 x 8 tiles: transposed in registers
     for (int j = 0; j < count; j += 8) {
@@ -380,7 +441,7 @@ __attribute__((always_inline)) inline void load_lanes(const float* __restrict ro
     return;
   }
 #endif
-  alignas(64) float cols[count][kL];
+  alignas(64) Real cols[count][kL];
   for (int i = 0; i < kL; ++i)
     for (int j = 0; j < count; ++j) cols[j][i] = rows[i * width + j];
   for (int j = 0; j < count; ++j) std::memcpy(&out[j], cols[j], sizeof(V));
@@ -388,7 +449,7 @@ __attribute__((always_inline)) inline void load_lanes(const float* __restrict ro
 
 // the inverse: lanes -> kL rows of `count` floats
 template <int count>
-__attribute__((always_inline)) inline void store_lanes(const V (&in)[count], float* __restrict rows) {
+__attribute__((always_inline)) inline void store_lanes(const V (&in)[count], Real* __restrict rows) {
 #if defined(JAXHAND_AVX8)
   if constexpr (count % 8 == 0) {  // whole 8 x 8 tiles: transposed in registers
     for (int j = 0; j < count; j += 8) {
@@ -400,12 +461,13 @@ __attribute__((always_inline)) inline void store_lanes(const V (&in)[count], flo
     return;
   }
 #endif
-  alignas(64) float cols[count][kL];
+  alignas(64) Real cols[count][kL];
   for (int j = 0; j < count; ++j) std::memcpy(cols[j], &in[j], sizeof(V));
   for (int i = 0; i < kL; ++i)
     for (int j = 0; j < count; ++j) rows[i * count + j] = cols[j][i];
 }
 
+#if !defined(JAXHAND_F64)  // the float32 kernels alone
 // kL hands' angles (kL x 24, row-major) -> the sines and cosines of their effective angles.
 // `check`: the lanes of `bad` whose hand has an angle that is NaN or beyond `limit`
 // (degrees passed as radians) become all ones, from the registers the angles are in.
@@ -743,7 +805,9 @@ void analytic_range(const float* tips, const float* prior, float* q, bool* valid
 // --- solve_ik's LM (jaxhand/_lm.py's block-Jacobi steps on jaxhand/_ik_problems.py's
 // _fingertip_problem, positions or poses, operation for operation) ---
 
-using LMSettings = JaxhandLMSettings;
+#endif  // !JAXHAND_F64
+
+using LMSettings = JaxhandLMSettingsT<Real>;
 
 // Finger F's tip position p and the Jacobian columns J (3 x its joints, the wrist frame)
 // from the sines and cosines of its effective angles (its slots of s and c): finger_pose's
@@ -753,11 +817,11 @@ template <int F>
 __attribute__((always_inline)) inline void tip_jacobian(const V (&s)[kJ], const V (&c)[kJ], const Geometry& g,
                                                         V (&p)[3], V (&J)[3][5]) {
   constexpr int o = kFirst[F], n = kCount[F];
-  const V zero = V{} + 0.0f;
+  const V zero = V{} + 0.0_r;
   V pl[3], Jl[3][5];
   if constexpr (F == 0) {
     // thumb: p = (c1 px, s1 px, py), px = sum L_k cos(e_k), py = sum L_k sin(e_k)
-    const float* L = g.thumb;
+    const Real* L = g.thumb;
     V tc[3], ts[3];  // tails of the planar sums: links k.. of the 3
     tc[2] = L[2] * c[3]; ts[2] = L[2] * s[3];
     tc[1] = L[1] * c[2] + tc[2]; ts[1] = L[1] * s[2] + ts[2];
@@ -771,7 +835,7 @@ __attribute__((always_inline)) inline void tip_jacobian(const V (&s)[kJ], const 
     }
   } else {
     // p = Rz(t1) (L4 + c2 px, py, s2 px)
-    const float* L = g.fingers[F - 1];
+    const Real* L = g.fingers[F - 1];
     V tc[3], ts[3];
     tc[2] = L[3] * c[o + 4]; ts[2] = L[3] * s[o + 4];
     tc[1] = L[2] * c[o + 3] + tc[2]; ts[1] = L[2] * s[o + 3] + ts[2];
@@ -792,7 +856,7 @@ __attribute__((always_inline)) inline void tip_jacobian(const V (&s)[kJ], const 
     pl[2] = zero - pl[2];
     for (int j = 0; j < n; ++j) Jl[2][j] = zero - Jl[2][j];
   }
-  const float(*B)[4] = g.bases[F];
+  const Real(*B)[4] = g.bases[F];
   for (int r = 0; r < 3; ++r) {
     p[r] = B[r][3] + B[r][0] * pl[0] + B[r][1] * pl[1] + B[r][2] * pl[2];
     for (int j = 0; j < n; ++j) J[r][j] = B[r][0] * Jl[0][j] + B[r][1] * Jl[1][j] + B[r][2] * Jl[2][j];
@@ -819,7 +883,7 @@ __attribute__((always_inline)) inline void cholesky_lanes(const V (&A)[N][N], V 
     for (int j = 0; j <= i; ++j) {
       V acc = A[i][j];
       for (int k = 0; k < j; ++k) acc = acc - L[i][k] * L[j][k];
-      L[i][j] = i == j ? vsqrt(vmax(acc, V{} + 1e-30f)) : acc / L[j][j];
+      L[i][j] = i == j ? vsqrt(vmax(acc, V{} + 1e-30_r)) : acc / L[j][j];
     }
 }
 
@@ -859,7 +923,7 @@ template <int F>
 __attribute__((always_inline)) inline void tip_rotation(const V (&s)[kJ], const V (&c)[kJ], const Geometry& g,
                                                         V (&R)[3][3], V (&om)[3][5]) {
   constexpr int o = kFirst[F], n = kCount[F];
-  const V zero = V{} + 0.0f, one = V{} + 1.0f;
+  const V zero = V{} + 0.0_r, one = V{} + 1.0_r;
   V E[12];
   finger_pose(F, s, c, g, E);
   for (int r = 0; r < 3; ++r)
@@ -876,7 +940,7 @@ __attribute__((always_inline)) inline void tip_rotation(const V (&s)[kJ], const 
   }
   if (g.left)  // side S a: (-a0, -a1, a2)
     for (int j = 0; j < n; ++j) { a[0][j] = zero - a[0][j]; a[1][j] = zero - a[1][j]; }
-  const float(*B)[4] = g.bases[F];
+  const Real(*B)[4] = g.bases[F];
   for (int r = 0; r < 3; ++r)
     for (int j = 0; j < n; ++j) om[r][j] = B[r][0] * a[0][j] + B[r][1] * a[1][j] + B[r][2] * a[2][j];
 }
@@ -900,7 +964,7 @@ __attribute__((always_inline)) inline void finger_rows(const LMLanes& st, const 
   if constexpr (Poses) {
     V R[3][3], om[3][5], Rc[3][3], Tc[3][3];
     tip_rotation<F>(sx, cx, g, R, om);
-    const V half = (0.5f * S.rw) * w;
+    const V half = (0.5_r * S.rw) * w;
     for (int b = 0; b < 3; ++b)
       for (int k = 0; k < 3; ++k) {
         Rc[b][k] = R[k][b];                        // columns of R
@@ -934,7 +998,7 @@ __attribute__((always_inline)) inline V finger_cost(const LMLanes& st, const V (
                                                     V (&r)[6], V (&J)[6][5]) {
   constexpr int o = kFirst[F], n = kCount[F], rows = Poses ? 6 : 3;
   finger_rows<F, Poses>(st, sx, cx, g, S, p, r, J);
-  V rr = V{} + 0.0f, pp = V{} + 0.0f, cc = V{} + 0.0f;
+  V rr = V{} + 0.0_r, pp = V{} + 0.0_r, cc = V{} + 0.0_r;
   for (int m = 0; m < rows; ++m) rr = rr + r[m] * r[m];
   for (int i = 0; i < n; ++i) {
     const V d = x[i] - st.prior[o + i];
@@ -945,10 +1009,10 @@ __attribute__((always_inline)) inline V finger_cost(const LMLanes& st, const V (
     V r = st.cres[k];
     if (moved)
       for (int i = 0; i < n; ++i)
-        if (S.C[k][o + i] != 0.0f) r = r + S.C[k][o + i] * dx[i];
+        if (S.C[k][o + i] != 0.0_r) r = r + S.C[k][o + i] * dx[i];
     cc = cc + r * r;
   }
-  return 0.5f * (rr + S.pw2 * pp + S.cw2 * cc);
+  return 0.5_r * (rr + S.pw2 * pp + S.cw2 * cc);
 }
 
 // Finger F's pass: its normal equations at the current iterate, its stationarity cosine
@@ -959,7 +1023,7 @@ template <int F, bool Poses>
 __attribute__((always_inline)) inline void finger_pass(LMLanes& st, V (&q_next)[kJ], VI& moved, V& cosine, bool last,
                                                        V (&tip)[15], const Geometry& g, const LMSettings& S) {
   constexpr int o = kFirst[F], n = kCount[F], rows = Poses ? 6 : 3;
-  const V zero = V{} + 0.0f, one = V{} + 1.0f;
+  const V zero = V{} + 0.0_r, one = V{} + 1.0_r;
   V x[5], none[5], p[3], r[6], Jr[6][5];
   for (int i = 0; i < n; ++i) { x[i] = st.q[o + i]; none[i] = zero; }
   const V cost = finger_cost<F, Poses>(st, x, st.s, st.c, none, false, g, S, p, r, Jr);
@@ -971,7 +1035,7 @@ __attribute__((always_inline)) inline void finger_pass(LMLanes& st, V (&q_next)[
     for (int j = 0; j <= i; ++j) {
       V jj = Jr[0][i] * Jr[0][j];
       for (int m = 1; m < rows; ++m) jj = jj + Jr[m][i] * Jr[m][j];
-      H[i][j] = jj + S.cw2 * S.CtC[o + i][o + j] + (i == j ? S.pw2 : 0.0f);
+      H[i][j] = jj + S.cw2 * S.CtC[o + i][o + j] + (i == j ? S.pw2 : 0.0_r);
     }
   }
   // free: not at a bound with the gradient pointing outwards
@@ -980,7 +1044,7 @@ __attribute__((always_inline)) inline void finger_pass(LMLanes& st, V (&q_next)[
     const VI active = ((x[i] <= splat(S.lower[o + i])) & (grad[i] > zero)) |
                       ((x[i] >= splat(S.upper[o + i])) & (grad[i] < zero));
     free_[i] = vsel(active, zero, one);
-    cmax = vmax(cmax, vabs(grad[i]) * free_[i] / vsqrt(H[i][i] * (2.0f * cost) + 1e-30f));
+    cmax = vmax(cmax, vabs(grad[i]) * free_[i] / vsqrt(H[i][i] * (2.0_r * cost) + kTiny));
   }
   cosine = cmax;
   if (last) {  // the answer's fingertip, for the caller's residuals
@@ -990,7 +1054,7 @@ __attribute__((always_inline)) inline void finger_pass(LMLanes& st, V (&q_next)[
   V A[5][5], b[5], y[5], xt[5], dx[5];
   for (int i = 0; i < n; ++i) {
     for (int j = 0; j < i; ++j) A[i][j] = H[i][j] * free_[i] * free_[j];
-    A[i][i] = H[i][i] * free_[i] * free_[i] + (free_[i] * st.mu[F] * (H[i][i] + 1e-12f) + (one - free_[i]));
+    A[i][i] = H[i][i] * free_[i] * free_[i] + (free_[i] * st.mu[F] * (H[i][i] + 1e-12_r) + (one - free_[i]));
     b[i] = grad[i] * free_[i];
   }
   V L[5][5];
@@ -1009,7 +1073,7 @@ __attribute__((always_inline)) inline void finger_pass(LMLanes& st, V (&q_next)[
   const VI accept = ((trial - trial) == zero) & (trial < cost);
   for (int i = 0; i < n; ++i) q_next[o + i] = vsel(accept, xt[i], x[i]);
   moved |= accept & changed;
-  st.mu[F] = vsel(accept, vmax(st.mu[F] / 3.0f, V{} + 1e-12f), vmin(st.mu[F] * 8.0f, V{} + 1e10f));
+  st.mu[F] = vsel(accept, vmax(st.mu[F] / 3.0_r, V{} + 1e-12_r), vmin(st.mu[F] * 8.0_r, V{} + 1e10_r));
 }
 
 // kL hands: targets (kL x 15), for poses their rotations (kL x 45), weights (kL x 5),
@@ -1017,9 +1081,9 @@ __attribute__((always_inline)) inline void finger_pass(LMLanes& st, V (&q_next)[
 // fingers (kL x 5), the fingertips at q (kL x 15): S.steps steps, then a pass that
 // evaluates where they ended.
 template <bool Poses>
-void lm_block(const float* __restrict tgt, const float* __restrict rot, const float* __restrict w,
-              const float* __restrict prior, const float* __restrict q0, float* __restrict q,
-              int32_t* __restrict iters, bool* __restrict stationary, float* __restrict tips, const Geometry& g,
+void lm_block(const Real* __restrict tgt, const Real* __restrict rot, const Real* __restrict w,
+              const Real* __restrict prior, const Real* __restrict q0, Real* __restrict q,
+              int32_t* __restrict iters, bool* __restrict stationary, Real* __restrict tips, const Geometry& g,
               const LMSettings& S) {
   LMLanes st;
   load_lanes<15>(tgt, st.tgt);
@@ -1027,21 +1091,21 @@ void lm_block(const float* __restrict tgt, const float* __restrict rot, const fl
   load_lanes<5>(w, st.w);
   load_lanes<kJ>(prior, st.prior);
   load_lanes<kJ>(q0, st.q);
-  for (int f = 0; f < 5; ++f) st.mu[f] = V{} + 1e-3f;
+  for (int f = 0; f < 5; ++f) st.mu[f] = V{} + 1e-3_r;
   VI n_acc = VI{};
   V cosine[5], tip[15];
   for (int it = 0; it <= S.steps; ++it) {
     const bool last = it == S.steps;
     for (int k = 0; k < S.rows; ++k) {
-      V acc = V{} + 0.0f;
+      V acc = V{} + 0.0_r;
       for (int j = 0; j < kJ; ++j)
-        if (S.C[k][j] != 0.0f) acc = acc + S.C[k][j] * st.q[j];
+        if (S.C[k][j] != 0.0_r) acc = acc + S.C[k][j] * st.q[j];
       st.cres[k] = acc - S.off[k];
     }
     for (int j = 0; j < kJ; ++j) {
-      V acc = V{} + 0.0f;
+      V acc = V{} + 0.0_r;
       for (int k = 0; k < S.rows; ++k)
-        if (S.C[k][j] != 0.0f) acc = acc + S.C[k][j] * st.cres[k];
+        if (S.C[k][j] != 0.0_r) acc = acc + S.C[k][j] * st.cres[k];
       st.ctg[j] = acc;
     }
     {
@@ -1063,11 +1127,11 @@ void lm_block(const float* __restrict tgt, const float* __restrict rot, const fl
   }
   store_lanes<kJ>(st.q, q);
   store_lanes<15>(tip, tips);
-  alignas(64) int32_t counts[kL];
-  alignas(64) int32_t stat[5][kL];
+  alignas(64) IntR counts[kL];  // the lanes' integers (int64 in the float64 build)
+  alignas(64) IntR stat[5][kL];
   std::memcpy(counts, &n_acc, sizeof(VI));
   for (int f = 0; f < 5; ++f) {
-    const VI s = cosine[f] <= splat(1e-3f);  // _ik_problems.STATIONARY_COSINE
+    const VI s = cosine[f] <= splat(1e-3_r);  // _ik_problems.STATIONARY_COSINE
     std::memcpy(stat[f], &s, sizeof(VI));
   }
   for (int i = 0; i < kL; ++i) {
@@ -1077,8 +1141,8 @@ void lm_block(const float* __restrict tgt, const float* __restrict rot, const fl
 }
 
 // rot null: positions
-void lm_range(const float* tgt, const float* rot, const float* w, const float* prior, const float* q0, float* q,
-              int32_t* iters, bool* stationary, float* tips, int64_t begin, int64_t end, const Geometry& g,
+void lm_range(const Real* tgt, const Real* rot, const Real* w, const Real* prior, const Real* q0, Real* q,
+              int32_t* iters, bool* stationary, Real* tips, int64_t begin, int64_t end, const Geometry& g,
               const LMSettings& S) {
   auto block = rot ? lm_block<true> : lm_block<false>;
   int64_t i = begin;
@@ -1086,22 +1150,22 @@ void lm_range(const float* tgt, const float* rot, const float* w, const float* p
     block(tgt + i * 15, rot ? rot + i * 45 : nullptr, w + i * 5, prior + i * kJ, q0 + i * kJ, q + i * kJ, iters + i,
           stationary + i * 5, tips + i * 15, g, S);
   if (i < end) {  // the tail, padded with zeros (finite throughout: a zero weight and target)
-    alignas(64) float tb[kL * 15] = {0.0f}, rb[kL * 45] = {0.0f}, wb[kL * 5] = {0.0f}, pb[kL * kJ] = {0.0f},
-                      sb[kL * kJ] = {0.0f};
-    alignas(64) float qb[kL * kJ], ob[kL * 15];
+    alignas(64) Real tb[kL * 15] = {0.0_r}, rb[kL * 45] = {0.0_r}, wb[kL * 5] = {0.0_r}, pb[kL * kJ] = {0.0_r},
+                      sb[kL * kJ] = {0.0_r};
+    alignas(64) Real qb[kL * kJ], ob[kL * 15];
     int32_t ib[kL];
     bool vb[kL * 5];
     const int64_t m = end - i;
-    std::memcpy(tb, tgt + i * 15, sizeof(float) * m * 15);
-    if (rot) std::memcpy(rb, rot + i * 45, sizeof(float) * m * 45);
-    std::memcpy(wb, w + i * 5, sizeof(float) * m * 5);
-    std::memcpy(pb, prior + i * kJ, sizeof(float) * m * kJ);
-    std::memcpy(sb, q0 + i * kJ, sizeof(float) * m * kJ);
+    std::memcpy(tb, tgt + i * 15, sizeof(Real) * m * 15);
+    if (rot) std::memcpy(rb, rot + i * 45, sizeof(Real) * m * 45);
+    std::memcpy(wb, w + i * 5, sizeof(Real) * m * 5);
+    std::memcpy(pb, prior + i * kJ, sizeof(Real) * m * kJ);
+    std::memcpy(sb, q0 + i * kJ, sizeof(Real) * m * kJ);
     block(tb, rb, wb, pb, sb, qb, ib, vb, ob, g, S);
-    std::memcpy(q + i * kJ, qb, sizeof(float) * m * kJ);
+    std::memcpy(q + i * kJ, qb, sizeof(Real) * m * kJ);
     std::memcpy(iters + i, ib, sizeof(int32_t) * m);
     std::memcpy(stationary + i * 5, vb, sizeof(bool) * m * 5);
-    std::memcpy(tips + i * 15, ob, sizeof(float) * m * 15);
+    std::memcpy(tips + i * 15, ob, sizeof(Real) * m * 15);
   }
 }
 
@@ -1111,13 +1175,13 @@ void lm_range(const float* tgt, const float* rot, const float* w, const float* p
 
 // _planar_coupled: a planar 3-link chain with its third angle k times its second, reaching
 // (px, py): bisection on the (monotone) reach over [0, amax], 14 steps
-inline void planar_coupled_lanes(V px, V py, float La, float Lb, float Lc, float k, float amax, V& first,
+inline void planar_coupled_lanes(V px, V py, Real La, Real Lb, Real Lc, Real k, Real amax, V& first,
                                  V& second, V& gap) {
   const V r2 = px * px + py * py;
-  const float k1 = 1.0f + k;
-  V lo = V{} + 0.0f, hi = V{} + amax, s1, c1, s2, c2;
+  const Real k1 = 1.0_r + k;
+  V lo = V{} + 0.0_r, hi = V{} + amax, s1, c1, s2, c2;
   for (int i = 0; i < 14; ++i) {
-    const V mid = 0.5f * (lo + hi);
+    const V mid = 0.5_r * (lo + hi);
     sincos_lanes(mid, s1, c1);
     sincos_lanes(k1 * mid, s2, c2);
     const V x = La + Lb * c1 + Lc * c2, y = Lb * s1 + Lc * s2;
@@ -1125,7 +1189,7 @@ inline void planar_coupled_lanes(V px, V py, float La, float Lb, float Lc, float
     lo = vsel(far, mid, lo);
     hi = vsel(far, hi, mid);
   }
-  second = 0.5f * (lo + hi);
+  second = 0.5_r * (lo + hi);
   sincos_lanes(second, s1, c1);
   sincos_lanes(k1 * second, s2, c2);
   const V x = La + Lb * c1 + Lc * c2, y = Lb * s1 + Lc * s2;
@@ -1135,28 +1199,28 @@ inline void planar_coupled_lanes(V px, V py, float La, float Lb, float Lc, float
 
 // _finger_candidates' score: radians outside the limits plus the reach mismatch (as
 // radians of a 5 cm link)
-inline V seed_score(const V* cand, int n, const float* lower, const float* upper, V gap) {
-  const V zero = V{} + 0.0f;
+inline V seed_score(const V* cand, int n, const Real* lower, const Real* upper, V gap) {
+  const V zero = V{} + 0.0_r;
   V score = zero;
   for (int j = 0; j < n; ++j) score = score + (vmax(lower[j] - cand[j], zero) + vmax(cand[j] - upper[j], zero));
-  return score + gap / 0.05f;
+  return score + gap / 0.05_r;
 }
 
 // kL hands: targets (kL x 15) -> seed postures (kL x 24), inside the bounds
-void seed_block(const float* __restrict tgt, float* __restrict q, const Geometry& g, const JaxhandSeedSettings& S) {
+void seed_block(const Real* __restrict tgt, Real* __restrict q, const Geometry& g, const JaxhandSeedSettingsT<Real>& S) {
   V t[15];
   load_lanes<15>(tgt, t);
-  const V zero = V{} + 0.0f, one = V{} + 1.0f;
+  const V zero = V{} + 0.0_r, one = V{} + 1.0_r;
   V out[kJ];
   for (int f = 0; f < 5; ++f) {
     // the target in the finger's base frame, R^T (t - o), mirrored for a left hand
-    const float(*B)[4] = g.bases[f];
+    const Real(*B)[4] = g.bases[f];
     V d[3], p[3];
     for (int r = 0; r < 3; ++r) d[r] = t[f * 3 + r] - B[r][3];
     for (int a = 0; a < 3; ++a) p[a] = d[0] * B[0][a] + d[1] * B[1][a] + d[2] * B[2][a];
     if (g.left) p[2] = zero - p[2];
     const int o = kFirst[f], n = kCount[f];
-    const float ks[3] = {S.ratios[f], 0.2f, 1.2f};  // _SEED_RATIOS after the table's
+    const Real ks[3] = {S.ratios[f], 0.2_r, 1.2_r};  // _SEED_RATIOS after the table's
     V best = zero, chosen[5] = {}, cand[5];
     auto keep_best = [&](int c, V gap) {  // the first of the lowest scores
       const V score = seed_score(cand, n, S.lower + o, S.upper + o, gap);
@@ -1165,8 +1229,8 @@ void seed_block(const float* __restrict tgt, float* __restrict q, const Geometry
       for (int j = 0; j < n; ++j) chosen[j] = vsel(better, cand[j], chosen[j]);
     };
     if (f == 0) {
-      const float* L = g.thumb;
-      const V sg = vsel(p[0] < zero, zero - 1.0f, one);  // a thumb curled back: negative planar reach
+      const Real* L = g.thumb;
+      const V sg = vsel(p[0] < zero, zero - 1.0_r, one);  // a thumb curled back: negative planar reach
       const V t1 = atan2_lanes(sg * p[1], sg * p[0]);
       const V px = sg * vsqrt(p[0] * p[0] + p[1] * p[1]);
       for (int c = 0; c < 3; ++c) {
@@ -1176,14 +1240,14 @@ void seed_block(const float* __restrict tgt, float* __restrict q, const Geometry
         keep_best(c, gap);
       }
     } else {
-      const float* L = g.fingers[f - 1];
+      const Real* L = g.fingers[f - 1];
       for (int c = 0; c < 9; ++c) {  // ratios x CMC fractions (0, 0.5, 1 of its range)
-        const float k = ks[c / 3], t1 = S.cmc[f - 1][c % 3];
-        const float c1 = S.cmc_cos[f - 1][c % 3], s1 = S.cmc_sin[f - 1][c % 3];
+        const Real k = ks[c / 3], t1 = S.cmc[f - 1][c % 3];
+        const Real c1 = S.cmc_cos[f - 1][c % 3], s1 = S.cmc_sin[f - 1][c % 3];
         const V x0 = c1 * p[0] + s1 * p[1] - L[0];
         const V y0 = -s1 * p[0] + c1 * p[1];
         const V z0 = p[2];
-        const V sg = vsel(x0 < zero, zero - 1.0f, one);  // a finger curled past its MCP
+        const V sg = vsel(x0 < zero, zero - 1.0_r, one);  // a finger curled past its MCP
         const V t2 = atan2_lanes(sg * z0, sg * x0);
         const V px = sg * vsqrt(x0 * x0 + z0 * z0);
         V a, b, gap;
@@ -1197,20 +1261,21 @@ void seed_block(const float* __restrict tgt, float* __restrict q, const Geometry
   store_lanes<kJ>(out, q);
 }
 
-void seed_range(const float* tgt, float* q, int64_t begin, int64_t end, const Geometry& g,
-                const JaxhandSeedSettings& S) {
+void seed_range(const Real* tgt, Real* q, int64_t begin, int64_t end, const Geometry& g,
+                const JaxhandSeedSettingsT<Real>& S) {
   int64_t i = begin;
   for (; i + kL <= end; i += kL) seed_block(tgt + i * 15, q + i * kJ, g, S);
   if (i < end) {
-    alignas(64) float tb[kL * 15] = {0.0f};
-    alignas(64) float qb[kL * kJ];
+    alignas(64) Real tb[kL * 15] = {0.0_r};
+    alignas(64) Real qb[kL * kJ];
     const int64_t m = end - i;
-    std::memcpy(tb, tgt + i * 15, sizeof(float) * m * 15);
+    std::memcpy(tb, tgt + i * 15, sizeof(Real) * m * 15);
     seed_block(tb, qb, g, S);
-    std::memcpy(q + i * kJ, qb, sizeof(float) * m * kJ);
+    std::memcpy(q + i * kJ, qb, sizeof(Real) * m * kJ);
   }
 }
 
+#if !defined(JAXHAND_F64)  // the float32 kernels alone
 #include "solve_keypoints.inc"
 #include "solve_markers.inc"
 
@@ -1294,8 +1359,11 @@ void frames_range(const float* q, float* out, int64_t begin, int64_t end, const 
                                 });
 }
 
+#endif  // !JAXHAND_F64
+
 }  // namespace
 
+#if !defined(JAXHAND_F64)  // the float32 kernels alone
 // With `bad`, *bad = 1 where an angle of the range is NaN or beyond `limit` (load_sincos),
 // else left alone
 extern "C" void JAXHAND_CAT(jaxhand_poses_range_, JAXHAND_VARIANT)(const float* q, float* out, int64_t begin,
@@ -1339,19 +1407,30 @@ extern "C" void JAXHAND_CAT(jaxhand_analytic_range_, JAXHAND_VARIANT)(const floa
   analytic_range(tips, prior, q, valid, begin, end, *g);
 }
 
-extern "C" void JAXHAND_CAT(jaxhand_lm_range_, JAXHAND_VARIANT)(
-    const float* targets, const float* rotations, const float* weights, const float* prior, const float* q0,
-    float* q, int32_t* iters, bool* stationary, float* tips, int64_t begin, int64_t end, const JaxhandGeometry* g,
-    const JaxhandLMSettings* settings) {
+#endif  // !JAXHAND_F64
+
+#if defined(JAXHAND_F64)
+#define JAXHAND_LM_NAME jaxhand_lm64_range_
+#define JAXHAND_SEED_NAME jaxhand_seed64_range_
+#else
+#define JAXHAND_LM_NAME jaxhand_lm_range_
+#define JAXHAND_SEED_NAME jaxhand_seed_range_
+#endif
+
+extern "C" void JAXHAND_CAT(JAXHAND_LM_NAME, JAXHAND_VARIANT)(
+    const Real* targets, const Real* rotations, const Real* weights, const Real* prior, const Real* q0,
+    Real* q, int32_t* iters, bool* stationary, Real* tips, int64_t begin, int64_t end, const Geometry* g,
+    const JaxhandLMSettingsT<Real>* settings) {
   lm_range(targets, rotations, weights, prior, q0, q, iters, stationary, tips, begin, end, *g, *settings);
 }
 
-extern "C" void JAXHAND_CAT(jaxhand_seed_range_, JAXHAND_VARIANT)(const float* targets, float* q, int64_t begin,
-                                                                  int64_t end, const JaxhandGeometry* g,
-                                                                  const JaxhandSeedSettings* settings) {
+extern "C" void JAXHAND_CAT(JAXHAND_SEED_NAME, JAXHAND_VARIANT)(const Real* targets, Real* q, int64_t begin,
+                                                                  int64_t end, const Geometry* g,
+                                                                  const JaxhandSeedSettingsT<Real>* settings) {
   seed_range(targets, q, begin, end, *g, *settings);
 }
 
+#if !defined(JAXHAND_F64)  // the float32 kernels alone
 extern "C" void JAXHAND_CAT(jaxhand_keypoints_range_, JAXHAND_VARIANT)(
     const float* y, const float* w, const float* prior, const float* q0, const float* s0, float* q, float* wrist,
     float* resid, int32_t* code, int32_t* iters, float* cost, int64_t begin, int64_t end, const JaxhandGeometry* g,
@@ -1365,6 +1444,8 @@ extern "C" void JAXHAND_CAT(jaxhand_markers_range_, JAXHAND_VARIANT)(
     const JaxhandKeypointSettings* settings, const JaxhandMarkerLayout* layout) {
   markers_range(y, w, prior, q0, s0, q, wrist, resid, code, iters, cost, begin, end, *g, *settings, *layout);
 }
+
+#endif  // !JAXHAND_F64
 
 #else  // the FFI handler and the dispatch
 
@@ -1388,6 +1469,11 @@ using LMRangeFn = void (*)(const float*, const float*, const float*, const float
                           bool*, float*, int64_t, int64_t, const JaxhandGeometry*, const JaxhandLMSettings*);
 using SeedRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*,
                             const JaxhandSeedSettings*);
+using LM64RangeFn = void (*)(const double*, const double*, const double*, const double*, const double*, double*,
+                             int32_t*, bool*, double*, int64_t, int64_t, const JaxhandGeometryT<double>*,
+                             const JaxhandLMSettingsT<double>*);
+using Seed64RangeFn = void (*)(const double*, double*, int64_t, int64_t, const JaxhandGeometryT<double>*,
+                               const JaxhandSeedSettingsT<double>*);
 using KeypointsRangeFn = void (*)(const float*, const float*, const float*, const float*, const float*, float*, float*,
                                  float*, int32_t*, int32_t*, float*, int64_t, int64_t, const JaxhandGeometry*,
                                  const JaxhandKeypointSettings*);
@@ -1419,11 +1505,20 @@ using MarkersRangeFn = void (*)(const float*, const float*, const float*, const 
                                     float*, float*, int32_t*, int32_t*, float*, int64_t, int64_t,                  \
                                     const JaxhandGeometry*, const JaxhandKeypointSettings*,                        \
                                     const JaxhandMarkerLayout*);
+#define JAXHAND_DECLARE_VARIANT_F64(name)                                                                    \
+  void jaxhand_lm64_range_##name(const double*, const double*, const double*, const double*, const double*,  \
+                                 double*, int32_t*, bool*, double*, int64_t, int64_t,                        \
+                                 const JaxhandGeometryT<double>*, const JaxhandLMSettingsT<double>*);        \
+  void jaxhand_seed64_range_##name(const double*, double*, int64_t, int64_t, const JaxhandGeometryT<double>*, \
+                                   const JaxhandSeedSettingsT<double>*);
 extern "C" {
 JAXHAND_DECLARE_VARIANT(generic)
+JAXHAND_DECLARE_VARIANT_F64(generic)
 #if defined(JAXHAND_X86_VARIANTS)
 JAXHAND_DECLARE_VARIANT(avx2)
+JAXHAND_DECLARE_VARIANT_F64(avx2)
 JAXHAND_DECLARE_VARIANT(avx512f)
+JAXHAND_DECLARE_VARIANT_F64(avx512f)
 #endif
 }
 
@@ -1440,6 +1535,8 @@ struct Variant {
   SeedRangeFn seed;
   KeypointsRangeFn keypoints;
   MarkersRangeFn markers;
+  LM64RangeFn lm64;  // float64
+  Seed64RangeFn seed64;
   const char* name;
 };
 
@@ -1447,7 +1544,7 @@ struct Variant {
   {jaxhand_poses_range_##name, jaxhand_positions_range_##name, jaxhand_tip_errors_range_##name, \
    jaxhand_frames_range_##name, jaxhand_points_range_##name, jaxhand_analytic_range_##name,        \
    jaxhand_lm_range_##name, jaxhand_seed_range_##name, jaxhand_keypoints_range_##name,      \
-   jaxhand_markers_range_##name, #name}
+   jaxhand_markers_range_##name, jaxhand_lm64_range_##name, jaxhand_seed64_range_##name, #name}
 
 // The widest variant this CPU runs, or a narrower one that JAXHAND_NATIVE_VARIANT names
 // (for tests and comparisons; a name this CPU cannot run is ignored).
@@ -1528,12 +1625,13 @@ void run_parallel(ffi::ThreadPool& pool, int64_t n, std::function<void(int64_t, 
 }
 
 // The geometry buffers ((3,), (4, 4), (5, 4, 4)) as the kernels' struct; false on other sizes.
-bool read_geometry(const ffi::Buffer<ffi::F32>& thumb, const ffi::Buffer<ffi::F32>& fingers,
-                   const ffi::Buffer<ffi::F32>& bases, bool left, Geometry& g) {
+template <ffi::DataType DT = ffi::F32>
+bool read_geometry(const ffi::Buffer<DT>& thumb, const ffi::Buffer<DT>& fingers, const ffi::Buffer<DT>& bases,
+                   bool left, JaxhandGeometryT<ffi::NativeType<DT>>& g) {
   if (thumb.element_count() != 3 || fingers.element_count() != 16 || bases.element_count() != 80) return false;
   std::memcpy(g.thumb, thumb.typed_data(), sizeof(g.thumb));
   std::memcpy(g.fingers, fingers.typed_data(), sizeof(g.fingers));
-  const float* b = bases.typed_data();
+  const auto* b = bases.typed_data();
   for (int f = 0; f < 5; ++f)
     for (int r = 0; r < 3; ++r)
       for (int k = 0; k < 4; ++k) g.bases[f][r][k] = b[f * 16 + r * 4 + k];
@@ -1543,9 +1641,10 @@ bool read_geometry(const ffi::Buffer<ffi::F32>& thumb, const ffi::Buffer<ffi::F3
 
 // read_geometry with the side from its sign ((), -1 for a left hand); an error message
 // naming `what`, or empty.
-std::string read_sided_geometry(const ffi::Buffer<ffi::F32>& thumb, const ffi::Buffer<ffi::F32>& fingers,
-                                const ffi::Buffer<ffi::F32>& bases, const ffi::Buffer<ffi::F32>& side,
-                                const char* what, Geometry& g) {
+template <ffi::DataType DT = ffi::F32>
+std::string read_sided_geometry(const ffi::Buffer<DT>& thumb, const ffi::Buffer<DT>& fingers,
+                                const ffi::Buffer<DT>& bases, const ffi::Buffer<DT>& side, const char* what,
+                                JaxhandGeometryT<ffi::NativeType<DT>>& g) {
   if (side.element_count() != 1) return std::string("jaxhand ") + what + ": side must be a scalar";
   if (!read_geometry(thumb, fingers, bases, side.typed_data()[0] < 0.0f, g))
     return std::string("jaxhand ") + what + ": geometry must be (3,), (4, 4), (5, 4, 4)";
@@ -1662,23 +1761,24 @@ ffi::Error AnalyticIKF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi:
 }
 
 // The settings of solve_ik's LM from its buffers; an error message, or null.
-const char* read_lm_settings(const ffi::Buffer<ffi::F32>& lower, const ffi::Buffer<ffi::F32>& upper,
-                             const ffi::Buffer<ffi::F32>& C, const ffi::Buffer<ffi::F32>& off,
-                             const ffi::Buffer<ffi::F32>& term_weights, const ffi::Buffer<ffi::S32>& steps,
-                             JaxhandLMSettings& S) {
+template <ffi::DataType DT>
+const char* read_lm_settings(const ffi::Buffer<DT>& lower, const ffi::Buffer<DT>& upper, const ffi::Buffer<DT>& C,
+                             const ffi::Buffer<DT>& off, const ffi::Buffer<DT>& term_weights,
+                             const ffi::Buffer<ffi::S32>& steps, JaxhandLMSettingsT<ffi::NativeType<DT>>& S) {
+  using T = ffi::NativeType<DT>;
   if (lower.element_count() != kJ || upper.element_count() != kJ) return "the bounds must be (24,)";
   const int64_t rows = off.element_count();
   if (rows > kMaxCouplingRows || C.element_count() != rows * kJ) return "the coupling rows must be (m, 24), m <= 64";
   if (term_weights.element_count() != 3 || steps.element_count() != 1) return "the weights must be (3,), steps ()";
   std::memcpy(S.lower, lower.typed_data(), sizeof(S.lower));
   std::memcpy(S.upper, upper.typed_data(), sizeof(S.upper));
-  const float pw = term_weights.typed_data()[0], cw = term_weights.typed_data()[1];
+  const T pw = term_weights.typed_data()[0], cw = term_weights.typed_data()[1];
   S.pw2 = pw * pw;
   S.cw2 = cw * cw;
   S.rw = term_weights.typed_data()[2];
   S.steps = std::max<int32_t>(steps.typed_data()[0], 0);
   S.rows = static_cast<int32_t>(rows);
-  const float* c = C.typed_data();
+  const T* c = C.typed_data();
   for (int64_t k = 0; k < rows; ++k) {
     for (int j = 0; j < kJ; ++j) S.C[k][j] = c[k * kJ + j];
     S.off[k] = off.typed_data()[k];
@@ -1690,7 +1790,7 @@ const char* read_lm_settings(const ffi::Buffer<ffi::F32>& lower, const ffi::Buff
   }
   for (int i = 0; i < kJ; ++i)
     for (int j = 0; j < kJ; ++j) {
-      float acc = 0.0f;
+      T acc = 0;
       for (int64_t k = 0; k < rows; ++k) acc += S.C[k][i] * S.C[k][j];
       S.CtC[i][j] = acc;
     }
@@ -1702,15 +1802,16 @@ const char* read_lm_settings(const ffi::Buffer<ffi::F32>& lower, const ffi::Buff
 // and starts (n, 24), the joint bounds (24,), coupling rows (m, 24) and offsets (m,), the
 // prior's, the rows' and the rotations' weights (3,), the step count (() int32) -> q (n,
 // 24), the steps that changed it (n,), stationary fingers (n, 5), the fingertips at q
-// (n, 5, 3).
-ffi::Error LMF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<ffi::F32> fingers,
-                 ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> side, ffi::Buffer<ffi::F32> targets,
-                 ffi::Buffer<ffi::F32> rotations, ffi::Buffer<ffi::F32> weights, ffi::Buffer<ffi::F32> prior,
-                 ffi::Buffer<ffi::F32> q0, ffi::Buffer<ffi::F32> lower, ffi::Buffer<ffi::F32> upper,
-                 ffi::Buffer<ffi::F32> C, ffi::Buffer<ffi::F32> off, ffi::Buffer<ffi::F32> term_weights,
-                 ffi::Buffer<ffi::S32> steps, ffi::ResultBuffer<ffi::F32> q, ffi::ResultBuffer<ffi::S32> iters,
-                 ffi::ResultBuffer<ffi::PRED> stationary, ffi::ResultBuffer<ffi::F32> tips) {
-  Geometry g;
+// (n, 5, 3). F32 or F64 throughout (the variant's float or double build).
+template <ffi::DataType DT>
+ffi::Error LM(ffi::ThreadPool pool, ffi::Buffer<DT> thumb, ffi::Buffer<DT> fingers, ffi::Buffer<DT> bases,
+              ffi::Buffer<DT> side, ffi::Buffer<DT> targets, ffi::Buffer<DT> rotations, ffi::Buffer<DT> weights,
+              ffi::Buffer<DT> prior, ffi::Buffer<DT> q0, ffi::Buffer<DT> lower, ffi::Buffer<DT> upper,
+              ffi::Buffer<DT> C, ffi::Buffer<DT> off, ffi::Buffer<DT> term_weights, ffi::Buffer<ffi::S32> steps,
+              ffi::ResultBuffer<DT> q, ffi::ResultBuffer<ffi::S32> iters, ffi::ResultBuffer<ffi::PRED> stationary,
+              ffi::ResultBuffer<DT> tips) {
+  using T = ffi::NativeType<DT>;
+  JaxhandGeometryT<T> g;
   if (auto bad = read_sided_geometry(thumb, fingers, bases, side, "LM", g); !bad.empty())
     return ffi::Error::InvalidArgument(bad);
   const int64_t n = q0.element_count() / kJ;
@@ -1721,49 +1822,57 @@ ffi::Error LMF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<
     return ffi::Error::InvalidArgument("jaxhand LM: shapes must be (n, 5, 3), (n, 5, 3, 3) or (n, 0), (n, 5), "
                                        "(n, 24), (n, 24) -> (n, 24), (n,), (n, 5), (n, 5, 3)");
   // shared with pool tasks that may outlive this call (run_parallel)
-  auto S = std::make_shared<JaxhandLMSettings>();
+  auto S = std::make_shared<JaxhandLMSettingsT<T>>();
   if (const char* bad = read_lm_settings(lower, upper, C, off, term_weights, steps, *S))
     return ffi::Error::InvalidArgument(std::string("jaxhand LM: ") + bad);
-  const float *tp = targets.typed_data(), *wp = weights.typed_data(), *pp = prior.typed_data(),
-              *sp = q0.typed_data();
-  const float* rp = rotations.element_count() ? rotations.typed_data() : nullptr;  // null: positions
-  float* qp = q->typed_data();
+  const T *tp = targets.typed_data(), *wp = weights.typed_data(), *pp = prior.typed_data(), *sp = q0.typed_data();
+  const T* rp = rotations.element_count() ? rotations.typed_data() : nullptr;  // null: positions
+  T* qp = q->typed_data();
   int32_t* ip = iters->typed_data();
   bool* vp = stationary->typed_data();
-  float* op = tips->typed_data();
+  T* op = tips->typed_data();
   run_parallel(pool, n, [=](int64_t b, int64_t e) {
-    variant().lm(tp, rp, wp, pp, sp, qp, ip, vp, op, b, e, &g, S.get());
+    if constexpr (DT == ffi::F64)
+      variant().lm64(tp, rp, wp, pp, sp, qp, ip, vp, op, b, e, &g, S.get());
+    else
+      variant().lm(tp, rp, wp, pp, sp, qp, ip, vp, op, b, e, &g, S.get());
   });
   return ffi::Error::Success();
 }
 
 // solve_ik's closed-form seed for positions: geometry, the side's sign (()), targets
-// (n, 5, 3), the joint bounds (24,), each finger's coupling ratio (5,) -> q (n, 24).
-ffi::Error SeedPositionsF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<ffi::F32> fingers,
-                            ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> side, ffi::Buffer<ffi::F32> targets,
-                            ffi::Buffer<ffi::F32> lower, ffi::Buffer<ffi::F32> upper, ffi::Buffer<ffi::F32> ratios,
-                            ffi::ResultBuffer<ffi::F32> q) {
-  Geometry g;
+// (n, 5, 3), the joint bounds (24,), each finger's coupling ratio (5,) -> q (n, 24); F32 or F64.
+template <ffi::DataType DT>
+ffi::Error SeedPositions(ffi::ThreadPool pool, ffi::Buffer<DT> thumb, ffi::Buffer<DT> fingers, ffi::Buffer<DT> bases,
+                         ffi::Buffer<DT> side, ffi::Buffer<DT> targets, ffi::Buffer<DT> lower, ffi::Buffer<DT> upper,
+                         ffi::Buffer<DT> ratios, ffi::ResultBuffer<DT> q) {
+  using T = ffi::NativeType<DT>;
+  JaxhandGeometryT<T> g;
   if (auto bad = read_sided_geometry(thumb, fingers, bases, side, "seed", g); !bad.empty())
     return ffi::Error::InvalidArgument(bad);
   const int64_t n = q->element_count() / kJ;
   if (q->element_count() != n * kJ || targets.element_count() != n * 15 || lower.element_count() != kJ ||
       upper.element_count() != kJ || ratios.element_count() != 5)
     return ffi::Error::InvalidArgument("jaxhand seed: shapes must be (n, 5, 3), (24,), (24,), (5,) -> (n, 24)");
-  JaxhandSeedSettings S;
+  JaxhandSeedSettingsT<T> S;
   std::memcpy(S.lower, lower.typed_data(), sizeof(S.lower));
   std::memcpy(S.upper, upper.typed_data(), sizeof(S.upper));
   std::memcpy(S.ratios, ratios.typed_data(), sizeof(S.ratios));
   for (int f = 1; f < 5; ++f)
     for (int i = 0; i < 3; ++i) {
-      const float lo = S.lower[kFirst[f]], t1 = lo + 0.5f * static_cast<float>(i) * (S.upper[kFirst[f]] - lo);
+      const T lo = S.lower[kFirst[f]], t1 = lo + T(0.5) * static_cast<T>(i) * (S.upper[kFirst[f]] - lo);
       S.cmc[f - 1][i] = t1;
       S.cmc_cos[f - 1][i] = std::cos(t1);
       S.cmc_sin[f - 1][i] = std::sin(t1);
     }
-  const float* tp = targets.typed_data();
-  float* qp = q->typed_data();
-  run_parallel(pool, n, [=](int64_t b, int64_t e) { variant().seed(tp, qp, b, e, &g, &S); });
+  const T* tp = targets.typed_data();
+  T* qp = q->typed_data();
+  run_parallel(pool, n, [=](int64_t b, int64_t e) {
+    if constexpr (DT == ffi::F64)
+      variant().seed64(tp, qp, b, e, &g, &S);
+    else
+      variant().seed(tp, qp, b, e, &g, &S);
+  });
   return ffi::Error::Success();
 }
 
@@ -1999,33 +2108,48 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandAnalyticIKF32, AnalyticIKF32,
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::PRED>>());
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandLMF32, LMF32,
-                              bind_with_geometry()
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // the side's sign
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // targets
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // their rotations (poses)
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // weights
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // priors
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // starts
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // lower bounds
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // upper bounds
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // coupling rows
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // their offsets
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // prior, coupling and rotation weights
-                                  .Arg<ffi::Buffer<ffi::S32>>()  // steps
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::S32>>()
-                                  .Ret<ffi::Buffer<ffi::PRED>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>());
+// the LM's and the seed's first arguments, in DT: the geometry, the side's sign, the targets
+template <ffi::DataType DT>
+auto bind_sided_targets() {
+  using B = ffi::Buffer<DT>;
+  return ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().template Arg<B>().template Arg<B>().template Arg<B>().template Arg<B>()
+      .template Arg<B>();
+}
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandSeedPositionsF32, SeedPositionsF32,
-                              bind_with_geometry()
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // the side's sign
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // targets
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // lower bounds
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // upper bounds
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // coupling ratios
-                                  .Ret<ffi::Buffer<ffi::F32>>());
+template <ffi::DataType DT>
+auto bind_lm() {
+  using B = ffi::Buffer<DT>;
+  return bind_sided_targets<DT>()
+      .template Arg<B>()  // the targets' rotations (poses)
+      .template Arg<B>()  // weights
+      .template Arg<B>()  // priors
+      .template Arg<B>()  // starts
+      .template Arg<B>()  // lower bounds
+      .template Arg<B>()  // upper bounds
+      .template Arg<B>()  // coupling rows
+      .template Arg<B>()  // their offsets
+      .template Arg<B>()  // prior, coupling and rotation weights
+      .template Arg<ffi::Buffer<ffi::S32>>()  // steps
+      .template Ret<B>()
+      .template Ret<ffi::Buffer<ffi::S32>>()
+      .template Ret<ffi::Buffer<ffi::PRED>>()
+      .template Ret<B>();
+}
+
+template <ffi::DataType DT>
+auto bind_seed() {
+  using B = ffi::Buffer<DT>;
+  return bind_sided_targets<DT>()
+      .template Arg<B>()  // lower bounds
+      .template Arg<B>()  // upper bounds
+      .template Arg<B>()  // coupling ratios
+      .template Ret<B>();
+}
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandLMF32, LM<ffi::F32>, bind_lm<ffi::F32>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandLMF64, LM<ffi::F64>, bind_lm<ffi::F64>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandSeedPositionsF32, SeedPositions<ffi::F32>, bind_seed<ffi::F32>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandSeedPositionsF64, SeedPositions<ffi::F64>, bind_seed<ffi::F64>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandKeypointsF32, KeypointsF32, point_results(bind_point_args()));
 
