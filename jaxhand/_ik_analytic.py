@@ -205,9 +205,10 @@ def _closed_form(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):
 
 
 def _native_analytic():
-    """float32 analytic IK through the native kernel (``_native/fingertip_poses.cc``, the
-    same operations as ``_analytic_columns`` on SIMD lanes; XLA's CPU code for them is
-    ~300 small loops that read the (N, 5, 4, 4) poses with an 80-float stride).
+    """float32 and float64 analytic IK through the native kernel (``_native/fingertip_poses.cc``,
+    the same operations as ``_analytic_columns`` on SIMD lanes; XLA's CPU code for them is
+    ~300 small loops that read the (N, 5, 4, 4) poses with an 80-float stride, and its
+    float64 program took a first call 1 s to compile).
 
     Batching: a ``vmap`` over the poses and priors folds into the kernel's batch; one
     over the geometry or the side falls back to the XLA closed form. Derivatives: the
@@ -218,8 +219,8 @@ def _native_analytic():
     def call(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):
         lead = tips.shape[:-3]
         out = (jax.ShapeDtypeStruct(lead + (24,), tips.dtype), jax.ShapeDtypeStruct(lead + (5,), jnp.bool_))
-        return jax.ffi.ffi_call(_native_kernel.ANALYTIC_TARGET, out)(thumb_lengths, finger_lengths, bases, side,
-                                                                      tips, cmc_prior)
+        target = _native_kernel.ANALYTIC_F64_TARGET if tips.dtype == jnp.float64 else _native_kernel.ANALYTIC_TARGET
+        return jax.ffi.ffi_call(target, out)(thumb_lengths, finger_lengths, bases, side, tips, cmc_prior)
 
     @call.def_vmap
     def _call_vmap(axis_size, in_batched, thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):
@@ -257,8 +258,8 @@ def _native_core(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):
 def _analytic_core(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):
     """``(q (..., 24), valid (..., 5))`` of tip poses ``(..., 5, 4, 4)`` and CMC priors
     ``(..., 4)`` (the same leading shape), ``side`` the side's sign (``side_sign``).
-    float32 on CPU runs the native kernel where it is in use; else the XLA closed form."""
-    if tips.dtype == jnp.float32 and _native_kernel.available():
+    float32 and float64 on CPU run the native kernel where it is in use; else the XLA closed form."""
+    if tips.dtype in (jnp.float32, jnp.float64) and _native_kernel.available():
         return _native_core(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side)
     return _closed_form(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side)
 
@@ -280,8 +281,8 @@ def analytic_ik(geometry: HandGeometry, tip_poses: Real[ArrayLike, "*batch 5 4 4
         top three rows gets NaN angles and ``valid`` False, the others are solved;
         ``.result`` the per-element codes of ``RESULT_NAMES``.
 
-    float32 on CPU runs the native kernel (``native_kernel_status``: the same operations
-    in C++ on SIMD lanes, the XLA closed form's values to float32 rounding); its
+    On CPU the native kernel runs it (``native_kernel_status``: the same operations in
+    C++ on SIMD lanes, the XLA closed form's values to rounding, float32 or float64); its
     derivatives are the closed form's.
     """
     check_geometry(geometry)

@@ -641,45 +641,51 @@ void poses_range(const float* q, float* out, int64_t begin, int64_t end, const G
   if constexpr (check) report(marks, bad);
 }
 
+#endif  // !JAXHAND_F64
+
 // --- closed-form inverse kinematics (jaxhand/_ik_analytic.py, operation for operation) ---
 
 // _two_link: planar two-link IK with the second angle >= 0
-inline void two_link_lanes(V jx, V jy, float La, float Lb, V& first, V& second, VI& ok) {
+inline void two_link_lanes(V jx, V jy, Real La, Real Lb, V& first, V& second, VI& ok) {
   const V r2 = jx * jx + jy * jy;
-  V c = (r2 - La * La - Lb * Lb) / (2.0f * La * Lb);
+  V c = (r2 - La * La - Lb * Lb) / (2.0_r * La * Lb);
+#if defined(JAXHAND_F64)
+  ok = vabs(c) <= splat(1.0 + 1e-6);  // float64 (_two_link): within rounding of the reach
+#else
   ok = c == c;  // float32 (_two_link): the forward-kinematics check alone is the test
-  c = vclip(c, -1.0f, 1.0f);
-  const V s = vsqrt(vmax((1.0f - c) * (1.0f + c), V{} + 0.0f));
+#endif
+  c = vclip(c, -1.0_r, 1.0_r);
+  const V s = vsqrt(vmax((1.0_r - c) * (1.0_r + c), V{} + 0.0_r));
   second = atan2_lanes(s, c);
   first = atan2_lanes(jy, jx) - atan2_lanes(Lb * s, La + Lb * c);
 }
 
 // _finger_ik: tip pose (R, p) in the base frame -> t1..t5, with the redundancy rule
-inline void finger_ik_lanes(const V (&R)[3][3], const V (&p)[3], const float* L, V prior, V* t, VI& ok) {
-  const V zero = V{} + 0.0f, one = V{} + 1.0f;
+inline void finger_ik_lanes(const V (&R)[3][3], const V (&p)[3], const Real* L, V prior, V* t, VI& ok) {
+  const V zero = V{} + 0.0_r, one = V{} + 1.0_r;
   const V ax = R[0][2], ay = R[1][2], az = R[2][2];
   const V sab = vsqrt(ax * ax + ay * ay);  // |sin t2|
-  const VI redundant = sab < splat(1e-6f);
-  const V sgn = vsel(ax < splat(0.0f), zero - 1.0f, one);
-  const VI exact_zero = sab == splat(0.0f);
+  const VI redundant = sab < splat(1e-6_r);
+  const V sgn = vsel(ax < splat(0.0_r), zero - 1.0_r, one);
+  const VI exact_zero = sab == splat(0.0_r);
   const V t1_orient = atan2_lanes(sgn * vsel(exact_zero, zero, ay), sgn * vsel(exact_zero, one, ax));
-  const float L4 = L[0], L5 = L[1], L6 = L[2], L7 = L[3];
+  const Real L4 = L[0], L5 = L[1], L6 = L[2], L7 = L[3];
   V nrm = vsqrt(R[0][0] * R[0][0] + R[1][0] * R[1][0]);
-  nrm = vsel(nrm > splat(0.0f), nrm, one);
+  nrm = vsel(nrm > splat(0.0_r), nrm, one);
   const V jx = p[0] - L7 * R[0][0] / nrm, jy = p[1] - L7 * R[1][0] / nrm;
   const V rho = vsqrt(jx * jx + jy * jy);
   const V psi = atan2_lanes(jy, jx);
-  const V denom = vmax(2.0f * rho * L4, V{} + 1e-30f);
+  const V denom = vmax(2.0_r * rho * L4, V{} + 1e-30_r);
   const V c_far = (rho * rho + L4 * L4 - (L5 + L6) * (L5 + L6)) / denom;
   const V c_near = (rho * rho + L4 * L4 - (L5 - L6) * (L5 - L6)) / denom;
-  const V d_min = arccos_lanes(vclip(c_near, -1.0f, 1.0f));
-  const V d_max = arccos_lanes(vclip(c_far, -1.0f, 1.0f));
+  const V d_min = arccos_lanes(vclip(c_near, -1.0_r, 1.0_r));
+  const V d_max = arccos_lanes(vclip(c_far, -1.0_r, 1.0_r));
   const V delta = wrap_lanes(prior - psi);
   const V mag = vclip(vabs(delta), d_min, d_max);
-  const V t1_red = psi + vneg_where(delta < splat(0.0f), mag);
-  V wgt = vclip(sab / 1e-6f, 0.0f, 1.0f);
+  const V t1_red = psi + vneg_where(delta < splat(0.0_r), mag);
+  V wgt = vclip(sab / 1e-6_r, 0.0_r, 1.0_r);
   wgt = wgt * wgt;
-  const V t1 = vsel(redundant, t1_orient + (1.0f - wgt) * wrap_lanes(t1_red - t1_orient), t1_orient);
+  const V t1 = vsel(redundant, t1_orient + (1.0_r - wgt) * wrap_lanes(t1_red - t1_orient), t1_orient);
   V s1, c1, s2, c2, sp, cp;
   sincos_lanes(t1, s1, c1);
   const V t2 = atan2_lanes(-(c1 * ax + s1 * ay), az);
@@ -697,7 +703,7 @@ inline void finger_ik_lanes(const V (&R)[3][3], const V (&p)[3], const float* L,
 }
 
 // _thumb_ik
-inline void thumb_ik_lanes(const V (&R)[3][3], const V (&p)[3], const float* L, V* t, VI& ok) {
+inline void thumb_ik_lanes(const V (&R)[3][3], const V (&p)[3], const Real* L, V* t, VI& ok) {
   const V t1 = atan2_lanes(R[0][2], -R[1][2]);
   V s1, c1, sp, cp;
   sincos_lanes(t1, s1, c1);
@@ -712,7 +718,7 @@ inline void thumb_ik_lanes(const V (&R)[3][3], const V (&p)[3], const float* L, 
 
 // _local_frames: the tip pose T (top three rows) in the finger's base frame, B^-1 T,
 // mirrored for a left hand (S R S, S p)
-inline void local_frame(const V (&T)[12], const float (*B)[4], bool left, V (&R)[3][3], V (&p)[3]) {
+inline void local_frame(const V (&T)[12], const Real (*B)[4], bool left, V (&R)[3][3], V (&p)[3]) {
   V d[3];
   for (int i = 0; i < 3; ++i) d[i] = T[i * 4 + 3] - B[i][3];
   for (int i = 0; i < 3; ++i) {
@@ -725,11 +731,14 @@ inline void local_frame(const V (&T)[12], const float (*B)[4], bool left, V (&R)
   }
 }
 
+// the forward-kinematics check's tolerance, of the finger length and in radians (_analytic_columns)
+constexpr Real kAnalyticTol = sizeof(Real) == 8 ? 1e-6_r : 2e-3_r;
+
 // kL hands: tips (kL x 80), prior (kL x 4) -> q (kL x 24), valid (kL x 5). Each answer is
-// checked by the forward kinematics of finger_pose (1e-6 ... float32: 2e-3 of the finger
-// length and radians, as _analytic_columns); a finger whose pose holds NaN or inf gets
-// NaN angles and valid false.
-void analytic_block(const float* __restrict tips, const float* __restrict prior, float* __restrict q,
+// checked by the forward kinematics of finger_pose (float64: 1e-6, float32: 2e-3 of the
+// finger length and radians, as _analytic_columns); a finger whose pose holds NaN or inf
+// gets NaN angles and valid false.
+void analytic_block(const Real* __restrict tips, const Real* __restrict prior, Real* __restrict q,
                     bool* __restrict valid, const Geometry& g) {
   V in[5][16];  // each finger's pose entries as lanes (the whole 4 x 4: whole tiles; the bottom row unused)
   for (int f = 0; f < 5; ++f) load_lanes<kOut, 16>(tips + f * 16, in[f]);
@@ -742,7 +751,7 @@ void analytic_block(const float* __restrict tips, const float* __restrict prior,
     VI b = VI{};
     for (int e = 0; e < 12; ++e) {
       T[e] = in[f][e];
-      b |= (T[e] - T[e]) != splat(0.0f);  // NaN or inf
+      b |= (T[e] - T[e]) != splat(0.0_r);  // NaN or inf
     }
     bad[f] = b;
     V R[3][3], p[3];
@@ -760,22 +769,22 @@ void analytic_block(const float* __restrict tips, const float* __restrict prior,
     effective_angles(e);
     for (int j = 0; j < kJ; ++j) sincos_lanes(e[j], s[j], c[j]);
   }
-  const V nan = V{} + __builtin_nanf("");
-  alignas(64) int32_t ok_out[5][kL];
+  const V nan = V{} + std::numeric_limits<Real>::quiet_NaN();
+  alignas(64) IntR ok_out[5][kL];
   for (int f = 0; f < 5; ++f) {
     V E[12];
     finger_pose(f, s, c, g, E);
-    V pos2 = V{} + 0.0f, rot = V{} + 0.0f;
+    V pos2 = V{} + 0.0_r, rot = V{} + 0.0_r;
     for (int r = 0; r < 3; ++r) {
       const V* T = in[f] + r * 4;
       const V dp = E[r * 4 + 3] - T[3];
       pos2 = pos2 + dp * dp;
       for (int j = 0; j < 3; ++j) rot = vmax(rot, vabs(E[r * 4 + j] - T[j]));
     }
-    float scale = 0.0f;
-    const float* L = f == 0 ? g.thumb : g.fingers[f - 1];
+    Real scale = 0.0_r;
+    const Real* L = f == 0 ? g.thumb : g.fingers[f - 1];
     for (int k = 0; k < (f == 0 ? 3 : 4); ++k) scale += L[k];
-    const VI v = (vsqrt(pos2) <= splat(2e-3f * scale)) & (rot <= splat(2e-3f)) & ok[f] & ~bad[f];
+    const VI v = (vsqrt(pos2) <= splat(kAnalyticTol * scale)) & (rot <= splat(kAnalyticTol)) & ok[f] & ~bad[f];
     std::memcpy(ok_out[f], &v, sizeof(V));
     for (int j = kFirst[f]; j < kFirst[f] + kCount[f]; ++j) a[j] = vsel(bad[f], nan, a[j]);
   }
@@ -784,28 +793,26 @@ void analytic_block(const float* __restrict tips, const float* __restrict prior,
     for (int f = 0; f < 5; ++f) valid[i * 5 + f] = ok_out[f][i] != 0;
 }
 
-void analytic_range(const float* tips, const float* prior, float* q, bool* valid, int64_t begin, int64_t end,
+void analytic_range(const Real* tips, const Real* prior, Real* q, bool* valid, int64_t begin, int64_t end,
                     const Geometry& g) {
   int64_t i = begin;
   for (; i + kL <= end; i += kL) analytic_block(tips + i * kOut, prior + i * 4, q + i * kJ, valid + i * 5, g);
   if (i < end) {
-    alignas(64) float tb[kL * kOut] = {0.0f};
-    alignas(64) float pb[kL * 4] = {0.0f};
-    alignas(64) float qb[kL * kJ];
+    alignas(64) Real tb[kL * kOut] = {0.0_r};
+    alignas(64) Real pb[kL * 4] = {0.0_r};
+    alignas(64) Real qb[kL * kJ];
     bool vb[kL * 5];
     const int64_t m = end - i;
-    std::memcpy(tb, tips + i * kOut, sizeof(float) * m * kOut);
-    std::memcpy(pb, prior + i * 4, sizeof(float) * m * 4);
+    std::memcpy(tb, tips + i * kOut, sizeof(Real) * m * kOut);
+    std::memcpy(pb, prior + i * 4, sizeof(Real) * m * 4);
     analytic_block(tb, pb, qb, vb, g);
-    std::memcpy(q + i * kJ, qb, sizeof(float) * m * kJ);
+    std::memcpy(q + i * kJ, qb, sizeof(Real) * m * kJ);
     std::memcpy(valid + i * 5, vb, sizeof(bool) * m * 5);
   }
 }
 
 // --- solve_ik's LM (jaxhand/_lm.py's block-Jacobi steps on jaxhand/_ik_problems.py's
 // _fingertip_problem, positions or poses, operation for operation) ---
-
-#endif  // !JAXHAND_F64
 
 using LMSettings = JaxhandLMSettingsT<Real>;
 
@@ -1401,21 +1408,24 @@ extern "C" void JAXHAND_CAT(jaxhand_tip_errors_range_, JAXHAND_VARIANT)(const fl
   tip_errors_range(a, b, out, begin, end, *g);
 }
 
-extern "C" void JAXHAND_CAT(jaxhand_analytic_range_, JAXHAND_VARIANT)(const float* tips, const float* prior, float* q,
-                                                                      bool* valid, int64_t begin, int64_t end,
-                                                                      const JaxhandGeometry* g) {
-  analytic_range(tips, prior, q, valid, begin, end, *g);
-}
 
 #endif  // !JAXHAND_F64
 
 #if defined(JAXHAND_F64)
 #define JAXHAND_LM_NAME jaxhand_lm64_range_
+#define JAXHAND_ANALYTIC_NAME jaxhand_analytic64_range_
 #define JAXHAND_SEED_NAME jaxhand_seed64_range_
 #else
 #define JAXHAND_LM_NAME jaxhand_lm_range_
+#define JAXHAND_ANALYTIC_NAME jaxhand_analytic_range_
 #define JAXHAND_SEED_NAME jaxhand_seed_range_
 #endif
+
+extern "C" void JAXHAND_CAT(JAXHAND_ANALYTIC_NAME, JAXHAND_VARIANT)(const Real* tips, const Real* prior, Real* q,
+                                                                      bool* valid, int64_t begin, int64_t end,
+                                                                      const Geometry* g) {
+  analytic_range(tips, prior, q, valid, begin, end, *g);
+}
 
 extern "C" void JAXHAND_CAT(JAXHAND_LM_NAME, JAXHAND_VARIANT)(
     const Real* targets, const Real* rotations, const Real* weights, const Real* prior, const Real* q0,
@@ -1474,6 +1484,8 @@ using LM64RangeFn = void (*)(const double*, const double*, const double*, const 
                              const JaxhandLMSettingsT<double>*);
 using Seed64RangeFn = void (*)(const double*, double*, int64_t, int64_t, const JaxhandGeometryT<double>*,
                                const JaxhandSeedSettingsT<double>*);
+using Analytic64RangeFn = void (*)(const double*, const double*, double*, bool*, int64_t, int64_t,
+                                   const JaxhandGeometryT<double>*);
 using KeypointsRangeFn = void (*)(const float*, const float*, const float*, const float*, const float*, float*, float*,
                                  float*, int32_t*, int32_t*, float*, int64_t, int64_t, const JaxhandGeometry*,
                                  const JaxhandKeypointSettings*);
@@ -1510,7 +1522,9 @@ using MarkersRangeFn = void (*)(const float*, const float*, const float*, const 
                                  double*, int32_t*, bool*, double*, int64_t, int64_t,                        \
                                  const JaxhandGeometryT<double>*, const JaxhandLMSettingsT<double>*);        \
   void jaxhand_seed64_range_##name(const double*, double*, int64_t, int64_t, const JaxhandGeometryT<double>*, \
-                                   const JaxhandSeedSettingsT<double>*);
+                                   const JaxhandSeedSettingsT<double>*);                                      \
+  void jaxhand_analytic64_range_##name(const double*, const double*, double*, bool*, int64_t, int64_t,         \
+                                       const JaxhandGeometryT<double>*);
 extern "C" {
 JAXHAND_DECLARE_VARIANT(generic)
 JAXHAND_DECLARE_VARIANT_F64(generic)
@@ -1537,6 +1551,7 @@ struct Variant {
   MarkersRangeFn markers;
   LM64RangeFn lm64;  // float64
   Seed64RangeFn seed64;
+  Analytic64RangeFn analytic64;
   const char* name;
 };
 
@@ -1544,7 +1559,8 @@ struct Variant {
   {jaxhand_poses_range_##name, jaxhand_positions_range_##name, jaxhand_tip_errors_range_##name, \
    jaxhand_frames_range_##name, jaxhand_points_range_##name, jaxhand_analytic_range_##name,        \
    jaxhand_lm_range_##name, jaxhand_seed_range_##name, jaxhand_keypoints_range_##name,      \
-   jaxhand_markers_range_##name, jaxhand_lm64_range_##name, jaxhand_seed64_range_##name, #name}
+   jaxhand_markers_range_##name, jaxhand_lm64_range_##name, jaxhand_seed64_range_##name, \
+   jaxhand_analytic64_range_##name, #name}
 
 // The widest variant this CPU runs, or a narrower one that JAXHAND_NATIVE_VARIANT names
 // (for tests and comparisons; a name this CPU cannot run is ignored).
@@ -1741,22 +1757,28 @@ ffi::Error TipErrorsF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::
 
 // Closed-form IK: geometry, the side's sign ((), -1 for a left hand), tip poses
 // (..., 5, 4, 4) and CMC priors (..., 4) -> q (..., 24) and valid (..., 5).
-ffi::Error AnalyticIKF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<ffi::F32> fingers,
-                         ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> side, ffi::Buffer<ffi::F32> tips,
-                         ffi::Buffer<ffi::F32> prior, ffi::ResultBuffer<ffi::F32> q,
-                         ffi::ResultBuffer<ffi::PRED> valid) {
-  Geometry g;
+template <ffi::DataType DT>
+ffi::Error AnalyticIK(ffi::ThreadPool pool, ffi::Buffer<DT> thumb, ffi::Buffer<DT> fingers, ffi::Buffer<DT> bases,
+                      ffi::Buffer<DT> side, ffi::Buffer<DT> tips, ffi::Buffer<DT> prior, ffi::ResultBuffer<DT> q,
+                      ffi::ResultBuffer<ffi::PRED> valid) {
+  using T = ffi::NativeType<DT>;
+  JaxhandGeometryT<T> g;
   if (auto bad = read_sided_geometry(thumb, fingers, bases, side, "analytic IK", g); !bad.empty())
     return ffi::Error::InvalidArgument(bad);
   const int64_t n = tips.element_count() / kOut;
   if (tips.element_count() != n * kOut || prior.element_count() != n * 4 || q->element_count() != n * kJ ||
       valid->element_count() != n * 5)
     return ffi::Error::InvalidArgument("jaxhand analytic IK: shapes must be (n, 5, 4, 4), (n, 4) -> (n, 24), (n, 5)");
-  const float* tp = tips.typed_data();
-  const float* pp = prior.typed_data();
-  float* qp = q->typed_data();
+  const T* tp = tips.typed_data();
+  const T* pp = prior.typed_data();
+  T* qp = q->typed_data();
   bool* vp = valid->typed_data();
-  run_parallel(pool, n, [tp, pp, qp, vp, g](int64_t b, int64_t e) { variant().analytic(tp, pp, qp, vp, b, e, &g); });
+  run_parallel(pool, n, [tp, pp, qp, vp, g](int64_t b, int64_t e) {
+    if constexpr (DT == ffi::F64)
+      variant().analytic64(tp, pp, qp, vp, b, e, &g);
+    else
+      variant().analytic(tp, pp, qp, vp, b, e, &g);
+  });
   return ffi::Error::Success();
 }
 
@@ -2100,15 +2122,8 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandTipErrorsF32, TipErrorsF32,
                                   .Attr<int32_t>("left")
                                   .Ret<ffi::Buffer<ffi::F32>>());
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandAnalyticIKF32, AnalyticIKF32,
-                              bind_with_geometry()
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // the side's sign
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // tip poses
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // CMC priors
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::PRED>>());
-
-// the LM's and the seed's first arguments, in DT: the geometry, the side's sign, the targets
+// the analytic IK's, the LM's and the seed's first arguments, in DT: the geometry, the
+// side's sign, the targets (tip poses or positions)
 template <ffi::DataType DT>
 auto bind_sided_targets() {
   using B = ffi::Buffer<DT>;
@@ -2146,6 +2161,16 @@ auto bind_seed() {
       .template Ret<B>();
 }
 
+template <ffi::DataType DT>
+auto bind_analytic() {
+  return bind_sided_targets<DT>()
+      .template Arg<ffi::Buffer<DT>>()  // CMC priors
+      .template Ret<ffi::Buffer<DT>>()
+      .template Ret<ffi::Buffer<ffi::PRED>>();
+}
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandAnalyticIKF32, AnalyticIK<ffi::F32>, bind_analytic<ffi::F32>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandAnalyticIKF64, AnalyticIK<ffi::F64>, bind_analytic<ffi::F64>());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandLMF32, LM<ffi::F32>, bind_lm<ffi::F32>());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandLMF64, LM<ffi::F64>, bind_lm<ffi::F64>());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandSeedPositionsF32, SeedPositions<ffi::F32>, bind_seed<ffi::F32>());
