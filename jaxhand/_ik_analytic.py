@@ -205,10 +205,10 @@ def _closed_form(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):
 
 
 def _native_analytic():
-    """float32 and float64 analytic IK through the native kernel (``_native/fingertip_poses.cc``,
-    the same operations as ``_analytic_columns`` on SIMD lanes; XLA's CPU code for them is
-    ~300 small loops that read the (N, 5, 4, 4) poses with an 80-float stride, and its
-    float64 program took a first call 1 s to compile).
+    """float32 analytic IK, and float64 ``solve_ik``'s poses seed, through the native kernel
+    (``_native/fingertip_poses.cc``, the same operations as ``_analytic_columns`` on SIMD
+    lanes; XLA's CPU code for them is ~300 small loops that read the (N, 5, 4, 4) poses with
+    an 80-float stride, and its float64 program was 1.4 s of float64 solve_ik's first call).
 
     Batching: a ``vmap`` over the poses and priors folds into the kernel's batch; one
     over the geometry or the side falls back to the XLA closed form. Derivatives: the
@@ -255,11 +255,16 @@ def _native_core(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):
     return _native_kernel.on_cpu(_NATIVE_ANALYTIC, _closed_form, *args)
 
 
-def _analytic_core(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):
+def _analytic_core(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side, float64_kernel=False):
     """``(q (..., 24), valid (..., 5))`` of tip poses ``(..., 5, 4, 4)`` and CMC priors
     ``(..., 4)`` (the same leading shape), ``side`` the side's sign (``side_sign``).
-    float32 and float64 on CPU run the native kernel where it is in use; else the XLA closed form."""
-    if tips.dtype in (jnp.float32, jnp.float64) and _native_kernel.available():
+    float32 on CPU runs the native kernel where it is in use, float64 too with
+    ``float64_kernel`` (``solve_ik``'s poses seed: a start needs the closed form to rounding;
+    the public ``analytic_ik`` keeps the XLA program's float64 answers, from which the
+    kernel's, its own order of roundings, differ by up to 1.4e-12 rad on the regression
+    fixtures' poses); else the XLA closed form."""
+    dtypes = (jnp.float32, jnp.float64) if float64_kernel else (jnp.float32,)
+    if tips.dtype in dtypes and _native_kernel.available():
         return _native_core(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side)
     return _closed_form(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side)
 
@@ -281,8 +286,8 @@ def analytic_ik(geometry: HandGeometry, tip_poses: Real[ArrayLike, "*batch 5 4 4
         top three rows gets NaN angles and ``valid`` False, the others are solved;
         ``.result`` the per-element codes of ``RESULT_NAMES``.
 
-    On CPU the native kernel runs it (``native_kernel_status``: the same operations in
-    C++ on SIMD lanes, the XLA closed form's values to rounding, float32 or float64); its
+    float32 on CPU runs the native kernel (``native_kernel_status``: the same operations
+    in C++ on SIMD lanes, the XLA closed form's values to float32 rounding); its
     derivatives are the closed form's.
     """
     check_geometry(geometry)

@@ -116,8 +116,7 @@ def solve_ik(geometry: HandGeometry, targets: Real[ArrayLike, "*batch 5 3"] | Re
     On CPU the LM steps (both modes) and the positions seed run in the native kernel
     (``native_kernel_status``: the same operations in C++ on SIMD lanes; float32 as
     accurate as the XLA steps, float64 the XLA steps' to rounding; coupling tables up to
-    64 rows; the poses seed is ``analytic_ik``'s, its kernel in float32); other platforms
-    run them in XLA. Derivatives are the implicit ones either way.
+    64 rows; the poses seed is ``analytic_ik``'s kernel); other platforms run them in XLA. Derivatives are the implicit ones either way.
     """
     return _solve_ik(geometry, targets, None, mask=mask, weights=weights, q0=q0, prior=prior, prior_weight=prior_weight,
                      couplings=couplings, coupling_weight=coupling_weight, rotation_weight=rotation_weight,
@@ -311,7 +310,7 @@ def _solve_jit(theta, q_given, given, present, pose_mode, ratios, iterations, to
 
         poses = jnp.concatenate([jnp.concatenate([rot, pos[..., None]], -1),
                                  jnp.broadcast_to(jnp.asarray([0, 0, 0, 1], pos.dtype), pos.shape[:-1] + (1, 4))], -2)
-        qa, _ = _analytic_core(geo[0], geo[1], geo[2], poses, pr[:, [4, 9, 14, 19]], side)
+        qa, _ = _analytic_core(geo[0], geo[1], geo[2], poses, pr[:, [4, 9, 14, 19]], side, float64_kernel=native)
         return jnp.clip(jnp.where(jnp.isfinite(qa), qa, pr), lower[None], upper[None])
 
     q_start = jax.lax.cond(given, lambda _: q_given, seed, None)

@@ -3,6 +3,8 @@ source) against the XLA closed form it transcribes and against float64: values, 
 redundancy rule, missing fingers, batching, derivatives, and ``RealTimeHand``'s plain C
 call."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -52,23 +54,26 @@ def _xla32(g, poses, prior):
     return q[:n], valid[:n]
 
 
-def test_float32_and_float64_analytic_ik_run_their_kernels(geometry):
+def test_float32_analytic_ik_runs_the_kernel_and_float64_the_closed_form_but_in_solve_iks_seed(geometry):
     g32 = geometry.astype(jnp.float32)
     args = lambda g, dt: (g.thumb_lengths, g.finger_lengths, g.bases, jnp.zeros((8, 5, 4, 4), dt),  # noqa: E731
                           jnp.zeros((8, 4), dt), side_sign("right", dt))
-    text32 = jax.jit(_analytic_core).lower(*args(g32, jnp.float32)).as_text()
-    text64 = jax.jit(_analytic_core).lower(*args(geometry, jnp.float64)).as_text()
-    assert "jaxhand_analytic_ik_f32" in text32 and "jaxhand_analytic_ik_f64" not in text32
-    assert "jaxhand_analytic_ik_f64" in text64 and "jaxhand_analytic_ik_f32" not in text64
+    text = lambda g, dt, **kw: jax.jit(functools.partial(_analytic_core, **kw)).lower(*args(g, dt)).as_text()  # noqa: E731
+    assert "jaxhand_analytic_ik_f32" in text(g32, jnp.float32)
+    assert "jaxhand_analytic_ik" not in text(geometry, jnp.float64)
+    assert "jaxhand_analytic_ik_f64" in text(geometry, jnp.float64, float64_kernel=True)
+    seed = jax.jit(lambda t: jaxhand.solve_ik(geometry, t).q).lower(jnp.zeros((8, 5, 4, 4))).as_text()
+    assert "jaxhand_analytic_ik_f64" in seed and "jaxhand_lm_f64" in seed
 
 
 @pytest.mark.parametrize("side", ["right", "left"])
 def test_float64_kernel_is_the_closed_form_to_rounding(rng, side):
-    """float64: the float32 source on double lanes, with the C library's arctangent (XLA's
-    float64 one to a unit in the last place): the closed form's angles to 1e-12, except
-    where an arccos sits at +-1 (a redundant finger's CMC range closing, a straight PIP),
-    whose unit in the last place is 1.5e-8 rad of angle; the same validity and missing
-    fingers, here with redundant fingers (MCP abduction 0) and the blend beside them."""
+    """float64 (``solve_ik``'s poses seed): the float32 source on double lanes, with the C
+    library's arctangent (XLA's float64 one to a unit in the last place): the closed form's
+    angles to 1e-12, except where an arccos sits at +-1 (a redundant finger's CMC range
+    closing, a straight PIP), whose unit in the last place is 1.5e-8 rad of angle; the same
+    validity and missing fingers, here with redundant fingers (MCP abduction 0) and the
+    blend beside them."""
     g = _geometry(rng, side)
     q = _postures(rng, ORACLE_ROWS)
     q[:40, [5, 10, 15, 20]] = 0.0
@@ -77,7 +82,7 @@ def test_float64_kernel_is_the_closed_form_to_rounding(rng, side):
     tips[90, 2, 0, 3] = np.nan
     prior = rng.uniform(-0.2, 0.2, (ORACLE_ROWS, 4))
     args = (g.thumb_lengths, g.finger_lengths, g.bases, tips, prior, side_sign(side, np.float64))
-    q_n, v_n = (np.asarray(x) for x in jaxhand.jit(_analytic_core)(*args))
+    q_n, v_n = (np.asarray(x) for x in jaxhand.jit(functools.partial(_analytic_core, float64_kernel=True))(*args))
     q_x, v_x = (np.asarray(x) for x in _CLOSED_FORM(*args))
     assert q_n.dtype == np.float64
     assert np.array_equal(np.isnan(q_n), np.isnan(q_x)) and np.isnan(q_n[90, 9:14]).all()

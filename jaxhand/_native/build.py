@@ -1,10 +1,10 @@
 """Build the native kernels (float32: fingertip poses, closed-form IK, the solvers; float64:
-solve_ik's LM and seed): run by ``setup.py`` when jaxhand is
+solve_ik's LM and seeds): run by ``setup.py`` when jaxhand is
 installed, never at run time (it imports neither jax nor jaxhand).
 
 ``fingertip_poses.cc`` is compiled twice per instruction set (on x86-64: generic SSE2,
 avx2 with FMA, avx512f), its float32 kernels and (``JAXHAND_F64``) the float64 LM and
-seed, and once as the XLA FFI handler, which picks the widest variant
+seeds, and once as the XLA FFI handler, which picks the widest variant
 the running CPU supports; the objects are linked into one shared library. The build
 record (a JSON file beside the library) says whether it was built, with what, and if
 not, why; ``jaxhand._native_kernel`` reads it to say which path float32 FK takes.
@@ -73,8 +73,10 @@ def build(out: Path, include_dir: Path, compiler: str | None = None) -> dict:
     with tempfile.TemporaryDirectory(prefix="jaxhand-kernel-") as tmp:
         jobs = {}  # the objects compile in parallel: the handler (the FFI headers) dominates
         # each variant twice: its float32 kernels, and solve_ik's LM and seed in float64
-        roles = [(f"{name}{suffix}", flags, [f"-DJAXHAND_VARIANT={name}", *f64])
-                 for name, flags in variants.items() for suffix, f64 in (("", []), ("_f64", ["-DJAXHAND_F64"]))]
+        # (float64 unfused: XLA's float64 answers to 1e-12 where fused multiply-adds left 1e-9 in solve_ik poses)
+        f64 = ["-DJAXHAND_F64", "-ffp-contract=off"]
+        roles = [(f"{name}{suffix}", flags, [f"-DJAXHAND_VARIANT={name}", *extra])
+                 for name, flags in variants.items() for suffix, extra in (("", []), ("_f64", f64))]
         for name, flags, role in [*roles, ("handler", (), ["-I", str(include_dir), *defines])]:
             obj = Path(tmp) / f"{name}.o"
             cmd = [compiler, *FLAGS, *flags, *role, "-c", str(SOURCE), "-o", str(obj)]

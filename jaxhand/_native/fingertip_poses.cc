@@ -1,6 +1,6 @@
 // Fingertip poses of the 24-DoF hand, its closed-form IK, solve_ik's seed for positions
 // and block-Jacobi LM steps, and solve_keypoints whole (solve_keypoints.inc), float32, as
-// XLA FFI custom calls on CPU; solve_ik's seed and LM also in float64 (JAXHAND_F64 below).
+// XLA FFI custom calls on CPU; solve_ik's seeds and LM also in float64 (JAXHAND_F64 below).
 //
 // Poses: the same closed form as jaxhand/_fk.py (_chain_closed_form and _in_wrist_frame), with
 // the sine/cosine of jaxhand/_trig.py, written on GCC/Clang vector types so that the
@@ -20,8 +20,9 @@
 // - with JAXHAND_VARIANT=<name>, the block kernels alone, once per instruction set
 //   (on x86-64: generic SSE2, avx2 with FMA, avx512f), exported as
 //   jaxhand_{poses,positions,analytic,seed,lm,keypoints}_range_<name>, and with JAXHAND_F64
-//   too, the seed and LM on double lanes, jaxhand_{seed64,lm64}_range_<name> (float64
-//   solve_ik: the XLA program it replaces took 1-2 s of a first call to compile);
+//   too, the analytic IK, seed and LM on double lanes (without fused multiply-adds: XLA's
+//   float64 roundings, nearly), jaxhand_{analytic64,seed64,lm64}_range_<name> (float64
+//   solve_ik: the XLA programs they replace took 1-2 s of a first call to compile);
 // - without it, the XLA FFI handlers, which pick the widest variant this CPU runs
 //   (__builtin_cpu_supports, once; JAXHAND_NATIVE_VARIANT may ask for a narrower one)
 //   instead of a -march=native build for the build machine.
@@ -125,7 +126,7 @@ constexpr int kMarkerLayoutFloats = 3 * kMaxMarkers + 3 * 5 * kMaxFingerMarkers;
 namespace {
 
 // The lanes' scalar: float, or with JAXHAND_F64 double (that build holds solve_ik's LM and
-// seed alone, for float64 callers: the same code, with the sines, cosines and arctangents
+// seeds alone, for float64 callers: the same code, with the sines, cosines and arctangents
 // of the C library, which XLA's float64 sin and cos are, bit for bit)
 #if defined(JAXHAND_F64)
 using Real = double;
@@ -1214,7 +1215,8 @@ inline V seed_score(const V* cand, int n, const Real* lower, const Real* upper, 
 }
 
 // kL hands: targets (kL x 15) -> seed postures (kL x 24), inside the bounds
-void seed_block(const Real* __restrict tgt, Real* __restrict q, const Geometry& g, const JaxhandSeedSettingsT<Real>& S) {
+void seed_block(const Real* __restrict tgt, Real* __restrict q, const Geometry& g,
+                const JaxhandSeedSettingsT<Real>& S) {
   V t[15];
   load_lanes<15>(tgt, t);
   const V zero = V{} + 0.0_r, one = V{} + 1.0_r;
