@@ -116,7 +116,8 @@ def solve_ik(geometry: HandGeometry, targets: Real[ArrayLike, "*batch 5 3"] | Re
     On CPU the LM steps (both modes) and the positions seed run in the native kernel
     (``native_kernel_status``: the same operations in C++ on SIMD lanes; float32 as
     accurate as the XLA steps, float64 the XLA steps' to rounding; coupling tables up to
-    64 rows; the poses seed is ``analytic_ik``'s kernel); other platforms run them in XLA. Derivatives are the implicit ones either way.
+    64 rows; the poses seed is ``analytic_ik``'s kernel); other platforms run them in XLA.
+    Derivatives are the implicit ones either way.
     """
     return _solve_ik(geometry, targets, None, mask=mask, weights=weights, q0=q0, prior=prior, prior_weight=prior_weight,
                      couplings=couplings, coupling_weight=coupling_weight, rotation_weight=rotation_weight,

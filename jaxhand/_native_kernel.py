@@ -10,8 +10,9 @@ every joint frame, the points of ``_markers._layout_points``, the fingertip dist
 block-Jacobi LM steps (``_lm.py`` on ``_ik_problems.py``'s problem), and
 ``solve_keypoints`` whole (``_native/solve_keypoints.inc``: ``_ik_points.py``'s seed,
 arrow LM and per-frame result), written on SIMD vector types, as XLA FFI custom calls
-on CPU (why: docs/benchmarks.md); ``solve_ik``'s seeds and LM also in float64 (the same source on double
-lanes, unfused; the float64 XLA programs took 1-2 s to compile). ``setup.py`` compiles it at install (``jaxhand/_native/build.py``),
+on CPU (why: docs/benchmarks.md); ``solve_ik``'s seeds and LM also in float64 (the
+same source on double lanes, unfused; the float64 XLA programs took 1-2 s to compile).
+``setup.py`` compiles it at install (``jaxhand/_native/build.py``),
 with one variant per instruction set that the library chooses between on the running CPU. Nothing is compiled at run time:
 where the install could not build it (no compiler, a failed build, another jaxlib than
 it was built against), jaxhand uses the XLA closed form (same results to float32

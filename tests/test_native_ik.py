@@ -58,7 +58,9 @@ def test_float32_analytic_ik_runs_the_kernel_and_float64_the_closed_form_but_in_
     g32 = geometry.astype(jnp.float32)
     args = lambda g, dt: (g.thumb_lengths, g.finger_lengths, g.bases, jnp.zeros((8, 5, 4, 4), dt),  # noqa: E731
                           jnp.zeros((8, 4), dt), side_sign("right", dt))
-    text = lambda g, dt, **kw: jax.jit(functools.partial(_analytic_core, **kw)).lower(*args(g, dt)).as_text()  # noqa: E731
+
+    def text(g, dt, **kw):
+        return jax.jit(functools.partial(_analytic_core, **kw)).lower(*args(g, dt)).as_text()
     assert "jaxhand_analytic_ik_f32" in text(g32, jnp.float32)
     assert "jaxhand_analytic_ik" not in text(geometry, jnp.float64)
     assert "jaxhand_analytic_ik_f64" in text(geometry, jnp.float64, float64_kernel=True)

@@ -72,8 +72,8 @@ def build(out: Path, include_dir: Path, compiler: str | None = None) -> dict:
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="jaxhand-kernel-") as tmp:
         jobs = {}  # the objects compile in parallel: the handler (the FFI headers) dominates
-        # each variant twice: its float32 kernels, and solve_ik's LM and seed in float64
-        # (float64 unfused: XLA's float64 answers to 1e-12 where fused multiply-adds left 1e-9 in solve_ik poses)
+        # each variant twice: its float32 kernels, and solve_ik's LM and seeds in float64, unfused
+        # (fused multiply-adds rounded the float64 poses seed away from XLA's: 9e-9 rad of the fixtures' 1e-8)
         f64 = ["-DJAXHAND_F64", "-ffp-contract=off"]
         roles = [(f"{name}{suffix}", flags, [f"-DJAXHAND_VARIANT={name}", *extra])
                  for name, flags in variants.items() for suffix, extra in (("", []), ("_f64", f64))]
