@@ -1518,23 +1518,15 @@ using MarkersRangeFn = void (*)(const float*, const float*, const float*, const 
   void jaxhand_markers_range_##name(const float*, const float*, const float*, const float*, const float*, float*,   \
                                     float*, float*, int32_t*, int32_t*, float*, int64_t, int64_t,                  \
                                     const JaxhandGeometry*, const JaxhandKeypointSettings*,                        \
-                                    const JaxhandMarkerLayout*);
-#define JAXHAND_DECLARE_VARIANT_F64(name)                                                                    \
-  void jaxhand_lm64_range_##name(const double*, const double*, const double*, const double*, const double*,  \
-                                 double*, int32_t*, bool*, double*, int64_t, int64_t,                        \
-                                 const JaxhandGeometryT<double>*, const JaxhandLMSettingsT<double>*);        \
-  void jaxhand_seed64_range_##name(const double*, double*, int64_t, int64_t, const JaxhandGeometryT<double>*, \
-                                   const JaxhandSeedSettingsT<double>*);                                      \
-  void jaxhand_analytic64_range_##name(const double*, const double*, double*, bool*, int64_t, int64_t,         \
-                                       const JaxhandGeometryT<double>*);
+                                    const JaxhandMarkerLayout*);                                                   \
+  std::remove_pointer_t<LM64RangeFn> jaxhand_lm64_range_##name; /* the float64 build's */                       \
+  std::remove_pointer_t<Seed64RangeFn> jaxhand_seed64_range_##name;                                              \
+  std::remove_pointer_t<Analytic64RangeFn> jaxhand_analytic64_range_##name;
 extern "C" {
 JAXHAND_DECLARE_VARIANT(generic)
-JAXHAND_DECLARE_VARIANT_F64(generic)
 #if defined(JAXHAND_X86_VARIANTS)
 JAXHAND_DECLARE_VARIANT(avx2)
-JAXHAND_DECLARE_VARIANT_F64(avx2)
 JAXHAND_DECLARE_VARIANT(avx512f)
-JAXHAND_DECLARE_VARIANT_F64(avx512f)
 #endif
 }
 
