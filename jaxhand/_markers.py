@@ -272,14 +272,13 @@ def _native_layout_fits(layout) -> bool:
     return layout.n_points <= _native_kernel.MAX_MARKERS and max(slots) <= _native_kernel.MAX_FINGER_MARKERS
 
 
-def _native_layout_floats(shared_model, thumb_offsets, finger_offsets, palm_rows, offset_rows):
+def _native_layout_floats(shared_model, thumb_offsets, finger_offsets, palm_rows, offset_rows, dtype=jnp.float32):
     """The floats of a ``JaxhandMarkerLayout`` (``_native_marker_layout``' rows): the palm
-    points per point, then the offsets per finger and slot, float32."""
-    f32 = jnp.float32
-    zero = jnp.zeros((1, 3), f32)
-    return jnp.concatenate([jnp.concatenate([shared_model.astype(f32), zero])[palm_rows].reshape(-1),
-                            jnp.concatenate([thumb_offsets.reshape(-1, 3).astype(f32),
-                                             finger_offsets.reshape(-1, 3).astype(f32), zero])[offset_rows]
+    points per point, then the offsets per finger and slot, in ``dtype`` (the kernel's)."""
+    zero = jnp.zeros((1, 3), dtype)
+    return jnp.concatenate([jnp.concatenate([shared_model.astype(dtype), zero])[palm_rows].reshape(-1),
+                            jnp.concatenate([thumb_offsets.reshape(-1, 3).astype(dtype),
+                                             finger_offsets.reshape(-1, 3).astype(dtype), zero])[offset_rows]
                             .reshape(-1)])
 
 

@@ -1,7 +1,7 @@
-"""The native float32 kernels (fingertip poses, joint frames, keypoints and markers,
-fingertip errors, closed-form IK, ``solve_ik``'s LM, the keypoint and marker solvers):
-built when jaxhand is installed, loaded and registered with XLA at the first float32 call
-that uses one on a CPU backend.
+"""The native kernels (float32: fingertip poses, joint frames, keypoints and markers,
+fingertip errors, closed-form IK, ``solve_ik``'s LM, the keypoint and marker solvers;
+float64: the solvers): built when jaxhand is installed, loaded and registered with XLA at
+the first call that uses one on a CPU backend.
 
 ``jaxhand/_native/fingertip_poses.cc`` is the closed form of ``_fk.py`` (fingertip poses,
 every joint frame, the points of ``_markers._layout_points``, the fingertip distances of
@@ -10,8 +10,10 @@ every joint frame, the points of ``_markers._layout_points``, the fingertip dist
 block-Jacobi LM steps (``_lm.py`` on ``_ik_problems.py``'s problem), and
 ``solve_keypoints`` whole (``_native/solve_keypoints.inc``: ``_ik_points.py``'s seed,
 arrow LM and per-frame result), written on SIMD vector types, as XLA FFI custom calls
-on CPU (why: docs/benchmarks.md); ``solve_ik``'s seeds and LM also in float64 (the
-same source on double lanes, unfused; the float64 XLA programs took 1-2 s to compile).
+on CPU (why: docs/benchmarks.md); ``solve_ik``'s seeds and LM, the analytic IK (as its
+poses seed) and the keypoint and marker solvers also in float64 (the same source on
+double lanes, unfused; the float64 XLA programs took 1-2 s to compile, the point
+solvers' 7-10 s).
 ``setup.py`` compiles it at install (``jaxhand/_native/build.py``),
 with one variant per instruction set that the library chooses between on the running CPU. Nothing is compiled at run time:
 where the install could not build it (no compiler, a failed build, another jaxlib than
@@ -60,9 +62,13 @@ LM_TARGET = "jaxhand_lm_f32"
 _LM_SYMBOL = "JaxhandLMF32"
 SEED_POSITIONS_TARGET = "jaxhand_seed_positions_f32"
 _SEED_POSITIONS_SYMBOL = "JaxhandSeedPositionsF32"
-# the same two and the analytic IK in float64 (the kernel's double build: float64 solve_ik)
+# the same two, the analytic IK and the keypoint and marker solvers in float64 (the kernel's double build)
 ANALYTIC_F64_TARGET = "jaxhand_analytic_ik_f64"
 _ANALYTIC_F64_SYMBOL = "JaxhandAnalyticIKF64"
+KEYPOINTS_F64_TARGET = "jaxhand_keypoints_f64"
+_KEYPOINTS_F64_SYMBOL = "JaxhandKeypointsF64"
+MARKERS_F64_TARGET = "jaxhand_markers_f64"
+_MARKERS_F64_SYMBOL = "JaxhandMarkersF64"
 LM_F64_TARGET = "jaxhand_lm_f64"
 _LM_F64_SYMBOL = "JaxhandLMF64"
 SEED_POSITIONS_F64_TARGET = "jaxhand_seed_positions_f64"
@@ -140,7 +146,8 @@ def _load(library: Path) -> NativeKernelStatus:
                     ANALYTIC_TARGET: _ANALYTIC_SYMBOL, LM_TARGET: _LM_SYMBOL,
                     SEED_POSITIONS_TARGET: _SEED_POSITIONS_SYMBOL, KEYPOINTS_TARGET: _KEYPOINTS_SYMBOL,
                     MARKERS_TARGET: _MARKERS_SYMBOL, LM_F64_TARGET: _LM_F64_SYMBOL,
-                    SEED_POSITIONS_F64_TARGET: _SEED_POSITIONS_F64_SYMBOL, ANALYTIC_F64_TARGET: _ANALYTIC_F64_SYMBOL}
+                    SEED_POSITIONS_F64_TARGET: _SEED_POSITIONS_F64_SYMBOL, ANALYTIC_F64_TARGET: _ANALYTIC_F64_SYMBOL,
+                    KEYPOINTS_F64_TARGET: _KEYPOINTS_F64_SYMBOL, MARKERS_F64_TARGET: _MARKERS_F64_SYMBOL}
         missing = [name for name in (*handlers.values(), _CHECKED_SYMBOL, _ANALYTIC_CHECKED_SYMBOL)
                    if not hasattr(lib, name)]
         if missing:  # e.g. an editable install whose source moved on since it was built

@@ -1,13 +1,14 @@
 """Build the native kernels (float32: fingertip poses, closed-form IK, the solvers; float64:
-solve_ik's LM and seeds): run by ``setup.py`` when jaxhand is
-installed, never at run time (it imports neither jax nor jaxhand).
+the solvers): run by ``setup.py`` when jaxhand is installed, never at run time (it
+imports neither jax nor jaxhand).
 
 ``fingertip_poses.cc`` is compiled twice per instruction set (on x86-64: generic SSE2,
-avx2 with FMA, avx512f), its float32 kernels and (``JAXHAND_F64``) the float64 LM and
-seeds, and once as the XLA FFI handler, which picks the widest variant
-the running CPU supports; the objects are linked into one shared library. The build
-record (a JSON file beside the library) says whether it was built, with what, and if
-not, why; ``jaxhand._native_kernel`` reads it to say which path float32 FK takes.
+avx2 with FMA, avx512f), its float32 kernels and (``JAXHAND_F64``) the float64 solvers
+(solve_ik's LM and seeds, the keypoint and marker fits), and once as the XLA FFI
+handler, which picks the widest variant the running CPU supports; the objects are
+linked into one shared library. The build record (a JSON file beside the library) says
+whether it was built, with what, and if not, why; ``jaxhand._native_kernel`` reads it to
+say which path the kernel's calls take.
 
 Environment: ``CXX`` names the compiler (else the first of c++, g++, clang++ on PATH).
 """
@@ -72,7 +73,7 @@ def build(out: Path, include_dir: Path, compiler: str | None = None) -> dict:
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="jaxhand-kernel-") as tmp:
         jobs = {}  # the objects compile in parallel: the handler (the FFI headers) dominates
-        # each variant twice: its float32 kernels, and solve_ik's LM and seeds in float64, unfused
+        # each variant twice: its float32 kernels, and the solvers in float64, unfused
         # (fused multiply-adds rounded the float64 poses seed away from XLA's: 9e-9 rad of the fixtures' 1e-8)
         f64 = ["-DJAXHAND_F64", "-ffp-contract=off"]
         roles = [(f"{name}{suffix}", flags, [f"-DJAXHAND_VARIANT={name}", *extra])

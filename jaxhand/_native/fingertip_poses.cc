@@ -95,26 +95,30 @@ struct JaxhandSeedSettingsT {
 using JaxhandSeedSettings = JaxhandSeedSettingsT<float>;
 
 // solve_keypoints: what the batch shares (jaxhand/_ik_points.py's _solve_jit arguments)
-struct JaxhandKeypointSettings {
-  float lower[24], upper[24];
-  float pw2;          // the prior's weight, squared
-  float poor_fit_mm;  // a median residual above it: unreachable
+template <class T>
+struct JaxhandKeypointSettingsT {
+  T lower[24], upper[24];
+  T pw2;              // the prior's weight, squared
+  T poor_fit_mm;      // a median residual above it: unreachable
   int32_t steps;      // LM steps at most
   int32_t warm;       // start at the given pose and angles instead of the seed
 };
+using JaxhandKeypointSettings = JaxhandKeypointSettingsT<float>;
 
 // solve_markers: a marker set's layout (jaxhand/_ik_points.py's _native_marker_layout packs
 // it). Points are padded to kMaxMarkers; a finger carries at most kMaxFingerMarkers.
 constexpr int kMaxMarkers = 32;
 constexpr int kMaxFingerMarkers = 8;
-struct JaxhandMarkerLayout {
+template <class T>
+struct JaxhandMarkerLayoutT {
   int32_t palm[kMaxMarkers];              // 1: the point is fixed in the wrist frame
   int32_t count[5];                       // each finger's points
   int32_t index[5][kMaxFingerMarkers];    // which points
   int32_t frame[5][kMaxFingerMarkers];    // in which of the finger's DH frames
-  float palm_model[kMaxMarkers][3];       // a palm point in the wrist frame (a left hand's mirrored)
-  float offset[5][kMaxFingerMarkers][3];  // a finger point's offset in its frame (metres)
+  T palm_model[kMaxMarkers][3];           // a palm point in the wrist frame (a left hand's mirrored)
+  T offset[5][kMaxFingerMarkers][3];      // a finger point's offset in its frame (metres)
 };
+using JaxhandMarkerLayout = JaxhandMarkerLayoutT<float>;
 constexpr int kMarkerLayoutInts = kMaxMarkers + 5 + 2 * 5 * kMaxFingerMarkers;
 constexpr int kMarkerLayoutFloats = 3 * kMaxMarkers + 3 * 5 * kMaxFingerMarkers;
 
@@ -1284,9 +1288,10 @@ void seed_range(const Real* tgt, Real* q, int64_t begin, int64_t end, const Geom
   }
 }
 
-#if !defined(JAXHAND_F64)  // the float32 kernels alone
 #include "solve_keypoints.inc"
 #include "solve_markers.inc"
+
+#if !defined(JAXHAND_F64)  // the float32 kernels alone
 
 // Every DH frame of finger F in the wrist frame (forward_kinematics: B S T S of each chain
 // frame T, from finger_frames_lanes) for the kL hands of angles a, into out (kL x 384).
@@ -1416,10 +1421,14 @@ extern "C" void JAXHAND_CAT(jaxhand_tip_errors_range_, JAXHAND_VARIANT)(const fl
 #if defined(JAXHAND_F64)
 #define JAXHAND_LM_NAME jaxhand_lm64_range_
 #define JAXHAND_ANALYTIC_NAME jaxhand_analytic64_range_
+#define JAXHAND_KEYPOINTS_NAME jaxhand_keypoints64_range_
+#define JAXHAND_MARKERS_NAME jaxhand_markers64_range_
 #define JAXHAND_SEED_NAME jaxhand_seed64_range_
 #else
 #define JAXHAND_LM_NAME jaxhand_lm_range_
 #define JAXHAND_ANALYTIC_NAME jaxhand_analytic_range_
+#define JAXHAND_KEYPOINTS_NAME jaxhand_keypoints_range_
+#define JAXHAND_MARKERS_NAME jaxhand_markers_range_
 #define JAXHAND_SEED_NAME jaxhand_seed_range_
 #endif
 
@@ -1442,22 +1451,20 @@ extern "C" void JAXHAND_CAT(JAXHAND_SEED_NAME, JAXHAND_VARIANT)(const Real* targ
   seed_range(targets, q, begin, end, *g, *settings);
 }
 
-#if !defined(JAXHAND_F64)  // the float32 kernels alone
-extern "C" void JAXHAND_CAT(jaxhand_keypoints_range_, JAXHAND_VARIANT)(
-    const float* y, const float* w, const float* prior, const float* q0, const float* s0, float* q, float* wrist,
-    float* resid, int32_t* code, int32_t* iters, float* cost, int64_t begin, int64_t end, const JaxhandGeometry* g,
-    const JaxhandKeypointSettings* settings) {
+extern "C" void JAXHAND_CAT(JAXHAND_KEYPOINTS_NAME, JAXHAND_VARIANT)(
+    const Real* y, const Real* w, const Real* prior, const Real* q0, const Real* s0, Real* q, Real* wrist,
+    Real* resid, int32_t* code, int32_t* iters, Real* cost, int64_t begin, int64_t end, const Geometry* g,
+    const KeypointSettings* settings) {
   keypoints_range(y, w, prior, q0, s0, q, wrist, resid, code, iters, cost, begin, end, *g, *settings);
 }
 
-extern "C" void JAXHAND_CAT(jaxhand_markers_range_, JAXHAND_VARIANT)(
-    const float* y, const float* w, const float* prior, const float* q0, const float* s0, float* q, float* wrist,
-    float* resid, int32_t* code, int32_t* iters, float* cost, int64_t begin, int64_t end, const JaxhandGeometry* g,
-    const JaxhandKeypointSettings* settings, const JaxhandMarkerLayout* layout) {
+extern "C" void JAXHAND_CAT(JAXHAND_MARKERS_NAME, JAXHAND_VARIANT)(
+    const Real* y, const Real* w, const Real* prior, const Real* q0, const Real* s0, Real* q, Real* wrist,
+    Real* resid, int32_t* code, int32_t* iters, Real* cost, int64_t begin, int64_t end, const Geometry* g,
+    const KeypointSettings* settings, const MarkerLayout* layout) {
   markers_range(y, w, prior, q0, s0, q, wrist, resid, code, iters, cost, begin, end, *g, *settings, *layout);
 }
 
-#endif  // !JAXHAND_F64
 
 #else  // the FFI handler and the dispatch
 
@@ -1488,6 +1495,13 @@ using Seed64RangeFn = void (*)(const double*, double*, int64_t, int64_t, const J
                                const JaxhandSeedSettingsT<double>*);
 using Analytic64RangeFn = void (*)(const double*, const double*, double*, bool*, int64_t, int64_t,
                                    const JaxhandGeometryT<double>*);
+using Keypoints64RangeFn = void (*)(const double*, const double*, const double*, const double*, const double*, double*,
+                                    double*, double*, int32_t*, int32_t*, double*, int64_t, int64_t,
+                                    const JaxhandGeometryT<double>*, const JaxhandKeypointSettingsT<double>*);
+using Markers64RangeFn = void (*)(const double*, const double*, const double*, const double*, const double*, double*,
+                                  double*, double*, int32_t*, int32_t*, double*, int64_t, int64_t,
+                                  const JaxhandGeometryT<double>*, const JaxhandKeypointSettingsT<double>*,
+                                  const JaxhandMarkerLayoutT<double>*);
 using KeypointsRangeFn = void (*)(const float*, const float*, const float*, const float*, const float*, float*, float*,
                                  float*, int32_t*, int32_t*, float*, int64_t, int64_t, const JaxhandGeometry*,
                                  const JaxhandKeypointSettings*);
@@ -1521,7 +1535,9 @@ using MarkersRangeFn = void (*)(const float*, const float*, const float*, const 
                                     const JaxhandMarkerLayout*);                                                   \
   std::remove_pointer_t<LM64RangeFn> jaxhand_lm64_range_##name; /* the float64 build's */                       \
   std::remove_pointer_t<Seed64RangeFn> jaxhand_seed64_range_##name;                                              \
-  std::remove_pointer_t<Analytic64RangeFn> jaxhand_analytic64_range_##name;
+  std::remove_pointer_t<Analytic64RangeFn> jaxhand_analytic64_range_##name;                                      \
+  std::remove_pointer_t<Keypoints64RangeFn> jaxhand_keypoints64_range_##name;                                    \
+  std::remove_pointer_t<Markers64RangeFn> jaxhand_markers64_range_##name;
 extern "C" {
 JAXHAND_DECLARE_VARIANT(generic)
 #if defined(JAXHAND_X86_VARIANTS)
@@ -1546,6 +1562,8 @@ struct Variant {
   LM64RangeFn lm64;  // float64
   Seed64RangeFn seed64;
   Analytic64RangeFn analytic64;
+  Keypoints64RangeFn keypoints64;
+  Markers64RangeFn markers64;
   const char* name;
 };
 
@@ -1554,7 +1572,7 @@ struct Variant {
    jaxhand_frames_range_##name, jaxhand_points_range_##name, jaxhand_analytic_range_##name,        \
    jaxhand_lm_range_##name, jaxhand_seed_range_##name, jaxhand_keypoints_range_##name,      \
    jaxhand_markers_range_##name, jaxhand_lm64_range_##name, jaxhand_seed64_range_##name, \
-   jaxhand_analytic64_range_##name, #name}
+   jaxhand_analytic64_range_##name, jaxhand_keypoints64_range_##name, jaxhand_markers64_range_##name, #name}
 
 // The widest variant this CPU runs, or a narrower one that JAXHAND_NATIVE_VARIANT names
 // (for tests and comparisons; a name this CPU cannot run is ignored).
@@ -1895,14 +1913,15 @@ ffi::Error SeedPositions(ffi::ThreadPool pool, ffi::Buffer<DT> thumb, ffi::Buffe
 // What a keypoint or marker batch shares: the joint bounds (24,), the prior's weight and the
 // poor-fit threshold in mm (2,), warm and the LM step count (2,) int32. Held by shared_ptr:
 // pool tasks (run_parallel) may read it after the call returns.
-std::shared_ptr<JaxhandKeypointSettings> point_settings(const ffi::Buffer<ffi::F32>& lower,
-                                                        const ffi::Buffer<ffi::F32>& upper,
-                                                        const ffi::Buffer<ffi::F32>& params,
-                                                        const ffi::Buffer<ffi::S32>& flags) {
-  auto S = std::make_shared<JaxhandKeypointSettings>();
+template <ffi::DataType DT>
+std::shared_ptr<JaxhandKeypointSettingsT<ffi::NativeType<DT>>> point_settings(const ffi::Buffer<DT>& lower,
+                                                                              const ffi::Buffer<DT>& upper,
+                                                                              const ffi::Buffer<DT>& params,
+                                                                              const ffi::Buffer<ffi::S32>& flags) {
+  auto S = std::make_shared<JaxhandKeypointSettingsT<ffi::NativeType<DT>>>();
   std::memcpy(S->lower, lower.typed_data(), sizeof(S->lower));
   std::memcpy(S->upper, upper.typed_data(), sizeof(S->upper));
-  const float pw = params.typed_data()[0];
+  const auto pw = params.typed_data()[0];
   S->pw2 = pw * pw;
   S->poor_fit_mm = params.typed_data()[1];
   S->warm = flags.typed_data()[0] != 0;
@@ -1914,16 +1933,16 @@ std::shared_ptr<JaxhandKeypointSettings> point_settings(const ffi::Buffer<ffi::F
 // (n, 21), priors and warm starts (n, 24), warm start poses (n, 12: R's rows, t), the joint
 // bounds (24,), the prior's weight and the poor-fit threshold in mm (2,), warm and the LM
 // step count (2,) int32 -> angles (n, 24), wrist frames (n, 4, 4), residuals in mm (n, 21),
-// result codes, accepted steps (n,) int32, costs (n,).
-ffi::Error KeypointsF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<ffi::F32> fingers,
-                        ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> side, ffi::Buffer<ffi::F32> points,
-                        ffi::Buffer<ffi::F32> weights, ffi::Buffer<ffi::F32> prior, ffi::Buffer<ffi::F32> q0,
-                        ffi::Buffer<ffi::F32> s0, ffi::Buffer<ffi::F32> lower, ffi::Buffer<ffi::F32> upper,
-                        ffi::Buffer<ffi::F32> params, ffi::Buffer<ffi::S32> flags, ffi::ResultBuffer<ffi::F32> q,
-                        ffi::ResultBuffer<ffi::F32> wrist, ffi::ResultBuffer<ffi::F32> resid,
-                        ffi::ResultBuffer<ffi::S32> code, ffi::ResultBuffer<ffi::S32> iters,
-                        ffi::ResultBuffer<ffi::F32> cost) {
-  Geometry g;
+// result codes, accepted steps (n,) int32, costs (n,). F32 or F64 (but the int32 flags).
+template <ffi::DataType DT>
+ffi::Error Keypoints(ffi::ThreadPool pool, ffi::Buffer<DT> thumb, ffi::Buffer<DT> fingers, ffi::Buffer<DT> bases,
+                     ffi::Buffer<DT> side, ffi::Buffer<DT> points, ffi::Buffer<DT> weights, ffi::Buffer<DT> prior,
+                     ffi::Buffer<DT> q0, ffi::Buffer<DT> s0, ffi::Buffer<DT> lower, ffi::Buffer<DT> upper,
+                     ffi::Buffer<DT> params, ffi::Buffer<ffi::S32> flags, ffi::ResultBuffer<DT> q,
+                     ffi::ResultBuffer<DT> wrist, ffi::ResultBuffer<DT> resid, ffi::ResultBuffer<ffi::S32> code,
+                     ffi::ResultBuffer<ffi::S32> iters, ffi::ResultBuffer<DT> cost) {
+  using T = ffi::NativeType<DT>;
+  JaxhandGeometryT<T> g;
   if (auto bad = read_sided_geometry(thumb, fingers, bases, side, "keypoints", g); !bad.empty())
     return ffi::Error::InvalidArgument(bad);
   const int64_t n = q->element_count() / kJ;
@@ -1935,26 +1954,30 @@ ffi::Error KeypointsF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::
     return ffi::Error::InvalidArgument("jaxhand keypoints: shapes must be (n, 21, 3), (n, 21), (n, 24), (n, 24), "
                                        "(n, 12), (24,), (24,), (2,), (2,)");
   auto S = point_settings(lower, upper, params, flags);
-  const float *yp = points.typed_data(), *wp = weights.typed_data(), *pp = prior.typed_data(),
-              *qp0 = q0.typed_data(), *sp0 = s0.typed_data();
-  float *qp = q->typed_data(), *wr = wrist->typed_data(), *rp = resid->typed_data(), *cp = cost->typed_data();
+  const T *yp = points.typed_data(), *wp = weights.typed_data(), *pp = prior.typed_data(), *qp0 = q0.typed_data(),
+          *sp0 = s0.typed_data();
+  T *qp = q->typed_data(), *wr = wrist->typed_data(), *rp = resid->typed_data(), *cp = cost->typed_data();
   int32_t *codep = code->typed_data(), *ip = iters->typed_data();
   run_parallel(pool, n, [=](int64_t b, int64_t e) {
-    variant().keypoints(yp, wp, pp, qp0, sp0, qp, wr, rp, codep, ip, cp, b, e, &g, S.get());
+    if constexpr (DT == ffi::F64)
+      variant().keypoints64(yp, wp, pp, qp0, sp0, qp, wr, rp, codep, ip, cp, b, e, &g, S.get());
+    else
+      variant().keypoints(yp, wp, pp, qp0, sp0, qp, wr, rp, codep, ip, cp, b, e, &g, S.get());
   });
   return ffi::Error::Success();
 }
 
 // A marker layout from its buffers (kMarkerLayoutInts int32: palm flags, counts, indices,
-// frames; kMarkerLayoutFloats float32: palm points, offsets: JaxhandMarkerLayout's fields
+// frames; kMarkerLayoutFloats in DT: palm points, offsets: JaxhandMarkerLayout's fields
 // in order); an error message naming `what`, or empty. A layout the kernels would read
 // out of bounds is refused, never run.
-std::string read_marker_layout(const ffi::Buffer<ffi::S32>& ilayout, const ffi::Buffer<ffi::F32>& flayout,
-                               const char* what, JaxhandMarkerLayout& lay) {
+template <ffi::DataType DT>
+std::string read_marker_layout(const ffi::Buffer<ffi::S32>& ilayout, const ffi::Buffer<DT>& flayout, const char* what,
+                               JaxhandMarkerLayoutT<ffi::NativeType<DT>>& lay) {
   const std::string name = std::string("jaxhand ") + what + ": ";
   if (ilayout.element_count() != kMarkerLayoutInts || flayout.element_count() != kMarkerLayoutFloats)
     return name + "the layout must be (" + std::to_string(kMarkerLayoutInts) + ",) int32 and (" +
-           std::to_string(kMarkerLayoutFloats) + ",) float32";
+           std::to_string(kMarkerLayoutFloats) + ",) floats";
   const int32_t* il = ilayout.typed_data();
   std::memcpy(lay.palm, il, sizeof(lay.palm));
   std::memcpy(lay.count, il + kMaxMarkers, sizeof(lay.count));
@@ -2001,18 +2024,19 @@ ffi::Error LayoutPointsF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ff
   return ffi::Error::Success();
 }
 
-// solve_markers: as KeypointsF32 with kMaxMarkers points a frame (padded: NaN, weight 0),
+// solve_markers: as Keypoints with kMaxMarkers points a frame (padded: NaN, weight 0),
 // then the marker layout as kMarkerLayoutInts int32 (palm flags, counts, indices, frames) and
-// kMarkerLayoutFloats float32 (palm points, offsets), JaxhandMarkerLayout's fields in order.
-ffi::Error MarkersF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<ffi::F32> fingers,
-                      ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> side, ffi::Buffer<ffi::F32> points,
-                      ffi::Buffer<ffi::F32> weights, ffi::Buffer<ffi::F32> prior, ffi::Buffer<ffi::F32> q0,
-                      ffi::Buffer<ffi::F32> s0, ffi::Buffer<ffi::F32> lower, ffi::Buffer<ffi::F32> upper,
-                      ffi::Buffer<ffi::F32> params, ffi::Buffer<ffi::S32> flags, ffi::Buffer<ffi::S32> ilayout,
-                      ffi::Buffer<ffi::F32> flayout, ffi::ResultBuffer<ffi::F32> q, ffi::ResultBuffer<ffi::F32> wrist,
-                      ffi::ResultBuffer<ffi::F32> resid, ffi::ResultBuffer<ffi::S32> code,
-                      ffi::ResultBuffer<ffi::S32> iters, ffi::ResultBuffer<ffi::F32> cost) {
-  Geometry g;
+// kMarkerLayoutFloats in DT (palm points, offsets), JaxhandMarkerLayout's fields in order.
+template <ffi::DataType DT>
+ffi::Error Markers(ffi::ThreadPool pool, ffi::Buffer<DT> thumb, ffi::Buffer<DT> fingers, ffi::Buffer<DT> bases,
+                   ffi::Buffer<DT> side, ffi::Buffer<DT> points, ffi::Buffer<DT> weights, ffi::Buffer<DT> prior,
+                   ffi::Buffer<DT> q0, ffi::Buffer<DT> s0, ffi::Buffer<DT> lower, ffi::Buffer<DT> upper,
+                   ffi::Buffer<DT> params, ffi::Buffer<ffi::S32> flags, ffi::Buffer<ffi::S32> ilayout,
+                   ffi::Buffer<DT> flayout, ffi::ResultBuffer<DT> q, ffi::ResultBuffer<DT> wrist,
+                   ffi::ResultBuffer<DT> resid, ffi::ResultBuffer<ffi::S32> code, ffi::ResultBuffer<ffi::S32> iters,
+                   ffi::ResultBuffer<DT> cost) {
+  using T = ffi::NativeType<DT>;
+  JaxhandGeometryT<T> g;
   if (auto bad = read_sided_geometry(thumb, fingers, bases, side, "markers", g); !bad.empty())
     return ffi::Error::InvalidArgument(bad);
   constexpr int m = kMaxMarkers;
@@ -2027,54 +2051,27 @@ ffi::Error MarkersF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Bu
                                        std::to_string(m) + "), (n, 24), (n, 24), (n, 12), (24,), (24,), (2,), (2,), (" +
                                        std::to_string(kMarkerLayoutInts) + ",), (" +
                                        std::to_string(kMarkerLayoutFloats) + ",)");
-  auto lay = std::make_shared<JaxhandMarkerLayout>();  // shared with pool tasks, as the settings
+  auto lay = std::make_shared<JaxhandMarkerLayoutT<T>>();  // shared with pool tasks, as the settings
   if (auto bad = read_marker_layout(ilayout, flayout, "markers", *lay); !bad.empty())
     return ffi::Error::InvalidArgument(bad);
   auto S = point_settings(lower, upper, params, flags);
-  const float *yp = points.typed_data(), *wp = weights.typed_data(), *pp = prior.typed_data(),
-              *qp0 = q0.typed_data(), *sp0 = s0.typed_data();
-  float *qp = q->typed_data(), *wr = wrist->typed_data(), *rp = resid->typed_data(), *cp = cost->typed_data();
+  const T *yp = points.typed_data(), *wp = weights.typed_data(), *pp = prior.typed_data(), *qp0 = q0.typed_data(),
+          *sp0 = s0.typed_data();
+  T *qp = q->typed_data(), *wr = wrist->typed_data(), *rp = resid->typed_data(), *cp = cost->typed_data();
   int32_t *codep = code->typed_data(), *ip = iters->typed_data();
   run_parallel(pool, n, [=](int64_t b, int64_t e) {
-    variant().markers(yp, wp, pp, qp0, sp0, qp, wr, rp, codep, ip, cp, b, e, &g, S.get(), lay.get());
+    if constexpr (DT == ffi::F64)
+      variant().markers64(yp, wp, pp, qp0, sp0, qp, wr, rp, codep, ip, cp, b, e, &g, S.get(), lay.get());
+    else
+      variant().markers(yp, wp, pp, qp0, sp0, qp, wr, rp, codep, ip, cp, b, e, &g, S.get(), lay.get());
   });
   return ffi::Error::Success();
 }
 
-// Both handlers' first arguments: the pool, then the geometry (thumb, fingers, bases).
+// The float32 closed forms' first arguments: the pool, then the geometry (thumb, fingers, bases).
 auto bind_with_geometry() {
   using F32 = ffi::Buffer<ffi::F32>;
   return ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<F32>().Arg<F32>().Arg<F32>();
-}
-
-// The keypoint and marker handlers' arguments after the geometry (the marker layout's two
-// come after them), and their results
-auto bind_point_args() {
-  using F32 = ffi::Buffer<ffi::F32>;
-  return bind_with_geometry()
-      .Arg<F32>()                     // the side's sign
-      .Arg<F32>()                     // points
-      .Arg<F32>()                     // weights
-      .Arg<F32>()                     // priors
-      .Arg<F32>()                     // warm-start angles
-      .Arg<F32>()                     // warm-start poses
-      .Arg<F32>()                     // lower bounds
-      .Arg<F32>()                     // upper bounds
-      .Arg<F32>()                     // prior weight, poor-fit threshold (mm)
-      .Arg<ffi::Buffer<ffi::S32>>();  // warm, steps
-}
-
-template <class Binding>
-auto point_results(Binding binding) {
-  using F32 = ffi::Buffer<ffi::F32>;
-  using S32 = ffi::Buffer<ffi::S32>;
-  return std::move(binding)  // a binding is consumed as it grows
-      .template Ret<F32>()     // angles
-      .template Ret<F32>()     // wrist frames
-      .template Ret<F32>()     // residuals (mm)
-      .template Ret<S32>()     // result codes
-      .template Ret<S32>()     // accepted steps
-      .template Ret<F32>();    // costs
 }
 
 }  // namespace
@@ -2116,8 +2113,8 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandTipErrorsF32, TipErrorsF32,
                                   .Attr<int32_t>("left")
                                   .Ret<ffi::Buffer<ffi::F32>>());
 
-// the analytic IK's, the LM's and the seed's first arguments, in DT: the geometry, the
-// side's sign, the targets (tip poses or positions)
+// the analytic IK's, the LM's, the seed's and the point solvers' first arguments, in DT: the
+// geometry, the side's sign, the targets (tip poses or positions; keypoints or markers)
 template <ffi::DataType DT>
 auto bind_sided_targets() {
   using B = ffi::Buffer<DT>;
@@ -2170,12 +2167,50 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandLMF64, LM<ffi::F64>, bind_lm<ffi::F64>());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandSeedPositionsF32, SeedPositions<ffi::F32>, bind_seed<ffi::F32>());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandSeedPositionsF64, SeedPositions<ffi::F64>, bind_seed<ffi::F64>());
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandKeypointsF32, KeypointsF32, point_results(bind_point_args()));
+// The keypoint and marker handlers' arguments (the marker layout's two come after them),
+// and their results
+template <ffi::DataType DT>
+auto bind_point_args() {
+  using B = ffi::Buffer<DT>;
+  return bind_sided_targets<DT>()              // the geometry, the side's sign, the points
+      .template Arg<B>()                       // weights
+      .template Arg<B>()                       // priors
+      .template Arg<B>()                       // warm-start angles
+      .template Arg<B>()                       // warm-start poses
+      .template Arg<B>()                       // lower bounds
+      .template Arg<B>()                       // upper bounds
+      .template Arg<B>()                       // prior weight, poor-fit threshold (mm)
+      .template Arg<ffi::Buffer<ffi::S32>>();  // warm, steps
+}
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandMarkersF32, MarkersF32,
-                              point_results(bind_point_args()
-                                                .Arg<ffi::Buffer<ffi::S32>>()    // the layout's integers
-                                                .Arg<ffi::Buffer<ffi::F32>>()));  // its palm points and offsets
+template <ffi::DataType DT, class Binding>
+auto point_results(Binding binding) {
+  using B = ffi::Buffer<DT>;
+  using S32 = ffi::Buffer<ffi::S32>;
+  return std::move(binding)  // a binding is consumed as it grows
+      .template Ret<B>()       // angles
+      .template Ret<B>()       // wrist frames
+      .template Ret<B>()       // residuals (mm)
+      .template Ret<S32>()     // result codes
+      .template Ret<S32>()     // accepted steps
+      .template Ret<B>();      // costs
+}
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandKeypointsF32, Keypoints<ffi::F32>,
+                              point_results<ffi::F32>(bind_point_args<ffi::F32>()));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandKeypointsF64, Keypoints<ffi::F64>,
+                              point_results<ffi::F64>(bind_point_args<ffi::F64>()));
+
+// the markers' layout after the keypoints' arguments: its integers, its palm points and offsets
+template <ffi::DataType DT>
+auto bind_marker_args() {
+  return bind_point_args<DT>().template Arg<ffi::Buffer<ffi::S32>>().template Arg<ffi::Buffer<DT>>();
+}
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandMarkersF32, Markers<ffi::F32>,
+                              point_results<ffi::F32>(bind_marker_args<ffi::F32>()));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandMarkersF64, Markers<ffi::F64>,
+                              point_results<ffi::F64>(bind_marker_args<ffi::F64>()));
 
 // Which variant this CPU runs ("avx512f", "avx2" or "generic"), for jaxhand info.
 extern "C" const char* JaxhandFingertipPosesVariant() { return variant().name; }

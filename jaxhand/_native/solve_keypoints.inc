@@ -7,7 +7,7 @@
 // a 4 x 4 symmetric matrix, by Jacobi sweeps) instead of the SVD of the Kabsch fit: the
 // same maximiser of trace(R H) over rotations, without a per-frame LAPACK call.
 
-using KeypointSettings = JaxhandKeypointSettings;
+using KeypointSettings = JaxhandKeypointSettingsT<Real>;
 
 constexpr int kPoints = 21;                        // KEYPOINT_NAMES
 constexpr int kKpFirst[5] = {2, 5, 9, 13, 17};     // each finger's first keypoint
@@ -31,14 +31,14 @@ template <int F, bool Velocities>
 __attribute__((always_inline)) inline void finger_keypoints(const V (&x)[5], const Geometry& g, V (&P)[4][3],
                                                             V (&dP)[4][5][3]) {
   constexpr int n = kCount[F], np = kKpCount[F];
-  const V zero = V{} + 0.0f, one = V{} + 1.0f;
+  const V zero = V{} + 0.0_r, one = V{} + 1.0_r;
   V e[5], s[5], c[5];
   for (int i = 0; i < n; ++i) e[i] = x[i];
   for (int i = (F == 0 ? 2 : 3); i < n; ++i) e[i] = e[i - 1] + e[i];  // effective angles
   for (int i = 0; i < n; ++i) sincos_lanes(e[i], s[i], c[i]);
   V o[5][3];  // the origins of the finger's DH frames, chain coordinates
   if constexpr (F == 0) {
-    const float* L = g.thumb;
+    const Real* L = g.thumb;
     o[0][0] = zero; o[0][1] = zero; o[0][2] = zero;
     V px = zero, py = zero;
     for (int k = 1; k < 4; ++k) {
@@ -47,7 +47,7 @@ __attribute__((always_inline)) inline void finger_keypoints(const V (&x)[5], con
       o[k][0] = c[0] * px; o[k][1] = s[0] * px; o[k][2] = py;
     }
   } else {
-    const float* L = g.fingers[F - 1];
+    const Real* L = g.fingers[F - 1];
     o[0][0] = c[0] * L[0]; o[0][1] = s[0] * L[0]; o[0][2] = zero;
     for (int a = 0; a < 3; ++a) o[1][a] = o[0][a];
     V px = zero, py = zero;
@@ -58,7 +58,7 @@ __attribute__((always_inline)) inline void finger_keypoints(const V (&x)[5], con
       o[k][0] = c[0] * m0 - s[0] * m1; o[k][1] = s[0] * m0 + c[0] * m1; o[k][2] = m2;
     }
   }
-  const float(*B)[4] = g.bases[F];
+  const Real(*B)[4] = g.bases[F];
   for (int i = 0; i < np; ++i) {
     const int fr = kKpFrame[F][i];
     const V pz = g.left ? zero - o[fr][2] : o[fr][2];
@@ -95,7 +95,7 @@ struct PointSums {
 };
 
 inline void zero_sums(PointSums& S) {
-  const V zero = V{} + 0.0f;
+  const V zero = V{} + 0.0_r;
   S.W = zero; S.cost = zero;
   for (int a = 0; a < 3; ++a) { S.m[a] = zero; S.g_rot[a] = zero; S.g_t[a] = zero; }
   for (int a = 0; a < 6; ++a) S.M[a] = zero;
@@ -108,12 +108,12 @@ __attribute__((always_inline)) inline void add_point(PointSums& S, const V (&P)[
   for (int a = 0; a < 3; ++a) {
     S.m[a] = S.m[a] + w * P[a];
     S.g_t[a] = S.g_t[a] + w * e[a];
-    for (int b = a; b < 3; ++b, ++k) S.M[k] = S.M[k] + w * ((a == b ? pp : V{} + 0.0f) - P[a] * P[b]);
+    for (int b = a; b < 3; ++b, ++k) S.M[k] = S.M[k] + w * ((a == b ? pp : V{} + 0.0_r) - P[a] * P[b]);
   }
   S.g_rot[0] = S.g_rot[0] + w * (P[1] * e[2] - P[2] * e[1]);
   S.g_rot[1] = S.g_rot[1] + w * (P[2] * e[0] - P[0] * e[2]);
   S.g_rot[2] = S.g_rot[2] + w * (P[0] * e[1] - P[1] * e[0]);
-  S.cost = S.cost + 0.5f * w * (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]);
+  S.cost = S.cost + 0.5_r * w * (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]);
 }
 
 // A point y in the wrist frame of the pose s (R's rows, then t): R^T (y - t)
@@ -134,10 +134,10 @@ struct KeypointArrow {
 // Derivatives its gradient, D and B parts into out.
 template <int F, bool Derivatives>
 __attribute__((always_inline)) inline void keypoint_block(const KeypointData& d, const V (&s)[12], const V (&x)[kJ],
-                                                          const Geometry& g, float pw2, PointSums& sums,
+                                                          const Geometry& g, Real pw2, PointSums& sums,
                                                           KeypointArrow* out) {
   constexpr int o = kFirst[F], n = kCount[F], np = kKpCount[F];
-  const V zero = V{} + 0.0f;
+  const V zero = V{} + 0.0_r;
   V xf[5], P[4][3], dP[4][5][3];
   for (int i = 0; i < n; ++i) xf[i] = x[o + i];
   finger_keypoints<F, Derivatives>(xf, g, P, dP);
@@ -155,7 +155,7 @@ __attribute__((always_inline)) inline void keypoint_block(const KeypointData& d,
     dx[i] = xf[i] - d.prior[o + i];
     prior_cost = prior_cost + dx[i] * dx[i];
   }
-  own.cost = own.cost + 0.5f * pw2 * prior_cost;
+  own.cost = own.cost + 0.5_r * pw2 * prior_cost;
   sums.W = sums.W + own.W;
   sums.cost = sums.cost + own.cost;
   for (int a = 0; a < 3; ++a) {
@@ -186,7 +186,7 @@ __attribute__((always_inline)) inline void keypoint_block(const KeypointData& d,
           const V* v = dP[i][k];
           acc = acc + d.w[kKpFirst[F] + i] * (u[0] * v[0] + u[1] * v[1] + u[2] * v[2]);
         }
-        out->D[F][j][k] = acc + (j == k ? pw2 : 0.0f);
+        out->D[F][j][k] = acc + (j == k ? pw2 : 0.0_r);
         out->D[F][k][j] = out->D[F][j][k];
       }
       for (int r = 0; r < 3; ++r) {  // R (sum w P x dP), R (sum w dP)
@@ -200,7 +200,7 @@ __attribute__((always_inline)) inline void keypoint_block(const KeypointData& d,
 // The points fixed in the wrist frame (the wrist, the thumb's base): their sums
 __attribute__((always_inline)) inline void keypoint_palm_sums(const KeypointData& d, const V (&s)[12],
                                                               const Geometry& g, PointSums& sums) {
-  const V zero = V{} + 0.0f;
+  const V zero = V{} + 0.0_r;
   for (int i = 0; i < 2; ++i) {
     V P[3], yw[3], e[3];
     for (int a = 0; a < 3; ++a) P[a] = i == 0 ? zero : zero + g.bases[0][a][3];
@@ -213,7 +213,7 @@ __attribute__((always_inline)) inline void keypoint_palm_sums(const KeypointData
 // _problem's shared_rows: the wrist pose's rows of the arrow (gs, A) from the sums over
 // every point, rotated by the pose s (R's rows, then t)
 __attribute__((always_inline)) inline void shared_rows(const PointSums& sums, const V (&s)[12], KeypointArrow* out) {
-  const V zero = V{} + 0.0f;
+  const V zero = V{} + 0.0_r;
   auto Rv = [&](const V (&v)[3], int a) { return s[3 * a] * v[0] + s[3 * a + 1] * v[1] + s[3 * a + 2] * v[2]; };
   for (int a = 0; a < 3; ++a) {
     out->gs[a] = Rv(sums.g_rot, a);
@@ -238,7 +238,7 @@ __attribute__((always_inline)) inline void shared_rows(const PointSums& sums, co
 
 // Half the weighted sum of squares at (s, x); with Derivatives, the arrow's parts into out
 template <bool Derivatives>
-inline V keypoint_system(const KeypointData& d, const V (&s)[12], const V (&x)[kJ], const Geometry& g, float pw2,
+inline V keypoint_system(const KeypointData& d, const V (&s)[12], const V (&x)[kJ], const Geometry& g, Real pw2,
                          KeypointArrow* out) {
   PointSums sums;
   zero_sums(sums);
@@ -254,15 +254,15 @@ inline V keypoint_system(const KeypointData& d, const V (&s)[12], const V (&x)[k
 
 // The pose s moved by ds (_ik_points._retract): cayley(ds[:3]) R, t + ds[3:]
 __attribute__((always_inline)) inline void retract_lanes(const V (&s)[12], const V (&ds)[6], V (&out)[12]) {
-  const V zero = V{} + 0.0f;
-  const V a[3] = {0.5f * ds[0], 0.5f * ds[1], 0.5f * ds[2]};
+  const V zero = V{} + 0.0_r;
+  const V a[3] = {0.5_r * ds[0], 0.5_r * ds[1], 0.5_r * ds[2]};
   const V K[3][3] = {{zero, zero - a[2], a[1]}, {a[2], zero, zero - a[0]}, {zero - a[1], a[0], zero}};
-  const V scale = 2.0f / (1.0f + (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]));
+  const V scale = 2.0_r / (1.0_r + (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]));
   V C[3][3];
   for (int i = 0; i < 3; ++i)
     for (int j = 0; j < 3; ++j) {
       const V KK = K[i][0] * K[0][j] + K[i][1] * K[1][j] + K[i][2] * K[2][j];
-      C[i][j] = (i == j ? 1.0f : 0.0f) + scale * (K[i][j] + KK);
+      C[i][j] = (i == j ? 1.0_r : 0.0_r) + scale * (K[i][j] + KK);
     }
   for (int i = 0; i < 3; ++i)
     for (int j = 0; j < 3; ++j) out[3 * i + j] = C[i][0] * s[j] + C[i][1] * s[3 + j] + C[i][2] * s[6 + j];
@@ -272,10 +272,10 @@ __attribute__((always_inline)) inline void retract_lanes(const V (&s)[12], const
 // Finger F's part of the damped Schur step (_lm._step): its damped, frozen-aware D
 // solved against [Bf^T, g f] (Y: 6 x n, y: n), S and rhs reduced by it.
 template <int F>
-__attribute__((always_inline)) inline void schur_block(const KeypointArrow& ar, const V (&free_)[kJ], V mu, float eps,
+__attribute__((always_inline)) inline void schur_block(const KeypointArrow& ar, const V (&free_)[kJ], V mu, Real eps,
                                                        V (&S)[6][6], V (&rhs)[6], V (&Y)[6][5], V (&y)[5]) {
   constexpr int o = kFirst[F], n = kCount[F];
-  const V one = V{} + 1.0f;
+  const V one = V{} + 1.0_r;
   V Dd[6][6], L[6][6];
   for (int i = 0; i < n; ++i) {
     for (int j = 0; j < i; ++j) Dd[i][j] = ar.D[F][i][j] * free_[o + i] * free_[o + j];
@@ -315,13 +315,13 @@ __attribute__((always_inline)) inline void block_update(const V (&Y)[6][5], cons
   for (int i = 0; i < n; ++i) {
     V acc = y[i];
     for (int r = 0; r < 6; ++r) acc = acc + Y[r][i] * ds[r];
-    dx[o + i] = (V{} + 0.0f - acc) * free_[o + i];
+    dx[o + i] = (V{} + 0.0_r - acc) * free_[o + i];
   }
 }
 
 // The keypoints of kL hands at (s, x) in the data's frame (R P + t), (21 x 3)
 inline void keypoint_model(const V (&s)[12], const V (&x)[kJ], const Geometry& g, V (&out)[kPoints][3]) {
-  const V zero = V{} + 0.0f;
+  const V zero = V{} + 0.0_r;
   V P[kPoints][3];
   for (int a = 0; a < 3; ++a) { P[0][a] = zero; P[1][a] = zero + g.bases[0][a][3]; }
   auto finger = [&](auto F_) {
@@ -345,7 +345,7 @@ inline void keypoint_model(const V (&s)[12], const V (&x)[kJ], const Geometry& g
 // The rotation maximising trace(R H) (Horn: the top eigenvector of his 4 x 4 matrix N(H),
 // a unit quaternion), by cyclic Jacobi sweeps on N; as _ik_points._kabsch's rotation.
 inline void horn_rotation(const V (&H)[3][3], V (&R)[3][3]) {
-  const V zero = V{} + 0.0f, one = V{} + 1.0f;
+  const V zero = V{} + 0.0_r, one = V{} + 1.0_r;
   const V xx = H[0][0], xy = H[0][1], xz = H[0][2], yx = H[1][0], yy = H[1][1], yz = H[1][2], zx = H[2][0],
           zy = H[2][1], zz = H[2][2];
   V N[4][4] = {{xx + yy + zz, yz - zy, zx - xz, xy - yx},
@@ -359,12 +359,12 @@ inline void horn_rotation(const V (&H)[3][3], V (&R)[3][3]) {
     for (int p = 0; p < 3; ++p)
       for (int q = p + 1; q < 4; ++q) {
         const V apq = N[p][q];
-        const VI skip = vabs(apq) <= splat(1e-30f);
-        const V theta = (N[q][q] - N[p][p]) / (2.0f * vsel(skip, one, apq));
-        const V sg = vsel(theta < zero, zero - 1.0f, one);
-        V t = sg / (vabs(theta) + vsqrt(theta * theta + 1.0f));
+        const VI skip = vabs(apq) <= splat(1e-30_r);
+        const V theta = (N[q][q] - N[p][p]) / (2.0_r * vsel(skip, one, apq));
+        const V sg = vsel(theta < zero, zero - 1.0_r, one);
+        V t = sg / (vabs(theta) + vsqrt(theta * theta + 1.0_r));
         t = vsel(skip | (theta != theta), zero, t);
-        const V c = 1.0f / vsqrt(t * t + 1.0f), sn = t * c;
+        const V c = 1.0_r / vsqrt(t * t + 1.0_r), sn = t * c;
         for (int k = 0; k < 4; ++k) {  // N J
           const V kp = N[k][p], kq = N[k][q];
           N[k][p] = c * kp - sn * kq;
@@ -388,12 +388,12 @@ inline void horn_rotation(const V (&H)[3][3], V (&R)[3][3]) {
     for (int i = 0; i < 4; ++i) qv[i] = vsel(better, E[i][k], qv[i]);
   }
   const V w = qv[0], x = qv[1], y = qv[2], z = qv[3];
-  const V nn = 1.0f / (w * w + x * x + y * y + z * z);
-  R[0][0] = (w * w + x * x - y * y - z * z) * nn; R[0][1] = 2.0f * (x * y - w * z) * nn;
-  R[0][2] = 2.0f * (x * z + w * y) * nn;
-  R[1][0] = 2.0f * (x * y + w * z) * nn; R[1][1] = (w * w - x * x + y * y - z * z) * nn;
-  R[1][2] = 2.0f * (y * z - w * x) * nn;
-  R[2][0] = 2.0f * (x * z - w * y) * nn; R[2][1] = 2.0f * (y * z + w * x) * nn;
+  const V nn = 1.0_r / (w * w + x * x + y * y + z * z);
+  R[0][0] = (w * w + x * x - y * y - z * z) * nn; R[0][1] = 2.0_r * (x * y - w * z) * nn;
+  R[0][2] = 2.0_r * (x * z + w * y) * nn;
+  R[1][0] = 2.0_r * (x * y + w * z) * nn; R[1][1] = (w * w - x * x + y * y - z * z) * nn;
+  R[1][2] = 2.0_r * (y * z - w * x) * nn;
+  R[2][0] = 2.0_r * (x * z - w * y) * nn; R[2][1] = 2.0_r * (y * z + w * x) * nn;
   R[2][2] = (w * w - x * x - y * y + z * z) * nn;
 }
 
@@ -403,7 +403,7 @@ inline void horn_rotation(const V (&H)[3][3], V (&R)[3][3]) {
 template <int m>
 inline void wrist_fit_lanes(const V (&rest)[m][3], const V (&y)[m][3], const V (&w)[m], const bool (&fixed)[m],
                             V (&s)[12]) {
-  const V zero = V{} + 0.0f;
+  const V zero = V{} + 0.0_r;
   VI count = VI{};
   for (int i = 0; i < m; ++i)
     if (fixed[i]) count -= w[i] > zero;
@@ -412,7 +412,7 @@ inline void wrist_fit_lanes(const V (&rest)[m][3], const V (&y)[m][3], const V (
   for (int i = 0; i < m; ++i) wk[i] = fixed[i] ? w[i] : vsel(enough, zero, w[i]);
   V wsum = zero, mc[3] = {zero, zero, zero}, yc[3] = {zero, zero, zero};
   for (int i = 0; i < m; ++i) wsum = wsum + wk[i];
-  wsum = vmax(wsum, V{} + 1e-30f);
+  wsum = vmax(wsum, V{} + 1e-30_r);
   for (int i = 0; i < m; ++i)
     for (int a = 0; a < 3; ++a) {
       mc[a] = mc[a] + wk[i] * rest[i][a];
@@ -449,7 +449,7 @@ __attribute__((always_inline)) inline void segment_angles(const V (&u)[3], const
 // points against the hand at the prior, then each finger's angles from its points (x)
 inline void keypoint_seed(const KeypointData& d, const Geometry& g, const KeypointSettings& S, V (&s)[12],
                           V (&x)[kJ]) {
-  const V zero = V{} + 0.0f, one = V{} + 1.0f;
+  const V zero = V{} + 0.0_r, one = V{} + 1.0_r;
   V rest[kPoints][3];
   {
     V eye[12] = {one, zero, zero, zero, one, zero, zero, zero, one, zero, zero, zero};
@@ -460,7 +460,7 @@ inline void keypoint_seed(const KeypointData& d, const Geometry& g, const Keypoi
   wrist_fit_lanes<kPoints>(rest, d.y, d.w, palm, s);
   for (int j = 0; j < kJ; ++j) x[j] = d.prior[j];
   for (int f = 0; f < 5; ++f) {
-    const float(*B)[4] = g.bases[f];
+    const Real(*B)[4] = g.bases[f];
     const int np = kKpCount[f], first = kKpFirst[f];
     V pb[4][3];
     VI full = (VI{} - 1);
@@ -491,7 +491,7 @@ inline void keypoint_seed(const KeypointData& d, const Geometry& g, const Keypoi
         rel[k][0] = c1 * rx + s1 * ry; rel[k][1] = zero - s1 * rx + c1 * ry; rel[k][2] = rz;
         for (int a = 0; a < 3; ++a) tot[a] = tot[a] + rel[k][a];
       }
-      const V sg = vsel(tot[0] < zero, zero - 1.0f, one);  // the principal branch of the abduction
+      const V sg = vsel(tot[0] < zero, zero - 1.0_r, one);  // the principal branch of the abduction
       const V t2 = atan2_lanes(sg * tot[2], sg * tot[0]);
       V s2, c2;
       sincos_lanes(t2, s2, c2);
@@ -505,17 +505,18 @@ inline void keypoint_seed(const KeypointData& d, const Geometry& g, const Keypoi
   for (int j = 0; j < kJ; ++j) x[j] = vclip(x[j], splat(S.lower[j]), splat(S.upper[j]));
 }
 
-// _lm.solve_arrow over kL frames (float32 tolerances, DAMPING) from (s, x), in place:
+// _lm.solve_arrow over kL frames (its tolerances for the lanes' dtype, DAMPING) from (s, x), in place:
 // system(std::true_type or std::false_type, s, x, out) is the problem's half sum of
 // squares at (s, x), with true_type also its arrow's parts into *out. Returns the cost at
 // the answer, which frames converged (ok) and their accepted steps (n_acc).
 template <class System>
 __attribute__((always_inline)) inline void arrow_lm(const System& system, const KeypointSettings& S, V (&s)[12],
                                                     V (&x)[kJ], V& cost, VI& ok, VI& n_acc) {
-  const V zero = V{} + 0.0f, one = V{} + 1.0f;
-  const float ftol = 1e-5f, gtol = 1e-4f, eps = 1e-7f;
+  const V zero = V{} + 0.0_r, one = V{} + 1.0_r;
+  constexpr bool f64 = sizeof(Real) == 8;  // solve_arrow's defaults: ftol, gtol, and Damping's eps
+  const Real ftol = f64 ? 1e-9_r : 1e-5_r, gtol = f64 ? 1e-7_r : 1e-4_r, eps = f64 ? 1e-12_r : 1e-7_r;
   cost = system(std::false_type{}, s, x, nullptr);
-  V mu = V{} + 1e-3f, cos_prev = V{} + INFINITY;
+  V mu = V{} + 1e-3_r, cos_prev = V{} + INFINITY;
   VI done = VI{};
   n_acc = VI{};
   KeypointArrow ar;
@@ -531,13 +532,13 @@ __attribute__((always_inline)) inline void arrow_lm(const System& system, const 
       free_[j] = vsel(frozen, zero, one);
     }
     // _lm._gradient_cosine
-    const V r2 = 2.0f * cost;
+    const V r2 = 2.0_r * cost;
     V cosine = zero;
-    for (int i = 0; i < 6; ++i) cosine = vmax(cosine, vabs(ar.gs[i]) / vsqrt(ar.A[i][i] * r2 + 1e-30f));
+    for (int i = 0; i < 6; ++i) cosine = vmax(cosine, vabs(ar.gs[i]) / vsqrt(ar.A[i][i] * r2 + kTiny));
     for (int f = 0; f < 5; ++f)
       for (int j = 0; j < kCount[f]; ++j) {
         const int k = kFirst[f] + j;
-        cosine = vmax(cosine, vabs(ar.g[k]) * free_[k] / vsqrt(ar.D[f][j][j] * r2 + 1e-30f));
+        cosine = vmax(cosine, vabs(ar.g[k]) * free_[k] / vsqrt(ar.D[f][j][j] * r2 + kTiny));
       }
     // _lm._step: the Schur complement on the wrist's 6 parameters
     V Sm[6][6], rhs[6];
@@ -571,13 +572,13 @@ __attribute__((always_inline)) inline void arrow_lm(const System& system, const 
     for (int k = 0; k < 12; ++k) s[k] = vsel(take, s_try[k], s[k]);
     for (int j = 0; j < kJ; ++j) x[j] = vsel(take, x_try[j], x[j]);
     cost = vsel(take, cost_try, cost);
-    const V damped = vsel(accept, vmax(mu / 3.0f, V{} + 1e-12f), vmin(mu * 8.0f, V{} + 1e10f));
+    const V damped = vsel(accept, vmax(mu / 3.0_r, V{} + 1e-12_r), vmin(mu * 8.0_r, V{} + 1e10_r));
     mu = vsel(active, damped, mu);
-    done = done | small | (cosine <= splat(gtol)) | (mu >= splat(1e10f));
+    done = done | small | (cosine <= splat(gtol)) | (mu >= splat(1e10_r));
     n_acc -= take;
     cos_prev = vsel(active, cosine, cos_prev);
   }
-  ok = done & ((cos_prev <= splat(1e3f * gtol)) | (cost <= zero));
+  ok = done & ((cos_prev <= splat(1e3_r * gtol)) | (cost <= zero));
 }
 
 // The answer of kL frames of m points: the model points at it (model: the data's frame), the
@@ -587,10 +588,10 @@ __attribute__((always_inline)) inline void arrow_lm(const System& system, const 
 // median, the sanity checks and the result code.
 template <int m>
 inline void finish_frames(const V (&model)[m][3], const V (&y)[m][3], const VI (&present)[m], const V (&s)[12],
-                          const V (&x)[kJ], V cost, VI ok, VI n_acc, const KeypointSettings& S, float* __restrict q,
-                          float* __restrict wrist, float* __restrict resid, int32_t* __restrict code,
-                          int32_t* __restrict iters, float* __restrict cost_out) {
-  const V zero = V{} + 0.0f;
+                          const V (&x)[kJ], V cost, VI ok, VI n_acc, const KeypointSettings& S, Real* __restrict q,
+                          Real* __restrict wrist, Real* __restrict resid, int32_t* __restrict code,
+                          int32_t* __restrict iters, Real* __restrict cost_out) {
+  const V zero = V{} + 0.0_r;
   V res[m];
   for (int i = 0; i < m; ++i) {
     V acc = zero;
@@ -598,11 +599,11 @@ inline void finish_frames(const V (&model)[m][3], const V (&y)[m][3], const VI (
       const V e = model[i][a] - y[i][a];
       acc = acc + e * e;
     }
-    res[i] = vsel(present[i], vsqrt(acc) * 1000.0f, V{} + NAN);
+    res[i] = vsel(present[i], vsqrt(acc) * 1000.0_r, V{} + NAN);
   }
   V ycols[m * 3];
-  alignas(64) float qb[kL * kJ], sb[kL * 12], rb[kL * m], yb[kL * m * 3], cb[kL];
-  alignas(64) int32_t okb[kL], nb[kL], pb[m][kL];
+  alignas(64) Real qb[kL * kJ], sb[kL * 12], rb[kL * m], yb[kL * m * 3], cb[kL];
+  alignas(64) IntR okb[kL], nb[kL], pb[m][kL];  // the lanes' integers
   store_lanes<kJ>(x, qb);
   store_lanes<12>(s, sb);
   store_lanes<m>(res, rb);
@@ -615,47 +616,47 @@ inline void finish_frames(const V (&model)[m][3], const V (&y)[m][3], const VI (
   for (int i = 0; i < m; ++i) std::memcpy(pb[i], &present[i], sizeof(VI));
   for (int h = 0; h < kL; ++h) {
     // _median_present: the median of the present residuals that are not NaN
-    float sorted[m];
+    Real sorted[m];
     int count = 0;
     for (int i = 0; i < m; ++i) {
-      const float r = rb[h * m + i];
+      const Real r = rb[h * m + i];
       if (pb[i][h] && r == r) {
         int k = count++;
         for (; k > 0 && sorted[k - 1] > r; --k) sorted[k] = sorted[k - 1];
         sorted[k] = r;
       }
     }
-    const float median = count ? 0.5f * (sorted[(count - 1) / 2] + sorted[count / 2]) : NAN;
+    const Real median = count ? 0.5_r * (sorted[(count - 1) / 2] + sorted[count / 2]) : NAN;
     // a frame that cannot be a hand in metres: too few points, or an implausible extent
     int n_present = 0;
-    float centroid[3] = {0.0f, 0.0f, 0.0f};
+    Real centroid[3] = {0.0_r, 0.0_r, 0.0_r};
     for (int i = 0; i < m; ++i) {
       n_present += pb[i][h] != 0;
       for (int a = 0; a < 3; ++a) centroid[a] += yb[h * m * 3 + 3 * i + a];
     }
-    for (int a = 0; a < 3; ++a) centroid[a] /= static_cast<float>(std::max(n_present, 1));
-    float extent = 0.0f;
+    for (int a = 0; a < 3; ++a) centroid[a] /= static_cast<Real>(std::max(n_present, 1));
+    Real extent = 0.0_r;
     for (int i = 0; i < m; ++i) {
       if (!pb[i][h]) continue;
-      float acc = 0.0f;
+      Real acc = 0.0_r;
       for (int a = 0; a < 3; ++a) {
-        const float e = yb[h * m * 3 + 3 * i + a] - centroid[a];
+        const Real e = yb[h * m * 3 + 3 * i + a] - centroid[a];
         acc += e * e;
       }
       extent = std::max(extent, std::sqrt(acc));
     }
-    const bool sane = n_present >= 6 && extent < 0.5f && extent > 0.01f;
+    const bool sane = n_present >= 6 && extent < 0.5_r && extent > 0.01_r;
     code[h] = !sane ? 3 : (median > S.poor_fit_mm ? 2 : (okb[h] ? 0 : 1));
     iters[h] = nb[h];
     cost_out[h] = cb[h];
     for (int i = 0; i < m; ++i) resid[h * m + i] = rb[h * m + i];
     for (int j = 0; j < kJ; ++j) q[h * kJ + j] = sane ? qb[h * kJ + j] : NAN;
-    float* W = wrist + h * 16;
+    Real* W = wrist + h * 16;
     for (int r = 0; r < 3; ++r) {
       for (int c = 0; c < 3; ++c) W[4 * r + c] = sb[h * 12 + 3 * r + c];
       W[4 * r + 3] = sb[h * 12 + 9 + r];
     }
-    W[12] = 0.0f; W[13] = 0.0f; W[14] = 0.0f; W[15] = 1.0f;
+    W[12] = 0.0_r; W[13] = 0.0_r; W[14] = 0.0_r; W[15] = 1.0_r;
     if (!sane)
       for (int k = 0; k < 16; ++k) W[k] = NAN;
   }
@@ -664,12 +665,12 @@ inline void finish_frames(const V (&model)[m][3], const V (&y)[m][3], const VI (
 // kL frames: points (kL x 63), weights (kL x 21), priors, starts (kL x 24), start poses
 // (kL x 12; read when S.warm) -> angles (kL x 24), wrist frames (kL x 16), residuals in mm
 // (kL x 21), result codes, accepted steps, costs (kL each).
-void keypoints_block(const float* __restrict yin, const float* __restrict win, const float* __restrict prior,
-                     const float* __restrict q0, const float* __restrict s0, float* __restrict q,
-                     float* __restrict wrist, float* __restrict resid, int32_t* __restrict code,
-                     int32_t* __restrict iters, float* __restrict cost_out, const Geometry& g,
+void keypoints_block(const Real* __restrict yin, const Real* __restrict win, const Real* __restrict prior,
+                     const Real* __restrict q0, const Real* __restrict s0, Real* __restrict q,
+                     Real* __restrict wrist, Real* __restrict resid, int32_t* __restrict code,
+                     int32_t* __restrict iters, Real* __restrict cost_out, const Geometry& g,
                      const KeypointSettings& S) {
-  const V zero = V{} + 0.0f;
+  const V zero = V{} + 0.0_r;
   KeypointData d;
   V yraw[kPoints * 3], wraw[kPoints];
   load_lanes<kPoints * 3>(yin, yraw);
@@ -700,31 +701,31 @@ void keypoints_block(const float* __restrict yin, const float* __restrict win, c
   finish_frames<kPoints>(model, d.y, present, s, x, cost, ok, n_acc, S, q, wrist, resid, code, iters, cost_out);
 }
 
-void keypoints_range(const float* y, const float* w, const float* prior, const float* q0, const float* s0, float* q,
-                     float* wrist, float* resid, int32_t* code, int32_t* iters, float* cost, int64_t begin,
+void keypoints_range(const Real* y, const Real* w, const Real* prior, const Real* q0, const Real* s0, Real* q,
+                     Real* wrist, Real* resid, int32_t* code, int32_t* iters, Real* cost, int64_t begin,
                      int64_t end, const Geometry& g, const KeypointSettings& S) {
   int64_t i = begin;
   for (; i + kL <= end; i += kL)
     keypoints_block(y + i * 63, w + i * 21, prior + i * kJ, q0 + i * kJ, s0 + i * 12, q + i * kJ, wrist + i * 16,
                     resid + i * 21, code + i, iters + i, cost + i, g, S);
   if (i < end) {  // the tail, padded with missing points (invalid frames, cheap)
-    alignas(64) float yb[kL * 63], wb[kL * 21] = {0.0f}, pb[kL * kJ] = {0.0f}, qb0[kL * kJ] = {0.0f},
-                      sb0[kL * 12] = {0.0f};
-    alignas(64) float qb[kL * kJ], wrb[kL * 16], rb[kL * 21], cb[kL];
+    alignas(64) Real yb[kL * 63], wb[kL * 21] = {0.0_r}, pb[kL * kJ] = {0.0_r}, qb0[kL * kJ] = {0.0_r},
+                      sb0[kL * 12] = {0.0_r};
+    alignas(64) Real qb[kL * kJ], wrb[kL * 16], rb[kL * 21], cb[kL];
     int32_t codeb[kL], ib[kL];
     std::fill(yb, yb + kL * 63, NAN);
     const int64_t m = end - i;
-    std::memcpy(yb, y + i * 63, sizeof(float) * m * 63);
-    std::memcpy(wb, w + i * 21, sizeof(float) * m * 21);
-    std::memcpy(pb, prior + i * kJ, sizeof(float) * m * kJ);
-    std::memcpy(qb0, q0 + i * kJ, sizeof(float) * m * kJ);
-    std::memcpy(sb0, s0 + i * 12, sizeof(float) * m * 12);
+    std::memcpy(yb, y + i * 63, sizeof(Real) * m * 63);
+    std::memcpy(wb, w + i * 21, sizeof(Real) * m * 21);
+    std::memcpy(pb, prior + i * kJ, sizeof(Real) * m * kJ);
+    std::memcpy(qb0, q0 + i * kJ, sizeof(Real) * m * kJ);
+    std::memcpy(sb0, s0 + i * 12, sizeof(Real) * m * 12);
     keypoints_block(yb, wb, pb, qb0, sb0, qb, wrb, rb, codeb, ib, cb, g, S);
-    std::memcpy(q + i * kJ, qb, sizeof(float) * m * kJ);
-    std::memcpy(wrist + i * 16, wrb, sizeof(float) * m * 16);
-    std::memcpy(resid + i * 21, rb, sizeof(float) * m * 21);
+    std::memcpy(q + i * kJ, qb, sizeof(Real) * m * kJ);
+    std::memcpy(wrist + i * 16, wrb, sizeof(Real) * m * 16);
+    std::memcpy(resid + i * 21, rb, sizeof(Real) * m * 21);
     std::memcpy(code + i, codeb, sizeof(int32_t) * m);
     std::memcpy(iters + i, ib, sizeof(int32_t) * m);
-    std::memcpy(cost + i, cb, sizeof(float) * m);
+    std::memcpy(cost + i, cb, sizeof(Real) * m);
   }
 }

@@ -6,7 +6,7 @@
 // same result. The layout is data (JaxhandMarkerLayout), so one build serves every marker
 // set; the Python side pads the points to kMaxMarkers (absent, weight zero).
 
-using MarkerLayout = JaxhandMarkerLayout;
+using MarkerLayout = JaxhandMarkerLayoutT<Real>;
 
 struct MarkerData {
   V y[kMaxMarkers][3];
@@ -21,7 +21,7 @@ template <int F>
 __attribute__((always_inline)) inline void finger_frames_lanes(const V (&x)[5], const Geometry& g, V (&R)[5][3][3],
                                                                V (&o)[5][3]) {
   constexpr int n = kCount[F];
-  const V zero = V{} + 0.0f, one = V{} + 1.0f;
+  const V zero = V{} + 0.0_r, one = V{} + 1.0_r;
   V e[5], s[5], c[5];
   for (int i = 0; i < n; ++i) e[i] = x[i];
   for (int i = (F == 0 ? 2 : 3); i < n; ++i) e[i] = e[i - 1] + e[i];  // effective angles
@@ -32,7 +32,7 @@ __attribute__((always_inline)) inline void finger_frames_lanes(const V (&x)[5], 
   R[0][1][0] = s1; R[0][1][1] = zero; R[0][1][2] = zero - c1;
   R[0][2][0] = zero; R[0][2][1] = one; R[0][2][2] = zero;
   if constexpr (F == 0) {
-    const float* L = g.thumb;
+    const Real* L = g.thumb;
     o[0][0] = zero; o[0][1] = zero; o[0][2] = zero;
     V px = zero, py = zero;
     for (int k = 1; k < 4; ++k) {  // Rz(t1) Rx(pi/2) Rz(phi_k) at the end of L_k
@@ -44,7 +44,7 @@ __attribute__((always_inline)) inline void finger_frames_lanes(const V (&x)[5], 
       R[k][2][0] = s[k]; R[k][2][1] = c[k]; R[k][2][2] = zero;
     }
   } else {
-    const float* L = g.fingers[F - 1];
+    const Real* L = g.fingers[F - 1];
     const V c2 = c[1], s2 = s[1];
     o[0][0] = c1 * L[0]; o[0][1] = s1 * L[0]; o[0][2] = zero;
     for (int a = 0; a < 3; ++a) o[1][a] = o[0][a];
@@ -80,14 +80,14 @@ __attribute__((always_inline)) inline void finger_markers(const V (&x)[5], const
                                                           V (&P)[kMaxFingerMarkers][3],
                                                           V (&dP)[kMaxFingerMarkers][5][3]) {
   constexpr int n = kCount[F];
-  const V zero = V{} + 0.0f;
+  const V zero = V{} + 0.0_r;
   V R[5][3][3], o[5][3];
   finger_frames_lanes<F>(x, g, R, o);
-  const float(*B)[4] = g.bases[F];
+  const Real(*B)[4] = g.bases[F];
   const int np = lay.count[F];
   for (int i = 0; i < np; ++i) {
     const int fr = lay.frame[F][i];
-    const float* off = lay.offset[F][i];
+    const Real* off = lay.offset[F][i];
     V p[3];
     for (int r = 0; r < 3; ++r) p[r] = o[fr][r] + R[fr][r][0] * off[0] + R[fr][r][1] * off[1] + R[fr][r][2] * off[2];
     const V pz = g.left ? zero - p[2] : p[2];
@@ -96,7 +96,7 @@ __attribute__((always_inline)) inline void finger_markers(const V (&x)[5], const
       for (int j = 0; j <= fr && j < n; ++j) {
         V ax[3], d[3];
         if (j == 0) {
-          ax[0] = zero; ax[1] = zero; ax[2] = zero + 1.0f;
+          ax[0] = zero; ax[1] = zero; ax[2] = zero + 1.0_r;
           for (int a = 0; a < 3; ++a) d[a] = p[a];
         } else {  // joint j turns about frame j - 1's z axis, through its origin
           for (int a = 0; a < 3; ++a) { ax[a] = R[j - 1][a][2]; d[a] = p[a] - o[j - 1][a]; }
@@ -113,10 +113,10 @@ __attribute__((always_inline)) inline void finger_markers(const V (&x)[5], const
 // Derivatives its gradient, D and B parts into out (keypoint_block on the layout's points).
 template <int F, bool Derivatives>
 __attribute__((always_inline)) inline void marker_block(const MarkerData& d, const MarkerLayout& lay, const V (&s)[12],
-                                                        const V (&x)[kJ], const Geometry& g, float pw2,
+                                                        const V (&x)[kJ], const Geometry& g, Real pw2,
                                                         PointSums& sums, KeypointArrow* out) {
   constexpr int o = kFirst[F], n = kCount[F];
-  const V zero = V{} + 0.0f;
+  const V zero = V{} + 0.0_r;
   const int np = lay.count[F];
   V xf[5], P[kMaxFingerMarkers][3], dP[kMaxFingerMarkers][5][3];
   for (int i = 0; i < n; ++i) xf[i] = x[o + i];
@@ -135,7 +135,7 @@ __attribute__((always_inline)) inline void marker_block(const MarkerData& d, con
     dx[i] = xf[i] - d.prior[o + i];
     prior_cost = prior_cost + dx[i] * dx[i];
   }
-  own.cost = own.cost + 0.5f * pw2 * prior_cost;
+  own.cost = own.cost + 0.5_r * pw2 * prior_cost;
   sums.W = sums.W + own.W;
   sums.cost = sums.cost + own.cost;
   for (int a = 0; a < 3; ++a) {
@@ -166,7 +166,7 @@ __attribute__((always_inline)) inline void marker_block(const MarkerData& d, con
           const V* v = dP[i][k];
           acc = acc + d.w[lay.index[F][i]] * (u[0] * v[0] + u[1] * v[1] + u[2] * v[2]);
         }
-        out->D[F][j][k] = acc + (j == k ? pw2 : 0.0f);
+        out->D[F][j][k] = acc + (j == k ? pw2 : 0.0_r);
         out->D[F][k][j] = out->D[F][j][k];
       }
       for (int r = 0; r < 3; ++r) {  // R (sum w P x dP), R (sum w dP)
@@ -180,8 +180,8 @@ __attribute__((always_inline)) inline void marker_block(const MarkerData& d, con
 // Half the weighted sum of squares at (s, x); with Derivatives, the arrow's parts into out
 template <bool Derivatives>
 inline V marker_system(const MarkerData& d, const MarkerLayout& lay, const V (&s)[12], const V (&x)[kJ],
-                       const Geometry& g, float pw2, KeypointArrow* out) {
-  const V zero = V{} + 0.0f;
+                       const Geometry& g, Real pw2, KeypointArrow* out) {
+  const V zero = V{} + 0.0_r;
   PointSums sums;
   zero_sums(sums);
   for (int i = 0; i < kMaxMarkers; ++i) {  // the points fixed in the wrist frame
@@ -205,7 +205,7 @@ inline V marker_system(const MarkerData& d, const MarkerLayout& lay, const V (&s
 // (no point of the layout) is zero
 inline void marker_model(const V (&s)[12], const V (&x)[kJ], const Geometry& g, const MarkerLayout& lay,
                          V (&out)[kMaxMarkers][3]) {
-  const V zero = V{} + 0.0f;
+  const V zero = V{} + 0.0_r;
   V P[kMaxMarkers][3];
   for (int i = 0; i < kMaxMarkers; ++i)
     for (int a = 0; a < 3; ++a) P[i][a] = lay.palm[i] ? zero + lay.palm_model[i][a] : zero;
@@ -230,12 +230,12 @@ inline void marker_model(const V (&s)[12], const V (&x)[kJ], const Geometry& g, 
 // kL frames: points (kL x kMaxMarkers x 3), weights (kL x kMaxMarkers), priors, starts
 // (kL x 24), start poses (kL x 12; read when S.warm) -> angles, wrist frames, residuals in mm
 // (kL x kMaxMarkers), result codes, accepted steps, costs, as keypoints_block.
-void markers_block(const float* __restrict yin, const float* __restrict win, const float* __restrict prior,
-                   const float* __restrict q0, const float* __restrict s0, float* __restrict q,
-                   float* __restrict wrist, float* __restrict resid, int32_t* __restrict code,
-                   int32_t* __restrict iters, float* __restrict cost_out, const Geometry& g,
+void markers_block(const Real* __restrict yin, const Real* __restrict win, const Real* __restrict prior,
+                   const Real* __restrict q0, const Real* __restrict s0, Real* __restrict q,
+                   Real* __restrict wrist, Real* __restrict resid, int32_t* __restrict code,
+                   int32_t* __restrict iters, Real* __restrict cost_out, const Geometry& g,
                    const KeypointSettings& S, const MarkerLayout& lay) {
-  const V zero = V{} + 0.0f, one = V{} + 1.0f;
+  const V zero = V{} + 0.0_r, one = V{} + 1.0_r;
   MarkerData d;
   V yraw[kMaxMarkers * 3], wraw[kMaxMarkers];
   load_lanes<kMaxMarkers * 3>(yin, yraw);
@@ -273,8 +273,8 @@ void markers_block(const float* __restrict yin, const float* __restrict win, con
   finish_frames<kMaxMarkers>(model, d.y, present, s, x, cost, ok, n_acc, S, q, wrist, resid, code, iters, cost_out);
 }
 
-void markers_range(const float* y, const float* w, const float* prior, const float* q0, const float* s0, float* q,
-                   float* wrist, float* resid, int32_t* code, int32_t* iters, float* cost, int64_t begin,
+void markers_range(const Real* y, const Real* w, const Real* prior, const Real* q0, const Real* s0, Real* q,
+                   Real* wrist, Real* resid, int32_t* code, int32_t* iters, Real* cost, int64_t begin,
                    int64_t end, const Geometry& g, const KeypointSettings& S, const MarkerLayout& lay) {
   constexpr int m = kMaxMarkers;
   int64_t i = begin;
@@ -282,23 +282,23 @@ void markers_range(const float* y, const float* w, const float* prior, const flo
     markers_block(y + i * m * 3, w + i * m, prior + i * kJ, q0 + i * kJ, s0 + i * 12, q + i * kJ, wrist + i * 16,
                   resid + i * m, code + i, iters + i, cost + i, g, S, lay);
   if (i < end) {  // the tail, padded with missing points (invalid frames, cheap)
-    alignas(64) float yb[kL * m * 3], wb[kL * m] = {0.0f}, pb[kL * kJ] = {0.0f}, qb0[kL * kJ] = {0.0f},
-                      sb0[kL * 12] = {0.0f};
-    alignas(64) float qb[kL * kJ], wrb[kL * 16], rb[kL * m], cb[kL];
+    alignas(64) Real yb[kL * m * 3], wb[kL * m] = {0.0_r}, pb[kL * kJ] = {0.0_r}, qb0[kL * kJ] = {0.0_r},
+                      sb0[kL * 12] = {0.0_r};
+    alignas(64) Real qb[kL * kJ], wrb[kL * 16], rb[kL * m], cb[kL];
     int32_t codeb[kL], ib[kL];
     std::fill(yb, yb + kL * m * 3, NAN);
     const int64_t k = end - i;
-    std::memcpy(yb, y + i * m * 3, sizeof(float) * k * m * 3);
-    std::memcpy(wb, w + i * m, sizeof(float) * k * m);
-    std::memcpy(pb, prior + i * kJ, sizeof(float) * k * kJ);
-    std::memcpy(qb0, q0 + i * kJ, sizeof(float) * k * kJ);
-    std::memcpy(sb0, s0 + i * 12, sizeof(float) * k * 12);
+    std::memcpy(yb, y + i * m * 3, sizeof(Real) * k * m * 3);
+    std::memcpy(wb, w + i * m, sizeof(Real) * k * m);
+    std::memcpy(pb, prior + i * kJ, sizeof(Real) * k * kJ);
+    std::memcpy(qb0, q0 + i * kJ, sizeof(Real) * k * kJ);
+    std::memcpy(sb0, s0 + i * 12, sizeof(Real) * k * 12);
     markers_block(yb, wb, pb, qb0, sb0, qb, wrb, rb, codeb, ib, cb, g, S, lay);
-    std::memcpy(q + i * kJ, qb, sizeof(float) * k * kJ);
-    std::memcpy(wrist + i * 16, wrb, sizeof(float) * k * 16);
-    std::memcpy(resid + i * m, rb, sizeof(float) * k * m);
+    std::memcpy(q + i * kJ, qb, sizeof(Real) * k * kJ);
+    std::memcpy(wrist + i * 16, wrb, sizeof(Real) * k * 16);
+    std::memcpy(resid + i * m, rb, sizeof(Real) * k * m);
     std::memcpy(code + i, codeb, sizeof(int32_t) * k);
     std::memcpy(iters + i, ib, sizeof(int32_t) * k);
-    std::memcpy(cost + i, cb, sizeof(float) * k);
+    std::memcpy(cost + i, cb, sizeof(Real) * k);
   }
 }
