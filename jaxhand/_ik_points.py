@@ -19,12 +19,14 @@ angles read from its points in its base frame (the plane of the finger, then the
 of each segment in it); most frames then need a few steps. Markers: the wrist pose by a
 Kabsch fit of the palm markers, the angles at the prior (or a warm start).
 
-Keypoints in float32 on a CPU run all of it (seed, LM, residuals, status) as one native
-call (``_native/solve_keypoints.inc``, the same operations on SIMD lanes; its palm fit
-takes Horn's quaternion eigenvector where this file takes an SVD, the same rotation):
-a new batch size compiles in milliseconds, not the XLA program's seconds, and each
-block of 8 or 16 frames stops when its own frames are done. Its derivatives, a ``vmap``
-over the geometry, and every other dtype and platform are the XLA program's.
+Keypoints and markers on a CPU, float32 or float64, run all of it (seed, LM, residuals,
+status) as one native call (``_native/solve_keypoints.inc``, the same operations on SIMD
+lanes; its palm fit takes Horn's quaternion eigenvector where this file takes an SVD, the
+same rotation): a new batch size compiles in milliseconds, not the XLA program's seconds,
+and each block of 4 to 16 frames stops when its own frames are done. float32 runs the
+full step count in one call; float64 keeps this program's two passes and so its answers
+to rounding. Derivatives, a ``vmap`` over the geometry, and other dtypes and platforms
+are the XLA program's.
 """
 
 from __future__ import annotations
@@ -117,10 +119,11 @@ class KeypointSolution(NamedTuple):
 
 
 FIRST_PASS_STEPS = 12
-STRAGGLER_BUCKET = 64  # the second pass's batch (one program for every call of a process)
-# a first pass of a bucket up to this size runs its second pass at that bucket: the
-# program it compiled already (an XLA keypoint program takes 8-10 s to compile in
-# float64), for at most this many frames of padded work
+STRAGGLER_BUCKET = 64  # the XLA program's second pass's batch (one program for every call of a process)
+# On the XLA path (the kernel compiles a bucket in milliseconds: its second pass takes all
+# the stragglers in a bucket of their own), a first pass of a bucket up to this size runs
+# its second pass at that bucket: the program it compiled already (an XLA keypoint
+# program takes 8-10 s to compile in float64), for at most this many frames of padded work
 SAME_PROGRAM_BUCKET = 4 * STRAGGLER_BUCKET
 # A larger first pass, up to REUSE_BUCKET frames, of a configuration (dtype, layout, seed)
 # that has not compiled the stragglers' program yet runs its second pass through its own
@@ -492,10 +495,10 @@ def _solve_jit(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, prior_
     """``seed``: ``"keypoints"`` (the closed-form keypoint seed) or ``"palm"`` (the palm
     points' Kabsch fit), used unless ``warm`` (a traced bool: start at ``s0``, ``q0``);
     ``max_steps`` a traced int; ``side`` a traced sign (``side_sign``: one program for
-    both hands). ``native``: the keypoints through the native kernel
-    (``_native_usable``: float32 keypoints, or markers of a set within its sizes)."""
+    both hands). ``native``: the points through the native kernel (``_native_usable``:
+    float32 or float64 keypoints, or markers of a set within its sizes)."""
     if native:
-        params = jnp.stack([prior_weight, poor_fit_mm]).astype(jnp.float32)
+        params = jnp.stack([prior_weight, poor_fit_mm]).astype(y.dtype)
         flags = jnp.stack([jnp.asarray(warm).astype(jnp.int32), jnp.asarray(max_steps).astype(jnp.int32)])
         args = (thumb_lengths, finger_lengths, bases, side, y, w, prior, q0, s0, lower, upper, params, flags)
         if layout is KEYPOINT_LAYOUT:
@@ -558,9 +561,10 @@ def _keypoints_xla(thumb_lengths, finger_lengths, bases, side, y, w, prior, q0, 
 
 def _native_keypoints():
     """``_keypoints_xla`` through the native kernel (``_native/solve_keypoints.inc``: the
-    seed, the arrow LM and the result on SIMD lanes, float32, CPU: a call compiles a
-    program of one custom call, where XLA's takes seconds per batch size, and every 8 or
-    16 frames stop on their own instead of the batch running until its slowest frame).
+    seed, the arrow LM and the result on SIMD lanes, float32 or float64, CPU: a call
+    compiles a program of one custom call, where XLA's takes seconds per batch size (7-10 s
+    in float64 on 2 cores), and every 4 to 16 frames stop on their own instead of the batch running
+    until its slowest frame).
 
     Batching: a ``vmap`` over the per-frame inputs (points, weights, priors, warm starts)
     folds into the kernel's batch; one over anything the batch shares runs the XLA
@@ -568,18 +572,20 @@ def _native_keypoints():
 
     def kernel(*args):
         _native_kernel.available()  # loaded and registered before a program names it
-        return jax.ffi.ffi_call(_native_kernel.KEYPOINTS_TARGET, _point_outputs(args[4].shape[0], N_KEYPOINTS))(*args)
+        y = args[4]
+        target = _native_kernel.KEYPOINTS_F64_TARGET if y.dtype == jnp.float64 else _native_kernel.KEYPOINTS_TARGET
+        return jax.ffi.ffi_call(target, _point_outputs(y.shape[0], N_KEYPOINTS, y.dtype))(*args)
 
     return _with_rules(kernel, _keypoints_xla)
 
 
-def _point_outputs(n, m):
+def _point_outputs(n, m, dtype):
     """The point kernels' results for ``n`` frames of ``m`` points: angles, wrist frames,
-    residuals (mm), result codes, accepted steps, costs."""
-    f32, i32 = jnp.float32, jnp.int32
-    return (jax.ShapeDtypeStruct((n, 24), f32), jax.ShapeDtypeStruct((n, 4, 4), f32),
-            jax.ShapeDtypeStruct((n, m), f32), jax.ShapeDtypeStruct((n,), i32), jax.ShapeDtypeStruct((n,), i32),
-            jax.ShapeDtypeStruct((n,), f32))
+    residuals (mm), result codes, accepted steps, costs (``dtype``, the codes and steps int32)."""
+    i32 = jnp.int32
+    return (jax.ShapeDtypeStruct((n, 24), dtype), jax.ShapeDtypeStruct((n, 4, 4), dtype),
+            jax.ShapeDtypeStruct((n, m), dtype), jax.ShapeDtypeStruct((n,), i32), jax.ShapeDtypeStruct((n,), i32),
+            jax.ShapeDtypeStruct((n,), dtype))
 
 
 def _with_rules(kernel, fallback):
@@ -618,22 +624,22 @@ def _native_markers(layout):
     def kernel(*args):
         _native_kernel.available()  # loaded and registered before a program names it
         y, w, shared_model, thumb_offsets, finger_offsets = args[4], args[5], args[13], args[14], args[15]
-        n, f32 = y.shape[0], jnp.float32
-        floats = _native_layout_floats(shared_model, thumb_offsets, finger_offsets, palm_rows, offset_rows)
-        y = jnp.concatenate([y, jnp.full((n, pad, 3), jnp.nan, f32)], 1)
-        w = jnp.concatenate([w, jnp.zeros((n, pad), f32)], 1)
-        out = _point_outputs(n, _native_kernel.MAX_MARKERS)
-        res = jax.ffi.ffi_call(_native_kernel.MARKERS_TARGET, out)(*args[:4], y, w, *args[6:13], jnp.asarray(ints),
-                                                                    floats)
+        n, dtype = y.shape[0], y.dtype
+        floats = _native_layout_floats(shared_model, thumb_offsets, finger_offsets, palm_rows, offset_rows, dtype)
+        y = jnp.concatenate([y, jnp.full((n, pad, 3), jnp.nan, dtype)], 1)
+        w = jnp.concatenate([w, jnp.zeros((n, pad), dtype)], 1)
+        out = _point_outputs(n, _native_kernel.MAX_MARKERS, dtype)
+        target = _native_kernel.MARKERS_F64_TARGET if dtype == jnp.float64 else _native_kernel.MARKERS_TARGET
+        res = jax.ffi.ffi_call(target, out)(*args[:4], y, w, *args[6:13], jnp.asarray(ints), floats)
         return res[:2] + (res[2][:, :m],) + res[3:]
 
     return _with_rules(kernel, fallback), fallback
 
 
 def _native_usable(dtype, layout, offsets) -> bool:
-    """Whether ``_solve_jit`` runs the native kernel: float32 keypoints, or float32 markers
-    of a set within the marker kernel's sizes."""
-    if dtype != jnp.float32 or not _native_kernel.available():
+    """Whether ``_solve_jit`` runs the native kernel: keypoints, or markers of a set within
+    the marker kernel's sizes, float32 or float64."""
+    if dtype not in (jnp.float32, jnp.float64) or not _native_kernel.available():
         return False
     if layout is KEYPOINT_LAYOUT:
         return offsets is None
@@ -787,9 +793,12 @@ def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights
     # the full count in one pass).
     # A batch smaller than that size runs in one pass too: a second pass would cost it a
     # second program (compiling takes seconds) and more frames of work than it has. The
-    # native kernel runs one pass: each SIMD block of frames stops when its own are done.
+    # native kernel in float32 runs one pass: each SIMD block of frames stops when its own
+    # are done. In float64 it keeps the XLA program's two passes, whose answers it then
+    # gives to rounding: the second pass restarts the LM's damping, and where the points
+    # leave a direction nearly free, one pass of 40 steps ends elsewhere (up to 0.08 rad).
     native = native and _native_usable(dtype, layout, offsets)
-    one_pass = native or traced or bucket_size(n) < STRAGGLER_BUCKET
+    one_pass = (native and dtype == jnp.float32) or traced or bucket_size(n) < STRAGGLER_BUCKET
     first = int(max_steps) if one_pass else min(int(max_steps), FIRST_PASS_STEPS)
     res = _bucketed(leaves, y, w, pr, s0, qs, consts, geometry.side, layout, seed_kind, warm, first, xp=xp,
                     native=native)
@@ -803,14 +812,18 @@ def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights
             q, wrist, resid, code, iters, cost = (np.array(x) for x in res)  # writable copies
             s1 = np.concatenate([wrist[again, :3, :3].reshape(-1, 9), wrist[again, :3, 3]], -1)
             # each frame's answer is its own (the batch is elementwise), whatever it is padded to
-            size = _second_pass_bucket(bucket_size(n), key)
+            # the kernel: all of them at once, in their own bucket (its program of one call
+            # compiles in milliseconds)
+            size = again.size if native else _second_pass_bucket(bucket_size(n), key)
             start = time.perf_counter()
-            parts = [_bucketed(leaves, y[c], w[c], pr[c], s1[i:i + size], q[c], consts, geometry.side,
-                               layout, seed_kind, True, int(max_steps) - first, at_least=size, xp=np)
+            parts = [_bucketed(leaves, y[c], w[c], pr[c], s1[i:i + size], q[c], consts, geometry.side, layout,
+                               seed_kind, True, int(max_steps) - first, at_least=1 if native else size, xp=np,
+                               native=native)
                      for i in range(0, again.size, size)
                      for c in [again[i:i + size]]]
             more = [np.concatenate(x) for x in zip(*parts)]
-            _spent_on_padding(key, size, time.perf_counter() - start)
+            if not native:
+                _spent_on_padding(key, size, time.perf_counter() - start)
             for a, b in zip((q, wrist, resid, code, cost), (more[0], more[1], more[2], more[3], more[5])):
                 a[again] = b
             iters[again] += more[4]

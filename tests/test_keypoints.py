@@ -141,6 +141,7 @@ def test_a_small_batch_runs_both_passes_in_one_program(monkeypatch):
     compiled, with each frame's answer what the smaller straggler bucket gives it."""
     from jaxhand import _ik_points
 
+    monkeypatch.setattr(_ik_points, "_native_usable", lambda *args: False)  # the XLA program's buckets
     truth, _q, y, _R, _t = _synthetic(100, seed=11, noise_m=0.003)
     sizes = []
     solve_jit = _ik_points._solve_jit
@@ -169,6 +170,7 @@ def test_a_larger_batch_reuses_its_program_for_the_stragglers_until_that_costs_a
     good (ski rental), and every frame's answer the same bits whichever ran it."""
     from jaxhand import _ik_points
 
+    monkeypatch.setattr(_ik_points, "_native_usable", lambda *args: False)  # the XLA program's buckets
     truth, _q, y, _R, _t = _synthetic(100, seed=11, noise_m=0.003)
     sizes = []
     solve_jit = _ik_points._solve_jit

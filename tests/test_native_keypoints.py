@@ -1,4 +1,4 @@
-"""The native float32 keypoint solver (``_native/solve_keypoints.inc``: the closed-form seed,
+"""The native keypoint solver (``_native/solve_keypoints.inc``, float32 and float64: the closed-form seed,
 the arrow LM and the per-frame result, on CPU) against the XLA program it transcribes:
 values and status on hard frames (missing points, weights, both hands, invalid and
 unreachable frames), warm starts, batching, derivatives, and which path runs.
@@ -20,7 +20,7 @@ from jaxhand._ik_points import _solve_keypoints
 from jaxhand._limits import resting_prior
 from jaxhand._lm import INVALID_INPUT, UNREACHABLE
 
-from test_native import needs_kernel
+from test_native import assert_same_point_fits, needs_kernel
 
 pytestmark = needs_kernel
 
@@ -121,17 +121,46 @@ def test_native_keypoints_under_jit_vmap_and_jvp(rng):
 
 
 def test_which_keypoint_path_runs():
-    """float32 keypoints on CPU: the kernel, and a CPU-only process does not trace the XLA
-    program beside it (its while loop); float64, markers and ``native=False``: XLA."""
+    """Keypoints on CPU, float32 and float64: the kernel of that dtype, and a CPU-only
+    process does not trace the XLA program beside it (its while loop); markers and
+    ``native=False``: XLA."""
     g = HandGeometry.default()
-    y = np.zeros((4, 21, 3), F32)
-    text = jax.make_jaxpr(lambda p: solve_keypoints(g, p).q)(y).pretty_print()
-    assert "target_name=jaxhand_keypoints_f32" in text and " while" not in text
-    text = jax.make_jaxpr(lambda p: _solve_keypoints(g, p, native=False).q)(y).pretty_print()
-    assert "jaxhand_keypoints_f32" not in text and " while" in text
-    assert _native_usable(jnp.float32, KEYPOINT_LAYOUT, None)
-    assert not _native_usable(jnp.float64, KEYPOINT_LAYOUT, None)
+    for dtype, target in ((F32, "jaxhand_keypoints_f32"), (np.float64, "jaxhand_keypoints_f64")):
+        y = np.zeros((4, 21, 3), dtype)
+        text = jax.make_jaxpr(lambda p: solve_keypoints(g.astype(dtype), p).q)(y).pretty_print()
+        assert f"target_name={target}" in text and " while" not in text
+        text = jax.make_jaxpr(lambda p: _solve_keypoints(g.astype(dtype), p, native=False).q)(y).pretty_print()
+        assert "jaxhand_keypoints_f" not in text and " while" in text
+        assert _native_usable(dtype, KEYPOINT_LAYOUT, None)
     assert not _native_usable(jnp.float32, KEYPOINT_LAYOUT, np.zeros((21, 3), F32))  # markers
+
+
+@pytest.mark.slow
+def test_float64_keypoint_kernel_gives_the_xla_programs_answers(rng, monkeypatch):
+    """float64 through the public call: the kernel's double build runs the XLA program's
+    two passes (12 steps, then the frames still going, restarted), so its answers are
+    that program's to rounding, frame for frame: the same result codes and step counts,
+    angles and costs to 1e-9 (one pass of 40 steps would end up to 0.08 rad elsewhere
+    where the points leave a direction nearly free). Hard frames, both hands, 100 frames
+    (one XLA program: its second pass runs at the first pass's bucket)."""
+    from jaxhand import _ik_points
+
+    passes = []  # (steps, native) of each call of the batch's solver
+    bucketed = _ik_points._bucketed
+
+    def recorded(*args, **kwargs):
+        passes.append((args[11], kwargs["native"]))
+        return bucketed(*args, **kwargs)
+
+    monkeypatch.setattr(_ik_points, "_bucketed", recorded)
+    for side in ("right", "left"):
+        g = HandGeometry.from_hand_size(rng.uniform(0.16, 0.2), rng.uniform(0.075, 0.09), side)
+        y, w = (x.astype(np.float64) for x in _frames(rng, g, 100))
+        passes.clear()
+        a = _solve_keypoints(g, y, weights=w)
+        assert passes[0] == (_ik_points.FIRST_PASS_STEPS, True) and passes[1] == (40 - passes[0][0], True)
+        b = _solve_keypoints(g, y, weights=w, native=False)
+        assert_same_point_fits(a, b)
 
 
 def test_realtime_hand_solve_keypoints_runs_the_kernel():

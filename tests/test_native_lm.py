@@ -290,6 +290,9 @@ qm = np.clip(np.asarray(jaxhand.resting_prior(lim)) + rng.normal(0, 0.1, (61, 24
 m = np.asarray(jaxhand.marker_positions(g, qm, ms)) + rng.normal(0, 2e-4, (61, 9, 3))
 k = jaxhand.solve_markers(g, m.astype(np.float32), ms)
 out["markers"] = [float(np.mean(np.asarray(k.result) == 0)), float(np.nanmedian(k.residual_mm))]
+kp = np.asarray(jaxhand.keypoints(g, qm)) + rng.normal(0, 1e-3, (61, 21, 3))
+out["keypoints64"] = np.asarray(jaxhand.solve_keypoints(g, kp).q).tolist()  # the float64 build's point solvers
+out["markers64"] = np.asarray(jaxhand.solve_markers(g, m, ms).q).tolist()
 e32 = jaxhand.fingertip_error(g.astype(np.float32), q.astype(np.float32), qm.astype(np.float32)).mm
 out["error_err"] = float(np.abs(np.asarray(e32, float) - np.asarray(jaxhand.fingertip_error(g, q, qm).mm)).max())
 print(json.dumps(out))
@@ -309,10 +312,10 @@ def test_the_generic_variant_solves_as_the_widest():
         assert r["analytic_err"] < 1e-3 and r["error_err"] < 5e-4, r
         for mode in ("positions", "poses"):
             assert r[mode][0] and r[mode][1] < 0.1, r
-    for mode in ("positions64", "poses64"):  # float64: lanes of another width, and FMA or not
-        np.testing.assert_allclose(generic[mode], widest[mode], atol=1e-6)
         assert r["keypoints"][0] > 0.9 and r["keypoints"][1] < 0.1, r
         assert r["markers"][0] > 0.8 and r["markers"][1] < 0.5, r
+    for mode in ("positions64", "poses64", "keypoints64", "markers64"):  # float64: lanes of another width
+        np.testing.assert_allclose(generic[mode], widest[mode], atol=1e-6)
 
 
 def test_realtime_hand_checks_its_ik_inputs_on_the_host():

@@ -1,4 +1,4 @@
-"""The native float32 marker solver (``_native/solve_markers.inc``: the keypoint kernel's arrow
+"""The native marker solver (``_native/solve_markers.inc``, float32 and float64: the keypoint kernel's arrow
 LM and answer on a marker layout read as data, and the palm seed) against the XLA program
 it transcribes: values and status on hard frames (occluded markers, weights, several markers
 on one segment, a finger without markers, both hands, invalid frames), warm starts,
@@ -20,7 +20,7 @@ from jaxhand._limits import resting_prior
 from jaxhand._markers import _marker_layout, _palm_points
 from jaxhand._lm import INVALID_INPUT
 
-from test_native import needs_kernel
+from test_native import assert_same_point_fits, needs_kernel
 
 pytestmark = needs_kernel
 
@@ -124,8 +124,8 @@ def test_native_markers_fit_clean_markers_under_jit_and_vmap(rng):
 
 
 def test_which_marker_path_runs(rng):
-    """float32 markers on CPU: the kernel alone (no XLA while loop beside it); a vmap over
-    the geometry, forward mode, float64 and sets beyond the kernel's sizes: XLA (traced,
+    """Markers on CPU, float32 and float64: the kernel alone (no XLA while loop beside it);
+    a vmap over the geometry, forward mode and sets beyond the kernel's sizes: XLA (traced,
     not compiled)."""
     ms = _marker_set(rng)
     g = HandGeometry.default()
@@ -140,7 +140,28 @@ def test_which_marker_path_runs(rng):
         text = jaxpr.pretty_print()
         assert " while" in text and "jaxhand_markers_f32" not in text
     layout = _marker_layout(ms.segments, ms.offsets)[0]
-    assert _native_usable(jnp.float32, layout, ()) and not _native_usable(jnp.float64, layout, ())
+    assert _native_usable(jnp.float32, layout, ()) and _native_usable(jnp.float64, layout, ())
+    text = jax.make_jaxpr(lambda p: solve_markers(g, p, ms).q)(y.astype(np.float64)).pretty_print()
+    assert "target_name=jaxhand_markers_f64" in text and " while" not in text
     many = _marker_layout(("palm",) * 3 + ("index_L7",) * 30, np.zeros((33, 3)))[0]  # over 32 markers
     crowded = _marker_layout(("palm",) * 3 + ("index_L7",) * 9, np.zeros((12, 3)))[0]  # 9 on one finger
     assert not _native_usable(jnp.float32, many, ()) and not _native_usable(jnp.float32, crowded, ())
+
+
+@pytest.mark.slow
+def test_float64_marker_kernel_gives_the_xla_programs_answers(rng, monkeypatch):
+    """float64 through the public call: the kernel's double build, with the XLA program's
+    two passes, gives that program's answers frame for frame (the same result codes and
+    step counts, angles and costs to 1e-9). Both hands, 100 frames: one XLA program."""
+    from jaxhand import _ik_points
+
+    ms = _marker_set(rng)
+    native_usable = _ik_points._native_usable
+    for side in ("right", "left"):
+        g = HandGeometry.from_hand_size(rng.uniform(0.16, 0.2), rng.uniform(0.075, 0.09), side)
+        y, w = (x.astype(np.float64) for x in _frames(rng, g, ms, 100))
+        monkeypatch.setattr(_ik_points, "_native_usable", native_usable)
+        a = solve_markers(g, y, ms, weights=w)
+        monkeypatch.setattr(_ik_points, "_native_usable", lambda *args: False)
+        b = solve_markers(g, y, ms, weights=w)
+        assert_same_point_fits(a, b)
