@@ -23,16 +23,17 @@ Keypoints and markers on a CPU, float32 or float64, run all of it (seed, LM, res
 status) as one native call (``_native/solve_keypoints.inc``, the same operations on SIMD
 lanes; its palm fit takes Horn's quaternion eigenvector where this file takes an SVD, the
 same rotation): a new batch size compiles in milliseconds, not the XLA program's seconds,
-and each block of 4 to 16 frames stops when its own frames are done. float32 runs the
-full step count in one call; float64 keeps this program's two passes and so its answers
-to rounding. Derivatives, a ``vmap`` over the geometry, and other dtypes and platforms
-are the XLA program's.
+and each block of 4 to 16 frames stops when its own frames are done (one call: the LM
+restarts its damping at ``FIRST_PASS_STEPS`` as the XLA path's second pass does, so both
+give a frame the same answer). Derivatives, a ``vmap`` over the geometry, and other
+dtypes and platforms are the XLA program's.
 """
 
 from __future__ import annotations
 
 import functools
 import time
+import warnings
 from typing import NamedTuple
 
 import jax
@@ -57,6 +58,7 @@ from ._lm import (
     HAND_GROUPS,
     INVALID_INPUT,
     MAX_STEPS,
+    SUCCESS,
     UNREACHABLE,
     ArrowProblem,
     cayley,
@@ -120,10 +122,9 @@ class KeypointSolution(NamedTuple):
 
 FIRST_PASS_STEPS = 12
 STRAGGLER_BUCKET = 64  # the XLA program's second pass's batch (one program for every call of a process)
-# On the XLA path (the kernel compiles a bucket in milliseconds: its second pass takes all
-# the stragglers in a bucket of their own), a first pass of a bucket up to this size runs
-# its second pass at that bucket: the program it compiled already (an XLA keypoint
-# program takes 8-10 s to compile in float64), for at most this many frames of padded work
+# a first pass of a bucket up to this size runs its second pass at that bucket: the
+# program it compiled already (an XLA keypoint program takes 8-10 s to compile in
+# float64), for at most this many frames of padded work
 SAME_PROGRAM_BUCKET = 4 * STRAGGLER_BUCKET
 # A larger first pass, up to REUSE_BUCKET frames, of a configuration (dtype, layout, seed)
 # that has not compiled the stragglers' program yet runs its second pass through its own
@@ -139,18 +140,21 @@ _padded_pass_s: dict = {}  # configuration -> seconds of its padded second passe
 CHUNK = CHUNK_ROWS  # eager batches above it run in chunks of it (_bucket)
 
 
-def _bucketed(leaves, y, w, pr, s0, qs, consts, side, layout, seed, warm, steps, at_least=1, xp=np, native=False):
+def _bucketed(leaves, y, w, pr, s0, qs, consts, side, layout, seed, warm, steps, restart, at_least=1, xp=np,
+              native=False):
     """``_solve_jit`` with the batch padded to a bucket size (a power of two), so that a
     stream of varying batch sizes compiles a few programs, not one per size; padded
     frames are all-NaN (invalid, and cheap). ``xp``: NumPy for eager calls (the padding
     and slicing then compile nothing), ``jax.numpy`` under a trace. ``consts``: the
     arguments shared by the batch. ``warm`` (start at ``s0``, ``qs`` instead of the seed)
-    and ``steps`` are traced: one program serves cold and warm starts and both passes."""
+    ``steps`` and ``restart`` (the step at which the frames still going restart their
+    damping, -1: none) are traced: one program serves cold and warm starts and both passes."""
     n = y.shape[0]
     if xp is np and n > CHUNK:  # whole chunks, the last one padded to tail_size
         last = tail_size(n, CHUNK)
         return in_chunks(lambda r: _bucketed(leaves, y[r], w[r], pr[r], s0[r], qs[r], consts, side, layout, seed, warm,
-                                             steps, max(at_least, last if r.stop > n else CHUNK), xp, native), n, CHUNK)
+                                             steps, restart, max(at_least, last if r.stop > n else CHUNK), xp, native),
+                         n, CHUNK)
     m = bucket_size(max(n, at_least))
 
     def pad(x):
@@ -158,7 +162,8 @@ def _bucketed(leaves, y, w, pr, s0, qs, consts, side, layout, seed, warm, steps,
 
     yp = pad_rows(y, m, fill=np.nan, xp=xp)
     res = _solve_jit(*leaves, yp, pad(w), pad(pr), pad(s0), pad(qs), *consts, xp.asarray(warm), xp.asarray(steps, np.int32),
-                     xp.asarray(side_sign(side, y.dtype)), layout=layout, seed=seed, native=native)
+                     xp.asarray(restart, np.int32), xp.asarray(side_sign(side, y.dtype)), layout=layout, seed=seed,
+                     native=native)
     if xp is np:  # the device's arrays when nothing was padded; else NumPy views, sliced
         return res if m == n else tuple(np.asarray(x)[:n] for x in res)
     return tuple(x[:n] for x in res)
@@ -491,26 +496,27 @@ def _median_present(x, present):
 
 @functools.partial(jit, static_argnames=("layout", "seed", "native"))
 def _solve_jit(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, prior_weight, lower, upper, poor_fit_mm,
-               shared_model, offsets, warm, max_steps, side, *, layout, seed, native=False):
+               shared_model, offsets, warm, max_steps, restart_at, side, *, layout, seed, native=False):
     """``seed``: ``"keypoints"`` (the closed-form keypoint seed) or ``"palm"`` (the palm
     points' Kabsch fit), used unless ``warm`` (a traced bool: start at ``s0``, ``q0``);
-    ``max_steps`` a traced int; ``side`` a traced sign (``side_sign``: one program for
-    both hands). ``native``: the points through the native kernel (``_native_usable``:
-    float32 or float64 keypoints, or markers of a set within its sizes)."""
+    ``max_steps``, ``restart_at`` (``solve_arrow``'s) traced ints; ``side`` a traced sign
+    (``side_sign``: one program for both hands). ``native``: the points through the native
+    kernel (``_native_usable``: float32 or float64 keypoints, or markers of a set within
+    its sizes)."""
     if native:
         params = jnp.stack([prior_weight, poor_fit_mm]).astype(y.dtype)
-        flags = jnp.stack([jnp.asarray(warm).astype(jnp.int32), jnp.asarray(max_steps).astype(jnp.int32)])
+        flags = jnp.stack([jnp.asarray(x).astype(jnp.int32) for x in (warm, max_steps, restart_at)])
         args = (thumb_lengths, finger_lengths, bases, side, y, w, prior, q0, s0, lower, upper, params, flags)
         if layout is KEYPOINT_LAYOUT:
             return _native_kernel.on_cpu(_NATIVE_KEYPOINTS, _keypoints_xla, *args)
         kernel, fallback = _native_markers(layout)
         return _native_kernel.on_cpu(kernel, fallback, *args, shared_model, *offsets)
     return _solve_xla(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, prior_weight, lower, upper,
-                      poor_fit_mm, shared_model, offsets, warm, max_steps, side, layout=layout, seed=seed)
+                      poor_fit_mm, shared_model, offsets, warm, max_steps, restart_at, side, layout=layout, seed=seed)
 
 
 def _solve_xla(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, prior_weight, lower, upper, poor_fit_mm,
-               shared_model, offsets, warm, max_steps, side, *, layout, seed):
+               shared_model, offsets, warm, max_steps, restart_at, side, *, layout, seed):
     """``_solve_jit``'s XLA program (every dtype, layout and platform)."""
     dtype = y.dtype
     present = jnp.all(jnp.isfinite(y), -1) & (w > 0)
@@ -528,7 +534,8 @@ def _solve_xla(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, prior_
     s0, q0 = jax.lax.cond(warm, lambda start: start, cold, (s0, q0))
     data = _arrow_data(*leaves, y0, w0, prior, prior_weight, layout, shared_model, offsets)
     prob = _problem(side, layout.frames, max_steps >= 0)
-    sol = solve_arrow(prob, s0, hand_blocks(q0), data, hand_blocks(lower), hand_blocks(upper), max_steps=max_steps)
+    sol = solve_arrow(prob, s0, hand_blocks(q0), data, hand_blocks(lower), hand_blocks(upper), max_steps=max_steps,
+                      restart_at=restart_at)
     q = hand_angles(sol.blocks)
     R = sol.shared[:, :9].reshape(-1, 3, 3)
     t = sol.shared[:, 9:]
@@ -553,18 +560,19 @@ def _solve_xla(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, prior_
 def _keypoints_xla(thumb_lengths, finger_lengths, bases, side, y, w, prior, q0, s0, lower, upper, params, flags):
     """The native kernel's arguments through ``_solve_xla`` (its oracle, and the path of
     other platforms and of a ``vmap`` over what the batch shares): ``params`` the prior's
-    weight and the poor-fit threshold (mm), ``flags`` warm and the step count."""
+    weight and the poor-fit threshold (mm), ``flags`` warm, the step count and the step of
+    the restart."""
     return _solve_xla(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, params[0], lower, upper, params[1],
-                      _keypoint_shared_model(bases), None, flags[0] != 0, flags[1], side, layout=KEYPOINT_LAYOUT,
-                      seed="keypoints")
+                      _keypoint_shared_model(bases), None, flags[0] != 0, flags[1], flags[2], side,
+                      layout=KEYPOINT_LAYOUT, seed="keypoints")
 
 
 def _native_keypoints():
     """``_keypoints_xla`` through the native kernel (``_native/solve_keypoints.inc``: the
     seed, the arrow LM and the result on SIMD lanes, float32 or float64, CPU: a call
     compiles a program of one custom call, where XLA's takes seconds per batch size (7-10 s
-    in float64 on 2 cores), and every 4 to 16 frames stop on their own instead of the batch running
-    until its slowest frame).
+    in float64 on 2 cores), and every 4 to 16 frames stop on their own instead of the
+    batch running until its slowest frame).
 
     Batching: a ``vmap`` over the per-frame inputs (points, weights, priors, warm starts)
     folds into the kernel's batch; one over anything the batch shares runs the XLA
@@ -618,8 +626,8 @@ def _native_markers(layout):
     def fallback(thumb_lengths, finger_lengths, bases, side, y, w, prior, q0, s0, lower, upper, params, flags,
                  shared_model, thumb_offsets, finger_offsets):
         return _solve_xla(thumb_lengths, finger_lengths, bases, y, w, prior, s0, q0, params[0], lower, upper, params[1],
-                          shared_model, (thumb_offsets, finger_offsets), flags[0] != 0, flags[1], side, layout=layout,
-                          seed="palm")
+                          shared_model, (thumb_offsets, finger_offsets), flags[0] != 0, flags[1], flags[2], side,
+                          layout=layout, seed="palm")
 
     def kernel(*args):
         _native_kernel.available()  # loaded and registered before a program names it
@@ -786,44 +794,50 @@ def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights
     leaves = tuple(xp.asarray(x, dtype) for x in leaves)
     y = y.reshape(n, m, 3)
     consts = (xp.asarray(prior_weight, dtype), lower, upper, xp.asarray(poor_fit_mm, dtype), shared_model, offsets)
-    # Every frame of a batch runs until the slowest is done, so a first pass stops at
-    # FIRST_PASS_STEPS and only the frames still going continue, in batches of one size
+    # In XLA every frame of a batch runs until the slowest is done, so a first pass stops
+    # at FIRST_PASS_STEPS and only the frames still going continue, in batches of one size
     # (STRAGGLER_BUCKET; a first pass of up to SAME_PROGRAM_BUCKET frames: its own, so one
     # program serves both passes) (eager calls only: under a user's jit all frames run
     # the full count in one pass).
     # A batch smaller than that size runs in one pass too: a second pass would cost it a
     # second program (compiling takes seconds) and more frames of work than it has. The
-    # native kernel in float32 runs one pass: each SIMD block of frames stops when its own
-    # are done. In float64 it keeps the XLA program's two passes, whose answers it then
-    # gives to rounding: the second pass restarts the LM's damping, and where the points
-    # leave a direction nearly free, one pass of 40 steps ends elsewhere (up to 0.08 rad).
+    # native kernel runs one pass: each SIMD block of frames stops when its own are done.
+    # A second pass starts its LM afresh (its damping at the initial value), and where the
+    # points leave a direction nearly free that moves the answer (up to 0.08 rad in
+    # float64), so a single pass restarts its damping at FIRST_PASS_STEPS too: a frame's
+    # answer is the same however it was batched, on either path.
+    # A first pass judges no frame unreachable (its threshold infinite), so that the frames
+    # still going continue whatever their fit so far, as in one pass; the frames it ends
+    # are judged after it, by the same rule (their median residual, _median_present's).
     native = native and _native_usable(dtype, layout, offsets)
-    one_pass = (native and dtype == jnp.float32) or traced or bucket_size(n) < STRAGGLER_BUCKET
+    one_pass = native or traced or bucket_size(n) < STRAGGLER_BUCKET
     first = int(max_steps) if one_pass else min(int(max_steps), FIRST_PASS_STEPS)
-    res = _bucketed(leaves, y, w, pr, s0, qs, consts, geometry.side, layout, seed_kind, warm, first, xp=xp,
-                    native=native)
+    two_passes = not traced and first < max_steps
+    first_consts = consts[:3] + (xp.asarray(np.inf, dtype),) + consts[4:] if two_passes else consts
+    res = _bucketed(leaves, y, w, pr, s0, qs, first_consts, geometry.side, layout, seed_kind, warm, first,
+                    FIRST_PASS_STEPS, xp=xp, native=native)
     key = (np.dtype(dtype).str, layout, seed_kind)  # the configuration (_second_pass_bucket)
     if not (native or traced) and bucket_size(n) == STRAGGLER_BUCKET:
         _padded_pass_s[key] = None  # this first pass compiled the stragglers' program
     q, wrist, resid, code, iters, cost = res
-    if not traced and first < max_steps:
-        again = np.flatnonzero(np.asarray(code) == MAX_STEPS)
+    if two_passes:
+        q, wrist, resid, code, iters, cost = (np.array(x) for x in res)  # writable copies
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # a row without residuals: NaN, not unreachable
+            poor = np.nanmedian(resid, 1) > poor_fit_mm
+        code[poor & (code == SUCCESS)] = UNREACHABLE
+        again = np.flatnonzero(code == MAX_STEPS)
         if again.size:
-            q, wrist, resid, code, iters, cost = (np.array(x) for x in res)  # writable copies
             s1 = np.concatenate([wrist[again, :3, :3].reshape(-1, 9), wrist[again, :3, 3]], -1)
             # each frame's answer is its own (the batch is elementwise), whatever it is padded to
-            # the kernel: all of them at once, in their own bucket (its program of one call
-            # compiles in milliseconds)
-            size = again.size if native else _second_pass_bucket(bucket_size(n), key)
+            size = _second_pass_bucket(bucket_size(n), key)
             start = time.perf_counter()
             parts = [_bucketed(leaves, y[c], w[c], pr[c], s1[i:i + size], q[c], consts, geometry.side, layout,
-                               seed_kind, True, int(max_steps) - first, at_least=1 if native else size, xp=np,
-                               native=native)
+                               seed_kind, True, int(max_steps) - first, -1, at_least=size, xp=np)
                      for i in range(0, again.size, size)
                      for c in [again[i:i + size]]]
             more = [np.concatenate(x) for x in zip(*parts)]
-            if not native:
-                _spent_on_padding(key, size, time.perf_counter() - start)
+            _spent_on_padding(key, size, time.perf_counter() - start)
             for a, b in zip((q, wrist, resid, code, cost), (more[0], more[1], more[2], more[3], more[5])):
                 a[again] = b
             iters[again] += more[4]

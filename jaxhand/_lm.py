@@ -352,7 +352,7 @@ def _step(g_s, A, parts, mu, mu_blocks, eps, live):
 
 def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence, upper: Sequence, *,
                 max_steps: int = 30, ftol: float | None = None, gtol: float | None = None,
-                damping: Damping = DAMPING) -> LMSolution:
+                damping: Damping = DAMPING, restart_at=None) -> LMSolution:
     """Solve a batch of arrow problems: ``s0 (N, ...)``, ``blocks0[g] (N, count_g, n_g)``,
     ``data`` a pytree of ``(N, ...)`` leaves; ``lower[g]``, ``upper[g]``
     ``(count_g, n_g)`` bounds shared by the batch (the starts must lie within them).
@@ -364,7 +364,10 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
     element that is done no longer changes. Block-Jacobi (``prob.trial_costs``): every
     block of every element is damped and accepted on its own, for exactly ``max_steps``
     steps (``ftol``, ``gtol`` unused), and the solution carries each block's final
-    ``block_cosine``."""
+    ``block_cosine``. ``restart_at`` (a traced int; None or negative: never; the arrow steps
+    only): at that step every element not done, and every one done short of convergence
+    (``result_code``'s test), goes on with its damping at ``damping.initial``, as a second
+    solve from where they stopped would (the point solvers' second pass)."""
     per_block = prob.trial_costs is not None
     if per_block and prob.n_shared:
         raise ValueError("block-Jacobi steps need a problem without shared parameters")
@@ -399,9 +402,12 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
     def first(x):  # the batch back in front
         return jnp.moveaxis(x, -1, 0)
 
-    def result_code(done, cosine, cost):
+    def converged(cosine, cost):
         # the cosine is the last iterate's before its step: a converged run's is small
-        return jnp.where(done & ((cosine <= 1e3 * gtol) | (cost <= 0)), SUCCESS, MAX_STEPS).astype(jnp.int32)
+        return (cosine <= 1e3 * gtol) | (cost <= 0)
+
+    def result_code(done, cosine, cost):
+        return jnp.where(done & converged(cosine, cost), SUCCESS, MAX_STEPS).astype(jnp.int32)
 
     def judged(cost, cost_try, mu, done, cosine, start=None, flat=None, cosine_try=None):
         """A trial's verdict per element, ``(take, mu, cost, done)``: kept if finite and
@@ -433,10 +439,17 @@ def solve_arrow(prob: ArrowProblem, s0, blocks0: Sequence, data, lower: Sequence
     def cond(st):
         if per_block:  # max_steps steps, then a pass that only evaluates where they ended
             return st[4] <= max_steps
-        return (st[4] < max_steps) & jnp.any(~st[5])
+        going = jnp.any(~st[5])
+        if restart_at is not None:  # an element done short of convergence goes on at the restart
+            going = going | ((st[4] <= restart_at) & jnp.any(st[5] & ~converged(st[7], st[3])))
+        return (st[4] < max_steps) & going
 
     def body(st):
         s, blocks, mu, cost, it, done, n_acc, cos_prev = st
+        if restart_at is not None and not per_block:
+            restart = it == restart_at
+            done = done & ~(restart & ~converged(cos_prev, cost))
+            mu = jnp.where(restart & ~done, jnp.asarray(damping.initial, dtype), mu)
         active = ~done
         g_s, A, parts, block_costs = _normal_equations(prob, s, blocks, d, lower, upper)
         if per_block:  # mu: per group (count, N)

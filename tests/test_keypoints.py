@@ -210,19 +210,32 @@ def test_a_larger_batch_reuses_its_program_for_the_stragglers_until_that_costs_a
     assert sizes[0] == 128 and set(sizes[1:]) == {_ik_points.STRAGGLER_BUCKET}
 
 
-def test_same_outcome_under_jit():
-    """Inside a user's jit the solver runs one pass of the full step count (no host-side
-    second pass), and reports the same frames the same way."""
+@pytest.mark.slow
+def test_a_frames_answer_does_not_depend_on_how_it_was_batched(monkeypatch):
+    """The XLA path runs an eager batch of 33 frames or more in two passes (12 steps, then
+    the frames still going, afresh), a smaller batch and a user's jit in one pass whose LM
+    restarts its damping at step 12, the kernel in one call that does the same: every way
+    gives each frame the same answer and reports the same frames the same way (noisy
+    frames, some running past 12 steps, where a pass that never restarts ends elsewhere)."""
     import jax
 
-    truth, q, y, _R, _t = _synthetic(64, seed=11)
+    from jaxhand import _ik_points
+
+    truth, _q, y, _R, _t = _synthetic(64, seed=11, noise_m=0.003)
     y = y.copy()
     y[0] = np.nan
-    eager = jaxhand.solve_keypoints(truth, y)
+    kernel = jaxhand.solve_keypoints(truth, y)  # float64 on CPU: the kernel
+    monkeypatch.setattr(_ik_points, "_native_usable", lambda *args: False)
+    two_passes = jaxhand.solve_keypoints(truth, y)
+    assert np.asarray(two_passes.iterations).max() > _ik_points.FIRST_PASS_STEPS
+    small = [jaxhand.solve_keypoints(truth, y[i:i + 16]) for i in range(0, 64, 16)]
+    small = jaxhand.KeypointSolution(*(np.concatenate([getattr(s, f) for s in small]) for f in small[0]._fields))
     jitted = jax.jit(lambda pts: jaxhand.solve_keypoints(truth, pts))(y)
-    np.testing.assert_array_equal(np.asarray(jitted.result), np.asarray(eager.result))
-    np.testing.assert_allclose(np.asarray(jitted.q)[1:], np.asarray(eager.q)[1:], atol=1e-6)
-    assert np.isnan(np.asarray(jitted.q)[0]).all()
+    for other in (kernel, small, jitted):
+        for name in ("result", "iterations"):
+            np.testing.assert_array_equal(np.asarray(getattr(other, name)), np.asarray(getattr(two_passes, name)))
+        np.testing.assert_allclose(np.asarray(other.q), np.asarray(two_passes.q), rtol=0, atol=1e-12)
+    assert np.isnan(np.asarray(jitted.q)[0]).all() and int(jitted.result[0]) == 3
 
 
 def test_a_mirrored_hand_is_reported_not_fitted():

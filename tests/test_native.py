@@ -194,21 +194,22 @@ def test_an_eager_call_checks_its_angles_in_the_kernel_with_the_checks_own_error
 
 def assert_same_point_fits(a, b):
     """Two ``KeypointSolution`` of one batch, float64 (the kernel's and the XLA program's):
-    frames in the second pass, the same result codes and step counts frame for frame,
-    angles, wrist poses, residuals and costs to 1e-9."""
+    frames in the second pass, the same result codes frame for frame, angles and wrist
+    poses to 1e-9 (NaN on both where a frame is invalid); the valid frames' step counts the
+    same, their residuals and costs to 1e-9. (A frame reported invalid, too few points or
+    not a hand's scale, is not solved to an answer: the two paths may stop it at different
+    steps.)"""
     from jaxhand._ik_points import FIRST_PASS_STEPS
     from jaxhand._lm import INVALID_INPUT
 
-    assert np.asarray(a.iterations).max() > FIRST_PASS_STEPS  # frames in the second pass
+    assert np.asarray(a.iterations).max() > FIRST_PASS_STEPS  # frames past the restart
     np.testing.assert_array_equal(np.asarray(a.result), np.asarray(b.result))
-    # (a frame of too few points is a degenerate problem: a step there may be taken or not
-    # by rounding; its answer is NaN on both paths)
+    for name in ("q", "wrist"):
+        np.testing.assert_allclose(np.asarray(getattr(a, name)), np.asarray(getattr(b, name)), rtol=0, atol=1e-9)
     valid = np.asarray(b.result) != INVALID_INPUT
     np.testing.assert_array_equal(np.asarray(a.iterations)[valid], np.asarray(b.iterations)[valid])
-    for name in ("q", "wrist", "residual_mm"):
-        np.testing.assert_allclose(np.asarray(getattr(a, name)), np.asarray(getattr(b, name)), rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(np.asarray(a.cost), np.asarray(b.cost), rtol=1e-9)
-
+    np.testing.assert_allclose(np.asarray(a.residual_mm)[valid], np.asarray(b.residual_mm)[valid], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(a.cost)[valid], np.asarray(b.cost)[valid], rtol=1e-9)
 
 def _vm_flags(address: int) -> list[str]:
     """The kernel's ``VmFlags`` of the mapping of this process that holds ``address``."""

@@ -54,7 +54,8 @@ def _kernel_arguments(g, y, w, q0=None, wrist0=None, steps=40):
     prior = np.broadcast_to(np.asarray(resting_prior(LIMITS)), (n, 24))
     return tuple(jnp.asarray(x, F32) for x in (g.thumb_lengths, g.finger_lengths, g.bases, 1.0 if g.side == "right" else -1.0,
                                                y, w, prior, np.zeros((n, 24)) if q0 is None else q0, s0, LIMITS.lower,
-                                               LIMITS.upper, [1e-5, 15.0])) + (jnp.asarray([warm, steps], jnp.int32),)
+                                               LIMITS.upper, [1e-5, 15.0])) + \
+        (jnp.asarray([warm, steps, 12], jnp.int32),)  # warm, steps, the restart's step
 
 
 @pytest.mark.slow
@@ -136,31 +137,18 @@ def test_which_keypoint_path_runs():
 
 
 @pytest.mark.slow
-def test_float64_keypoint_kernel_gives_the_xla_programs_answers(rng, monkeypatch):
-    """float64 through the public call: the kernel's double build runs the XLA program's
-    two passes (12 steps, then the frames still going, restarted), so its answers are
-    that program's to rounding, frame for frame: the same result codes and step counts,
-    angles and costs to 1e-9 (one pass of 40 steps would end up to 0.08 rad elsewhere
-    where the points leave a direction nearly free). Hard frames, both hands, 100 frames
-    (one XLA program: its second pass runs at the first pass's bucket)."""
-    from jaxhand import _ik_points
-
-    passes = []  # (steps, native) of each call of the batch's solver
-    bucketed = _ik_points._bucketed
-
-    def recorded(*args, **kwargs):
-        passes.append((args[11], kwargs["native"]))
-        return bucketed(*args, **kwargs)
-
-    monkeypatch.setattr(_ik_points, "_bucketed", recorded)
+def test_float64_keypoint_kernel_gives_the_xla_programs_answers(rng):
+    """float64 through the public call: the kernel's double build, one call whose LM
+    restarts its damping after 12 steps, gives the answers of the XLA program's two
+    passes (12 steps, then the frames still going, afresh) to rounding, frame for frame:
+    the same result codes and step counts, angles and costs to 1e-9 (without the restart
+    it ended up to 0.08 rad elsewhere where the points leave a direction nearly free).
+    Hard frames, both hands, 100 frames (one XLA program: its second pass runs at the
+    first pass's bucket)."""
     for side in ("right", "left"):
         g = HandGeometry.from_hand_size(rng.uniform(0.16, 0.2), rng.uniform(0.075, 0.09), side)
         y, w = (x.astype(np.float64) for x in _frames(rng, g, 100))
-        passes.clear()
-        a = _solve_keypoints(g, y, weights=w)
-        assert passes[0] == (_ik_points.FIRST_PASS_STEPS, True) and passes[1] == (40 - passes[0][0], True)
-        b = _solve_keypoints(g, y, weights=w, native=False)
-        assert_same_point_fits(a, b)
+        assert_same_point_fits(_solve_keypoints(g, y, weights=w), _solve_keypoints(g, y, weights=w, native=False))
 
 
 def test_realtime_hand_solve_keypoints_runs_the_kernel():

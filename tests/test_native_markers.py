@@ -64,7 +64,7 @@ def _arguments(g, ms, y, w, q0=None, wrist0=None, steps=40):
                                                1.0 if g.side == "right" else -1.0, y, w, prior,
                                                np.zeros((n, 24)) if q0 is None else q0, s0, LIMITS.lower,
                                                LIMITS.upper, [1e-5, 15.0]))
-    args += (jnp.asarray([warm, steps], jnp.int32), _palm_points(jnp.asarray(palm, F32), g.side),
+    args += (jnp.asarray([warm, steps, 12], jnp.int32), _palm_points(jnp.asarray(palm, F32), g.side),
              *(jnp.asarray(o, F32) for o in offsets))
     return layout, args
 
@@ -150,9 +150,10 @@ def test_which_marker_path_runs(rng):
 
 @pytest.mark.slow
 def test_float64_marker_kernel_gives_the_xla_programs_answers(rng, monkeypatch):
-    """float64 through the public call: the kernel's double build, with the XLA program's
-    two passes, gives that program's answers frame for frame (the same result codes and
-    step counts, angles and costs to 1e-9). Both hands, 100 frames: one XLA program."""
+    """float64 through the public call: the kernel's double build (one call, its LM
+    restarting its damping after 12 steps) gives the XLA program's two passes' answers
+    frame for frame (the same result codes and step counts, angles and costs to 1e-9).
+    Both hands, 100 frames: one XLA program."""
     from jaxhand import _ik_points
 
     ms = _marker_set(rng)

@@ -102,6 +102,7 @@ struct JaxhandKeypointSettingsT {
   T poor_fit_mm;      // a median residual above it: unreachable
   int32_t steps;      // LM steps at most
   int32_t warm;       // start at the given pose and angles instead of the seed
+  int32_t restart_at; // the step at which the frames still going restart their damping (-1: none)
 };
 using JaxhandKeypointSettings = JaxhandKeypointSettingsT<float>;
 
@@ -1911,8 +1912,8 @@ ffi::Error SeedPositions(ffi::ThreadPool pool, ffi::Buffer<DT> thumb, ffi::Buffe
 }
 
 // What a keypoint or marker batch shares: the joint bounds (24,), the prior's weight and the
-// poor-fit threshold in mm (2,), warm and the LM step count (2,) int32. Held by shared_ptr:
-// pool tasks (run_parallel) may read it after the call returns.
+// poor-fit threshold in mm (2,), warm, the LM step count and the restart's step (3,) int32.
+// Held by shared_ptr: pool tasks (run_parallel) may read it after the call returns.
 template <ffi::DataType DT>
 std::shared_ptr<JaxhandKeypointSettingsT<ffi::NativeType<DT>>> point_settings(const ffi::Buffer<DT>& lower,
                                                                               const ffi::Buffer<DT>& upper,
@@ -1926,13 +1927,14 @@ std::shared_ptr<JaxhandKeypointSettingsT<ffi::NativeType<DT>>> point_settings(co
   S->poor_fit_mm = params.typed_data()[1];
   S->warm = flags.typed_data()[0] != 0;
   S->steps = std::max<int32_t>(flags.typed_data()[1], 0);
+  S->restart_at = flags.typed_data()[2];
   return S;
 }
 
 // solve_keypoints: geometry, the side's sign (()), points (n, 21, 3; NaN: missing), weights
 // (n, 21), priors and warm starts (n, 24), warm start poses (n, 12: R's rows, t), the joint
-// bounds (24,), the prior's weight and the poor-fit threshold in mm (2,), warm and the LM
-// step count (2,) int32 -> angles (n, 24), wrist frames (n, 4, 4), residuals in mm (n, 21),
+// bounds (24,), the prior's weight and the poor-fit threshold in mm (2,), warm, the LM
+// step count and the restart's step (3,) int32 -> angles (n, 24), wrist frames (n, 4, 4), residuals in mm (n, 21),
 // result codes, accepted steps (n,) int32, costs (n,). F32 or F64 (but the int32 flags).
 template <ffi::DataType DT>
 ffi::Error Keypoints(ffi::ThreadPool pool, ffi::Buffer<DT> thumb, ffi::Buffer<DT> fingers, ffi::Buffer<DT> bases,
@@ -1950,9 +1952,9 @@ ffi::Error Keypoints(ffi::ThreadPool pool, ffi::Buffer<DT> thumb, ffi::Buffer<DT
       prior.element_count() != n * kJ || q0.element_count() != n * kJ || s0.element_count() != n * 12 ||
       wrist->element_count() != n * 16 || resid->element_count() != n * 21 || code->element_count() != n ||
       iters->element_count() != n || cost->element_count() != n || lower.element_count() != kJ ||
-      upper.element_count() != kJ || params.element_count() != 2 || flags.element_count() != 2)
+      upper.element_count() != kJ || params.element_count() != 2 || flags.element_count() != 3)
     return ffi::Error::InvalidArgument("jaxhand keypoints: shapes must be (n, 21, 3), (n, 21), (n, 24), (n, 24), "
-                                       "(n, 12), (24,), (24,), (2,), (2,)");
+                                       "(n, 12), (24,), (24,), (2,), (3,)");
   auto S = point_settings(lower, upper, params, flags);
   const T *yp = points.typed_data(), *wp = weights.typed_data(), *pp = prior.typed_data(), *qp0 = q0.typed_data(),
           *sp0 = s0.typed_data();
@@ -2045,10 +2047,10 @@ ffi::Error Markers(ffi::ThreadPool pool, ffi::Buffer<DT> thumb, ffi::Buffer<DT> 
       prior.element_count() != n * kJ || q0.element_count() != n * kJ || s0.element_count() != n * 12 ||
       wrist->element_count() != n * 16 || resid->element_count() != n * m || code->element_count() != n ||
       iters->element_count() != n || cost->element_count() != n || lower.element_count() != kJ ||
-      upper.element_count() != kJ || params.element_count() != 2 || flags.element_count() != 2 ||
+      upper.element_count() != kJ || params.element_count() != 2 || flags.element_count() != 3 ||
       ilayout.element_count() != kMarkerLayoutInts || flayout.element_count() != kMarkerLayoutFloats)
     return ffi::Error::InvalidArgument("jaxhand markers: shapes must be (n, " + std::to_string(m) + ", 3), (n, " +
-                                       std::to_string(m) + "), (n, 24), (n, 24), (n, 12), (24,), (24,), (2,), (2,), (" +
+                                       std::to_string(m) + "), (n, 24), (n, 24), (n, 12), (24,), (24,), (2,), (3,), (" +
                                        std::to_string(kMarkerLayoutInts) + ",), (" +
                                        std::to_string(kMarkerLayoutFloats) + ",)");
   auto lay = std::make_shared<JaxhandMarkerLayoutT<T>>();  // shared with pool tasks, as the settings
@@ -2180,7 +2182,7 @@ auto bind_point_args() {
       .template Arg<B>()                       // lower bounds
       .template Arg<B>()                       // upper bounds
       .template Arg<B>()                       // prior weight, poor-fit threshold (mm)
-      .template Arg<ffi::Buffer<ffi::S32>>();  // warm, steps
+      .template Arg<ffi::Buffer<ffi::S32>>();  // warm, steps, restart_at
 }
 
 template <ffi::DataType DT, class Binding>

@@ -520,10 +520,24 @@ __attribute__((always_inline)) inline void arrow_lm(const System& system, const 
   VI done = VI{};
   n_acc = VI{};
   KeypointArrow ar;
+  // _lm.solve_arrow's converged: the last iterate's gradient cosine small (or a zero cost)
+  auto converged = [&]() { return (cos_prev <= splat(1e3_r * gtol)) | (cost <= zero); };
   for (int it = 0; it < S.steps; ++it) {
-    bool any_active = false;
-    for (int i = 0; i < kL; ++i) any_active = any_active || done[i] == 0;
-    if (!any_active) break;
+    if (it == S.restart_at) {  // _lm.solve_arrow's restart_at: a second pass from here
+      done = done & converged();
+      mu = vsel(done, mu, V{} + 1e-3_r);
+    }
+    bool any_active = false, any_short = false;
+    const VI stopped_short = done & ~converged();
+    for (int i = 0; i < kL; ++i) {
+      any_active = any_active || done[i] == 0;
+      any_short = any_short || stopped_short[i] != 0;
+    }
+    if (!any_active) {
+      if (!(it < S.restart_at && any_short)) break;
+      it = S.restart_at - 1;  // nothing to do before the restart, where those lanes go on
+      continue;
+    }
     const VI active = ~done;
     system(std::true_type{}, s, x, &ar);
     V free_[kJ];
