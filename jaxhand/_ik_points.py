@@ -814,8 +814,9 @@ def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights
     first = int(max_steps) if one_pass else min(int(max_steps), FIRST_PASS_STEPS)
     two_passes = not traced and first < max_steps
     first_consts = consts[:3] + (xp.asarray(np.inf, dtype),) + consts[4:] if two_passes else consts
+    # (a two-pass run's first pass ends at that step: its second pass is the restart)
     res = _bucketed(leaves, y, w, pr, s0, qs, first_consts, geometry.side, layout, seed_kind, warm, first,
-                    FIRST_PASS_STEPS, xp=xp, native=native)
+                    -1 if two_passes else FIRST_PASS_STEPS, xp=xp, native=native)
     key = (np.dtype(dtype).str, layout, seed_kind)  # the configuration (_second_pass_bucket)
     if not (native or traced) and bucket_size(n) == STRAGGLER_BUCKET:
         _padded_pass_s[key] = None  # this first pass compiled the stragglers' program
