@@ -764,8 +764,8 @@ def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights
     def per_frame(x, shape, name, default):
         if x is None:
             return xp.broadcast_to(xp.asarray(default, dtype), (n,) + shape)
-        x = as_float_array(x, name).astype(dtype)
-        x = x if traced else np.asarray(x)
+        x = as_float_array(x, name, host=not traced)  # eagerly NumPy: no small programs to compile
+        x = x.astype(dtype) if traced else np.asarray(x).astype(dtype, copy=False)
         try:
             return xp.broadcast_to(x, batch + shape).reshape((n,) + shape)
         except ValueError:
@@ -775,7 +775,8 @@ def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights
     w = per_frame(weights, (m,), "weights", 1.0)
     if weights is not None and not traced and bool(np.any(w < 0)):
         raise ValueError("weights must be >= 0")
-    pr = per_frame(None if prior is None else check_angles(prior, "prior"), (24,), "prior", resting_prior(limits))
+    pr = per_frame(None if prior is None else check_angles(prior, "prior", host=not traced), (24,), "prior",
+                   resting_prior(limits))
     if n == 0:
         z = jnp.zeros(batch, dtype)
         return KeypointSolution(jnp.zeros(batch + (24,), dtype), jnp.zeros(batch + (4, 4), dtype),
@@ -787,7 +788,7 @@ def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights
         s0 = xp.zeros((n, 12), dtype)
         qs = xp.zeros((n, 24), dtype)
     else:
-        qs = xp.clip(per_frame(check_angles(q0, "q0"), (24,), "q0", 0.0), lower[None], upper[None])
+        qs = xp.clip(per_frame(check_angles(q0, "q0", host=not traced), (24,), "q0", 0.0), lower[None], upper[None])
         W = per_frame(wrist0, (4, 4), "wrist0", 0.0)
         s0 = xp.concatenate([W[:, :3, :3].reshape(n, 9), W[:, :3, 3]], -1)
     # eagerly NumPy: the compiled call transfers them, with nothing dispatched before it
@@ -825,7 +826,7 @@ def _solve_points(geometry, y, layout, shared_model, offsets, seed_kind, weights
         q, wrist, resid, code, iters, cost = (np.array(x) for x in res)  # writable copies
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # a row without residuals: NaN, not unreachable
-            poor = np.nanmedian(resid, 1) > poor_fit_mm
+            poor = np.nanmedian(resid, 1) > np.asarray(poor_fit_mm, resid.dtype)  # the program's comparison
         code[poor & (code == SUCCESS)] = UNREACHABLE
         again = np.flatnonzero(code == MAX_STEPS)
         if again.size:
