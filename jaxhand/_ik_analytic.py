@@ -219,8 +219,7 @@ def _native_analytic():
     def call(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):
         lead = tips.shape[:-3]
         out = (jax.ShapeDtypeStruct(lead + (24,), tips.dtype), jax.ShapeDtypeStruct(lead + (5,), jnp.bool_))
-        target = _native_kernel.ANALYTIC_F64_TARGET if tips.dtype == jnp.float64 else _native_kernel.ANALYTIC_TARGET
-        return jax.ffi.ffi_call(target, out)(thumb_lengths, finger_lengths, bases, side, tips, cmc_prior)
+        return jax.ffi.ffi_call(_native_kernel.target_for(_native_kernel.ANALYTIC_TARGET, tips.dtype), out)(thumb_lengths, finger_lengths, bases, side, tips, cmc_prior)
 
     @call.def_vmap
     def _call_vmap(axis_size, in_batched, thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):

@@ -581,7 +581,7 @@ def _native_keypoints():
     def kernel(*args):
         _native_kernel.available()  # loaded and registered before a program names it
         y = args[4]
-        target = _native_kernel.KEYPOINTS_F64_TARGET if y.dtype == jnp.float64 else _native_kernel.KEYPOINTS_TARGET
+        target = _native_kernel.target_for(_native_kernel.KEYPOINTS_TARGET, y.dtype)
         return jax.ffi.ffi_call(target, _point_outputs(y.shape[0], N_KEYPOINTS, y.dtype))(*args)
 
     return _with_rules(kernel, _keypoints_xla)
@@ -637,8 +637,7 @@ def _native_markers(layout):
         y = jnp.concatenate([y, jnp.full((n, pad, 3), jnp.nan, dtype)], 1)
         w = jnp.concatenate([w, jnp.zeros((n, pad), dtype)], 1)
         out = _point_outputs(n, _native_kernel.MAX_MARKERS, dtype)
-        target = _native_kernel.MARKERS_F64_TARGET if dtype == jnp.float64 else _native_kernel.MARKERS_TARGET
-        res = jax.ffi.ffi_call(target, out)(*args[:4], y, w, *args[6:13], jnp.asarray(ints), floats)
+        res = jax.ffi.ffi_call(_native_kernel.target_for(_native_kernel.MARKERS_TARGET, dtype), out)(*args[:4], y, w, *args[6:13], jnp.asarray(ints), floats)
         return res[:2] + (res[2][:, :m],) + res[3:]
 
     return _with_rules(kernel, fallback), fallback

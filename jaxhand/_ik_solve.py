@@ -252,8 +252,7 @@ def _native_lm():
         n, dtype = args[8].shape[0], args[8].dtype
         out = (jax.ShapeDtypeStruct((n, 24), dtype), jax.ShapeDtypeStruct((n,), jnp.int32),
                jax.ShapeDtypeStruct((n, 5), jnp.bool_), jax.ShapeDtypeStruct((n, 5, 3), dtype))
-        target = _native_kernel.LM_F64_TARGET if dtype == jnp.float64 else _native_kernel.LM_TARGET
-        return jax.ffi.ffi_call(target, out)(*args[:-1], args[-1].astype(jnp.int32))
+        return jax.ffi.ffi_call(_native_kernel.target_for(_native_kernel.LM_TARGET, dtype), out)(*args[:-1], args[-1].astype(jnp.int32))
 
     return _native_kernel.batched_kernel(call, _lm_steps, per_row=slice(4, 9))  # the per-hand inputs
 
@@ -274,8 +273,7 @@ def _native_positions_seed(ratios):
     def kernel(thumb_lengths, finger_lengths, bases, side, pos, lower, upper):
         _native_kernel.available()
         out = jax.ShapeDtypeStruct(pos.shape[:-2] + (24,), pos.dtype)
-        f64 = pos.dtype == jnp.float64
-        target = _native_kernel.SEED_POSITIONS_F64_TARGET if f64 else _native_kernel.SEED_POSITIONS_TARGET
+        target = _native_kernel.target_for(_native_kernel.SEED_POSITIONS_TARGET, pos.dtype)
         return jax.ffi.ffi_call(target, out)(thumb_lengths, finger_lengths, bases, side, pos, lower, upper,
                                              np.asarray(ratios, pos.dtype))
 

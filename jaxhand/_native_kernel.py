@@ -38,6 +38,7 @@ import warnings
 from pathlib import Path
 
 import jax
+import numpy as np
 
 NATIVE_DIR = Path(__file__).parent / "_native"
 LIBRARY_STEM = "_fingertip_poses"
@@ -77,6 +78,15 @@ KEYPOINTS_TARGET = "jaxhand_keypoints_f32"
 _KEYPOINTS_SYMBOL = "JaxhandKeypointsF32"
 MARKERS_TARGET = "jaxhand_markers_f32"
 _MARKERS_SYMBOL = "JaxhandMarkersF32"
+_F64_TARGETS = {LM_TARGET: LM_F64_TARGET, SEED_POSITIONS_TARGET: SEED_POSITIONS_F64_TARGET,
+                ANALYTIC_TARGET: ANALYTIC_F64_TARGET, KEYPOINTS_TARGET: KEYPOINTS_F64_TARGET,
+                MARKERS_TARGET: MARKERS_F64_TARGET}
+
+
+def target_for(target: str, dtype) -> str:
+    """The FFI target of float32 kernel ``target`` for arrays of ``dtype``: its float64
+    build's twin for float64, else ``target`` itself."""
+    return _F64_TARGETS[target] if dtype == np.float64 else target
 # the marker kernel's sizes (kMaxMarkers, kMaxFingerMarkers): a larger set runs the XLA path
 MAX_MARKERS = 32
 MAX_FINGER_MARKERS = 8

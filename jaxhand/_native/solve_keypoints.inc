@@ -592,7 +592,7 @@ __attribute__((always_inline)) inline void arrow_lm(const System& system, const 
     n_acc -= take;
     cos_prev = vsel(active, cosine, cos_prev);
   }
-  ok = done & ((cos_prev <= splat(1e3_r * gtol)) | (cost <= zero));
+  ok = done & converged();
 }
 
 // The answer of kL frames of m points: the model points at it (model: the data's frame), the
