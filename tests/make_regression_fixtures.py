@@ -83,6 +83,31 @@ def _fits(g, q) -> dict:
             "fit_description_9": np.concatenate([np.asarray(desc.matrix), np.asarray(desc.offset)[:, None]], 1)}
 
 
+def _point_fits(q) -> dict:
+    """``fitting.fit_keypoints`` (calibrating the hand) and ``fitting.fit_markers``
+    (fitting the offsets) with default options on another person's points, 1 mm of seeded
+    noise: angles, their standard errors and the shared parameters with theirs."""
+    import fitting
+
+    rng = np.random.default_rng(20261224)
+    user = jaxhand.HandGeometry.from_hand_size(0.192, 0.087)
+    kp = np.asarray(jaxhand.keypoints(user, q)) + rng.normal(0.0, 0.001, (len(q), 21, 3))
+    fk = fitting.fit_keypoints(kp, calibrate=True)
+    names = fk.calibration["names"]
+    ms, _ignored = fitting.glove_markers(["hand_1", "hand_2", "hand_3"] + [f"{f}_{p}" for f in jaxhand.FINGERS
+                                                                          for p in ("middle", "tip")], user)
+    placed = np.asarray(ms.offsets) + rng.normal(0.0, 0.003, (len(ms), 3))  # not quite the nominal places
+    placed[:3] = [[0.03, 0.0, -0.015], [0.07, 0.02, -0.01], [0.07, -0.02, -0.01]]  # on the back of the palm
+    mk_data = np.asarray(jaxhand.marker_positions(user, q, ms.with_offsets(placed)))
+    mk_data = mk_data + rng.normal(0.0, 0.001, mk_data.shape)
+    fm = fitting.fit_markers(mk_data, ms, geometry=user)
+    return {"fit_keypoints_q": fk.q, "fit_keypoints_q_stderr": fk.q_stderr,
+            "fit_keypoints_calibration_mm": np.array([fk.calibration["values_mm"][k] for k in names]),
+            "fit_keypoints_calibration_stderr_mm": np.array([fk.calibration["stderr_mm"][k] for k in names]),
+            "fit_markers_q": fm.q, "fit_markers_q_stderr": fm.q_stderr,
+            "fit_markers_offsets": np.asarray(fm.markers.offsets), "fit_markers_offsets_stderr_mm": fm.offsets_stderr_mm}
+
+
 def outputs() -> dict:
     q, right, left = inputs()
     out = {}
@@ -100,6 +125,7 @@ def outputs() -> dict:
     out["reconstruct_9"] = np.asarray(jaxhand.reconstruct(right, d, q).q)
     out["project_9"] = np.asarray(d.project(q))
     out.update(_fits(right, q))
+    out.update(_point_fits(q))
     return out
 
 
