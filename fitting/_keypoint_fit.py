@@ -37,6 +37,7 @@ import numpy as np
 from jaxhand import (
     jit,
     BONES,
+    KEYPOINT_NAMES,
     LINK_NAMES,
     RESULT_NAMES,
     HandGeometry,
@@ -156,16 +157,22 @@ def _huber_weights(residual_mm, scale_mm):
 
 
 def _geometry(theta_mm, leaves, side, fit_bases):
-    """Calibration parameters (mm) over a start geometry's leaves -> a geometry (traced
-    or concrete). ``fit_bases``: the fingers whose base position is fitted."""
-    thumb0, fingers0, bases0 = leaves
-    th = jnp.asarray(theta_mm) / 1000.0
-    lengths = jnp.concatenate([jnp.asarray(thumb0), jnp.asarray(fingers0).ravel()])
-    lengths = lengths.at[np.asarray(_LENGTH_SLOTS)].set(th[:15])
-    offsets = jnp.zeros((5, 3), th.dtype)
+    """Calibration parameters (mm) over a start geometry's leaves -> a geometry: NumPy
+    when concrete (each step's geometry, no small programs compiled), JAX when traced
+    (differentiating through it: the tests' oracle of ``keypoint_theta_jacobian``).
+    ``fit_bases``: the fingers whose base position is fitted. The parameters go to their
+    slots by one-hot matrices, exact (one product by 1 plus zeros), so that one expression
+    serves both."""
+    xp = jnp if any(isinstance(x, jax.core.Tracer) for x in (theta_mm, *leaves)) else np
+    thumb0, fingers0, bases0 = (xp.asarray(x) for x in leaves)
+    th = xp.asarray(theta_mm) / 1000.0
+    put = np.eye(19, dtype=th.dtype)[_LENGTH_SLOTS]  # (15, 19): parameter -> link slot
+    lengths = xp.concatenate([thumb0, fingers0.ravel()]) * (1.0 - put.sum(0)) + th[:15] @ put
+    bases = bases0
     if fit_bases:
-        offsets = offsets.at[np.asarray(fit_bases)].set(th[15:].reshape(-1, 3))
-    bases = jnp.asarray(bases0).at[:, :3, 3].add(offsets)
+        offsets = np.eye(5, dtype=th.dtype)[np.asarray(fit_bases)].T @ th[15:].reshape(-1, 3)  # (5, 3)
+        moved = offsets[:, :, None] * np.eye(4, dtype=th.dtype)[3][None, None]  # (5, 3, 4): the offset in column 3
+        bases = bases0 + xp.concatenate([moved, xp.zeros((5, 1, 4), th.dtype)], 1)
     return HandGeometry.from_arrays(lengths[:3], lengths[3:].reshape(4, 4), bases, side)
 
 
@@ -175,80 +182,113 @@ def _skew(v):
                       jnp.stack([-v[..., 1], v[..., 0], z], -1)], -2)
 
 
-def keypoint_model(theta, leaves, statics, q):
-    """The keypoints ``(21, 3)`` in the wrist frame of the hand ``leaves`` with the
-    calibration parameters ``theta`` (mm; ``_geometry``); ``statics = (side, fit_bases)``."""
-    side, fit_bases = statics
+def keypoint_model(leaves, statics, q):
+    """The keypoints ``(21, 3)`` in the wrist frame of the hand ``leaves`` (the geometry at
+    a calibration's parameters, placed on the host by ``_geometry``: one compiled Jacobian
+    program for every calibration step and for the errors); ``statics = (side,)``."""
+    (side,) = statics
     with value_checks(False):  # traced inside the fit's solvers: no run-time checks in their programs
-        return keypoints(_geometry(theta, leaves, side, fit_bases), q)
+        return keypoints(HandGeometry.from_arrays(*leaves, side), q)
 
 
-@functools.partial(jit, static_argnames=("model", "statics", "fit_theta", "fix_limits"))
-def _jacobians_jit(theta, consts, q, wrist, y, sw, lo, hi, model, statics, fit_theta, fix_limits):
+# per calibrated link: its bone's (parent, child) keypoints and the last keypoint of its finger
+_CALIBRATED_BONES = [(KEYPOINT_NAMES.index(p), KEYPOINT_NAMES.index(c), 4 + 4 * ((KEYPOINT_NAMES.index(c) - 1) // 4))
+                     for name in CALIBRATED_LINKS for p, c, link in BONES if link == name]
+
+
+def keypoint_theta_jacobian(leaves, statics, q, points, fit_bases=()):
+    """``keypoint_model``'s derivatives in its parameters ``(N, 21, 3, P)`` (m per mm),
+    from the model's keypoints ``points (N, 21, 3)`` (wrist frame): a phalanx's length moves
+    every point distal to it along the phalanx (its bone's unit vector; keypoints sit at the
+    chain's link ends), a finger base's offset moves the finger's four points with it."""
+    J = np.zeros(points.shape + (15 + 3 * len(fit_bases),))
+    for col, (parent, child, last) in enumerate(_CALIBRATED_BONES):
+        bone = points[:, child] - points[:, parent]
+        J[:, child:last + 1, :, col] = (bone / np.linalg.norm(bone, axis=-1, keepdims=True))[:, None] / 1000.0
+    for k, b in enumerate(fit_bases):
+        J[:, 1 + 4 * b:5 + 4 * b, :, 15 + 3 * k:18 + 3 * k] = np.eye(3) / 1000.0
+    return J
+
+
+@functools.partial(jit, static_argnames=("model", "statics"))
+def _jacobians_jit(consts, q, wrist, y, sw, lo, hi, fix_limits, model, statics):
     R, t = wrist[:, :3, :3], wrist[:, :3, 3]
 
     def one(qq, Rn, tn, yn, swn):
-        def placed(th, qx):
-            return model(th, consts, statics, qx) @ Rn.T + tn[None]
+        def res(qx):
+            k = model(consts, statics, qx)
+            r = (swn[:, None] * (k @ Rn.T + tn[None] - yn)).ravel()
+            return r, (r, k)
 
-        def res(th, qx):
-            return (swn[:, None] * (placed(th, qx) - yn)).ravel()
-
-        r = res(theta, qq)
-        Jq = jax.jacfwd(res, argnums=1)(theta, qq)
-        v = placed(theta, qq) - tn[None]  # R k: the points about the wrist origin
+        Jq, (r, k) = jax.jacfwd(res, has_aux=True)(qq)
+        v = k @ Rn.T  # R k: the points about the wrist origin
         J_rot = -(swn[:, None, None] * _skew(v)).reshape(-1, 3)  # d((I + [w]x) R k)/dw
         J_t = (swn[:, None, None] * jnp.eye(3, dtype=v.dtype)[None]).reshape(-1, 3)
-        free = ~((qq <= lo + 1e-9) | (qq >= hi - 1e-9)) if fix_limits else jnp.ones(qq.shape, bool)
-        Jx = jnp.concatenate([J_rot, J_t, Jq * free[None]], -1)
-        Jth = jax.jacfwd(res, argnums=0)(theta, qq) if fit_theta else jnp.zeros((r.shape[0], 0), r.dtype)
-        return r, Jx, Jth, free
+        free = ~(((qq <= lo + 1e-9) | (qq >= hi - 1e-9)) & fix_limits)  # traced: one program for both uses
+        return r, jnp.concatenate([J_rot, J_t, Jq * free[None]], -1), free, k
 
     return jax.vmap(one)(q, R, t, jnp.where(jnp.isfinite(y), y, 0.0), sw)
 
 
 class PointModel(NamedTuple):
-    """What a frame's residuals are made of: ``model(theta, consts, statics, q) -> (M, 3)``
+    """What a frame's residuals are made of: ``model(consts, statics, q) -> (M, 3)``
     wrist-frame points (a module-level function: it is a static argument of the compiled
-    Jacobians), its hashable ``statics``, its array ``consts``, and the shared parameters
-    ``theta`` (mm) it is evaluated at."""
+    Jacobians), its hashable ``statics``, its arrays ``consts`` (the model at the shared
+    parameters ``theta``, mm: the compiled program does not depend on them), and
+    ``theta_jacobian(consts, statics, q, points) -> (N, M, 3, P)``: the wrist-frame points'
+    derivatives in ``theta`` (m per mm) at angles ``q (N, 24)`` where the model's points
+    are ``points (N, M, 3)``, NumPy: the shared parameters enter the points linearly given
+    the frames (lengths along their bones, offsets in their segments' frames), so no
+    compiled derivative program is needed (``jax.jacfwd`` through the kinematics is the
+    tests' oracle)."""
 
     model: Callable
     statics: tuple
     consts: tuple
     theta: np.ndarray
+    theta_jacobian: Callable
 
 
 def _frame_jacobians(pm: PointModel, q, wrist, y, sw, limits, fit_theta: bool, fix_limits: bool = True):
     """Per frame: residual ``r (3M,)``, ``J_x (3M, 30)`` (wrist rotation, translation,
-    angles; with ``fix_limits``, joints at a limit are held: zero columns) and, if
-    ``fit_theta``, ``J_theta``."""
+    angles; with ``fix_limits``, joints at a limit are held: zero columns), the joints
+    held free ``(24,)`` and, if ``fit_theta``, ``J_theta (3M, P)`` (else ``(3M, 0)``);
+    NumPy, ``J_theta`` float64, the rest in the default float dtype. The inputs are padded
+    and cast on the host, so that the one compiled program is the Jacobians' in the angles."""
     n = len(q)
     m = bucket_size(n)  # padded (zero weights) so that few programs are compiled
+    dt = jnp.zeros(()).dtype  # what jnp.asarray would make of float64: float32 unless x64
 
-    def pad(x, fill=0.0):
+    def pad(x, fill):
         x = np.asarray(x, float)
-        return jnp.asarray(np.concatenate([x, np.full((m - n,) + x.shape[1:], fill)]))
+        return np.concatenate([x, np.broadcast_to(fill, (m - n,) + x.shape[1:])]).astype(dt)
 
-    out = _jacobians_jit(jnp.asarray(pm.theta, float), pm.consts, pad(q), jnp.asarray(np.concatenate(
-        [np.asarray(wrist, float), np.broadcast_to(np.eye(4), (m - n, 4, 4))])), pad(y), pad(sw),
-        jnp.asarray(limits.lower), jnp.asarray(limits.upper), model=pm.model, statics=pm.statics,
-        fit_theta=bool(fit_theta), fix_limits=bool(fix_limits))
-    return tuple(x[:n] for x in out)
+    consts = tuple(np.asarray(c, dt) for c in pm.consts)
+    out = _jacobians_jit(consts, pad(q, 0.0), pad(wrist, np.eye(4)), pad(y, 0.0),
+                         pad(sw, 0.0), np.asarray(limits.lower, dt), np.asarray(limits.upper, dt),
+                         np.asarray(bool(fix_limits)), model=pm.model, statics=pm.statics)
+    r, Jx, free, points = (np.asarray(x)[:n] for x in out)
+    if not fit_theta:
+        return r, Jx, free, np.zeros(r.shape + (0,))
+    Jk = pm.theta_jacobian(pm.consts, pm.statics, np.asarray(q, float), np.asarray(points, float))
+    R = np.asarray(wrist, float)[:, :3, :3]
+    Jth = np.asarray(sw, float)[:, :, None, None] * (R[:, None] @ Jk)  # rotated into the data's frame
+    return r, Jx, free, Jth.reshape(n, -1, Jk.shape[-1])
 
 
 PRIOR_WEIGHT = 1e-5  # the per-frame solvers' default prior weight (m/rad): part of each frame's curvature
 
 
 def _frame_information(Jx, free):
-    """``J_x^T J_x`` plus the solvers' weak prior on the angles (so that a posture the
-    points leave open, a finger with one marker, is still a regular system), with fixed
-    (limit) joints' rows and columns replaced by identity."""
-    H = jnp.einsum("nmi,nmj->nij", Jx, Jx)
+    """``J_x^T J_x (N, 30, 30)`` plus the solvers' weak prior on the angles (so that a
+    posture the points leave open, a finger with one marker, is still a regular system),
+    with fixed (limit) joints' rows and columns replaced by identity; NumPy, float64."""
+    Jx = np.asarray(Jx, float)
+    H = np.matmul(np.swapaxes(Jx, 1, 2), Jx)
     n = H.shape[-1]
-    H = H + jnp.diag(jnp.concatenate([jnp.zeros(6), jnp.full(n - 6, PRIOR_WEIGHT ** 2)]))[None]
-    fixed = jnp.concatenate([jnp.zeros(free.shape[:1] + (6,), bool), ~free], -1)
-    return H + jnp.eye(n)[None] * (fixed[:, None, :] | (jnp.diagonal(H, axis1=1, axis2=2) <= 0)[:, None, :])
+    H = H + np.diag(np.concatenate([np.zeros(6), np.full(n - 6, PRIOR_WEIGHT ** 2)]))[None]
+    fixed = np.concatenate([np.zeros(free.shape[:1] + (6,), bool), ~free], -1)
+    return H + np.eye(n)[None] * (fixed[:, None, :] | (np.diagonal(H, axis1=1, axis2=2) <= 0)[:, None, :])
 
 
 def fit_keypoints(points, confidence=None, geometry: HandGeometry | None = None, calibrate: bool = False, *,
@@ -367,13 +407,17 @@ def _warm(sol):
 
 
 def _keypoint_point_model(g: HandGeometry, fit_bases=(), theta=None) -> PointModel:
-    """The keypoints of ``g`` as a ``PointModel``; ``theta`` default: ``g``'s own lengths
-    (no base offsets)."""
-    leaves = (jnp.asarray(g.thumb_lengths), jnp.asarray(g.finger_lengths), jnp.asarray(g.bases))
+    """The keypoints of ``g`` as a ``PointModel`` of the calibrated lengths and the bases
+    ``fit_bases``' offsets, at ``theta`` (default: ``g``'s own lengths, no offsets)."""
+    leaves = (np.asarray(g.thumb_lengths), np.asarray(g.finger_lengths), np.asarray(g.bases))
     if theta is None:
-        lengths = np.concatenate([np.asarray(g.thumb_lengths), np.asarray(g.finger_lengths).ravel()])
+        lengths = np.concatenate([leaves[0], leaves[1].ravel()])
         theta = np.concatenate([lengths[_LENGTH_SLOTS] * 1000.0, np.zeros(3 * len(fit_bases))])
-    return PointModel(keypoint_model, (g.side, tuple(fit_bases)), leaves, np.asarray(theta, float))
+    else:
+        at = _geometry(np.asarray(theta, float), leaves, g.side, fit_bases)
+        leaves = (at.thumb_lengths, at.finger_lengths, at.bases)
+    return PointModel(keypoint_model, (g.side,), leaves, np.asarray(theta, float),
+                      functools.partial(keypoint_theta_jacobian, fit_bases=tuple(fit_bases)))
 
 
 def _angle_stderr(pm: PointModel, sol, y, weights, limits, noise_mm):
@@ -384,19 +428,19 @@ def _angle_stderr(pm: PointModel, sol, y, weights, limits, noise_mm):
     sw = np.sqrt(np.where(ok[:, None], weights, 0.0))
     # joints at a limit: their errors from the same curvature as if free (a held joint would
     # claim no uncertainty at all)
-    r, Jx, _, free = _frame_jacobians(pm, q, W, y, sw, limits, False, fix_limits=False)
+    r, Jx, free, _ = _frame_jacobians(pm, q, W, y, sw, limits, False, fix_limits=False)
     H = _frame_information(Jx, free)
-    ridge = 1e-12 * jnp.trace(H, axis1=1, axis2=2)[:, None, None] * jnp.eye(30)[None]
-    cov = jnp.linalg.inv(H + ridge)
+    ridge = 1e-12 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(30)[None]
+    cov = np.linalg.inv(H + ridge)
     if noise_mm is None:
         present = (weights > 0) & ok[:, None]
         dof = 3 * present.sum(-1) - 30
         use = dof > 0
-        rss = np.sum(np.asarray(r) ** 2, -1)
+        rss = np.sum(np.asarray(r, float) ** 2, -1)
         sigma2 = float(np.sum(rss[use]) / max(np.sum(dof[use]), 1)) if use.any() else float("nan")
         noise_mm = float(np.sqrt(sigma2) * 1000.0)
     sigma = noise_mm / 1000.0
-    se = sigma * np.sqrt(np.maximum(np.asarray(jnp.diagonal(cov, axis1=1, axis2=2))[:, 6:], 0.0))
+    se = sigma * np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2)[:, 6:], 0.0))
     se[~ok] = np.nan
     return se, float(noise_mm)
 
@@ -409,14 +453,18 @@ def _reduced_system(pm: PointModel, sol, y, weights, limits):
     q = np.where(ok[:, None], np.asarray(sol.q), 0.0)
     Wr = np.where(ok[:, None, None], np.asarray(sol.wrist), np.eye(4))
     weights = np.where(ok[:, None], weights, 0.0)
-    r, Jx, Jt, free = _frame_jacobians(pm, q, Wr, y, np.sqrt(weights), limits, True)
+    r, Jx, free, Jt = _frame_jacobians(pm, q, Wr, y, np.sqrt(weights), limits, True)
     H = _frame_information(Jx, free)
-    JtJx = jnp.einsum("nmk,nmi->nki", Jt, Jx)
-    Hinv_b = jnp.linalg.solve(H, jnp.concatenate([jnp.swapaxes(JtJx, 1, 2), jnp.einsum("nmi,nm->ni", Jx, r)[..., None]],
-                                                 -1))
-    S = np.asarray(jnp.sum(jnp.einsum("nmk,nml->nkl", Jt, Jt) - JtJx @ Hinv_b[..., :-1], 0))
-    g = np.asarray(jnp.sum(jnp.einsum("nmk,nm->nk", Jt, r) - (JtJx @ Hinv_b[..., -1:])[..., 0], 0))
-    return S, g, np.asarray(r), ok, weights
+    r, Jx, Jt = (np.asarray(x, float) for x in (r, Jx, Jt))
+    n_theta = Jt.shape[-1]
+    JxT = np.swapaxes(Jx, 1, 2)
+    A = JxT @ Jt  # (N, 30, P): each frame's unknowns against the shared parameters
+    X = np.linalg.solve(H, np.concatenate([A, JxT @ r[..., None]], -1))  # H_n^-1 [A_n, J_x^T r_n]
+    # the sums over frames (and rows) as single products: S = sum J_t^T J_t - A^T H^-1 A
+    Jt_rows, A_rows = Jt.reshape(-1, n_theta), A.reshape(-1, n_theta)
+    S = Jt_rows.T @ Jt_rows - A_rows.T @ X[..., :n_theta].reshape(-1, n_theta)
+    g = Jt_rows.T @ r.reshape(-1) - A_rows.T @ X[..., n_theta].reshape(-1)
+    return S, g, r, ok, weights
 
 
 def shared_gauss_newton(theta0, P, sol, point_model, solve_at, y, weights, limits, max_steps, valid=None):

@@ -28,7 +28,6 @@ import re
 import warnings
 from dataclasses import dataclass, field
 
-import jax.numpy as jnp
 import numpy as np
 
 from jaxhand import (
@@ -150,18 +149,34 @@ class MarkerFit:
         return "\n".join(lines + self.notes)
 
 
-def marker_model(theta, leaves, statics, q):
-    """The markers ``(M, 3)`` in the wrist frame, offsets ``theta (3M,)`` in mm;
-    ``statics = (side, names, segments)``."""
+def marker_model(consts, statics, q):
+    """The markers ``(M, 3)`` in the wrist frame: ``consts`` the hand's three leaves and the
+    offsets ``(M, 3)`` (metres); ``statics = (side, names, segments)``."""
     side, names, segments = statics
-    g = HandGeometry.from_arrays(*leaves, side)
+    g = HandGeometry.from_arrays(*consts[:3], side)
     with value_checks(False):  # traced inside the fit's solvers: no run-time checks in their programs
-        return marker_positions(g, q, MarkerSet(names, segments, jnp.reshape(theta, (-1, 3)) / 1000.0))
+        return marker_positions(g, q, MarkerSet(names, segments, consts[3]))
+
+
+def marker_theta_jacobian(consts, statics, q, points):
+    """``marker_model``'s derivatives in the offsets ``(N, M, 3, 3M)`` (m per mm): a marker
+    is its segment's frame applied to its offset, so its derivative is the segment's
+    rotation in the wrist frame (mirrored on the palm of a left hand), read off as the
+    markers at unit offsets less the markers at zero offsets."""
+    side, names, segments = statics
+    g, m = HandGeometry.from_arrays(*consts[:3], side), len(names)
+    at = [np.asarray(marker_positions(g, q, MarkerSet(names, segments, np.broadcast_to(e, (m, 3)))), float)
+          for e in np.eye(4)[:, :3]]  # unit offsets along x, y, z, then zero: the marker set's own layout (one
+    # compiled program; the four as one layout of 4M markers would exceed the native kernel's sizes)
+    rotations = np.stack([p - at[3] for p in at[:3]], -1)  # (N, M, 3, 3): d marker / d its offset (m per m)
+    return np.einsum("nmab,mk->nmakb", rotations, np.eye(m)).reshape(len(q), m, 3, 3 * m) / 1000.0
 
 
 def _point_model(g: HandGeometry, ms: MarkerSet, theta_mm) -> PointModel:
-    leaves = (jnp.asarray(g.thumb_lengths), jnp.asarray(g.finger_lengths), jnp.asarray(g.bases))
-    return PointModel(marker_model, (g.side, ms.names, ms.segments), leaves, np.asarray(theta_mm, float).ravel())
+    theta_mm = np.asarray(theta_mm, float).ravel()
+    consts = (np.asarray(g.thumb_lengths), np.asarray(g.finger_lengths), np.asarray(g.bases),
+              theta_mm.reshape(-1, 3) / 1000.0)
+    return PointModel(marker_model, (g.side, ms.names, ms.segments), consts, theta_mm, marker_theta_jacobian)
 
 
 def _initial_palm(y, ms: MarkerSet, g: HandGeometry, notes):

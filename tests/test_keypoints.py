@@ -10,6 +10,8 @@ from __future__ import annotations
 import json
 
 import hypothesis.extra.numpy as hnp
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from hypothesis import given
@@ -308,6 +310,33 @@ def test_rescaling_states_the_hand_length():
     fit = fitting.fit_keypoints(y * 3.0, hand_length=0.176, geometry=truth)
     assert abs(fit.scale - 1 / 3) < 0.02
     assert np.degrees(np.sqrt(np.mean((fit.q - q) ** 2))) < 3.0
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+@pytest.mark.parametrize("fit_bases", [(0, 1, 2, 3, 4), (0, 1, 3, 4)])
+def test_the_calibrations_length_and_base_jacobians_are_their_derivatives(side, fit_bases):
+    """The calibration's derivatives of the keypoints in the 15 phalanx lengths and the
+    bases' offsets (mm), read off the model's keypoints (a length moves the points distal
+    to it along its bone), against ``jax.jacfwd`` through the kinematics, at postures up to
+    the limits and a geometry away from the average."""
+    from fitting._keypoint_fit import _geometry, _keypoint_point_model, keypoint_theta_jacobian
+
+    rng = np.random.default_rng(7)
+    lim = jaxhand.joint_limits("active")
+    q = rng.uniform(lim.lower, lim.upper, (6, 24))
+    q[0] = lim.lower
+    q[1] = lim.upper
+    g = jaxhand.HandGeometry.from_hand_size(0.201, 0.091, side=side)
+    theta = _keypoint_point_model(g, fit_bases).theta * rng.uniform(0.9, 1.1, 15 + 3 * len(fit_bases))
+    theta[15:] = rng.normal(0.0, 3.0, 3 * len(fit_bases))
+    pm = _keypoint_point_model(g, fit_bases, theta)
+    leaves = (np.asarray(g.thumb_lengths), np.asarray(g.finger_lengths), np.asarray(g.bases))
+    points = np.asarray(jaxhand.keypoints(jaxhand.HandGeometry.from_arrays(*pm.consts, side), q))
+    J = keypoint_theta_jacobian(pm.consts, pm.statics, q, points, fit_bases=fit_bases)
+    oracle = jax.jacfwd(lambda th: jaxhand.keypoints(_geometry(th, leaves, side, fit_bases), jnp.asarray(q)))(
+        jnp.asarray(theta))
+    np.testing.assert_allclose(J, np.asarray(oracle), rtol=0, atol=1e-12)
+    assert np.abs(J).max() > 1e-4  # m per mm: not vacuous
 
 
 @pytest.mark.slow

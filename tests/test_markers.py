@@ -5,6 +5,8 @@ marker solver and fit_markers, whose offsets and angles are checked against a kn
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -97,6 +99,28 @@ def _glove_session(n=600, seed=1):
     y, _ = data_synth.marker_positions(g, q, seed=seed, noise_mm=1.0, marker_set=truth, wrist_offset=(R, p),
                                        occlusion_rate=0.02)
     return g, truth, q, y
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_the_offset_fits_jacobian_is_its_derivative(side):
+    """The offset fit's derivatives of every marker in every offset (mm), read off the
+    markers at unit offsets (a marker is its segment's frame applied to its offset), against
+    ``jax.jacfwd`` through ``marker_positions``: markers on every segment, the palm's
+    mirrored on a left hand."""
+    from fitting._marker_fit import _point_model, marker_theta_jacobian
+
+    rng = np.random.default_rng(11)
+    lim = jaxhand.joint_limits("active")
+    q = rng.uniform(lim.lower, lim.upper, (5, 24))
+    g = jaxhand.HandGeometry.from_hand_size(0.18, 0.08, side=side)
+    ms = _every_segment(rng)
+    pm = _point_model(g, ms, np.asarray(ms.offsets) * 1000.0)
+    points = np.asarray(jaxhand.marker_positions(g, q, ms))
+    J = marker_theta_jacobian(pm.consts, pm.statics, q, points)
+    oracle = jax.jacfwd(lambda th: jaxhand.marker_positions(g, jnp.asarray(q), ms.with_offsets(th.reshape(-1, 3) / 1000.0)))(
+        jnp.asarray(pm.theta))
+    np.testing.assert_allclose(J, np.asarray(oracle), rtol=0, atol=1e-12)
+    assert np.abs(J).max() > 1e-4
 
 
 @pytest.mark.slow

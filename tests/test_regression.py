@@ -25,12 +25,16 @@ def test_outputs_match_the_reference():
     (and the geometry calibration's lengths and errors) to 1e-8: the same code on an AVX2
     machine ends the pose-mode LM 2.5e-9 to 3.8e-9 rad from the fixtures, which AVX-512
     machines reproduce exactly (XLA's vector width changes the rounding of its sums, and a
-    solver that stops at a tolerance carries such differences to its answer)."""
+    solver that stops at a tolerance carries such differences to its answer). Standard
+    errors count relative to their size above 1: an angle only the solvers' weak prior
+    holds (a joint no marker sees) has one of about 100 rad, from a curvature 1e10 below
+    the rest, whose last digits are the linear algebra's rounding."""
     current = fixtures.outputs()
     assert sorted(current) == sorted(REFERENCE.files)
     bad = []
     for name in sorted(REFERENCE.files):
-        err = float(np.max(np.abs(current[name] - REFERENCE[name]), initial=0.0))
+        scale = np.maximum(np.abs(REFERENCE[name]), 1.0) if "stderr" in name else 1.0
+        err = float(np.max(np.abs(current[name] - REFERENCE[name]) / scale, initial=0.0))
         iterative = name.endswith(("_ik_positions", "_ik_poses")) or "_keypoints_" in name or "_markers_" in name \
             or name.startswith("fit_calibrate_")
         tol = 1e-8 if iterative else 1e-12
