@@ -19,6 +19,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +45,9 @@ ENTRY_POINTS = {
     "expand": "expand (circular-9)",
     "project": "project (circular-9)",
     "bone_lengths": "bone_lengths (21 keypoints)",
+    "fit_keypoints": "fitting.fit_keypoints (robust, errors)",
+    "fit_keypoints_calibrate": "fitting.fit_keypoints, calibrate=True",
+    "fit_markers": "fitting.fit_markers (13 markers, offsets)",
 }
 CASES = ("float32:1", "float32:1000", "float64:1000")
 
@@ -68,6 +72,7 @@ def make_inputs(path: Path, n: int) -> None:
 
 def _call(name: str, path: Path, dtype: str, batch: int):
     """(the call, its argument-free thunk) of ``name`` on the first ``batch`` inputs."""
+    import fitting
     import jaxhand
 
     d = np.load(path)
@@ -95,6 +100,10 @@ def _call(name: str, path: Path, dtype: str, batch: int):
         "expand": lambda: circular.expand(z),
         "project": lambda: circular.project(q),
         "bone_lengths": lambda: jaxhand.bone_lengths(kp),
+        # the fits with their defaults (their warnings are about the data, not the timing)
+        "fit_keypoints": lambda: fitting.fit_keypoints(kp, geometry=g),
+        "fit_keypoints_calibrate": lambda: fitting.fit_keypoints(kp, geometry=g, calibrate=True),
+        "fit_markers": lambda: fitting.fit_markers(m, ms, geometry=g),
     }[name]
 
 
@@ -105,6 +114,7 @@ def child(name: str, path: Path, dtype: str, batch: int) -> None:
     if dtype == "float64":
         jax.config.update("jax_enable_x64", True)
     thunk = _call(name, path, dtype, batch)
+    warnings.simplefilter("ignore")  # a fit's identifiability notes on these few frames
     ready = lambda out: jax.block_until_ready(jax.tree_util.tree_leaves(out))  # noqa: E731
     t = time.perf_counter()
     ready(thunk())
