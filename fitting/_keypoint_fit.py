@@ -24,7 +24,6 @@ Per frame the work is ``jaxhand.solve_keypoints`` (the LM core). Around it:
 
 from __future__ import annotations
 
-import functools
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -35,21 +34,20 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxhand import (
-    jit,
     BONES,
     KEYPOINT_NAMES,
     LINK_NAMES,
     RESULT_NAMES,
     HandGeometry,
     JointLimits,
+    MarkerSet,
     Side,
     bone_lengths,
-    bucket_size,
     estimate_hand_length,
     joint_limits,
     keypoints,
+    marker_jacobian,
     solve_keypoints,
-    value_checks,
 )
 
 from ._warnings import IdentifiabilityWarning
@@ -177,30 +175,28 @@ def _geometry(theta_mm, leaves, side, fit_bases):
 
 
 def _skew(v):
-    z = jnp.zeros_like(v[..., 0])
-    return jnp.stack([jnp.stack([z, -v[..., 2], v[..., 1]], -1), jnp.stack([v[..., 2], z, -v[..., 0]], -1),
-                      jnp.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+    """``(..., 3) -> (..., 3, 3)``: ``[v]x``."""
+    z = np.zeros_like(v[..., 0])
+    return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1), np.stack([v[..., 2], z, -v[..., 0]], -1),
+                     np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
 
 
-def keypoint_model(leaves, statics, q):
-    """The keypoints ``(21, 3)`` in the wrist frame of the hand ``leaves`` (the geometry at
-    a calibration's parameters, placed on the host by ``_geometry``: one compiled Jacobian
-    program for every calibration step and for the errors); ``statics = (side,)``."""
-    (side,) = statics
-    with value_checks(False):  # traced inside the fit's solvers: no run-time checks in their programs
-        return keypoints(HandGeometry.from_arrays(*leaves, side), q)
-
+# the 21 keypoints as markers at their links' ends (the wrist and the thumb's base are fixed
+# in the wrist frame: palm rows, no joint moves them), for their Jacobian in the angles
+_KEYPOINT_SEGMENTS = ("palm", "palm", "thumb_L1", "thumb_L2", "thumb_L3") + tuple(
+    f"{f}_L{i}" for f in ("index", "middle", "ring", "little") for i in (4, 5, 6, 7))
+_KEYPOINT_MARKERS = MarkerSet(KEYPOINT_NAMES, _KEYPOINT_SEGMENTS, np.zeros((21, 3)))
 
 # per calibrated link: its bone's (parent, child) keypoints and the last keypoint of its finger
 _CALIBRATED_BONES = [(KEYPOINT_NAMES.index(p), KEYPOINT_NAMES.index(c), 4 + 4 * ((KEYPOINT_NAMES.index(c) - 1) // 4))
                      for name in CALIBRATED_LINKS for p, c, link in BONES if link == name]
 
 
-def keypoint_theta_jacobian(leaves, statics, q, points, fit_bases=()):
-    """``keypoint_model``'s derivatives in its parameters ``(N, 21, 3, P)`` (m per mm),
-    from the model's keypoints ``points (N, 21, 3)`` (wrist frame): a phalanx's length moves
-    every point distal to it along the phalanx (its bone's unit vector; keypoints sit at the
-    chain's link ends), a finger base's offset moves the finger's four points with it."""
+def keypoint_theta_jacobian(points, fit_bases=()):
+    """The keypoints' derivatives in a calibration's parameters ``(N, 21, 3, P)`` (m per
+    mm), from the model's keypoints ``points (N, 21, 3)`` (wrist frame): a phalanx's length
+    moves every point distal to it along the phalanx (its bone's unit vector; keypoints sit
+    at the chain's link ends), a finger base's offset moves the finger's four points with it."""
     J = np.zeros(points.shape + (15 + 3 * len(fit_bases),))
     for col, (parent, child, last) in enumerate(_CALIBRATED_BONES):
         bone = points[:, child] - points[:, parent]
@@ -210,41 +206,18 @@ def keypoint_theta_jacobian(leaves, statics, q, points, fit_bases=()):
     return J
 
 
-@functools.partial(jit, static_argnames=("model", "statics"))
-def _jacobians_jit(consts, q, wrist, y, sw, lo, hi, fix_limits, model, statics):
-    R, t = wrist[:, :3, :3], wrist[:, :3, 3]
-
-    def one(qq, Rn, tn, yn, swn):
-        def res(qx):
-            k = model(consts, statics, qx)
-            r = (swn[:, None] * (k @ Rn.T + tn[None] - yn)).ravel()
-            return r, (r, k)
-
-        Jq, (r, k) = jax.jacfwd(res, has_aux=True)(qq)
-        v = k @ Rn.T  # R k: the points about the wrist origin
-        J_rot = -(swn[:, None, None] * _skew(v)).reshape(-1, 3)  # d((I + [w]x) R k)/dw
-        J_t = (swn[:, None, None] * jnp.eye(3, dtype=v.dtype)[None]).reshape(-1, 3)
-        free = ~(((qq <= lo + 1e-9) | (qq >= hi - 1e-9)) & fix_limits)  # traced: one program for both uses
-        return r, jnp.concatenate([J_rot, J_t, Jq * free[None]], -1), free, k
-
-    return jax.vmap(one)(q, R, t, jnp.where(jnp.isfinite(y), y, 0.0), sw)
-
-
 class PointModel(NamedTuple):
-    """What a frame's residuals are made of: ``model(consts, statics, q) -> (M, 3)``
-    wrist-frame points (a module-level function: it is a static argument of the compiled
-    Jacobians), its hashable ``statics``, its arrays ``consts`` (the model at the shared
-    parameters ``theta``, mm: the compiled program does not depend on them), and
-    ``theta_jacobian(consts, statics, q, points) -> (N, M, 3, P)``: the wrist-frame points'
-    derivatives in ``theta`` (m per mm) at angles ``q (N, 24)`` where the model's points
-    are ``points (N, M, 3)``, NumPy: the shared parameters enter the points linearly given
-    the frames (lengths along their bones, offsets in their segments' frames), so no
-    compiled derivative program is needed (``jax.jacfwd`` through the kinematics is the
-    tests' oracle)."""
+    """What a frame's residuals are made of, at the shared parameters ``theta`` (mm):
+    ``positions(q) -> (N, M, 3)`` the model's points in the wrist frame at angles ``q (N,
+    24)``, ``jacobian(q) -> (N, M, 3, 24)`` their derivatives in the angles (m per rad),
+    and ``theta_jacobian(q, points) -> (N, M, 3, P)`` in ``theta`` (m per mm), given the
+    points: the shared parameters enter the points linearly given the frames (lengths
+    along their bones, offsets in their segments' frames). Public jaxhand calls (the native
+    kernel's points, ``marker_jacobian``'s analytic columns) and NumPy: no compiled program
+    of the fit's own (``jax.jacfwd`` through the kinematics is the tests' oracle)."""
 
-    model: Callable
-    statics: tuple
-    consts: tuple
+    positions: Callable
+    jacobian: Callable
     theta: np.ndarray
     theta_jacobian: Callable
 
@@ -253,27 +226,24 @@ def _frame_jacobians(pm: PointModel, q, wrist, y, sw, limits, fit_theta: bool, f
     """Per frame: residual ``r (3M,)``, ``J_x (3M, 30)`` (wrist rotation, translation,
     angles; with ``fix_limits``, joints at a limit are held: zero columns), the joints
     held free ``(24,)`` and, if ``fit_theta``, ``J_theta (3M, P)`` (else ``(3M, 0)``);
-    NumPy, ``J_theta`` float64, the rest in the default float dtype. The inputs are padded
-    and cast on the host, so that the one compiled program is the Jacobians' in the angles."""
+    NumPy float64. ``sw``: each point's weight's square root."""
     n = len(q)
-    m = bucket_size(n)  # padded (zero weights) so that few programs are compiled
-    dt = jnp.zeros(()).dtype  # what jnp.asarray would make of float64: float32 unless x64
-
-    def pad(x, fill):
-        x = np.asarray(x, float)
-        return np.concatenate([x, np.broadcast_to(fill, (m - n,) + x.shape[1:])]).astype(dt)
-
-    consts = tuple(np.asarray(c, dt) for c in pm.consts)
-    out = _jacobians_jit(consts, pad(q, 0.0), pad(wrist, np.eye(4)), pad(y, 0.0),
-                         pad(sw, 0.0), np.asarray(limits.lower, dt), np.asarray(limits.upper, dt),
-                         np.asarray(bool(fix_limits)), model=pm.model, statics=pm.statics)
-    r, Jx, free, points = (np.asarray(x)[:n] for x in out)
+    q = np.asarray(q, jnp.zeros(()).dtype)  # the default float dtype, as the solvers' answers
+    points = np.asarray(pm.positions(q), float)  # (N, M, 3) wrist frame
+    R, t = np.asarray(wrist, float)[:, :3, :3], np.asarray(wrist, float)[:, :3, 3]
+    sw = np.asarray(sw, float)[:, :, None]
+    v = points @ np.swapaxes(R, 1, 2)  # R k: the points about the wrist origin
+    r = (sw * (v + t[:, None] - np.where(np.isfinite(y), y, 0.0))).reshape(n, -1)
+    J_rot = -(sw[..., None] * _skew(v)).reshape(n, -1, 3)  # d((I + [w]x) R k)/dw
+    J_t = (sw[..., None] * np.eye(3)).reshape(n, -1, 3)
+    at_limit = (q <= np.asarray(limits.lower) + 1e-9) | (q >= np.asarray(limits.upper) - 1e-9)
+    free = ~at_limit if fix_limits else np.ones(q.shape, bool)
+    Jq = sw[..., None] * (R[:, None] @ np.asarray(pm.jacobian(q), float))  # (N, M, 3, 24) in the data's frame
+    Jx = np.concatenate([J_rot, J_t, Jq.reshape(n, -1, 24) * free[:, None]], -1)
     if not fit_theta:
         return r, Jx, free, np.zeros(r.shape + (0,))
-    Jk = pm.theta_jacobian(pm.consts, pm.statics, np.asarray(q, float), np.asarray(points, float))
-    R = np.asarray(wrist, float)[:, :3, :3]
-    Jth = np.asarray(sw, float)[:, :, None, None] * (R[:, None] @ Jk)  # rotated into the data's frame
-    return r, Jx, free, Jth.reshape(n, -1, Jk.shape[-1])
+    Jth = sw[..., None] * (R[:, None] @ pm.theta_jacobian(q, points))
+    return r, Jx, free, Jth.reshape(n, -1, Jth.shape[-1])
 
 
 PRIOR_WEIGHT = 1e-5  # the per-frame solvers' default prior weight (m/rad): part of each frame's curvature
@@ -413,11 +383,12 @@ def _keypoint_point_model(g: HandGeometry, fit_bases=(), theta=None) -> PointMod
     if theta is None:
         lengths = np.concatenate([leaves[0], leaves[1].ravel()])
         theta = np.concatenate([lengths[_LENGTH_SLOTS] * 1000.0, np.zeros(3 * len(fit_bases))])
+        at = g
     else:
         at = _geometry(np.asarray(theta, float), leaves, g.side, fit_bases)
-        leaves = (at.thumb_lengths, at.finger_lengths, at.bases)
-    return PointModel(keypoint_model, (g.side,), leaves, np.asarray(theta, float),
-                      functools.partial(keypoint_theta_jacobian, fit_bases=tuple(fit_bases)))
+    fit_bases = tuple(fit_bases)
+    return PointModel(lambda q: keypoints(at, q), lambda q: marker_jacobian(at, q, _KEYPOINT_MARKERS),
+                      np.asarray(theta, float), lambda q, points: keypoint_theta_jacobian(points, fit_bases))
 
 
 def _angle_stderr(pm: PointModel, sol, y, weights, limits, noise_mm):

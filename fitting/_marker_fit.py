@@ -38,10 +38,10 @@ from jaxhand import (
     MarkerSet,
     Side,
     joint_limits,
+    marker_jacobian,
     marker_positions,
     resting_prior,
     solve_markers,
-    value_checks,
 )
 
 from ._keypoint_fit import (
@@ -149,23 +149,13 @@ class MarkerFit:
         return "\n".join(lines + self.notes)
 
 
-def marker_model(consts, statics, q):
-    """The markers ``(M, 3)`` in the wrist frame: ``consts`` the hand's three leaves and the
-    offsets ``(M, 3)`` (metres); ``statics = (side, names, segments)``."""
-    side, names, segments = statics
-    g = HandGeometry.from_arrays(*consts[:3], side)
-    with value_checks(False):  # traced inside the fit's solvers: no run-time checks in their programs
-        return marker_positions(g, q, MarkerSet(names, segments, consts[3]))
-
-
-def marker_theta_jacobian(consts, statics, q, points):
-    """``marker_model``'s derivatives in the offsets ``(N, M, 3, 3M)`` (m per mm): a marker
-    is its segment's frame applied to its offset, so its derivative is the segment's
-    rotation in the wrist frame (mirrored on the palm of a left hand), read off as the
-    markers at unit offsets less the markers at zero offsets."""
-    side, names, segments = statics
-    g, m = HandGeometry.from_arrays(*consts[:3], side), len(names)
-    at = [np.asarray(marker_positions(g, q, MarkerSet(names, segments, np.broadcast_to(e, (m, 3)))), float)
+def marker_theta_jacobian(g: HandGeometry, ms: MarkerSet, q):
+    """The markers' derivatives in their offsets ``(N, M, 3, 3M)`` (m per mm): a marker is
+    its segment's frame applied to its offset, so its derivative is the segment's rotation
+    in the wrist frame (mirrored on the palm of a left hand), read off as the markers at
+    unit offsets less the markers at zero offsets."""
+    m = len(ms)
+    at = [np.asarray(marker_positions(g, q, ms.with_offsets(np.broadcast_to(e, (m, 3)))), float)
           for e in np.eye(4)[:, :3]]  # unit offsets along x, y, z, then zero: the marker set's own layout (one
     # compiled program; the four as one layout of 4M markers would exceed the native kernel's sizes)
     rotations = np.stack([p - at[3] for p in at[:3]], -1)  # (N, M, 3, 3): d marker / d its offset (m per m)
@@ -173,10 +163,11 @@ def marker_theta_jacobian(consts, statics, q, points):
 
 
 def _point_model(g: HandGeometry, ms: MarkerSet, theta_mm) -> PointModel:
+    """The markers of ``ms`` on ``g`` as a ``PointModel`` of their offsets, at ``theta_mm``."""
     theta_mm = np.asarray(theta_mm, float).ravel()
-    consts = (np.asarray(g.thumb_lengths), np.asarray(g.finger_lengths), np.asarray(g.bases),
-              theta_mm.reshape(-1, 3) / 1000.0)
-    return PointModel(marker_model, (g.side, ms.names, ms.segments), consts, theta_mm, marker_theta_jacobian)
+    placed = ms.with_offsets(theta_mm.reshape(-1, 3) / 1000.0)
+    return PointModel(lambda q: marker_positions(g, q, placed), lambda q: marker_jacobian(g, q, placed), theta_mm,
+                      lambda q, _points: marker_theta_jacobian(g, ms, q))
 
 
 def _initial_palm(y, ms: MarkerSet, g: HandGeometry, notes):

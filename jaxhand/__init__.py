@@ -94,7 +94,7 @@ __all__ += ["LeastSquaresSolution", "least_squares"]
 
 from ._bucket import bucket_size  # noqa: E402
 from ._ik_points import KeypointSolution, solve_keypoints, solve_markers  # noqa: E402
-from ._markers import SEGMENTS, MarkerSet, marker_positions  # noqa: E402
+from ._markers import SEGMENTS, MarkerSet, marker_jacobian, marker_positions  # noqa: E402
 from ._keypoints import (  # noqa: E402
     BONES,
     KEYPOINT_NAMES,
@@ -105,7 +105,7 @@ from ._keypoints import (  # noqa: E402
     keypoints,
 )
 
-__all__ += ["MarkerSet", "SEGMENTS", "marker_positions", "solve_markers"]
+__all__ += ["MarkerSet", "SEGMENTS", "marker_jacobian", "marker_positions", "solve_markers"]
 __all__ += ["BONES", "bucket_size", "KEYPOINT_NAMES", "KEYPOINT_ORDERS", "KeypointSolution", "bone_lengths", "convert_keypoints",
             "estimate_hand_length", "keypoints", "solve_keypoints"]
 

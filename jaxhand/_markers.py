@@ -333,6 +333,89 @@ def _marker_positions_from_angles(thumb_lengths, finger_lengths, bases, offsets,
 _marker_positions_core = jit(_marker_positions_from_angles, static_argnames=("side", "segments"))
 
 
+def _finger_marker_jacobian(f, lengths, base, qf, side, frames, offsets):
+    """One finger's markers' Jacobian ``(..., n, 3, n_f)`` in its own joints: ``qf (...,
+    n_f)``, ``frames`` the local DH frame of each marker (static), ``offsets (n, 3)``. The
+    solvers' analytic columns (``_joint_velocities``: joint ``j`` turns about the z axis of
+    DH frame ``j - 1`` through its origin, so ``z x (P - o)``, then the mirror and the
+    base's rotation), as arrays over the markers and joints at once."""
+    nj = qf.shape[-1]
+    zero = jnp.zeros(qf.shape[:-1], qf.dtype)
+
+    def stacked(v3):  # a 3-list of arrays or scalars -> (..., 3)
+        return jnp.stack(jnp.broadcast_arrays(*v3, zero), -1)[..., :3]
+
+    _points, local, chain = _finger_point_columns(f, lengths, base_entries(base), [qf[..., k] for k in range(nj)],
+                                                  side, frames, [[offsets[i, a] for a in range(3)]
+                                                                 for i in range(len(frames))])
+    points = jnp.stack([stacked(p) for p in local], -2)[..., :, None, :]  # (..., n, 1, 3) chain coordinates
+    axes = [_joint_axis(chain, j, zero) for j in range(nj)]
+    z = jnp.stack([stacked(a) for a, _o in axes], -2)[..., None, :, :]  # (..., 1, nj, 3)
+    o = jnp.stack([stacked(o) for _a, o in axes], -2)[..., None, :, :]
+    lead = (1,) * (qf.ndim - 1)  # explicit broadcasts (rank promotion may be an error)
+    proximal = np.array([[k <= j for k in range(nj)] for j in frames]).reshape(lead + (len(frames), nj, 1))
+    mirror = _mirror_vector(side, qf.dtype).reshape(lead + (1, 1, 3))
+    v = (jnp.cross(z, points - o) * proximal * mirror) @ base[:3, :3].T.reshape(lead + (1, 3, 3))
+    return jnp.swapaxes(v, -1, -2)  # B S v, (..., n, 3, nj)
+
+
+def _marker_jacobian_from_angles(thumb_lengths, finger_lengths, bases, offsets, q, side, segments):
+    """``(..., 24) -> (..., M, 3, 24)``: each marker's velocity per unit rate of each joint
+    proximal to its segment, zero elsewhere (a palm marker's: everywhere). The fingers
+    share one slot structure (``_marker_layout``), so one traced program is mapped over
+    them, as ``_layout_points`` does for the points."""
+    dtype = q.dtype
+    batch = q.shape[:-1]
+    thumb_lengths, finger_lengths, bases = (x.astype(dtype) for x in (thumb_lengths, finger_lengths, bases))
+    layout, _palm, (thumb_offsets, finger_offsets) = _marker_layout(segments, offsets)
+    rows, order = [], []
+    if layout.frames[0]:
+        thumb = FINGER_SLICES["thumb"]
+        J = _finger_marker_jacobian(0, thumb_lengths, bases[0], q[..., thumb], side, layout.frames[0],
+                                    thumb_offsets.astype(dtype))
+        rows.append(jnp.pad(J, [(0, 0)] * (J.ndim - 1) + [(thumb.start, N_JOINTS - thumb.stop)]))
+        order += list(layout.thumb)
+    if layout.frames[1]:
+        qf = jnp.stack([q[..., FINGER_SLICES[f]] for f in FINGERS[1:]])  # (4, ..., 5)
+        J = jax.vmap(lambda L, B, x, o: _finger_marker_jacobian(1, L, B, x, side, layout.frames[1], o))(
+            finger_lengths, bases[1:], qf, finger_offsets.astype(dtype))  # (4, ..., slots, 3, 5)
+        for k, finger in enumerate(FINGERS[1:]):
+            sl, used = FINGER_SLICES[finger], [slot for slot, i in enumerate(layout.fingers[k]) if i >= 0]
+            rows.append(jnp.pad(J[k][..., np.asarray(used, int), :, :],
+                                [(0, 0)] * (J.ndim - 2) + [(sl.start, N_JOINTS - sl.stop)]))
+            order += [layout.fingers[k][slot] for slot in used]
+    rows.append(jnp.zeros(batch + (len(layout.shared), 3, N_JOINTS), dtype))  # the palm's markers
+    order += list(layout.shared)
+    return jnp.concatenate(rows, -3)[..., np.argsort(np.asarray(order, int)), :, :]  # in the markers' order
+
+
+_marker_jacobian_core = jit(_marker_jacobian_from_angles, static_argnames=("side", "segments"))
+
+
+def marker_jacobian(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"],
+                    markers: MarkerSet) -> Float[Array, "*batch markers 3 24"]:
+    """Jacobian of ``marker_positions`` with respect to ``q``.
+
+    Args:
+        geometry: a ``HandGeometry``.
+        q: ``(*, 24)`` joint angles, radians.
+        markers: a ``MarkerSet`` (keypoints are markers with zero offsets at link ends).
+
+    Returns:
+        ``(*, M, 3, 24)`` metres per radian in the wrist frame, in the dtype of ``q``;
+        a marker's row is non-zero only in the columns of the joints proximal to its
+        segment (a palm marker's is zero). The analytic columns every jaxhand solver uses
+        (tests: against ``jax.jacfwd`` of ``marker_positions``).
+    """
+    check_geometry(geometry)
+    q = check_angles(q, host=True)  # NumPy stays NumPy up to the compiled call
+    if not isinstance(markers, MarkerSet):
+        raise TypeError(f"markers must be a MarkerSet, got {type(markers).__name__}")
+    leaves = (geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, markers.offsets)
+    return call_bucketed(lambda flat: _marker_jacobian_core(*leaves, flat, geometry.side, markers.segments), (q,),
+                         ((N_JOINTS,),), any_traced(q, *leaves))
+
+
 def marker_positions(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"],
                      markers: MarkerSet) -> Float[Array, "*batch markers 3"]:
     """Where each marker of ``markers`` is, in the wrist frame.

@@ -75,6 +75,7 @@ def test_a_stream_of_200_batch_sizes_compiles_one_program_per_bucket():
         "fingertip_positions": (lambda q: jaxhand.fingertip_positions(g, q), 1, (5, 3)),
         "keypoints": (lambda q: jaxhand.keypoints(g, q), 1, (21, 3)),
         "marker_positions": (lambda q: jaxhand.marker_positions(g, q, markers), 1, (2, 3)),
+        "marker_jacobian": (lambda q: jaxhand.marker_jacobian(g32, q.astype(np.float32), markers), 1, (2, 3, 24)),
         "reconstruct": (lambda q: jaxhand.reconstruct(g, desc, q).q, 2, (24,)),
         # float32 (the native kernel: each of float64's chains takes a second to compile)
         "expand": (lambda q: desc.expand(q[:, :9]), 1, (24,)),

@@ -317,9 +317,10 @@ def test_rescaling_states_the_hand_length():
 def test_the_calibrations_length_and_base_jacobians_are_their_derivatives(side, fit_bases):
     """The calibration's derivatives of the keypoints in the 15 phalanx lengths and the
     bases' offsets (mm), read off the model's keypoints (a length moves the points distal
-    to it along its bone), against ``jax.jacfwd`` through the kinematics, at postures up to
-    the limits and a geometry away from the average."""
-    from fitting._keypoint_fit import _geometry, _keypoint_point_model, keypoint_theta_jacobian
+    to it along its bone), and in the angles (``marker_jacobian`` of the keypoints as
+    markers), against ``jax.jacfwd`` through the kinematics, at postures up to the limits
+    and a geometry away from the average."""
+    from fitting._keypoint_fit import _geometry, _keypoint_point_model
 
     rng = np.random.default_rng(7)
     lim = jaxhand.joint_limits("active")
@@ -331,12 +332,16 @@ def test_the_calibrations_length_and_base_jacobians_are_their_derivatives(side, 
     theta[15:] = rng.normal(0.0, 3.0, 3 * len(fit_bases))
     pm = _keypoint_point_model(g, fit_bases, theta)
     leaves = (np.asarray(g.thumb_lengths), np.asarray(g.finger_lengths), np.asarray(g.bases))
-    points = np.asarray(jaxhand.keypoints(jaxhand.HandGeometry.from_arrays(*pm.consts, side), q))
-    J = keypoint_theta_jacobian(pm.consts, pm.statics, q, points, fit_bases=fit_bases)
+    J = pm.theta_jacobian(q, np.asarray(pm.positions(q)))
     oracle = jax.jacfwd(lambda th: jaxhand.keypoints(_geometry(th, leaves, side, fit_bases), jnp.asarray(q)))(
         jnp.asarray(theta))
     np.testing.assert_allclose(J, np.asarray(oracle), rtol=0, atol=1e-12)
     assert np.abs(J).max() > 1e-4  # m per mm: not vacuous
+    # and the angles' Jacobian, the keypoints as markers at their links' ends
+    Jq = np.asarray(pm.jacobian(q))
+    oracle_q = jax.vmap(jax.jacfwd(lambda x: jaxhand.keypoints(_geometry(theta, leaves, side, fit_bases), x)))(
+        jnp.asarray(q))
+    np.testing.assert_allclose(Jq, np.asarray(oracle_q), rtol=0, atol=1e-12)
 
 
 @pytest.mark.slow

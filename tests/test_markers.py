@@ -101,13 +101,50 @@ def _glove_session(n=600, seed=1):
     return g, truth, q, y
 
 
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_marker_jacobian_is_the_derivative_of_marker_positions(side, dtype):
+    """``marker_jacobian``'s analytic columns against ``jax.jacfwd`` of ``marker_positions``
+    and against central differences of the plain DH product (``oracle``): markers on every
+    segment (two on some, so the fingers' slots differ), both sides, unbatched and with two
+    batch axes; float32 within its rounding."""
+    rng = np.random.default_rng(12)
+    g = jaxhand.HandGeometry.from_hand_size(0.185, 0.083, side=side)
+    segs = list(jaxhand.SEGMENTS) + ["index_L6", "ring_L7", "thumb_L2", "palm"]
+    ms = jaxhand.MarkerSet([f"m{i}" for i in range(len(segs))], segs, rng.normal(0, 0.01, (len(segs), 3)))
+    lim = jaxhand.joint_limits("active")
+    q = rng.uniform(lim.lower, lim.upper, (2, 3, 24))
+    J = np.asarray(jaxhand.marker_jacobian(g.astype(dtype), q.astype(dtype), ms))
+    assert J.shape == (2, 3, len(segs), 3, 24) and J.dtype == dtype
+    assert np.array_equal(np.asarray(jaxhand.marker_jacobian(g, q[0, 0], ms)).shape, (len(segs), 3, 24))
+    flat = jnp.asarray(q.reshape(-1, 24))
+    want = np.asarray(jax.vmap(jax.jacfwd(lambda x: jaxhand.marker_positions(g, x, ms)))(flat)).reshape(J.shape)
+    tol = 1e-12 if dtype == np.float64 else 2e-6
+    np.testing.assert_allclose(J, want, rtol=0, atol=tol)
+    # an independent oracle: central differences of the plain DH product's markers
+    F = lambda x: oracle.joint_frames(np.asarray(g.thumb_lengths), np.asarray(g.finger_lengths),  # noqa: E731
+                                      np.asarray(g.bases), x, side)
+    S = np.diag([1.0, 1.0, -1.0]) if side == "left" else np.eye(3)
+
+    def dh_markers(x):
+        frames = F(x)
+        return np.stack([np.broadcast_to(S @ o, (len(x), 3)) if s == "palm" else
+                         np.einsum("nij,j->ni", frames[:, FRAME[s], :3, :3], S @ o) + frames[:, FRAME[s], :3, 3]
+                         for s, o in zip(segs, np.asarray(ms.offsets))], 1)
+
+    h, x0 = 1e-6, q.reshape(-1, 24)
+    fd = np.stack([(dh_markers(x0 + h * e) - dh_markers(x0 - h * e)) / (2 * h) for e in np.eye(24)], -1)
+    np.testing.assert_allclose(J.reshape(fd.shape), fd, rtol=0, atol=1e-8 if dtype == np.float64 else 2e-6)
+    assert np.abs(J[..., :3, :, :]).max() > 0.01 and not np.any(J[..., [0, len(segs) - 1], :, :])  # palm rows zero
+
+
 @pytest.mark.parametrize("side", ["right", "left"])
 def test_the_offset_fits_jacobian_is_its_derivative(side):
     """The offset fit's derivatives of every marker in every offset (mm), read off the
     markers at unit offsets (a marker is its segment's frame applied to its offset), against
     ``jax.jacfwd`` through ``marker_positions``: markers on every segment, the palm's
     mirrored on a left hand."""
-    from fitting._marker_fit import _point_model, marker_theta_jacobian
+    from fitting._marker_fit import _point_model
 
     rng = np.random.default_rng(11)
     lim = jaxhand.joint_limits("active")
@@ -115,8 +152,7 @@ def test_the_offset_fits_jacobian_is_its_derivative(side):
     g = jaxhand.HandGeometry.from_hand_size(0.18, 0.08, side=side)
     ms = _every_segment(rng)
     pm = _point_model(g, ms, np.asarray(ms.offsets) * 1000.0)
-    points = np.asarray(jaxhand.marker_positions(g, q, ms))
-    J = marker_theta_jacobian(pm.consts, pm.statics, q, points)
+    J = pm.theta_jacobian(q, np.asarray(pm.positions(q)))
     oracle = jax.jacfwd(lambda th: jaxhand.marker_positions(g, jnp.asarray(q), ms.with_offsets(th.reshape(-1, 3) / 1000.0)))(
         jnp.asarray(pm.theta))
     np.testing.assert_allclose(J, np.asarray(oracle), rtol=0, atol=1e-12)

@@ -290,6 +290,7 @@ JIT_CHECKS = [
     (lambda q: jaxhand.keypoints(G, q), _nan_at(2, 23), "q contains NaN or inf"),
     (lambda q: jaxhand.skeleton_points(G, q), _degrees_at(1, 7), "look like degrees"),
     (lambda q: jaxhand.marker_positions(G, q, MARKERS), _nan_at(0, 6), "q contains NaN or inf"),
+    (lambda q: jaxhand.marker_jacobian(G, q, MARKERS), _degrees_at(2, 6), "look like degrees"),
     (lambda q: jaxhand.reconstruct(G, "circular-9", q).q, _degrees_at(1, 1), "look like degrees"),
     (lambda q: jaxhand.reconstruct(G, "circular-9", q).q, np.where(_nan_at(0, 0) != 0, np.inf, 0.0), "contains inf"),
 ]
