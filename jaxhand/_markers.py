@@ -392,6 +392,19 @@ def _marker_jacobian_from_angles(thumb_lengths, finger_lengths, bases, offsets, 
 _marker_jacobian_core = jit(_marker_jacobian_from_angles, static_argnames=("side", "segments"))
 
 
+def _per_posture_of_markers(core, geometry, q, markers):
+    """``core(thumb_lengths, finger_lengths, bases, offsets, q, side, segments)`` of the
+    checked inputs, the batch padded to a bucket eagerly (``_fk._per_posture`` with the
+    markers)."""
+    check_geometry(geometry)
+    q = check_angles(q, host=True)  # NumPy stays NumPy up to the compiled call
+    if not isinstance(markers, MarkerSet):
+        raise TypeError(f"markers must be a MarkerSet, got {type(markers).__name__}")
+    leaves = (geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, markers.offsets)
+    return call_bucketed(lambda flat: core(*leaves, flat, geometry.side, markers.segments), (q,), ((N_JOINTS,),),
+                         any_traced(q, *leaves))
+
+
 def marker_jacobian(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"],
                     markers: MarkerSet) -> Float[Array, "*batch markers 3 24"]:
     """Jacobian of ``marker_positions`` with respect to ``q``.
@@ -407,13 +420,7 @@ def marker_jacobian(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"],
         segment (a palm marker's is zero). The analytic columns every jaxhand solver uses
         (tests: against ``jax.jacfwd`` of ``marker_positions``).
     """
-    check_geometry(geometry)
-    q = check_angles(q, host=True)  # NumPy stays NumPy up to the compiled call
-    if not isinstance(markers, MarkerSet):
-        raise TypeError(f"markers must be a MarkerSet, got {type(markers).__name__}")
-    leaves = (geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, markers.offsets)
-    return call_bucketed(lambda flat: _marker_jacobian_core(*leaves, flat, geometry.side, markers.segments), (q,),
-                         ((N_JOINTS,),), any_traced(q, *leaves))
+    return _per_posture_of_markers(_marker_jacobian_core, geometry, q, markers)
 
 
 def marker_positions(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"],
@@ -428,10 +435,4 @@ def marker_positions(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"],
     Returns:
         ``(*, M, 3)`` metres, in the dtype of ``q``, in ``markers.names`` order.
     """
-    check_geometry(geometry)
-    q = check_angles(q, host=True)  # NumPy stays NumPy up to the compiled call
-    if not isinstance(markers, MarkerSet):
-        raise TypeError(f"markers must be a MarkerSet, got {type(markers).__name__}")
-    leaves = (geometry.thumb_lengths, geometry.finger_lengths, geometry.bases, markers.offsets)
-    return call_bucketed(lambda flat: _marker_positions_core(*leaves, flat, geometry.side, markers.segments), (q,),
-                         ((N_JOINTS,),), any_traced(q, *leaves))
+    return _per_posture_of_markers(_marker_positions_core, geometry, q, markers)
