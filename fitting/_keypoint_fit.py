@@ -236,7 +236,9 @@ def _frame_jacobians(pm: PointModel, q, wrist, y, sw, limits, fit_theta: bool, f
     r = (sw * (v + t[:, None] - np.where(np.isfinite(y), y, 0.0))).reshape(n, -1)
     J_rot = -(sw[..., None] * _skew(v)).reshape(n, -1, 3)  # d((I + [w]x) R k)/dw
     J_t = (sw[..., None] * np.eye(3)).reshape(n, -1, 3)
-    at_limit = (q <= np.asarray(limits.lower) + 1e-9) | (q >= np.asarray(limits.upper) - 1e-9)
+    # in q's dtype: a float32 answer clipped to its limit is the float32 limit, 6e-8 rad from
+    # float64's (held joints taken as free leave the Schur complement's gradient wrong)
+    at_limit = (q <= np.asarray(limits.lower, q.dtype) + 1e-9) | (q >= np.asarray(limits.upper, q.dtype) - 1e-9)
     free = ~at_limit if fix_limits else np.ones(q.shape, bool)
     Jq = sw[..., None] * (R[:, None] @ np.asarray(pm.jacobian(q), float))  # (N, M, 3, 24) in the data's frame
     Jx = np.concatenate([J_rot, J_t, Jq.reshape(n, -1, 24) * free[:, None]], -1)
@@ -244,6 +246,15 @@ def _frame_jacobians(pm: PointModel, q, wrist, y, sw, limits, fit_theta: bool, f
         return r, Jx, free, np.zeros(r.shape + (0,))
     Jth = sw[..., None] * (R[:, None] @ pm.theta_jacobian(q, points))
     return r, Jx, free, Jth.reshape(n, -1, Jth.shape[-1])
+
+
+FRAME_CHUNK = 8192  # frames whose Jacobians are held at once (keypoints: about 0.5 GB of float64)
+
+
+def _frame_chunks(n):
+    """Slices of at most ``FRAME_CHUNK`` of ``n`` frames: the fits' per-frame algebra in
+    bounded memory (one chunk, one call, up to 8,192 frames)."""
+    return [slice(lo, lo + FRAME_CHUNK) for lo in range(0, max(n, 1), FRAME_CHUNK)]
 
 
 PRIOR_WEIGHT = 1e-5  # the per-frame solvers' default prior weight (m/rad): part of each frame's curvature
@@ -399,19 +410,22 @@ def _angle_stderr(pm: PointModel, sol, y, weights, limits, noise_mm):
     sw = np.sqrt(np.where(ok[:, None], weights, 0.0))
     # joints at a limit: their errors from the same curvature as if free (a held joint would
     # claim no uncertainty at all)
-    r, Jx, free, _ = _frame_jacobians(pm, q, W, y, sw, limits, False, fix_limits=False)
-    H = _frame_information(Jx, free)
-    ridge = 1e-12 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(30)[None]
-    cov = np.linalg.inv(H + ridge)
+    rss, var = [], []
+    for part in _frame_chunks(len(q)):
+        r, Jx, free, _ = _frame_jacobians(pm, q[part], W[part], y[part], sw[part], limits, False, fix_limits=False)
+        H = _frame_information(Jx, free)
+        ridge = 1e-12 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(30)[None]
+        var.append(np.diagonal(np.linalg.inv(H + ridge), axis1=1, axis2=2)[:, 6:])
+        rss.append(np.sum(r ** 2, -1))
+    rss, var = np.concatenate(rss), np.concatenate(var)
     if noise_mm is None:
         present = (weights > 0) & ok[:, None]
         dof = 3 * present.sum(-1) - 30
         use = dof > 0
-        rss = np.sum(np.asarray(r, float) ** 2, -1)
         sigma2 = float(np.sum(rss[use]) / max(np.sum(dof[use]), 1)) if use.any() else float("nan")
         noise_mm = float(np.sqrt(sigma2) * 1000.0)
     sigma = noise_mm / 1000.0
-    se = sigma * np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2)[:, 6:], 0.0))
+    se = sigma * np.sqrt(np.maximum(var, 0.0))
     se[~ok] = np.nan
     return se, float(noise_mm)
 
@@ -424,17 +438,20 @@ def _reduced_system(pm: PointModel, sol, y, weights, limits):
     q = np.where(ok[:, None], np.asarray(sol.q), 0.0)
     Wr = np.where(ok[:, None, None], np.asarray(sol.wrist), np.eye(4))
     weights = np.where(ok[:, None], weights, 0.0)
-    r, Jx, free, Jt = _frame_jacobians(pm, q, Wr, y, np.sqrt(weights), limits, True)
-    H = _frame_information(Jx, free)
-    r, Jx, Jt = (np.asarray(x, float) for x in (r, Jx, Jt))
-    n_theta = Jt.shape[-1]
-    JxT = np.swapaxes(Jx, 1, 2)
-    A = JxT @ Jt  # (N, 30, P): each frame's unknowns against the shared parameters
-    X = np.linalg.solve(H, np.concatenate([A, JxT @ r[..., None]], -1))  # H_n^-1 [A_n, J_x^T r_n]
-    # the sums over frames (and rows) as single products: S = sum J_t^T J_t - A^T H^-1 A
-    Jt_rows, A_rows = Jt.reshape(-1, n_theta), A.reshape(-1, n_theta)
-    S = Jt_rows.T @ Jt_rows - A_rows.T @ X[..., :n_theta].reshape(-1, n_theta)
-    g = Jt_rows.T @ r.reshape(-1) - A_rows.T @ X[..., n_theta].reshape(-1)
+    S, g, rs = 0.0, 0.0, []
+    for part in _frame_chunks(len(q)):
+        r, Jx, free, Jt = _frame_jacobians(pm, q[part], Wr[part], y[part], np.sqrt(weights[part]), limits, True)
+        H = _frame_information(Jx, free)
+        n_theta = Jt.shape[-1]
+        JxT = np.swapaxes(Jx, 1, 2)
+        A = JxT @ Jt  # (N, 30, P): each frame's unknowns against the shared parameters
+        X = np.linalg.solve(H, np.concatenate([A, JxT @ r[..., None]], -1))  # H_n^-1 [A_n, J_x^T r_n]
+        # the sums over frames (and rows) as single products: S = sum J_t^T J_t - A^T H^-1 A
+        Jt_rows, A_rows = Jt.reshape(-1, n_theta), A.reshape(-1, n_theta)
+        S = S + Jt_rows.T @ Jt_rows - A_rows.T @ X[..., :n_theta].reshape(-1, n_theta)
+        g = g + Jt_rows.T @ r.reshape(-1) - A_rows.T @ X[..., n_theta].reshape(-1)
+        rs.append(r)
+    r = np.concatenate(rs)
     return S, g, r, ok, weights
 
 

@@ -8,6 +8,10 @@ the fits, whose errors and intervals are checked against the known truth.
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+import textwrap
 
 import hypothesis.extra.numpy as hnp
 import jax
@@ -342,6 +346,54 @@ def test_the_calibrations_length_and_base_jacobians_are_their_derivatives(side, 
     oracle_q = jax.vmap(jax.jacfwd(lambda x: jaxhand.keypoints(_geometry(theta, leaves, side, fit_bases), x)))(
         jnp.asarray(q))
     np.testing.assert_allclose(Jq, np.asarray(oracle_q), rtol=0, atol=1e-12)
+
+
+def test_the_fits_per_frame_algebra_in_chunks_gives_the_same_answers(monkeypatch):
+    """``fit_keypoints`` holds at most ``FRAME_CHUNK`` frames' Jacobians at once: in chunks
+    of 16 (three of them, the last short) its calibration, angles and errors are the one
+    chunk's to rounding."""
+    from fitting import _keypoint_fit
+
+    _truth, _q, y, _R, _t = _synthetic(40, seed=5, noise_m=0.001)
+    whole = fitting.fit_keypoints(y, calibrate=True)
+    monkeypatch.setattr(_keypoint_fit, "FRAME_CHUNK", 16)
+    chunked = fitting.fit_keypoints(y, calibrate=True)
+    cal = [np.array([f.calibration[k][n] for n in f.calibration["names"]]) for f in (whole, chunked)
+           for k in ("values_mm", "stderr_mm")]
+    np.testing.assert_allclose(cal[2], cal[0], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(cal[3], cal[1], rtol=1e-9)
+    np.testing.assert_allclose(chunked.q, whole.q, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(chunked.q_stderr, whole.q_stderr, rtol=1e-8)
+    assert chunked.calibration["steps"] == whole.calibration["steps"]
+
+
+@pytest.mark.slow
+def test_a_float32_calibration_lands_where_float64s_does(tmp_path):
+    """Without ``jax_enable_x64`` (the CLI, a user's script) the fit runs in float32: in a
+    fresh process its calibrated lengths and bases are within a tenth of a standard error
+    of float64's. (A float32 answer clipped to its limit is the float32 limit, 6e-8 rad
+    from float64's: taken for a free joint, it left the Schur complement's gradient wrong
+    and the calibration 9 standard errors away, stopped after 2 steps.)"""
+    _truth, _q, y, _R, _t = _synthetic(1000, seed=8, noise_m=0.001, length=0.171)
+    np.save(tmp_path / "y.npy", y)
+    script = textwrap.dedent(f"""
+        import json, warnings, numpy as np, fitting
+        warnings.simplefilter("ignore")
+        fit = fitting.fit_keypoints(np.load({str(tmp_path / "y.npy")!r}), calibrate=True)
+        c = fit.calibration
+        print(json.dumps({{"dtype": str(fit.q.dtype), "values": [c["values_mm"][n] for n in c["names"]],
+                          "q": np.nanmedian(fit.q, 0).tolist()}}))
+    """)
+    env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
+    out = json.loads(subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True,
+                                    env=env).stdout.strip().splitlines()[-1])
+    fit = fitting.fit_keypoints(y, calibrate=True)
+    names = fit.calibration["names"]
+    v64 = np.array([fit.calibration["values_mm"][n] for n in names])
+    se = np.array([fit.calibration["stderr_mm"][n] for n in names])
+    z = np.abs(np.array(out["values"]) - v64) / se
+    assert out["dtype"] == "float32" and np.max(z) < 0.1, dict(zip(names, z.round(3)))
+    np.testing.assert_allclose(out["q"], np.nanmedian(fit.q, 0), atol=2e-3)
 
 
 @pytest.mark.slow
