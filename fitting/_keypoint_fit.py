@@ -228,7 +228,7 @@ def _frame_jacobians(pm: PointModel, q, wrist, y, sw, limits, fit_theta: bool, f
     held free ``(24,)`` and, if ``fit_theta``, ``J_theta (3M, P)`` (else ``(3M, 0)``);
     NumPy float64. ``sw``: each point's weight's square root."""
     n = len(q)
-    q = np.asarray(q, jnp.zeros(()).dtype)  # the default float dtype, as the solvers' answers
+    q = np.asarray(q, jax.dtypes.canonicalize_dtype(np.float64))  # the default float dtype, as the solvers' answers
     points = np.asarray(pm.positions(q), float)  # (N, M, 3) wrist frame
     R, t = np.asarray(wrist, float)[:, :3, :3], np.asarray(wrist, float)[:, :3, 3]
     sw = np.asarray(sw, float)[:, :, None]
