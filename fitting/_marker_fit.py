@@ -149,16 +149,16 @@ class MarkerFit:
         return "\n".join(lines + self.notes)
 
 
-def marker_theta_jacobian(g: HandGeometry, ms: MarkerSet, q):
+def marker_theta_jacobian(g: HandGeometry, ms: MarkerSet, q, points):
     """The markers' derivatives in their offsets ``(N, M, 3, 3M)`` (m per mm): a marker is
     its segment's frame applied to its offset, so its derivative is the segment's rotation
-    in the wrist frame (mirrored on the palm of a left hand), read off as the markers at
-    unit offsets less the markers at zero offsets."""
+    in the wrist frame (mirrored on the palm of a left hand), read off as the markers with
+    each offset moved a unit along x, y, z less the markers ``points (N, M, 3)`` of ``ms``."""
     m = len(ms)
-    at = [np.asarray(marker_positions(g, q, ms.with_offsets(np.broadcast_to(e, (m, 3)))), float)
-          for e in np.eye(4)[:, :3]]  # unit offsets along x, y, z, then zero: the marker set's own layout (one
-    # compiled program; the four as one layout of 4M markers would exceed the native kernel's sizes)
-    rotations = np.stack([p - at[3] for p in at[:3]], -1)  # (N, M, 3, 3): d marker / d its offset (m per m)
+    # the marker set's own layout (one compiled program; the three as one layout of 3M
+    # markers would exceed the native kernel's sizes)
+    rotations = np.stack([np.asarray(marker_positions(g, q, ms.with_offsets(np.asarray(ms.offsets) + e)), float)
+                          - points for e in np.eye(3)], -1)  # (N, M, 3, 3): d marker / d its offset (m per m)
     return np.einsum("nmab,mk->nmakb", rotations, np.eye(m)).reshape(len(q), m, 3, 3 * m) / 1000.0
 
 
@@ -167,7 +167,7 @@ def _point_model(g: HandGeometry, ms: MarkerSet, theta_mm) -> PointModel:
     theta_mm = np.asarray(theta_mm, float).ravel()
     placed = ms.with_offsets(theta_mm.reshape(-1, 3) / 1000.0)
     return PointModel(lambda q: marker_positions(g, q, placed), lambda q: marker_jacobian(g, q, placed), theta_mm,
-                      lambda q, _points: marker_theta_jacobian(g, ms, q))
+                      lambda q, points: marker_theta_jacobian(g, placed, q, points))
 
 
 def _initial_palm(y, ms: MarkerSet, g: HandGeometry, notes):

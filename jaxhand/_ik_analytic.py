@@ -219,7 +219,8 @@ def _native_analytic():
     def call(thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):
         lead = tips.shape[:-3]
         out = (jax.ShapeDtypeStruct(lead + (24,), tips.dtype), jax.ShapeDtypeStruct(lead + (5,), jnp.bool_))
-        return jax.ffi.ffi_call(_native_kernel.target_for(_native_kernel.ANALYTIC_TARGET, tips.dtype), out)(thumb_lengths, finger_lengths, bases, side, tips, cmc_prior)
+        target = _native_kernel.target_for(_native_kernel.ANALYTIC_TARGET, tips.dtype)
+        return jax.ffi.ffi_call(target, out)(thumb_lengths, finger_lengths, bases, side, tips, cmc_prior)
 
     @call.def_vmap
     def _call_vmap(axis_size, in_batched, thumb_lengths, finger_lengths, bases, tips, cmc_prior, side):

@@ -637,7 +637,8 @@ def _native_markers(layout):
         y = jnp.concatenate([y, jnp.full((n, pad, 3), jnp.nan, dtype)], 1)
         w = jnp.concatenate([w, jnp.zeros((n, pad), dtype)], 1)
         out = _point_outputs(n, _native_kernel.MAX_MARKERS, dtype)
-        res = jax.ffi.ffi_call(_native_kernel.target_for(_native_kernel.MARKERS_TARGET, dtype), out)(*args[:4], y, w, *args[6:13], jnp.asarray(ints), floats)
+        target = _native_kernel.target_for(_native_kernel.MARKERS_TARGET, dtype)
+        res = jax.ffi.ffi_call(target, out)(*args[:4], y, w, *args[6:13], jnp.asarray(ints), floats)
         return res[:2] + (res[2][:, :m],) + res[3:]
 
     return _with_rules(kernel, fallback), fallback

@@ -252,7 +252,8 @@ def _native_lm():
         n, dtype = args[8].shape[0], args[8].dtype
         out = (jax.ShapeDtypeStruct((n, 24), dtype), jax.ShapeDtypeStruct((n,), jnp.int32),
                jax.ShapeDtypeStruct((n, 5), jnp.bool_), jax.ShapeDtypeStruct((n, 5, 3), dtype))
-        return jax.ffi.ffi_call(_native_kernel.target_for(_native_kernel.LM_TARGET, dtype), out)(*args[:-1], args[-1].astype(jnp.int32))
+        target = _native_kernel.target_for(_native_kernel.LM_TARGET, dtype)
+        return jax.ffi.ffi_call(target, out)(*args[:-1], args[-1].astype(jnp.int32))
 
     return _native_kernel.batched_kernel(call, _lm_steps, per_row=slice(4, 9))  # the per-hand inputs
 

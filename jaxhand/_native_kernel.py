@@ -87,6 +87,8 @@ def target_for(target: str, dtype) -> str:
     """The FFI target of float32 kernel ``target`` for arrays of ``dtype``: its float64
     build's twin for float64, else ``target`` itself."""
     return _F64_TARGETS[target] if dtype == np.float64 else target
+
+
 # the marker kernel's sizes (kMaxMarkers, kMaxFingerMarkers): a larger set runs the XLA path
 MAX_MARKERS = 32
 MAX_FINGER_MARKERS = 8

@@ -105,7 +105,8 @@ def _point_fits(q) -> dict:
             "fit_keypoints_calibration_mm": np.array([fk.calibration["values_mm"][k] for k in names]),
             "fit_keypoints_calibration_stderr_mm": np.array([fk.calibration["stderr_mm"][k] for k in names]),
             "fit_markers_q": fm.q, "fit_markers_q_stderr": fm.q_stderr,
-            "fit_markers_offsets": np.asarray(fm.markers.offsets), "fit_markers_offsets_stderr_mm": fm.offsets_stderr_mm}
+            "fit_markers_offsets": np.asarray(fm.markers.offsets),
+            "fit_markers_offsets_stderr_mm": fm.offsets_stderr_mm}
 
 
 def outputs() -> dict:

@@ -116,7 +116,7 @@ def test_marker_jacobian_is_the_derivative_of_marker_positions(side, dtype):
     q = rng.uniform(lim.lower, lim.upper, (2, 3, 24))
     J = np.asarray(jaxhand.marker_jacobian(g.astype(dtype), q.astype(dtype), ms))
     assert J.shape == (2, 3, len(segs), 3, 24) and J.dtype == dtype
-    assert np.array_equal(np.asarray(jaxhand.marker_jacobian(g, q[0, 0], ms)).shape, (len(segs), 3, 24))
+    assert jaxhand.marker_jacobian(g, q[0, 0], ms).shape == (len(segs), 3, 24)
     flat = jnp.asarray(q.reshape(-1, 24))
     want = np.asarray(jax.vmap(jax.jacfwd(lambda x: jaxhand.marker_positions(g, x, ms)))(flat)).reshape(J.shape)
     tol = 1e-12 if dtype == np.float64 else 2e-6
@@ -153,8 +153,10 @@ def test_the_offset_fits_jacobian_is_its_derivative(side):
     ms = _every_segment(rng)
     pm = _point_model(g, ms, np.asarray(ms.offsets) * 1000.0)
     J = pm.theta_jacobian(q, np.asarray(pm.positions(q)))
-    oracle = jax.jacfwd(lambda th: jaxhand.marker_positions(g, jnp.asarray(q), ms.with_offsets(th.reshape(-1, 3) / 1000.0)))(
-        jnp.asarray(pm.theta))
+    def at_offsets(th):
+        return jaxhand.marker_positions(g, jnp.asarray(q), ms.with_offsets(th.reshape(-1, 3) / 1000.0))
+
+    oracle = jax.jacfwd(at_offsets)(jnp.asarray(pm.theta))
     np.testing.assert_allclose(J, np.asarray(oracle), rtol=0, atol=1e-12)
     assert np.abs(J).max() > 1e-4
 
