@@ -159,7 +159,9 @@ def marker_theta_jacobian(g: HandGeometry, ms: MarkerSet, q, points):
     # markers would exceed the native kernel's sizes)
     rotations = np.stack([np.asarray(marker_positions(g, q, ms.with_offsets(np.asarray(ms.offsets) + e)), float)
                           - points for e in np.eye(3)], -1)  # (N, M, 3, 3): d marker / d its offset (m per m)
-    return np.einsum("nmab,mk->nmakb", rotations, np.eye(m)).reshape(len(q), m, 3, 3 * m) / 1000.0
+    J = np.zeros((len(q), m, 3, m, 3))
+    J[:, np.arange(m), :, np.arange(m), :] = np.moveaxis(rotations, 1, 0) / 1000.0  # marker i's block, columns 3i..
+    return J.reshape(len(q), m, 3, 3 * m)
 
 
 def _point_model(g: HandGeometry, ms: MarkerSet, theta_mm) -> PointModel:

@@ -283,35 +283,46 @@ def _native_layout_floats(shared_model, thumb_offsets, finger_offsets, palm_rows
 
 
 @functools.lru_cache(maxsize=64)
-def _native_points(layout, side, with_offsets: bool):
+def _native_points(layout, side, with_offsets: bool, jacobian: bool = False):
     """``_layout_points`` of one layout and side in float32 through the native kernel
     (``layout_points_block``: the marker solver's ``finger_markers`` on SIMD lanes), as
     ``f(thumb_lengths, finger_lengths, bases, q, shared_model, thumb_offsets,
     finger_offsets)`` (without offsets, the keypoints: zeros in their place), and that XLA
-    program (``fallback``). A ``vmap`` over ``q`` alone folds into the kernel's batch;
-    derivatives and other batching are the XLA program's."""
+    program (``fallback``); with ``jacobian``, the points' Jacobian in the angles instead
+    (``finger_markers``' velocities, the solvers' columns; ``_layout_jacobian``). A
+    ``vmap`` over ``q`` alone folds into the kernel's batch; derivatives and other
+    batching are the XLA program's."""
     ints, palm_rows, offset_rows = _native_marker_layout(layout)
     m = layout.n_points
 
     def fallback(thumb_lengths, finger_lengths, bases, q, shared_model, thumb_offsets, finger_offsets):
+        if jacobian:
+            return _layout_jacobian(thumb_lengths, finger_lengths, bases, q, side, layout,
+                                    (thumb_offsets, finger_offsets))
         offsets = (thumb_offsets, finger_offsets) if with_offsets else None
         return _layout_points(thumb_lengths, finger_lengths, bases, q, side, layout, shared_model, offsets)
+
+    target = _native_kernel.POINTS_JACOBIAN_TARGET if jacobian else _native_kernel.POINTS_TARGET
+    per_point = (3, N_JOINTS) if jacobian else (3,)
 
     def kernel(thumb_lengths, finger_lengths, bases, q, shared_model, thumb_offsets, finger_offsets):
         _native_kernel.available()  # loaded and registered before a program names it
         floats = _native_layout_floats(shared_model, thumb_offsets, finger_offsets, palm_rows, offset_rows)
-        out = jax.ShapeDtypeStruct(q.shape[:-1] + (m, 3), jnp.float32)
-        return jax.ffi.ffi_call(_native_kernel.POINTS_TARGET, out)(
-            thumb_lengths, finger_lengths, bases, q, jnp.asarray(ints), floats, left=np.int32(side == "left"))
+        out = jax.ShapeDtypeStruct(q.shape[:-1] + (m,) + per_point, jnp.float32)
+        return jax.ffi.ffi_call(target, out)(thumb_lengths, finger_lengths, bases, q, jnp.asarray(ints), floats,
+                                             left=np.int32(side == "left"))
 
     return _native_kernel.with_rules(kernel, fallback, per_row=slice(3, 4), any_lead=True), fallback
 
 
-def _points_of_layout(thumb_lengths, finger_lengths, bases, q, side, layout, shared_model, offsets):
-    """``_layout_points`` for the public functions (``keypoints``, ``marker_positions``):
-    float32 on CPU through the native kernel where the layout fits it (``_native_points``),
-    else the XLA program."""
+def _points_of_layout(thumb_lengths, finger_lengths, bases, q, side, layout, shared_model, offsets,
+                      jacobian: bool = False):
+    """``_layout_points`` for the public functions (``keypoints``, ``marker_positions``),
+    or with ``jacobian`` ``_layout_jacobian`` (``marker_jacobian``): float32 on CPU through
+    the native kernel where the layout fits it (``_native_points``), else the XLA program."""
     if q.dtype != jnp.float32 or not _native_kernel.available() or not _native_layout_fits(layout):
+        if jacobian:
+            return _layout_jacobian(thumb_lengths, finger_lengths, bases, q, side, layout, offsets)
         return _layout_points(thumb_lengths, finger_lengths, bases, q, side, layout, shared_model, offsets)
     f32 = jnp.float32
     if offsets is None:  # the keypoints: the frames' origins
@@ -321,7 +332,7 @@ def _points_of_layout(thumb_lengths, finger_lengths, bases, q, side, layout, sha
         with_offsets = True
     args = (thumb_lengths.astype(f32), finger_lengths.astype(f32), bases.astype(f32), q, shared_model.astype(f32),
             offsets[0].astype(f32), offsets[1].astype(f32))
-    return _native_kernel.on_cpu(*_native_points(layout, side, with_offsets), *args)
+    return _native_kernel.on_cpu(*_native_points(layout, side, with_offsets, jacobian), *args)
 
 
 def _marker_positions_from_angles(thumb_lengths, finger_lengths, bases, offsets, q, side, segments):
@@ -361,15 +372,16 @@ def _finger_marker_jacobian(f, lengths, base, qf, side, frames, offsets):
     return jnp.swapaxes(v, -1, -2)  # B S v, (..., n, 3, nj)
 
 
-def _marker_jacobian_from_angles(thumb_lengths, finger_lengths, bases, offsets, q, side, segments):
-    """``(..., 24) -> (..., M, 3, 24)``: each marker's velocity per unit rate of each joint
-    proximal to its segment, zero elsewhere (a palm marker's: everywhere). The fingers
-    share one slot structure (``_marker_layout``), so one traced program is mapped over
-    them, as ``_layout_points`` does for the points."""
+def _layout_jacobian(thumb_lengths, finger_lengths, bases, q, side, layout, offsets):
+    """``(..., 24) -> (..., M, 3, 24)``: each point's velocity per unit rate of each joint
+    proximal to its segment, zero elsewhere (a palm point's: everywhere), for a layout
+    (``_marker_layout``) and its slots' ``offsets = (thumb (n_thumb, 3), fingers (4,
+    slots, 3))``. The fingers share one slot structure, so one traced program is mapped
+    over them, as ``_layout_points`` does for the points."""
     dtype = q.dtype
     batch = q.shape[:-1]
     thumb_lengths, finger_lengths, bases = (x.astype(dtype) for x in (thumb_lengths, finger_lengths, bases))
-    layout, _palm, (thumb_offsets, finger_offsets) = _marker_layout(segments, offsets)
+    thumb_offsets, finger_offsets = offsets
     rows, order = [], []
     if layout.frames[0]:
         thumb = FINGER_SLICES["thumb"]
@@ -386,9 +398,15 @@ def _marker_jacobian_from_angles(thumb_lengths, finger_lengths, bases, offsets, 
             rows.append(jnp.pad(J[k][..., np.asarray(used, int), :, :],
                                 [(0, 0)] * (J.ndim - 2) + [(sl.start, N_JOINTS - sl.stop)]))
             order += [layout.fingers[k][slot] for slot in used]
-    rows.append(jnp.zeros(batch + (len(layout.shared), 3, N_JOINTS), dtype))  # the palm's markers
+    rows.append(jnp.zeros(batch + (len(layout.shared), 3, N_JOINTS), dtype))  # the palm's points
     order += list(layout.shared)
-    return jnp.concatenate(rows, -3)[..., np.argsort(np.asarray(order, int)), :, :]  # in the markers' order
+    return jnp.concatenate(rows, -3)[..., np.argsort(np.asarray(order, int)), :, :]  # in the points' order
+
+
+def _marker_jacobian_from_angles(thumb_lengths, finger_lengths, bases, offsets, q, side, segments):
+    layout, palm, slot_offsets = _marker_layout(segments, offsets)
+    return _points_of_layout(thumb_lengths, finger_lengths, bases, q, side, layout, _palm_points(palm, side),
+                             slot_offsets, jacobian=True)
 
 
 _marker_jacobian_core = jit(_marker_jacobian_from_angles, static_argnames=("side", "segments"))
@@ -421,7 +439,9 @@ def marker_jacobian(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"],
         a marker's row is non-zero only in the columns of the joints proximal to its
         segment (a palm marker's is zero). The rule of every jaxhand solver's analytic
         columns (tests: against ``jax.jacfwd`` of ``marker_positions`` and finite
-        differences of a plain DH product).
+        differences of a plain DH product). float32 on CPU runs the native kernel (the
+        marker solver's velocities) where the set fits it, as ``marker_positions`` does;
+        derivatives of the Jacobian are the XLA program's.
     """
     return _per_posture_of_markers(_marker_jacobian_core, geometry, q, markers)
 

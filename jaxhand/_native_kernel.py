@@ -53,6 +53,9 @@ _FRAMES_SYMBOL = "JaxhandJointFramesF32"
 # a layout's points (keypoints, marker_positions)
 POINTS_TARGET = "jaxhand_layout_points_f32"
 _POINTS_SYMBOL = "JaxhandLayoutPointsF32"
+# their Jacobian in the angles (marker_jacobian)
+POINTS_JACOBIAN_TARGET = "jaxhand_layout_jacobian_f32"
+_POINTS_JACOBIAN_SYMBOL = "JaxhandLayoutJacobianF32"
 # fingertip distances between two postures (fingertip_error, reconstruct)
 TIP_ERRORS_TARGET = "jaxhand_tip_errors_f32"
 _TIP_ERRORS_SYMBOL = "JaxhandTipErrorsF32"
@@ -154,7 +157,8 @@ def _load(library: Path) -> NativeKernelStatus:
         variant = variant_of().decode()
         # the FFI targets' handlers, and the plain C entry points (poses_checked, analytic_ik_native)
         handlers = {TARGET: _SYMBOL, CHECKED_TARGET: _CHECKED_FK_SYMBOL, FRAMES_TARGET: _FRAMES_SYMBOL,
-                    POINTS_TARGET: _POINTS_SYMBOL, TIP_ERRORS_TARGET: _TIP_ERRORS_SYMBOL,
+                    POINTS_TARGET: _POINTS_SYMBOL, POINTS_JACOBIAN_TARGET: _POINTS_JACOBIAN_SYMBOL,
+                    TIP_ERRORS_TARGET: _TIP_ERRORS_SYMBOL,
                     ANALYTIC_TARGET: _ANALYTIC_SYMBOL, LM_TARGET: _LM_SYMBOL,
                     SEED_POSITIONS_TARGET: _SEED_POSITIONS_SYMBOL, KEYPOINTS_TARGET: _KEYPOINTS_SYMBOL,
                     MARKERS_TARGET: _MARKERS_SYMBOL, LM_F64_TARGET: _LM_F64_SYMBOL,

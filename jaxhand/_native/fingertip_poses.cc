@@ -1367,6 +1367,46 @@ void layout_points_range(const float* q, float* out, int64_t begin, int64_t end,
   });
 }
 
+// Finger F's points' velocities (finger_markers' dP: the solvers' columns) into the rows of
+// the `hands` hands of a block, out (hands x m x 3 x 24, zeroed by the caller), by point index
+// and the finger's joint columns.
+template <int F>
+__attribute__((always_inline)) inline void layout_finger_jacobian(const V (&a)[kJ], const Geometry& g,
+                                                                  const MarkerLayout& lay, float* out, int m,
+                                                                  int64_t hands) {
+  V x[5], P[kMaxFingerMarkers][3], dP[kMaxFingerMarkers][5][3];
+  for (int i = 0; i < kCount[F]; ++i) x[i] = a[kFirst[F] + i];
+  finger_markers<F, true>(x, g, lay, P, dP);
+  for (int i = 0; i < lay.count[F]; ++i) {
+    float* row = out + static_cast<int64_t>(lay.index[F][i]) * 3 * kJ + kFirst[F];
+    for (int j = 0; j <= lay.frame[F][i] && j < kCount[F]; ++j)  // dP is set for the joints proximal to the point
+      for (int r = 0; r < 3; ++r)
+        for (int64_t h = 0; h < hands; ++h) row[h * m * 3 * kJ + r * kJ + j] = dP[i][j][r][h];
+  }
+}
+
+// A layout's points' Jacobian in the angles (marker_jacobian: _markers._native_points with
+// the Jacobian) over hands [begin, end): out (n x m x 3 x 24, row-major; a palm point's
+// rows and the columns of joints distal to a point are zero), a block of kL hands at a time.
+void layout_jacobian_range(const float* q, float* out, int64_t begin, int64_t end, const Geometry& g,
+                           const MarkerLayout& lay, int m) {
+  const int64_t width = static_cast<int64_t>(m) * 3 * kJ;
+  for (int64_t i = begin; i < end; i += kL) {
+    const int64_t hands = std::min<int64_t>(kL, end - i);
+    alignas(64) float qb[kL * kJ] = {};  // the last block's missing hands: zero angles
+    std::memcpy(qb, q + i * kJ, sizeof(float) * hands * kJ);
+    V a[kJ];
+    load_lanes<kJ>(qb, a);
+    float* o = out + i * width;
+    std::memset(o, 0, sizeof(float) * hands * width);
+    layout_finger_jacobian<0>(a, g, lay, o, m, hands);
+    layout_finger_jacobian<1>(a, g, lay, o, m, hands);
+    layout_finger_jacobian<2>(a, g, lay, o, m, hands);
+    layout_finger_jacobian<3>(a, g, lay, o, m, hands);
+    layout_finger_jacobian<4>(a, g, lay, o, m, hands);
+  }
+}
+
 void frames_range(const float* q, float* out, int64_t begin, int64_t end, const Geometry& g, bool stream) {
   rows_by_blocks<1, kFramesOut>({q}, out, kFramesOut, begin, end,
                                 [&](const float* const (&r)[1], float* o, bool tail) {
@@ -1404,10 +1444,15 @@ extern "C" void JAXHAND_CAT(jaxhand_frames_range_, JAXHAND_VARIANT)(const float*
   frames_range(q, out, begin, end, *g, stream != 0);
 }
 
+// With `jacobian`, the points' Jacobian in the angles (n x m x 3 x 24) instead of the points
 extern "C" void JAXHAND_CAT(jaxhand_points_range_, JAXHAND_VARIANT)(const float* q, float* out, int64_t begin,
                                                                     int64_t end, const JaxhandGeometry* g,
-                                                                    const JaxhandMarkerLayout* layout, int m) {
-  layout_points_range(q, out, begin, end, *g, *layout, m);
+                                                                    const JaxhandMarkerLayout* layout, int m,
+                                                                    int jacobian) {
+  if (jacobian)
+    layout_jacobian_range(q, out, begin, end, *g, *layout, m);
+  else
+    layout_points_range(q, out, begin, end, *g, *layout, m);
 }
 
 extern "C" void JAXHAND_CAT(jaxhand_tip_errors_range_, JAXHAND_VARIANT)(const float* a, const float* b, float* out,
@@ -1484,7 +1529,7 @@ using PositionsRangeFn = void (*)(const float*, float*, int64_t, int64_t, const 
 using TipErrorsRangeFn = void (*)(const float*, const float*, float*, int64_t, int64_t, const JaxhandGeometry*);
 using FramesRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);
 using PointsRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*,
-                              const JaxhandMarkerLayout*, int);
+                              const JaxhandMarkerLayout*, int, int);
 using LMRangeFn = void (*)(const float*, const float*, const float*, const float*, const float*, float*, int32_t*,
                           bool*, float*, int64_t, int64_t, const JaxhandGeometry*, const JaxhandLMSettings*);
 using SeedRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*,
@@ -1519,7 +1564,7 @@ using MarkersRangeFn = void (*)(const float*, const float*, const float*, const 
                                        const JaxhandGeometry*);                                              \
   void jaxhand_frames_range_##name(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);  \
   void jaxhand_points_range_##name(const float*, float*, int64_t, int64_t, const JaxhandGeometry*,         \
-                                   const JaxhandMarkerLayout*, int);                                         \
+                                   const JaxhandMarkerLayout*, int, int);                                    \
   void jaxhand_analytic_range_##name(const float*, const float*, float*, bool*, int64_t, int64_t,            \
                                      const JaxhandGeometry*);                                                \
   void jaxhand_lm_range_##name(const float*, const float*, const float*, const float*, const float*, float*,       \
@@ -1998,7 +2043,10 @@ std::string read_marker_layout(const ffi::Buffer<ffi::S32>& ilayout, const ffi::
 }
 
 // A layout's points: q (n, 24) and the layout's buffers (read_marker_layout) -> (n, m, 3),
-// m <= kMaxMarkers (a point the layout does not name: zero).
+// m <= kMaxMarkers (a point the layout does not name: zero); with `jacobian`, their
+// Jacobian in the angles, (n, m, 3, 24) (its own handler: a library built before it lacks
+// the symbol, and jaxhand then runs the XLA program).
+template <bool jacobian>
 ffi::Error LayoutPointsF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<ffi::F32> fingers,
                            ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::S32> ilayout,
                            ffi::Buffer<ffi::F32> flayout, int32_t left, ffi::ResultBuffer<ffi::F32> out) {
@@ -2010,18 +2058,21 @@ ffi::Error LayoutPointsF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ff
     return ffi::Error::InvalidArgument(bad);
   const auto od = out->dimensions();
   const int64_t n = q.element_count() / kJ;
-  const int m = od.size() >= 2 ? static_cast<int>(od[od.size() - 2]) : -1;
-  if (q.element_count() != n * kJ || od.size() < 2 || od.back() != 3 || m < 0 || m > kMaxMarkers ||
-      out->element_count() != n * 3 * m)
-    return ffi::Error::InvalidArgument("jaxhand layout points: shapes must be (n, 24) -> (n, m, 3), m <= " +
-                                       std::to_string(kMaxMarkers));
+  const size_t point_axis = jacobian ? 3 : 2;  // (n, m, 3) or (n, m, 3, 24)
+  const int m = od.size() >= point_axis ? static_cast<int>(od[od.size() - point_axis]) : -1;
+  const int64_t per_point = jacobian ? 3 * kJ : 3;
+  if (q.element_count() != n * kJ || od.size() < point_axis || m < 0 || m > kMaxMarkers ||
+      od[od.size() - point_axis + 1] != 3 || (jacobian && od.back() != kJ) ||
+      out->element_count() != n * per_point * m)
+    return ffi::Error::InvalidArgument("jaxhand layout points: shapes must be (n, 24) -> (n, m, 3) or, with the "
+                                       "Jacobian, (n, m, 3, 24), m <= " + std::to_string(kMaxMarkers));
   for (int f = 0; f < 5; ++f)
     for (int i = 0; i < lay->count[f]; ++i)
       if (lay->index[f][i] >= m) return ffi::Error::InvalidArgument("jaxhand layout points: a point's index is >= m");
   const float* qp = q.typed_data();
   float* op = out->typed_data();
   run_parallel(pool, n, [qp, op, g, lay, m](int64_t b, int64_t e) {
-    variant().points(qp, op, b, e, &g, lay.get(), m);
+    variant().points(qp, op, b, e, &g, lay.get(), m, jacobian);
   });
   return ffi::Error::Success();
 }
@@ -2076,6 +2127,12 @@ auto bind_with_geometry() {
   return ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<F32>().Arg<F32>().Arg<F32>();
 }
 
+// A layout's kernels (its points, their Jacobian): q, the layout's integers and floats, the side
+auto bind_layout() {
+  using F32 = ffi::Buffer<ffi::F32>;
+  return bind_with_geometry().Arg<F32>().Arg<ffi::Buffer<ffi::S32>>().Arg<F32>().Attr<int32_t>("left").Ret<F32>();
+}
+
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandFingertipPosesF32, FingertipPosesF32,
@@ -2100,13 +2157,9 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandJointFramesF32, JointFramesF32,
                                   .Attr<int32_t>("left")
                                   .Ret<ffi::Buffer<ffi::F32>>());
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandLayoutPointsF32, LayoutPointsF32,
-                              bind_with_geometry()
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // q
-                                  .Arg<ffi::Buffer<ffi::S32>>()  // the layout's integers
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // its floats
-                                  .Attr<int32_t>("left")
-                                  .Ret<ffi::Buffer<ffi::F32>>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandLayoutPointsF32, LayoutPointsF32<false>, bind_layout());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandLayoutJacobianF32, LayoutPointsF32<true>, bind_layout());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandTipErrorsF32, TipErrorsF32,
                               bind_with_geometry()
