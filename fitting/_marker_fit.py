@@ -112,7 +112,9 @@ class MarkerFit:
         q: ``(N, 24)`` radians within the limits (NaN for an invalid frame).
         wrist: ``(N, 4, 4)`` the wrist frame in the capture frame (metres).
         markers: the ``MarkerSet`` with the fitted offsets.
-        offsets_stderr_mm: ``(M, 3)`` standard errors of the offsets (NaN if not fitted).
+        offsets_stderr_mm: ``(M, 3)`` standard errors of the offsets (NaN if not fitted):
+            the marker noise's alone, a lower bound where the frames' postures are poorly
+            seen (two markers a finger: about a third of the errors, docs/keypoints.md).
         geometry: the hand used.
         residual_mm: ``(N, M)`` fitted-to-measured distance per marker (NaN where unseen).
         status: ``(N,)`` result codes (``jaxhand.RESULT_NAMES``).
