@@ -283,15 +283,15 @@ def _native_layout_floats(shared_model, thumb_offsets, finger_offsets, palm_rows
 
 
 @functools.lru_cache(maxsize=64)
-def _native_points(layout, side, with_offsets: bool, jacobian: bool = False):
+def _native_points(layout, side, with_offsets: bool, jacobian: bool = False, dtype=jnp.float32):
     """``_layout_points`` of one layout and side in float32 through the native kernel
     (``layout_points_block``: the marker solver's ``finger_markers`` on SIMD lanes), as
     ``f(thumb_lengths, finger_lengths, bases, q, shared_model, thumb_offsets,
     finger_offsets)`` (without offsets, the keypoints: zeros in their place), and that XLA
     program (``fallback``); with ``jacobian``, the points' Jacobian in the angles instead
-    (``finger_markers``' velocities, the solvers' columns; ``_layout_jacobian``). A
-    ``vmap`` over ``q`` alone folds into the kernel's batch; derivatives and other
-    batching are the XLA program's."""
+    (``finger_markers``' velocities, the solvers' columns; ``_layout_jacobian``), in
+    float32 or (``dtype``) float64. A ``vmap`` over ``q`` alone folds into the kernel's
+    batch; derivatives and other batching are the XLA program's."""
     ints, palm_rows, offset_rows = _native_marker_layout(layout)
     m = layout.n_points
 
@@ -302,13 +302,16 @@ def _native_points(layout, side, with_offsets: bool, jacobian: bool = False):
         offsets = (thumb_offsets, finger_offsets) if with_offsets else None
         return _layout_points(thumb_lengths, finger_lengths, bases, q, side, layout, shared_model, offsets)
 
-    target = _native_kernel.POINTS_JACOBIAN_TARGET if jacobian else _native_kernel.POINTS_TARGET
+    if jacobian:
+        target = _native_kernel.target_for(_native_kernel.POINTS_JACOBIAN_TARGET, np.dtype(dtype))
+    else:
+        target = _native_kernel.POINTS_TARGET
     per_point = (3, N_JOINTS) if jacobian else (3,)
 
     def kernel(thumb_lengths, finger_lengths, bases, q, shared_model, thumb_offsets, finger_offsets):
         _native_kernel.available()  # loaded and registered before a program names it
-        floats = _native_layout_floats(shared_model, thumb_offsets, finger_offsets, palm_rows, offset_rows)
-        out = jax.ShapeDtypeStruct(q.shape[:-1] + (m,) + per_point, jnp.float32)
+        floats = _native_layout_floats(shared_model, thumb_offsets, finger_offsets, palm_rows, offset_rows, dtype)
+        out = jax.ShapeDtypeStruct(q.shape[:-1] + (m,) + per_point, dtype)
         return jax.ffi.ffi_call(target, out)(thumb_lengths, finger_lengths, bases, q, jnp.asarray(ints), floats,
                                              left=np.int32(side == "left"))
 
@@ -318,21 +321,23 @@ def _native_points(layout, side, with_offsets: bool, jacobian: bool = False):
 def _points_of_layout(thumb_lengths, finger_lengths, bases, q, side, layout, shared_model, offsets,
                       jacobian: bool = False):
     """``_layout_points`` for the public functions (``keypoints``, ``marker_positions``),
-    or with ``jacobian`` ``_layout_jacobian`` (``marker_jacobian``): float32 on CPU through
-    the native kernel where the layout fits it (``_native_points``), else the XLA program."""
-    if q.dtype != jnp.float32 or not _native_kernel.available() or not _native_layout_fits(layout):
+    or with ``jacobian`` ``_layout_jacobian`` (``marker_jacobian``): on CPU through the
+    native kernel where the layout fits it (``_native_points``: the points in float32, the
+    Jacobian in float32 and float64), else the XLA program."""
+    dtypes = (jnp.float32, jnp.float64) if jacobian else (jnp.float32,)
+    if q.dtype not in dtypes or not _native_kernel.available() or not _native_layout_fits(layout):
         if jacobian:
             return _layout_jacobian(thumb_lengths, finger_lengths, bases, q, side, layout, offsets)
         return _layout_points(thumb_lengths, finger_lengths, bases, q, side, layout, shared_model, offsets)
-    f32 = jnp.float32
+    dtype = q.dtype
     if offsets is None:  # the keypoints: the frames' origins
-        offsets = (jnp.zeros((len(layout.thumb), 3), f32), jnp.zeros((4, len(layout.frames[1]), 3), f32))
+        offsets = (jnp.zeros((len(layout.thumb), 3), dtype), jnp.zeros((4, len(layout.frames[1]), 3), dtype))
         with_offsets = False
     else:
         with_offsets = True
-    args = (thumb_lengths.astype(f32), finger_lengths.astype(f32), bases.astype(f32), q, shared_model.astype(f32),
-            offsets[0].astype(f32), offsets[1].astype(f32))
-    return _native_kernel.on_cpu(*_native_points(layout, side, with_offsets, jacobian), *args)
+    args = (thumb_lengths.astype(dtype), finger_lengths.astype(dtype), bases.astype(dtype), q,
+            shared_model.astype(dtype), offsets[0].astype(dtype), offsets[1].astype(dtype))
+    return _native_kernel.on_cpu(*_native_points(layout, side, with_offsets, jacobian, np.dtype(dtype)), *args)
 
 
 def _marker_positions_from_angles(thumb_lengths, finger_lengths, bases, offsets, q, side, segments):
@@ -439,9 +444,9 @@ def marker_jacobian(geometry: HandGeometry, q: Real[ArrayLike, "*batch 24"],
         a marker's row is non-zero only in the columns of the joints proximal to its
         segment (a palm marker's is zero). The rule of every jaxhand solver's analytic
         columns (tests: against ``jax.jacfwd`` of ``marker_positions`` and finite
-        differences of a plain DH product). float32 on CPU runs the native kernel (the
-        marker solver's velocities) where the set fits it, as ``marker_positions`` does;
-        derivatives of the Jacobian are the XLA program's.
+        differences of a plain DH product). On CPU it runs the native kernel (the marker
+        solvers' velocities, float32 and float64) where the set fits it; derivatives of the
+        Jacobian are the XLA program's.
     """
     return _per_posture_of_markers(_marker_jacobian_core, geometry, q, markers)
 

@@ -53,9 +53,11 @@ _FRAMES_SYMBOL = "JaxhandJointFramesF32"
 # a layout's points (keypoints, marker_positions)
 POINTS_TARGET = "jaxhand_layout_points_f32"
 _POINTS_SYMBOL = "JaxhandLayoutPointsF32"
-# their Jacobian in the angles (marker_jacobian)
+# their Jacobian in the angles (marker_jacobian), float32 and float64
 POINTS_JACOBIAN_TARGET = "jaxhand_layout_jacobian_f32"
 _POINTS_JACOBIAN_SYMBOL = "JaxhandLayoutJacobianF32"
+POINTS_JACOBIAN_F64_TARGET = "jaxhand_layout_jacobian_f64"
+_POINTS_JACOBIAN_F64_SYMBOL = "JaxhandLayoutJacobianF64"
 # fingertip distances between two postures (fingertip_error, reconstruct)
 TIP_ERRORS_TARGET = "jaxhand_tip_errors_f32"
 _TIP_ERRORS_SYMBOL = "JaxhandTipErrorsF32"
@@ -83,7 +85,7 @@ MARKERS_TARGET = "jaxhand_markers_f32"
 _MARKERS_SYMBOL = "JaxhandMarkersF32"
 _F64_TARGETS = {LM_TARGET: LM_F64_TARGET, SEED_POSITIONS_TARGET: SEED_POSITIONS_F64_TARGET,
                 ANALYTIC_TARGET: ANALYTIC_F64_TARGET, KEYPOINTS_TARGET: KEYPOINTS_F64_TARGET,
-                MARKERS_TARGET: MARKERS_F64_TARGET}
+                MARKERS_TARGET: MARKERS_F64_TARGET, POINTS_JACOBIAN_TARGET: POINTS_JACOBIAN_F64_TARGET}
 
 
 def target_for(target: str, dtype) -> str:
@@ -163,7 +165,8 @@ def _load(library: Path) -> NativeKernelStatus:
                     SEED_POSITIONS_TARGET: _SEED_POSITIONS_SYMBOL, KEYPOINTS_TARGET: _KEYPOINTS_SYMBOL,
                     MARKERS_TARGET: _MARKERS_SYMBOL, LM_F64_TARGET: _LM_F64_SYMBOL,
                     SEED_POSITIONS_F64_TARGET: _SEED_POSITIONS_F64_SYMBOL, ANALYTIC_F64_TARGET: _ANALYTIC_F64_SYMBOL,
-                    KEYPOINTS_F64_TARGET: _KEYPOINTS_F64_SYMBOL, MARKERS_F64_TARGET: _MARKERS_F64_SYMBOL}
+                    KEYPOINTS_F64_TARGET: _KEYPOINTS_F64_SYMBOL, MARKERS_F64_TARGET: _MARKERS_F64_SYMBOL,
+                    POINTS_JACOBIAN_F64_TARGET: _POINTS_JACOBIAN_F64_SYMBOL}
         missing = [name for name in (*handlers.values(), _CHECKED_SYMBOL, _ANALYTIC_CHECKED_SYMBOL)
                    if not hasattr(lib, name)]
         if missing:  # e.g. an editable install whose source moved on since it was built

@@ -60,22 +60,24 @@ def test_marker_positions_are_the_xla_programs_and_float64s(rng, name, side):
 @pytest.mark.parametrize("side", ["right", "left"])
 @pytest.mark.parametrize("n", [N_SMALL, N_THREADED])
 def test_marker_jacobians_are_the_xla_programs_and_float64s(rng, name, side, n):
-    """The kernel's columns (the marker solver's velocities) against the XLA program in
-    float32 and float64 (which ``test_markers`` checks against ``jax.jacfwd`` and finite
+    """The kernel's columns (the marker solvers' velocities, float32 and float64) against
+    the XLA program (which ``test_markers`` checks against ``jax.jacfwd`` and finite
     differences): whole SIMD blocks and a last partial one, threads' ranges, a set
     without palm markers."""
     g = HandGeometry(*random_geometry_arrays(rng), side)
     ms = _marker_set(rng, SETS[name])
     q = rng.uniform(-np.pi, np.pi, (n, 24))
-    got = np.asarray(jaxhand.marker_jacobian(g.astype(np.float32), q.astype(np.float32), ms))
-    assert got.shape == (n, len(ms.names), 3, 24) and got.dtype == np.float32
     layout, _palm, slots = _marker_layout(ms.segments, ms.offsets)
     xla = jaxhand.jit(_layout_jacobian, static_argnames=("side", "layout"))
-    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    want32 = xla(*map(f32, _args(g)), f32(q), side=side, layout=layout, offsets=tuple(map(f32, slots)))
-    np.testing.assert_allclose(got, np.asarray(want32), rtol=0, atol=2e-7)
-    np.testing.assert_allclose(got, np.asarray(jaxhand.marker_jacobian(g, q, ms)), rtol=0, atol=1e-6)
-    assert np.abs(got).max() > 0.05
+    got64 = np.asarray(jaxhand.marker_jacobian(g, q, ms))
+    for dtype, tol in ((np.float32, 2e-7), (np.float64, 1e-14)):
+        got = np.asarray(jaxhand.marker_jacobian(g.astype(dtype), q.astype(dtype), ms))
+        assert got.shape == (n, len(ms.names), 3, 24) and got.dtype == dtype
+        cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+        want = xla(*map(cast, _args(g)), cast(q), side=side, layout=layout, offsets=tuple(map(cast, slots)))
+        np.testing.assert_allclose(got, np.asarray(want), rtol=0, atol=tol)
+        np.testing.assert_allclose(got, got64, rtol=0, atol=1e-6)
+    assert np.abs(got64).max() > 0.05
 
 
 def test_a_set_beyond_the_kernels_sizes_runs_the_xla_program(rng):
@@ -95,7 +97,7 @@ def test_a_set_beyond_the_kernels_sizes_runs_the_xla_program(rng):
                                atol=1e-6)
 
 
-def test_float32_runs_the_kernel_and_float64_the_xla_program(rng):
+def test_float32_runs_the_kernel_and_float64_the_xla_program_but_for_the_jacobian(rng):
     ms = _marker_set(rng, SETS["glove-like"])
     for dtype, native in ((np.float32, True), (np.float64, False)):
         g = HandGeometry.default().astype(dtype)
@@ -104,7 +106,7 @@ def test_float32_runs_the_kernel_and_float64_the_xla_program(rng):
         text = _marker_positions_core.lower(*_args(g), jnp.asarray(ms.offsets, dtype), q, "left", ms.segments).as_text()
         assert ("jaxhand_layout_points_f32" in text) == native
         text = _marker_jacobian_core.lower(*_args(g), jnp.asarray(ms.offsets, dtype), q, "left", ms.segments).as_text()
-        assert ("jaxhand_layout_jacobian_f32" in text) == native
+        assert f"jaxhand_layout_jacobian_{'f32' if native else 'f64'}" in text  # the Jacobian: both dtypes
 
 
 def test_rules_a_vmap_over_postures_folds_and_derivatives_are_the_xla_programs(rng):

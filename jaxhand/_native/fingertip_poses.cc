@@ -1292,6 +1292,47 @@ void seed_range(const Real* tgt, Real* q, int64_t begin, int64_t end, const Geom
 #include "solve_keypoints.inc"
 #include "solve_markers.inc"
 
+// Finger F's points' velocities (finger_markers' dP: the solvers' columns) into the rows of
+// the `hands` hands of a block, out (hands x m x 3 x 24, zeroed by the caller), by point index
+// and the finger's joint columns.
+template <int F>
+__attribute__((always_inline)) inline void layout_finger_jacobian(const V (&a)[kJ], const Geometry& g,
+                                                                  const MarkerLayout& lay, Real* out, int m,
+                                                                  int64_t hands) {
+  V x[5], P[kMaxFingerMarkers][3], dP[kMaxFingerMarkers][5][3];
+  for (int i = 0; i < kCount[F]; ++i) x[i] = a[kFirst[F] + i];
+  finger_markers<F, true>(x, g, lay, P, dP);
+  for (int i = 0; i < lay.count[F]; ++i) {
+    Real* row = out + static_cast<int64_t>(lay.index[F][i]) * 3 * kJ + kFirst[F];
+    for (int j = 0; j <= lay.frame[F][i] && j < kCount[F]; ++j)  // dP is set for the joints proximal to the point
+      for (int r = 0; r < 3; ++r)
+        for (int64_t h = 0; h < hands; ++h) row[h * m * 3 * kJ + r * kJ + j] = dP[i][j][r][h];
+  }
+}
+
+// A layout's points' Jacobian in the angles (marker_jacobian: _markers._native_points with
+// the Jacobian) over hands [begin, end): out (n x m x 3 x 24, row-major; a palm point's
+// rows and the columns of joints distal to a point are zero), a block of kL hands at a time;
+// in both builds (float64: marker_jacobian of float64 angles).
+void layout_jacobian_range(const Real* q, Real* out, int64_t begin, int64_t end, const Geometry& g,
+                           const MarkerLayout& lay, int m) {
+  const int64_t width = static_cast<int64_t>(m) * 3 * kJ;
+  for (int64_t i = begin; i < end; i += kL) {
+    const int64_t hands = std::min<int64_t>(kL, end - i);
+    alignas(64) Real qb[kL * kJ] = {};  // the last block's missing hands: zero angles
+    std::memcpy(qb, q + i * kJ, sizeof(Real) * hands * kJ);
+    V a[kJ];
+    load_lanes<kJ>(qb, a);
+    Real* o = out + i * width;
+    std::memset(o, 0, sizeof(Real) * hands * width);
+    layout_finger_jacobian<0>(a, g, lay, o, m, hands);
+    layout_finger_jacobian<1>(a, g, lay, o, m, hands);
+    layout_finger_jacobian<2>(a, g, lay, o, m, hands);
+    layout_finger_jacobian<3>(a, g, lay, o, m, hands);
+    layout_finger_jacobian<4>(a, g, lay, o, m, hands);
+  }
+}
+
 #if !defined(JAXHAND_F64)  // the float32 kernels alone
 
 // Every DH frame of finger F in the wrist frame (forward_kinematics: B S T S of each chain
@@ -1367,46 +1408,6 @@ void layout_points_range(const float* q, float* out, int64_t begin, int64_t end,
   });
 }
 
-// Finger F's points' velocities (finger_markers' dP: the solvers' columns) into the rows of
-// the `hands` hands of a block, out (hands x m x 3 x 24, zeroed by the caller), by point index
-// and the finger's joint columns.
-template <int F>
-__attribute__((always_inline)) inline void layout_finger_jacobian(const V (&a)[kJ], const Geometry& g,
-                                                                  const MarkerLayout& lay, float* out, int m,
-                                                                  int64_t hands) {
-  V x[5], P[kMaxFingerMarkers][3], dP[kMaxFingerMarkers][5][3];
-  for (int i = 0; i < kCount[F]; ++i) x[i] = a[kFirst[F] + i];
-  finger_markers<F, true>(x, g, lay, P, dP);
-  for (int i = 0; i < lay.count[F]; ++i) {
-    float* row = out + static_cast<int64_t>(lay.index[F][i]) * 3 * kJ + kFirst[F];
-    for (int j = 0; j <= lay.frame[F][i] && j < kCount[F]; ++j)  // dP is set for the joints proximal to the point
-      for (int r = 0; r < 3; ++r)
-        for (int64_t h = 0; h < hands; ++h) row[h * m * 3 * kJ + r * kJ + j] = dP[i][j][r][h];
-  }
-}
-
-// A layout's points' Jacobian in the angles (marker_jacobian: _markers._native_points with
-// the Jacobian) over hands [begin, end): out (n x m x 3 x 24, row-major; a palm point's
-// rows and the columns of joints distal to a point are zero), a block of kL hands at a time.
-void layout_jacobian_range(const float* q, float* out, int64_t begin, int64_t end, const Geometry& g,
-                           const MarkerLayout& lay, int m) {
-  const int64_t width = static_cast<int64_t>(m) * 3 * kJ;
-  for (int64_t i = begin; i < end; i += kL) {
-    const int64_t hands = std::min<int64_t>(kL, end - i);
-    alignas(64) float qb[kL * kJ] = {};  // the last block's missing hands: zero angles
-    std::memcpy(qb, q + i * kJ, sizeof(float) * hands * kJ);
-    V a[kJ];
-    load_lanes<kJ>(qb, a);
-    float* o = out + i * width;
-    std::memset(o, 0, sizeof(float) * hands * width);
-    layout_finger_jacobian<0>(a, g, lay, o, m, hands);
-    layout_finger_jacobian<1>(a, g, lay, o, m, hands);
-    layout_finger_jacobian<2>(a, g, lay, o, m, hands);
-    layout_finger_jacobian<3>(a, g, lay, o, m, hands);
-    layout_finger_jacobian<4>(a, g, lay, o, m, hands);
-  }
-}
-
 void frames_range(const float* q, float* out, int64_t begin, int64_t end, const Geometry& g, bool stream) {
   rows_by_blocks<1, kFramesOut>({q}, out, kFramesOut, begin, end,
                                 [&](const float* const (&r)[1], float* o, bool tail) {
@@ -1444,15 +1445,10 @@ extern "C" void JAXHAND_CAT(jaxhand_frames_range_, JAXHAND_VARIANT)(const float*
   frames_range(q, out, begin, end, *g, stream != 0);
 }
 
-// With `jacobian`, the points' Jacobian in the angles (n x m x 3 x 24) instead of the points
 extern "C" void JAXHAND_CAT(jaxhand_points_range_, JAXHAND_VARIANT)(const float* q, float* out, int64_t begin,
                                                                     int64_t end, const JaxhandGeometry* g,
-                                                                    const JaxhandMarkerLayout* layout, int m,
-                                                                    int jacobian) {
-  if (jacobian)
-    layout_jacobian_range(q, out, begin, end, *g, *layout, m);
-  else
-    layout_points_range(q, out, begin, end, *g, *layout, m);
+                                                                    const JaxhandMarkerLayout* layout, int m) {
+  layout_points_range(q, out, begin, end, *g, *layout, m);
 }
 
 extern "C" void JAXHAND_CAT(jaxhand_tip_errors_range_, JAXHAND_VARIANT)(const float* a, const float* b, float* out,
@@ -1470,13 +1466,21 @@ extern "C" void JAXHAND_CAT(jaxhand_tip_errors_range_, JAXHAND_VARIANT)(const fl
 #define JAXHAND_KEYPOINTS_NAME jaxhand_keypoints64_range_
 #define JAXHAND_MARKERS_NAME jaxhand_markers64_range_
 #define JAXHAND_SEED_NAME jaxhand_seed64_range_
+#define JAXHAND_JACOBIAN_NAME jaxhand_jacobian64_range_
 #else
 #define JAXHAND_LM_NAME jaxhand_lm_range_
 #define JAXHAND_ANALYTIC_NAME jaxhand_analytic_range_
 #define JAXHAND_KEYPOINTS_NAME jaxhand_keypoints_range_
 #define JAXHAND_MARKERS_NAME jaxhand_markers_range_
 #define JAXHAND_SEED_NAME jaxhand_seed_range_
+#define JAXHAND_JACOBIAN_NAME jaxhand_jacobian_range_
 #endif
+
+extern "C" void JAXHAND_CAT(JAXHAND_JACOBIAN_NAME, JAXHAND_VARIANT)(const Real* q, Real* out, int64_t begin,
+                                                                     int64_t end, const Geometry* g,
+                                                                     const MarkerLayout* layout, int m) {
+  layout_jacobian_range(q, out, begin, end, *g, *layout, m);
+}
 
 extern "C" void JAXHAND_CAT(JAXHAND_ANALYTIC_NAME, JAXHAND_VARIANT)(const Real* tips, const Real* prior, Real* q,
                                                                       bool* valid, int64_t begin, int64_t end,
@@ -1529,7 +1533,9 @@ using PositionsRangeFn = void (*)(const float*, float*, int64_t, int64_t, const 
 using TipErrorsRangeFn = void (*)(const float*, const float*, float*, int64_t, int64_t, const JaxhandGeometry*);
 using FramesRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);
 using PointsRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*,
-                              const JaxhandMarkerLayout*, int, int);
+                              const JaxhandMarkerLayout*, int);  // a layout's points, or their Jacobian
+using Jacobian64RangeFn = void (*)(const double*, double*, int64_t, int64_t, const JaxhandGeometryT<double>*,
+                                   const JaxhandMarkerLayoutT<double>*, int);
 using LMRangeFn = void (*)(const float*, const float*, const float*, const float*, const float*, float*, int32_t*,
                           bool*, float*, int64_t, int64_t, const JaxhandGeometry*, const JaxhandLMSettings*);
 using SeedRangeFn = void (*)(const float*, float*, int64_t, int64_t, const JaxhandGeometry*,
@@ -1564,7 +1570,8 @@ using MarkersRangeFn = void (*)(const float*, const float*, const float*, const 
                                        const JaxhandGeometry*);                                              \
   void jaxhand_frames_range_##name(const float*, float*, int64_t, int64_t, const JaxhandGeometry*, int);  \
   void jaxhand_points_range_##name(const float*, float*, int64_t, int64_t, const JaxhandGeometry*,         \
-                                   const JaxhandMarkerLayout*, int, int);                                    \
+                                   const JaxhandMarkerLayout*, int);                                         \
+  std::remove_pointer_t<PointsRangeFn> jaxhand_jacobian_range_##name;                                        \
   void jaxhand_analytic_range_##name(const float*, const float*, float*, bool*, int64_t, int64_t,            \
                                      const JaxhandGeometry*);                                                \
   void jaxhand_lm_range_##name(const float*, const float*, const float*, const float*, const float*, float*,       \
@@ -1583,7 +1590,8 @@ using MarkersRangeFn = void (*)(const float*, const float*, const float*, const 
   std::remove_pointer_t<Seed64RangeFn> jaxhand_seed64_range_##name;                                              \
   std::remove_pointer_t<Analytic64RangeFn> jaxhand_analytic64_range_##name;                                      \
   std::remove_pointer_t<Keypoints64RangeFn> jaxhand_keypoints64_range_##name;                                    \
-  std::remove_pointer_t<Markers64RangeFn> jaxhand_markers64_range_##name;
+  std::remove_pointer_t<Markers64RangeFn> jaxhand_markers64_range_##name;                                       \
+  std::remove_pointer_t<Jacobian64RangeFn> jaxhand_jacobian64_range_##name;
 extern "C" {
 JAXHAND_DECLARE_VARIANT(generic)
 #if defined(JAXHAND_X86_VARIANTS)
@@ -1600,6 +1608,7 @@ struct Variant {
   TipErrorsRangeFn tip_errors;
   FramesRangeFn frames;
   PointsRangeFn points;
+  PointsRangeFn jacobian;
   AnalyticRangeFn analytic;
   LMRangeFn lm;
   SeedRangeFn seed;
@@ -1610,15 +1619,17 @@ struct Variant {
   Analytic64RangeFn analytic64;
   Keypoints64RangeFn keypoints64;
   Markers64RangeFn markers64;
+  Jacobian64RangeFn jacobian64;
   const char* name;
 };
 
 #define JAXHAND_VARIANT_ENTRY(name) \
   {jaxhand_poses_range_##name, jaxhand_positions_range_##name, jaxhand_tip_errors_range_##name, \
-   jaxhand_frames_range_##name, jaxhand_points_range_##name, jaxhand_analytic_range_##name,        \
-   jaxhand_lm_range_##name, jaxhand_seed_range_##name, jaxhand_keypoints_range_##name,      \
-   jaxhand_markers_range_##name, jaxhand_lm64_range_##name, jaxhand_seed64_range_##name, \
-   jaxhand_analytic64_range_##name, jaxhand_keypoints64_range_##name, jaxhand_markers64_range_##name, #name}
+   jaxhand_frames_range_##name, jaxhand_points_range_##name, jaxhand_jacobian_range_##name,        \
+   jaxhand_analytic_range_##name, jaxhand_lm_range_##name, jaxhand_seed_range_##name,             \
+   jaxhand_keypoints_range_##name, jaxhand_markers_range_##name, jaxhand_lm64_range_##name,        \
+   jaxhand_seed64_range_##name, jaxhand_analytic64_range_##name, jaxhand_keypoints64_range_##name, \
+   jaxhand_markers64_range_##name, jaxhand_jacobian64_range_##name, #name}
 
 // The widest variant this CPU runs, or a narrower one that JAXHAND_NATIVE_VARIANT names
 // (for tests and comparisons; a name this CPU cannot run is ignored).
@@ -2044,16 +2055,18 @@ std::string read_marker_layout(const ffi::Buffer<ffi::S32>& ilayout, const ffi::
 
 // A layout's points: q (n, 24) and the layout's buffers (read_marker_layout) -> (n, m, 3),
 // m <= kMaxMarkers (a point the layout does not name: zero); with `jacobian`, their
-// Jacobian in the angles, (n, m, 3, 24) (its own handler: a library built before it lacks
-// the symbol, and jaxhand then runs the XLA program).
-template <bool jacobian>
-ffi::Error LayoutPointsF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ffi::Buffer<ffi::F32> fingers,
-                           ffi::Buffer<ffi::F32> bases, ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::S32> ilayout,
-                           ffi::Buffer<ffi::F32> flayout, int32_t left, ffi::ResultBuffer<ffi::F32> out) {
-  Geometry g;
+// Jacobian in the angles, (n, m, 3, 24), in DT (float32 or float64; the points are float32
+// only). The Jacobian has its own handlers: a library built before them lacks the symbols,
+// and jaxhand then runs the XLA program.
+template <bool jacobian, ffi::DataType DT = ffi::F32>
+ffi::Error LayoutPoints(ffi::ThreadPool pool, ffi::Buffer<DT> thumb, ffi::Buffer<DT> fingers, ffi::Buffer<DT> bases,
+                        ffi::Buffer<DT> q, ffi::Buffer<ffi::S32> ilayout, ffi::Buffer<DT> flayout, int32_t left,
+                        ffi::ResultBuffer<DT> out) {
+  using T = ffi::NativeType<DT>;
+  JaxhandGeometryT<T> g;
   if (!read_geometry(thumb, fingers, bases, left != 0, g))
     return ffi::Error::InvalidArgument("jaxhand layout points: geometry must be (3,), (4, 4), (5, 4, 4)");
-  auto lay = std::make_shared<JaxhandMarkerLayout>();  // shared with pool tasks
+  auto lay = std::make_shared<JaxhandMarkerLayoutT<T>>();  // shared with pool tasks
   if (auto bad = read_marker_layout(ilayout, flayout, "layout points", *lay); !bad.empty())
     return ffi::Error::InvalidArgument(bad);
   const auto od = out->dimensions();
@@ -2069,10 +2082,15 @@ ffi::Error LayoutPointsF32(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> thumb, ff
   for (int f = 0; f < 5; ++f)
     for (int i = 0; i < lay->count[f]; ++i)
       if (lay->index[f][i] >= m) return ffi::Error::InvalidArgument("jaxhand layout points: a point's index is >= m");
-  const float* qp = q.typed_data();
-  float* op = out->typed_data();
+  const T* qp = q.typed_data();
+  T* op = out->typed_data();
   run_parallel(pool, n, [qp, op, g, lay, m](int64_t b, int64_t e) {
-    variant().points(qp, op, b, e, &g, lay.get(), m, jacobian);
+    if constexpr (!jacobian)
+      variant().points(qp, op, b, e, &g, lay.get(), m);
+    else if constexpr (DT == ffi::F32)
+      variant().jacobian(qp, op, b, e, &g, lay.get(), m);
+    else
+      variant().jacobian64(qp, op, b, e, &g, lay.get(), m);
   });
   return ffi::Error::Success();
 }
@@ -2127,10 +2145,14 @@ auto bind_with_geometry() {
   return ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<F32>().Arg<F32>().Arg<F32>();
 }
 
-// A layout's kernels (its points, their Jacobian): q, the layout's integers and floats, the side
+// A layout's kernels (its points, their Jacobian) in DT: the geometry, q, the layout's
+// integers and floats, the side
+template <ffi::DataType DT = ffi::F32>
 auto bind_layout() {
-  using F32 = ffi::Buffer<ffi::F32>;
-  return bind_with_geometry().Arg<F32>().Arg<ffi::Buffer<ffi::S32>>().Arg<F32>().Attr<int32_t>("left").Ret<F32>();
+  using B = ffi::Buffer<DT>;
+  return ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().template Arg<B>().template Arg<B>().template Arg<B>()
+      .template Arg<B>().template Arg<ffi::Buffer<ffi::S32>>().template Arg<B>().template Attr<int32_t>("left")
+      .template Ret<B>();
 }
 
 }  // namespace
@@ -2157,9 +2179,9 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandJointFramesF32, JointFramesF32,
                                   .Attr<int32_t>("left")
                                   .Ret<ffi::Buffer<ffi::F32>>());
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandLayoutPointsF32, LayoutPointsF32<false>, bind_layout());
-
-XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandLayoutJacobianF32, LayoutPointsF32<true>, bind_layout());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandLayoutPointsF32, LayoutPoints<false>, bind_layout());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandLayoutJacobianF32, (LayoutPoints<true, ffi::F32>), bind_layout<ffi::F32>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandLayoutJacobianF64, (LayoutPoints<true, ffi::F64>), bind_layout<ffi::F64>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxhandTipErrorsF32, TipErrorsF32,
                               bind_with_geometry()
