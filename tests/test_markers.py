@@ -161,10 +161,16 @@ def test_the_offset_fits_jacobian_is_its_derivative(side):
     assert np.abs(J).max() > 1e-4
 
 
-@pytest.mark.slow
-def test_fit_markers_recovers_offsets_and_honest_angle_errors():
+@pytest.fixture(scope="module")
+def glove_fit():
+    """``fit_markers`` of ``_glove_session`` with defaults, and its truth (one fit for the tests that read it)."""
     g, truth, q, y = _glove_session()
-    fit = fitting.fit_markers(y, names=NAMES)
+    return truth, q, fitting.fit_markers(y, names=NAMES)
+
+
+@pytest.mark.slow
+def test_fit_markers_recovers_offsets_and_honest_angle_errors(glove_fit):
+    truth, q, fit = glove_fit
     assert fit.markers.names == tuple(NAMES)
     err = np.abs(np.asarray(fit.markers.offsets) - np.asarray(truth.offsets)) * 1000
     assert np.median(err) < 1.5 and np.percentile(err, 90) < 4.0, err.round(1)
@@ -181,6 +187,20 @@ def test_fit_markers_recovers_offsets_and_honest_angle_errors():
     lim = jaxhand.joint_limits("active")
     ok = np.isfinite(fit.q).all(-1)
     assert ((fit.q[ok] >= lim.lower - 1e-9) & (fit.q[ok] <= lim.upper + 1e-9)).all()
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="a known limitation (docs/keypoints.md): the offsets' standard errors count "
+                   "the marker noise only; the frames' open PIP/DIP postures bias the offsets beyond them, and 95 % "
+                   "intervals cover about half the true offsets")
+def test_fit_markers_offset_errors_cover_the_true_offsets(glove_fit):
+    """The offsets' 95 % intervals should cover about 95 % of the true offsets (39 of them).
+    They cover 49-56 % (session 44, seeds 1-3): strict, so that a fit whose errors become
+    honest fails here until this mark is removed."""
+    truth, _q, fit = glove_fit
+    z = (np.asarray(fit.markers.offsets) - np.asarray(truth.offsets)) * 1000.0 / fit.offsets_stderr_mm
+    assert 0.85 < np.mean(np.abs(z) < 1.96) <= 1.0, np.round(z, 1)
 
 
 def test_qualisys_reader(tmp_path):
