@@ -69,15 +69,15 @@ def test_marker_jacobians_are_the_xla_programs_and_float64s(rng, name, side, n):
     q = rng.uniform(-np.pi, np.pi, (n, 24))
     layout, _palm, slots = _marker_layout(ms.segments, ms.offsets)
     xla = jaxhand.jit(_layout_jacobian, static_argnames=("side", "layout"))
-    got64 = np.asarray(jaxhand.marker_jacobian(g, q, ms))
+    got = {}
     for dtype, tol in ((np.float32, 2e-7), (np.float64, 1e-14)):
-        got = np.asarray(jaxhand.marker_jacobian(g.astype(dtype), q.astype(dtype), ms))
-        assert got.shape == (n, len(ms.names), 3, 24) and got.dtype == dtype
+        got[dtype] = np.asarray(jaxhand.marker_jacobian(g.astype(dtype), q.astype(dtype), ms))
+        assert got[dtype].shape == (n, len(ms.names), 3, 24) and got[dtype].dtype == dtype
         cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
         want = xla(*map(cast, _args(g)), cast(q), side=side, layout=layout, offsets=tuple(map(cast, slots)))
-        np.testing.assert_allclose(got, np.asarray(want), rtol=0, atol=tol)
-        np.testing.assert_allclose(got, got64, rtol=0, atol=1e-6)
-    assert np.abs(got64).max() > 0.05
+        np.testing.assert_allclose(got[dtype], np.asarray(want), rtol=0, atol=tol)
+    np.testing.assert_allclose(got[np.float32], got[np.float64], rtol=0, atol=1e-6)
+    assert np.abs(got[np.float64]).max() > 0.05
 
 
 def test_a_set_beyond_the_kernels_sizes_runs_the_xla_program(rng):
