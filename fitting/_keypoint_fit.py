@@ -348,10 +348,11 @@ def fit_keypoints(points, confidence=None, geometry: HandGeometry | None = None,
         sol = solve(geometry, weights, _warm(sol))
 
     calibration = None
+    shared = (_keypoint_point_model(geometry), None)  # the angles' errors: the hand as given
     if calibrate:
-        geometry, sol, weights, calibration = _calibrate(y, geometry, sol, base_w, weights, solve, limits, loss,
-                                                         loss_scale_mm, prior_sd, base_prior_sd_mm, notes,
-                                                         calibration_steps)
+        geometry, sol, weights, calibration, shared = _calibrate(y, geometry, sol, base_w, weights, solve, limits,
+                                                                 loss, loss_scale_mm, prior_sd, base_prior_sd_mm,
+                                                                 notes, calibration_steps)
     if temporal_weight > 0 and n > 2:
         q = np.asarray(sol.q)
         neighbours = np.copy(q)
@@ -365,7 +366,8 @@ def fit_keypoints(points, confidence=None, geometry: HandGeometry | None = None,
 
     q = np.asarray(sol.q)
     status = np.asarray(sol.result)
-    stderr, noise = _angle_stderr(_keypoint_point_model(geometry), sol, y, weights, limits, noise_mm)
+    # calibrated: the lengths' and bases' uncertainty in the angles' errors too
+    stderr, noise = _angle_stderr(shared[0], sol, y, weights, limits, noise_mm, shared[1])
     if (status != 0).any():
         notes.append("frames not converged: " + ", ".join(
             f"{int(np.sum(status == c))} {RESULT_NAMES[int(c)]}" for c in np.unique(status) if c != 0))
@@ -402,21 +404,30 @@ def _keypoint_point_model(g: HandGeometry, fit_bases=(), theta=None) -> PointMod
                       np.asarray(theta, float), lambda q, points: keypoint_theta_jacobian(points, fit_bases))
 
 
-def _angle_stderr(pm: PointModel, sol, y, weights, limits, noise_mm):
-    """Per-frame angle standard errors: ``sigma^2 (J^T W J)^-1``, the frame's 30 unknowns."""
+def _angle_stderr(pm: PointModel, sol, y, weights, limits, noise_mm, theta_cov=None):
+    """Per-frame angle standard errors: ``sigma^2 (J^T W J)^-1``, the frame's 30 unknowns;
+    with ``theta_cov`` (the shared parameters' covariance, mm^2, of ``pm``'s ``theta``)
+    also what their uncertainty moves each frame's answer, ``G C G^T`` with ``G = -H^-1
+    J_x^T J_theta`` the answer's derivative in them: a last phalanx's angle is only as
+    well known as where its markers sit on the arc about its joint (``shared_errors``)."""
     ok = np.asarray(sol.result) != 3
     q = np.where(ok[:, None], np.asarray(sol.q), 0.0)
     W = np.where(ok[:, None, None], np.asarray(sol.wrist), np.eye(4))
     sw = np.sqrt(np.where(ok[:, None], weights, 0.0))
     # joints at a limit: their errors from the same curvature as if free (a held joint would
     # claim no uncertainty at all)
-    rss, var = [], []
+    rss, var, shared = [], [], []
     for part in _frame_chunks(len(q)):
-        r, Jx, free, _ = _frame_jacobians(pm, q[part], W[part], y[part], sw[part], limits, False, fix_limits=False)
+        r, Jx, free, Jt = _frame_jacobians(pm, q[part], W[part], y[part], sw[part], limits, theta_cov is not None,
+                                           fix_limits=False)
         H = _frame_information(Jx, free)
         ridge = 1e-12 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(30)[None]
-        var.append(np.diagonal(np.linalg.inv(H + ridge), axis1=1, axis2=2)[:, 6:])
+        H_inv = np.linalg.inv(H + ridge)
+        var.append(np.diagonal(H_inv, axis1=1, axis2=2)[:, 6:])
         rss.append(np.sum(r ** 2, -1))
+        if theta_cov is not None:
+            G = H_inv @ (np.swapaxes(Jx, 1, 2) @ Jt)  # (N, 30, P): rad (and m) per mm, sign aside
+            shared.append(np.einsum("njp,pq,njq->nj", G, np.asarray(theta_cov, float), G)[:, 6:])
     rss, var = np.concatenate(rss), np.concatenate(var)
     if noise_mm is None:
         present = (weights > 0) & ok[:, None]
@@ -425,22 +436,26 @@ def _angle_stderr(pm: PointModel, sol, y, weights, limits, noise_mm):
         sigma2 = float(np.sum(rss[use]) / max(np.sum(dof[use]), 1)) if use.any() else float("nan")
         noise_mm = float(np.sqrt(sigma2) * 1000.0)
     sigma = noise_mm / 1000.0
-    se = sigma * np.sqrt(np.maximum(var, 0.0))
+    total = sigma ** 2 * np.maximum(var, 0.0) + (np.maximum(np.concatenate(shared), 0.0) if shared else 0.0)
+    se = np.sqrt(total)
     se[~ok] = np.nan
     return se, float(noise_mm)
 
 
-def _reduced_system(pm: PointModel, sol, y, weights, limits):
+def _reduced_system(pm: PointModel, sol, y, weights, limits, fix_limits: bool = True):
     """The calibration's normal equations with every frame's unknowns eliminated:
     ``(S, g, r, ok, weights)``: ``S = sum_n J_t^T (I - J_x H_n^-1 J_x^T) J_t`` and the
-    reduced gradient, over the frames ``ok`` (not invalid), at the frames' solutions."""
+    reduced gradient, over the frames ``ok`` (not invalid), at the frames' solutions.
+    ``fix_limits``: joints at a limit held (the step's system: the frames' solutions keep
+    them there), else free like the others (``shared_errors``)."""
     ok = np.asarray(sol.result) != 3
     q = np.where(ok[:, None], np.asarray(sol.q), 0.0)
     Wr = np.where(ok[:, None, None], np.asarray(sol.wrist), np.eye(4))
     weights = np.where(ok[:, None], weights, 0.0)
     S, g, rs = 0.0, 0.0, []
     for part in _frame_chunks(len(q)):
-        r, Jx, free, Jt = _frame_jacobians(pm, q[part], Wr[part], y[part], np.sqrt(weights[part]), limits, True)
+        r, Jx, free, Jt = _frame_jacobians(pm, q[part], Wr[part], y[part], np.sqrt(weights[part]), limits, True,
+                                           fix_limits)
         H = _frame_information(Jx, free)
         n_theta = Jt.shape[-1]
         JxT = np.swapaxes(Jx, 1, 2)
@@ -504,16 +519,26 @@ def shared_errors(pm: PointModel, sol, y, weights, limits, P, names):
     """Standard errors (mm) of the shared parameters from the reduced information (the
     frames' own uncertainty integrated out) plus the prior ``P``; the noise is estimated
     from the residuals. Returns ``(se, cov, undetermined, ok)``: ``undetermined`` the names
-    whose data information is below the prior's (their values follow the prior)."""
-    S, _g, r, ok, weights = _reduced_system(pm, sol, y, weights, limits)
+    whose data information is below the prior's (their values follow the prior), counted
+    marginally: their variance above half the prior's.
+
+    The frames' joints at a limit count as free here, as in the angles' errors: held, a
+    joint claims to pin what only its limit bounds. A marker on a finger's last phalanx
+    moves along the arc about the last joint's axis exactly as that joint turns, so the
+    markers alone never fix where on the arc it sits; holding the frames that reach the
+    limit claimed that they did (95 % intervals covered half the true offsets on a
+    synthetic glove, against 92 % counted free: tests/test_markers.py)."""
+    S, _g, r, ok, weights = _reduced_system(pm, sol, y, weights, limits, fix_limits=False)
     present = (weights > 0) & ok[:, None]
     dof = max(int(3 * present.sum() - 30 * ok.sum() - len(pm.theta)), 1)
     sigma2 = float(np.sum(np.asarray(r) ** 2) / dof)  # m^2 per weighted coordinate
     info = S / sigma2 + np.diag(P)  # mm^-2: data (J in m per mm) plus prior
     cov = np.linalg.inv(info)
     se = np.sqrt(np.maximum(np.diag(cov), 0))
-    data_info = np.diag(S) / sigma2
-    undetermined = [nm for nm, d, p in zip(names, data_info, P) if d < p]
+    # marginally (the others free): the data's information below the prior's leaves more than
+    # half the prior's variance (a parameter the data fix only together with others, or
+    # along a direction they never see, counted as undetermined)
+    undetermined = [nm for nm, v, p in zip(names, np.diag(cov), P) if v * p > 0.5]
     return se, cov, undetermined, ok
 
 
@@ -564,7 +589,7 @@ def _calibrate(y, g0, sol, base_w, weights, solve, limits, loss, loss_scale_mm, 
                    "correlation": cov / np.outer(se, se)}
     notes.append(f"calibrated {len(names)} parameters over {int(ok.sum())} frames; kept: "
                  + ", ".join(sorted(kept)))
-    return geometry, sol, weights, calibration
+    return geometry, sol, weights, calibration, (point_model(theta), cov)
 
 
 def bone_length_table(points) -> dict:

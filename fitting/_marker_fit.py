@@ -112,9 +112,9 @@ class MarkerFit:
         q: ``(N, 24)`` radians within the limits (NaN for an invalid frame).
         wrist: ``(N, 4, 4)`` the wrist frame in the capture frame (metres).
         markers: the ``MarkerSet`` with the fitted offsets.
-        offsets_stderr_mm: ``(M, 3)`` standard errors of the offsets (NaN if not fitted):
-            the marker noise's alone, a lower bound where the frames' postures are poorly
-            seen (two markers a finger: about a third of the errors, docs/keypoints.md).
+        offsets_stderr_mm: ``(M, 3)`` standard errors of the offsets (NaN if not fitted),
+            every frame's posture integrated out; where the markers cannot fix an offset
+            (a last phalanx's marker along the arc about its joint) the prior's.
         geometry: the hand used.
         residual_mm: ``(N, M)`` fitted-to-measured distance per marker (NaN where unseen).
         status: ``(N,)`` result codes (``jaxhand.RESULT_NAMES``).
@@ -164,6 +164,26 @@ def marker_theta_jacobian(g: HandGeometry, ms: MarkerSet, q, points):
     J = np.zeros((len(q), m, 3, m, 3))
     J[:, np.arange(m), :, np.arange(m), :] = np.moveaxis(rotations, 1, 0) / 1000.0  # marker i's block, columns 3i..
     return J.reshape(len(q), m, 3, 3 * m)
+
+
+# the segments no joint lies beyond: a marker's place on the arc about the last joint's axis
+# and that joint's angle trade exactly (turn one way, place the marker back the other way)
+_LAST_PHALANGES = ("thumb_L3",) + tuple(f"{f}_L7" for f in ("index", "middle", "ring", "little"))
+
+
+def _undetermined_why(ms: MarkerSet, undetermined) -> str:
+    """The warning's reason for the offsets ``undetermined`` (``"name.axis"``)."""
+    markers = {n.split(".")[0] for n in undetermined}
+    last = sorted(n for n in markers if ms.segments[ms.names.index(n)] in _LAST_PHALANGES)
+    why = []
+    if last:
+        why.append("on a last phalanx (" + ", ".join(last) + ") where a marker sits on the arc about the last "
+                   "joint's axis trades against that joint's angle in every frame, which no motion separates: "
+                   "state the placement as well as it is known, and read those joints' angles with it")
+    if markers - set(last):
+        why.append(", ".join(sorted(markers - set(last))) + ": the fingers moved too little, or the joints between "
+                   "the markers take them up")
+    return " (they follow the prior; " + "; ".join(why) + ")"
 
 
 def _point_model(g: HandGeometry, ms: MarkerSet, theta_mm) -> PointModel:
@@ -345,7 +365,7 @@ def fit_markers(markers, marker_set: MarkerSet | None = None, *, names=None, geo
     sol = _solve_sequence(geometry, y, ms, base_w, limits, max_steps, _palm_start(y, ms, geometry, resting_prior(limits)))
     weights = base_w * (_huber_weights(sol.residual_mm, loss_scale_mm) if loss == "huber" else 1.0)
     se_mm = np.full((m, 3), np.nan)
-    undetermined = []
+    undetermined, offsets_cov = [], None
     if fit_offsets:
         sub = np.unique(np.linspace(0, n - 1, min(n, calibration_frames)).round().astype(int))
         sub = sub[sol.result[sub] != 3]
@@ -367,13 +387,13 @@ def fit_markers(markers, marker_set: MarkerSet | None = None, *, names=None, geo
         start = KeypointSolution(*(x[sub] for x in sol))
         theta, sol_sub, steps, converged = shared_gauss_newton(theta0, P, start, point_model, solve_at, ys, ws, limits,
                                                                calibration_steps)
-        se, _cov, undetermined_idx, _ok = shared_errors(point_model(theta), sol_sub, ys, ws, limits, P,
-                                                        list(range(3 * m)))
+        se, offsets_cov, undetermined_idx, _ok = shared_errors(point_model(theta), sol_sub, ys, ws, limits, P,
+                                                               list(range(3 * m)))
         se_mm = se.reshape(m, 3)
         undetermined = sorted({f"{ms.names[i // 3]}.{'xyz'[i % 3]}" for i in undetermined_idx})
         if undetermined:
             warnings.warn("the markers' motion barely determines the offsets " + ", ".join(undetermined)
-                          + " (they follow the prior: the fingers hardly moved?)", IdentifiabilityWarning, stacklevel=2)
+                          + _undetermined_why(ms, undetermined), IdentifiabilityWarning, stacklevel=2)
         ms = ms.with_offsets(theta.reshape(-1, 3) / 1000.0)
         notes.append(f"offsets fitted on {len(sub)} frames in {steps} steps (converged: {converged})")
         pulled = np.abs(theta - theta0) / np.sqrt(1.0 / P) > 3.0
@@ -388,8 +408,10 @@ def fit_markers(markers, marker_set: MarkerSet | None = None, *, names=None, geo
     if loss == "huber":
         weights = base_w * _huber_weights(sol.residual_mm, loss_scale_mm)
         sol = _solve_sequence(geometry, y, ms, weights, limits, max_steps, _warm(sol))
+    # the offsets' uncertainty in the angles' errors too: the last joints' angles are read
+    # relative to where their markers sit on the arc about them
     stderr, noise = _angle_stderr(_point_model(geometry, ms, np.asarray(ms.offsets) * 1000.0), sol, y, weights,
-                                  limits, noise_mm)
+                                  limits, noise_mm, offsets_cov)
     code = sol.result
     if (code != 0).any():
         notes.append("frames not converged: " + ", ".join(

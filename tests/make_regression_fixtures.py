@@ -132,11 +132,21 @@ def outputs() -> dict:
 
 if __name__ == "__main__":
     # --add: write only the outputs the file lacks (a new check), keeping the values of the
-    # version that wrote the others
+    # version that wrote the others; --replace NAME...: rewrite only those outputs (a change
+    # of their values that was meant, named in the commit), keeping the others
+    import os
+
     OUT.parent.mkdir(exist_ok=True)
+    args = sys.argv[1:]
     new = outputs()
-    if "--add" in sys.argv[1:] and OUT.exists():
+    if ("--add" in args or "--replace" in args) and OUT.exists():
+        replace = set(args[args.index("--replace") + 1:]) if "--replace" in args else set()
         with np.load(OUT) as old:
-            new.update({k: old[k] for k in old.files})
-    np.savez_compressed(OUT, **new)
+            unknown = replace - set(old.files)
+            if unknown:
+                sys.exit(f"no such outputs in {OUT}: {sorted(unknown)}")
+            new.update({k: old[k] for k in old.files if k not in replace})
+    tmp = OUT.with_name(OUT.stem + ".partial.npz")
+    np.savez_compressed(tmp, **new)
+    os.replace(tmp, OUT)  # never half a file
     print(f"wrote {OUT}", file=sys.stderr)

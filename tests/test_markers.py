@@ -165,7 +165,9 @@ def test_the_offset_fits_jacobian_is_its_derivative(side):
 def glove_fit():
     """``fit_markers`` of ``_glove_session`` with defaults, and its truth (one fit for the tests that read it)."""
     g, truth, q, y = _glove_session()
-    return truth, q, fitting.fit_markers(y, names=NAMES)
+    with pytest.warns(fitting.IdentifiabilityWarning, match="on a last phalanx"):
+        fit = fitting.fit_markers(y, names=NAMES)
+    return truth, q, fit
 
 
 @pytest.mark.slow
@@ -190,17 +192,103 @@ def test_fit_markers_recovers_offsets_and_honest_angle_errors(glove_fit):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="a known limitation (docs/keypoints.md): the offsets' standard errors count "
-                   "the marker noise only; the frames' open PIP/DIP postures bias the offsets beyond them, and 95 % "
-                   "intervals cover about half the true offsets")
 def test_fit_markers_offset_errors_cover_the_true_offsets(glove_fit):
-    """The offsets' 95 % intervals should cover about 95 % of the true offsets (39 of them).
-    They cover 49-56 % (session 44, seeds 1-3): strict, so that a fit whose errors become
-    honest fails here until this mark is removed."""
+    """The offsets' 95 % intervals cover about 95 % of the true offsets (39 of them): 90-95 %
+    for seeds 1-3 in both dtypes (half, 49-56 %, while the errors' system held the frames'
+    joints at a limit: they claimed to pin what only the limits bound). The tip markers,
+    whose place on the arc about the last joint no motion fixes, are reported as following
+    the prior."""
     truth, _q, fit = glove_fit
     z = (np.asarray(fit.markers.offsets) - np.asarray(truth.offsets)) * 1000.0 / fit.offsets_stderr_mm
     assert 0.85 < np.mean(np.abs(z) < 1.96) <= 1.0, np.round(z, 1)
+    assert {f"{f}_tip" for f in jaxhand.FINGERS} <= {n.split(".")[0] for n in fit.undetermined}
+    # their errors are the prior's, not the data's: above half its variance on the arc
+    tips = [NAMES.index(f"{f}_tip") for f in jaxhand.FINGERS]
+    assert (fit.offsets_stderr_mm[tips].max(-1) > 3.0 / np.sqrt(2)).all(), fit.offsets_stderr_mm[tips]
+
+
+@pytest.mark.parametrize("finger", jaxhand.FINGERS)
+def test_a_last_phalanx_markers_arc_and_its_joints_angle_trade_exactly(finger):
+    """Why the offsets above cannot all be determined: a marker on a finger's last phalanx,
+    placed anywhere on the arc about the last joint's axis, gives the same positions in
+    every posture once that joint's angle turns back by the same amount (the segment's
+    frame after the joint is that joint's turn times a fixed transform), so only the prior
+    and the limits tell the two apart. Checked on random postures, both sides."""
+    rng = np.random.default_rng(5)
+    lim = jaxhand.joint_limits("active")
+    last = jaxhand.joint_index(f"{finger}_ip_flex" if finger == "thumb" else f"{finger}_dip_flex")
+    seg = "thumb_L3" if finger == "thumb" else f"{finger}_L7"
+    for side in ("right", "left"):
+        g = jaxhand.HandGeometry.from_hand_size(0.19, 0.086, side=side)
+        q = rng.uniform(lim.lower, lim.upper, (50, 24))
+        q[:, last] = rng.uniform(lim.lower[last] + 0.3, lim.upper[last] - 0.1, 50)
+        ms = jaxhand.MarkerSet(["m"], [seg], np.array([[-0.006, -0.012, 0.001]]))
+        turned = q.copy()
+        turned[:, last] -= 0.2
+        # the offset that puts the marker back in the first posture, from the marker's affine
+        # dependence on its offset (p = c + R o)
+        c = np.asarray(jaxhand.marker_positions(g, turned[:1], ms.with_offsets(np.zeros((1, 3)))))[0, 0]
+        R = np.stack([np.asarray(jaxhand.marker_positions(g, turned[:1], ms.with_offsets(e[None])))[0, 0] - c
+                      for e in np.eye(3)], -1)
+        placed = np.linalg.solve(R, np.asarray(jaxhand.marker_positions(g, q[:1], ms))[0, 0] - c)
+        assert np.linalg.norm(placed - ms.offsets[0]) > 0.002  # a different place: not vacuous
+        np.testing.assert_allclose(jaxhand.marker_positions(g, turned, ms.with_offsets(placed[None])),
+                                   jaxhand.marker_positions(g, q, ms), rtol=0, atol=1e-12)
+
+
+def test_the_angle_errors_carry_the_offsets_uncertainty_by_the_answers_derivative():
+    """``_angle_stderr``'s share of the offsets' covariance, ``G C G^T`` with ``G`` the frame's
+    answer's derivative in the offsets, against that derivative by central differences of
+    re-solved frames (each offset component moved +-0.05 mm, the frames solved again from
+    their answer): with a unit variance on one component, the added variance is that
+    column squared. A fingertip marker's palmar offset moves its last joint's angle most."""
+    from fitting._keypoint_fit import _angle_stderr
+    from fitting._marker_fit import _point_model
+
+    rng = np.random.default_rng(3)
+    g = jaxhand.HandGeometry.default()
+    glove, _ = fitting.glove_markers(NAMES, g)
+    # the glove's markers and one on each finger's middle phalanx: frames whose PIP and DIP
+    # are both seen, where the first-order change is what re-solved answers show (on the
+    # glove alone a frame whose PIP and DIP its markers barely separate answers nonlinearly
+    # even to 0.005 mm)
+    extra = [f"{f}_L6" for f in jaxhand.FINGERS[1:]]
+    ms = jaxhand.MarkerSet(list(glove.names) + extra, list(glove.segments) + extra,
+                           np.concatenate([np.where(np.isnan(glove.offsets), [[0.07, -0.025, 0.0]], glove.offsets),
+                                           np.tile([[-0.01, -0.01, 0.0]], (4, 1))]))
+    lim = jaxhand.joint_limits("active")
+    lo, hi = np.asarray(lim.lower), np.asarray(lim.upper)
+    q = lo + (hi - lo) * rng.uniform(0.3, 0.7, (8, 24))  # away from the limits: every joint free
+    # exact markers: at a zero residual the Gauss-Newton curvature the errors use is the cost's own
+    y = np.asarray(jaxhand.marker_positions(g, q, ms))
+    w = np.ones(y.shape[:2])
+
+    def solve(offsets, start=None):
+        kw = {} if start is None else {"q0": start.q, "wrist0": start.wrist}
+        return jaxhand.solve_markers(g, y, ms.with_offsets(offsets), limits=lim, max_steps=200, **kw)
+
+    sol = solve(np.asarray(ms.offsets))
+    for _ in range(3):  # polished: a stop at the solver's tolerance would pass for a derivative
+        sol = solve(np.asarray(ms.offsets), sol)
+    assert (np.asarray(sol.result) == 0).all()
+    pm = _point_model(g, ms, np.asarray(ms.offsets).ravel() * 1000.0)
+    alone, _ = _angle_stderr(pm, sol, y, w, lim, 1.0)
+    tip, dip = NAMES.index("index_tip"), jaxhand.joint_index("index_dip_flex")
+    shares = {}
+    for k in (3 * tip + 1, 3 * NAMES.index("ring_middle"), 3 * NAMES.index("hand_top") + 2):
+        C = np.zeros((3 * len(ms), 3 * len(ms)))
+        C[k, k] = 1.0  # mm^2
+        both, _ = _angle_stderr(pm, sol, y, w, lim, 1.0, C)
+        share = np.sqrt(np.maximum(both ** 2 - alone ** 2, 0.0))
+        h = np.zeros(3 * len(ms))
+        h[k] = 0.05e-3
+        plus, minus = (solve(np.asarray(ms.offsets) + s * h.reshape(-1, 3), sol) for s in (1, -1))
+        derivative = (np.asarray(plus.q) - np.asarray(minus.q)) / 0.1  # rad per mm
+        np.testing.assert_allclose(share, np.abs(derivative), rtol=0.02, atol=2e-4)
+        assert share.max() > 0.01  # moves some angle: not vacuous
+        shares[k] = share
+    # the fingertip marker's place on the arc is its last joint's angle: about 1/r rad per mm
+    assert np.median(shares[3 * tip + 1][:, dip]) > 0.03, shares[3 * tip + 1][:, dip]
 
 
 def test_qualisys_reader(tmp_path):
