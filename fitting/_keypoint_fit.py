@@ -426,8 +426,8 @@ def _angle_stderr(pm: PointModel, sol, y, weights, limits, noise_mm, theta_cov=N
         var.append(np.diagonal(H_inv, axis1=1, axis2=2)[:, 6:])
         rss.append(np.sum(r ** 2, -1))
         if theta_cov is not None:
-            G = H_inv @ (np.swapaxes(Jx, 1, 2) @ Jt)  # (N, 30, P): rad (and m) per mm, sign aside
-            shared.append(np.einsum("njp,pq,njq->nj", G, np.asarray(theta_cov, float), G)[:, 6:])
+            G = H_inv[:, 6:] @ (np.swapaxes(Jx, 1, 2) @ Jt)  # (N, 24, P): the angles', rad per mm, sign aside
+            shared.append(np.sum((G @ np.asarray(theta_cov, float)) * G, -1))
     rss, var = np.concatenate(rss), np.concatenate(var)
     if noise_mm is None:
         present = (weights > 0) & ok[:, None]
