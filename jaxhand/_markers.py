@@ -296,11 +296,8 @@ def _native_points(layout, side, with_offsets: bool, jacobian: bool = False, dty
     m = layout.n_points
 
     def fallback(thumb_lengths, finger_lengths, bases, q, shared_model, thumb_offsets, finger_offsets):
-        if jacobian:
-            return _layout_jacobian(thumb_lengths, finger_lengths, bases, q, side, layout,
-                                    (thumb_offsets, finger_offsets))
-        offsets = (thumb_offsets, finger_offsets) if with_offsets else None
-        return _layout_points(thumb_lengths, finger_lengths, bases, q, side, layout, shared_model, offsets)
+        offsets = (thumb_offsets, finger_offsets) if with_offsets or jacobian else None
+        return _layout_program(thumb_lengths, finger_lengths, bases, q, side, layout, shared_model, offsets, jacobian)
 
     if jacobian:
         target = _native_kernel.target_for(_native_kernel.POINTS_JACOBIAN_TARGET, np.dtype(dtype))
@@ -318,6 +315,14 @@ def _native_points(layout, side, with_offsets: bool, jacobian: bool = False, dty
     return _native_kernel.with_rules(kernel, fallback, per_row=slice(3, 4), any_lead=True), fallback
 
 
+def _layout_program(thumb_lengths, finger_lengths, bases, q, side, layout, shared_model, offsets, jacobian: bool):
+    """The XLA program of a layout: its points (``_layout_points``) or, with ``jacobian``,
+    their Jacobian in the angles (``_layout_jacobian``, which needs the slots' ``offsets``)."""
+    if jacobian:
+        return _layout_jacobian(thumb_lengths, finger_lengths, bases, q, side, layout, offsets)
+    return _layout_points(thumb_lengths, finger_lengths, bases, q, side, layout, shared_model, offsets)
+
+
 def _points_of_layout(thumb_lengths, finger_lengths, bases, q, side, layout, shared_model, offsets,
                       jacobian: bool = False):
     """``_layout_points`` for the public functions (``keypoints``, ``marker_positions``),
@@ -326,9 +331,7 @@ def _points_of_layout(thumb_lengths, finger_lengths, bases, q, side, layout, sha
     Jacobian in float32 and float64), else the XLA program."""
     dtypes = (jnp.float32, jnp.float64) if jacobian else (jnp.float32,)
     if q.dtype not in dtypes or not _native_kernel.available() or not _native_layout_fits(layout):
-        if jacobian:
-            return _layout_jacobian(thumb_lengths, finger_lengths, bases, q, side, layout, offsets)
-        return _layout_points(thumb_lengths, finger_lengths, bases, q, side, layout, shared_model, offsets)
+        return _layout_program(thumb_lengths, finger_lengths, bases, q, side, layout, shared_model, offsets, jacobian)
     dtype = q.dtype
     if offsets is None:  # the keypoints: the frames' origins
         offsets = (jnp.zeros((len(layout.thumb), 3), dtype), jnp.zeros((4, len(layout.frames[1]), 3), dtype))
